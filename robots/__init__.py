@@ -1,0 +1,1 @@
+"""Data folder shipped inside the wheel as usoctl.robots (no code here)."""

@@ -1,0 +1,170 @@
+"""The ``usoctl`` command (thin: parses arguments and calls the modules)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import UsoctlError
+
+EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
+
+
+def _add_run(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="cut a planned osteotomy on the simulated robot",
+        description="Run the whole cut (approach, insert/cut/retract passes) on a simulated "
+        "LBR Med 14 and print a summary with the paper's metrics.",
+    )
+    p.add_argument("constraints", nargs="?", help="constraint set (TOML); default: the shipped one")
+    p.add_argument("--depth", type=float, metavar="MM", help="override the target depth [mm]")
+    p.add_argument("--speed", type=float, metavar="MM_S", help="override the cutting speed [mm/s]")
+    p.add_argument(
+        "--pass-depth", type=float, metavar="MM", help="override the depth per pass [mm]"
+    )
+    p.add_argument(
+        "--robot",
+        choices=["kinematic", "mujoco"],
+        default="kinematic",
+        help="simulated robot: ideal kinematic plant (default) or MuJoCo servo dynamics",
+    )
+    p.add_argument(
+        "--backend",
+        choices=["daqp", "mink"],
+        default="daqp",
+        help="QP backend: DAQP called directly (default) or mink (reference, slower)",
+    )
+    p.add_argument("--tick-ms", type=float, default=1.0, help="control period [ms] (default 1)")
+    p.add_argument("--realtime", action="store_true", help="pace ticks to the wall clock")
+    p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
+    p.add_argument(
+        "--log", metavar="PATH", help="run folder for the tick log (default: runs/<time>)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--plot", action="store_true", help="also write side/top view plots to the log")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_run)
+
+
+def _progress(t: float, duration: float, phase) -> None:
+    width = 30
+    done = int(width * min(t / duration, 1.0)) if duration > 0 else width
+    sys.stderr.write(
+        f"\r[{'#' * done}{'.' * (width - done)}] {t:7.1f}/{duration:.1f} s  {phase.name.lower():8s}"
+    )
+    sys.stderr.flush()
+
+
+def cmd_run(args) -> int:
+    from .cell import load_cell
+    from .plan import load_plan
+    from .session import build_cut, make_driver, new_run_folder, run_cut
+
+    if not 0.1 <= args.tick_ms <= 20.0:
+        raise UsoctlError(f"--tick-ms {args.tick_ms!r} not allowed; allowed: 0.1 to 20 ms")
+    plan = load_plan(args.constraints)
+    if args.depth is not None or args.speed is not None or args.pass_depth is not None:
+        plan = plan.with_overrides(
+            target_depth_mm=args.depth,
+            cutting_speed_mm_s=args.speed,
+            pass_depth_mm=args.pass_depth,
+            tool=plan.tool,
+        )
+    cell = load_cell(args.cell)
+    setup = build_cut(plan, cell, args.tick_ms * 1e-3, backend=args.backend)
+    driver = make_driver(args.robot, setup)
+    folder = Path(args.log) if args.log else new_run_folder()
+    progress = None if (args.quiet or args.json) else _progress
+    result, summary = run_cut(setup, driver, folder, realtime=args.realtime, progress=progress)
+    if progress is not None:
+        sys.stderr.write("\n")
+    if args.plot:
+        summary["plots"] = [str(p) for p in _plot(setup, folder)]
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    return EXIT_OK if result.completed else EXIT_FAULT
+
+
+def _plot(setup, folder: Path) -> list[Path]:
+    import numpy as np
+
+    from .metrics import compute_metrics, plot_trial
+    from .runlog import read_log
+
+    ticks = read_log(folder)
+    tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
+    frame = setup.plan.plan_frame.copy()
+    frame[:3, 3] *= 1e3
+    m = compute_metrics(
+        ticks["t_s"], tip_mm, frame, setup.plan.length * 1e3, setup.plan.target_depth * 1e3
+    )
+    return plot_trial(
+        ticks["t_s"],
+        tip_mm,
+        frame,
+        m,
+        folder,
+        name="cut",
+        tolerance_mm=setup.plan.tolerances.lateral * 1e3,
+    )
+
+
+def format_summary(s: dict) -> str:
+    """The human-readable summary table of a run."""
+
+    def f(v, fmt="{:.4f}"):
+        return "n/a" if v is None else fmt.format(v)
+
+    status = "completed" if s["completed"] else f"STOPPED: {s['fault']}: {s['fault_message']}"
+    plan = s["plan"]
+    rows = [
+        ("status", status),
+        ("plan", f"{plan.get('name', '')}"),
+        ("passes", str(s["passes"])),
+        ("trajectory RMSE", f(s["rmse_mm"]) + " mm"),
+        ("max lateral", f(s["max_lateral_mm"]) + " mm"),
+        ("depth (mean of 1 mm bins)", f(s["depth_mm"]) + " mm"),
+        ("max depth", f(s["max_depth_mm"]) + " mm"),
+        ("floor violation", f(s["floor_violation_mm"]) + " mm"),
+        ("executed length", f(s["length_mm"], "{:.2f}") + " mm"),
+        ("cutting time", f(s["time_s"], "{:.1f}") + " s"),
+        ("ticks", f"{s['ticks']} x {s['tick_ms']:g} ms"),
+        (
+            "tick time median / p99 / max",
+            " / ".join(f(s["tick_us"][k], "{:.0f}") for k in ("median", "p99", "max")) + " us",
+        ),
+        ("deadline misses", str(s["deadline_misses"])),
+        ("steps shortened / held", f"{s['steps_shortened']} / {s['steps_held']}"),
+        ("log", s["log"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="usoctl",
+        description="Control software of a robotic ultrasonic osteotomy cell (KUKA LBR Med 14).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UsoctlError as e:
+        print(f"usoctl {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

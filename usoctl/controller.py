@@ -1,0 +1,296 @@
+r"""The differential-IK QP controller with hard virtual fixtures.
+
+Each tick solves, for the joint step :math:`\Delta q` [rad],
+
+.. math::
+
+    \min_{\Delta q}\ \tfrac12 \| W (J_e \Delta q + e) \|^2
+        + \tfrac12 w_p^2 \| \Delta q + g_p (q - q_0) \|^2 + \tfrac12 \lambda \|\Delta q\|^2
+    \quad \text{s.t.}\quad l \le \Delta q \le u,\quad G \Delta q \le h
+
+where :math:`e = \log(T_b^{-1} T^*)` is the body-frame pose error of the tip to the next
+tick's target :math:`T^*` and :math:`J_e = -J_{\log}(T^{*-1} T_b)\, J_b` (exactly mink's
+``FrameTask`` with gain 1), the posture term (small :math:`w_p`, slow :math:`g_p`) only resolves
+the redundant degree of freedom, the bounds are the joint position (with margin) and velocity
+limits, and :math:`G, h` the rows of the armed virtual fixtures.
+
+After solving, the step is *verified* with the full nonlinear kinematics: every fixture margin
+at :math:`q + \Delta q` must be :math:`\ge -\delta_v` (:data:`VERIFY_TOLERANCE`). A step that
+fails is shortened (halved) until it passes, else the controller holds (:math:`\Delta q = 0`,
+which is feasible whenever the current state is). So a command never leaves the controller
+past a fixture, whatever the target.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import daqp
+import numpy as np
+import pinocchio as pin
+
+from .blade import BladeState
+from .errors import SolverError
+from .fixtures import Fixture, JointLimits, tightened
+from .kinematics import RobotModel
+
+#: Accepted fixture violation of a verified step [m or sin]: far below the 1e-9 test bound.
+VERIFY_TOLERANCE = 1e-10
+#: DAQP feasibility tolerance: the default 1e-6 lets a metre-scaled fixture be crossed by 1 um.
+DAQP_PRIMAL_TOL = 1e-10
+_INF = 1e30
+
+
+class StepStatus(enum.IntEnum):
+    """Outcome of :meth:`DiffIKController.update` (ruckig style: a status, not an exception)."""
+
+    OK = 0
+    #: The QP step was shortened so that the nonlinear fixtures hold.
+    SHORTENED = 1
+    #: No shortened step held the fixtures: the controller holds the current state.
+    HOLD = 2
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    r"""Weights of the QP objective.
+
+    Attributes:
+        position_cost: Weight of the tip position error [1/m].
+        orientation_cost: Weight of the tip orientation error [1/rad].
+        posture_cost: Weight :math:`w_p` of the posture term [1/rad]; small so that it only
+            acts in the null space of the pose task.
+        posture_gain: Fraction :math:`g_p` of the posture error corrected per tick [-].
+        damping: Levenberg-Marquardt damping :math:`\lambda` (mink's default).
+    """
+
+    position_cost: float = 1.0
+    orientation_cost: float = 1.0
+    posture_cost: float = 1e-3
+    posture_gain: float = 1e-3
+    damping: float = 1e-12
+
+
+class QPProblem:
+    """Preallocated buffers of one tick's QP (filled in place, no allocation per tick)."""
+
+    def __init__(self, nq: int, rows: int):
+        self.H = np.zeros((nq, nq))
+        self.c = np.zeros(nq)
+        self.lb = np.zeros(nq)
+        self.ub = np.zeros(nq)
+        self.G = np.zeros((rows, nq))
+        self.h = np.zeros(rows)
+        self.margins = np.zeros(rows)
+        self.active_rows = rows
+        # DAQP's stacked form: simple bounds first, then the rows.
+        self.upper = np.zeros(nq + rows)
+        self.lower = np.full(nq + rows, -_INF)
+        self.sense = np.zeros(nq + rows, dtype=np.int32)
+
+    def as_dict(self) -> dict:
+        m = self.active_rows
+        return {
+            "H": self.H.copy(),
+            "c": self.c.copy(),
+            "G": self.G[:m].copy(),
+            "h": self.h[:m].copy(),
+            "lb": self.lb.copy(),
+            "ub": self.ub.copy(),
+        }
+
+
+class DaqpBackend:
+    """Solves the QP by calling DAQP directly (the default, fast backend)."""
+
+    name = "daqp"
+
+    def __init__(self, primal_tol: float = DAQP_PRIMAL_TOL):
+        self.primal_tol = primal_tol
+
+    def solve(self, qp: QPProblem, out: np.ndarray) -> None:
+        n, m = qp.c.size, qp.active_rows
+        qp.upper[:n] = qp.ub
+        qp.lower[:n] = qp.lb
+        qp.upper[n : n + m] = qp.h[:m]
+        try:
+            x, _, exitflag, _ = daqp.solve(
+                qp.H,
+                qp.c,
+                qp.G[:m],
+                qp.upper[: n + m],
+                qp.lower[: n + m],
+                qp.sense[: n + m],
+                primal_tol=self.primal_tol,
+            )
+        except Exception as e:  # daqp raises plain exceptions on bad input
+            raise SolverError(f"DAQP raised {e!r}", qp.as_dict()) from e
+        if exitflag < 1:
+            problem = qp.as_dict()
+            problem["exitflag"] = int(exitflag)
+            raise SolverError(
+                f"DAQP failed with exit flag {exitflag} (1 = optimal; -1 = infeasible)", problem
+            )
+        out[:] = x
+
+
+class DiffIKController:
+    """Tracks a tip pose target under joint limits and (when armed) virtual fixtures.
+
+    Args:
+        robot: Kinematics (Pinocchio) used for the task, the fixtures and the verification.
+        fixtures: The virtual fixtures of the procedure (active while :attr:`armed`).
+        limits: Joint position/velocity limits (always active).
+        dt: Control period [s].
+        posture: (n,) posture target :math:`q_0` [rad] (the home configuration).
+        gains: Objective weights.
+        backend: ``"daqp"`` (default) or ``"mink"`` (the reference; slower).
+    """
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        fixtures: Sequence[Fixture],
+        limits: JointLimits,
+        dt: float,
+        posture: np.ndarray,
+        gains: ControllerGains | None = None,
+        backend: str = "daqp",
+    ):
+        if not dt > 0.0:
+            raise ValueError(f"dt {dt!r} s must be > 0")
+        self.robot = robot
+        self.fixtures = list(fixtures)
+        self.limits = limits
+        self.dt = float(dt)
+        self.posture = np.asarray(posture, dtype=float).copy()
+        self.gains = gains or ControllerGains()
+        self.armed = False
+        n = robot.nq
+        self.rows = sum(f.rows for f in self.fixtures)
+        self.qp = QPProblem(n, self.rows)
+        self._slices = []
+        start = 0
+        for f in self.fixtures:
+            self._slices.append(slice(start, start + f.rows))
+            start += f.rows
+        self._weights = np.r_[
+            np.full(3, self.gains.position_cost), np.full(3, self.gains.orientation_cost)
+        ]
+        self._target = pin.SE3.Identity()
+        self._dq = np.zeros(n)
+        self._trial = robot.new_state()
+        self.last_margins = np.zeros(self.rows)
+        if backend == "daqp":
+            self.backend = DaqpBackend()
+        elif backend == "mink":
+            from .mink_backend import MinkBackend
+
+            self.backend = MinkBackend(robot, self)
+        else:
+            raise ValueError(f"unknown controller backend {backend!r}; allowed: 'daqp', 'mink'")
+
+    # -- QP assembly -------------------------------------------------------------------------
+
+    def task(self, state: BladeState, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose error :math:`e` (6,) and task Jacobian :math:`J_e` (6, n) (mink's FrameTask)."""
+        current = pin.SE3(state.rotation, state.position)
+        self._target.rotation = target[:3, :3]
+        self._target.translation = target[:3, 3]
+        target_in_tip = current.actInv(self._target)
+        error = pin.log6(target_in_tip).vector
+        jacobian_local = np.empty_like(state.jacobian)
+        R = state.rotation
+        jacobian_local[:3] = R.T @ state.jacobian[:3]
+        jacobian_local[3:] = R.T @ state.jacobian[3:]
+        return error, -pin.Jlog6(target_in_tip.inverse()) @ jacobian_local
+
+    def build(self, state: BladeState, target: np.ndarray) -> QPProblem:
+        """Fill the QP for a step from ``state`` toward the 4x4 ``target`` tip pose."""
+        qp, g = self.qp, self.gains
+        error, jac = self.task(state, target)
+        wj = self._weights[:, None] * jac
+        we = self._weights * error
+        posture_error = g.posture_gain * (state.q - self.posture)
+        wp2 = g.posture_cost**2
+        np.matmul(wj.T, wj, out=qp.H)
+        qp.H.flat[:: qp.H.shape[0] + 1] += wp2 + g.damping
+        # Residuals W (J_e dq + e), w_p (dq + g_p (q - q0)): c = J_e^T W^2 e + w_p^2 g_p (q - q0)
+        np.matmul(we, wj, out=qp.c)
+        qp.c += wp2 * posture_error
+        self.limits.bounds(state.q, self.dt, qp.lb, qp.ub)
+        if self.armed:
+            for fixture, rows in zip(self.fixtures, self._slices, strict=True):
+                fixture.evaluate(state, qp.margins[rows], qp.G[rows])
+            np.negative(qp.G, out=qp.G)
+            tightened(qp.margins, out=qp.h)
+            qp.active_rows = self.rows
+        else:
+            qp.active_rows = 0
+        return qp
+
+    # -- one tick ----------------------------------------------------------------------------
+
+    def margins(self, state: BladeState) -> np.ndarray:
+        """Nonlinear margins of every fixture at ``state`` (rows,) [m or sin]."""
+        out = np.empty(self.rows)
+        for fixture, rows in zip(self.fixtures, self._slices, strict=True):
+            out[rows] = fixture.margins(state)
+        return out
+
+    def solve(self, state: BladeState, target: np.ndarray) -> np.ndarray:
+        """The raw QP step (no verification), for tests and the backend comparison."""
+        dq = np.zeros(self.robot.nq)
+        self._solve(state, target, dq)
+        return dq
+
+    def _solve(self, state: BladeState, target: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """Solve this tick's QP into ``dq``; return the current fixture margins."""
+        if isinstance(self.backend, DaqpBackend):
+            self.build(state, target)
+            self.backend.solve(self.qp, dq)
+            return self.qp.margins
+        self.backend.step(state.q, target, self.armed, dq)
+        self.limits.bounds(state.q, self.dt, self.qp.lb, self.qp.ub)
+        if self.armed:
+            self.qp.margins[:] = self.margins(state)
+        return self.qp.margins
+
+    def update(self, state: BladeState, target: np.ndarray, q_next: np.ndarray) -> StepStatus:
+        """Compute the next joint command.
+
+        Args:
+            state: Blade state at the current command (Jacobian filled).
+            target: (4, 4) tip pose target for the next tick [m].
+            q_next: (n,) output: the verified next joint command [rad].
+
+        Returns:
+            :class:`StepStatus`.
+
+        Raises:
+            SolverError: the QP has no solution (carries the problem).
+        """
+        dq = self._dq
+        current = self._solve(state, target, dq)
+        # The bounds are exact (linear in q); only clip the solver's own round-off.
+        np.clip(dq, self.qp.lb, self.qp.ub, out=dq)
+        status = StepStatus.OK
+        if self.armed:
+            floor = np.minimum(current, 0.0) - VERIFY_TOLERANCE
+            alpha = 1.0
+            for _ in range(30):
+                np.add(state.q, alpha * dq, out=q_next)
+                self.robot.update_pose(q_next, self._trial)
+                trial = self.margins(self._trial)
+                if np.all(trial >= floor):
+                    self.last_margins[:] = trial
+                    return status
+                alpha *= 0.5
+                status = StepStatus.SHORTENED
+            q_next[:] = state.q
+            self.last_margins[:] = current
+            return StepStatus.HOLD
+        np.add(state.q, dq, out=q_next)
+        return status

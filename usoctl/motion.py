@@ -1,0 +1,214 @@
+"""Jerk-limited motion of a planned cut (ruckig): approach, then insert / cut / retract passes.
+
+Every segment starts and ends at rest and is a ruckig time-optimal profile under the
+procedure's speed, acceleration and jerk limits:
+
+- ``approach``: from the start pose to the approach pose above the entry point (position and
+  the geodesic rotation angle, time-synchronised);
+- per pass: ``insert`` along the inward normal to the pass depth at the insertion speed,
+  ``cut`` along the line at the cutting speed, ``retract`` along the normal back to the
+  approach height at the retraction speed, and (between passes) ``return`` above the surface
+  to the entry at the approach speed.
+
+Passes = ceil(target / pass depth); the last one ends exactly at the target depth.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, Result, Ruckig, Trajectory
+
+from .errors import PlanningError
+from .plan import Plan
+from .transforms import rotation_exp, rotation_log
+
+#: Rotation limits of the approach [rad/s^2], [rad/s^3].
+ANGULAR_ACCELERATION = 1.0
+ANGULAR_JERK = 10.0
+
+
+class Phase(enum.IntEnum):
+    """What the blade is doing; logged with every tick."""
+
+    APPROACH = 0
+    INSERT = 1
+    CUT = 2
+    RETRACT = 3
+    RETURN = 4
+    DONE = 5
+
+
+def cutting_orientation(plan_frame: np.ndarray) -> np.ndarray:
+    """Tip orientation for cutting: tip x along the line, tip z into the bone (3, 3)."""
+    x, z = plan_frame[:3, 0], plan_frame[:3, 2]
+    zb = -z
+    yb = np.cross(zb, x)
+    return np.column_stack([x, yb, zb])
+
+
+@dataclass
+class Segment:
+    """One rest-to-rest motion: a ruckig profile of the path parameter(s).
+
+    Attributes:
+        phase: The :class:`Phase` of this segment.
+        pass_index: 0-based pass this segment belongs to (-1 for the approach).
+        start: (3,) start position [m] (base frame).
+        direction: (3,) unit direction of the straight path (zero for a pure rotation).
+        rotation_start: (3, 3) orientation at the start.
+        rotation_axis_angle: (3,) rotation vector from start to end orientation [rad].
+        trajectory: The ruckig trajectory (1 DoF path length [m], or 2 DoF with the angle).
+        t0: Start time of the segment in the program [s].
+    """
+
+    phase: Phase
+    pass_index: int
+    start: np.ndarray
+    direction: np.ndarray
+    length: float
+    rotation_start: np.ndarray
+    rotation_axis_angle: np.ndarray
+    trajectory: Trajectory
+    t0: float = 0.0
+
+    @property
+    def duration(self) -> float:
+        return float(self.trajectory.duration)
+
+    def pose_at(self, t: float, out: np.ndarray) -> None:
+        """Fill the 4x4 ``out`` with the target pose at segment time ``t`` [s]."""
+        pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self.duration))
+        s = pos[0]
+        out[:3, 3] = self.start + s * self.direction
+        angle = float(np.linalg.norm(self.rotation_axis_angle))
+        if angle > 0.0:
+            fraction = pos[1] / angle if len(pos) > 1 else s / max(self.length, 1e-12)
+            out[:3, :3] = self.rotation_start @ rotation_exp(fraction * self.rotation_axis_angle)
+        else:
+            out[:3, :3] = self.rotation_start
+
+
+def _profile(
+    distances: list[float],
+    v_max: list[float],
+    a_max: float | list[float],
+    j_max: float | list[float],
+) -> Trajectory:
+    dofs = len(distances)
+    otg = Ruckig(dofs)
+    inp = InputParameter(dofs)
+    inp.current_position = [0.0] * dofs
+    inp.target_position = list(distances)
+    inp.max_velocity = list(v_max)
+    inp.max_acceleration = list(a_max) if isinstance(a_max, list) else [a_max] * dofs
+    inp.max_jerk = list(j_max) if isinstance(j_max, list) else [j_max] * dofs
+    trajectory = Trajectory(dofs)
+    try:
+        result = otg.calculate(inp, trajectory)
+    except RuntimeError as e:
+        raise PlanningError(f"ruckig could not plan {distances!r}: {e}") from e
+    if result not in (Result.Working, Result.Finished):
+        raise PlanningError(f"ruckig could not plan a profile over {distances!r} m: {result}")
+    return trajectory
+
+
+class CutProgram:
+    """The whole timed target of a cut: a list of segments, sampled tick by tick.
+
+    Args:
+        plan: The validated plan.
+        start_pose: (4, 4) tip pose the robot is at when the program starts [m].
+        angular_speed: Max rotation speed of the approach [rad/s].
+    """
+
+    def __init__(self, plan: Plan, start_pose: np.ndarray, angular_speed: float = 0.5):
+        self.plan = plan
+        frame = plan.plan_frame
+        sp = plan.speeds
+        a, j = sp.max_acceleration, sp.max_jerk
+        entry, x_axis, normal = frame[:3, 3], frame[:3, 0], frame[:3, 2]
+        rot_cut = cutting_orientation(frame)
+        above_entry = entry + plan.approach_height * normal
+        self.segments: list[Segment] = []
+
+        def straight(phase, pass_index, p0, p1, speed):
+            delta = p1 - p0
+            length = float(np.linalg.norm(delta))
+            direction = delta / length if length > 0 else np.zeros(3)
+            traj = _profile([length], [speed], a, j)
+            self.segments.append(
+                Segment(phase, pass_index, p0, direction, length, rot_cut, np.zeros(3), traj)
+            )
+
+        # Approach: translate and rotate, time-synchronised by ruckig.
+        p_start = start_pose[:3, 3].copy()
+        r_start = start_pose[:3, :3].copy()
+        rotvec = rotation_log(r_start.T @ rot_cut)
+        delta = above_entry - p_start
+        length = float(np.linalg.norm(delta))
+        angle = float(np.linalg.norm(rotvec))
+        traj = _profile(
+            [length, angle],
+            [sp.approach, angular_speed],
+            [a, ANGULAR_ACCELERATION],
+            [j, ANGULAR_JERK],
+        )
+        direction = delta / length if length > 0 else np.zeros(3)
+        self.segments.append(
+            Segment(Phase.APPROACH, -1, p_start, direction, length, r_start, rotvec, traj)
+        )
+        line_end = entry + plan.length * x_axis
+        depths = plan.pass_depths()
+        for k, depth in enumerate(depths):
+            bottom_start = entry - depth * normal
+            bottom_end = line_end - depth * normal
+            straight(Phase.INSERT, k, above_entry, bottom_start, sp.insertion)
+            straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting)
+            above_end = line_end + plan.approach_height * normal
+            straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction)
+            if k + 1 < len(depths):
+                straight(Phase.RETURN, k, above_end, above_entry, sp.approach)
+        t = 0.0
+        for seg in self.segments:
+            seg.t0 = t
+            t += seg.duration
+        self.duration = t
+        self._index = 0
+
+    @property
+    def passes(self) -> int:
+        return len(self.plan.pass_depths())
+
+    def sample(self, t: float, out: np.ndarray) -> tuple[Phase, int]:
+        """Fill the 4x4 ``out`` with the target pose at program time ``t`` [s].
+
+        Returns:
+            (phase, pass index); :attr:`Phase.DONE` after the end (pose = final pose).
+        """
+        segs = self.segments
+        i = self._index
+        if t < segs[i].t0:
+            i = 0
+        while i + 1 < len(segs) and t >= segs[i + 1].t0:
+            i += 1
+        self._index = i
+        seg = segs[i]
+        seg.pose_at(t - seg.t0, out)
+        if t >= self.duration:
+            return Phase.DONE, seg.pass_index
+        return seg.phase, seg.pass_index
+
+    def phase_times(self) -> list[dict]:
+        """Start, duration and phase of every segment (for the summary and logs)."""
+        return [
+            {
+                "phase": s.phase.name.lower(),
+                "pass": s.pass_index,
+                "t0_s": s.t0,
+                "duration_s": s.duration,
+            }
+            for s in self.segments
+        ]

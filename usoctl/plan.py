@@ -1,0 +1,403 @@
+"""The cut plan: a constraint set (TOML, surgeon units) read into SI units and validated.
+
+A constraint set describes one straight osteotomy in the robot base frame: the line on the bone
+surface, the outward surface normal, the target depth and depth per pass, the speeds of each
+phase and the tolerances of the virtual fixtures. See ``constraints/sacral_transverse.toml``
+for the commented template. Files are in mm, mm/s and deg; a :class:`Plan` is in m, m/s, rad.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Table, _unit_stem, load_toml
+from .errors import ConfigError
+from .resources import default_constraint_set
+from .tool import ToolSpec, load_tool
+from .transforms import frame_from_line
+
+MM_PER_M = 1000.0
+"""Millimetres per metre (files are in mm; divide to get metres)."""
+
+# Allowed ranges, in file units (the keyword arguments of Table.number).
+LENGTH_MM = {"gt": 0.0, "le": 500.0}
+TARGET_MM = {"gt": 0.0}  # plus: target_mm + floor_margin_mm < blade length
+PER_PASS_MM = {"ge": 0.1, "le": 100.0}
+APPROACH_HEIGHT_MM = {"gt": 0.0, "le": 100.0}
+APPROACH_MM_S = {"gt": 0.0, "le": 100.0}
+INSERTION_MM_S = {"gt": 0.0, "le": 10.0}
+CUTTING_MM_S = {"gt": 0.0, "le": 20.0}
+RETRACTION_MM_S = {"gt": 0.0, "le": 20.0}
+ACCELERATION_MM_S2 = {"gt": 0.0, "le": 2000.0}
+JERK_MM_S3 = {"gt": 0.0, "le": 20000.0}
+LATERAL_MM = {"gt": 0.0, "le": 2.0}
+FLOOR_MARGIN_MM = {"ge": 0.0, "le": 1.0}
+ORIENTATION_DEG = {"gt": 0.0, "le": 10.0}
+MIN_LINE_NORMAL_ANGLE_DEG = 45.0
+"""The line must make at least this angle with the surface normal (it runs along the surface)."""
+
+_DEPTH_EPS = 1e-12
+"""[m] A last pass shallower than this is float noise and is merged into the previous one."""
+
+
+class _Table(Table):
+    """:class:`usoctl.config.Table` whose wrong-unit and unknown-key errors also show the value."""
+
+    def table(self, key: str, required: bool = True) -> _Table:
+        sub = super().table(key, required)
+        return _Table(sub.data, sub.path, sub.name)
+
+    def _raw(self, key: str, default: Any) -> Any:
+        if key not in self.data:
+            stem, unit = _unit_stem(key)
+            for other in self.data:
+                other_stem, other_unit = _unit_stem(other)
+                if other_stem == stem and other != key:
+                    raise self.error(
+                        other,
+                        f"wrong unit {other_unit or 'none'!r} in {other} = "
+                        f"{self.data[other]!r}: write {key!r} "
+                        f"(unit {unit.replace('_', '/') or 'none'})",
+                    )
+        return super()._raw(key, default)
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.data) - self._used)
+        if not unknown:
+            return
+        key = unknown[0]
+        value = self.data[key]
+        stem, unit = _unit_stem(key)
+        for used in sorted(self._used):
+            used_stem, used_unit = _unit_stem(used)
+            if used_stem == stem and unit != used_unit:
+                raise self.error(
+                    key,
+                    f"wrong unit {unit or 'none'!r} in {key} = {value!r}: write {used!r} "
+                    f"(unit {used_unit.replace('_', '/') or 'none'})",
+                )
+        what = "table" if isinstance(value, dict) else f"key (value {value!r})"
+        raise self.error(key, f"unknown {what}; allowed here: {sorted(self._used)}")
+
+
+@dataclass(frozen=True)
+class Speeds:
+    """Speeds and limits of the motion phases.
+
+    Attributes:
+        approach: Free-space approach to the point above the entry [m/s].
+        insertion: Plunge along the normal down to the pass depth [m/s].
+        cutting: Feed along the line at depth [m/s].
+        retraction: Withdrawal along the normal [m/s].
+        max_acceleration: Cartesian acceleration limit of the tip [m/s^2].
+        max_jerk: Cartesian jerk limit of the tip [m/s^3].
+    """
+
+    approach: float
+    insertion: float
+    cutting: float
+    retraction: float
+    max_acceleration: float
+    max_jerk: float
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Virtual-fixture tolerances.
+
+    Attributes:
+        lateral: Half-width of the corridor around the cut plane for the cutting edge [m].
+        floor_margin: The depth floor lies this far below the target depth [m].
+        orientation: Max tilt of the blade plane/axis from the cut plane [rad].
+    """
+
+    lateral: float
+    floor_margin: float
+    orientation: float
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A validated cut plan in SI units; all positions in the robot base frame.
+
+    Attributes:
+        name: Procedure name.
+        source: File the plan was read from (``""`` if built in code).
+        entry: (3,) start of the line on the bone surface [m].
+        end: (3,) end of the line [m] (computed when the file gives direction + length).
+        normal: (3,) outward unit surface normal.
+        target_depth: Final depth below the surface [m].
+        pass_depth: Depth added per pass [m].
+        approach_height: Height above the surface where insertion starts [m].
+        speeds: Phase speeds and limits.
+        tolerances: Fixture tolerances.
+        tool: The tool the depth was checked against (``None`` if built in code).
+    """
+
+    name: str
+    source: str
+    entry: np.ndarray
+    end: np.ndarray
+    normal: np.ndarray
+    target_depth: float
+    pass_depth: float
+    approach_height: float
+    speeds: Speeds
+    tolerances: Tolerances
+    tool: ToolSpec | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    @property
+    def length(self) -> float:
+        """Length of the line perpendicular to the normal [m]."""
+        d = self.end - self.entry
+        return float(np.linalg.norm(d - np.dot(d, self.normal) * self.normal))
+
+    @property
+    def plan_frame(self) -> np.ndarray:
+        """(4, 4) plan frame in the base frame: origin entry, x along the line, z the normal."""
+        return frame_from_line(self.entry, self.end, self.normal)
+
+    @property
+    def floor_depth(self) -> float:
+        """Depth of the floor fixture below the surface [m]."""
+        return self.target_depth + self.tolerances.floor_margin
+
+    @property
+    def passes(self) -> int:
+        """Number of passes, ``ceil(target_depth / pass_depth)`` robust to float error."""
+        n = max(1, math.ceil(self.target_depth / self.pass_depth))
+        if n > 1 and self.target_depth - (n - 1) * self.pass_depth <= _DEPTH_EPS:
+            n -= 1
+        return n
+
+    def pass_depths(self) -> np.ndarray:
+        """Depth of each pass, (passes,) [m]: ``k * pass_depth``, the last exactly the target."""
+        depths = self.pass_depth * np.arange(1, self.passes + 1, dtype=float)
+        depths[-1] = self.target_depth
+        return depths
+
+    def with_overrides(
+        self,
+        *,
+        target_depth_mm: float | None = None,
+        cutting_speed_mm_s: float | None = None,
+        pass_depth_mm: float | None = None,
+        tool: ToolSpec | None = None,
+    ) -> Plan:
+        """A copy with command-line overrides, validated with the file's rules.
+
+        Args:
+            target_depth_mm: ``--depth`` [mm]; the file's per-pass depth is kept.
+            cutting_speed_mm_s: ``--speed`` [mm/s].
+            pass_depth_mm: ``--pass-depth`` [mm].
+            tool: Tool to check the depth against; ``None`` keeps the plan's tool (or the
+                shipped tool file if the plan has none).
+
+        Raises:
+            ConfigError: with key ``--depth``, ``--speed`` or ``--pass-depth`` and no path.
+        """
+        changes: dict[str, Any] = {}
+        if target_depth_mm is not None:
+            changes["target_depth"] = _flag("--depth", target_depth_mm, TARGET_MM) / MM_PER_M
+        if pass_depth_mm is not None:
+            changes["pass_depth"] = _flag("--pass-depth", pass_depth_mm, PER_PASS_MM) / MM_PER_M
+        if cutting_speed_mm_s is not None:
+            cutting = _flag("--speed", cutting_speed_mm_s, CUTTING_MM_S) / MM_PER_M
+            changes["speeds"] = dataclasses.replace(self.speeds, cutting=cutting)
+        if tool is None:
+            tool = self.tool if self.tool is not None else load_tool()
+        changes["tool"] = tool
+        if target_depth_mm is not None:
+            _check_depth(target_depth_mm, self.tolerances.floor_margin, tool, None, "--depth")
+        else:
+            _check_depth(
+                self.target_depth * MM_PER_M,
+                self.tolerances.floor_margin,
+                tool,
+                self.source or None,
+                "depth.target_mm",
+            )
+        return dataclasses.replace(self, **changes)
+
+    def summary_dict(self) -> dict[str, Any]:
+        """The plan as a plain JSON-able dict in surgeon units (mm, mm/s, deg), for logs."""
+
+        def mm(x: Any) -> Any:
+            if isinstance(x, np.ndarray):
+                return [round(float(v) * MM_PER_M, 9) for v in x]
+            return round(float(x) * MM_PER_M, 9)
+
+        s, t = self.speeds, self.tolerances
+        return {
+            "name": self.name,
+            "source": self.source,
+            "tool": self.tool.name if self.tool is not None else None,
+            "entry_mm": mm(self.entry),
+            "end_mm": mm(self.end),
+            "normal": [float(v) for v in self.normal],
+            "length_mm": mm(self.length),
+            "target_depth_mm": mm(self.target_depth),
+            "pass_depth_mm": mm(self.pass_depth),
+            "passes": self.passes,
+            "pass_depths_mm": mm(self.pass_depths()),
+            "floor_depth_mm": mm(self.floor_depth),
+            "approach_height_mm": mm(self.approach_height),
+            "speeds": {
+                "approach_mm_s": mm(s.approach),
+                "insertion_mm_s": mm(s.insertion),
+                "cutting_mm_s": mm(s.cutting),
+                "retraction_mm_s": mm(s.retraction),
+                "max_acceleration_mm_s2": mm(s.max_acceleration),
+                "max_jerk_mm_s3": mm(s.max_jerk),
+            },
+            "tolerances": {
+                "lateral_mm": mm(t.lateral),
+                "floor_margin_mm": mm(t.floor_margin),
+                "orientation_deg": round(math.degrees(t.orientation), 9),
+            },
+        }
+
+
+def _flag(flag: str, value: float, bounds: dict[str, float]) -> float:
+    """A command-line number checked against ``bounds`` (errors name the flag, no path)."""
+    return _Table({flag: value}, None, "").number(flag, **bounds)  # type: ignore[arg-type]
+
+
+def _check_depth(
+    target_mm: float, floor_margin: float, tool: ToolSpec, path: str | None, key: str
+) -> None:
+    """Refuse a target depth (plus the floor margin) that is not shallower than the blade."""
+    floor_mm = target_mm + floor_margin * MM_PER_M
+    blade_mm = tool.blade_length * MM_PER_M
+    if not floor_mm < blade_mm:
+        raise ConfigError(
+            f"depth deeper than the blade: value {target_mm:g} mm plus the floor margin "
+            f"{floor_margin * MM_PER_M:g} mm = {floor_mm:g} mm must be < the blade length "
+            f"{blade_mm:g} mm (tool {tool.name!r}, {tool.source or 'built in code'})",
+            path=path,
+            key=key,
+        )
+
+
+def _read_line(line: _Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entry, end [m] and unit normal from the ``[line]`` table."""
+    entry = line.vector("entry_mm", 3)
+    has_end = line.has("end_mm")
+    has_direction = line.has("direction") or line.has("length_mm")
+    if has_end and has_direction:
+        given = {k: line.data[k] for k in ("end_mm", "direction", "length_mm") if k in line.data}
+        raise line.error(
+            "end_mm", f"give either end_mm or direction + length_mm, not both (got {given})"
+        )
+    if has_direction:
+        line_key = "direction"
+        direction = line.vector("direction", 3)
+        if not np.linalg.norm(direction) > 0.0:
+            raise line.error("direction", f"value {line.data['direction']!r} must not be zero")
+        length = line.number("length_mm", **LENGTH_MM)
+        end = entry + length * direction / np.linalg.norm(direction)
+    else:
+        line_key = "end_mm"
+        end = line.vector("end_mm", 3)
+        distance = float(np.linalg.norm(end - entry))
+        if distance == 0.0:
+            raise line.error(
+                "end_mm", f"value {line.data['end_mm']!r} equals entry_mm: the line has no length"
+            )
+        if distance > LENGTH_MM["le"]:
+            raise line.error(
+                "end_mm",
+                f"value {line.data['end_mm']!r} is {distance:g} mm from entry_mm; "
+                f"the line must be at most {LENGTH_MM['le']:g} mm long",
+            )
+    normal = line.vector("normal", 3)
+    norm = float(np.linalg.norm(normal))
+    if not norm > 0.0:
+        raise line.error("normal", f"value {line.data['normal']!r} must not be zero")
+    normal = normal / norm
+    d = end - entry
+    cos = abs(float(np.dot(d, normal))) / float(np.linalg.norm(d))
+    angle = math.degrees(math.acos(min(1.0, cos)))
+    if angle < MIN_LINE_NORMAL_ANGLE_DEG:
+        raise line.error(
+            "normal",
+            f"value {line.data['normal']!r} is (nearly) parallel to the line "
+            f"(from entry_mm, {line_key} = {line.data[line_key]!r}): the angle between them is "
+            f"{angle:.1f} deg, "
+            f"it must be at least {MIN_LINE_NORMAL_ANGLE_DEG:g} deg (the line runs along the "
+            "surface, the normal points out of it)",
+        )
+    line.finish()
+    return entry / MM_PER_M, end / MM_PER_M, normal
+
+
+def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> Plan:
+    """Read and validate a constraint set.
+
+    Args:
+        path: Constraint-set TOML file; ``None`` reads the shipped default
+            (:func:`usoctl.resources.default_constraint_set`).
+        tool: Tool to check the depth against; ``None`` reads the shipped tool file.
+
+    Returns:
+        The plan in SI units.
+
+    Raises:
+        ConfigError: naming the file, the key, the value and what is allowed.
+    """
+    path = Path(path) if path is not None else default_constraint_set()
+    tool = tool if tool is not None else load_tool()
+    root = _Table(load_toml(path), str(path))
+
+    procedure = root.table("procedure")
+    name = procedure.string("name")
+    procedure.finish()
+
+    entry, end, normal = _read_line(root.table("line"))
+
+    depth = root.table("depth")
+    target_mm = depth.number("target_mm", **TARGET_MM)
+    per_pass_mm = depth.number("per_pass_mm", **PER_PASS_MM)
+    approach_height_mm = depth.number("approach_height_mm", **APPROACH_HEIGHT_MM)
+    depth.finish()
+
+    sp = root.table("speeds")
+    speeds = Speeds(
+        approach=sp.number("approach_mm_s", **APPROACH_MM_S) / MM_PER_M,
+        insertion=sp.number("insertion_mm_s", **INSERTION_MM_S) / MM_PER_M,
+        cutting=sp.number("cutting_mm_s", **CUTTING_MM_S) / MM_PER_M,
+        retraction=sp.number("retraction_mm_s", **RETRACTION_MM_S) / MM_PER_M,
+        max_acceleration=sp.number("max_acceleration_mm_s2", **ACCELERATION_MM_S2) / MM_PER_M,
+        max_jerk=sp.number("max_jerk_mm_s3", **JERK_MM_S3) / MM_PER_M,
+    )
+    sp.finish()
+
+    tol = root.table("tolerances")
+    tolerances = Tolerances(
+        lateral=tol.number("lateral_mm", **LATERAL_MM) / MM_PER_M,
+        floor_margin=tol.number("floor_margin_mm", **FLOOR_MARGIN_MM) / MM_PER_M,
+        orientation=math.radians(tol.number("orientation_deg", **ORIENTATION_DEG)),
+    )
+    tol.finish()
+    root.finish()
+
+    _check_depth(target_mm, tolerances.floor_margin, tool, str(path), "depth.target_mm")
+    return Plan(
+        name=name,
+        source=str(path),
+        entry=entry,
+        end=end,
+        normal=normal,
+        target_depth=target_mm / MM_PER_M,
+        pass_depth=per_pass_mm / MM_PER_M,
+        approach_height=approach_height_mm / MM_PER_M,
+        speeds=speeds,
+        tolerances=tolerances,
+        tool=tool,
+    )
