@@ -49,8 +49,8 @@ def test_default_set_is_the_paper_task():
     assert plan.tolerances.lateral == pytest.approx(50e-6)
     assert plan.tolerances.orientation == pytest.approx(math.radians(1.0))
     assert plan.speeds.max_jerk == pytest.approx(0.5)
-    np.testing.assert_allclose(plan.entry, [0.55, -0.05, 0.2])
-    np.testing.assert_allclose(plan.end, [0.55, 0.05, 0.2])
+    np.testing.assert_allclose(plan.entry, [0.55, -0.05, 0.15])
+    np.testing.assert_allclose(plan.end, [0.55, 0.05, 0.15])
     frame = plan.plan_frame
     np.testing.assert_allclose(frame[:3, 0], [0, 1, 0], atol=1e-12)  # x along the line
     np.testing.assert_allclose(frame[:3, 2], [0, 0, 1], atol=1e-12)  # z the normal
@@ -78,7 +78,7 @@ def test_direction_and_length_equal_end_form(tmp_path):
     path = write(
         tmp_path,
         "direction.toml",
-        "end_mm = [550.0, 50.0, 200.0]",
+        "end_mm = [550.0, 50.0, 150.0]",
         "direction = [0.0, 2.0, 0.0]\nlength_mm = 100.0",
     )
     plan, ref = load_plan(path), default_plan()
@@ -175,14 +175,14 @@ BAD_FILES = [
     ("wrong_type", "target_mm = 4.0", 'target_mm = "4 mm"', ["depth.target_mm", "'4 mm'"]),
     (
         "wrong_vector",
-        "entry_mm = [550.0, -50.0, 200.0]",
+        "entry_mm = [550.0, -50.0, 150.0]",
         "entry_mm = [550.0, -50.0]",
         ["line.entry_mm", "[550.0, -50.0]"],
     ),
     (
         "both_line_forms",
-        "end_mm = [550.0, 50.0, 200.0]",
-        "end_mm = [550.0, 50.0, 200.0]\ndirection = [0.0, 1.0, 0.0]\nlength_mm = 100.0",
+        "end_mm = [550.0, 50.0, 150.0]",
+        "end_mm = [550.0, 50.0, 150.0]\ndirection = [0.0, 1.0, 0.0]\nlength_mm = 100.0",
         ["line.end_mm", "direction", "[0.0, 1.0, 0.0]"],
     ),
     (
@@ -194,13 +194,13 @@ BAD_FILES = [
     ("zero_normal", "normal = [0.0, 0.0, 1.0]", "normal = [0, 0, 0]", ["line.normal", "[0, 0, 0]"]),
     (
         "zero_length",
-        "end_mm = [550.0, 50.0, 200.0]",
-        "end_mm = [550.0, -50.0, 200.0]",
-        ["line.end_mm", "[550.0, -50.0, 200.0]", "entry_mm"],
+        "end_mm = [550.0, 50.0, 150.0]",
+        "end_mm = [550.0, -50.0, 150.0]",
+        ["line.end_mm", "[550.0, -50.0, 150.0]", "entry_mm"],
     ),
     (
         "too_long",
-        "end_mm = [550.0, 50.0, 200.0]",
+        "end_mm = [550.0, 50.0, 150.0]",
         "direction = [0.0, 1.0, 0.0]\nlength_mm = 600.0",
         ["line.length_mm", "600", "<= 500"],
     ),
