@@ -153,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _add_run(sub)
+    from .analyze import register as register_analyze
+    from .calibration.cli import register as register_calibration
+
+    register_analyze(sub)
+    register_calibration(sub)
     return parser
 
 

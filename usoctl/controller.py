@@ -41,6 +41,8 @@ VERIFY_TOLERANCE = 1e-10
 #: DAQP feasibility tolerance: the default 1e-6 lets a metre-scaled fixture be crossed by 1 um.
 DAQP_PRIMAL_TOL = 1e-10
 _INF = 1e30
+#: Smallest trust region [rad]: the blade can always creep (1e-9 rad/tick).
+MIN_TRUST = 1e-9
 
 
 class StepStatus(enum.IntEnum):
@@ -68,8 +70,8 @@ class ControllerGains:
 
     position_cost: float = 1.0
     orientation_cost: float = 1.0
-    posture_cost: float = 1e-3
-    posture_gain: float = 1e-3
+    posture_cost: float = 1e-4
+    posture_gain: float = 1e-4
     damping: float = 1e-12
 
 
@@ -181,6 +183,12 @@ class DiffIKController:
         ]
         self._target = pin.SE3.Identity()
         self._dq = np.zeros(n)
+        #: Trust region on every joint step [rad]: starts at (and never exceeds) the largest
+        #: velocity step; shrinks to the accepted length when a step had to be shortened and
+        #: doubles after every step that passed unshortened (see :meth:`update`).
+        self.max_step = float(np.max(limits.v_max) * self.dt)
+        self.trust = self.max_step
+        self._lb_limits = np.zeros(n)
         self._trial = robot.new_state()
         self.last_margins = np.zeros(self.rows)
         if backend == "daqp":
@@ -220,7 +228,7 @@ class DiffIKController:
         # Residuals W (J_e dq + e), w_p (dq + g_p (q - q0)): c = J_e^T W^2 e + w_p^2 g_p (q - q0)
         np.matmul(we, wj, out=qp.c)
         qp.c += wp2 * posture_error
-        self.limits.bounds(state.q, self.dt, qp.lb, qp.ub)
+        self.step_bounds(state.q, qp.lb, qp.ub)
         if self.armed:
             for fixture, rows in zip(self.fixtures, self._slices, strict=True):
                 fixture.evaluate(state, qp.margins[rows], qp.G[rows])
@@ -232,6 +240,16 @@ class DiffIKController:
         return qp
 
     # -- one tick ----------------------------------------------------------------------------
+
+    def step_bounds(self, q: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+        """Joint step bounds: position/velocity limits intersected with the trust region."""
+        self.limits.bounds(q, self.dt, lb, ub)
+        # lb' = max(lb, min(-trust, ub)), ub' = min(ub, max(trust, lb)): the trust region never
+        # blocks a return the limits demand, and bounds the limits cross stay crossed (the QP
+        # then fails: nothing is clipped silently).
+        np.maximum(lb, np.minimum(-self.trust, ub), out=self._lb_limits)
+        np.minimum(ub, np.maximum(self.trust, lb), out=ub)
+        lb[:] = self._lb_limits
 
     def margins(self, state: BladeState) -> np.ndarray:
         """Nonlinear margins of every fixture at ``state`` (rows,) [m or sin]."""
@@ -253,10 +271,20 @@ class DiffIKController:
             self.backend.solve(self.qp, dq)
             return self.qp.margins
         self.backend.step(state.q, target, self.armed, dq)
-        self.limits.bounds(state.q, self.dt, self.qp.lb, self.qp.ub)
+        self.step_bounds(state.q, self.qp.lb, self.qp.ub)
         if self.armed:
             self.qp.margins[:] = self.margins(state)
         return self.qp.margins
+
+    def _adapt_trust(self, alpha: float, dq: np.ndarray) -> None:
+        # The linearisation error grows with the square of the step: after a shortened step
+        # the next QP gets a box no larger than what was accepted, so that it can slide along
+        # the boundary instead of being cut short again; it grows back by 2x per good step.
+        if alpha < 1.0:
+            accepted = alpha * float(np.max(np.abs(dq)))
+            self.trust = max(accepted, MIN_TRUST)
+        else:
+            self.trust = min(2.0 * self.trust, self.max_step)
 
     def update(self, state: BladeState, target: np.ndarray, q_next: np.ndarray) -> StepStatus:
         """Compute the next joint command.
@@ -278,7 +306,10 @@ class DiffIKController:
         np.clip(dq, self.qp.lb, self.qp.ub, out=dq)
         status = StepStatus.OK
         if self.armed:
-            floor = np.minimum(current, 0.0) - VERIFY_TOLERANCE
+            # A fixed acceptance floor (not relative to the current margin, which would let a
+            # violation creep by the tolerance every tick); a state already past it (only
+            # possible from outside, e.g. a measured state) must not get worse.
+            floor = np.minimum(current, -VERIFY_TOLERANCE)
             alpha = 1.0
             for _ in range(30):
                 np.add(state.q, alpha * dq, out=q_next)
@@ -286,11 +317,13 @@ class DiffIKController:
                 trial = self.margins(self._trial)
                 if np.all(trial >= floor):
                     self.last_margins[:] = trial
+                    self._adapt_trust(alpha, dq)
                     return status
                 alpha *= 0.5
                 status = StepStatus.SHORTENED
             q_next[:] = state.q
             self.last_margins[:] = current
+            self._adapt_trust(0.0, dq)
             return StepStatus.HOLD
         np.add(state.q, dq, out=q_next)
         return status

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 import gc
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -129,6 +130,21 @@ class ControlLoop:
         result = RunResult(tick_ns=np.zeros(n_ticks, dtype=np.int64))
         q_meas = drv.start(np.asarray(q_start, dtype=float))
         q_cmd = q_meas.copy()
+        # A start farther outside the margined limits than one velocity step cannot be
+        # recovered by the controller: refuse it before anything is commanded.
+        out_by = -ctrl.limits.position_margins(q_meas) - ctrl.limits.v_max * dt
+        if np.any(out_by > 0.0):
+            j = int(np.argmax(out_by))
+            self._fault(
+                result,
+                Fault.JOINT_LIMIT,
+                f"start position of joint A{j + 1} = {np.rad2deg(q_meas[j]):.3f} deg is outside "
+                f"[{np.rad2deg(ctrl.limits.lower[j]):.3f}, {np.rad2deg(ctrl.limits.upper[j]):.3f}]"
+                f" deg (limits minus margin) by more than one velocity step",
+            )
+            drv.stop()
+            result.tick_ns = result.tick_ns[:0]
+            return result
         q_next = np.zeros_like(q_cmd)
         state = robot.state(q_cmd)
         meas_state = robot.new_state()
@@ -140,6 +156,10 @@ class ControlLoop:
         stall = late = 0
         progress_every = max(1, int(0.5 / dt))
         gc_was_enabled = gc.isenabled()
+        # The log writer thread needs the GIL for a moment every block: with the default 5 ms
+        # switch interval it falls behind a loop that runs faster than real time.
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(2e-4)
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -211,8 +231,12 @@ class ControlLoop:
                 floor_meas = np.inf
                 if self.floor is not None:
                     floor_cmd = self.floor.margins(state).min()
-                    robot.update_pose(q_meas, meas_state)
-                    floor_meas = self.floor.margins(meas_state).min()
+                    if np.array_equal(q_meas, q_cmd):  # ideal plant: no second FK needed
+                        meas_state.position[:] = state.position
+                        floor_meas = floor_cmd
+                    else:
+                        robot.update_pose(q_meas, meas_state)
+                        floor_meas = self.floor.margins(meas_state).min()
                     worst = -min(floor_cmd, floor_meas)
                     if worst > result.floor_violation:
                         result.floor_violation = worst
@@ -265,6 +289,7 @@ class ControlLoop:
                     result.completed = True
                     break
         finally:
+            sys.setswitchinterval(switch_interval)
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()

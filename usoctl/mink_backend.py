@@ -15,7 +15,7 @@ from mink.limits.limit import Constraint as MinkConstraint
 
 from .blade import BladeState
 from .errors import SolverError
-from .fixtures import Fixture, JointLimits
+from .fixtures import Fixture
 from .mujoco_model import TIP_SITE, MujocoKinematics, build_model
 
 if TYPE_CHECKING:
@@ -38,16 +38,16 @@ class FixtureLimit(mink.Limit):
 
 
 class JointBoundsLimit(mink.Limit):
-    """usoctl's joint position (with margin) and velocity bounds as mink rows."""
+    """usoctl's joint step bounds (limits and trust region) as mink rows."""
 
-    def __init__(self, limits: JointLimits, nq: int):
-        self.limits = limits
+    def __init__(self, controller: DiffIKController, nq: int):
+        self.controller = controller
         self.lb = np.zeros(nq)
         self.ub = np.zeros(nq)
         self.eye = np.eye(nq)
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float):
-        self.limits.bounds(configuration.q, dt, self.lb, self.ub)
+        self.controller.step_bounds(configuration.q, self.lb, self.ub)
         return MinkConstraint(np.vstack([self.eye, -self.eye]), np.r_[self.ub, -self.lb])
 
 
@@ -69,7 +69,7 @@ class MinkBackend:
         self.posture_task = mink.PostureTask(self.model, cost=g.posture_cost, gain=g.posture_gain)
         self.posture_task.set_target(controller.posture)
         self.fixture_limits = [FixtureLimit(f, self.kinematics) for f in controller.fixtures]
-        self.bounds = JointBoundsLimit(controller.limits, robot.nq)
+        self.bounds = JointBoundsLimit(controller, robot.nq)
         self.damping = g.damping
         self.dt = controller.dt
 

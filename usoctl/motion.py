@@ -5,7 +5,8 @@ procedure's speed, acceleration and jerk limits:
 
 - ``approach``: from the start pose to the approach pose above the entry point (position and
   the geodesic rotation angle, time-synchronised);
-- per pass: ``insert`` along the inward normal to the pass depth at the insertion speed,
+- per pass: ``insert`` along the inward normal (at the approach speed down to
+  :data:`SURFACE_CLEARANCE` above the surface, then at the insertion speed to the pass depth),
   ``cut`` along the line at the cutting speed, ``retract`` along the normal back to the
   approach height at the retraction speed, and (between passes) ``return`` above the surface
   to the entry at the approach speed.
@@ -25,6 +26,8 @@ from .errors import PlanningError
 from .plan import Plan
 from .transforms import rotation_exp, rotation_log
 
+#: Height above the surface where the insertion speed takes over [m].
+SURFACE_CLEARANCE = 1e-3
 #: Rotation limits of the approach [rad/s^2], [rad/s^3].
 ANGULAR_ACCELERATION = 1.0
 ANGULAR_JERK = 10.0
@@ -124,7 +127,7 @@ class CutProgram:
         angular_speed: Max rotation speed of the approach [rad/s].
     """
 
-    def __init__(self, plan: Plan, start_pose: np.ndarray, angular_speed: float = 0.5):
+    def __init__(self, plan: Plan, start_pose: np.ndarray, angular_speed: float = 0.25):
         self.plan = plan
         frame = plan.plan_frame
         sp = plan.speeds
@@ -132,6 +135,7 @@ class CutProgram:
         entry, x_axis, normal = frame[:3, 3], frame[:3, 0], frame[:3, 2]
         rot_cut = cutting_orientation(frame)
         above_entry = entry + plan.approach_height * normal
+        above_surface = entry + min(SURFACE_CLEARANCE, plan.approach_height) * normal
         self.segments: list[Segment] = []
 
         def straight(phase, pass_index, p0, p1, speed):
@@ -165,7 +169,10 @@ class CutProgram:
         for k, depth in enumerate(depths):
             bottom_start = entry - depth * normal
             bottom_end = line_end - depth * normal
-            straight(Phase.INSERT, k, above_entry, bottom_start, sp.insertion)
+            # Down to just above the surface at the approach speed, then into the bone at the
+            # insertion speed.
+            straight(Phase.INSERT, k, above_entry, above_surface, sp.approach)
+            straight(Phase.INSERT, k, above_surface, bottom_start, sp.insertion)
             straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting)
             above_end = line_end + plan.approach_height * normal
             straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction)

@@ -13,6 +13,7 @@ import json
 import os
 import queue
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,7 @@ class TickLogWriter:
         self._block = np.zeros((block_rows, self.width))
         self._fill = 0
         self._queue: queue.Queue = queue.Queue()
+        self.poll_s = 0.005
         self._thread = threading.Thread(target=self._run, name="usoctl-log-writer", daemon=True)
         self._thread.start()
         self.rows_written = 0
@@ -70,13 +72,27 @@ class TickLogWriter:
         return r
 
     def _run(self) -> None:
-        while True:
-            block = self._queue.get()
-            if block is None:
-                break
-            self._file.write(np.ascontiguousarray(block, dtype="<f8").tobytes())
-            self._file.flush()
-            self.rows_written += len(block)
+        # Poll and drain: a sleeping thread wakes on its own (no hand-off through a condition
+        # variable that the busy tick loop would have to service), and every wake-up writes
+        # all queued blocks in one call.
+        done = False
+        while not done:
+            blocks = []
+            while True:
+                try:
+                    blocks.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            if blocks and blocks[-1] is None:
+                blocks.pop()
+                done = True
+            if blocks:
+                data = b"".join(np.ascontiguousarray(b, dtype="<f8").tobytes() for b in blocks)
+                self._file.write(data)
+                self._file.flush()
+                self.rows_written += sum(len(b) for b in blocks)
+            elif not done:
+                time.sleep(self.poll_s)
 
     def close(self) -> None:
         """Write what is left, stop the thread and fsync the file."""

@@ -52,9 +52,15 @@ class ToolSpec:
         w = self.blade_width / 2
         return np.array([[-w, 0.0, 0.0], [w, 0.0, 0.0]])
 
-    def blade_vertices(self) -> np.ndarray:
-        """The eight vertices of the blade box in the tip frame, (8, 3) [m]."""
-        top = self.edge_corners() - np.array([0.0, 0.0, self.blade_length])
+    def blade_vertices(self, height: float | None = None) -> np.ndarray:
+        """Vertices of the blade box up to ``height`` [m] from the edge, (8, 3), tip frame.
+
+        Args:
+            height: Height of the upper four vertices above the cutting edge along the blade
+                [m]; ``None`` for the whole blade length (capped at it).
+        """
+        h = self.blade_length if height is None else min(height, self.blade_length)
+        top = self.edge_corners() - np.array([0.0, 0.0, h])
         return np.vstack([self.edge_corners(), top])
 
 

@@ -1,9 +1,10 @@
 """The MuJoCo plant: rigid-body dynamics with a position servo per joint.
 
-Each joint is driven by a PD servo with gravity and Coriolis compensation (as the KUKA
-controller does), tuned per joint from the joint-space inertia at the start pose to a natural
-frequency ``bandwidth_hz`` and damping ratio ``zeta``. The bandwidth is finite, so the measured
-position lags the command.
+The joints are driven by a decoupling position servo (computed torque, as a KUKA controller
+does in spirit): tau = M(q) (w^2 (q_cmd - q) - 2 zeta w qdot) + bias(q, qdot), so every joint's
+error obeys e'' + 2 zeta w e' + w^2 e = q_cmd'' with w = 2 pi ``bandwidth_hz``. The bandwidth
+is finite, so the measured position lags the command (by about 2 zeta / w times the joint
+velocity).
 """
 
 from __future__ import annotations
@@ -44,11 +45,9 @@ class MujocoPlant(RobotDriver):
         self.data.qpos[:] = q0
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
-        mujoco.mj_fullM(self.model, self._mass, self.data.qM)
         omega = 2.0 * np.pi * self.bandwidth_hz
-        inertia = np.diag(self._mass)
-        self._kp[:] = inertia * omega**2
-        self._kd[:] = 2.0 * self.zeta * inertia * omega
+        self._kp[:] = omega**2
+        self._kd[:] = 2.0 * self.zeta * omega
         self._q_cmd[:] = q0
         return self.data.qpos.copy()
 
@@ -57,10 +56,12 @@ class MujocoPlant(RobotDriver):
         steps = max(1, round(dt / self.model.opt.timestep))
         d = self.data
         for _ in range(steps):
-            # mj_step1 computes qfrc_bias at this state: compensate it (gravity, Coriolis) and
-            # add the servo torque, then integrate with mj_step2.
+            # mj_step1 computes M(q) and qfrc_bias at this state; apply the servo torque and
+            # integrate with mj_step2.
             mujoco.mj_step1(self.model, d)
-            d.qfrc_applied[:] = self._kp * (self._q_cmd - d.qpos) - self._kd * d.qvel + d.qfrc_bias
+            mujoco.mj_fullM(self.model, d, self._mass)
+            accel = self._kp * (self._q_cmd - d.qpos) - self._kd * d.qvel
+            d.qfrc_applied[:] = self._mass @ accel + d.qfrc_bias
             mujoco.mj_step2(self.model, d)
 
     def measured(self, out: np.ndarray) -> np.ndarray:

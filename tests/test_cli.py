@@ -1,0 +1,136 @@
+"""The ``usoctl`` command: run, JSON summary, overrides, bad input, the MuJoCo plant."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+
+import pytest
+
+from usoctl.cli import main
+from usoctl.resources import default_constraint_set
+from usoctl.runlog import read_log
+from usoctl.testing import write_short_constraint_set
+
+
+def run_json(capsys, *args: str) -> tuple[int, dict]:
+    code = main(["run", *args, "--json"])
+    return code, json.loads(capsys.readouterr().out)
+
+
+def test_run_json_reports_the_cut(tmp_path, capsys):
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    code, s = run_json(capsys, str(plan), "--log", str(tmp_path / "log"))
+    assert code == 0 and s["completed"]
+    for key in (
+        "rmse_mm",
+        "max_lateral_mm",
+        "depth_mm",
+        "max_depth_mm",
+        "floor_violation_mm",
+        "length_mm",
+        "time_s",
+        "passes",
+        "ticks",
+        "tick_us",
+        "deadline_misses",
+    ):
+        assert key in s, key
+    assert set(s["tick_us"]) == {"median", "p99", "max"}
+    assert s["floor_violation_mm"] == 0.0
+    assert s["rmse_mm"] <= 1e-3
+    assert abs(s["depth_mm"] - 1.0) <= 0.01
+    assert abs(s["length_mm"] - 10.0) <= 0.01
+    assert s["passes"] == 1
+    # The log holds every tick and the summary file equals what was printed.
+    ticks = read_log(tmp_path / "log")
+    assert len(ticks["t_s"]) == s["ticks"]
+    assert json.loads((tmp_path / "log" / "summary.json").read_text()) == s
+
+
+def test_overrides_depth_speed_pass_depth(tmp_path, capsys):
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    code, s = run_json(
+        capsys,
+        str(plan),
+        "--depth",
+        "2",
+        "--pass-depth",
+        "0.8",
+        "--speed",
+        "4",
+        "--log",
+        str(tmp_path / "log"),
+    )
+    assert code == 0
+    assert s["passes"] == 3  # ceil(2 / 0.8)
+    assert abs(s["depth_mm"] - 2.0) <= 0.01
+    assert s["plan"]["speeds"]["cutting_mm_s"] == 4.0
+
+
+def test_mujoco_plant_completes_without_floor_violation(tmp_path, capsys):
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    code, s = run_json(capsys, str(plan), "--robot", "mujoco", "--log", str(tmp_path / "log"))
+    assert code == 0 and s["completed"], s["fault_message"]
+    assert s["floor_violation_mm"] == 0.0
+    ticks = read_log(tmp_path / "log")
+    # The servo has finite bandwidth: measured lags commanded somewhere during the run.
+    lag = max(abs(ticks[f"q_meas_{i}"] - ticks[f"q_cmd_{i}"]).max() for i in range(1, 8))
+    assert lag > 1e-6
+
+
+def test_table_output_and_plots(tmp_path, capsys):
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    code = main(["run", str(plan), "--log", str(tmp_path / "log"), "--plot", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "trajectory RMSE" in out and "floor violation" in out and "completed" in out
+    assert sorted(p.name for p in (tmp_path / "log").glob("*.png"))
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key", "value"),
+    [
+        ("target_mm = 4.0", "", "depth.target_mm", "missing"),
+        ("cutting_mm_s = 3.0", "cutting_m_s = 0.003", "cutting_m_s", "unit"),
+        ("insertion_mm_s = 1.0", "insertion_mm_s = -1.0", "speeds.insertion_mm_s", "-1"),
+        ("target_mm = 4.0", "target_mm = 25.0", "depth.target_mm", "25"),
+    ],
+)
+def test_broken_constraint_file_exits_nonzero_naming_the_key(
+    tmp_path, capsys, old, new, key, value
+):
+    text = default_constraint_set().read_text()
+    assert old in text
+    bad = tmp_path / "broken.toml"
+    bad.write_text(text.replace(old, new))
+    code = main(["run", str(bad), "--json"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "broken.toml" in err and key in err and value in err
+
+
+def test_bad_override_names_the_flag(capsys):
+    code = main(["run", "--speed", "-3", "--json"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--speed" in err and "-3" in err
+
+
+@pytest.mark.skipif(shutil.which("usoctl") is None, reason="console script not installed")
+def test_console_script_is_installed_and_finds_the_shipped_data(tmp_path):
+    # The installed command (not the source tree) must find robots/ and constraints/.
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    out = subprocess.run(
+        ["usoctl", "run", str(plan), "--json", "--log", str(tmp_path / "log")],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tmp_path,
+    )
+    assert json.loads(out.stdout)["completed"]

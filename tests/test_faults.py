@@ -1,0 +1,581 @@
+"""Fault injection: every supervisor fault ends a short run in the defined safe state.
+
+Safe state (usoctl.loop): the run stops (``completed`` False, the right :class:`Fault`), nothing
+after the fault tick is commanded (the robot keeps the last verified command) or logged, and the
+tick log and ``summary.json`` are still written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from usoctl.cell import load_cell
+from usoctl.controller import VERIFY_TOLERANCE, DaqpBackend, QPProblem, StepStatus
+from usoctl.drivers import KinematicPlant
+from usoctl.errors import SolverError
+from usoctl.kinematics import RobotModel
+from usoctl.loop import Fault, RunResult, SupervisorLimits
+from usoctl.motion import Phase
+from usoctl.plan import Plan, load_plan
+from usoctl.resources import default_constraint_set
+from usoctl.runlog import read_log
+from usoctl.session import CutSetup, build_cut, run_cut
+
+#: Edits of the default constraint set for a short cut: 1 mm deep, 2 mm approach height,
+#: fast (but allowed) speeds and limits. The line is set by :func:`short_plan`.
+SHORT_EDITS = {
+    "target_mm = 4.0": "target_mm = 1.0",
+    "per_pass_mm = 4.0": "per_pass_mm = 1.0",
+    "approach_height_mm = 10.0": "approach_height_mm = 2.0",
+    "approach_mm_s = 20.0": "approach_mm_s = 50.0",
+    "insertion_mm_s = 1.0": "insertion_mm_s = 5.0",
+    "cutting_mm_s = 3.0": "cutting_mm_s = 10.0",
+    "max_acceleration_mm_s2 = 50.0": "max_acceleration_mm_s2 = 200.0",
+    "max_jerk_mm_s3 = 500.0": "max_jerk_mm_s3 = 5000.0",
+}
+SURFACE_Z_MM = 150.0
+"""Height of the (horizontal) bone surface of the short cut [mm]."""
+
+
+def short_line_mm() -> tuple[list[float], list[float]]:
+    """Entry and end [mm] of a 10 mm line on the surface, below the home tip.
+
+    The line runs along the home tip's x axis (projected on the horizontal surface), so that
+    the approach needs little or no rotation whatever the cell's home: ~1 s of approach.
+    """
+    cell = load_cell()
+    tip = RobotModel.load(cell).tip_pose(cell.home)
+    x = tip[:3, 0].copy()
+    x[2] = 0.0
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 0.1 else np.array([0.0, 1.0, 0.0])
+    entry = tip[:3, 3] * 1e3 - 5.0 * x
+    entry[2] = SURFACE_Z_MM
+    end = entry + 10.0 * x
+    return [round(float(v), 6) for v in entry], [round(float(v), 6) for v in end]
+
+
+def short_plan(folder: Path) -> Plan:
+    """Write the short constraint set (~3.6 s of program, ~1 s to run) into ``folder``.
+
+    Args:
+        folder: Where ``short.toml`` is written.
+
+    Returns:
+        The loaded (validated) plan.
+    """
+    text = default_constraint_set().read_text()
+    entry, end = short_line_mm()
+    edits = {
+        "entry_mm = [550.0, -50.0, 150.0]": f"entry_mm = {entry}",
+        "end_mm = [550.0, 50.0, 150.0]": f"end_mm = {end}",
+        **SHORT_EDITS,
+    }
+    for old, new in edits.items():
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = folder / "short.toml"
+    path.write_text(text)
+    return load_plan(path)
+
+
+def short_setup(folder: Path, home: np.ndarray | None = None) -> CutSetup:
+    """The controller, program and robot of a short cut.
+
+    Args:
+        folder: Folder for the constraint file.
+        home: Start configuration (7,) [rad]; ``None`` keeps the cell's home.
+
+    Returns:
+        The cut setup.
+    """
+    cell = load_cell()
+    if home is not None:
+        cell = dataclasses.replace(cell, home=np.asarray(home, dtype=float))
+    return build_cut(short_plan(folder), cell)
+
+
+class RecordingPlant(KinematicPlant):
+    """Kinematic plant that counts what it was sent and can inject driver faults.
+
+    Args:
+        nq: Number of joints.
+        raise_on_command: Command index (0-based) whose ``command`` raises.
+        raise_on_measured: Measurement index whose ``measured`` raises.
+        nan_from: Measurement index from which joint A3 is reported as NaN.
+        freeze_from: Measurement index from which the measurement stays frozen.
+    """
+
+    def __init__(
+        self,
+        nq: int = 7,
+        raise_on_command: int | None = None,
+        raise_on_measured: int | None = None,
+        nan_from: int | None = None,
+        freeze_from: int | None = None,
+    ):
+        super().__init__(nq)
+        self.raise_on_command = raise_on_command
+        self.raise_on_measured = raise_on_measured
+        self.nan_from = nan_from
+        self.freeze_from = freeze_from
+        self.commands: list[np.ndarray] = []
+        self.measurements = 0
+        self.stopped = False
+        self._frozen: np.ndarray | None = None
+
+    def command(self, q_cmd: np.ndarray, dt: float) -> None:
+        if self.raise_on_command is not None and len(self.commands) == self.raise_on_command:
+            raise RuntimeError("FRI connection lost")
+        super().command(q_cmd, dt)
+        self.commands.append(q_cmd.copy())
+
+    def measured(self, out: np.ndarray) -> np.ndarray:
+        i = self.measurements
+        self.measurements += 1
+        if self.raise_on_measured is not None and i == self.raise_on_measured:
+            raise OSError("measurement timeout")
+        super().measured(out)
+        if self.freeze_from is not None and i >= self.freeze_from:
+            if self._frozen is None:
+                self._frozen = out.copy()
+            out[:] = self._frozen
+        if self.nan_from is not None and i >= self.nan_from:
+            out[2] = np.nan
+        return out
+
+    @property
+    def q(self) -> np.ndarray:
+        """Where the (ideal) robot is: the last command it accepted."""
+        return self._q.copy()
+
+    def stop(self) -> None:
+        self.stopped = True
+
+
+def run(
+    setup: CutSetup,
+    plant: RecordingPlant,
+    folder: Path,
+    **kwargs,
+) -> tuple[RunResult, dict, dict[str, np.ndarray]]:
+    """Run the cut through :func:`usoctl.session.run_cut` and read back log and summary.
+
+    Returns:
+        (result, summary dict read from ``summary.json``, tick log columns).
+    """
+    log = folder / "log"
+    result, summary = run_cut(setup, plant, log, **kwargs)
+    on_disk = json.loads((log / "summary.json").read_text())
+    assert on_disk["completed"] == summary["completed"]
+    return result, on_disk, read_log(log)
+
+
+def q_cmd(ticks: dict[str, np.ndarray]) -> np.ndarray:
+    """Commanded joints (N, 7) of a tick log."""
+    return np.column_stack([ticks[f"q_cmd_{i + 1}"] for i in range(7)])
+
+
+def q_meas(ticks: dict[str, np.ndarray]) -> np.ndarray:
+    """Measured joints (N, 7) of a tick log."""
+    return np.column_stack([ticks[f"q_meas_{i + 1}"] for i in range(7)])
+
+
+def assert_safe_stop(
+    result: RunResult,
+    summary: dict,
+    ticks: dict[str, np.ndarray],
+    plant: RecordingPlant,
+    fault: Fault,
+    fault_tick: int,
+    command_sent_at_fault: bool,
+    dt: float,
+) -> None:
+    """Assert the defined safe state after a fault at tick ``fault_tick``.
+
+    Args:
+        result, summary, ticks: What the run returned / wrote.
+        plant: The driver.
+        fault: The expected fault.
+        fault_tick: 0-based tick at which the fault was detected.
+        command_sent_at_fault: Whether the fault tick's (verified) command had already been
+            sent when the fault was detected (measurement and timing faults).
+        dt: Tick period [s].
+    """
+    assert result.completed is False
+    assert result.fault == fault, result.fault_message
+    assert result.fault_message
+    assert plant.stopped, "driver.stop() not called after the fault"
+    # Nothing commanded past the fault tick.
+    assert len(plant.commands) == fault_tick + (1 if command_sent_at_fault else 0)
+    # Every executed tick before the fault is logged, nothing after it.
+    rows = ticks["t_s"].size
+    assert rows == fault_tick
+    if rows:
+        np.testing.assert_allclose(ticks["t_s"], dt * np.arange(1, rows + 1), rtol=0, atol=1e-12)
+        # The logged commands are exactly what the robot received.
+        np.testing.assert_array_equal(q_cmd(ticks), np.array(plant.commands[:rows]))
+    # The summary is written and names the fault.
+    assert summary["completed"] is False
+    assert summary["fault"] == fault.value
+    assert summary["fault_message"] == result.fault_message
+    assert summary["ticks"] == result.ticks
+
+
+def test_solver_failure_at_tick_k(tmp_path: Path):
+    setup = short_setup(tmp_path)
+    backend = setup.controller.backend
+    real_solve = backend.solve
+    k = 150
+    calls = [0]
+
+    def failing_solve(qp: QPProblem, out: np.ndarray) -> None:
+        calls[0] += 1
+        if calls[0] == k + 1:
+            raise SolverError("injected DAQP failure", qp.as_dict())
+        real_solve(qp, out)
+
+    backend.solve = failing_solve
+    plant = RecordingPlant()
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.SOLVER_FAILURE, k, False, 1e-3)
+    assert "injected DAQP failure" in result.fault_message
+    assert result.ticks == k
+    # The robot stays at the last verified command: measured = that command.
+    np.testing.assert_array_equal(plant.q, plant.commands[-1])
+    np.testing.assert_array_equal(q_meas(ticks)[-1], plant.commands[-1])
+    # It had moved (the fault is not at the start pose).
+    assert np.abs(plant.q - setup.cell.home).max() > 1e-4
+
+
+def test_tracking_error_frozen_measurement(tmp_path: Path):
+    setup = short_setup(tmp_path)
+    freeze = 100
+    plant = RecordingPlant(freeze_from=freeze)
+    result, summary, ticks = run(setup, plant, tmp_path)
+    fault_tick = result.ticks
+    assert fault_tick > freeze
+    assert_safe_stop(result, summary, ticks, plant, Fault.TRACKING_ERROR, fault_tick, True, 1e-3)
+    # The logged measurements are frozen from the freeze on, within the limit until the end.
+    meas, cmd = q_meas(ticks), q_cmd(ticks)
+    np.testing.assert_array_equal(meas[freeze:], np.broadcast_to(meas[freeze], meas[freeze:].shape))
+    limit = SupervisorLimits().tracking_error
+    assert np.abs(meas - cmd).max() <= limit
+    # The command of the fault tick is the one that pushed the error past the limit.
+    assert np.abs(plant.commands[-1] - meas[freeze]).max() > limit
+    assert "measured" in result.fault_message and "limit" in result.fault_message
+
+
+def test_bad_measurement_nan(tmp_path: Path):
+    setup = short_setup(tmp_path)
+    k = 80
+    plant = RecordingPlant(nan_from=k)
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.BAD_MEASUREMENT, k, True, 1e-3)
+    assert result.ticks == k
+    assert np.all(np.isfinite(q_meas(ticks)))
+    assert "nan" in result.fault_message.lower()
+
+
+@pytest.mark.parametrize("where", ["command", "measured"])
+def test_driver_exception(tmp_path: Path, where: str):
+    setup = short_setup(tmp_path)
+    k = 120
+    if where == "command":
+        plant = RecordingPlant(raise_on_command=k)
+    else:
+        plant = RecordingPlant(raise_on_measured=k)
+    result, summary, ticks = run(setup, plant, tmp_path)
+    # A failing command() accepted nothing; a failing measured() came after the command.
+    assert_safe_stop(result, summary, ticks, plant, Fault.DRIVER, k, where == "measured", 1e-3)
+    assert result.ticks == k
+    expected = "RuntimeError: FRI connection lost" if where == "command" else "OSError"
+    assert expected in result.fault_message
+    if where == "command":
+        np.testing.assert_array_equal(plant.q, q_cmd(ticks)[-1])
+
+
+def _joint1_home(offset_rad: float) -> tuple[np.ndarray, float]:
+    """The cell's home with joint A1 ``offset_rad`` below its margined lower limit.
+
+    Returns:
+        (home (7,) [rad], the margined lower limit of A1 [rad]).
+    """
+    cell = load_cell()
+    robot = RobotModel.load(cell)
+    lower = float(robot.q_lower[0] + cell.joint_limit_margin)
+    home = cell.home.copy()
+    home[0] = lower - offset_rad
+    return home, lower
+
+
+def test_start_just_outside_the_joint_margin_comes_back_in_one_tick(tmp_path: Path):
+    # Less than one velocity step outside the margin: the lower bound asks the step to come
+    # back, within the velocity limit; the run goes on (stopped here by a driver fault).
+    assert load_cell().joint_limit_margin > 0  # otherwise there is no margin to start outside
+    probe = short_setup(tmp_path)
+    step = float(probe.controller.limits.v_max[0] * probe.controller.dt)
+    home, lower = _joint1_home(0.5 * step)
+    setup = short_setup(tmp_path, home)
+    k = 40
+    plant = RecordingPlant(raise_on_command=k)
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.DRIVER, k, False, 1e-3)
+    a1 = q_cmd(ticks)[:, 0]
+    assert a1[0] >= lower - 1e-12, "first command still outside the joint margin"
+    assert a1[0] - home[0] <= step + 1e-12, "came back faster than the velocity limit"
+    assert np.all(a1 >= lower - 1e-12)
+
+
+def test_start_far_outside_the_joint_margin_is_a_joint_limit_fault(tmp_path: Path):
+    # More than a velocity step outside: no QP could bring the joint back in one tick, so the
+    # supervisor refuses the start at tick 0, naming the joint, before anything is commanded.
+    home, _ = _joint1_home(np.deg2rad(0.5))
+    setup = short_setup(tmp_path, home)
+    backend = setup.controller.backend
+    calls = [0]
+    real_solve = backend.solve
+
+    def spy(qp: QPProblem, out: np.ndarray) -> None:
+        calls[0] += 1
+        real_solve(qp, out)
+
+    backend.solve = spy
+    plant = RecordingPlant()
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.JOINT_LIMIT, 0, False, 1e-3)
+    assert result.ticks == 0 and calls[0] == 0
+    assert "A1" in result.fault_message
+    np.testing.assert_array_equal(plant.q, home)  # never moved
+
+
+def test_joint_limit_last_check_before_the_command(tmp_path: Path):
+    # A (simulated) controller defect returns a command past the margined limit at tick k:
+    # the loop's last check refuses to send it.
+    setup = short_setup(tmp_path)
+    ctrl = setup.controller
+    real_update = ctrl.update
+    lower = ctrl.limits.lower[0]
+    k = 60
+    calls = [0]
+
+    def bad_update(state, target, q_next) -> StepStatus:
+        status = real_update(state, target, q_next)
+        if calls[0] == k:
+            q_next[0] = lower - 1e-6
+        calls[0] += 1
+        return status
+
+    ctrl.update = bad_update
+    plant = RecordingPlant()
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.JOINT_LIMIT, k, False, 1e-3)
+    assert "A1" in result.fault_message
+    assert np.all(np.array(plant.commands)[:, 0] >= lower)
+    np.testing.assert_array_equal(plant.q, q_cmd(ticks)[-1])
+
+
+def test_late_ticks_in_realtime_mode(tmp_path: Path):
+    setup = short_setup(tmp_path)
+    dt = setup.controller.dt
+    first_late = 30
+
+    def slow(k: int) -> None:
+        if k >= first_late:
+            time.sleep(2 * dt)
+
+    plant = RecordingPlant()
+    result, summary, ticks = run(setup, plant, tmp_path, realtime=True, loop_hook=slow)
+    limit = SupervisorLimits().late_ticks
+    fault_tick = ticks["t_s"].size
+    # Fault at the (limit + 1)-th consecutive late tick: first_late + limit unless the machine
+    # was already late just before.
+    assert first_late <= fault_tick <= first_late + limit
+    assert_safe_stop(result, summary, ticks, plant, Fault.LATE_TICKS, fault_tick, True, dt)
+    assert result.deadline_misses >= limit + 1
+    late_rows = ticks["tick_us"][first_late:]
+    assert np.all(late_rows > 2 * dt * 1e6 * 0.9)
+    assert f"{limit + 1} consecutive late ticks" in result.fault_message
+
+
+def test_late_ticks_are_only_counted_without_realtime(tmp_path: Path):
+    setup = short_setup(tmp_path)
+    dt = setup.controller.dt
+
+    def slow(k: int) -> None:
+        if 30 <= k < 50:
+            time.sleep(2 * dt)
+
+    k_stop = 70
+    plant = RecordingPlant(raise_on_command=k_stop)
+    result, summary, ticks = run(setup, plant, tmp_path, loop_hook=slow)
+    assert_safe_stop(result, summary, ticks, plant, Fault.DRIVER, k_stop, False, dt)
+    assert result.deadline_misses >= 20
+    assert summary["deadline_misses"] == result.deadline_misses
+
+
+def test_stall_holds_until_the_supervisor_stops(tmp_path: Path):
+    # The controller's HOLD outcome is forced from tick k on (a target no shortened step can
+    # reach): after stall_ticks consecutive holds the supervisor stops the run.
+    setup = short_setup(tmp_path)
+    ctrl = setup.controller
+    real_update = ctrl.update
+    k, stall_ticks = 200, 20
+    calls = [0]
+
+    def holding_update(state, target, q_next) -> StepStatus:
+        i = calls[0]
+        calls[0] += 1
+        if i < k:
+            return real_update(state, target, q_next)
+        q_next[:] = state.q
+        return StepStatus.HOLD
+
+    ctrl.update = holding_update
+    plant = RecordingPlant()
+    limits = SupervisorLimits(stall_ticks=stall_ticks)
+    result, summary, ticks = run(setup, plant, tmp_path, limits=limits)
+    fault_tick = k + stall_ticks
+    # The held command (= the current one) of the fault tick was sent before the check.
+    assert_safe_stop(result, summary, ticks, plant, Fault.STALLED, fault_tick, True, 1e-3)
+    assert result.holds == stall_ticks + 1
+    assert summary["steps_held"] == result.holds
+    held = q_cmd(ticks)[k:]
+    np.testing.assert_array_equal(held, np.broadcast_to(q_cmd(ticks)[k - 1], held.shape))
+    np.testing.assert_array_equal(ticks["status"][k:], StepStatus.HOLD)
+
+
+def test_target_below_the_floor_stops_on_the_floor(tmp_path: Path):
+    # During the cut the target is 5 mm below the floor. The QP rows keep the step on the floor
+    # boundary (no step is held): the blade runs along the floor, never
+    # below it, and the cut completes.
+    setup = short_setup(tmp_path)
+    plan, prog = setup.plan, setup.program
+    real_sample = prog.sample
+    below = plan.floor_depth - plan.target_depth + 5e-3
+
+    def deep_sample(t: float, out: np.ndarray) -> tuple[Phase, int]:
+        phase, pass_index = real_sample(t, out)
+        if phase == Phase.CUT:
+            out[:3, 3] -= below * plan.normal
+        return phase, pass_index
+
+    prog.sample = deep_sample
+    plant = RecordingPlant()
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert result.completed, result.fault_message
+    assert result.fault is None
+    assert result.holds == 0
+    # "Never below the floor" holds up to the controller's verification tolerance (1e-10 m):
+    # a verified step may end a few 1e-11 m past a boundary it presses against.
+    assert 0.0 <= result.floor_violation <= VERIFY_TOLERANCE
+    assert summary["floor_violation_mm"] == pytest.approx(result.floor_violation * 1e3)
+    assert result.min_margins["depth_floor"] >= -VERIFY_TOLERANCE
+    cut = ticks["phase"] == Phase.CUT
+    assert cut.sum() > 500
+    target = np.column_stack([ticks[f"target_{a}_m"] for a in "xyz"])
+    tip = np.column_stack([ticks[f"tip_cmd_{a}_m"] for a in "xyz"])
+    target_depth = (plan.entry - target[cut]) @ plan.normal
+    tip_depth = (plan.entry - tip) @ plan.normal
+    np.testing.assert_allclose(target_depth, plan.target_depth + below, atol=1e-12)
+    # Never below the floor (commanded and measured), but on it for the rest of the cut.
+    assert np.nanmin(ticks["margin_depth_floor"]) >= -VERIFY_TOLERANCE
+    assert np.min(ticks["floor_margin_meas_m"]) >= -VERIFY_TOLERANCE
+    assert tip_depth.max() <= plan.floor_depth + VERIFY_TOLERANCE
+    settled = np.flatnonzero(cut)[200:]
+    assert np.abs(tip_depth[settled] - plan.floor_depth).max() < 1e-6
+
+
+class OffsetPlant(RecordingPlant):
+    """Kinematic plant whose measured joint A2 is offset from measurement ``start`` on.
+
+    Args:
+        start: First offset measurement (0-based).
+        offset: Offset of A2 [rad] (positive tips the blade forward and down at home).
+    """
+
+    def __init__(self, start: int, offset: float):
+        super().__init__()
+        self.first = start
+        self.offset = offset
+
+    def measured(self, out: np.ndarray) -> np.ndarray:
+        i = self.measurements
+        super().measured(out)
+        if i >= self.first:
+            out[1] += self.offset
+        return out
+
+
+def test_measured_blade_below_the_floor(tmp_path: Path):
+    # The measured A2 is 0.05 deg off (within the tracking limit) from 50 ticks into the cut:
+    # the measured blade is ~0.47 mm below the floor, the supervisor stops on that tick.
+    setup = short_setup(tmp_path)
+    cut = next(s for s in setup.program.segments if s.phase == Phase.CUT)
+    k = round(cut.t0 / setup.controller.dt) + 50
+    offset = np.deg2rad(0.05)
+    assert offset < SupervisorLimits().tracking_error
+    plant = OffsetPlant(k, offset)
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.FIXTURE_VIOLATION, k, True, 1e-3)
+    assert result.floor_violation > 1e-4
+    assert summary["floor_violation_mm"] == pytest.approx(result.floor_violation * 1e3)
+    assert "below the floor" in result.fault_message
+    # Up to the fault the measured blade was above the floor.
+    assert ticks["floor_margin_meas_m"].min() >= -VERIFY_TOLERANCE
+
+
+def test_daqp_infeasible_bounds_carry_the_problem():
+    n, m = 7, 3
+    qp = QPProblem(n, m)
+    qp.H[:] = np.eye(n)
+    qp.c[:] = np.arange(n, dtype=float)
+    qp.lb[:] = -0.01
+    qp.ub[:] = 0.01
+    qp.lb[3], qp.ub[3] = 0.02, 0.01  # crossed bounds
+    qp.G[:] = np.eye(m, n)
+    qp.h[:] = 1.0
+    qp.active_rows = m
+    out = np.full(n, 7.0)
+    with pytest.raises(SolverError) as info:
+        DaqpBackend().solve(qp, out)
+    problem = info.value.problem
+    assert set(problem) == {"H", "c", "G", "h", "lb", "ub", "exitflag"}
+    assert problem["exitflag"] < 1
+    assert "exit flag" in str(info.value)
+    for key in ("H", "c", "lb", "ub", "G", "h"):
+        np.testing.assert_array_equal(
+            problem[key], getattr(qp, key)[:m] if key in "Gh" else getattr(qp, key)
+        )
+    # A copy: reusing the buffers for the next tick does not change the reported problem.
+    qp.lb[3] = -0.01
+    assert problem["lb"][3] == 0.02
+    np.testing.assert_array_equal(out, 7.0)  # no partial result written
+
+
+def test_daqp_infeasible_rows_carry_the_problem():
+    n = 2
+    qp = QPProblem(n, 2)
+    qp.H[:] = np.eye(n)
+    qp.lb[:] = -1.0
+    qp.ub[:] = 1.0
+    # x0 <= -0.5 and -x0 <= -0.5 (x0 >= 0.5): infeasible.
+    qp.G[:] = [[1.0, 0.0], [-1.0, 0.0]]
+    qp.h[:] = [-0.5, -0.5]
+    qp.active_rows = 2
+    with pytest.raises(SolverError) as info:
+        DaqpBackend().solve(qp, np.zeros(n))
+    problem = info.value.problem
+    assert problem["exitflag"] == -1
+    np.testing.assert_array_equal(problem["G"], qp.G)
+    np.testing.assert_array_equal(problem["h"], qp.h)
+    # And the same problem with a feasible right-hand side solves.
+    qp.h[:] = [0.5, 0.5]
+    out = np.zeros(n)
+    DaqpBackend().solve(qp, out)
+    np.testing.assert_allclose(out, 0.0, atol=1e-12)

@@ -1,0 +1,185 @@
+"""Virtual fixtures: gradients, and the hard guarantee at the next tick under random states.
+
+Property tests start from random feasible states anywhere near the working pose (the plan is
+built around the blade), send random targets, many far outside the fixtures, and check the
+commanded next state with the *full nonlinear* kinematics, not the linearised rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from usoctl.controller import DiffIKController
+from usoctl.errors import ConfigError
+from usoctl.fixtures import (
+    BladeOrientation,
+    DepthFloor,
+    JointLimits,
+    Kerf,
+    LineCorridor,
+    fixtures_for_plan,
+)
+from usoctl.kinematics import RobotModel
+from usoctl.plan import load_plan
+from usoctl.testing import plan_around_blade, random_configuration, random_target
+
+ROBOT = RobotModel.load()
+PLAN = load_plan()
+CELL = ROBOT.cell
+LIMITS = JointLimits(
+    ROBOT.q_lower, ROBOT.q_upper, CELL.joint_limit_margin, ROBOT.v_max * CELL.velocity_scale
+)
+DT = 1e-3
+FIXTURE_TOL = 1e-9  # [m] or [sin]: the guarantee checked with the nonlinear kinematics
+FIXTURE_TYPES = [LineCorridor, DepthFloor, BladeOrientation, Kerf]
+PROPERTY = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def scene(seed: int):
+    rng = np.random.default_rng(seed)
+    q = random_configuration(ROBOT, rng)
+    plan = plan_around_blade(PLAN, ROBOT, q, rng)
+    return rng, q, plan, fixtures_for_plan(plan, ROBOT.tool)
+
+
+def controller(fixtures) -> DiffIKController:
+    ctrl = DiffIKController(ROBOT, fixtures, LIMITS, DT, CELL.home)
+    ctrl.armed = True
+    return ctrl
+
+
+@pytest.mark.parametrize("kind", FIXTURE_TYPES)
+def test_fixture_gradient_matches_finite_differences(kind):
+    for seed in range(5):
+        _, q, _, fixtures = scene(seed)
+        fixture = next(f for f in fixtures if isinstance(f, kind))
+        state = ROBOT.state(q)
+        margins = np.empty(fixture.rows)
+        gradient = np.empty((fixture.rows, ROBOT.nq))
+        fixture.evaluate(state, margins, gradient)
+        np.testing.assert_allclose(margins, fixture.margins(state), atol=1e-15)
+        eps = 1e-6
+        fd = np.empty_like(gradient)
+        for i in range(ROBOT.nq):
+            dq = np.zeros(ROBOT.nq)
+            dq[i] = eps
+            fd[:, i] = (
+                fixture.margins(ROBOT.state(q + dq)) - fixture.margins(ROBOT.state(q - dq))
+            ) / (2 * eps)
+        np.testing.assert_allclose(gradient, fd, atol=1e-8)
+
+
+def test_scenes_start_strictly_inside_every_fixture():
+    for seed in range(50):
+        _, q, _, fixtures = scene(seed)
+        state = ROBOT.state(q)
+        for f in fixtures:
+            assert f.margins(state).min() > 0.0, (seed, f.name)
+
+
+@pytest.mark.parametrize("kind", FIXTURE_TYPES)
+@PROPERTY
+@given(seed=st.integers(0, 2**31 - 1), far=st.booleans())
+def test_next_state_satisfies_the_fixture_for_any_target(kind, seed, far):
+    rng, q, _, fixtures = scene(seed)
+    fixture = next(f for f in fixtures if isinstance(f, kind))
+    ctrl = controller([fixture])
+    state = ROBOT.state(q)
+    q_next = np.zeros(ROBOT.nq)
+    for _ in range(25):
+        # Far targets (up to 5 cm, 0.6 rad) lie outside the fixture almost always.
+        target = random_target(
+            state.pose(), rng, reach=0.05 if far else 0.002, angle=0.6 if far else 0.02
+        )
+        ctrl.update(state, target, q_next)  # raises SolverError if the QP were infeasible
+        nxt = ROBOT.state(q_next)
+        assert fixture.margins(nxt).min() >= -FIXTURE_TOL
+        assert np.all(LIMITS.position_margins(q_next) >= -1e-12)
+        assert np.all(np.abs(q_next - state.q) <= LIMITS.v_max * DT + 1e-12)
+        state = nxt
+
+
+@PROPERTY
+@given(seed=st.integers(0, 2**31 - 1))
+def test_all_fixtures_together_hold_and_stay_feasible(seed):
+    rng, q, _, fixtures = scene(seed)
+    ctrl = controller(fixtures)
+    state = ROBOT.state(q)
+    q_next = np.zeros(ROBOT.nq)
+    for _ in range(25):
+        target = random_target(state.pose(), rng, reach=0.05, angle=0.6)
+        ctrl.update(state, target, q_next)
+        state = ROBOT.state(q_next)
+        assert ctrl.margins(state).min() >= -FIXTURE_TOL
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_target_below_the_floor_stops_on_the_floor_never_past(seed):
+    _, q, plan, fixtures = scene(seed)
+    floor = next(f for f in fixtures if isinstance(f, DepthFloor))
+    ctrl = controller(fixtures)
+    state = ROBOT.state(q)
+    # 3 mm below the floor, straight down along the inward normal, cutting orientation.
+    target = state.pose()
+    depth_now = -(state.position - plan.entry) @ plan.normal
+    target[:3, 3] -= (plan.floor_depth - depth_now + 0.003) * plan.normal
+    q_next = np.zeros(ROBOT.nq)
+    lowest = []
+    for _ in range(4000):
+        ctrl.update(state, target, q_next)
+        state = ROBOT.state(q_next)
+        lowest.append(floor.margins(state).min())
+    lowest = np.array(lowest)
+    assert lowest.min() >= -FIXTURE_TOL  # never past
+    assert lowest[-1] <= 1e-6  # converged onto the boundary (within 1 um)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_lateral_target_stops_on_the_corridor(seed):
+    _, q, plan, fixtures = scene(seed)
+    corridor = next(f for f in fixtures if isinstance(f, LineCorridor))
+    ctrl = controller(fixtures)
+    state = ROBOT.state(q)
+    lateral = plan.plan_frame[:3, 1]
+    target = state.pose()
+    target[:3, 3] += 0.002 * lateral
+    q_next = np.zeros(ROBOT.nq)
+    margins = []
+    for _ in range(3000):
+        ctrl.update(state, target, q_next)
+        state = ROBOT.state(q_next)
+        margins.append(corridor.margins(state).min())
+    assert min(margins) >= -FIXTURE_TOL
+    # It stops on the first lateral boundary it meets: the corridor, or the kerf when the
+    # blade is tilted (its upper vertices reach the kerf wall first).
+    assert min(margins[-1], ctrl.margins(state).min()) <= 1e-6
+    assert ctrl.margins(state).min() >= -FIXTURE_TOL
+
+
+def test_constructor_errors_name_the_value():
+    frame = np.eye(4)
+    with pytest.raises(ConfigError, match=r"-0\.001"):
+        LineCorridor(frame, -0.001, np.zeros((2, 3)))
+    with pytest.raises(ConfigError, match=r"0\.0"):
+        DepthFloor(frame, 0.0, np.zeros((4, 3)))
+    with pytest.raises(ConfigError, match=r"0\.5"):
+        BladeOrientation(frame, 0.5)
+    with pytest.raises(ConfigError, match="kerf"):
+        Kerf(frame, 0.1, -1.0, 0.0, np.zeros((8, 3)))
+    with pytest.raises(ConfigError, match="no range"):
+        JointLimits(np.zeros(7), np.ones(7), 0.6, np.ones(7))
+
+
+def test_joint_bounds_never_exceed_velocity_or_margined_limits():
+    rng = np.random.default_rng(3)
+    lb, ub = np.zeros(7), np.zeros(7)
+    for _ in range(200):
+        q = rng.uniform(LIMITS.lower, LIMITS.upper)
+        LIMITS.bounds(q, DT, lb, ub)
+        assert np.all(lb <= ub)
+        assert np.all(q + ub <= LIMITS.upper + 1e-15)
+        assert np.all(q + lb >= LIMITS.lower - 1e-15)
+        assert np.all(ub <= LIMITS.v_max * DT) and np.all(lb >= -LIMITS.v_max * DT)
