@@ -10,13 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (np.cross has a large overhead on small arrays)."""
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
-
-
 class BladeState:
     """Pose and Jacobian of the blade tip frame, as preallocated buffers.
 
@@ -44,25 +37,31 @@ class BladeState:
         other.jacobian[:] = self.jacobian
         return other
 
+    def offsets(self, local: np.ndarray) -> np.ndarray:
+        """Offsets R c from the tip origin of points c given in the tip frame, (k, 3) [m]."""
+        return local @ self.rotation.T
+
+    def axis_jacobians(
+        self, offsets: np.ndarray, axis: np.ndarray, axis_skew: np.ndarray
+    ) -> np.ndarray:
+        r"""Jacobians of :math:`u^T p_k` for points :math:`p_k = p_{tip} + r_k`, (k, n).
+
+        With :math:`\dot p_k = v + \omega \times r_k` and
+        :math:`u^T(\omega \times r) = (r \times u)^T \omega = r^T [u]_\times \omega`:
+        :math:`\partial (u^T p_k) / \partial q = u^T J_v + r_k^T [u]_\times J_\omega`.
+
+        Args:
+            offsets: (k, 3) offsets :math:`r_k` from :meth:`offsets` [m].
+            axis: (3,) fixed direction :math:`u` in the base frame.
+            axis_skew: (3, 3) :math:`[u]_\times` (precomputed by the caller: it is constant).
+        """
+        out = offsets @ (axis_skew @ self.jacobian[3:])
+        out += axis @ self.jacobian[:3]
+        return out
+
     def points(self, local: np.ndarray) -> np.ndarray:
         """Positions of points given in the tip frame, (k, 3) -> (k, 3) in the base frame [m]."""
         return self.position + local @ self.rotation.T
-
-    def point_jacobians(self, local: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Jacobians of points fixed in the tip frame, (k, 3) -> (k, 3, n).
-
-        For a point p = p_tip + R c:  dp/dq = J_v - [R c]_x J_w.
-        """
-        r = local @ self.rotation.T  # (k, 3) offsets from the tip origin
-        jv, jw = self.jacobian[:3], self.jacobian[3:]
-        if out is None:
-            out = np.empty((local.shape[0], 3, self.q.size))
-        # Column-wise cross(jw, r), written out: np.cross is slow on small arrays.
-        rx, ry, rz = r[:, 0:1], r[:, 1:2], r[:, 2:3]
-        np.add(jv[0], jw[1] * rz - jw[2] * ry, out=out[:, 0])
-        np.add(jv[1], jw[2] * rx - jw[0] * rz, out=out[:, 1])
-        np.add(jv[2], jw[0] * ry - jw[1] * rx, out=out[:, 2])
-        return out
 
     def pose(self) -> np.ndarray:
         """4x4 pose of the tip frame in the base frame."""

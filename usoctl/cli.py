@@ -44,7 +44,13 @@ def _add_run(subparsers) -> None:
         "--log", metavar="PATH", help="run folder for the tick log (default: runs/<time>)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.add_argument("--plot", action="store_true", help="also write side/top view plots to the log")
+    p.add_argument(
+        "--plot",
+        nargs="?",
+        const="",
+        metavar="DIR",
+        help="write side/top view PNGs to DIR (default: the run folder)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=cmd_run)
 
@@ -81,8 +87,8 @@ def cmd_run(args) -> int:
     result, summary = run_cut(setup, driver, folder, realtime=args.realtime, progress=progress)
     if progress is not None:
         sys.stderr.write("\n")
-    if args.plot:
-        summary["plots"] = [str(p) for p in _plot(setup, folder)]
+    if args.plot is not None:
+        summary["plots"] = [str(p) for p in _plot(setup, folder, Path(args.plot or folder))]
     if args.json:
         print(json.dumps(summary))
     else:
@@ -90,7 +96,7 @@ def cmd_run(args) -> int:
     return EXIT_OK if result.completed else EXIT_FAULT
 
 
-def _plot(setup, folder: Path) -> list[Path]:
+def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
     import numpy as np
 
     from .metrics import compute_metrics, plot_trial
@@ -108,9 +114,10 @@ def _plot(setup, folder: Path) -> list[Path]:
         tip_mm,
         frame,
         m,
-        folder,
+        out_dir,
         name="cut",
         tolerance_mm=setup.plan.tolerances.lateral * 1e3,
+        floor_mm=setup.plan.floor_depth * 1e3,
     )
 
 

@@ -87,21 +87,29 @@ class Table:
     def has(self, key: str) -> bool:
         return key in self.data
 
+    def allow(self, *keys: str) -> None:
+        """Declare optional keys as known (for :meth:`finish`) without reading them."""
+        self._used.update(keys)
+
+    def value(self, key: str) -> Any:
+        """The raw value of a required key (for types without a getter; validate it!)."""
+        return self._raw(key, _REQUIRED)
+
     def _raw(self, key: str, default: Any) -> Any:
         self._used.add(key)
         if key in self.data:
             return self.data[key]
-        if default is not _REQUIRED:
-            return default
-        stem, _ = _unit_stem(key)
+        stem, unit = _unit_stem(key)
         for other in self.data:
             other_stem, other_unit = _unit_stem(other)
             if other_stem == stem and other != key:
-                _, unit = _unit_stem(key)
                 raise self.error(
                     other,
-                    f"wrong unit {other_unit or 'none'!r}: write {key!r} (unit {unit or 'none'})",
+                    f"wrong unit {other_unit or 'none'!r} in {other} = {self.data[other]!r}: "
+                    f"write {key!r} (unit {unit.replace('_', '/') or 'none'})",
                 )
+        if default is not _REQUIRED:
+            return default
         raise self.error(key, "missing required key")
 
     def table(self, key: str, required: bool = True) -> Table:
@@ -165,21 +173,23 @@ class Table:
         return arr
 
     def finish(self) -> None:
-        """Refuse keys that no getter asked for."""
+        """Refuse keys that no getter asked for (naming the key and its value)."""
         unknown = sorted(set(self.data) - self._used)
-        for key in unknown:
-            stem, unit = _unit_stem(key)
-            for used in sorted(self._used):
-                used_stem, used_unit = _unit_stem(used)
-                if used_stem == stem and unit != used_unit:
-                    raise self.error(
-                        key,
-                        f"wrong unit {unit or 'none'!r}: write {used!r} "
-                        f"(unit {used_unit.replace('_', '/') or 'none'})",
-                    )
-        if unknown:
-            allowed = sorted(self._used)
-            raise self.error(unknown[0], f"unknown key; allowed keys here: {allowed}")
+        if not unknown:
+            return
+        key = unknown[0]
+        value = self.data[key]
+        stem, unit = _unit_stem(key)
+        for used in sorted(self._used):
+            used_stem, used_unit = _unit_stem(used)
+            if used_stem == stem and unit != used_unit:
+                raise self.error(
+                    key,
+                    f"wrong unit {unit or 'none'!r} in {key} = {value!r}: write {used!r} "
+                    f"(unit {used_unit.replace('_', '/') or 'none'})",
+                )
+        what = "table" if isinstance(value, dict) else f"key (value {value!r})"
+        raise self.error(key, f"unknown {what}; allowed here: {sorted(self._used)}")
 
 
 class _Required:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import Table, _unit_stem, load_toml
+from .config import Table, load_toml
 from .errors import ConfigError
 from .resources import default_constraint_set
 from .tool import ToolSpec, load_tool
@@ -44,46 +44,6 @@ MIN_LINE_NORMAL_ANGLE_DEG = 45.0
 
 _DEPTH_EPS = 1e-12
 """[m] A last pass shallower than this is float noise and is merged into the previous one."""
-
-
-class _Table(Table):
-    """:class:`usoctl.config.Table` whose wrong-unit and unknown-key errors also show the value."""
-
-    def table(self, key: str, required: bool = True) -> _Table:
-        sub = super().table(key, required)
-        return _Table(sub.data, sub.path, sub.name)
-
-    def _raw(self, key: str, default: Any) -> Any:
-        if key not in self.data:
-            stem, unit = _unit_stem(key)
-            for other in self.data:
-                other_stem, other_unit = _unit_stem(other)
-                if other_stem == stem and other != key:
-                    raise self.error(
-                        other,
-                        f"wrong unit {other_unit or 'none'!r} in {other} = "
-                        f"{self.data[other]!r}: write {key!r} "
-                        f"(unit {unit.replace('_', '/') or 'none'})",
-                    )
-        return super()._raw(key, default)
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.data) - self._used)
-        if not unknown:
-            return
-        key = unknown[0]
-        value = self.data[key]
-        stem, unit = _unit_stem(key)
-        for used in sorted(self._used):
-            used_stem, used_unit = _unit_stem(used)
-            if used_stem == stem and unit != used_unit:
-                raise self.error(
-                    key,
-                    f"wrong unit {unit or 'none'!r} in {key} = {value!r}: write {used!r} "
-                    f"(unit {used_unit.replace('_', '/') or 'none'})",
-                )
-        what = "table" if isinstance(value, dict) else f"key (value {value!r})"
-        raise self.error(key, f"unknown {what}; allowed here: {sorted(self._used)}")
 
 
 @dataclass(frozen=True)
@@ -266,7 +226,7 @@ class Plan:
 
 def _flag(flag: str, value: float, bounds: dict[str, float]) -> float:
     """A command-line number checked against ``bounds`` (errors name the flag, no path)."""
-    return _Table({flag: value}, None, "").number(flag, **bounds)  # type: ignore[arg-type]
+    return Table({flag: value}, None, "").number(flag, **bounds)  # type: ignore[arg-type]
 
 
 def _check_depth(
@@ -285,7 +245,7 @@ def _check_depth(
         )
 
 
-def _read_line(line: _Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _read_line(line: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Entry, end [m] and unit normal from the ``[line]`` table."""
     entry = line.vector("entry_mm", 3)
     has_end = line.has("end_mm")
@@ -353,7 +313,7 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
     """
     path = Path(path) if path is not None else default_constraint_set()
     tool = tool if tool is not None else load_tool()
-    root = _Table(load_toml(path), str(path))
+    root = Table(load_toml(path), str(path))
 
     procedure = root.table("procedure")
     name = procedure.string("name")

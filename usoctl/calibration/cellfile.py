@@ -99,10 +99,9 @@ def _matrix(t: Table, key: str, required: bool) -> np.ndarray | None:
     if not t.has(key):
         if required:
             raise t.error(key, "missing required key (a 4x4 matrix, translation in mm)")
-        t._used.add(key)
+        t.allow(key)
         return None
-    t._used.add(key)
-    raw = t.data[key]
+    raw = t.value(key)
     if (
         not isinstance(raw, list)
         or len(raw) != 4
@@ -133,12 +132,12 @@ def load_cell_calibration(path: str | Path) -> CellCalibration:
     cal = root.table("calibration")
     created = cal.string("created") if cal.has("created") else None
     if not cal.has("created"):
-        cal._used.add("created")
+        cal.allow("created")
     tracker_in_base = _matrix(cal, "tracker_in_base", required=True)
     marker_in_flange = _matrix(cal, "marker_in_flange", required=False)
     tip = cal.vector("tip_in_marker_mm", 3) if cal.has("tip_in_marker_mm") else None
     if tip is None:
-        cal._used.add("tip_in_marker_mm")
+        cal.allow("tip_in_marker_mm")
     residuals: dict[str, float] = {}
     if cal.has("residuals"):
         res = cal.table("residuals")
@@ -146,7 +145,7 @@ def load_cell_calibration(path: str | Path) -> CellCalibration:
             residuals[key] = res.number(key, ge=0.0)
         res.finish()
     else:
-        cal._used.add("residuals")
+        cal.allow("residuals")
     inputs: dict[str, str] = {}
     if cal.has("inputs"):
         inp = cal.table("inputs")
@@ -154,7 +153,7 @@ def load_cell_calibration(path: str | Path) -> CellCalibration:
             inputs[key] = inp.string(key)
         inp.finish()
     else:
-        cal._used.add("inputs")
+        cal.allow("inputs")
     cal.finish()
     root.finish()
     assert tracker_in_base is not None
