@@ -190,6 +190,11 @@ class DiffIKController:
         self.trust = self.max_step
         self._lb_limits = np.zeros(n)
         self._trial = robot.new_state()
+        #: Estimated deflection of the true blade from the commanded one, in the base frame [m]
+        #: (deflection compensation, :mod:`usoctl.compensation`): the task and the fixtures act
+        #: on the commanded blade shifted by it. Zero (off) by default.
+        self.deflection = np.zeros(3)
+        self._shifted = robot.new_state()
         self.last_margins = np.zeros(self.rows)
         if backend == "daqp":
             self.backend = DaqpBackend()
@@ -215,8 +220,20 @@ class DiffIKController:
         jacobian_local[3:] = R.T @ state.jacobian[3:]
         return error, -pin.Jlog6(target_in_tip.inverse()) @ jacobian_local
 
+    def _compensated(self, state: BladeState) -> BladeState:
+        """``state`` with the blade shifted by :attr:`deflection` (itself when it is zero)."""
+        if not self.deflection.any():
+            return state
+        shifted = self._shifted
+        shifted.q[:] = state.q
+        shifted.rotation[:] = state.rotation
+        shifted.jacobian[:] = state.jacobian
+        np.add(state.position, self.deflection, out=shifted.position)
+        return shifted
+
     def build(self, state: BladeState, target: np.ndarray) -> QPProblem:
         """Fill the QP for a step from ``state`` toward the 4x4 ``target`` tip pose."""
+        state = self._compensated(state)
         qp, g = self.qp, self.gains
         error, jac = self.task(state, target)
         wj = self._weights[:, None] * jac
@@ -270,6 +287,8 @@ class DiffIKController:
             self.build(state, target)
             self.backend.solve(self.qp, dq)
             return self.qp.margins
+        if self.deflection.any():
+            raise ValueError("deflection compensation needs the 'daqp' backend")
         self.backend.step(state.q, target, self.armed, dq)
         self.step_bounds(state.q, self.qp.lb, self.qp.ub)
         if self.armed:
@@ -314,6 +333,7 @@ class DiffIKController:
             for _ in range(30):
                 np.add(state.q, alpha * dq, out=q_next)
                 self.robot.update_pose(q_next, self._trial)
+                self._trial.position += self.deflection
                 trial = self.margins(self._trial)
                 if np.all(trial >= floor):
                     self.last_margins[:] = trial

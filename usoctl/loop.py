@@ -122,6 +122,10 @@ class ControlLoop:
         self.floor = next((f for f in controller.fixtures if isinstance(f, DepthFloor)), None)
         #: Test hook: called at the start of every tick with the tick index (fault injection).
         self.before_tick = None
+        #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
+        #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
+        #: in place (see :attr:`usoctl.controller.DiffIKController.deflection`).
+        self.compensator = None
 
     def run(self, q_start: np.ndarray) -> RunResult:
         robot, ctrl, drv, prog = self.robot, self.controller, self.driver, self.program
@@ -228,6 +232,8 @@ class ControlLoop:
                         f"command (limit {np.rad2deg(lim.tracking_error):.3f} deg)",
                     )
                     break
+                if self.compensator is not None:
+                    self.compensator.update(state, q_meas, drv, ctrl.deflection)
                 floor_meas = np.inf
                 if self.floor is not None:
                     floor_cmd = self.floor.margins(state).min()

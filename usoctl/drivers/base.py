@@ -29,5 +29,10 @@ class RobotDriver(abc.ABC):
     def measured(self, out: np.ndarray) -> np.ndarray:
         """Fill ``out`` (n,) with the latest measured joint positions [rad]."""
 
+    def external_torque(self, out: np.ndarray) -> bool:
+        """Fill ``out`` (n,) with the measured external joint torques [Nm], if the robot reports
+        them (FRI does); return False when it does not."""
+        return False
+
     def stop(self) -> None:  # noqa: B027 - optional hook
         """Bring the robot to rest and disconnect."""
