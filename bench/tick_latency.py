@@ -1,12 +1,13 @@
-"""Controller tick latency: DAQP called directly vs the mink reference, on the default cut.
+"""Controller tick latency: DAQP called directly (default) vs the mink reference backend.
 
-Replays the default constraint set's program on the kinematic plant and times each controller
-tick (target sampling, QP build, solve, nonlinear verification, next blade state) with
-``time.perf_counter_ns``, after a warm-up, per phase group (free approach vs fixtures armed).
-Prints median / p99 / max [us] and the ratio against the mink backend measured in the same run.
+Both controllers run the default cut side by side, tick by tick, with all fixtures armed (from
+the insertion on): each tick times one controller step of each backend (target sampling,
+QP build, solve, nonlinear verification, next blade state: kinematics + Jacobian), in
+alternating order so that machine drift hits both alike. Prints median / p99 / max [us] and the
+ratio of the medians (mink over default); ``--save`` writes them as JSON.
 
-    python bench/tick_latency.py                 # 20 s of program per backend
-    python bench/tick_latency.py --seconds 60 --save bench/results/tick_latency.json
+    python bench/tick_latency.py                       # 10 s of the cut (10,000 ticks)
+    python bench/tick_latency.py --seconds 30 --save bench/results/tick_latency.json
 """
 
 from __future__ import annotations
@@ -24,38 +25,34 @@ from usoctl.motion import Phase
 from usoctl.plan import load_plan
 from usoctl.session import build_cut
 
-
-def measure(backend: str, seconds: float, warmup: int) -> dict[str, np.ndarray]:
-    setup = build_cut(load_plan(), backend=backend)
-    ctrl, robot, program = setup.controller, setup.robot, setup.program
-    dt = ctrl.dt
-    state = robot.state(setup.cell.home)
-    q_next = np.zeros(robot.nq)
-    target = np.eye(4)
-    n = int(seconds / dt)
-    times = {"approach": [], "armed": []}
-    # Start the timed window at the insertion so both groups are represented.
-    start_tick = max(0, int(program.segments[1].t0 / dt) - n // 10)
-    gc.collect()
-    gc.disable()
-    try:
-        for k in range(start_tick + n):
-            t0 = time.perf_counter_ns()
-            phase, _ = program.sample((k + 1) * dt, target)
-            if phase >= Phase.INSERT:
-                ctrl.armed = True
-            ctrl.update(state, target, q_next)
-            robot.update(q_next, state)
-            t1 = time.perf_counter_ns()
-            if k >= start_tick + warmup or (k >= warmup and k < start_tick):
-                times["armed" if ctrl.armed else "approach"].append(t1 - t0)
-    finally:
-        gc.enable()
-    return {key: np.array(v, dtype=np.int64) for key, v in times.items() if v}
+TARGET_MEDIAN_US, TARGET_P99_US, TARGET_RATIO = 40.0, 100.0, 3.0
 
 
-def stats(ns: np.ndarray) -> dict[str, float]:
-    us = ns * 1e-3
+class Runner:
+    """One backend following the cut on its own commanded state."""
+
+    def __init__(self, backend: str):
+        setup = build_cut(load_plan(), backend=backend)
+        self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
+        self.state = self.robot.state(setup.cell.home)
+        self.q_next = np.zeros(self.robot.nq)
+        self.target = np.eye(4)
+        self.times: list[int] = []
+
+    def tick(self, k: int, record: bool) -> None:
+        t0 = time.perf_counter_ns()
+        phase, _ = self.program.sample((k + 1) * self.ctrl.dt, self.target)
+        if phase >= Phase.INSERT:
+            self.ctrl.armed = True
+        self.ctrl.update(self.state, self.target, self.q_next)
+        self.robot.update(self.q_next, self.state)
+        t1 = time.perf_counter_ns()
+        if record:
+            self.times.append(t1 - t0)
+
+
+def stats(ns: list[int]) -> dict[str, float]:
+    us = np.asarray(ns, dtype=float) * 1e-3
     return {
         "median_us": float(np.median(us)),
         "p99_us": float(np.percentile(us, 99)),
@@ -66,32 +63,41 @@ def stats(ns: np.ndarray) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=20.0, help="program time per backend")
-    parser.add_argument("--warmup", type=int, default=500, help="untimed ticks first")
+    parser.add_argument("--seconds", type=float, default=10.0, help="cut time to time [s]")
+    parser.add_argument("--warmup", type=int, default=500, help="armed ticks not timed")
     parser.add_argument("--save", metavar="JSON", help="write the numbers to this file")
     args = parser.parse_args(argv)
-    results: dict[str, dict] = {}
-    for backend in ("daqp", "mink"):
-        groups = measure(backend, args.seconds, args.warmup)
-        results[backend] = {g: stats(v) for g, v in groups.items()}
-    print(f"{'backend':8s} {'group':9s} {'median':>9s} {'p99':>9s} {'max':>9s}  [us]  ticks")
-    for backend, groups in results.items():
-        for g, s in groups.items():
-            print(
-                f"{backend:8s} {g:9s} {s['median_us']:9.1f} {s['p99_us']:9.1f} "
-                f"{s['max_us']:9.1f}        {s['ticks']}"
-            )
-    ratios = {}
-    for g in results["daqp"]:
-        if g in results["mink"]:
-            ratios[g] = {
-                k: results["mink"][g][k] / results["daqp"][g][k]
-                for k in ("median_us", "p99_us", "max_us")
-            }
-            print(
-                f"mink / daqp ({g}): median {ratios[g]['median_us']:.2f}x, "
-                f"p99 {ratios[g]['p99_us']:.2f}x"
-            )
+    runners = {"daqp": Runner("daqp"), "mink": Runner("mink")}
+    first = runners["daqp"]
+    start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
+    n = int(args.seconds / first.ctrl.dt)
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(start + args.warmup + n):
+            record = k >= start + args.warmup
+            order = ("daqp", "mink") if k % 2 == 0 else ("mink", "daqp")
+            for name in order:
+                runners[name].tick(k, record)
+    finally:
+        gc.enable()
+    assert all(r.ctrl.armed for r in runners.values())
+    results = {name: stats(r.times) for name, r in runners.items()}
+    ratio = results["mink"]["median_us"] / results["daqp"]["median_us"]
+    print(f"{'backend':8s} {'median':>9s} {'p99':>9s} {'max':>9s}  [us]   ticks (fixtures armed)")
+    for name, s in results.items():
+        print(
+            f"{name:8s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['max_us']:9.1f}        "
+            f"{s['ticks']}"
+        )
+    print(f"ratio of medians mink / daqp: {ratio:.2f}x")
+    d = results["daqp"]
+    for label, ok in (
+        (f"median <= {TARGET_MEDIAN_US:g} us", d["median_us"] <= TARGET_MEDIAN_US),
+        (f"p99 <= {TARGET_P99_US:g} us", d["p99_us"] <= TARGET_P99_US),
+        (f"mink / daqp >= {TARGET_RATIO:g}x", ratio >= TARGET_RATIO),
+    ):
+        print(f"target {label}: {'met' if ok else 'NOT met'}")
     if args.save:
         out = {
             "bench": "tick_latency",
@@ -99,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
             "machine": platform.platform(),
             "python": platform.python_version(),
             "seconds": args.seconds,
-            "results": results,
-            "mink_over_daqp": ratios,
+            "backends": results,
+            "ratio_median_mink_over_default": ratio,
         }
         Path(args.save).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save).write_text(json.dumps(out, indent=1))

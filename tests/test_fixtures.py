@@ -183,3 +183,33 @@ def test_joint_bounds_never_exceed_velocity_or_margined_limits():
         assert np.all(q + ub <= LIMITS.upper + 1e-15)
         assert np.all(q + lb >= LIMITS.lower - 1e-15)
         assert np.all(ub <= LIMITS.v_max * DT) and np.all(lb >= -LIMITS.v_max * DT)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_small_steps_skip_the_extra_kinematics_and_still_hold(seed):
+    # Cutting-speed steps are proven by the Taylor bound instead of a second forward
+    # kinematics; the nonlinear fixtures must hold all the same, also pressed on a boundary.
+    rng, q, plan, fixtures = scene(seed)
+    ctrl = controller(fixtures)
+    calls = [0]
+    real = ROBOT.update_pose
+
+    def counting(q_, state_):
+        calls[0] += 1
+        return real(q_, state_)
+
+    ctrl.robot = type("Counting", (), {"update_pose": staticmethod(counting)})()
+    state = ROBOT.state(q)
+    q_next = np.zeros(ROBOT.nq)
+    down = -plan.normal * 3e-6  # 3 mm/s into the floor, at 1 kHz
+    skipped = 0
+    for _ in range(300):
+        target = state.pose()
+        target[:3, 3] += down + rng.normal(scale=1e-6, size=3)
+        before = calls[0]
+        ctrl.update(state, target, q_next)
+        skipped += calls[0] == before
+        state = ROBOT.state(q_next)
+        assert ctrl.margins(state).min() >= -FIXTURE_TOL
+    assert skipped > 0

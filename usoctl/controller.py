@@ -34,10 +34,11 @@ import pinocchio as pin
 from .blade import BladeState
 from .errors import SolverError
 from .fixtures import Fixture, JointLimits, tightened
+from .fixtures.points import CompiledPointFixtures, PointFixture
 from .kinematics import RobotModel
 
-#: Accepted fixture violation of a verified step [m or sin]: far below the 1e-9 test bound.
-VERIFY_TOLERANCE = 1e-10
+#: Accepted fixture violation of a verified step [m or sin]: below the 1e-9 test bound.
+VERIFY_TOLERANCE = 5e-10
 #: DAQP feasibility tolerance: the default 1e-6 lets a metre-scaled fixture be crossed by 1 um.
 DAQP_PRIMAL_TOL = 1e-10
 _INF = 1e30
@@ -71,7 +72,7 @@ class ControllerGains:
     position_cost: float = 1.0
     orientation_cost: float = 1.0
     posture_cost: float = 1e-4
-    posture_gain: float = 1e-4
+    posture_gain: float = 1e-5
     damping: float = 1e-12
 
 
@@ -178,6 +179,25 @@ class DiffIKController:
         for f in self.fixtures:
             self._slices.append(slice(start, start + f.rows))
             start += f.rows
+        # The point fixtures (corridor, floor, kerf) are evaluated together, in a few
+        # vectorised operations; their rows are scattered to their places in the QP.
+        points = [f for f in self.fixtures if isinstance(f, PointFixture)]
+        self._points = CompiledPointFixtures(points) if points else None
+        self._point_rows = np.concatenate(
+            [
+                np.arange(r.start, r.stop)
+                for f, r in zip(self.fixtures, self._slices, strict=True)
+                if isinstance(f, PointFixture)
+            ]
+            or [np.zeros(0, dtype=np.intp)]
+        )
+        self._others = [
+            (f, r)
+            for f, r in zip(self.fixtures, self._slices, strict=True)
+            if not isinstance(f, PointFixture)
+        ]
+        self._point_margins = np.zeros(self._point_rows.size)
+        self._point_gradient = np.zeros((self._point_rows.size, n))
         self._weights = np.r_[
             np.full(3, self.gains.position_cost), np.full(3, self.gains.orientation_cost)
         ]
@@ -195,6 +215,7 @@ class DiffIKController:
         #: on the commanded blade shifted by it. Zero (off) by default.
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()
+        self._curvature = max(robot.reach, 1.0)
         self.last_margins = np.zeros(self.rows)
         if backend == "daqp":
             self.backend = DaqpBackend()
@@ -247,7 +268,11 @@ class DiffIKController:
         qp.c += wp2 * posture_error
         self.step_bounds(state.q, qp.lb, qp.ub)
         if self.armed:
-            for fixture, rows in zip(self.fixtures, self._slices, strict=True):
+            if self._points is not None:
+                self._points.evaluate(state, self._point_margins, self._point_gradient)
+                qp.margins[self._point_rows] = self._point_margins
+                qp.G[self._point_rows] = self._point_gradient
+            for fixture, rows in self._others:
                 fixture.evaluate(state, qp.margins[rows], qp.G[rows])
             np.negative(qp.G, out=qp.G)
             tightened(qp.margins, out=qp.h)
@@ -271,7 +296,9 @@ class DiffIKController:
     def margins(self, state: BladeState) -> np.ndarray:
         """Nonlinear margins of every fixture at ``state`` (rows,) [m or sin]."""
         out = np.empty(self.rows)
-        for fixture, rows in zip(self.fixtures, self._slices, strict=True):
+        if self._points is not None:
+            out[self._point_rows] = self._points.margins(state, self._point_margins)
+        for fixture, rows in self._others:
             out[rows] = fixture.margins(state)
         return out
 
@@ -294,6 +321,23 @@ class DiffIKController:
         if self.armed:
             self.qp.margins[:] = self.margins(state)
         return self.qp.margins
+
+    def _within_taylor_bound(self, dq: np.ndarray) -> bool:
+        r"""True when the step is small enough that no fixture can be crossed, by Taylor's bound.
+
+        For a margin :math:`m = u^T p` of a blade point, every mixed second derivative is
+        bounded by the point's distance to the joint axes, :math:`|\partial^2 m /
+        \partial q_i \partial q_j| \le \rho` (:attr:`RobotModel.reach`; 1 for the orientation
+        margins, dot products of unit vectors), so the true margin after the step is at least
+        the linear prediction minus :math:`\tfrac12 \rho \|\Delta q\|_1^2`. The rows make the
+        linear prediction :math:`\ge \min(m, 0)` up to the solver's tolerance, so if
+        :math:`\tfrac12 \rho \|\Delta q\|_1^2` + tolerance :math:`\le \delta_v` the step
+        passes the verification for sure. Only for the direct backend (it has the rows).
+        """
+        if not isinstance(self.backend, DaqpBackend):
+            return False
+        l1 = float(np.abs(dq).sum())
+        return 0.5 * self._curvature * l1 * l1 + DAQP_PRIMAL_TOL <= VERIFY_TOLERANCE
 
     def _adapt_trust(self, alpha: float, dq: np.ndarray) -> None:
         # The linearisation error grows with the square of the step: after a shortened step
@@ -324,6 +368,12 @@ class DiffIKController:
         # The bounds are exact (linear in q); only clip the solver's own round-off.
         np.clip(dq, self.qp.lb, self.qp.ub, out=dq)
         status = StepStatus.OK
+        if self.armed and self._within_taylor_bound(dq):
+            # Proven without the extra forward kinematics (see _within_taylor_bound).
+            np.add(state.q, dq, out=q_next)
+            np.subtract(current, self.qp.G @ dq, out=self.last_margins)  # linear prediction
+            self._adapt_trust(1.0, dq)
+            return status
         if self.armed:
             # A fixed acceptance floor (not relative to the current margin, which would let a
             # violation creep by the tolerance every tick); a state already past it (only

@@ -62,6 +62,18 @@ class RobotModel:
         self.q_upper = self.model.upperPositionLimit.copy()
         self.v_max = self.model.velocityLimit.copy()
         self.joint_names = [self.model.names[i] for i in range(1, self.model.njoints)]
+        # Upper bound on the distance from any blade point to any joint axis [m]: the chain
+        # from the first joint on, the flange, the tip offset and the blade's extent.
+        chain = sum(
+            float(np.linalg.norm(self.model.jointPlacements[j].translation))
+            for j in range(2, self.model.njoints)
+        )
+        chain += float(np.linalg.norm(flange.placement.translation))
+        chain += float(np.linalg.norm(tool.tip_in_flange[:3, 3]))
+        chain += tool.blade_length + tool.blade_width + tool.blade_thickness
+        #: Bound on the second derivatives of any blade point's coordinates [m] (see
+        #: :meth:`usoctl.controller.DiffIKController._within_taylor_bound`).
+        self.reach = chain
 
     @classmethod
     def load(cls, cell: str | Path | CellSpec | None = None, tool: ToolSpec | None = None):
