@@ -261,8 +261,6 @@ class ControlLoop:
                     )
                     break
                 t1 = time.perf_counter_ns()
-                result.tick_ns[k] = t1 - t0
-                result.ticks = k + 1
                 late_tick = t1 - t0 > dt * 1e9
                 if late_tick:
                     result.deadline_misses += 1
@@ -271,6 +269,9 @@ class ControlLoop:
                     if late > lim.late_ticks:
                         self._fault(result, Fault.LATE_TICKS, f"{late} consecutive late ticks")
                         break
+                # Like every fault above, the tick that faulted is neither counted nor logged.
+                result.tick_ns[k] = t1 - t0
+                result.ticks = k + 1
                 if self.log is not None:
                     self._log_row(
                         t_next,
