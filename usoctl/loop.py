@@ -237,11 +237,12 @@ class ControlLoop:
                 floor_meas = np.inf
                 if self.floor is not None:
                     floor_cmd = self.floor.margins(state).min()
-                    if np.array_equal(q_meas, q_cmd):  # ideal plant: no second FK needed
-                        meas_state.position[:] = state.position
+                    if np.array_equal(q_meas, q_cmd) and not ctrl.deflection.any():
+                        meas_state.position[:] = state.position  # ideal plant: no second FK
                         floor_meas = floor_cmd
                     else:
                         robot.update_pose(q_meas, meas_state)
+                        meas_state.position += ctrl.deflection  # guard the estimated true blade
                         floor_meas = self.floor.margins(meas_state).min()
                     worst = -min(floor_cmd, floor_meas)
                     if worst > result.floor_violation:

@@ -1,0 +1,458 @@
+"""Tracking error vs cutting speed in the realistic simulated cell (issue 6).
+
+Cutting speeds x target depths x seeded trials x deflection compensation off / on, per bench
+cell (``robots/bench_cell_default.toml``, ``robots/bench_cell_stress.toml`` or a file), each
+run through the real controller and motion code (:func:`usoctl.session.build_cut` +
+:class:`usoctl.loop.ControlLoop`) on the elastic-joint MuJoCo plant
+(:class:`usoctl.sim.elastic_plant.ElasticPlant`), with
+:class:`usoctl.compensation.DeflectionCompensator` as ``loop.compensator`` when on.
+
+Metrics (:func:`usoctl.metrics.compute_metrics`, the paper's definitions):
+- ``*_true_*``: on the plant's link-side (true) blade tip, every FRI cycle: the controller's
+  own error plus the robot's (elasticity, servo, delay);
+- ``*_tracked_*``: on the optical tracker's samples of the true tip (rate, latency, noise,
+  bias, dropouts, calibration error): what an experiment like the paper's would measure;
+- ``floor_violation_cmd_mm``: deepest blade corner of the *commanded* configuration below the
+  depth floor; ``floor_violation_true_mm``: the same for the true blade.
+
+Timing: the controller runs at the bench cell's FRI period (default 5 ms: one command per FRI
+cycle, ``tick_s`` = period); ``--period-ms 1`` runs the 1 ms variant (delay still in cycles).
+
+    python bench/speed_sweep.py --quick                   # < 1 min: 1, 3 mm/s, 4 mm, default
+    python bench/speed_sweep.py --save bench/results/speed_sweep.json --plot speed_sweep.png
+    python bench/speed_sweep.py --cell stress --speeds 1,3 --depths 4 --trials 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from usoctl.compensation import DeflectionCompensator
+from usoctl.fixtures import DepthFloor
+from usoctl.loop import ControlLoop, SupervisorLimits
+from usoctl.metrics import compute_metrics
+from usoctl.plan import load_plan
+from usoctl.session import build_cut
+from usoctl.sim import Tracker, resolve_bench_cell
+from usoctl.sim.benchcell import FriSpec
+from usoctl.sim.elastic_plant import ElasticPlant
+
+SPEEDS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0)
+DEPTHS = (4.0, 8.0)
+QUICK_SPEEDS = (1.0, 3.0)
+#: Targets (issue 6), default cell, compensation on, speeds <= 3 mm/s [mm].
+TARGET_RMSE_MM, TARGET_DEPTH_MM, TARGET_TRUE_FLOOR_MM, TARGET_MAX_SPEED = 0.02, 0.02, 0.02, 3.0
+
+#: The paper's Table I (mean +- std): name -> (target depth, speed, rmse, length, time, depth).
+PAPER_TABLE_I = {
+    "M1": (4, "1.68 +- 0.15", "1.10 +- 0.26", "97.4 +- 1.2", "58.25 +- 4.86", "7.0 +- 0.8"),
+    "M2": (8, "0.91 +- 0.19", "0.93 +- 0.21", "97.9 +- 1.5", "111.50 +- 27.16", "15.9 +- 2.2"),
+    "R1": (4, "1", "0.13 +- 0.01", "100.9 +- 0.2", "127.33 +- 1.15", "4.21 +- 0.12"),
+    "R2": (4, "2", "0.11 +- 0.04", "101.3 +- 0.2", "64.33 +- 0.58", "4.20 +- 0.16"),
+    "R3": (4, "3", "0.10 +- 0.01", "101.6 +- 0.1", "44.33 +- 0.58", "4.20 +- 0.04"),
+    "R4": (8, "3", "0.09 +- 0.05", "102.2 +- 0.1", "90.33 +- 0.58", "8.06 +- 0.01"),
+}
+PAPER_ROW = {(4.0, 1.0): "R1", (4.0, 2.0): "R2", (4.0, 3.0): "R3", (8.0, 3.0): "R4"}
+
+ROW_KEYS = (
+    "rmse_true_mm",
+    "depth_true_mm",
+    "rmse_tracked_mm",
+    "depth_tracked_mm",
+    "max_depth_true_mm",
+    "floor_violation_cmd_mm",
+    "floor_violation_true_mm",
+    "length_mm",
+    "time_s",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    cell: str
+    speed: float
+    depth: float
+    seed: int
+    compensation: bool
+    period_ms: float | None
+    line_mm: float | None
+
+
+def run_case(case: Case) -> dict:
+    """One cut; returns the metrics of the true and the tracked tip."""
+    bench = resolve_bench_cell(case.cell)
+    if case.period_ms is not None:
+        f = bench.fri
+        bench = bench.replace(fri=FriSpec(case.period_ms * 1e-3, f.delay_cycles, f.jitter))
+    plan = load_plan().with_overrides(
+        target_depth_mm=case.depth, cutting_speed_mm_s=case.speed, pass_depth_mm=4.0
+    )
+    if case.line_mm is not None:
+        direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
+        plan = dataclasses.replace(plan, end=plan.entry + direction * case.line_mm * 1e-3)
+    period = bench.fri.period
+    setup = build_cut(plan, bench.cell, tick_s=period)
+    robot, ctrl = setup.robot, setup.controller
+    plant = ElasticPlant(bench, robot.tool, plan.plan_frame, seed=case.seed)
+    # The supervisor guards the measured blade shifted by the compensator's deflection estimate.
+    loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=SupervisorLimits())
+    if case.compensation:
+        loop.compensator = DeflectionCompensator(
+            robot, bench.joints.stiffness, dt=period, filter_time=bench.compensation.filter_time
+        )
+    t0 = time.perf_counter()
+    result = loop.run(bench.cell.home)
+    wall = time.perf_counter() - t0
+    h = plant.history()
+    frame_mm = plan.plan_frame.copy()
+    frame_mm[:3, 3] *= 1e3
+    L, D = plan.length * 1e3, plan.target_depth * 1e3
+    true = compute_metrics(h["t"], h["tip"] * 1e3, frame_mm, L, D)
+    tracker = Tracker(bench.tracker, bench.calibration, plan.entry, seed=case.seed)
+    t_del, _, p_tr = tracker.track(h["t"], h["tip"], h["rot"])
+    tracked = compute_metrics(t_del, p_tr * 1e3, frame_mm, L, D)
+    floor = next(f for f in ctrl.fixtures if isinstance(f, DepthFloor))
+    st = robot.new_state()
+    cmd_worst = 0.0
+    for q in h["q_cmd"]:
+        robot.update_pose(q, st)
+        cmd_worst = max(cmd_worst, -float(floor.margins(st).min()))
+    true_worst = 0.0
+    for p, R in zip(h["tip"], h["rot"], strict=True):
+        st.position[:] = p
+        st.rotation[:] = R
+        true_worst = max(true_worst, -float(floor.margins(st).min()))
+    force = np.linalg.norm(h["force"], axis=1)
+    return {
+        "case": dataclasses.asdict(case),
+        "completed": bool(result.completed),
+        "fault": result.fault.value if result.fault else None,
+        "fault_message": result.fault_message,
+        "rmse_true_mm": true.rmse_mm,
+        "depth_true_mm": true.depth_mm,
+        "max_depth_true_mm": true.max_depth_mm,
+        "max_lateral_true_mm": true.max_lateral_mm,
+        "rmse_tracked_mm": tracked.rmse_mm,
+        "depth_tracked_mm": tracked.depth_mm,
+        "floor_violation_cmd_mm": cmd_worst * 1e3,
+        "floor_violation_true_mm": true_worst * 1e3,
+        "length_mm": true.length_mm,
+        "time_s": true.time_s,
+        "max_force_n": float(force.max()) if force.size else 0.0,
+        "ticks": result.ticks,
+        "wall_s": wall,
+        "true_stiffness_nm_rad": plant.k.tolist(),
+    }
+
+
+def _nanmean(values):
+    a = np.array([np.nan if v is None else v for v in values], dtype=float)
+    return float(np.nanmean(a)) if np.any(np.isfinite(a)) else math.nan
+
+
+def _nanstd(values):
+    a = np.array([np.nan if v is None else v for v in values], dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.std(a, ddof=1)) if a.size > 1 else 0.0
+
+
+def aggregate(results: list[dict]) -> list[dict]:
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        c = r["case"]
+        groups.setdefault((c["cell"], c["compensation"], c["depth"], c["speed"]), []).append(r)
+    rows = []
+    for (cell, comp, depth, speed), rs in sorted(groups.items()):
+        row = {
+            "speed_mm_s": speed,
+            "target_depth_mm": depth,
+            "cell": cell,
+            "compensation": "on" if comp else "off",
+            "trials": len(rs),
+            "completed": sum(r["completed"] for r in rs),
+            "faults": sorted({r["fault_message"] for r in rs if r["fault"]}),
+        }
+        for k in ROW_KEYS:
+            vals = [r[k] for r in rs]
+            row[k] = _nanmean(vals)
+            row[k + "_std"] = _nanstd(vals)
+        row["floor_violation_cmd_mm"] = max(r["floor_violation_cmd_mm"] for r in rs)
+        row["floor_violation_true_mm"] = max(r["floor_violation_true_mm"] for r in rs)
+        row["max_force_n"] = max(r["max_force_n"] for r in rs)
+        rows.append(row)
+    return rows
+
+
+def _f(v, fmt="{:.3f}"):
+    return "nan" if v is None or not math.isfinite(v) else fmt.format(v)
+
+
+def target_check(row: dict) -> tuple[bool, str] | None:
+    """Issue-6 target of a row (default cell, compensation on, <= 3 mm/s), else ``None``."""
+    if row["cell"] != "default" or row["compensation"] != "on":
+        return None
+    if row["speed_mm_s"] > TARGET_MAX_SPEED:
+        return None
+    ok_r = row["rmse_true_mm"] <= TARGET_RMSE_MM
+    ok_d = abs(row["depth_true_mm"] - row["target_depth_mm"]) <= TARGET_DEPTH_MM
+    ok_c = row["floor_violation_cmd_mm"] <= 0.0
+    ok_t = row["floor_violation_true_mm"] <= TARGET_TRUE_FLOOR_MM
+    ok_run = row["completed"] == row["trials"]
+    fails = [
+        n
+        for n, ok in (
+            ("rmse", ok_r),
+            ("depth", ok_d),
+            ("cmd floor", ok_c),
+            ("true floor", ok_t),
+            ("completed", ok_run),
+        )
+        if not ok
+    ]
+    return (not fails, "yes" if not fails else "NO (" + ", ".join(fails) + ")")
+
+
+def markdown(rows: list[dict]) -> str:
+    out = ["Paper, Table I (tracked, mean +- std):", ""]
+    out.append(
+        "| row | target (mm) | speed (mm/s) | RMSE (mm) | length (mm) | time (s) | depth (mm) |"
+    )
+    out.append("|---|---|---|---|---|---|---|")
+    for name, (d, s, r, ln, t, dep) in PAPER_TABLE_I.items():
+        out.append(f"| {name} | {d} | {s} | {r} | {ln} | {t} | {dep} |")
+    out += [
+        "",
+        "This bench (mean over trials; *true* = link-side blade tip, *tracked* = tracker"
+        " model; floor violations are the worst over trials):",
+        "",
+    ]
+    out.append(
+        "| cell | comp | target (mm) | speed (mm/s) | paper row | paper RMSE / depth | trials"
+        " | RMSE true (mm) | depth true (mm) | max depth true (mm) | RMSE tracked (mm)"
+        " | depth tracked (mm) | floor viol. cmd (mm) | floor viol. true (mm) | length (mm)"
+        " | time (s) | target met |"
+    )
+    out.append("|" + "---|" * 17)
+    for r in rows:
+        key = (r["target_depth_mm"], r["speed_mm_s"])
+        paper = PAPER_ROW.get(key, "")
+        pv = f"{PAPER_TABLE_I[paper][2]} / {PAPER_TABLE_I[paper][5]}" if paper else ""
+        chk = target_check(r)
+        trials = f"{r['completed']}/{r['trials']}"
+        out.append(
+            f"| {r['cell']} | {r['compensation']} | {r['target_depth_mm']:g} | "
+            f"{r['speed_mm_s']:g} | {paper} | {pv} | {trials} | "
+            f"{_f(r['rmse_true_mm'], '{:.4f}')} | {_f(r['depth_true_mm'], '{:.4f}')} | "
+            f"{_f(r['max_depth_true_mm'])} | {_f(r['rmse_tracked_mm'])} | "
+            f"{_f(r['depth_tracked_mm'])} | {_f(r['floor_violation_cmd_mm'], '{:.4f}')} | "
+            f"{_f(r['floor_violation_true_mm'], '{:.4f}')} | {_f(r['length_mm'], '{:.1f}')} | "
+            f"{_f(r['time_s'], '{:.1f}')} | {chk[1] if chk else '-'} |"
+        )
+    return "\n".join(out)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["cell"], r["compensation"], r["target_depth_mm"]), []).append(r)
+    for (cell, comp, depth), rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["speed_mm_s"])
+        v = [r["speed_mm_s"] for r in rs]
+        style = "-o" if comp == "on" else "--s"
+        label = f"{cell}, comp {comp}, {depth:g} mm"
+        ax1.plot(v, [r["rmse_true_mm"] for r in rs], style, label=label)
+        ax2.plot(v, [r["depth_true_mm"] - depth for r in rs], style, label=label)
+    ax1.axhline(TARGET_RMSE_MM, color="k", lw=0.8, ls=":", label="target 0.02 mm")
+    ax1.axhline(0.11, color="r", lw=0.8, ls=":", label="paper 0.11 mm (tracked)")
+    ax2.axhline(TARGET_DEPTH_MM, color="k", lw=0.8, ls=":")
+    ax2.axhline(-TARGET_DEPTH_MM, color="k", lw=0.8, ls=":")
+    ax1.set(xlabel="cutting speed (mm/s)", ylabel="true-tip RMSE (mm)", yscale="log")
+    ax2.set(xlabel="cutting speed (mm/s)", ylabel="true depth - target (mm)")
+    ax1.legend(fontsize=7)
+    ax1.grid(alpha=0.3)
+    ax2.grid(alpha=0.3)
+    fig.suptitle("Elastic-joint cell: error and depth vs cutting speed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+class Progress:
+    def __init__(self, total: int):
+        self.total, self.done, self.t0 = total, 0, time.perf_counter()
+        self.show(None)
+
+    def show(self, last: dict | None) -> None:
+        width = 30
+        fill = int(width * self.done / max(self.total, 1))
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done) if self.done else float("nan")
+        what = ""
+        if last is not None:
+            c = last["case"]
+            what = (
+                f" {c['cell']} {c['speed']:g} mm/s {c['depth']:g} mm comp "
+                f"{'on' if c['compensation'] else 'off'}: {last['rmse_true_mm']:.4f} mm"
+            )
+        sys.stderr.write(
+            f"\r[{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
+            f"{el:5.0f} s (eta {eta:4.0f} s){what}\033[K"
+        )
+        sys.stderr.flush()
+
+    def step(self, result: dict) -> None:
+        self.done += 1
+        self.show(result)
+        if self.done == self.total:
+            sys.stderr.write("\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cell", action="append", help="default|stress|FILE (repeatable)")
+    ap.add_argument("--speeds", help="comma-separated cutting speeds [mm/s]")
+    ap.add_argument("--depths", help="comma-separated target depths [mm]")
+    ap.add_argument("--trials", type=int, help="seeded trials per case")
+    ap.add_argument("--seed", type=int, default=0, help="first seed")
+    ap.add_argument("--compensation", choices=("both", "on", "off"), default="both")
+    ap.add_argument("--period-ms", type=float, help="override the FRI period (e.g. 1)")
+    ap.add_argument("--line-mm", type=float, help="shorter line (default: the plan's 100 mm)")
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--quick", action="store_true", help="1 and 3 mm/s, 4 mm, default, 1 trial")
+    ap.add_argument("--smoke", action="store_true", help="tiny test run: 3 mm/s, 10 mm line")
+    ap.add_argument("--save", type=Path, help="write the JSON here")
+    ap.add_argument("--plot", type=Path, help="write the PNG here")
+    ap.add_argument("--markdown", type=Path, help="write the markdown table here")
+    args = ap.parse_args(argv)
+
+    if args.smoke:
+        speeds, depths, trials, cells, line = (3.0,), (4.0,), 1, ["default"], 10.0
+    elif args.quick:
+        speeds, depths, trials, cells, line = QUICK_SPEEDS, (4.0,), 1, ["default"], None
+    else:
+        speeds, depths, trials, cells, line = SPEEDS, DEPTHS, 2, ["default", "stress"], None
+    if args.speeds:
+        speeds = tuple(float(s) for s in args.speeds.split(","))
+    if args.depths:
+        depths = tuple(float(s) for s in args.depths.split(","))
+    if args.trials:
+        trials = args.trials
+    if args.cell:
+        cells = args.cell
+    if args.line_mm:
+        line = args.line_mm
+    comps = {"both": (False, True), "on": (True,), "off": (False,)}[args.compensation]
+    for c in cells:
+        resolve_bench_cell(c)  # fail early on a bad cell
+    cases = [
+        Case(c, s, d, args.seed + k, comp, args.period_ms, line)
+        for c in cells
+        for d in depths
+        for s in speeds
+        for comp in comps
+        for k in range(trials)
+    ]
+    # Longest runs first so that the pool ends together.
+    cases.sort(key=lambda c: -(c.depth / c.speed))
+    print(
+        f"speed sweep: {len(cases)} runs ({len(cells)} cells x {len(depths)} depths x "
+        f"{len(speeds)} speeds x {len(comps)} compensation x {trials} trials), {args.jobs} jobs"
+        + (f", SHORT line of {line:g} mm (time budget)" if line else ""),
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    progress = Progress(len(cases))
+    results = []
+    if args.jobs > 1 and len(cases) > 1:
+        with mp.get_context("spawn").Pool(args.jobs) as pool:
+            for r in pool.imap_unordered(run_case, cases):
+                results.append(r)
+                progress.step(r)
+    else:
+        for case in cases:
+            r = run_case(case)
+            results.append(r)
+            progress.step(r)
+    wall = time.perf_counter() - t0
+    rows = aggregate(results)
+    table = markdown(rows)
+    print(table)
+    print()
+    bad = [r for r in results if not r["completed"]]
+    for r in bad:
+        print(f"NOT COMPLETED: {r['case']}: {r['fault']}: {r['fault_message']}")
+    checks = [target_check(r) for r in rows]
+    checked = [c for c in checks if c is not None]
+    if checked:
+        met = all(ok for ok, _ in checked)
+        print(
+            f"Targets (default cell, compensation on, <= {TARGET_MAX_SPEED:g} mm/s: true RMSE <= "
+            f"{TARGET_RMSE_MM} mm, |depth - target| <= {TARGET_DEPTH_MM} mm, commanded blade "
+            f"never below the floor, true blade <= {TARGET_TRUE_FLOOR_MM} mm below it): "
+            f"{'MET' if met else 'NOT MET'} ({sum(ok for ok, _ in checked)}/{len(checked)} rows)"
+        )
+    periods = {c.period_ms for c in cases}
+    print(
+        f"controller tick = FRI period ({', '.join(str(p or 'cell') for p in periods)} ms); "
+        f"wall time {wall:.1f} s"
+    )
+    cells_info = {c: resolve_bench_cell(c).to_dict() for c in cells}
+    if args.save:
+        args.save.parent.mkdir(parents=True, exist_ok=True)
+        doc = {
+            "rows": rows,
+            "cells": cells_info,
+            "runs": results,
+            "meta": {
+                "argv": sys.argv[1:] if argv is None else list(argv),
+                "wall_s": wall,
+                "line_mm": line,
+                "period_ms_override": args.period_ms,
+                "tick_s": "FRI period of the cell",
+                "machine": platform.platform(),
+                "cpus": os.cpu_count(),
+            },
+        }
+        args.save.write_text(json.dumps(_clean(doc), indent=1, allow_nan=False))
+        print(f"wrote {args.save}")
+    if args.plot:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot(rows, args.plot)
+        print(f"wrote {args.plot}")
+    if args.markdown:
+        args.markdown.write_text(table + "\n")
+    return 0
+
+
+def _clean(o):
+    """JSON-able copy: NaN/inf become None, numpy scalars Python numbers."""
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    return o
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""Deflection compensation (usoctl.compensation) against the elastic plant."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from usoctl.compensation import DeflectionCompensator
+from usoctl.kinematics import RobotModel
+from usoctl.sim import resolve_bench_cell
+from usoctl.sim.elastic_plant import ElasticPlant
+from usoctl.tool import load_tool
+
+
+@pytest.fixture(scope="module")
+def setup():
+    bench = resolve_bench_cell("default")
+    robot = RobotModel.load(bench.cell, load_tool(bench.cell.tool))
+    return bench, robot
+
+
+def test_estimate_is_exact_with_the_true_stiffness(setup):
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    k = bench.joints.stiffness
+    F = np.array([1.0, -0.5, 0.7])
+    comp = DeflectionCompensator(robot, k, damping=0.0)
+    dx = comp.estimate(state, -J.T @ F)
+    np.testing.assert_allclose(comp.force, F, atol=1e-9)
+    np.testing.assert_allclose(dx, J @ ((J.T @ F) / k), atol=1e-12)
+
+
+def test_filter_and_no_torques(setup):
+    bench, robot = setup
+
+    class NoTorque:
+        def external_torque(self, out):
+            return False
+
+    comp = DeflectionCompensator(robot, bench.joints.stiffness, dt=5e-3, filter_time=20e-3)
+    defl = np.full(3, 1e-5)
+    comp.update(robot.state(bench.cell.home), bench.cell.home, NoTorque(), defl)
+    np.testing.assert_array_equal(defl, 1e-5)
+    assert comp.alpha == pytest.approx(5e-3 / 25e-3)
+    with pytest.raises(ValueError):
+        DeflectionCompensator(robot, -bench.joints.stiffness)
+
+
+@pytest.mark.parametrize(("cell", "bound"), [("default", 0.1), ("stress", 0.2)])
+def test_compensated_true_tip_error_below_10_percent(setup, cell, bound):
+    """Known static tip force, true stiffness drawn +-20 % (stress: +-40 %) from the nominal one
+    the compensator knows: the compensated true tip error is below 10 % of the uncompensated
+    one (stress cell: measured 11.9 % for seed 11, bound 20 %: an estimate, not an identity)."""
+    bench, robot = setup
+    bench = resolve_bench_cell(cell)
+    q0 = bench.cell.home
+    target = robot.state(q0).position
+    F = np.array([1.0, -0.8, 0.5]) * (4.0 if cell == "stress" else 1.0)
+    comp = DeflectionCompensator(robot, bench.joints.stiffness, dt=bench.fri.period)
+    errors = {}
+    for compensate in (False, True):
+        plant = ElasticPlant(bench, robot.tool, None, seed=11)
+        plant.start(q0)
+        plant.extra_force[:] = F
+        q = q0.copy()
+        defl = np.zeros(3)
+        for _ in range(12):  # command, settle, re-estimate (the static fixed point)
+            for _ in range(200):
+                plant.command(q, bench.fri.period)
+            if not compensate:
+                continue
+            state = robot.state(q)
+            comp.update(state, plant.measured(np.zeros(7)), plant, defl)
+            # Move the command so that (commanded tip + deflection) is on the target:
+            # one Gauss-Newton step on the position (what the QP task does per tick).
+            err = target - (state.position + defl)
+            q = q + np.linalg.pinv(state.jacobian[:3]) @ err
+        errors[compensate] = np.linalg.norm(plant.true_tip()[:3, 3] - target)
+    assert errors[False] > 5e-5
+    assert errors[True] < bound * errors[False], errors

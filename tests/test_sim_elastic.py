@@ -1,0 +1,88 @@
+"""Elastic-joint plant of the bench (usoctl.sim.elastic_plant)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from usoctl.kinematics import RobotModel
+from usoctl.sim import load_bench_cell, resolve_bench_cell
+from usoctl.sim.elastic_plant import ElasticPlant, true_stiffness
+from usoctl.tool import load_tool
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return resolve_bench_cell("default")
+
+
+@pytest.fixture(scope="module")
+def robot(bench):
+    return RobotModel.load(bench.cell, load_tool(bench.cell.tool))
+
+
+def test_cell_files_load_and_refuse_unknown_keys(tmp_path, bench):
+    stress = resolve_bench_cell("stress")
+    assert bench.fri.period == pytest.approx(5e-3) and bench.fri.delay_cycles == 1
+    assert stress.fri.delay_cycles == 3 and stress.fri.jitter == pytest.approx(1e-3)
+    np.testing.assert_allclose(stress.servo.kp, bench.servo.kp / 2)
+    np.testing.assert_allclose(stress.joints.stiffness, bench.joints.stiffness / 2)
+    text = open(bench.source).read().replace("[tool]\n", "[tool]\nmass_lb = 2\n")
+    (tmp_path / "cell.toml").write_text(open(bench.cell.source).read())
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('base_cell = "cell.toml"', f'base_cell = "{bench.cell.source}"'))
+    with pytest.raises(Exception, match="mass_lb"):
+        load_bench_cell(bad)
+
+
+def test_true_stiffness_is_seeded_within_the_spread(bench):
+    k1, k2 = true_stiffness(bench, 1), true_stiffness(bench, 2)
+    assert np.array_equal(k1, true_stiffness(bench, 1)) and not np.allclose(k1, k2)
+    ratio = k1 / bench.joints.stiffness
+    assert np.all(np.abs(ratio - 1.0) <= bench.joints.stiffness_spread)
+
+
+def test_at_rest_the_link_sits_at_the_command(bench, robot):
+    plant = ElasticPlant(bench, robot.tool, None, seed=3)
+    q0 = bench.cell.home
+    np.testing.assert_allclose(plant.start(q0), q0, atol=1e-12)
+    for _ in range(100):
+        plant.command(q0, bench.fri.period)
+    np.testing.assert_allclose(plant.link_positions(), q0, atol=1e-9)
+    np.testing.assert_allclose(plant.true_tip()[:3, 3], robot.tip_pose(q0)[:3, 3], atol=1e-9)
+    tau = np.zeros(7)
+    assert plant.external_torque(tau)
+    np.testing.assert_allclose(tau, 0.0, atol=1e-6)
+
+
+def test_static_tip_force_gives_the_predicted_deflection(bench, robot):
+    plant = ElasticPlant(bench, robot.tool, None, seed=4)
+    q0 = bench.cell.home
+    plant.start(q0)
+    F = np.array([3.0, -2.0, 4.0])
+    plant.extra_force[:] = F
+    for _ in range(600):  # 3 s: the 5 % damped modes settle
+        plant.command(q0, bench.fri.period)
+    state = robot.state(q0)
+    J = state.jacobian[:3]
+    predicted = J @ ((J.T @ F) / plant.k)  # Cartesian compliance with the TRUE stiffness
+    deflection = plant.true_tip()[:3, 3] - state.position
+    assert np.linalg.norm(predicted) > 1e-4  # a tenth of a millimetre or more
+    np.testing.assert_allclose(deflection, predicted, atol=0.01 * np.linalg.norm(predicted))
+    # The motor side (what the robot reports) does not see it; the torques do: -J^T F.
+    np.testing.assert_allclose(plant.measured(np.zeros(7)), q0, atol=1e-9)
+    tau = np.zeros(7)
+    plant.external_torque(tau)
+    np.testing.assert_allclose(tau, -J.T @ F, atol=0.01 * np.abs(J.T @ F).max())
+
+
+def test_command_delay_in_cycles(bench, robot):
+    plant = ElasticPlant(bench, robot.tool, None, seed=5)
+    q0 = bench.cell.home
+    plant.start(q0)
+    q1 = q0.copy()
+    q1[0] += 1e-3
+    plant.command(q1, bench.fri.period)  # 1 cycle of delay: nothing moves in this cycle
+    np.testing.assert_allclose(plant.measured(np.zeros(7)), q0, atol=1e-12)
+    plant.command(q1, bench.fri.period)
+    assert plant.measured(np.zeros(7))[0] > q0[0] + 1e-6

@@ -1,0 +1,43 @@
+"""Smoke test of bench/speed_sweep.py: its smallest mode writes the JSON with the issue's keys."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent.parent / "bench" / "speed_sweep.py"
+KEYS = {
+    "speed_mm_s",
+    "target_depth_mm",
+    "cell",
+    "compensation",
+    "trials",
+    "rmse_true_mm",
+    "depth_true_mm",
+    "rmse_tracked_mm",
+    "depth_tracked_mm",
+    "max_depth_true_mm",
+    "floor_violation_cmd_mm",
+    "floor_violation_true_mm",
+    "length_mm",
+    "time_s",
+}
+
+
+def test_smoke_writes_json(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("speed_sweep", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["speed_sweep"] = module  # dataclasses need the module registered
+    spec.loader.exec_module(module)
+    out = tmp_path / "sweep.json"
+    assert module.main(["--smoke", "--jobs", "1", "--save", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert {r["compensation"] for r in doc["rows"]} == {"off", "on"}
+    for row in doc["rows"]:
+        assert KEYS <= set(row)
+        assert row["cell"] == "default" and row["trials"] == 1
+        assert abs(row["depth_true_mm"] - 4.0) < 0.1
+    assert doc["cells"]["default"]["fri"]["period_ms"] == 5.0
+    assert "R3" in capsys.readouterr().out  # the paper's rows beside ours

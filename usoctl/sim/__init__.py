@@ -1,0 +1,15 @@
+"""The realistic simulated cell of the offline bench (issue 6).
+
+- :mod:`.benchcell`: the bench cell files (``robots/bench_cell_*.toml``), one documented
+  parameter set per cell;
+- :mod:`.elastic_plant`: a :class:`~usoctl.drivers.base.RobotDriver` on MuJoCo with elastic
+  joints (motor-side servo + joint spring), command delay/jitter and the cutting force;
+- :mod:`.cutting_force`: the force of the phantom on the blade;
+- :mod:`.tracker`: the optical tracker (rate, latency, noise, bias, dropouts, calibration).
+"""
+
+from .benchcell import BenchCell, load_bench_cell, resolve_bench_cell
+from .cutting_force import CuttingForce
+from .tracker import Tracker
+
+__all__ = ["BenchCell", "CuttingForce", "Tracker", "load_bench_cell", "resolve_bench_cell"]
