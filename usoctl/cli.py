@@ -27,10 +27,14 @@ def _add_run(subparsers) -> None:
     )
     p.add_argument(
         "--robot",
-        choices=["kinematic", "mujoco"],
+        choices=["kinematic", "mujoco", "fri"],
         default="kinematic",
-        help="simulated robot: ideal kinematic plant (default) or MuJoCo servo dynamics",
+        help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
+        "(a real one or `usoctl sim-robot`; --tick-ms must equal its send period)",
     )
+    p.add_argument("--port", type=int, default=30200, help="FRI: local UDP port (default 30200)")
+    p.add_argument("--fri-host", default="0.0.0.0", help="FRI: local address to bind")
+    p.add_argument("--fri-version", choices=["1.15", "2.5"], default="2.5", help="FRI version")
     p.add_argument(
         "--backend",
         choices=["daqp", "mink"],
@@ -81,7 +85,9 @@ def cmd_run(args) -> int:
         )
     cell = load_cell(args.cell)
     setup = build_cut(plan, cell, args.tick_ms * 1e-3, backend=args.backend)
-    driver = make_driver(args.robot, setup)
+    driver = make_driver(
+        args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
+    )
     folder = Path(args.log) if args.log else new_run_folder()
     progress = None if (args.quiet or args.json) else _progress
     result, summary = run_cut(setup, driver, folder, realtime=args.realtime, progress=progress)
@@ -162,9 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     from .analyze import register as register_analyze
     from .calibration.cli import register as register_calibration
+    from .simrobot import register as register_sim_robot
 
     register_analyze(sub)
     register_calibration(sub)
+    register_sim_robot(sub)
     return parser
 
 

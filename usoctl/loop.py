@@ -25,6 +25,9 @@ from .kinematics import RobotModel
 from .motion import CutProgram, Phase
 from .runlog import TickLogWriter
 
+#: Largest distance of the robot's tip from the program's planned start [m].
+START_POSE_TOLERANCE = 1e-3
+
 
 class Fault(enum.Enum):
     """Why the supervisor stopped a run."""
@@ -132,23 +135,38 @@ class ControlLoop:
         dt = ctrl.dt
         n_ticks = int(np.ceil(prog.duration / dt)) + 1
         result = RunResult(tick_ns=np.zeros(n_ticks, dtype=np.int64))
-        q_meas = drv.start(np.asarray(q_start, dtype=float))
+        # Collect and freeze before the robot connects: a collection during the first cycles
+        # takes 8-14 ms and would miss 1 ms replies.
+        gc.collect()
+        gc.freeze()
+        try:
+            q_meas = drv.start(np.asarray(q_start, dtype=float))
+        except Exception as e:  # connection or protocol failure: nothing was commanded
+            return self._refuse_start(result, Fault.DRIVER, f"{type(e).__name__}: {e}")
         q_cmd = q_meas.copy()
         # A start farther outside the margined limits than one velocity step cannot be
         # recovered by the controller: refuse it before anything is commanded.
         out_by = -ctrl.limits.position_margins(q_meas) - ctrl.limits.v_max * dt
         if np.any(out_by > 0.0):
             j = int(np.argmax(out_by))
-            self._fault(
+            return self._refuse_start(
                 result,
                 Fault.JOINT_LIMIT,
                 f"start position of joint A{j + 1} = {np.rad2deg(q_meas[j]):.3f} deg is outside "
                 f"[{np.rad2deg(ctrl.limits.lower[j]):.3f}, {np.rad2deg(ctrl.limits.upper[j]):.3f}]"
                 f" deg (limits minus margin) by more than one velocity step",
             )
-            drv.stop()
-            result.tick_ns = result.tick_ns[:0]
-            return result
+        # The program was planned from a start pose: a robot elsewhere would be pulled there.
+        start_tip = robot.tip_pose(q_meas)[:3, 3]
+        planned = prog.segments[0].start
+        off = float(np.linalg.norm(start_tip - planned))
+        if off > START_POSE_TOLERANCE:
+            return self._refuse_start(
+                result,
+                Fault.JOINT_LIMIT,
+                f"the robot's tip is {off * 1e3:.2f} mm from the planned start pose (allowed "
+                f"{START_POSE_TOLERANCE * 1e3:g} mm): move it to the cell's home configuration",
+            )
         q_next = np.zeros_like(q_cmd)
         state = robot.state(q_cmd)
         meas_state = robot.new_state()
@@ -164,13 +182,13 @@ class ControlLoop:
         # switch interval it falls behind a loop that runs faster than real time.
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(2e-4)
-        gc.collect()
-        gc.freeze()
         gc.disable()
         t_wall0 = time.perf_counter_ns()
+        # Tick time = the reply latency: from the moment the last measurement arrived to the
+        # moment the next command left (for FRI, receive to send; waiting is not counted).
+        t_recv = t_wall0
         try:
             for k in range(n_ticks):
-                t0 = time.perf_counter_ns()
                 if self.before_tick is not None:
                     self.before_tick(k)
                 t_next = (k + 1) * dt
@@ -206,7 +224,9 @@ class ControlLoop:
                     break
                 try:
                     drv.command(q_next, dt)
+                    latency = time.perf_counter_ns() - t_recv
                     drv.measured(q_meas)
+                    t_recv = time.perf_counter_ns()
                 except Exception as e:  # a driver fault must end in the safe state too
                     self._fault(result, Fault.DRIVER, f"{type(e).__name__}: {e}")
                     break
@@ -261,8 +281,7 @@ class ControlLoop:
                         f"the fixtures held the blade for {stall} ticks: target unreachable",
                     )
                     break
-                t1 = time.perf_counter_ns()
-                late_tick = t1 - t0 > dt * 1e9
+                late_tick = latency > dt * 1e9
                 if late_tick:
                     result.deadline_misses += 1
                 if self.realtime:
@@ -271,7 +290,7 @@ class ControlLoop:
                         self._fault(result, Fault.LATE_TICKS, f"{late} consecutive late ticks")
                         break
                 # Like every fault above, the tick that faulted is neither counted nor logged.
-                result.tick_ns[k] = t1 - t0
+                result.tick_ns[k] = latency
                 result.ticks = k + 1
                 if self.log is not None:
                     self._log_row(
@@ -279,7 +298,7 @@ class ControlLoop:
                         phase,
                         pass_index,
                         status,
-                        t1 - t0,
+                        latency,
                         q_cmd,
                         q_meas,
                         target,
@@ -291,8 +310,10 @@ class ControlLoop:
                     self.progress(t_next, prog.duration, phase)
                 if self.realtime:
                     deadline = t_wall0 + int((k + 1) * dt * 1e9)
+                    t_wait = time.perf_counter_ns()
                     while time.perf_counter_ns() < deadline:
                         pass
+                    t_recv += max(0, time.perf_counter_ns() - t_wait)  # waiting is not latency
                 if phase == Phase.DONE:
                     result.completed = True
                     break
@@ -307,6 +328,13 @@ class ControlLoop:
         result.min_margins = {
             name: float(v) for name, v in zip(names, min_margins, strict=True) if np.isfinite(v)
         }
+        return result
+
+    def _refuse_start(self, result: RunResult, fault: Fault, message: str) -> RunResult:
+        self._fault(result, fault, message)
+        gc.unfreeze()
+        self.driver.stop()
+        result.tick_ns = result.tick_ns[:0]
         return result
 
     def _fault(self, result: RunResult, fault: Fault, message: str) -> None:

@@ -52,15 +52,26 @@ def build_cut(
     return CutSetup(plan, cell, robot, controller, program)
 
 
-def make_driver(kind: str, setup: CutSetup) -> RobotDriver:
-    """A simulated robot: ``kinematic`` (measured = commanded) or ``mujoco`` (servo dynamics)."""
+def make_driver(
+    kind: str,
+    setup: CutSetup,
+    port: int = 30200,
+    host: str = "0.0.0.0",
+    fri_version: str = "2.5",
+) -> RobotDriver:
+    """The robot: ``kinematic`` (measured = commanded), ``mujoco`` (servo dynamics) or ``fri``
+    (a KUKA controller, real or ``usoctl sim-robot``, on UDP ``host:port``)."""
     if kind == "kinematic":
         return KinematicPlant(setup.robot.nq)
     if kind == "mujoco":
         from .drivers.mujoco_plant import MujocoPlant
 
         return MujocoPlant(setup.cell, setup.robot.tool)
-    raise ValueError(f"unknown robot {kind!r}; allowed: 'kinematic', 'mujoco'")
+    if kind == "fri":
+        from .drivers.fri import FriDriver
+
+        return FriDriver(setup.controller.limits, host=host, port=port, version=fri_version)
+    raise ValueError(f"unknown robot {kind!r}; allowed: 'kinematic', 'mujoco', 'fri'")
 
 
 def new_run_folder(root: str | Path = "runs") -> Path:
@@ -100,6 +111,8 @@ def run_cut(
     finally:
         log.close()
     summary = summarize(setup, result, log_folder)
+    if hasattr(driver, "timing"):
+        summary["fri"] = {**driver.timing(), "events": [text for _, text in driver.events]}
     (log_folder / "summary.json").write_text(json.dumps(summary, indent=1))
     return result, summary
 

@@ -1,0 +1,278 @@
+"""FRI faults over loopback, each with its expected safe outcome.
+
+Network faults the protocol tolerates (loss, delay, reordering, duplicates, foreign garbage)
+must leave the cut intact; faults it does not (safety stop, session fallback, quality drop, a
+silent controller, a refused command) must end in the supervisor's safe state with a driver
+fault that says what happened. In every case the simulated controller never received a command
+beyond the joint limits or above the velocity limit.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from usoctl.drivers.fri import DriverFault, FriDriver, MonitoringMessage, encode_monitoring
+from usoctl.drivers.fri.messages import CommandEncoder
+from usoctl.fixtures import JointLimits
+from usoctl.loop import Fault
+from usoctl.plan import load_plan
+from usoctl.session import build_cut, run_cut
+from usoctl.simrobot import SimRobotProcess
+from usoctl.testing import write_short_constraint_set
+
+
+@pytest.fixture(scope="module")
+def plan(tmp_path_factory):
+    path = tmp_path_factory.mktemp("plan") / "short.toml"
+    write_short_constraint_set(path, length_mm=5.0)
+    return load_plan(path)
+
+
+def run(
+    tmp_path, plan, sim_options=(), period_ms=5, hook=None, tick_ms=None, window_ms=20, **driver_kw
+):
+    """Cut ``plan`` over FRI against a sim-robot; ``hook(k, sim, driver)`` runs every tick.
+
+    The controller accepts replies within ``window_ms`` (CI shares its cores: the network
+    faults under test, not the CPU load, must decide the outcome); ``None``: one period.
+    """
+    setup = build_cut(plan, tick_s=(tick_ms or period_ms) * 1e-3)
+    driver = FriDriver(setup.controller.limits, host="127.0.0.1", port=0, **driver_kw)
+    options = ["--send-period-ms", period_ms, "--seed", 1, *sim_options]
+    if window_ms is not None:
+        options += ["--reply-window-ms", window_ms]
+    sim = SimRobotProcess(driver.port, options, stats_path=tmp_path / "sim.json")
+    try:
+        loop_hook = (lambda k: hook(k, sim, driver)) if hook else None
+        result, summary = run_cut(setup, driver, tmp_path / "run", loop_hook=loop_hook)
+    finally:
+        driver.stop()
+        sim.close()
+    stats = sim.stats()
+    check_safe(setup, stats, summary)
+    return result, summary, driver, stats
+
+
+def check_safe(setup, stats, summary):
+    assert summary["floor_violation_mm"] == 0.0
+    if not stats:  # killed controller: no stats
+        return
+    assert stats["violations"] == []
+    assert stats["max_step_ratio"] <= 1.0
+    lim = setup.controller.limits
+    if stats["q_cmd_min"] is not None:
+        assert np.all(np.asarray(stats["q_cmd_min"]) >= lim.lower - 1e-12)
+        assert np.all(np.asarray(stats["q_cmd_max"]) <= lim.upper + 1e-12)
+
+
+def assert_held(result, summary, match, min_ticks=1):
+    """The run ended in the safe state with a driver fault saying ``match`` (a regex)."""
+    assert not result.completed
+    assert result.fault == Fault.DRIVER
+    assert result.ticks >= min_ticks
+    assert re.search(match, summary["fault_message"]), summary["fault_message"]
+
+
+@pytest.mark.parametrize("loss", [0.01, 0.05])
+def test_packet_loss_is_tolerated(tmp_path, plan, loss):
+    result, summary, driver, stats = run(tmp_path, plan, ["--loss", loss])
+    assert result.completed, summary["fault_message"]
+    t = driver.timing()
+    assert t["lost"] > 0 and stats["dropped_out"] > 0 and stats["dropped_in"] > 0
+    assert stats["quality_min_active"] >= 2
+
+
+def test_delayed_and_reordered_packets(tmp_path, plan):
+    result, summary, driver, _ = run(tmp_path, plan, ["--delay-ms", 1.0, "--jitter-ms", 6.0])
+    assert result.completed, summary["fault_message"]
+    assert driver.timing()["out_of_order"] > 0
+
+
+def test_duplicated_packets_are_ignored(tmp_path, plan):
+    result, summary, driver, stats = run(tmp_path, plan, ["--duplicate", 0.2])
+    assert result.completed, summary["fault_message"]
+    t = driver.timing()
+    assert t["duplicate"] > 0.1 * t["messages"]
+    assert stats["replies"] <= stats["messages"]  # never answered twice
+
+
+def test_garbage_and_wrong_identifier_from_another_sender(tmp_path, plan):
+    stop = threading.Event()
+    port: list[int] = []
+
+    def flood():
+        rng = np.random.default_rng(3)
+        foreign = MonitoringMessage()
+        foreign.session_state = 4
+        foreign.quality = 3
+        foreign.sequence_counter = 10**6
+        packets = [
+            CommandEncoder().header_only(1, 2),  # wrong identifier
+            encode_monitoring(foreign),  # valid, but not from our controller
+            bytes(2000),  # oversized
+        ]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            while not stop.wait(0.002):
+                if port:
+                    for p in [*packets, rng.bytes(int(rng.integers(1, 300)))]:
+                        s.sendto(p, ("127.0.0.1", port[0]))
+
+    def hook(k, sim, driver):
+        if k == 0:
+            port.append(driver.port)
+
+    thread = threading.Thread(target=flood, daemon=True)
+    thread.start()
+    try:
+        result, summary, driver, stats = run(tmp_path, plan, hook=hook)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert result.completed, summary["fault_message"]
+    t = driver.timing()
+    assert t["garbage"] > 0 and t["wrong_identifier"] > 0 and t["foreign"] > 0
+    assert stats["garbage_in"] == 0
+
+
+def test_safety_stop_mid_cut_holds(tmp_path, plan):
+    result, summary, _, stats = run(tmp_path, plan, ["--safety-stop-at", 1.5])
+    assert_held(result, summary, "safety state STOP1: holding")
+    assert stats["final_safety"] == "STOP1"
+    assert any("safety STOP1" in text for _, text in stats["transitions"])
+
+
+def test_session_fallback_ends_the_run(tmp_path, plan):
+    result, summary, _, stats = run(tmp_path, plan, ["--fallback-at", 1.0])
+    assert any("session fallback" in text for _, text in stats["transitions"])
+    assert_held(result, summary, "left COMMANDING_ACTIVE: session MONITORING_READY")
+
+
+def test_late_client_drops_the_quality_and_holds(tmp_path, plan):
+    def hook(k, sim, driver):
+        if k >= 100:
+            time.sleep(0.008)  # the client misses every 5 ms deadline from now on
+
+    result, summary, driver, stats = run(tmp_path, plan, hook=hook, window_ms=None)
+    assert_held(result, summary, r"quality (FAIR|POOR) < GOOD|left COMMANDING_ACTIVE")
+    assert driver.timing()["late"] > 0
+    assert any("quality" in text for _, text in stats["transitions"])
+
+
+def test_controller_killed_mid_run_times_out(tmp_path, plan):
+    def hook(k, sim, driver):
+        if k == 100:
+            sim.kill()
+
+    t0 = time.perf_counter()
+    result, summary, _, _ = run(tmp_path, plan, hook=hook, receive_timeout_ms=100)
+    assert_held(result, summary, "no message for 100 ms")
+    assert time.perf_counter() - t0 < 30
+
+
+def test_controller_tick_not_the_fri_cycle_is_refused(tmp_path, plan):
+    # A 5 ms controller step sent every 2 ms would move 2.5 x faster than planned: a jump.
+    result, summary, driver, stats = run(tmp_path, plan, period_ms=2, tick_ms=5)
+    assert_held(result, summary, "differs from the FRI cycle", min_ticks=0)
+    assert driver.timing()["refused"] == 1
+    assert stats["commands_applied"] == 0 or stats["max_step_ratio"] == 0.0
+
+
+def test_wrong_fri_version_never_commands(tmp_path, plan):
+    setup = build_cut(plan, tick_s=5e-3)
+    driver = FriDriver(
+        setup.controller.limits, host="127.0.0.1", port=0, version="2.5", start_timeout_s=2.0
+    )
+    sim = SimRobotProcess(driver.port, ["--fri-version", "1.15"], stats_path=tmp_path / "s.json")
+    try:
+        with pytest.raises(DriverFault, match=r"controller speaks 1\.x"):
+            driver.start(setup.cell.home)
+    finally:
+        driver.stop()
+        sim.close()
+    assert sim.stats()["commands_applied"] == 0
+
+
+def _session(tmp_path, limits, period_ms=5):
+    driver = FriDriver(limits, host="127.0.0.1", port=0)
+    sim = SimRobotProcess(
+        driver.port, ["--send-period-ms", period_ms], stats_path=tmp_path / "sim.json"
+    )
+    return driver, sim
+
+
+def test_refused_nan_over_limit_and_over_velocity_commands_hold(tmp_path):
+    setup = build_cut(load_plan(), tick_s=5e-3)
+    lim = setup.controller.limits
+    driver, sim = _session(tmp_path, lim)
+    out = np.zeros(7)
+    dt = 5e-3
+    try:
+        q = driver.start(setup.cell.home)
+        np.testing.assert_allclose(q, setup.cell.home, atol=1e-12)  # no jump: from ipoData
+        step = 0.5 * lim.v_max * dt
+        driver.command(q + step, dt)  # within the velocity limit: sent
+        driver.measured(out)
+        held = q + step
+        nan = held.copy()
+        nan[2] = np.nan
+        over_limit = held.copy()
+        over_limit[0] = lim.upper[0] + 1e-6
+        over_velocity = held + 1.01 * lim.v_max * dt
+        for bad, why in (
+            (nan, "non-finite"),
+            (over_limit, "outside"),
+            (over_velocity, "exceeds"),
+        ):
+            with pytest.raises(DriverFault, match=why):
+                driver.command(bad, dt)
+            driver.measured(out)
+            np.testing.assert_allclose(out, held, atol=1e-12)  # the robot held
+        assert driver.timing()["refused"] == 3
+    finally:
+        driver.stop()
+        sim.close()
+    stats = sim.stats()
+    assert stats["violations"] == []
+    np.testing.assert_allclose(stats["q_final"], held, atol=1e-12)
+
+
+def test_the_controller_ends_the_session_on_a_jump(tmp_path):
+    # With the driver's own check loosened, the simulated controller catches the jump and falls
+    # back to MONITORING_READY, as a real one would; the driver reports it.
+    setup = build_cut(load_plan(), tick_s=5e-3)
+    lim = setup.controller.limits
+    loose = JointLimits(
+        setup.robot.q_lower, setup.robot.q_upper, setup.cell.joint_limit_margin, lim.v_max * 100
+    )
+    driver, sim = _session(tmp_path, loose)
+    out = np.zeros(7)
+    try:
+        q = driver.start(setup.cell.home)
+        driver.command(q + 3.0 * setup.robot.v_max * 5e-3, 5e-3)
+        with pytest.raises(DriverFault, match="left COMMANDING_ACTIVE"):
+            for _ in range(5):
+                driver.measured(out)
+                driver.command(driver._q_hold, 5e-3)
+    finally:
+        driver.stop()
+        sim.close()
+    stats = sim.stats()
+    assert len(stats["violations"]) == 1 and "velocity" in stats["violations"][0][1]
+    np.testing.assert_allclose(stats["q_final"], setup.cell.home, atol=1e-12)
+
+
+def test_bind_failure_is_a_driver_fault():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        setup_limits = JointLimits(-np.ones(7), np.ones(7), 0.0, np.ones(7))
+        with pytest.raises(DriverFault, match="cannot bind"):
+            FriDriver(setup_limits, host="127.0.0.1", port=port)
+    assert os.getpid() > 0

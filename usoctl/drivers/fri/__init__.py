@@ -1,0 +1,45 @@
+"""KUKA Fast Robot Interface (FRI 1.15 / 2.5): our own codec and the client driver.
+
+- :mod:`.wire`: proto2 wire primitives.
+- :mod:`.messages`: FRIMonitoringMessage / FRICommandMessage, strict decoders, encoders.
+- :mod:`.client`: :class:`FriDriver`, the :class:`~usoctl.drivers.base.RobotDriver` that
+  answers the controller.
+"""
+
+from .client import DriverFault, FriDriver
+from .messages import (
+    COMMAND_ID,
+    MONITORING_ID,
+    CommandEncoder,
+    CommandMessage,
+    FriIdentifierError,
+    MonitoringMessage,
+    Quality,
+    SafetyState,
+    SessionState,
+    decode_command,
+    decode_monitoring,
+    encode_command,
+    encode_monitoring,
+)
+from .wire import FriDecodeError, FriProtocolError
+
+__all__ = [
+    "COMMAND_ID",
+    "MONITORING_ID",
+    "CommandEncoder",
+    "CommandMessage",
+    "DriverFault",
+    "FriDecodeError",
+    "FriDriver",
+    "FriIdentifierError",
+    "FriProtocolError",
+    "MonitoringMessage",
+    "Quality",
+    "SafetyState",
+    "SessionState",
+    "decode_command",
+    "decode_monitoring",
+    "encode_command",
+    "encode_monitoring",
+]

@@ -1,0 +1,498 @@
+"""The FRI client driver: usoctl answers a KUKA Sunrise controller's monitoring messages.
+
+Event driven by the robot: :meth:`FriDriver.measured` blocks until the next monitoring message
+that needs an answer, the control loop computes the next command, :meth:`FriDriver.command`
+sends it as the reply to that message. Before anything leaves, the target is checked (finite,
+inside the joint limits minus margin, step within the velocity limit times the FRI cycle); a
+refused target is replaced by the hold position and a :class:`DriverFault` is raised, so that
+the loop's supervisor ends the run in its safe state. Nothing is clamped silently.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+
+from ...errors import UsoctlError
+from ...fixtures.joints import JointLimits
+from ..base import RobotDriver
+from .messages import (
+    CommandEncoder,
+    FriIdentifierError,
+    MonitoringMessage,
+    Quality,
+    SafetyState,
+    SessionState,
+    check_version,
+    decode_monitoring,
+)
+from .wire import FriDecodeError
+
+_RECV_BYTES = 2048  # > 1500, so that an oversized datagram is seen as such
+_LATENCY_CAPACITY = 1 << 18  # reply latencies kept (a ring) [cycles]
+
+
+class DriverFault(UsoctlError):
+    """The FRI driver refused a command or lost the robot; the robot is held (or unreachable)."""
+
+
+class FriDriver(RobotDriver):
+    """KUKA LBR Med over FRI (UDP): the robot controller sends, we answer.
+
+    Args:
+        limits: Joint limits (margined positions, scaled velocities) every target is checked
+            against before it is sent.
+        host: Local address to bind [IPv4] (``0.0.0.0``: all interfaces).
+        port: Local UDP port (30200 is KUKA's default; 0 picks a free port, see :attr:`port`).
+        version: FRI version the controller speaks, "1.15" or "2.5".
+        controller_host: Accept messages only from this IPv4 address (``None``: latch onto the
+            first sender of a valid monitoring message).
+        start_timeout_s: Longest wait in :meth:`start` for COMMANDING_ACTIVE [s].
+        receive_timeout_ms: Longest wait for a monitoring message while commanding [ms].
+        stop_hold_s: How long :meth:`stop` keeps answering with the hold position [s].
+        n_joints: Joints of the robot.
+        rt_priority: SCHED_FIFO priority asked for the calling thread from :meth:`start` to
+            :meth:`stop` (0: do not ask). When the OS refuses, :attr:`events` says so and the
+            driver runs at normal priority.
+    """
+
+    name = "fri"
+
+    def __init__(
+        self,
+        limits: JointLimits,
+        host: str = "0.0.0.0",
+        port: int = 30200,
+        version: str = "2.5",
+        controller_host: str | None = None,
+        start_timeout_s: float = 10.0,
+        receive_timeout_ms: float = 100.0,
+        stop_hold_s: float = 0.5,
+        n_joints: int = 7,
+        rt_priority: int = 0,
+    ):
+        self.limits = limits
+        self.version = check_version(version)
+        self.controller_host = controller_host
+        self.start_timeout_s = float(start_timeout_s)
+        self.receive_timeout_ms = float(receive_timeout_ms)
+        self.stop_hold_s = float(stop_hold_s)
+        self.n_joints = n_joints
+        self.rt_priority = int(rt_priority)
+        self._old_sched = None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
+            self._sock.bind((host, port))
+        except OSError as e:
+            self._sock.close()
+            raise DriverFault(f"cannot bind UDP {host}:{port}: {e}") from e
+        self.host, self.port = self._sock.getsockname()[:2]
+        self._buf = bytearray(_RECV_BYTES)
+        self._view = memoryview(self._buf)
+        self._msg = MonitoringMessage(n_joints)
+        self._scratch = MonitoringMessage(n_joints)
+        self._encoder = CommandEncoder(n_joints)
+        self._peer: tuple[str, int] | None = None
+        self._seq = 0  # our own sequence counter
+        self._last_rx_seq: int | None = None
+        self._rx_count = 0  # valid new messages (for receiveMultiplier)
+        self._pending = False  # the last received message awaits a reply
+        self._pending_seq = 0
+        self._t_rx_ns = 0
+        self._q_hold = np.zeros(n_joints)  # last target sent (the hold position) [rad]
+        self._q_meas = np.zeros(n_joints)
+        self._ext_torque = np.zeros(n_joints)
+        self._has_ext_torque = False
+        self._commanding = False
+        self._closed = False
+        self._period_s = 0.0  # sendPeriod x receiveMultiplier [s]
+        self._multiplier = 1
+        self._latency_ns = np.zeros(_LATENCY_CAPACITY, dtype=np.int64)
+        self._n_latency = 0
+        self.counts = {
+            "messages": 0,
+            "replies": 0,
+            "missed": 0,
+            "late": 0,
+            "lost": 0,
+            "duplicate": 0,
+            "out_of_order": 0,
+            "garbage": 0,
+            "wrong_identifier": 0,
+            "foreign": 0,
+            "refused": 0,
+        }
+        #: What happened, for the run log: (monotonic time [s], text).
+        self.events: list[tuple[float, str]] = []
+        self.last_decode_error = ""
+
+    # -- public interface --------------------------------------------------------------------
+
+    def start(self, q0: np.ndarray) -> np.ndarray:
+        """Follow the session to COMMANDING_ACTIVE and return ``ipoData.jointPosition`` [rad].
+
+        Answers every message meanwhile as the protocol asks (nothing in IDLE, header only while
+        monitoring, the interpolator position in COMMANDING_WAIT). ``q0`` is not commanded: the
+        robot is where it is, and commanding starts from its interpolator position.
+
+        Raises:
+            DriverFault: COMMANDING_ACTIVE not reached within ``start_timeout_s``.
+        """
+        if self.rt_priority:
+            self._raise_priority()
+        deadline = time.perf_counter() + self.start_timeout_s
+        state = None
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0 or not self._receive(remaining, drain=True):
+                why = (
+                    f"; last decode error: {self.last_decode_error}"
+                    if self.last_decode_error
+                    else ""
+                )
+                seen = (
+                    f"last state {SessionState(state).name}" if state is not None else "no message"
+                )
+                self._close()
+                raise DriverFault(
+                    f"FRI session not in COMMANDING_ACTIVE after {self.start_timeout_s:g} s "
+                    f"({seen}, {self.counts['messages']} messages){why}"
+                )
+            msg = self._msg
+            if msg.session_state != state:
+                state = msg.session_state
+                self._event(
+                    f"session {SessionState(state).name}, quality {Quality(msg.quality).name}"
+                )
+            if not self._needs_reply():
+                continue
+            if state == SessionState.COMMANDING_ACTIVE:
+                q = (
+                    msg.ipo_joint_position
+                    if msg.has_ipo_joint_position
+                    else msg.measured_joint_position
+                )
+                self._q_hold[:] = q
+                self._q_meas[:] = msg.measured_joint_position
+                self._commanding = True
+                self._pending = True
+                return self._q_hold.copy()
+            self._answer_by_state()
+
+    def command(self, q_cmd: np.ndarray, dt: float) -> None:
+        """Send ``q_cmd`` (n,) [rad] as the reply to the last monitoring message.
+
+        Raises:
+            DriverFault: No message to answer, or the target is refused (NaN, beyond the joint
+                limits minus margin, a step above v_max times the FRI cycle, or ``dt`` not the
+                FRI cycle); the hold position is sent instead.
+        """
+        if not self._pending:
+            raise DriverFault("no monitoring message to answer (session not commanding)")
+        why = self._refuse(q_cmd, dt)
+        if why:
+            self.counts["refused"] += 1
+            self._send_joint(self._q_hold)
+            self._event(f"refused command: {why}; holding")
+            raise DriverFault(f"refused command: {why}; holding the last position")
+        self._send_joint(q_cmd)
+        self._q_hold[:] = q_cmd
+
+    def measured(self, out: np.ndarray) -> np.ndarray:
+        """Block until the next monitoring message to answer; fill ``out`` (n,) [rad].
+
+        Raises:
+            DriverFault: No message for ``receive_timeout_ms``; the session left
+                COMMANDING_ACTIVE; quality below GOOD or safety state not NORMAL (the hold
+                position is sent first).
+        """
+        timeout = self.receive_timeout_ms * 1e-3
+        while True:
+            if not self._receive(timeout, drain=True):
+                self._commanding = False
+                self._event(f"no message for {self.receive_timeout_ms:g} ms")
+                raise DriverFault(f"no message for {self.receive_timeout_ms:g} ms from the robot")
+            msg = self._msg
+            if self._needs_reply():
+                break
+            out[:] = msg.measured_joint_position  # an intermediate message (receiveMultiplier)
+        self._q_meas[:] = msg.measured_joint_position
+        self._has_ext_torque = msg.has_external_torque
+        if msg.has_external_torque:
+            self._ext_torque[:] = msg.external_torque
+        out[:] = msg.measured_joint_position
+        state = msg.session_state
+        if state != SessionState.COMMANDING_ACTIVE:
+            self._commanding = False
+            self._answer_by_state()
+            text = f"the controller left COMMANDING_ACTIVE: session {SessionState(state).name}"
+            self._event(text)
+            raise DriverFault(text)
+        self._pending = True
+        if msg.safety_state != SafetyState.NORMAL:
+            self._send_joint(self._q_hold)
+            text = f"safety state {SafetyState(msg.safety_state).name}: holding the last position"
+            self._event(text)
+            raise DriverFault(text)
+        if msg.quality < Quality.GOOD:
+            self._send_joint(self._q_hold)
+            text = (
+                f"connection quality {Quality(msg.quality).name} < GOOD: holding the last position"
+            )
+            self._event(text)
+            raise DriverFault(text)
+        return out
+
+    def external_torque(self, out: np.ndarray) -> bool:
+        """Fill ``out`` (n,) with ``monitorData.externalTorque`` [Nm]; False if not reported."""
+        if not self._has_ext_torque:
+            return False
+        out[:] = self._ext_torque
+        return True
+
+    def stop(self) -> None:
+        """Answer with the hold position until the controller leaves COMMANDING_ACTIVE or
+        ``stop_hold_s`` passed, then close the socket."""
+        if self._closed:
+            return
+        try:
+            if self._pending:
+                self._send_joint(self._q_hold)
+            deadline = time.perf_counter() + self.stop_hold_s
+            while self._commanding:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0 or not self._receive(remaining):
+                    break
+                msg = self._msg
+                if not self._needs_reply():
+                    continue
+                if msg.session_state == SessionState.COMMANDING_ACTIVE:
+                    self._pending = True
+                    self._send_joint(self._q_hold)
+                else:
+                    self._answer_by_state()
+                    self._event(f"session {SessionState(msg.session_state).name} after stop")
+                    break
+        except (OSError, DriverFault):
+            pass
+        finally:
+            self._close()
+
+    def timing(self) -> dict:
+        """Reply latency (receive to send) median / p99 / max [us] and packet counts."""
+        n = min(self._n_latency, _LATENCY_CAPACITY)
+        lat = self._latency_ns[:n] * 1e-3
+        period_us = self._period_s * 1e6
+        out = {
+            "period_ms": self._period_s * 1e3,
+            "latency_us": {
+                "median": float(np.median(lat)) if n else None,
+                "p99": float(np.percentile(lat, 99)) if n else None,
+                "max": float(lat.max()) if n else None,
+            },
+            "within_period_pct": float(np.mean(lat <= period_us) * 100)
+            if n and period_us
+            else None,
+        }
+        out.update(self.counts)
+        return out
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _event(self, text: str) -> None:
+        self.events.append((time.monotonic(), text))
+
+    def _raise_priority(self) -> None:
+        import os
+
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+        except (AttributeError, OSError, ValueError) as e:
+            self._event(f"real-time priority {self.rt_priority} not granted ({e}): normal priority")
+            return
+        self._old_sched = old
+        self._event(f"SCHED_FIFO priority {self.rt_priority}")
+
+    def _close(self) -> None:
+        if self._old_sched is not None:
+            import os
+
+            try:
+                os.sched_setscheduler(0, *self._old_sched)
+            except OSError:
+                pass
+            self._old_sched = None
+        if not self._closed:
+            self._closed = True
+            self._pending = False
+            self._commanding = False
+            self._sock.close()
+
+    def _refuse(self, q: np.ndarray, dt: float) -> str:
+        """Why ``q`` must not be sent ("" if it may)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.n_joints,):
+            return f"target of shape {q.shape}, expected ({self.n_joints},)"
+        if not np.all(np.isfinite(q)):
+            return f"non-finite target {q.tolist()}"
+        lim = self.limits
+        if np.any(q < lim.lower - 1e-12) or np.any(q > lim.upper + 1e-12):
+            j = int(np.argmax(np.maximum(lim.lower - q, q - lim.upper)))
+            return (
+                f"joint A{j + 1} target {np.rad2deg(q[j]):.3f} deg outside "
+                f"[{np.rad2deg(lim.lower[j]):.3f}, {np.rad2deg(lim.upper[j]):.3f}] deg "
+                "(limits minus margin)"
+            )
+        if self._period_s > 0 and abs(dt - self._period_s) > 1e-6:
+            return (
+                f"controller tick {dt * 1e3:g} ms differs from the FRI cycle "
+                f"{self._period_s * 1e3:g} ms (sendPeriod x receiveMultiplier)"
+            )
+        step = np.abs(q - self._q_hold)
+        allowed = lim.v_max * self._period_s * (1.0 + 1e-9) + 1e-12
+        if np.any(step > allowed):
+            j = int(np.argmax(step - allowed))
+            return (
+                f"joint A{j + 1} step {np.rad2deg(step[j]):.4f} deg exceeds "
+                f"{np.rad2deg(allowed[j]):.4f} deg (v_max x {self._period_s * 1e3:g} ms)"
+            )
+        return ""
+
+    def _needs_reply(self) -> bool:
+        """Whether the message just received is one we answer (every receiveMultiplier-th)."""
+        return (self._rx_count - 1) % self._multiplier == 0
+
+    def _answer_by_state(self) -> None:
+        """Answer the current message as its session state asks (not for COMMANDING_ACTIVE)."""
+        msg = self._msg
+        state = msg.session_state
+        if state == SessionState.IDLE:
+            self._pending = False
+            return
+        if state == SessionState.COMMANDING_WAIT:
+            q = (
+                msg.ipo_joint_position
+                if msg.has_ipo_joint_position
+                else msg.measured_joint_position
+            )
+            self._q_hold[:] = q
+            self._pending = True
+            self._send_joint(self._q_hold)
+            return
+        self._send(self._encoder.header_only(self._seq, msg.sequence_counter))
+
+    def _send_joint(self, q: np.ndarray) -> None:
+        self._send(self._encoder.joint_position(self._seq, self._pending_seq, q))
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self._sock.sendto(data, self._peer)
+        except OSError as e:
+            self._pending = False
+            raise DriverFault(f"cannot send to the robot {self._peer}: {e}") from e
+        t = time.perf_counter_ns()
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._pending = False
+        self.counts["replies"] += 1
+        lat = t - self._t_rx_ns
+        self._latency_ns[self._n_latency % _LATENCY_CAPACITY] = lat
+        self._n_latency += 1
+        if self._period_s and lat > self._period_s * 1e9:
+            self.counts["late"] += 1
+
+    def _receive(self, timeout_s: float, drain: bool = False) -> bool:
+        """Wait for the next valid, new monitoring message from the controller (in ``_msg``).
+
+        With ``drain``, a message that is already superseded by a newer one waiting in the
+        socket is skipped (counted as missed): we always answer the newest.
+
+        Returns:
+            False on timeout.
+        """
+        sock = self._sock
+        deadline = time.perf_counter() + timeout_s
+        got = False
+        while True:
+            if got:
+                # Something newer already queued? Then the current one is stale.
+                try:
+                    sock.settimeout(0.0)  # a timeout-mode socket would poll before MSG_DONTWAIT
+                    n, addr = sock.recvfrom_into(self._buf, _RECV_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    return True
+                except OSError:
+                    return True
+                t_rx = time.perf_counter_ns()
+            else:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    return False
+                try:
+                    sock.settimeout(remaining)
+                    n, addr = sock.recvfrom_into(self._buf, _RECV_BYTES)
+                except TimeoutError:
+                    return False
+                except OSError as e:
+                    if self._closed:
+                        return False
+                    self._event(f"receive error: {e}")
+                    continue
+                t_rx = time.perf_counter_ns()
+            if self._accept(n, addr, t_rx, superseding=got):
+                got = True
+                if not drain:
+                    return True
+
+    def _accept(self, n: int, addr, t_rx: int, superseding: bool) -> bool:
+        """Decode and classify one datagram; True if it is the new current message.
+
+        The datagram is decoded into a scratch message that replaces the current one only when
+        it is accepted, so that garbage never clobbers the message being answered.
+        """
+        counts = self.counts
+        msg = self._scratch
+        try:
+            decode_monitoring(self._view[:n], msg, self.version)
+        except FriIdentifierError as e:
+            counts["wrong_identifier"] += 1
+            self.last_decode_error = str(e)
+            return False
+        except FriDecodeError as e:
+            counts["garbage"] += 1
+            self.last_decode_error = str(e)
+            return False
+        if (self._peer is not None and addr != self._peer) or (
+            self.controller_host is not None and addr[0] != self.controller_host
+        ):
+            counts["foreign"] += 1  # a valid message, but not from our controller
+            return False
+        seq = msg.sequence_counter
+        if self._last_rx_seq is not None:
+            diff = (seq - self._last_rx_seq) & 0xFFFFFFFF
+            if diff == 0:
+                counts["duplicate"] += 1
+                return False
+            if diff >= 1 << 31:
+                counts["out_of_order"] += 1
+                return False
+            counts["lost"] += diff - 1
+        if self._peer is None:
+            self._peer = addr
+            self._event(f"controller at {addr[0]}:{addr[1]}")
+        if superseding:
+            counts["missed"] += 1
+        self._scratch, self._msg = self._msg, msg
+        self._last_rx_seq = seq
+        counts["messages"] += 1
+        self._rx_count += 1
+        if msg.send_period_ms:
+            self._multiplier = msg.receive_multiplier or 1
+            self._period_s = msg.send_period_ms * self._multiplier * 1e-3
+        self._pending = False
+        self._pending_seq = seq
+        self._t_rx_ns = t_rx
+        return True

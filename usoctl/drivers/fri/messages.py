@@ -1,0 +1,828 @@
+"""FRI 1.15 / 2.5 messages: FRIMonitoringMessage (controller -> client) and FRICommandMessage
+(client -> controller), with their encoders and strict decoders.
+
+Written from the wire facts in ``shared/fri-protocol.md`` (field numbers, enums, identifiers),
+not from KUKA's SDK. The decoders fill preallocated :class:`MonitoringMessage` /
+:class:`CommandMessage` objects and reject truncated, oversized (> 1500 B), wrong-identifier,
+malformed and out-of-range messages with :class:`FriDecodeError` -- and never raise anything
+else, whatever the bytes. The per-cycle command path is :class:`CommandEncoder`: a preallocated
+body template into which the joint targets are packed.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+
+import numpy as np
+
+from .wire import (
+    FIXED64,
+    LENGTH,
+    VARINT,
+    FriDecodeError,
+    as_int32,
+    as_uint32,
+    decode_varint,
+    field_bytes,
+    field_double,
+    field_varint,
+    read_length,
+    repeated_doubles,
+    skip_field,
+)
+
+MONITORING_ID = 0x245142
+"""messageIdentifier of FRIMonitoringMessage."""
+COMMAND_ID = 0x34001
+"""messageIdentifier of FRICommandMessage."""
+MAX_MESSAGE_BYTES = 1500
+"""Largest FRI datagram [B]."""
+N_JOINTS = 7
+"""Joints of the LBR Med 14."""
+MAX_JOINT_POSITION = 2.0 * math.pi
+"""Largest plausible |joint position| [rad]; beyond it a message is out of range."""
+MAX_TORQUE = 1.0e4
+"""Largest plausible |joint torque| [Nm]."""
+VERSIONS = ("1.15", "2.5")
+"""FRI versions this codec speaks."""
+
+
+class FriIdentifierError(FriDecodeError):
+    """A well-formed message carries the wrong messageIdentifier."""
+
+
+class SessionState(enum.IntEnum):
+    """FRI session state."""
+
+    IDLE = 0
+    MONITORING_WAIT = 1
+    MONITORING_READY = 2
+    COMMANDING_WAIT = 3
+    COMMANDING_ACTIVE = 4
+
+
+class Quality(enum.IntEnum):
+    """FRI connection quality (POOR is the initial value)."""
+
+    POOR = 0
+    FAIR = 1
+    GOOD = 2
+    EXCELLENT = 3
+
+
+class SafetyState(enum.IntEnum):
+    """Robot safety state."""
+
+    NORMAL = 0
+    STOP0 = 1
+    STOP1 = 2
+    STOP2 = 3
+
+
+class OperationMode(enum.IntEnum):
+    """Robot operation mode."""
+
+    T1 = 0
+    T2 = 1
+    AUT = 2
+
+
+class DriveState(enum.IntEnum):
+    """Drive state of one joint."""
+
+    OFF = 0
+    TRANSITIONING = 1
+    ACTIVE = 2
+
+
+class ControlMode(enum.IntEnum):
+    """Controller control mode."""
+
+    POSITION = 0
+    CART_IMP = 1
+    JOINT_IMP = 2
+    NONE = 3
+
+
+class ClientCommandMode(enum.IntEnum):
+    """What the client commands (``POSITION`` is named ``JOINT_POSITION`` in 2.x; CARTESIAN_POSE
+    exists in 2.x only)."""
+
+    NO_COMMAND_MODE = 0
+    POSITION = 1
+    WRENCH = 2
+    TORQUE = 3
+    CARTESIAN_POSE = 4
+
+
+class OverlayType(enum.IntEnum):
+    """The overlay the robot application configured."""
+
+    NO_OVERLAY = 0
+    JOINT = 1
+    CARTESIAN = 2
+
+
+def check_version(version: str) -> str:
+    """Return ``version`` if this codec speaks it.
+
+    Raises:
+        ValueError: Unknown version.
+    """
+    if version not in VERSIONS:
+        raise ValueError(f"FRI version {version!r} not supported; allowed: {', '.join(VERSIONS)}")
+    return version
+
+
+class MonitoringMessage:
+    """A decoded FRIMonitoringMessage (preallocated; the decoder overwrites it in place).
+
+    Joint arrays are (n,) float arrays [rad] / [Nm] with a ``has_*`` flag each. Integer fields
+    hold the raw enum values (compare with :class:`SessionState` etc.).
+
+    Args:
+        n_joints: Number of joints of the robot.
+    """
+
+    __slots__ = (
+        "client_command_mode",
+        "commanded_joint_position",
+        "commanded_torque",
+        "control_mode",
+        "drive_states",
+        "external_torque",
+        "has_commanded_joint_position",
+        "has_commanded_torque",
+        "has_external_torque",
+        "has_ipo_joint_position",
+        "has_measured_joint_position",
+        "has_measured_torque",
+        "has_robot_info",
+        "has_timestamp",
+        "identifier",
+        "ipo_joint_position",
+        "measured_joint_position",
+        "measured_torque",
+        "message_length",
+        "n_joints",
+        "number_of_joints",
+        "operation_mode",
+        "overlay_type",
+        "quality",
+        "receive_multiplier",
+        "reflected_sequence_counter",
+        "safety_state",
+        "send_period_ms",
+        "sequence_counter",
+        "session_state",
+        "timestamp_nanosec",
+        "timestamp_sec",
+        "tracking_performance",
+    )
+
+    def __init__(self, n_joints: int = N_JOINTS):
+        self.n_joints = n_joints
+        self.measured_joint_position = np.zeros(n_joints)
+        self.measured_torque = np.zeros(n_joints)
+        self.commanded_joint_position = np.zeros(n_joints)
+        self.commanded_torque = np.zeros(n_joints)
+        self.external_torque = np.zeros(n_joints)
+        self.ipo_joint_position = np.zeros(n_joints)
+        self.drive_states: list[int] = []
+        self.clear()
+
+    def clear(self) -> None:
+        """Reset every scalar and presence flag (the arrays keep their memory)."""
+        self.identifier = MONITORING_ID
+        self.sequence_counter = 0
+        self.reflected_sequence_counter = 0
+        self.has_robot_info = False
+        self.number_of_joints = self.n_joints
+        self.safety_state = SafetyState.NORMAL
+        self.drive_states.clear()
+        self.operation_mode = OperationMode.AUT
+        self.control_mode = ControlMode.POSITION
+        self.has_measured_joint_position = False
+        self.has_measured_torque = False
+        self.has_commanded_joint_position = False
+        self.has_commanded_torque = False
+        self.has_external_torque = False
+        self.has_timestamp = False
+        self.timestamp_sec = 0
+        self.timestamp_nanosec = 0
+        self.session_state = SessionState.IDLE
+        self.quality = Quality.POOR
+        self.send_period_ms = 0
+        self.receive_multiplier = 0
+        self.has_ipo_joint_position = False
+        self.client_command_mode = ClientCommandMode.NO_COMMAND_MODE
+        self.overlay_type = OverlayType.NO_OVERLAY
+        self.tracking_performance = math.nan
+        self.message_length = -1
+
+
+class CommandMessage:
+    """A decoded FRICommandMessage (preallocated).
+
+    Args:
+        n_joints: Number of joints of the robot.
+    """
+
+    __slots__ = (
+        "has_joint_position",
+        "has_joint_torque",
+        "has_wrench",
+        "identifier",
+        "joint_position",
+        "joint_torque",
+        "message_length",
+        "n_joints",
+        "reflected_sequence_counter",
+        "sequence_counter",
+        "wrench",
+    )
+
+    def __init__(self, n_joints: int = N_JOINTS):
+        self.n_joints = n_joints
+        self.joint_position = np.zeros(n_joints)
+        self.joint_torque = np.zeros(n_joints)
+        self.wrench = np.zeros(6)
+        self.clear()
+
+    def clear(self) -> None:
+        """Reset every scalar and presence flag."""
+        self.identifier = COMMAND_ID
+        self.sequence_counter = 0
+        self.reflected_sequence_counter = 0
+        self.has_joint_position = False
+        self.has_joint_torque = False
+        self.has_wrench = False
+        self.message_length = -1
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding
+# ---------------------------------------------------------------------------------------------
+
+_JV_STRUCTS: dict[int, struct.Struct] = {}
+
+
+def _jv_struct(n: int) -> struct.Struct:
+    s = _JV_STRUCTS.get(n)
+    if s is None:
+        s = _JV_STRUCTS[n] = struct.Struct("<" + "Bd" * n)
+    return s
+
+
+def _enum(value: int, top: int, what: str) -> int:
+    value = as_int32(value)
+    if not 0 <= value <= top:
+        raise FriDecodeError(f"{what} {value} out of range 0..{top}")
+    return value
+
+
+def _repeated_doubles(buf, pos: int, end: int, n: int, what: str) -> tuple | list:
+    """Decode the body of a message whose field 1 is an unpacked repeated double; exactly ``n``
+    values are required. Returns the values."""
+    s = _jv_struct(n)
+    if end - pos == s.size:  # fast path: the canonical layout 0x09 + 8 B, n times
+        vals = s.unpack_from(buf, pos)
+        if vals[0::2] == (0x09,) * n:
+            return vals[1::2]
+    out = []
+    while pos < end:
+        tag, pos = decode_varint(buf, pos, end)
+        field, wt = tag >> 3, tag & 7
+        if field == 1 and wt == FIXED64:
+            if pos + 8 > end:
+                raise FriDecodeError(f"{what}: truncated double")
+            out.append(struct.unpack_from("<d", buf, pos)[0])
+            pos += 8
+        elif field == 1 and wt == LENGTH:  # tolerate a packed encoding
+            stop, pos = read_length(buf, pos, end)
+            if (stop - pos) % 8:
+                raise FriDecodeError(f"{what}: packed doubles of {stop - pos} bytes")
+            out.extend(struct.unpack_from(f"<{(stop - pos) // 8}d", buf, pos))
+            pos = stop
+        elif field == 0:
+            raise FriDecodeError(f"{what}: field number 0")
+        else:
+            pos = skip_field(buf, pos, end, wt)
+        if len(out) > n:
+            raise FriDecodeError(f"{what}: more than {n} values")
+    if len(out) != n:
+        raise FriDecodeError(f"{what}: {len(out)} values, expected {n}")
+    return out
+
+
+def _check_range(vals, bound: float, what: str) -> None:
+    # NaN fails both comparisons, so non-finite values are rejected too.
+    if not (-bound <= min(vals) and max(vals) <= bound):
+        raise FriDecodeError(f"{what} out of range (|value| <= {bound:g}): {list(vals)}")
+
+
+def _key(buf, pos: int, end: int) -> tuple[int, int, int]:
+    tag, pos = decode_varint(buf, pos, end)
+    field = tag >> 3
+    if field == 0:
+        raise FriDecodeError("field number 0")
+    return field, tag & 7, pos
+
+
+def _expect(wt: int, want: int, what: str) -> None:
+    if wt != want:
+        raise FriDecodeError(f"{what}: wire type {wt}, expected {want}")
+
+
+def _decode_header(buf, pos: int, end: int, out) -> None:
+    seen = 0
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if 1 <= field <= 3:
+            _expect(wt, VARINT, "header")
+            v, pos = decode_varint(buf, pos, end)
+            v = as_uint32(v)
+            if field == 1:
+                out.identifier = v
+            elif field == 2:
+                out.sequence_counter = v
+            else:
+                out.reflected_sequence_counter = v
+            seen |= 1 << field
+        else:
+            pos = skip_field(buf, pos, end, wt)
+    if seen != 0b1110:
+        raise FriDecodeError("header lacks a required field")
+
+
+def _decode_robot_info(buf, pos: int, end: int, out: MonitoringMessage) -> None:
+    out.has_robot_info = True
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if field in (1, 2, 6, 7):
+            _expect(wt, VARINT, "robotInfo")
+            v, pos = decode_varint(buf, pos, end)
+            if field == 1:
+                n = as_int32(v)
+                if n != out.n_joints:
+                    raise FriDecodeError(f"numberOfJoints {n}, expected {out.n_joints}")
+                out.number_of_joints = n
+            elif field == 2:
+                out.safety_state = _enum(v, 3, "safetyState")
+            elif field == 6:
+                out.operation_mode = _enum(v, 2, "operationMode")
+            else:
+                out.control_mode = _enum(v, 3, "controlMode")
+        elif field == 5:
+            if wt == VARINT:
+                v, pos = decode_varint(buf, pos, end)
+                if len(out.drive_states) >= out.n_joints:
+                    raise FriDecodeError("more driveState values than joints")
+                out.drive_states.append(_enum(v, 2, "driveState"))
+            else:
+                _expect(wt, LENGTH, "robotInfo.driveState")
+                stop, pos = read_length(buf, pos, end)
+                while pos < stop:
+                    v, pos = decode_varint(buf, pos, stop)
+                    if len(out.drive_states) >= out.n_joints:
+                        raise FriDecodeError("more driveState values than joints")
+                    out.drive_states.append(_enum(v, 2, "driveState"))
+        else:
+            pos = skip_field(buf, pos, end, wt)
+
+
+def _decode_timestamp(buf, pos: int, end: int, out: MonitoringMessage) -> None:
+    out.has_timestamp = True
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if field in (1, 2):
+            _expect(wt, VARINT, "timestamp")
+            v, pos = decode_varint(buf, pos, end)
+            v = as_uint32(v)
+            if field == 1:
+                out.timestamp_sec = v
+            else:
+                if v >= 1_000_000_000:
+                    raise FriDecodeError(f"timestamp nanosec {v} out of range")
+                out.timestamp_nanosec = v
+        else:
+            pos = skip_field(buf, pos, end, wt)
+
+
+# monitorData field -> (attribute, presence flag, range bound, 1.x only)
+_MONITOR_ARRAYS = {
+    1: ("measured_joint_position", "has_measured_joint_position", MAX_JOINT_POSITION),
+    2: ("measured_torque", "has_measured_torque", MAX_TORQUE),
+    3: ("commanded_joint_position", "has_commanded_joint_position", MAX_JOINT_POSITION),
+    4: ("commanded_torque", "has_commanded_torque", MAX_TORQUE),
+    5: ("external_torque", "has_external_torque", MAX_TORQUE),
+}
+
+
+def _decode_monitor_data(buf, pos: int, end: int, out: MonitoringMessage, v2: bool) -> None:
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        spec = _MONITOR_ARRAYS.get(field)
+        if spec is not None:
+            if field == 3 and v2:
+                raise FriDecodeError(
+                    "monitorData field 3 (commandedJointPosition) exists in FRI 1.x only: the "
+                    "controller speaks 1.x, the client is set to 2.5"
+                )
+            _expect(wt, LENGTH, spec[0])
+            if getattr(out, spec[1]):
+                raise FriDecodeError(f"{spec[0]} given twice")
+            stop, pos = read_length(buf, pos, end)
+            vals = _repeated_doubles(buf, pos, stop, out.n_joints, spec[0])
+            _check_range(vals, spec[2], spec[0])
+            getattr(out, spec[0])[:] = vals
+            setattr(out, spec[1], True)
+            pos = stop
+        elif field == 15:
+            _expect(wt, LENGTH, "timestamp")
+            stop, pos = read_length(buf, pos, end)
+            _decode_timestamp(buf, pos, stop, out)
+            pos = stop
+        elif field in (9, 10) and not v2:
+            raise FriDecodeError(
+                f"monitorData field {field} exists in FRI 2.x only: the controller speaks 2.x, "
+                "the client is set to 1.15"
+            )
+        else:
+            pos = skip_field(buf, pos, end, wt)
+
+
+def _decode_connection_info(buf, pos: int, end: int, out: MonitoringMessage) -> None:
+    seen = 0
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if 1 <= field <= 4:
+            _expect(wt, VARINT, "connectionInfo")
+            v, pos = decode_varint(buf, pos, end)
+            if field == 1:
+                out.session_state = _enum(v, 4, "sessionState")
+            elif field == 2:
+                out.quality = _enum(v, 3, "quality")
+            elif field == 3:
+                v = as_uint32(v)
+                if not 1 <= v <= 100:
+                    raise FriDecodeError(f"sendPeriod {v} ms out of range 1..100")
+                out.send_period_ms = v
+            else:
+                v = as_uint32(v)
+                if not 1 <= v <= 100:
+                    raise FriDecodeError(f"receiveMultiplier {v} out of range 1..100")
+                out.receive_multiplier = v
+            seen |= 1 << field
+        else:
+            pos = skip_field(buf, pos, end, wt)
+    if seen & 0b110 != 0b110:
+        raise FriDecodeError("connectionInfo lacks sessionState or quality")
+
+
+def _decode_ipo(buf, pos: int, end: int, out: MonitoringMessage, v2: bool) -> None:
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if field == 1:
+            _expect(wt, LENGTH, "ipoData.jointPosition")
+            if out.has_ipo_joint_position:
+                raise FriDecodeError("ipoData.jointPosition given twice")
+            stop, pos = read_length(buf, pos, end)
+            vals = _repeated_doubles(buf, pos, stop, out.n_joints, "ipoData.jointPosition")
+            _check_range(vals, MAX_JOINT_POSITION, "ipoData.jointPosition")
+            out.ipo_joint_position[:] = vals
+            out.has_ipo_joint_position = True
+            pos = stop
+        elif field == 10:
+            _expect(wt, VARINT, "clientCommandMode")
+            v, pos = decode_varint(buf, pos, end)
+            out.client_command_mode = _enum(v, 4 if v2 else 3, "clientCommandMode")
+        elif field == 11:
+            _expect(wt, VARINT, "overlayType")
+            v, pos = decode_varint(buf, pos, end)
+            out.overlay_type = _enum(v, 2, "overlayType")
+        elif field == 12:
+            _expect(wt, FIXED64, "trackingPerformance")
+            if pos + 8 > end:
+                raise FriDecodeError("truncated trackingPerformance")
+            v = struct.unpack_from("<d", buf, pos)[0]
+            if not math.isfinite(v):
+                raise FriDecodeError(f"trackingPerformance {v} not finite")
+            out.tracking_performance = v
+            pos += 8
+        elif field in (2, 3) and not v2:
+            raise FriDecodeError(
+                f"ipoData field {field} exists in FRI 2.x only: the controller speaks 2.x, the "
+                "client is set to 1.15"
+            )
+        else:
+            pos = skip_field(buf, pos, end, wt)
+
+
+def _decode_end(buf, pos: int, end: int, out) -> None:
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if field == 1:
+            _expect(wt, VARINT, "messageLength")
+            v, pos = decode_varint(buf, pos, end)
+            out.message_length = as_int32(v)
+        else:
+            pos = skip_field(buf, pos, end, wt)
+
+
+def _check_identifier(identifier: int, expected: int, what: str) -> None:
+    if identifier != expected:
+        raise FriIdentifierError(
+            f"messageIdentifier 0x{identifier:X}, expected 0x{expected:X} ({what})"
+        )
+
+
+def _check_size(data) -> int:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise FriDecodeError(f"expected bytes, got {type(data).__name__}")
+    n = len(data)
+    if n > MAX_MESSAGE_BYTES:
+        raise FriDecodeError(f"message of {n} bytes exceeds {MAX_MESSAGE_BYTES}")
+    if n == 0:
+        raise FriDecodeError("empty message")
+    return n
+
+
+def _decode_monitoring(data, out: MonitoringMessage, v2: bool) -> None:
+    end = _check_size(data)
+    out.clear()
+    pos = 0
+    seen = 0
+    while pos < end:
+        field, wt, pos = _key(data, pos, end)
+        if field in (1, 2, 3, 4, 5, 15):
+            _expect(wt, LENGTH, f"FRIMonitoringMessage field {field}")
+            stop, pos = read_length(data, pos, end)
+            if field == 1:
+                _decode_header(data, pos, stop, out)
+                _check_identifier(out.identifier, MONITORING_ID, "monitoring")
+            elif field == 2:
+                _decode_robot_info(data, pos, stop, out)
+            elif field == 3:
+                _decode_monitor_data(data, pos, stop, out, v2)
+            elif field == 4:
+                _decode_connection_info(data, pos, stop, out)
+            elif field == 5:
+                _decode_ipo(data, pos, stop, out, v2)
+            else:
+                _decode_end(data, pos, stop, out)
+            seen |= 1 << field
+            pos = stop
+        else:
+            pos = skip_field(data, pos, end, wt)
+    if not seen & 0b10:
+        raise FriDecodeError("monitoring message without header")
+    if not seen & 0b10000:
+        raise FriDecodeError("monitoring message without connectionInfo")
+    if out.message_length >= 0 and out.message_length != end:
+        raise FriDecodeError(f"messageLength {out.message_length} but {end} bytes received")
+    if out.drive_states and len(out.drive_states) != out.n_joints:
+        raise FriDecodeError(f"{len(out.drive_states)} driveState values, expected {out.n_joints}")
+
+
+def decode_monitoring(
+    data: bytes | bytearray | memoryview,
+    out: MonitoringMessage | None = None,
+    version: str = "2.5",
+) -> MonitoringMessage:
+    """Decode an FRIMonitoringMessage into ``out`` (allocated when ``None``).
+
+    Args:
+        data: The datagram.
+        out: Preallocated message to overwrite.
+        version: FRI version the controller is expected to speak ("1.15" or "2.5").
+
+    Returns:
+        ``out``.
+
+    Raises:
+        FriDecodeError: Malformed, truncated, oversized, out-of-range or wrong version;
+            :class:`FriIdentifierError` for a wrong messageIdentifier. No other exception.
+    """
+    if out is None:
+        out = MonitoringMessage()
+    try:
+        _decode_monitoring(data, out, version != "1.15")
+    except FriDecodeError:
+        raise
+    except Exception as e:  # belt and braces: nothing else may escape a decoder
+        raise FriDecodeError(f"malformed monitoring message: {type(e).__name__}: {e}") from e
+    return out
+
+
+def _decode_command_data(buf, pos: int, end: int, out: CommandMessage) -> None:
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if field in (1, 3):
+            _expect(wt, LENGTH, "commandData")
+            stop, pos = read_length(buf, pos, end)
+            if field == 1:
+                if out.has_joint_position:
+                    raise FriDecodeError("commandData.jointPosition given twice")
+                # Range is the controller's business (it ends the session); NaN passes here.
+                vals = _repeated_doubles(buf, pos, stop, out.n_joints, "jointPosition")
+                out.joint_position[:] = vals
+                out.has_joint_position = True
+            else:
+                if out.has_joint_torque:
+                    raise FriDecodeError("commandData.jointTorque given twice")
+                out.joint_torque[:] = _repeated_doubles(buf, pos, stop, out.n_joints, "jointTorque")
+                out.has_joint_torque = True
+            pos = stop
+        elif field == 2:
+            _expect(wt, LENGTH, "cartesianWrenchFeedForward")
+            stop, pos = read_length(buf, pos, end)
+            out.wrench[:] = _repeated_doubles(buf, pos, stop, 6, "cartesianWrenchFeedForward")
+            out.has_wrench = True
+            pos = stop
+        else:
+            pos = skip_field(buf, pos, end, wt)
+
+
+def _decode_command(data, out: CommandMessage) -> None:
+    end = _check_size(data)
+    out.clear()
+    pos = 0
+    seen = 0
+    while pos < end:
+        field, wt, pos = _key(data, pos, end)
+        if field in (1, 2, 15):
+            _expect(wt, LENGTH, f"FRICommandMessage field {field}")
+            stop, pos = read_length(data, pos, end)
+            if field == 1:
+                _decode_header(data, pos, stop, out)
+                _check_identifier(out.identifier, COMMAND_ID, "command")
+            elif field == 2:
+                _decode_command_data(data, pos, stop, out)
+            else:
+                _decode_end(data, pos, stop, out)
+            seen |= 1 << field
+            pos = stop
+        else:
+            pos = skip_field(data, pos, end, wt)
+    if not seen & 0b10:
+        raise FriDecodeError("command message without header")
+    if out.message_length >= 0 and out.message_length != end:
+        raise FriDecodeError(f"messageLength {out.message_length} but {end} bytes received")
+
+
+def decode_command(
+    data: bytes | bytearray | memoryview, out: CommandMessage | None = None
+) -> CommandMessage:
+    """Decode an FRICommandMessage into ``out`` (allocated when ``None``).
+
+    Raises:
+        FriDecodeError: Malformed, truncated, oversized or wrong identifier. No other exception.
+    """
+    if out is None:
+        out = CommandMessage()
+    try:
+        _decode_command(data, out)
+    except FriDecodeError:
+        raise
+    except Exception as e:
+        raise FriDecodeError(f"malformed command message: {type(e).__name__}: {e}") from e
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding
+# ---------------------------------------------------------------------------------------------
+
+
+def encode_header(identifier: int, sequence: int, reflected: int) -> bytes:
+    """The MessageHeader submessage field (field 1) of any FRI message."""
+    body = (
+        field_varint(1, identifier & 0xFFFFFFFF)
+        + field_varint(2, sequence & 0xFFFFFFFF)
+        + field_varint(3, reflected & 0xFFFFFFFF)
+    )
+    return field_bytes(1, body)
+
+
+def _joint_values(field: int, values) -> bytes:
+    return field_bytes(field, repeated_doubles(1, values))
+
+
+def _with_end(body: bytes, with_length: bool) -> bytes:
+    """Append endOfMessageData (field 15) with messageLength = the total length."""
+    if not with_length:
+        return body
+    n = len(body) + 4  # 0x7A len 0x08 <varint>: the varint's own size is found by iteration
+    while True:
+        end = field_bytes(15, field_varint(1, n))
+        if len(body) + len(end) == n:
+            return body + end
+        n = len(body) + len(end)
+
+
+def encode_monitoring(
+    msg: MonitoringMessage, version: str = "2.5", with_length: bool = True
+) -> bytes:
+    """Encode an FRIMonitoringMessage (the simulated controller's side; not per-cycle tuned).
+
+    Only present fields (``has_*``) are written; ``commandedJointPosition`` only for 1.15.
+
+    Args:
+        msg: The message.
+        version: "1.15" or "2.5".
+        with_length: Append endOfMessageData.messageLength.
+
+    Returns:
+        The datagram.
+    """
+    check_version(version)
+    out = [encode_header(msg.identifier, msg.sequence_counter, msg.reflected_sequence_counter)]
+    if msg.has_robot_info:
+        ri = [field_varint(1, msg.number_of_joints), field_varint(2, int(msg.safety_state))]
+        ri += [field_varint(5, int(d)) for d in msg.drive_states]
+        ri += [field_varint(6, int(msg.operation_mode)), field_varint(7, int(msg.control_mode))]
+        out.append(field_bytes(2, b"".join(ri)))
+    md = []
+    for field, (attr, flag, _bound) in _MONITOR_ARRAYS.items():
+        if field == 3 and version != "1.15":
+            continue
+        if getattr(msg, flag):
+            md.append(_joint_values(field, getattr(msg, attr)))
+    if msg.has_timestamp:
+        ts = field_varint(1, msg.timestamp_sec) + field_varint(2, msg.timestamp_nanosec)
+        md.append(field_bytes(15, ts))
+    if md:
+        out.append(field_bytes(3, b"".join(md)))
+    ci = field_varint(1, int(msg.session_state)) + field_varint(2, int(msg.quality))
+    if msg.send_period_ms:
+        ci += field_varint(3, msg.send_period_ms)
+    if msg.receive_multiplier:
+        ci += field_varint(4, msg.receive_multiplier)
+    out.append(field_bytes(4, ci))
+    ipo = []
+    if msg.has_ipo_joint_position:
+        ipo.append(_joint_values(1, msg.ipo_joint_position))
+    ipo.append(field_varint(10, int(msg.client_command_mode)))
+    ipo.append(field_varint(11, int(msg.overlay_type)))
+    if math.isfinite(msg.tracking_performance):
+        ipo.append(field_double(12, msg.tracking_performance))
+    out.append(field_bytes(5, b"".join(ipo)))
+    return _with_end(b"".join(out), with_length)
+
+
+def encode_command(msg: CommandMessage, with_length: bool = False) -> bytes:
+    """Encode an FRICommandMessage generically (tests; the client uses :class:`CommandEncoder`).
+
+    Args:
+        msg: The message.
+        with_length: Append endOfMessageData.messageLength.
+    """
+    out = [encode_header(msg.identifier, msg.sequence_counter, msg.reflected_sequence_counter)]
+    cd = []
+    if msg.has_joint_position:
+        cd.append(_joint_values(1, msg.joint_position))
+    if msg.has_wrench:
+        cd.append(field_bytes(2, repeated_doubles(1, msg.wrench)))
+    if msg.has_joint_torque:
+        cd.append(_joint_values(3, msg.joint_torque))
+    if cd:
+        out.append(field_bytes(2, b"".join(cd)))
+    return _with_end(b"".join(out), with_length)
+
+
+class CommandEncoder:
+    """Per-cycle FRICommandMessage encoder: a preallocated body template for the joint targets.
+
+    The message is ``header`` (three varints, encoded per call) followed by the fixed-size
+    ``commandData { jointPosition { value x n } }`` template into which the doubles are packed.
+
+    Args:
+        n_joints: Number of joints.
+    """
+
+    def __init__(self, n_joints: int = N_JOINTS):
+        self.n_joints = n_joints
+        self._jv = _jv_struct(n_joints)
+        jv_len = self._jv.size
+        cd_len = 2 + jv_len
+        if cd_len >= 0x80:
+            raise ValueError(f"{n_joints} joints do not fit the one-byte length template")
+        self._body = bytearray(bytes((0x12, cd_len, 0x0A, jv_len)) + bytes(jv_len))
+        self._args = [0x09, 0.0] * n_joints
+        self._id = field_varint(1, COMMAND_ID)
+
+    def header_only(self, sequence: int, reflected: int) -> bytes:
+        """A command message with only the header (monitoring states)."""
+        h = self._id + field_varint(2, sequence & 0xFFFFFFFF)
+        h += field_varint(3, reflected & 0xFFFFFFFF)
+        return b"\x0a" + bytes((len(h),)) + h
+
+    def joint_position(self, sequence: int, reflected: int, q) -> bytes:
+        """A command message with joint position targets ``q`` (n,) [rad] (not validated here)."""
+        args = self._args
+        args[1::2] = q
+        self._jv.pack_into(self._body, 4, *args)
+        return self.header_only(sequence, reflected) + self._body
