@@ -61,11 +61,48 @@ def stats(ns: list[int]) -> dict[str, float]:
     }
 
 
+def plot(runners: dict[str, Runner], results: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    bins = np.linspace(
+        0, max(float(np.percentile(r.times, 99.9)) for r in runners.values()) * 1e-3, 80
+    )
+    for name, r in runners.items():
+        s = results[name]
+        ax.hist(
+            np.asarray(r.times) * 1e-3,
+            bins=bins,
+            alpha=0.6,
+            label=f"{name}: median {s['median_us']:.0f} us, p99 {s['p99_us']:.0f} us",
+        )
+    ax.axvline(TARGET_MEDIAN_US, color="k", ls=":", label=f"target median {TARGET_MEDIAN_US:g} us")
+    ax.axvline(TARGET_P99_US, color="r", ls=":", label=f"target p99 {TARGET_P99_US:g} us")
+    ax.set_xlabel("controller tick, fixtures armed [us]")
+    ax.set_ylabel("ticks")
+    ax.set_title("Controller tick time along the default cut (1 kHz budget: 1000 us)")
+    ax.legend()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="cut time to time [s]")
     parser.add_argument("--warmup", type=int, default=500, help="armed ticks not timed")
     parser.add_argument("--save", metavar="JSON", help="write the numbers to this file")
+    parser.add_argument("--plot", metavar="PNG", help="write a histogram of the tick times")
+    parser.add_argument(
+        "--sequential",
+        action="store_true",
+        help="run the backends one after the other instead of alternating tick by tick "
+        "(no cache sharing between them; drift is not shared either)",
+    )
     args = parser.parse_args(argv)
     runners = {"daqp": Runner("daqp"), "mink": Runner("mink")}
     first = runners["daqp"]
@@ -74,11 +111,16 @@ def main(argv: list[str] | None = None) -> int:
     gc.collect()
     gc.disable()
     try:
-        for k in range(start + args.warmup + n):
-            record = k >= start + args.warmup
-            order = ("daqp", "mink") if k % 2 == 0 else ("mink", "daqp")
-            for name in order:
-                runners[name].tick(k, record)
+        if args.sequential:
+            for name in runners:
+                for k in range(start + args.warmup + n):
+                    runners[name].tick(k, k >= start + args.warmup)
+        else:
+            for k in range(start + args.warmup + n):
+                record = k >= start + args.warmup
+                order = ("daqp", "mink") if k % 2 == 0 else ("mink", "daqp")
+                for name in order:
+                    runners[name].tick(k, record)
     finally:
         gc.enable()
     assert all(r.ctrl.armed for r in runners.values())
@@ -98,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
         (f"mink / daqp >= {TARGET_RATIO:g}x", ratio >= TARGET_RATIO),
     ):
         print(f"target {label}: {'met' if ok else 'NOT met'}")
+    if args.plot:
+        plot(runners, results, Path(args.plot))
+        print(f"wrote {args.plot}")
     if args.save:
         out = {
             "bench": "tick_latency",
@@ -105,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             "machine": platform.platform(),
             "python": platform.python_version(),
             "seconds": args.seconds,
+            "mode": "sequential" if args.sequential else "alternated",
             "backends": results,
             "ratio_median_mink_over_default": ratio,
         }

@@ -134,3 +134,26 @@ def test_console_script_is_installed_and_finds_the_shipped_data(tmp_path):
         cwd=tmp_path,
     )
     assert json.loads(out.stdout)["completed"]
+
+
+def test_run_reads_the_cell_calibration_for_the_tip(tmp_path, capsys):
+    import numpy as np
+
+    from usoctl.calibration.cellfile import CellCalibration, save_cell_calibration
+    from usoctl.cli import _calibrated_tool
+
+    marker_in_flange = np.eye(4)
+    marker_in_flange[:3, 3] = [1.0, -2.0, 100.0]  # mm
+    cal = CellCalibration(np.eye(4), marker_in_flange, np.array([0.0, 0.0, 81.5]), source="")
+    path = tmp_path / "cell_cal.toml"
+    save_cell_calibration(cal, path)
+    tool = _calibrated_tool(str(path), None)
+    np.testing.assert_allclose(tool.tip_in_flange[:3, 3], [0.001, -0.002, 0.1815], atol=1e-12)
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    code, s = run_json(capsys, str(plan), "--calibration", str(path), "--log", str(tmp_path / "l"))
+    assert code == 0 and s["completed"] and s["floor_violation_mm"] == 0.0
+    # Without the marker_in_flange, the calibration cannot place the tip: a clear error.
+    save_cell_calibration(CellCalibration(np.eye(4), None, None, source=""), path)
+    assert main(["run", str(plan), "--calibration", str(path), "--json"]) == 2
+    assert "marker_in_flange" in capsys.readouterr().err

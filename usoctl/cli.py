@@ -45,6 +45,12 @@ def _add_run(subparsers) -> None:
     p.add_argument("--realtime", action="store_true", help="pace ticks to the wall clock")
     p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
     p.add_argument(
+        "--calibration",
+        metavar="CELL",
+        help="cell calibration file (usoctl calibrate): its marker_in_flange and tip_in_marker "
+        "replace the tool file's tip position",
+    )
+    p.add_argument(
         "--log", metavar="PATH", help="run folder for the tick log (default: runs/<time>)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -75,7 +81,8 @@ def cmd_run(args) -> int:
 
     if not 0.1 <= args.tick_ms <= 20.0:
         raise UsoctlError(f"--tick-ms {args.tick_ms!r} not allowed; allowed: 0.1 to 20 ms")
-    plan = load_plan(args.constraints)
+    tool = _calibrated_tool(args.calibration, args.cell) if args.calibration else None
+    plan = load_plan(args.constraints, tool=tool)
     if args.depth is not None or args.speed is not None or args.pass_depth is not None:
         plan = plan.with_overrides(
             target_depth_mm=args.depth,
@@ -100,6 +107,29 @@ def cmd_run(args) -> int:
     else:
         print(format_summary(summary))
     return EXIT_OK if result.completed else EXIT_FAULT
+
+
+def _calibrated_tool(path: str, cell_path: str | None):
+    """The shipped tool with its tip position from a cell calibration file."""
+    import dataclasses
+
+    import numpy as np
+
+    from .calibration.cellfile import load_cell_calibration
+    from .cell import load_cell
+    from .tool import load_tool
+
+    cal = load_cell_calibration(path)
+    if cal.marker_in_flange is None or cal.tip_in_marker_mm is None:
+        raise UsoctlError(
+            f"{path}: --calibration needs both marker_in_flange and tip_in_marker_mm "
+            "(run usoctl calibrate hand-eye and pivot first)"
+        )
+    tool = load_tool(load_cell(cell_path).tool)
+    tip_in_flange_mm = cal.marker_in_flange @ np.r_[cal.tip_in_marker_mm, 1.0]
+    pose = tool.tip_in_flange.copy()
+    pose[:3, 3] = tip_in_flange_mm[:3] * 1e-3
+    return dataclasses.replace(tool, tip_in_flange=pose, source=f"{tool.source} + {path}")
 
 
 def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
