@@ -14,11 +14,14 @@ tick's target :math:`T^*` and :math:`J_e = -J_{\log}(T^{*-1} T_b)\, J_b` (exactl
 the redundant degree of freedom, the bounds are the joint position (with margin) and velocity
 limits, and :math:`G, h` the rows of the armed virtual fixtures.
 
-After solving, the step is *verified* with the full nonlinear kinematics: every fixture margin
-at :math:`q + \Delta q` must be :math:`\ge -\delta_v` (:data:`VERIFY_TOLERANCE`). A step that
-fails is shortened (halved) until it passes, else the controller holds (:math:`\Delta q = 0`,
-which is feasible whenever the current state is). So a command never leaves the controller
-past a fixture, whatever the target.
+After solving, the step is *verified*: every fixture margin at :math:`q + \Delta q` must be
+:math:`\ge -\delta_v` (:data:`VERIFY_TOLERANCE`). Small steps (cutting speeds) are proven by
+Taylor's bound on the second derivatives of the blade points; larger ones are checked with the
+full nonlinear kinematics. A step that fails is shortened (halved) until it passes, else the
+controller holds (:math:`\Delta q = 0`, feasible whenever the current state is); after a
+shortened step a trust region keeps the next QP's step at the accepted length, so that a blade
+pressed on a boundary slides along it. So a command never leaves the controller past a fixture,
+whatever the target.
 """
 
 from __future__ import annotations
