@@ -369,7 +369,8 @@ class DiffIKController:
         dq = self._dq
         current = self._solve(state, target, dq)
         # The bounds are exact (linear in q); only clip the solver's own round-off.
-        np.clip(dq, self.qp.lb, self.qp.ub, out=dq)
+        np.maximum(dq, self.qp.lb, out=dq)
+        np.minimum(dq, self.qp.ub, out=dq)
         status = StepStatus.OK
         if self.armed and self._within_taylor_bound(dq):
             # Proven without the extra forward kinematics (see _within_taylor_bound).
