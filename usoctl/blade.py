@@ -59,10 +59,6 @@ class BladeState:
         out += axis @ self.jacobian[:3]
         return out
 
-    def points(self, local: np.ndarray) -> np.ndarray:
-        """Positions of points given in the tip frame, (k, 3) -> (k, 3) in the base frame [m]."""
-        return self.position + local @ self.rotation.T
-
     def pose(self) -> np.ndarray:
         """4x4 pose of the tip frame in the base frame."""
         pose = np.eye(4)

@@ -133,23 +133,15 @@ def _calibrated_tool(path: str, cell_path: str | None):
 
 
 def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
-    import numpy as np
+    from .metrics import plot_trial
+    from .session import trial_metrics
 
-    from .metrics import compute_metrics, plot_trial
-    from .runlog import read_log
-
-    ticks = read_log(folder)
-    tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
-    frame = setup.plan.plan_frame.copy()
-    frame[:3, 3] *= 1e3
-    m = compute_metrics(
-        ticks["t_s"], tip_mm, frame, setup.plan.length * 1e3, setup.plan.target_depth * 1e3
-    )
+    t_s, tip_mm, frame_mm, metrics = trial_metrics(setup, folder)
     return plot_trial(
-        ticks["t_s"],
+        t_s,
         tip_mm,
-        frame,
-        m,
+        frame_mm,
+        metrics,
         out_dir,
         name="cut",
         tolerance_mm=setup.plan.tolerances.lateral * 1e3,

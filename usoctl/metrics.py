@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from usoctl.errors import DataError
+from usoctl.transforms import frame_from_line
 
 #: Scalar metric keys of :meth:`CutMetrics.to_dict`, in report order.
 METRIC_KEYS: tuple[str, ...] = (
@@ -133,16 +134,12 @@ def plan_frame_from_points(
         raise DataError(f"normal {n.tolist()} must not be zero")
     z = n / nn
     d = e - s
-    x = d - np.dot(d, z) * z
-    length = float(np.linalg.norm(x))
+    length = float(np.linalg.norm(d - np.dot(d, z) * z))
     if length <= 1e-9 * max(1.0, float(np.linalg.norm(d))):
         raise DataError(
             f"line from {s.tolist()} to {e.tolist()} has no length across the normal {n.tolist()}"
         )
-    x /= length
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, s
-    return T, length
+    return frame_from_line(s, e, n), length
 
 
 # --------------------------------------------------------------------------------------------

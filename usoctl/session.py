@@ -117,8 +117,12 @@ def run_cut(
     return result, summary
 
 
-def summarize(setup: CutSetup, result: RunResult, log_folder: Path) -> dict:
-    """The run summary: the paper's metrics on the measured tip track, timing, faults."""
+def trial_metrics(setup: CutSetup, log_folder: Path):
+    """The paper's metrics of a logged run, on the measured tip track.
+
+    Returns:
+        (t_s (N,), tip_mm (N, 3) base frame, plan_frame_mm (4, 4), :class:`CutMetrics`).
+    """
     plan = setup.plan
     ticks = read_log(log_folder)
     tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
@@ -127,6 +131,13 @@ def summarize(setup: CutSetup, result: RunResult, log_folder: Path) -> dict:
     metrics = compute_metrics(
         ticks["t_s"], tip_mm, frame_mm, plan.length * 1e3, plan.target_depth * 1e3
     )
+    return ticks["t_s"], tip_mm, frame_mm, metrics
+
+
+def summarize(setup: CutSetup, result: RunResult, log_folder: Path) -> dict:
+    """The run summary: the paper's metrics on the measured tip track, timing, faults."""
+    plan = setup.plan
+    _, _, _, metrics = trial_metrics(setup, log_folder)
     tick_us = result.tick_ns * 1e-3
     summary = {
         "completed": result.completed,
