@@ -27,11 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from usoctl.cell import load_cell  # noqa: E402
 from usoctl.drivers.fri import DriverFault, FriDriver  # noqa: E402
-from usoctl.fixtures import JointLimits  # noqa: E402
-from usoctl.kinematics import RobotModel  # noqa: E402
-from usoctl.simrobot import SimRobotProcess  # noqa: E402
+from usoctl.model.cell import load_cell  # noqa: E402
+from usoctl.model.kinematics import RobotModel  # noqa: E402
+from usoctl.runtime.cut import joint_limits  # noqa: E402
+from usoctl.sim.fri_process import SimRobotProcess  # noqa: E402
 
 
 def _pin(cpu: int) -> None:
@@ -45,9 +45,7 @@ def _pin(cpu: int) -> None:
 def one_run(period_ms: int, seconds: float, load: bool, rt: bool) -> dict:
     cell = load_cell()
     robot = RobotModel.load(cell)
-    limits = JointLimits(
-        robot.q_lower, robot.q_upper, cell.joint_limit_margin, robot.v_max * cell.velocity_scale
-    )
+    limits = joint_limits(robot, cell)
     other = 1 if (os.cpu_count() or 1) > 1 else 0
     driver = FriDriver(limits, host="127.0.0.1", port=0, rt_priority=20 if rt else 0)
     load_proc = None

@@ -2,12 +2,12 @@
 
 Cutting speeds x target depths x seeded trials x deflection compensation off / on, per bench
 cell (``robots/bench_cell_default.toml``, ``robots/bench_cell_stress.toml`` or a file), each
-run through the real controller and motion code (:func:`usoctl.session.build_cut` +
-:class:`usoctl.loop.ControlLoop`) on the elastic-joint MuJoCo plant
+run through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut` +
+:class:`usoctl.runtime.loop.ControlLoop`) on the elastic-joint MuJoCo plant
 (:class:`usoctl.sim.elastic_plant.ElasticPlant`), with
-:class:`usoctl.compensation.DeflectionCompensator` as ``loop.compensator`` when on.
+:class:`usoctl.runtime.compensation.DeflectionCompensator` as ``loop.compensator`` when on.
 
-Metrics (:func:`usoctl.metrics.compute_metrics`, the paper's definitions):
+Metrics (:func:`usoctl.analysis.metrics.compute_metrics`, the paper's definitions):
 - ``*_true_*``: on the plant's link-side (true) blade tip, every FRI cycle: the controller's
   own error plus the robot's (elasticity, servo, delay);
 - ``*_tracked_*``: on the optical tracker's samples of the true tip (rate, latency, noise,
@@ -38,14 +38,15 @@ from pathlib import Path
 
 import numpy as np
 
-from usoctl.compensation import DeflectionCompensator
-from usoctl.fixtures import DepthFloor
-from usoctl.loop import ControlLoop, SupervisorLimits
-from usoctl.metrics import compute_metrics
+from usoctl.analysis.metrics import compute_metrics
+from usoctl.control.virtual_fixtures import DepthFloor
 from usoctl.plan import load_plan
-from usoctl.session import build_cut
+from usoctl.runtime.compensation import DeflectionCompensator
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.loop import ControlLoop
+from usoctl.runtime.supervisor import SupervisorLimits
 from usoctl.sim import Tracker, resolve_bench_cell
-from usoctl.sim.benchcell import FriSpec
+from usoctl.sim.bench_cell import FriSpec
 from usoctl.sim.elastic_plant import ElasticPlant
 
 SPEEDS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0)

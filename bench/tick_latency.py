@@ -23,7 +23,7 @@ import numpy as np
 
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
-from usoctl.session import build_cut
+from usoctl.runtime.cut import build_cut
 
 TARGET_MEDIAN_US, TARGET_P99_US, TARGET_RATIO = 40.0, 100.0, 3.0
 

@@ -1,4 +1,4 @@
-"""``usoctl analyze`` end to end (through :func:`usoctl.analyze.main`)."""
+"""``usoctl analyze`` end to end (through :func:`usoctl.cli.main`)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import re
 import numpy as np
 import pytest
 
-from usoctl import metrics as mt
-from usoctl.analyze import group_name, main
+from usoctl.analysis import metrics as mt
+from usoctl.cli import main
+from usoctl.cli.analyze import group_name
 from usoctl.resources import constraints_dir
 from usoctl.transforms import rotation_exp
 
@@ -106,7 +107,7 @@ def test_several_files_groups_table_json_and_plots(tmp_path, capsys):
 
 
 def test_ndi_export_with_calibration(tmp_path, capsys):
-    from usoctl.calibration.cellfile import CellCalibration, save_cell_calibration
+    from usoctl.calibration.calibration_file import CellCalibration, save_cell_calibration
 
     T = np.eye(4)
     T[:3, :3] = rotation_exp(np.array([0.05, 0.1, -0.2]))

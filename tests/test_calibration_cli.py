@@ -5,16 +5,15 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from usoctl.calibration import handeye as he
 from usoctl.calibration import io, pivot
-from usoctl.calibration.cellfile import (
+from usoctl.calibration.calibration_file import (
     CellCalibration,
     load_cell_calibration,
     save_cell_calibration,
 )
-from usoctl.calibration.cli import main
+from usoctl.cli import main
 
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")
 
@@ -64,8 +63,9 @@ def test_hand_eye_cli_reports_bad_quaternion(tmp_path, capsys):
 
 
 def test_hand_eye_from_joint_angles(tmp_path, capsys):
-    kin = pytest.importorskip("usoctl.kinematics")
-    model = kin.RobotModel.load()
+    from usoctl.model.kinematics import RobotModel
+
+    model = RobotModel.load()
     rng = np.random.default_rng(1)
     home = np.deg2rad([0.0, 35.0, 0.0, -85.0, 0.0, 60.0, 0.0])
     Q = home + np.deg2rad(rng.uniform(-20, 20, (12, 7)))
@@ -129,7 +129,7 @@ def test_tip_cli_writes_tool_file(tmp_path, capsys):
     )
     assert code == 0, err
     assert np.allclose(json.loads(text)["tip_in_flange_mm"], truth, atol=1e-6)
-    from usoctl.tool import load_tool
+    from usoctl.model.tool import load_tool
 
     tool = load_tool(tool_out)
     assert np.allclose(tool.tip_in_flange[:3, 3], truth * 1e-3, atol=1e-8)
@@ -137,7 +137,7 @@ def test_tip_cli_writes_tool_file(tmp_path, capsys):
 
 
 def test_register_cli(tmp_path, capsys):
-    plan_mod = pytest.importorskip("usoctl.plan")
+    from usoctl import plan as plan_mod
     from usoctl.resources import default_constraint_set
 
     rng = np.random.default_rng(4)

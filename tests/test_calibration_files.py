@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 
 from usoctl.calibration import io
-from usoctl.calibration.cellfile import (
+from usoctl.calibration.calibration_file import (
     CellCalibration,
     load_cell_calibration,
     save_cell_calibration,
 )
 from usoctl.calibration.handeye import random_pose
 from usoctl.errors import ConfigError, DataError
+from usoctl.transforms import quat_to_rot
 
 
 def test_round_trip_is_exact(tmp_path):
@@ -98,4 +99,4 @@ def test_quaternion_round_trip():
     for _ in range(20):
         T = random_pose(rng, 1.0)
         q = io.rot_to_quat(T[:3, :3])
-        assert np.allclose(io.quat_to_rot(q), T[:3, :3], atol=1e-12)
+        assert np.allclose(quat_to_rot(q), T[:3, :3], atol=1e-12)

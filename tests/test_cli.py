@@ -7,11 +7,11 @@ import shutil
 import subprocess
 
 import pytest
+from scenes import write_short_constraint_set
 
 from usoctl.cli import main
 from usoctl.resources import default_constraint_set
-from usoctl.runlog import read_log
-from usoctl.testing import write_short_constraint_set
+from usoctl.runtime.runlog import read_log
 
 
 def run_json(capsys, *args: str) -> tuple[int, dict]:
@@ -139,15 +139,15 @@ def test_console_script_is_installed_and_finds_the_shipped_data(tmp_path):
 def test_run_reads_the_cell_calibration_for_the_tip(tmp_path, capsys):
     import numpy as np
 
-    from usoctl.calibration.cellfile import CellCalibration, save_cell_calibration
-    from usoctl.cli import _calibrated_tool
+    from usoctl.calibration.calibration_file import CellCalibration, save_cell_calibration
+    from usoctl.cli.run import calibrated_tool
 
     marker_in_flange = np.eye(4)
     marker_in_flange[:3, 3] = [1.0, -2.0, 100.0]  # mm
     cal = CellCalibration(np.eye(4), marker_in_flange, np.array([0.0, 0.0, 81.5]), source="")
     path = tmp_path / "cell_cal.toml"
     save_cell_calibration(cal, path)
-    tool = _calibrated_tool(str(path), None)
+    tool = calibrated_tool(str(path), None)
     np.testing.assert_allclose(tool.tip_in_flange[:3, 3], [0.001, -0.002, 0.1815], atol=1e-12)
     plan = tmp_path / "short.toml"
     write_short_constraint_set(plan)

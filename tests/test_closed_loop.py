@@ -12,8 +12,8 @@ import pytest
 from usoctl.drivers import KinematicPlant
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
-from usoctl.runlog import read_log
-from usoctl.session import build_cut, run_cut
+from usoctl.runtime.cut import build_cut, run_cut
+from usoctl.runtime.runlog import read_log
 
 CASES = [(speed, depth) for speed in (1.0, 2.0, 3.0) for depth in (4.0, 8.0)]
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from usoctl.compensation import DeflectionCompensator
-from usoctl.kinematics import RobotModel
+from usoctl.model.kinematics import RobotModel
+from usoctl.model.tool import load_tool
+from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.sim import resolve_bench_cell
 from usoctl.sim.elastic_plant import ElasticPlant
-from usoctl.tool import load_tool
 
 
 @pytest.fixture(scope="module")

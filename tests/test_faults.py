@@ -1,8 +1,8 @@
 """Fault injection: every supervisor fault ends a short run in the defined safe state.
 
-Safe state (usoctl.loop): the run stops (``completed`` False, the right :class:`Fault`), nothing
-after the fault tick is commanded (the robot keeps the last verified command) or logged, and the
-tick log and ``summary.json`` are still written.
+Safe state (:mod:`usoctl.runtime.loop`): the run stops (``completed`` False, the right
+:class:`Fault`), nothing after the fault tick is commanded (the robot keeps the last verified
+command) or logged, and the tick log and ``summary.json`` are still written.
 """
 
 from __future__ import annotations
@@ -15,17 +15,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from usoctl.cell import load_cell
-from usoctl.controller import VERIFY_TOLERANCE, DaqpBackend, QPProblem, StepStatus
+from usoctl.control.backends import DaqpBackend
+from usoctl.control.controller import VERIFY_TOLERANCE, StepStatus
+from usoctl.control.qp import QPProblem
 from usoctl.drivers import KinematicPlant
 from usoctl.errors import SolverError
-from usoctl.kinematics import RobotModel
-from usoctl.loop import Fault, RunResult, SupervisorLimits
+from usoctl.model.cell import load_cell
+from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
 from usoctl.resources import default_constraint_set
-from usoctl.runlog import read_log
-from usoctl.session import CutSetup, build_cut, run_cut
+from usoctl.runtime.cut import CutSetup, build_cut, run_cut
+from usoctl.runtime.loop import RunResult
+from usoctl.runtime.runlog import read_log
+from usoctl.runtime.supervisor import Fault, SupervisorLimits
 
 #: Edits of the default constraint set for a short cut: 1 mm deep, 2 mm approach height,
 #: fast (but allowed) speeds and limits. The line is set by :func:`short_plan`.
@@ -164,7 +167,7 @@ def run(
     folder: Path,
     **kwargs,
 ) -> tuple[RunResult, dict, dict[str, np.ndarray]]:
-    """Run the cut through :func:`usoctl.session.run_cut` and read back log and summary.
+    """Run the cut through :func:`usoctl.runtime.cut.run_cut` and read back log and summary.
 
     Returns:
         (result, summary dict read from ``summary.json``, tick log columns).
@@ -234,11 +237,11 @@ def test_solver_failure_at_tick_k(tmp_path: Path):
     k = 150
     calls = [0]
 
-    def failing_solve(qp: QPProblem, out: np.ndarray) -> None:
+    def failing_solve(qp: QPProblem, state, target, out: np.ndarray) -> None:
         calls[0] += 1
         if calls[0] == k + 1:
             raise SolverError("injected DAQP failure", qp.as_dict())
-        real_solve(qp, out)
+        real_solve(qp, state, target, out)
 
     backend.solve = failing_solve
     plant = RecordingPlant()
@@ -341,9 +344,9 @@ def test_start_far_outside_the_joint_margin_is_a_joint_limit_fault(tmp_path: Pat
     calls = [0]
     real_solve = backend.solve
 
-    def spy(qp: QPProblem, out: np.ndarray) -> None:
+    def spy(qp: QPProblem, state, target, out: np.ndarray) -> None:
         calls[0] += 1
-        real_solve(qp, out)
+        real_solve(qp, state, target, out)
 
     backend.solve = spy
     plant = RecordingPlant()
@@ -543,7 +546,7 @@ def test_daqp_infeasible_bounds_carry_the_problem():
     qp.active_rows = m
     out = np.full(n, 7.0)
     with pytest.raises(SolverError) as info:
-        DaqpBackend().solve(qp, out)
+        DaqpBackend().solve(qp, None, None, out)
     problem = info.value.problem
     assert set(problem) == {"H", "c", "G", "h", "lb", "ub", "exitflag"}
     assert problem["exitflag"] < 1
@@ -569,7 +572,7 @@ def test_daqp_infeasible_rows_carry_the_problem():
     qp.h[:] = [-0.5, -0.5]
     qp.active_rows = 2
     with pytest.raises(SolverError) as info:
-        DaqpBackend().solve(qp, np.zeros(n))
+        DaqpBackend().solve(qp, None, None, np.zeros(n))
     problem = info.value.problem
     assert problem["exitflag"] == -1
     np.testing.assert_array_equal(problem["G"], qp.G)
@@ -577,5 +580,5 @@ def test_daqp_infeasible_rows_carry_the_problem():
     # And the same problem with a feasible right-hand side solves.
     qp.h[:] = [0.5, 0.5]
     out = np.zeros(n)
-    DaqpBackend().solve(qp, out)
+    DaqpBackend().solve(qp, None, None, out)
     np.testing.assert_allclose(out, 0.0, atol=1e-12)

@@ -11,20 +11,15 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scenes import plan_around_blade, random_configuration, random_target
 
-from usoctl.controller import DiffIKController
+from usoctl.control.controller import DiffIKController
+from usoctl.control.virtual_fixtures import BladeOrientation, DepthFloor, Kerf, LineCorridor
 from usoctl.errors import ConfigError
-from usoctl.fixtures import (
-    BladeOrientation,
-    DepthFloor,
-    JointLimits,
-    Kerf,
-    LineCorridor,
-    fixtures_for_plan,
-)
-from usoctl.kinematics import RobotModel
+from usoctl.model.joint_limits import JointLimits
+from usoctl.model.kinematics import RobotModel
 from usoctl.plan import load_plan
-from usoctl.testing import plan_around_blade, random_configuration, random_target
+from usoctl.runtime.cut import fixtures_for_plan
 
 ROBOT = RobotModel.load()
 PLAN = load_plan()

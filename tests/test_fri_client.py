@@ -1,4 +1,4 @@
-"""End to end over loopback UDP: ``usoctl.simrobot`` in a subprocess + FriDriver + run_cut.
+"""End to end over loopback UDP: ``usoctl sim-robot`` in a subprocess + FriDriver + run_cut.
 
 The cut over FRI must give the same result as the in-process simulation on the kinematic
 plant (the simulated controller applies every command exactly, one cycle later).
@@ -10,14 +10,14 @@ import time
 
 import numpy as np
 import pytest
+from scenes import write_short_constraint_set
 
 from usoctl.drivers import KinematicPlant
 from usoctl.drivers.fri import FriDriver
 from usoctl.plan import load_plan
-from usoctl.runlog import read_log
-from usoctl.session import build_cut, run_cut
-from usoctl.simrobot import SimRobotProcess
-from usoctl.testing import write_short_constraint_set
+from usoctl.runtime.cut import build_cut, run_cut
+from usoctl.runtime.runlog import read_log
+from usoctl.sim.fri_process import SimRobotProcess
 
 METRICS = ("rmse_mm", "max_lateral_mm", "depth_mm", "max_depth_mm", "length_mm", "time_s")
 

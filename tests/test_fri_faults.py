@@ -17,15 +17,15 @@ import time
 
 import numpy as np
 import pytest
+from scenes import write_short_constraint_set
 
 from usoctl.drivers.fri import DriverFault, FriDriver, MonitoringMessage, encode_monitoring
 from usoctl.drivers.fri.messages import CommandEncoder
-from usoctl.fixtures import JointLimits
-from usoctl.loop import Fault
+from usoctl.model.joint_limits import JointLimits
 from usoctl.plan import load_plan
-from usoctl.session import build_cut, run_cut
-from usoctl.simrobot import SimRobotProcess
-from usoctl.testing import write_short_constraint_set
+from usoctl.runtime.cut import build_cut, run_cut
+from usoctl.runtime.supervisor import Fault
+from usoctl.sim.fri_process import SimRobotProcess
 
 
 @pytest.fixture(scope="module")

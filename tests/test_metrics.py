@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from usoctl import metrics as mt
+from usoctl.analysis import metrics as mt
+from usoctl.analysis import plots
 from usoctl.errors import DataError
 from usoctl.transforms import frame_from_line, rotation_exp
 
@@ -233,8 +234,8 @@ def test_plots_are_written(tmp_path):
     p = np.c_[x, 0.2 * np.sin(x), np.where((x > 0) & (x < L), -4.0, 2.0)]
     t = np.arange(x.size) * 0.1
     m = _metrics(t, p)
-    paths = mt.plot_trial(t, p, np.eye(4), m, tmp_path / "plots", "M1_1", tolerance_mm=0.5)
-    paths.append(mt.plot_groups({"M1": [m, m], "R1": [m]}, tmp_path / "plots" / "groups.png"))
+    paths = plots.plot_trial(t, p, np.eye(4), m, tmp_path / "plots", "M1_1", tolerance_mm=0.5)
+    paths.append(plots.plot_groups({"M1": [m, m], "R1": [m]}, tmp_path / "plots" / "groups.png"))
     for path in paths:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

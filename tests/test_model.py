@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from usoctl.errors import ConfigError, ModelError
-from usoctl.kinematics import RobotModel
-from usoctl.mujoco_model import MujocoKinematics, build_model
-from usoctl.tool import load_tool
+from usoctl.model.kinematics import RobotModel
+from usoctl.model.mjcf import build_model
+from usoctl.model.mujoco_kinematics import MujocoKinematics
+from usoctl.model.tool import load_tool
 from usoctl.transforms import rotation_log
 
 ROBOT = RobotModel.load()

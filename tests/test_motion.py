@@ -16,8 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from usoctl.cell import load_cell
-from usoctl.kinematics import RobotModel
+from usoctl.model.cell import load_cell
+from usoctl.model.kinematics import RobotModel
 from usoctl.motion import (
     ANGULAR_ACCELERATION,
     ANGULAR_JERK,

@@ -14,9 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from usoctl.errors import ConfigError
+from usoctl.model.tool import load_tool
 from usoctl.plan import Plan, load_plan
 from usoctl.resources import constraints_dir, default_constraint_set
-from usoctl.tool import load_tool
 
 DEFAULT_TEXT = default_constraint_set().read_text()
 

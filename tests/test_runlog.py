@@ -1,10 +1,8 @@
-"""Tests of usoctl.runlog: the binary tick log, its reader, and a log cut short by SIGKILL."""
+"""The run log (usoctl.runtime.runlog): the binary tick log, its reader, a log cut by SIGKILL."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -16,7 +14,8 @@ import numpy as np
 import pytest
 
 from usoctl.errors import DataError
-from usoctl.runlog import TickLogWriter, read_log, tick_columns
+from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
+from usoctl.sim.fri_process import child_env
 
 FIXTURES = ["line_corridor", "depth_floor", "blade_orientation", "kerf"]
 
@@ -126,7 +125,7 @@ CHILD = """
 import sys
 from pathlib import Path
 from usoctl.plan import load_plan
-from usoctl.session import build_cut, make_driver, run_cut
+from usoctl.runtime.cut import build_cut, make_driver, run_cut
 setup = build_cut(load_plan())
 driver = make_driver("kinematic", setup)
 print("start", flush=True)
@@ -134,23 +133,6 @@ run_cut(setup, driver, Path(sys.argv[1]),
         progress=lambda t, duration, phase: print(f"{t:.6f}", flush=True))
 print("done", flush=True)
 """
-
-
-def child_env() -> dict[str, str]:
-    """Environment for a child ``python -c`` that imports the same usoctl as the tests.
-
-    The repository root goes on ``PYTHONPATH`` only when usoctl is not installed, i.e. when
-    the package the tests import is the source tree itself.
-    """
-    env = dict(os.environ)
-    spec = importlib.util.find_spec("usoctl")
-    assert spec is not None and spec.origin is not None
-    package_parent = Path(spec.origin).resolve().parents[1]
-    installed = any(part in ("site-packages", "dist-packages") for part in package_parent.parts)
-    if not installed:
-        old = env.get("PYTHONPATH")
-        env["PYTHONPATH"] = str(package_parent) + (os.pathsep + old if old else "")
-    return env
 
 
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from usoctl.kinematics import RobotModel
+from usoctl.model.kinematics import RobotModel
+from usoctl.model.tool import load_tool
 from usoctl.sim import load_bench_cell, resolve_bench_cell
 from usoctl.sim.elastic_plant import ElasticPlant, true_stiffness
-from usoctl.tool import load_tool
 
 
 @pytest.fixture(scope="module")

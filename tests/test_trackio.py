@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from usoctl.analysis.track_files import NDI_BAD_FLOAT, detect_format, read_track
 from usoctl.errors import DataError
-from usoctl.trackio import NDI_BAD_FLOAT, detect_format, quat_to_rot, read_track
-from usoctl.transforms import rotation_exp
+from usoctl.transforms import quat_to_rot, rotation_exp
 
 BAD = "-3.697314E28"
 PROBE = "Port 0x0A: 8700339 osteotome s/n:3A1B2C00"

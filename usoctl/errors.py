@@ -1,7 +1,10 @@
 """The exception hierarchy of usoctl.
 
-Every error usoctl raises derives from :class:`UsoctlError`. Library errors are wrapped with
-``raise ... from e`` so that the original cause stays visible.
+Every error usoctl raises to a caller derives from :class:`UsoctlError`; where a builtin says
+the same thing, the class derives from it too (a :class:`ConfigError` is a ``ValueError``), so
+that generic handlers keep working. Library errors are wrapped with ``raise ... from e`` so
+that the original cause stays visible. Inside the control tick, outcomes are statuses, not
+exceptions: only a failure the tick cannot turn into a status (the QP solver) raises.
 """
 
 from __future__ import annotations
@@ -11,11 +14,12 @@ class UsoctlError(Exception):
     """Root of every error raised by usoctl."""
 
 
-class ConfigError(UsoctlError):
-    """A constraint set, tool file or cell file is invalid.
+class ConfigError(UsoctlError, ValueError):
+    """A constraint set, tool file, cell file or parameter value is invalid.
 
     Attributes:
-        path: File that holds the bad value (``None`` for values from the command line).
+        path: File that holds the bad value (``None`` for values from the command line or
+            from code).
         key: Dotted key of the bad value, e.g. ``"speeds.cutting_mm_s"``.
     """
 
@@ -30,11 +34,15 @@ class ConfigError(UsoctlError):
         self.key = key
 
 
-class ModelError(UsoctlError):
+class UsageError(UsoctlError, ValueError):
+    """A command-line argument is invalid or arguments contradict each other."""
+
+
+class ModelError(UsoctlError, ValueError):
     """The robot model (URDF/MJCF) or the tool model cannot be loaded or is inconsistent."""
 
 
-class SolverError(UsoctlError):
+class SolverError(UsoctlError, RuntimeError):
     """The QP solver failed; carries the problem so that it can be reproduced.
 
     Attributes:
@@ -47,17 +55,29 @@ class SolverError(UsoctlError):
         self.problem = problem or {}
 
 
-class FixtureViolation(UsoctlError):
-    """A commanded or measured state violates a virtual fixture."""
-
-
-class SafetyFault(UsoctlError):
-    """The supervisor stopped the run in a safe state (late tick, limit, tracking error, ...)."""
-
-
 class PlanningError(UsoctlError):
     """A motion profile cannot be computed (ruckig failure, unreachable target)."""
 
 
-class DataError(UsoctlError):
-    """Input data (tracked trajectories, calibration records) is malformed or degenerate."""
+class DataError(UsoctlError, ValueError):
+    """Input data (tracked trajectories, calibration records, run logs) is malformed."""
+
+
+class RunLogError(UsoctlError, OSError):
+    """A run folder or tick log cannot be created or written."""
+
+
+class DriverFault(UsoctlError):
+    """A robot driver refused a command or lost the robot; the robot is held (or unreachable)."""
+
+
+class PreflightRefused(UsoctlError):
+    """A check before the first command refused the run; nothing was commanded.
+
+    Attributes:
+        report: The measured figures that led to the refusal (JSON-able dict).
+    """
+
+    def __init__(self, message: str, report: dict | None = None):
+        super().__init__(message)
+        self.report = report or {}

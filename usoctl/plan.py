@@ -18,8 +18,8 @@ import numpy as np
 
 from .config import Table, load_toml
 from .errors import ConfigError
+from .model.tool import ToolSpec, load_tool
 from .resources import default_constraint_set
-from .tool import ToolSpec, load_tool
 from .transforms import frame_from_line
 
 MM_PER_M = 1000.0

@@ -78,3 +78,28 @@ def frame_from_line(entry: np.ndarray, end: np.ndarray, normal: np.ndarray) -> n
     pose = np.eye(4)
     pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, entry
     return pose
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices of quaternions ``(..., 4)`` ordered ``w, x, y, z`` (normalised first).
+
+    Args:
+        q: (4,) or (N, 4) quaternions, scalar first.
+
+    Returns:
+        (3, 3) or (N, 3, 3) rotation matrices.
+    """
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    R = np.empty((*q.shape[:-1], 3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - w * z)
+    R[..., 0, 2] = 2 * (x * z + w * y)
+    R[..., 1, 0] = 2 * (x * y + w * z)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - w * x)
+    R[..., 2, 0] = 2 * (x * z - w * y)
+    R[..., 2, 1] = 2 * (y * z + w * x)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R

@@ -1,17 +1,17 @@
 """Cell calibration (paper section 3): hand-eye (AX=YB), pivot, tip and entry registration.
 
 Submodules:
-    cellfile: the cell calibration file (TOML, mm): :func:`load_cell_calibration`.
+    calibration_file: the cell calibration file (TOML, mm): :func:`load_cell_calibration`.
     io: reading pose rows from CSV files.
     handeye: robot-world hand-eye calibration (Shah 2013 closed form + robust SE(3) refinement).
     pivot: pivot calibration (Yaniv 2015 algebraic one-step + sphere-fit cross-check).
     tip: tip-in-flange calibration with an optical digitizer.
     register: digitised entry point -> constraint set in the robot base frame.
-    cli: the ``usoctl calibrate`` and ``usoctl register`` subcommands.
+    (the ``usoctl calibrate`` and ``usoctl register`` commands are in :mod:`usoctl.cli.calibrate`)
 """
 
 from __future__ import annotations
 
-from .cellfile import CellCalibration, load_cell_calibration, save_cell_calibration
+from .calibration_file import CellCalibration, load_cell_calibration, save_cell_calibration
 
 __all__ = ["CellCalibration", "load_cell_calibration", "save_cell_calibration"]

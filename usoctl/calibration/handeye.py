@@ -44,7 +44,7 @@ from scipy.optimize import least_squares
 from scipy.stats import chi2
 
 from ..errors import DataError
-from ..transforms import inverse, rotation_exp, rotation_log, skew
+from ..transforms import inverse, quat_to_rot, rotation_exp, rotation_log, skew
 
 MIN_POSES = 3
 DUP_TRANS_MM = 0.01
@@ -470,8 +470,6 @@ def random_pose(rng: np.random.Generator, trans_mm: float) -> np.ndarray:
     """A pose with a uniformly random rotation and a translation of length ``trans_mm``."""
     q = rng.standard_normal(4)
     q /= np.linalg.norm(q)
-    from .io import quat_to_rot
-
     T = np.eye(4)
     T[:3, :3] = quat_to_rot(q)
     d = rng.standard_normal(3)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
+from ..transforms import quat_to_rot
 
 QUAT_NORM_TOL = 1e-3
 """A quaternion whose norm differs from 1 by more than this is refused (not renormalised)."""
@@ -129,24 +130,6 @@ def read_record(path: str | Path, text_columns: tuple[str, ...] = ()) -> Record:
     )
 
 
-def quat_to_rot(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices of unit quaternions ``(..., 4)`` ordered ``w, x, y, z``."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    R = np.empty((*q.shape[:-1], 3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix (Shepperd)."""
     R = np.asarray(R, dtype=float)
@@ -207,7 +190,7 @@ def flange_poses(record: Record, prefix: str = "ee_", model: object | None = Non
         record: The CSV record.
         prefix: Prefix of the pose columns.
         model: A robot model with ``flange_pose(q_rad) -> (4, 4)`` [m]; ``None`` loads
-            :class:`usoctl.kinematics.RobotModel` (only when joint columns are used).
+            :class:`usoctl.model.kinematics.RobotModel` (only when joint columns are used).
 
     Raises:
         DataError: neither pose nor joint columns, or the robot model refuses a row.
@@ -221,7 +204,7 @@ def flange_poses(record: Record, prefix: str = "ee_", model: object | None = Non
             f"(have {sorted(record.columns)})"
         )
     if model is None:
-        from ..kinematics import RobotModel  # lazy: pinocchio is slow to import
+        from ..model.kinematics import RobotModel  # lazy: pinocchio is slow to import
 
         model = RobotModel.load()
     q_deg = np.stack([record.columns[n] for n in JOINT_FIELDS], axis=1)

@@ -139,7 +139,7 @@ def write_tool_tip(tool_in: str | Path, tool_out: str | Path, tip_in_flange_mm: 
     Raises:
         DataError: if the tool file has no such key or the result does not load.
     """
-    from ..tool import load_tool
+    from ..model.tool import load_tool
 
     text = Path(tool_in).read_text(encoding="utf-8")
     try:

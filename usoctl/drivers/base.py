@@ -1,4 +1,4 @@
-"""The robot driver interface the real-time loop talks to."""
+"""The robot driver interface the control loop talks to."""
 
 from __future__ import annotations
 
@@ -33,6 +33,14 @@ class RobotDriver(abc.ABC):
         """Fill ``out`` (n,) with the measured external joint torques [Nm], if the robot reports
         them (FRI does); return False when it does not."""
         return False
+
+    def timing(self) -> dict | None:
+        """Reply timing and packet counts of a networked robot (``None`` for a plant)."""
+        return None
+
+    def event_texts(self) -> list[str]:
+        """What happened on the connection (state changes, refusals), oldest first."""
+        return []
 
     def stop(self) -> None:  # noqa: B027 - optional hook
         """Bring the robot to rest and disconnect."""

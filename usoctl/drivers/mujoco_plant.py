@@ -12,9 +12,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from ..cell import CellSpec
-from ..mujoco_model import build_model
-from ..tool import ToolSpec
+from ..model.cell import CellSpec
+from ..model.mjcf import build_model
+from ..model.tool import ToolSpec
 from .base import RobotDriver
 
 

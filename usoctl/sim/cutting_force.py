@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from .benchcell import CuttingSpec
+from .bench_cell import CuttingSpec
 
 #: Number of sinusoids of the band-limited noise.
 NOISE_COMPONENTS = 24

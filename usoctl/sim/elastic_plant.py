@@ -41,12 +41,13 @@ import numpy as np
 import scipy.linalg
 
 from ..drivers.base import RobotDriver
-from ..mujoco_model import TIP_SITE, build_model
-from ..tool import ToolSpec
-from .benchcell import BenchCell
+from ..errors import DriverFault
+from ..model.mjcf import TIP_SITE, build_model
+from ..model.tool import ToolSpec
+from .bench_cell import BenchCell
 from .cutting_force import CuttingForce
 
-#: Blade geom mass of :func:`usoctl.mujoco_model.build_model` [kg].
+#: Blade geom mass of :func:`usoctl.model.mjcf.build_model` [kg].
 _BLADE_MASS = 0.005
 #: Time constant of the tip-velocity low-pass feeding the cutting force [s].
 VELOCITY_FILTER_S = 2e-3
@@ -214,7 +215,7 @@ class ElasticPlant(RobotDriver):
         over = np.abs(spring) > self.torque_limit
         if np.any(over):
             j = int(np.argmax(over))
-            raise RuntimeError(
+            raise DriverFault(
                 f"joint A{j + 1} torque {spring[j]:.1f} Nm beyond its limit "
                 f"{self.torque_limit[j]:.0f} Nm"
             )

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .benchcell import CalibrationSpec, TrackerSpec
+from .bench_cell import CalibrationSpec, TrackerSpec
 
 
 def _unit(rng: np.random.Generator) -> np.ndarray:

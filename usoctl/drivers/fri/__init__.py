@@ -6,7 +6,8 @@
   answers the controller.
 """
 
-from .client import DriverFault, FriDriver
+from ...errors import DriverFault
+from .client import FriDriver
 from .messages import (
     COMMAND_ID,
     MONITORING_ID,

@@ -15,8 +15,9 @@ import time
 
 import numpy as np
 
-from ...errors import UsoctlError
-from ...fixtures.joints import JointLimits
+from ...errors import DriverFault
+from ...model.joint_limits import JointLimits
+from ...realtime import RealtimeGrant, request_realtime
 from ..base import RobotDriver
 from .messages import (
     CommandEncoder,
@@ -32,10 +33,6 @@ from .wire import FriDecodeError
 
 _RECV_BYTES = 2048  # > 1500, so that an oversized datagram is seen as such
 _LATENCY_CAPACITY = 1 << 18  # reply latencies kept (a ring) [cycles]
-
-
-class DriverFault(UsoctlError):
-    """The FRI driver refused a command or lost the robot; the robot is held (or unreachable)."""
 
 
 class FriDriver(RobotDriver):
@@ -81,7 +78,7 @@ class FriDriver(RobotDriver):
         self.stop_hold_s = float(stop_hold_s)
         self.n_joints = n_joints
         self.rt_priority = int(rt_priority)
-        self._old_sched = None
+        self._grant: RealtimeGrant | None = None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
@@ -253,6 +250,9 @@ class FriDriver(RobotDriver):
         out[:] = self._ext_torque
         return True
 
+    def event_texts(self) -> list[str]:
+        return [text for _, text in self.events]
+
     def stop(self) -> None:
         """Answer with the hold position until the controller leaves COMMANDING_ACTIVE or
         ``stop_hold_s`` passed, then close the socket."""
@@ -306,26 +306,14 @@ class FriDriver(RobotDriver):
         self.events.append((time.monotonic(), text))
 
     def _raise_priority(self) -> None:
-        import os
-
-        try:
-            old = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
-        except (AttributeError, OSError, ValueError) as e:
-            self._event(f"real-time priority {self.rt_priority} not granted ({e}): normal priority")
-            return
-        self._old_sched = old
-        self._event(f"SCHED_FIFO priority {self.rt_priority}")
+        self._grant = request_realtime(self.rt_priority)
+        for note in self._grant.notes:
+            self._event(note)
 
     def _close(self) -> None:
-        if self._old_sched is not None:
-            import os
-
-            try:
-                os.sched_setscheduler(0, *self._old_sched)
-            except OSError:
-                pass
-            self._old_sched = None
+        if self._grant is not None:
+            self._grant.restore()
+            self._grant = None
         if not self._closed:
             self._closed = True
             self._pending = False

@@ -17,6 +17,7 @@ import struct
 
 import numpy as np
 
+from ...errors import ConfigError
 from .wire import (
     FIXED64,
     LENGTH,
@@ -129,10 +130,10 @@ def check_version(version: str) -> str:
     """Return ``version`` if this codec speaks it.
 
     Raises:
-        ValueError: Unknown version.
+        ConfigError: Unknown version.
     """
     if version not in VERSIONS:
-        raise ValueError(f"FRI version {version!r} not supported; allowed: {', '.join(VERSIONS)}")
+        raise ConfigError(f"FRI version {version!r} not supported; allowed: {', '.join(VERSIONS)}")
     return version
 
 
@@ -809,7 +810,9 @@ class CommandEncoder:
         jv_len = self._jv.size
         cd_len = 2 + jv_len
         if cd_len >= 0x80:
-            raise ValueError(f"{n_joints} joints do not fit the one-byte length template")
+            raise ConfigError(
+                f"{n_joints} joints do not fit the one-byte length template (at most 13)"
+            )
         self._body = bytearray(bytes((0x12, cd_len, 0x0A, jv_len)) + bytes(jv_len))
         self._args = [0x09, 0.0] * n_joints
         self._id = field_varint(1, COMMAND_ID)

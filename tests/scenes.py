@@ -1,0 +1,110 @@
+"""Helpers for the tests: random feasible cutting scenes and short constraint sets.
+
+A *scene* is a robot configuration plus a plan whose fixtures the blade satisfies at that
+configuration: the plan frame is built around the blade, with random offsets inside every
+tolerance, so that property tests can start from random feasible states anywhere in the
+workspace.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from usoctl.model.kinematics import RobotModel
+from usoctl.motion import cutting_orientation
+from usoctl.plan import Plan
+from usoctl.transforms import rotation_exp
+
+
+def _random_unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def random_configuration(
+    robot: RobotModel, rng: np.random.Generator, spread: float = 0.6
+) -> np.ndarray:
+    """A configuration near the home pose (within ``spread`` [rad] per joint and the limits)."""
+    home = robot.cell.home if robot.cell is not None else np.zeros(robot.nq)
+    q = home + rng.uniform(-spread, spread, size=robot.nq)
+    margin = np.deg2rad(5.0)
+    return np.clip(q, robot.q_lower + margin, robot.q_upper - margin)
+
+
+def plan_around_blade(
+    plan: Plan, robot: RobotModel, q: np.ndarray, rng: np.random.Generator
+) -> Plan:
+    """A copy of ``plan`` moved so that the blade at ``q`` is strictly inside its fixtures.
+
+    The blade's cutting orientation is perturbed by less than a quarter of the orientation
+    tolerance, the tip is placed at a random point along the line (away from the ends), within
+    0.4 of the lateral tolerance, between 80 % of the target depth below and 5 mm above the
+    surface.
+    """
+    tip = robot.tip_pose(q)
+    tol = plan.tolerances
+    tilt = rotation_exp(_random_unit(rng) * rng.uniform(0.0, 0.25) * tol.orientation)
+    # The cutting orientation of a plan frame P is P.R @ C with C fixed; invert it.
+    base = cutting_orientation(np.eye(4))
+    rotation = tip[:3, :3] @ tilt @ base.T  # plan frame axes in the base frame
+    w = robot.tool.blade_width / 2
+    x0 = rng.uniform(w + tol.lateral, plan.length - w - tol.lateral)
+    y0 = rng.uniform(-0.4, 0.4) * tol.lateral
+    z0 = rng.uniform(-0.8 * plan.target_depth, 0.005)
+    origin = tip[:3, 3] - rotation @ np.array([x0, y0, z0])
+    return dataclasses.replace(
+        plan,
+        entry=origin,
+        end=origin + plan.length * rotation[:, 0],
+        normal=rotation[:, 2].copy(),
+    )
+
+
+def random_target(
+    pose: np.ndarray, rng: np.random.Generator, reach: float = 0.02, angle: float = 0.3
+) -> np.ndarray:
+    """A tip pose target up to ``reach`` [m] and ``angle`` [rad] away from ``pose``."""
+    target = pose.copy()
+    target[:3, 3] += _random_unit(rng) * rng.uniform(0.0, reach)
+    target[:3, :3] = pose[:3, :3] @ rotation_exp(_random_unit(rng) * rng.uniform(0.0, angle))
+    return target
+
+
+def write_short_constraint_set(
+    path,
+    length_mm: float = 10.0,
+    depth_mm: float = 1.0,
+    per_pass_mm: float | None = None,
+    cutting_mm_s: float = 5.0,
+) -> None:
+    """Write a quick variant of the default constraint set (for tests: seconds, not minutes).
+
+    Args:
+        path: Output TOML path.
+        length_mm: Line length [mm] (along the default line's direction).
+        depth_mm: Target depth [mm].
+        per_pass_mm: Depth per pass [mm] (default: ``depth_mm``, one pass).
+        cutting_mm_s: Cutting speed [mm/s].
+    """
+    from pathlib import Path
+
+    from usoctl.resources import default_constraint_set
+
+    text = default_constraint_set().read_text()
+    replacements = {
+        "end_mm = [550.0, 50.0, 150.0]": f"end_mm = [550.0, {-50.0 + length_mm}, 150.0]",
+        "target_mm = 4.0": f"target_mm = {depth_mm}",
+        "per_pass_mm = 4.0": f"per_pass_mm = {per_pass_mm or depth_mm}",
+        "cutting_mm_s = 3.0": f"cutting_mm_s = {cutting_mm_s}",
+        "insertion_mm_s = 1.0": "insertion_mm_s = 2.0",
+        "approach_mm_s = 20.0": "approach_mm_s = 50.0",
+        "max_acceleration_mm_s2 = 50.0": "max_acceleration_mm_s2 = 200.0",
+        "max_jerk_mm_s3 = 500.0": "max_jerk_mm_s3 = 5000.0",
+    }
+    for old, new in replacements.items():
+        if old not in text:
+            raise ValueError(f"the default constraint set no longer contains {old!r}")
+        text = text.replace(old, new)
+    Path(path).write_text(text)

@@ -1,0 +1,263 @@
+"""The package's folders are its architecture: imports flow one way, and there is no cycle.
+
+The imports of every module of ``usoctl`` (module level, inside functions and under
+``TYPE_CHECKING`` alike) are read with :mod:`ast`, resolved to modules of the package, and held
+against the intended direction::
+
+    cli -> runtime -> control -> virtual fixtures / model -> base
+    runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+
+Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
+model or a kinematics library (only the blade state). The last tests plant a bad import and a
+cycle in the real graph and check that both are caught.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+import usoctl
+
+PACKAGE_DIR = Path(usoctl.__file__).resolve().parent
+
+#: Module prefixes -> layer, most specific first.
+LAYER_OF_PREFIX = (
+    ("usoctl.__main__", "cli"),
+    ("usoctl.cli", "cli"),
+    ("usoctl.runtime", "runtime"),
+    ("usoctl.control.virtual_fixtures", "fixtures"),
+    ("usoctl.control", "control"),
+    ("usoctl.plan", "procedure"),
+    ("usoctl.motion", "procedure"),
+    ("usoctl.drivers", "drivers"),
+    ("usoctl.sim", "sim"),
+    ("usoctl.analysis", "analysis"),
+    ("usoctl.calibration", "calibration"),
+    ("usoctl.model", "model"),
+    ("usoctl", "base"),
+)
+
+#: Which layers a layer may import (itself included).
+ALLOWED = {
+    "cli": {
+        "cli",
+        "runtime",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "sim",
+        "analysis",
+        "calibration",
+        "model",
+        "base",
+    },
+    "runtime": {
+        "runtime",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "analysis",
+        "model",
+        "base",
+    },
+    "control": {"control", "fixtures", "model", "base"},
+    "fixtures": {"fixtures", "model", "base"},
+    "procedure": {"procedure", "model", "base"},
+    "drivers": {"drivers", "model", "base"},
+    "sim": {"sim", "drivers", "model", "base"},
+    "analysis": {"analysis", "base"},
+    "calibration": {"calibration", "procedure", "model", "base"},
+    "model": {"model", "base"},
+    "base": {"base"},
+}
+
+#: Of the model, the fixtures may import the blade state only (no kinematics library).
+FIXTURES_MAY_IMPORT_FROM_MODEL = {"usoctl.model.blade"}
+
+#: Third-party libraries a layer must not import.
+FORBIDDEN_LIBRARIES = {
+    "fixtures": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "analysis": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "drivers": {"mink", "daqp", "qpsolvers", "ruckig"},
+    "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
+    "model": {"mink", "daqp", "qpsolvers", "ruckig"},
+    "base": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+}
+
+#: The only modules directly in ``usoctl/``: shared basics and the procedure.
+TOP_LEVEL_MODULES = {
+    "__init__",
+    "__main__",
+    "errors",
+    "config",
+    "resources",
+    "transforms",
+    "realtime",
+    "plan",
+    "motion",
+}
+
+
+def layer_of(module: str) -> str:
+    for prefix, layer in LAYER_OF_PREFIX:
+        if module == prefix or module.startswith(prefix + "."):
+            return layer
+    raise AssertionError(f"{module} is in no layer")
+
+
+def package_modules(root: Path = PACKAGE_DIR) -> dict[str, Path]:
+    """Dotted module name -> file, for every module of the package."""
+    modules = {}
+    for path in sorted(root.rglob("*.py")):
+        parts = list(path.relative_to(root.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        modules[".".join(parts)] = path
+    return modules
+
+
+def _resolve(importer: str, is_package: bool, node: ast.ImportFrom) -> str:
+    if node.level == 0:
+        return node.module or ""
+    base = importer.split(".")
+    if not is_package:
+        base = base[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def imports_of(module: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """Every module this one imports: package modules by name, other libraries by top name."""
+    tree = ast.parse(path.read_text(), str(path))
+    is_package = path.name == "__init__.py"
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                name = alias.name
+                found.add(name if name.startswith("usoctl") else name.split(".")[0])
+        elif isinstance(node, ast.ImportFrom):
+            target = _resolve(module, is_package, node)
+            if not target.startswith("usoctl"):
+                found.add(target.split(".")[0])
+                continue
+            names = [f"{target}.{a.name}" for a in node.names]
+            submodules = [n for n in names if n in modules]
+            found.update(submodules or [target])
+            if len(submodules) < len(names):
+                found.add(target)
+    found.discard(module)
+    return found
+
+
+def import_graph() -> dict[str, set[str]]:
+    modules = package_modules()
+    return {m: imports_of(m, p, modules) for m, p in modules.items()}
+
+
+def violations(graph: dict[str, set[str]]) -> list[str]:
+    """Every import against the intended direction, as 'importer -> imported: why'."""
+    out = []
+    for importer, imported in sorted(graph.items()):
+        layer = layer_of(importer)
+        for target in sorted(imported):
+            if target.startswith("usoctl"):
+                other = layer_of(target)
+                if other not in ALLOWED[layer]:
+                    out.append(f"{importer} -> {target}: {layer} may not import {other}")
+                elif (
+                    layer == "fixtures"
+                    and other == "model"
+                    and target not in FIXTURES_MAY_IMPORT_FROM_MODEL
+                ):
+                    out.append(f"{importer} -> {target}: fixtures only use the blade state")
+            elif target in FORBIDDEN_LIBRARIES.get(layer, ()):
+                out.append(f"{importer} -> {target}: {layer} may not use {target}")
+    return out
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Import cycles among the package's modules (each as a closed path), by depth-first search."""
+    found: list[list[str]] = []
+    state: dict[str, int] = {}  # 1 on the stack, 2 done
+    stack: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if nxt not in graph:
+                continue
+            if state.get(nxt) == 1:
+                found.append([*stack[stack.index(nxt) :], nxt])
+            elif nxt not in state:
+                visit(nxt)
+        stack.pop()
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node)
+    return found
+
+
+@pytest.fixture(scope="module")
+def graph() -> dict[str, set[str]]:
+    return import_graph()
+
+
+def test_every_module_lives_in_the_folder_of_its_layer():
+    top = {p.stem for p in PACKAGE_DIR.glob("*.py")}
+    assert top == TOP_LEVEL_MODULES, (
+        f"modules directly in usoctl/: {sorted(top - TOP_LEVEL_MODULES)} belong in a layer's "
+        "folder (model, control, runtime, drivers, sim, analysis, calibration, cli)"
+    )
+    for module in package_modules():
+        layer_of(module)  # every module is in a layer
+
+
+def test_imports_follow_the_layers(graph):
+    assert violations(graph) == []
+
+
+def test_no_import_cycle(graph):
+    assert cycles(graph) == []
+
+
+def test_a_planted_bad_import_is_caught(graph):
+    planted = {m: set(t) for m, t in graph.items()}
+    planted["usoctl.control.virtual_fixtures.floor"].add("usoctl.plan")
+    planted["usoctl.control.virtual_fixtures.floor"].add("usoctl.model.kinematics")
+    planted["usoctl.control.virtual_fixtures.floor"].add("pinocchio")
+    planted["usoctl.drivers.kinematic"].add("usoctl.control.controller")
+    planted["usoctl.analysis.metrics"].add("usoctl.runtime.cut")
+    assert violations(planted) == [
+        "usoctl.analysis.metrics -> usoctl.runtime.cut: analysis may not import runtime",
+        "usoctl.control.virtual_fixtures.floor -> pinocchio: fixtures may not use pinocchio",
+        "usoctl.control.virtual_fixtures.floor -> usoctl.model.kinematics: fixtures only use "
+        "the blade state",
+        "usoctl.control.virtual_fixtures.floor -> usoctl.plan: fixtures may not import procedure",
+        "usoctl.drivers.kinematic -> usoctl.control.controller: drivers may not import control",
+    ]
+
+
+def test_a_planted_cycle_is_caught(graph):
+    planted = {m: set(t) for m, t in graph.items()}
+    planted["usoctl.model.blade"].add("usoctl.model.kinematics")  # kinematics imports blade
+    found = cycles(planted)
+    assert [set(c) for c in found] == [{"usoctl.model.blade", "usoctl.model.kinematics"}]
+    assert found[0][0] == found[0][-1]  # a closed path
+
+
+def test_relative_imports_resolve_to_modules(graph):
+    # A few known edges, so that a resolver bug cannot make the checks above vacuous.
+    assert "usoctl.model.blade" in graph["usoctl.control.virtual_fixtures.points"]
+    assert "usoctl.control.backends.base" in graph["usoctl.control.backends.daqp_backend"]
+    assert "usoctl.runtime.supervisor" in graph["usoctl.runtime.loop"]
+    assert "usoctl.analysis.plots" in graph["usoctl.cli.analyze"]
+    assert "pinocchio" in graph["usoctl.model.kinematics"]

@@ -1,0 +1,236 @@
+"""The cell calibration file (TOML, mm): where the tracker, the marker and the tip are.
+
+Format (all translations in [mm]; ``A_in_B`` is the pose of frame A in frame B, the paper's
+:math:`{}^B T_A`)::
+
+    [calibration]
+    created = "2026-12-14T10:00:00Z"          # optional string (ISO 8601)
+    tracker_in_base = [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]   # 4x4, required
+    marker_in_flange = [[...], ...]           # optional 4x4
+    tip_in_marker_mm = [0.0, 0.0, 0.0]        # optional tip offset in the marker frame
+
+    [calibration.residuals]                   # optional: numbers, e.g. hand_eye_rms_trans_mm
+    [calibration.inputs]                      # optional: input file name -> "sha256:..."
+
+Every 4x4 must be a rigid transform: last row ``0 0 0 1`` and a proper rotation
+(:math:`\\|R^T R - I\\|_\\infty \\le 10^{-6}`, :math:`\\det R = +1 \\pm 10^{-6}`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import Table, load_toml
+from ..errors import ConfigError
+
+ROTATION_TOL = 1e-6
+"""Allowed deviation of a stored rotation from orthonormality and of det R from +1."""
+
+
+@dataclass(frozen=True)
+class CellCalibration:
+    """The calibrated geometry of the cell.
+
+    Attributes:
+        tracker_in_base: (4, 4) pose of the optical tracker in the robot base [mm].
+        marker_in_flange: (4, 4) pose of the tracked marker in the flange [mm], or ``None``.
+        tip_in_marker_mm: (3,) tip (osteotome or digitizer) in the marker frame [mm], or
+            ``None``.
+        source: File the calibration was read from (``""`` when built in memory).
+        created: Creation time (ISO 8601 string) or ``None``.
+        residuals: Named residual numbers (e.g. ``hand_eye_rms_trans_mm``) [unit in the name].
+        inputs: Input file name -> ``"sha256:<hex>"`` hash of the data the result came from.
+    """
+
+    tracker_in_base: np.ndarray
+    marker_in_flange: np.ndarray | None
+    tip_in_marker_mm: np.ndarray | None
+    source: str = ""
+    created: str | None = None
+    residuals: dict[str, float] = field(default_factory=dict)
+    inputs: dict[str, str] = field(default_factory=dict)
+
+    def base_in_tracker(self) -> np.ndarray:
+        """(4, 4) inverse of :attr:`tracker_in_base` [mm]."""
+        return _inverse(self.tracker_in_base)
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    inv = np.eye(4)
+    inv[:3, :3] = T[:3, :3].T
+    inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return inv
+
+
+def check_rigid(T: Any, what: str) -> np.ndarray:
+    """Return ``T`` as a (4, 4) float array if it is a rigid transform.
+
+    Args:
+        T: Candidate matrix (nested lists or array).
+        what: Name used in the error message.
+
+    Raises:
+        ConfigError: describing the defect (shape, last row, rotation); a ``ValueError``.
+    """
+    arr = np.asarray(T, dtype=float)
+    if arr.shape != (4, 4):
+        raise ConfigError(f"{what}: expected a 4x4 matrix, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{what}: has non-finite entries")
+    if np.max(np.abs(arr[3] - [0.0, 0.0, 0.0, 1.0])) > ROTATION_TOL:
+        raise ConfigError(f"{what}: last row is {arr[3].tolist()}, must be [0, 0, 0, 1]")
+    R = arr[:3, :3]
+    ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+        raise ConfigError(
+            f"{what}: rotation part is not a proper rotation (max |R^T R - I| = {ortho:.3g}, "
+            f"det R = {det:.9g}); allowed: orthonormal within {ROTATION_TOL:g} and det +1"
+        )
+    return arr
+
+
+def _matrix(t: Table, key: str, required: bool) -> np.ndarray | None:
+    if not t.has(key):
+        if required:
+            raise t.error(key, "missing required key (a 4x4 matrix, translation in mm)")
+        t.allow(key)
+        return None
+    raw = t.value(key)
+    if (
+        not isinstance(raw, list)
+        or len(raw) != 4
+        or any(not isinstance(row, list) or len(row) != 4 for row in raw)
+        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for row in raw for v in row)
+    ):
+        raise t.error(key, f"expected a 4x4 list of numbers (mm), got {raw!r}")
+    try:
+        return check_rigid(raw, key)
+    except ValueError as e:
+        raise t.error(key, str(e)) from e
+
+
+def load_cell_calibration(path: str | Path) -> CellCalibration:
+    """Read and validate a cell calibration file.
+
+    Args:
+        path: TOML file in the format of this module.
+
+    Returns:
+        The calibration, translations in [mm].
+
+    Raises:
+        ConfigError: naming the file, the key, the value and what is allowed.
+    """
+    path = Path(path)
+    root = Table(load_toml(path), str(path))
+    cal = root.table("calibration")
+    created = cal.string("created") if cal.has("created") else None
+    if not cal.has("created"):
+        cal.allow("created")
+    tracker_in_base = _matrix(cal, "tracker_in_base", required=True)
+    marker_in_flange = _matrix(cal, "marker_in_flange", required=False)
+    tip = cal.vector("tip_in_marker_mm", 3) if cal.has("tip_in_marker_mm") else None
+    if tip is None:
+        cal.allow("tip_in_marker_mm")
+    residuals: dict[str, float] = {}
+    if cal.has("residuals"):
+        res = cal.table("residuals")
+        for key in list(res.data):
+            residuals[key] = res.number(key, ge=0.0)
+        res.finish()
+    else:
+        cal.allow("residuals")
+    inputs: dict[str, str] = {}
+    if cal.has("inputs"):
+        inp = cal.table("inputs")
+        for key in list(inp.data):
+            inputs[key] = inp.string(key)
+        inp.finish()
+    else:
+        cal.allow("inputs")
+    cal.finish()
+    root.finish()
+    assert tracker_in_base is not None
+    return CellCalibration(
+        tracker_in_base=tracker_in_base,
+        marker_in_flange=marker_in_flange,
+        tip_in_marker_mm=tip,
+        source=str(path),
+        created=created,
+        residuals=residuals,
+        inputs=inputs,
+    )
+
+
+def _num(x: float) -> str:
+    """A TOML float that reads back bit-exactly."""
+    x = float(x)
+    if not math.isfinite(x):
+        raise ConfigError(f"cannot write non-finite value {x!r}")
+    if x == 0.0:
+        return "0.0"
+    return repr(x)
+
+
+def _toml_string(s: str) -> str:
+    escaped = s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+    return f'"{escaped}"'
+
+
+def _toml_key(k: str) -> str:
+    if k and all(c.isalnum() or c in "_-" for c in k):
+        return k
+    return _toml_string(k)
+
+
+def _matrix_text(T: np.ndarray) -> str:
+    rows = ",\n    ".join("[" + ", ".join(_num(v) for v in row) + "]" for row in T)
+    return "[\n    " + rows + ",\n]"
+
+
+def cell_calibration_text(cal: CellCalibration) -> str:
+    """The TOML text of a calibration (hand-written; no TOML writer dependency)."""
+    lines = [
+        "# Cell calibration written by usoctl (translations in mm).",
+        "# A_in_B is the pose of frame A in frame B.",
+        "",
+        "[calibration]",
+    ]
+    if cal.created is not None:
+        lines.append(f"created = {_toml_string(cal.created)}")
+    lines.append(
+        f"tracker_in_base = {_matrix_text(check_rigid(cal.tracker_in_base, 'tracker_in_base'))}"
+    )
+    if cal.marker_in_flange is not None:
+        T = check_rigid(cal.marker_in_flange, "marker_in_flange")
+        lines.append(f"marker_in_flange = {_matrix_text(T)}")
+    if cal.tip_in_marker_mm is not None:
+        tip = np.asarray(cal.tip_in_marker_mm, dtype=float).reshape(3)
+        lines.append("tip_in_marker_mm = [" + ", ".join(_num(v) for v in tip) + "]")
+    if cal.residuals:
+        lines += ["", "[calibration.residuals]"]
+        lines += [f"{_toml_key(k)} = {_num(v)}" for k, v in sorted(cal.residuals.items())]
+    if cal.inputs:
+        lines += ["", "[calibration.inputs]"]
+        lines += [f"{_toml_key(k)} = {_toml_string(v)}" for k, v in sorted(cal.inputs.items())]
+    return "\n".join(lines) + "\n"
+
+
+def save_cell_calibration(cal: CellCalibration, path: str | Path) -> None:
+    """Write a calibration as TOML (floats written with ``repr``, so they read back exactly).
+
+    Raises:
+        ConfigError: if a transform is not rigid or a value is not finite.
+    """
+    path = Path(path)
+    try:
+        text = cell_calibration_text(cal)
+    except ValueError as e:
+        raise ConfigError(f"cannot write calibration: {e}", path=str(path)) from e
+    path.write_text(text, encoding="utf-8")

@@ -1,0 +1,50 @@
+"""The ``usoctl`` command: one thin module per subcommand, parsing arguments and calling the
+package.
+
+- ``run`` (:mod:`.run`): cut a planned osteotomy (simulated robot or FRI).
+- ``check`` (:mod:`.check`): the checks before a cut, without moving the robot.
+- ``analyze`` (:mod:`.analyze`): the paper's metrics of tracked trials.
+- ``calibrate``, ``register`` (:mod:`.calibrate`): cell calibration.
+- ``sim-robot`` (:mod:`.sim_robot`): the simulated KUKA controller.
+
+Exit codes (:mod:`.common`): 0 success, 1 the supervisor stopped the run, 2 bad input or a
+refusal before the first command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import UsoctlError
+from . import analyze, calibrate, check, run, sim_robot
+from .common import EXIT_FAULT, EXIT_OK, EXIT_USAGE
+
+__all__ = ["EXIT_FAULT", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``usoctl`` argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="usoctl",
+        description="Control software of a robotic ultrasonic osteotomy cell (KUKA LBR Med 14).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for module in (run, check, analyze, calibrate, sim_robot):
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``usoctl`` with ``argv`` (default: the process arguments); return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UsoctlError as e:
+        print(f"usoctl {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

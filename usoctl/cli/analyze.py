@@ -1,0 +1,260 @@
+"""``usoctl analyze``: the paper's metrics, plots and a Table-I style report for tracked trials.
+
+Usage::
+
+    usoctl analyze FILE... [--constraints FILE | --start X,Y,Z --end X,Y,Z --normal NX,NY,NZ]
+                   [--target-depth MM] [--bin-mm MM] [--calibration FILE] [--tool NAME]
+                   [--frame-rate HZ] [--group] [--json] [--plot DIR] [--tolerance-mm MM]
+
+Each FILE is a plain ``t,x,y,z`` CSV (base frame, [s], [mm]), an NDI Track/ToolBox CSV export or
+a PLUS sequence metafile (see :mod:`usoctl.analysis.track_files`); tracker-frame formats need
+``--calibration``. The metric definitions are in :mod:`usoctl.analysis.metrics`.
+
+Exit codes: 0 success, 1 bad input file (data, calibration or constraint set), 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..analysis import metrics as mt
+from ..analysis import plots
+from ..analysis.track_files import Track, read_track
+from ..errors import UsageError, UsoctlError
+from .common import EXIT_USAGE, positive_float
+
+MM_PER_M = 1000.0
+
+
+@dataclass(frozen=True)
+class PlanMM:
+    """The plan as :func:`usoctl.analysis.metrics.compute_metrics` needs it (all [mm]).
+
+    Attributes:
+        frame_mm: (4, 4) plan frame in the base frame, translation [mm].
+        length_mm: Line length L [mm].
+        target_depth_mm: Target depth D [mm].
+        tolerance_mm: Corridor half-width for the top view [mm], or None.
+        floor_mm: Floor fixture depth for the side view [mm], or None.
+        source: Where the plan came from.
+    """
+
+    frame_mm: np.ndarray
+    length_mm: float
+    target_depth_mm: float
+    tolerance_mm: float | None
+    floor_mm: float | None
+    source: str
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One analysed file."""
+
+    name: str
+    track: Track
+    tip_mm: np.ndarray
+    metrics: mt.CutMetrics
+
+
+def _vec3(text: str) -> np.ndarray:
+    parts = text.split(",")
+    try:
+        v = np.array([float(p) for p in parts])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected three numbers X,Y,Z") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected three finite numbers X,Y,Z")
+    return v
+
+
+def register(subparsers) -> None:
+    """Add the ``analyze`` subcommand to an ``argparse`` subparsers object."""
+    p = subparsers.add_parser(
+        "analyze",
+        help="metrics, plots and a Table-I report of tracked osteotomy trials",
+        description=(
+            "Compute the paper's metrics (lateral RMSE, length, time, depth profile) of tracked "
+            "trials: plain CSV t,x,y,z [s, mm, base frame], NDI Track/ToolBox CSV, PLUS .mha/.mhd."
+        ),
+    )
+    p.add_argument("files", nargs="+", metavar="FILE", help="tracked trial(s)")
+    plan = p.add_argument_group("plan (either --constraints or --start/--end/--normal)")
+    plan.add_argument("--constraints", metavar="FILE", help="constraint set (TOML) of the cut")
+    plan.add_argument("--start", type=_vec3, metavar="X,Y,Z", help="line start, base [mm]")
+    plan.add_argument("--end", type=_vec3, metavar="X,Y,Z", help="line end, base [mm]")
+    plan.add_argument("--normal", type=_vec3, metavar="NX,NY,NZ", help="outward normal")
+    plan.add_argument(
+        "--target-depth",
+        type=positive_float,
+        metavar="MM",
+        help="target depth D [mm] (required with --start; overrides the constraint set's)",
+    )
+    p.add_argument(
+        "--bin-mm", type=positive_float, default=1.0, metavar="MM", help="depth bin [mm] (1)"
+    )
+    p.add_argument("--calibration", metavar="FILE", help="cell calibration (tracker formats)")
+    p.add_argument("--tool", metavar="NAME", help="tool to use: part of its label")
+    p.add_argument(
+        "--frame-rate",
+        type=positive_float,
+        default=60.0,
+        metavar="HZ",
+        help="frame rate of NDI exports without a time column [Hz] (60)",
+    )
+    p.add_argument(
+        "--group",
+        action="store_true",
+        help="group trials by file-name prefix before the first '_' (M1_3.csv -> M1)",
+    )
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument(
+        "--tolerance-mm",
+        type=positive_float,
+        metavar="MM",
+        help="tolerance band of the top view [mm] (default: the constraint set's lateral_mm)",
+    )
+    p.set_defaults(func=run_analyze)
+
+
+def _plan_from_args(args) -> PlanMM:
+    line_args = (args.start, args.end, args.normal)
+    if args.constraints is not None:
+        if any(a is not None for a in line_args):
+            raise UsageError("give either --constraints or --start/--end/--normal, not both")
+        from ..plan import load_plan
+
+        plan = load_plan(args.constraints)
+        depth = args.target_depth if args.target_depth is not None else plan.target_depth * MM_PER_M
+        frame = np.array(plan.plan_frame, dtype=float)
+        frame[:3, 3] *= MM_PER_M
+        tol = args.tolerance_mm
+        if tol is None:
+            tol = plan.tolerances.lateral * MM_PER_M
+        floor = depth + plan.tolerances.floor_margin * MM_PER_M
+        return PlanMM(frame, plan.length * MM_PER_M, depth, tol, floor, str(args.constraints))
+    if any(a is None for a in (*line_args, args.target_depth)):
+        raise UsageError(
+            "the plan is missing: give --constraints FILE, or all of --start X,Y,Z --end X,Y,Z "
+            "--normal NX,NY,NZ --target-depth MM"
+        )
+    frame, length = mt.plan_frame_from_points(args.start, args.end, args.normal)
+    return PlanMM(frame, length, args.target_depth, args.tolerance_mm, None, "command line")
+
+
+def _calibration(args):
+    if args.calibration is None:
+        return None, None
+    from ..calibration.calibration_file import load_cell_calibration
+
+    cal = load_cell_calibration(args.calibration)
+    return cal.tracker_in_base, cal.tip_in_marker_mm
+
+
+def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
+    track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
+    if track.frame == "tracker" and args.calibration is not None and cal[1] is None:
+        raise UsageError(f"{args.calibration}: no tip_in_marker_mm, needed for {path}")
+    tip = track.tip_in_base(*cal)
+    m = mt.compute_metrics(
+        track.t_s,
+        tip,
+        plan.frame_mm,
+        plan.length_mm,
+        plan.target_depth_mm,
+        bin_mm=args.bin_mm,
+        dropped_rows=track.dropped_rows,
+    )
+    return Trial(Path(path).stem, track, tip, m)
+
+
+def group_name(name: str) -> str:
+    """Group of a trial: its file-name stem up to the first ``_`` (``M1_3`` -> ``M1``)."""
+    return name.split("_", 1)[0]
+
+
+def _groups(trials: list[Trial], by_prefix: bool) -> dict[str, list[mt.CutMetrics]]:
+    groups: dict[str, list[mt.CutMetrics]] = {}
+    for tr in trials:
+        groups.setdefault(group_name(tr.name) if by_prefix else "all", []).append(tr.metrics)
+    return groups
+
+
+def _unique_names(trials: list[Trial]) -> list[Trial]:
+    seen: dict[str, int] = {}
+    out = []
+    for tr in trials:
+        n = seen.get(tr.name, 0)
+        seen[tr.name] = n + 1
+        out.append(tr if n == 0 else Trial(f"{tr.name}#{n + 1}", tr.track, tr.tip_mm, tr.metrics))
+    return out
+
+
+def _write_plots(trials: list[Trial], groups, plan: PlanMM, out_dir: str) -> list[Path]:
+    paths: list[Path] = []
+    for tr in trials:
+        paths += plots.plot_trial(
+            tr.track.t_s,
+            tr.tip_mm,
+            plan.frame_mm,
+            tr.metrics,
+            out_dir,
+            tr.name,
+            plan.tolerance_mm,
+            plan.floor_mm,
+        )
+    if len(trials) > 1:
+        paths.append(plots.plot_groups(groups, Path(out_dir) / "groups.png"))
+    return paths
+
+
+def _trial_dict(tr: Trial) -> dict:
+    return {"name": tr.name, "source": tr.track.source, **tr.metrics.to_dict()}
+
+
+def _output(trials: list[Trial], groups, args) -> str:
+    if args.json:
+        if len(trials) == 1:
+            return json.dumps(_trial_dict(trials[0]), indent=2)
+        return json.dumps(
+            {
+                "trials": [_trial_dict(tr) for tr in trials],
+                "groups": {g: mt.summarize(ms) for g, ms in groups.items()},
+            },
+            indent=2,
+        )
+    rows = [(tr.name, tr.metrics) for tr in trials]
+    text = mt.format_table(rows, groups if len(trials) > 1 else None, markdown=True)
+    sources = "\n".join(f"- {tr.name}: {tr.track.source}" for tr in trials)
+    return text + "\n" + sources
+
+
+def run_analyze(args) -> int:
+    """Run ``usoctl analyze``; print the table or JSON to stdout, errors to stderr.
+
+    Returns:
+        0 on success, 1 for a bad input file, 2 for bad arguments.
+    """
+    try:
+        plan = _plan_from_args(args)
+        cal = _calibration(args)
+        trials = _unique_names([_analyse_file(f, args, plan, cal) for f in args.files])
+        groups = _groups(trials, args.group)
+        print(_output(trials, groups, args))
+        if args.plot:
+            for p in _write_plots(trials, groups, plan, args.plot):
+                print(f"wrote {p}", file=sys.stderr)
+    except UsageError as e:
+        print(f"usoctl analyze: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except UsoctlError as e:
+        print(f"usoctl analyze: error: {e}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,210 @@
+"""``usoctl run``: cut a planned osteotomy on the simulated robot (or a KUKA over FRI)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UsageError
+from ..motion import Phase
+from .common import EXIT_FAULT, EXIT_OK
+
+#: Allowed control periods [ms].
+TICK_MS_RANGE = (0.1, 20.0)
+
+
+def register(subparsers) -> None:
+    """Add the ``run`` subcommand."""
+    from ..control.backends import BACKENDS
+    from ..runtime.cut import ROBOTS
+
+    p = subparsers.add_parser(
+        "run",
+        help="cut a planned osteotomy on the simulated robot",
+        description="Run the whole cut (approach, insert/cut/retract passes) on a simulated "
+        "LBR Med 14 and print a summary with the paper's metrics.",
+    )
+    p.add_argument("constraints", nargs="?", help="constraint set (TOML); default: the shipped one")
+    p.add_argument("--depth", type=float, metavar="MM", help="override the target depth [mm]")
+    p.add_argument("--speed", type=float, metavar="MM_S", help="override the cutting speed [mm/s]")
+    p.add_argument(
+        "--pass-depth", type=float, metavar="MM", help="override the depth per pass [mm]"
+    )
+    p.add_argument(
+        "--robot",
+        choices=ROBOTS,
+        default="kinematic",
+        help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
+        "(a real one or `usoctl sim-robot`; --tick-ms must equal its send period)",
+    )
+    add_fri_arguments(p)
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="daqp",
+        help="QP backend: DAQP called directly (default), mink (reference, slower), or any "
+        "installed qpsolvers solver (--solver)",
+    )
+    p.add_argument(
+        "--solver",
+        metavar="NAME",
+        help="the qpsolvers solver of --backend qpsolvers (default osqp)",
+    )
+    p.add_argument("--tick-ms", type=float, default=1.0, help="control period [ms] (default 1)")
+    p.add_argument("--realtime", action="store_true", help="pace ticks to the wall clock")
+    p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
+    p.add_argument(
+        "--calibration",
+        metavar="CELL",
+        help="cell calibration file (usoctl calibrate): its marker_in_flange and tip_in_marker "
+        "replace the tool file's tip position",
+    )
+    p.add_argument(
+        "--log", metavar="PATH", help="run folder for the tick log (default: runs/<time>)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument(
+        "--plot",
+        nargs="?",
+        const="",
+        metavar="DIR",
+        help="write side/top view PNGs to DIR (default: the run folder)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=cmd_run)
+
+
+def add_fri_arguments(p: argparse.ArgumentParser) -> None:
+    """The FRI connection options (``run`` and ``check``)."""
+    p.add_argument("--port", type=int, default=30200, help="FRI: local UDP port (default 30200)")
+    p.add_argument("--fri-host", default="0.0.0.0", help="FRI: local address to bind")
+    p.add_argument("--fri-version", choices=["1.15", "2.5"], default="2.5", help="FRI version")
+
+
+def progress_bar(t: float, duration: float, phase: Phase) -> None:
+    """Progress on stderr: a bar, program time and phase."""
+    width = 30
+    done = int(width * min(t / duration, 1.0)) if duration > 0 else width
+    sys.stderr.write(
+        f"\r[{'#' * done}{'.' * (width - done)}] {t:7.1f}/{duration:.1f} s  {phase.name.lower():8s}"
+    )
+    sys.stderr.flush()
+
+
+def load_setup(args):
+    """The plan (with the command line's overrides) and the cut built from it."""
+    from ..model.cell import load_cell
+    from ..plan import load_plan
+    from ..runtime.cut import build_cut
+
+    low, high = TICK_MS_RANGE
+    if not low <= args.tick_ms <= high:
+        raise UsageError(f"--tick-ms {args.tick_ms!r} not allowed; allowed: {low:g} to {high:g} ms")
+    tool = calibrated_tool(args.calibration, args.cell) if args.calibration else None
+    plan = load_plan(args.constraints, tool=tool)
+    if args.depth is not None or args.speed is not None or args.pass_depth is not None:
+        plan = plan.with_overrides(
+            target_depth_mm=args.depth,
+            cutting_speed_mm_s=args.speed,
+            pass_depth_mm=args.pass_depth,
+            tool=plan.tool,
+        )
+    cell = load_cell(args.cell)
+    backend = getattr(args, "backend", "daqp")
+    solver = getattr(args, "solver", None)
+    return build_cut(plan, cell, args.tick_ms * 1e-3, backend=backend, solver=solver)
+
+
+def cmd_run(args) -> int:
+    from ..runtime.cut import make_driver, run_cut
+    from ..runtime.runlog import new_run_folder
+
+    setup = load_setup(args)
+    driver = make_driver(
+        args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
+    )
+    folder = Path(args.log) if args.log else new_run_folder()
+    progress = None if (args.quiet or args.json) else progress_bar
+    result, summary = run_cut(setup, driver, folder, realtime=args.realtime, progress=progress)
+    if progress is not None:
+        sys.stderr.write("\n")
+    if args.plot is not None:
+        summary["plots"] = [str(p) for p in _plot(setup, folder, Path(args.plot or folder))]
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    return EXIT_OK if result.completed else EXIT_FAULT
+
+
+def calibrated_tool(path: str, cell_path: str | None):
+    """The shipped tool with its tip position from a cell calibration file."""
+    from ..calibration.calibration_file import load_cell_calibration
+    from ..model.cell import load_cell
+    from ..model.tool import load_tool
+
+    cal = load_cell_calibration(path)
+    if cal.marker_in_flange is None or cal.tip_in_marker_mm is None:
+        raise UsageError(
+            f"{path}: --calibration needs both marker_in_flange and tip_in_marker_mm "
+            "(run usoctl calibrate hand-eye and pivot first)"
+        )
+    tool = load_tool(load_cell(cell_path).tool)
+    tip_in_flange_mm = cal.marker_in_flange @ np.r_[cal.tip_in_marker_mm, 1.0]
+    pose = tool.tip_in_flange.copy()
+    pose[:3, 3] = tip_in_flange_mm[:3] * 1e-3
+    return dataclasses.replace(tool, tip_in_flange=pose, source=f"{tool.source} + {path}")
+
+
+def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
+    from ..analysis.plots import plot_trial
+    from ..runtime.summary import trial_metrics
+
+    t_s, tip_mm, frame_mm, metrics = trial_metrics(setup.plan, folder)
+    return plot_trial(
+        t_s,
+        tip_mm,
+        frame_mm,
+        metrics,
+        out_dir,
+        name="cut",
+        tolerance_mm=setup.plan.tolerances.lateral * 1e3,
+        floor_mm=setup.plan.floor_depth * 1e3,
+    )
+
+
+def format_summary(s: dict) -> str:
+    """The human-readable summary table of a run."""
+
+    def f(v, fmt="{:.4f}"):
+        return "n/a" if v is None else fmt.format(v)
+
+    status = "completed" if s["completed"] else f"STOPPED: {s['fault']}: {s['fault_message']}"
+    plan = s["plan"]
+    rows = [
+        ("status", status),
+        ("plan", f"{plan.get('name', '')}"),
+        ("passes", str(s["passes"])),
+        ("trajectory RMSE", f(s["rmse_mm"]) + " mm"),
+        ("max lateral", f(s["max_lateral_mm"]) + " mm"),
+        ("depth (mean of 1 mm bins)", f(s["depth_mm"]) + " mm"),
+        ("max depth", f(s["max_depth_mm"]) + " mm"),
+        ("floor violation", f(s["floor_violation_mm"]) + " mm"),
+        ("executed length", f(s["length_mm"], "{:.2f}") + " mm"),
+        ("cutting time", f(s["time_s"], "{:.1f}") + " s"),
+        ("ticks", f"{s['ticks']} x {s['tick_ms']:g} ms"),
+        (
+            "tick time median / p99 / max",
+            " / ".join(f(s["tick_us"][k], "{:.0f}") for k in ("median", "p99", "max")) + " us",
+        ),
+        ("deadline misses", str(s["deadline_misses"])),
+        ("steps shortened / held", f"{s['steps_shortened']} / {s['steps_held']}"),
+        ("log", s["log"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

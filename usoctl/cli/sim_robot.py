@@ -1,0 +1,171 @@
+"""``usoctl sim-robot``: the simulated KUKA Sunrise controller speaking FRI over UDP."""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import non_negative_float, positive_float, probability
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"port {port!r} is not a number") from None
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port {p} out of range 1..65535")
+    return host, p
+
+
+def register(subparsers) -> None:
+    """Add the ``sim-robot`` subcommand."""
+    from ..sim.fri_controller import CLOCKS, SEND_PERIODS_MS, SimRobotOptions
+
+    d = SimRobotOptions()
+    p = subparsers.add_parser(
+        "sim-robot",
+        help="simulated KUKA controller speaking FRI (for tests and benches)",
+        description="Play the KUKA Sunrise side of FRI over UDP: monitoring messages every send "
+        "period, the session states, quality from the replies, a plant for the commands.",
+    )
+    p.add_argument(
+        "--client",
+        type=_host_port,
+        default=d.client,
+        metavar="HOST:PORT",
+        help="the FRI client to send to (default 127.0.0.1:30200)",
+    )
+    p.add_argument("--send-period-ms", type=int, choices=SEND_PERIODS_MS, default=d.send_period_ms)
+    p.add_argument("--receive-multiplier", type=int, default=1, choices=range(1, 11), metavar="N")
+    p.add_argument("--fri-version", choices=["1.15", "2.5"], default=d.fri_version)
+    p.add_argument("--plant", choices=["kinematic", "mujoco"], default=d.plant)
+    p.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default=d.clock,
+        help="wall: a message every period of the wall clock (a real controller); virtual: "
+        "wait for each reply, advance one period (tests; needs --receive-multiplier 1)",
+    )
+    p.add_argument(
+        "--virtual-timeout-s",
+        type=positive_float,
+        default=d.virtual_timeout_s,
+        metavar="S",
+        help="virtual clock: a reply not there after S wall seconds is missing (default 2)",
+    )
+    p.add_argument(
+        "--loss",
+        type=probability,
+        default=0.0,
+        metavar="P",
+        help="drop each packet (both directions) with probability P",
+    )
+    p.add_argument(
+        "--duplicate",
+        type=probability,
+        default=0.0,
+        metavar="P",
+        help="send each monitoring message twice with probability P",
+    )
+    p.add_argument(
+        "--delay-ms",
+        type=non_negative_float,
+        default=0.0,
+        metavar="D",
+        help="delay every monitoring message by D ms",
+    )
+    p.add_argument(
+        "--jitter-ms",
+        type=non_negative_float,
+        default=0.0,
+        metavar="J",
+        help="plus a uniform random delay in [0, J] ms (reorders when J > period)",
+    )
+    p.add_argument(
+        "--safety-stop-at",
+        type=non_negative_float,
+        metavar="S",
+        help="switch the safety state to STOP1 S seconds after start",
+    )
+    p.add_argument(
+        "--fallback-at",
+        type=non_negative_float,
+        metavar="S",
+        help="end an active session (-> MONITORING_READY) S seconds after start",
+    )
+    p.add_argument(
+        "--reply-window-ms",
+        type=non_negative_float,
+        metavar="W",
+        help="a reply is on time within W ms of its message (default: one send period "
+        "plus delay and jitter)",
+    )
+    p.add_argument(
+        "--overlay-after-s",
+        type=non_negative_float,
+        default=d.overlay_after_s,
+        metavar="S",
+        help="the application starts the motion overlay S seconds after the session is "
+        f"MONITORING_READY (default {d.overlay_after_s:g})",
+    )
+    p.add_argument("--cell", help="cell file (default: the shipped robots/cell.toml)")
+    p.add_argument(
+        "--duration",
+        type=non_negative_float,
+        metavar="S",
+        help="exit after S seconds (of the virtual clock with --clock virtual)",
+    )
+    p.add_argument(
+        "--client-timeout",
+        type=non_negative_float,
+        default=d.client_timeout_s,
+        metavar="S",
+        help="exit when a client that answered is silent for S seconds (0: never)",
+    )
+    p.add_argument("--bind", default=d.bind, metavar="HOST", help="local address to send from")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run with SCHED_FIFO priority N when the OS grants it (0: do not ask)",
+    )
+    p.add_argument("--stats", metavar="FILE", help="write what the controller saw as JSON at exit")
+    p.add_argument("--verbose", action="store_true", help="print state changes on stderr")
+    p.set_defaults(func=cmd_sim_robot)
+
+
+def cmd_sim_robot(args) -> int:
+    """Run the simulated controller until ``--duration``, the client leaves, or SIGTERM/SIGINT."""
+    from ..sim.fri_controller import SimController, SimRobotOptions
+
+    options = SimRobotOptions(
+        client=args.client,
+        send_period_ms=args.send_period_ms,
+        receive_multiplier=args.receive_multiplier,
+        fri_version=args.fri_version,
+        plant=args.plant,
+        clock=args.clock,
+        virtual_timeout_s=args.virtual_timeout_s,
+        loss=args.loss,
+        duplicate=args.duplicate,
+        delay_ms=args.delay_ms,
+        jitter_ms=args.jitter_ms,
+        safety_stop_at_s=args.safety_stop_at,
+        fallback_at_s=args.fallback_at,
+        reply_window_ms=args.reply_window_ms,
+        overlay_after_s=args.overlay_after_s,
+        cell=args.cell,
+        duration_s=args.duration,
+        client_timeout_s=args.client_timeout,
+        bind=args.bind,
+        seed=args.seed,
+        rt_priority=args.rt_priority,
+        stats=args.stats,
+        verbose=args.verbose,
+    )
+    return SimController(options).run()

@@ -1,0 +1,27 @@
+"""Virtual fixtures: each turns the blade state into QP rows ``G dq <= h`` for the next tick.
+
+Fixtures depend on the blade's pose and Jacobian (:class:`usoctl.model.blade.BladeState`), not
+on the kinematics library that produced them, nor on the file a plan came from: they are built
+from plain numbers (a plan frame, tolerances, blade points) by the runtime
+(:func:`usoctl.runtime.cut.fixtures_for_plan`).
+"""
+
+from .base import LINEARISATION_ALLOWANCE, Constraint, Fixture, tightened
+from .corridor import LineCorridor
+from .floor import DepthFloor
+from .kerf import Kerf
+from .orientation import BladeOrientation
+from .points import CompiledPointFixtures, PointFixture
+
+__all__ = [
+    "LINEARISATION_ALLOWANCE",
+    "BladeOrientation",
+    "CompiledPointFixtures",
+    "Constraint",
+    "DepthFloor",
+    "Fixture",
+    "Kerf",
+    "LineCorridor",
+    "PointFixture",
+    "tightened",
+]

@@ -1,0 +1,104 @@
+r"""Deflection compensation: keep the *true* blade on the line although the joints are elastic.
+
+A real LBR's joints are elastic (harmonic drives): the few newtons of an ultrasonic blade push
+the tip off by a tenth of a millimetre. The robot reports the external joint torques (FRI's
+estimate :math:`\tau_{ext} = \tau_{msr} - \tau_{model}`, which at rest is :math:`-J^T f` for a
+force :math:`f` on the blade). From them, every tick:
+
+1. blade force, least squares through the tip's position Jacobian :math:`J` (3 x n) at the
+   commanded configuration (a damped pseudo-inverse of :math:`J^T`):
+   :math:`\hat f = -(J J^T + \lambda^2 I)^{-1} J \tau_{ext}`;
+2. joint deflections from the *nominal* stiffness :math:`K` (the controller does not know the
+   true one): :math:`\Delta q = K^{-1} J^T \hat f` (= :math:`-K^{-1}\tau_{ext}` projected on
+   the torques a tip force can cause);
+3. tip deflection :math:`\Delta x = J \Delta q` (true tip minus commanded tip, base frame),
+   optionally low-pass filtered (first order, time constant ``filter_time``).
+
+:class:`DeflectionCompensator` writes :math:`\Delta x` into the controller's
+:attr:`~usoctl.control.controller.DiffIKController.deflection`, so the task and the fixtures
+act on the commanded blade shifted by it: the controller moves the command so that the
+estimated true blade stays on the line and above the floor. Install it as
+``loop.compensator`` (off unless installed; the bench cell's ``[compensation] enabled``
+switches it in the bench).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..drivers.base import RobotDriver
+from ..errors import ConfigError
+from ..model.blade import BladeState
+
+
+class DeflectionCompensator:
+    r"""Estimates the true-blade deflection from the external joint torques.
+
+    Args:
+        robot_model: Kinematics (only its ``nq`` is used: the Jacobian comes with the state).
+        nominal_stiffness: (n,) nominal joint stiffness [Nm/rad].
+        dt: Control period [s] (for the filter).
+        filter_time: Low-pass time constant [s]; 0 for none.
+        damping: :math:`\lambda` of the damped pseudo-inverse [m] (regularises J J^T near
+            singular poses; 1e-4 m is far below the LBR's ~1 m lever arms).
+        max_deflection: Clamp of :math:`|\Delta x|` [m] (a bad torque reading cannot move the
+            blade by more than this).
+    """
+
+    def __init__(
+        self,
+        robot_model,
+        nominal_stiffness: np.ndarray,
+        dt: float = 1e-3,
+        filter_time: float = 0.0,
+        damping: float = 1e-4,
+        max_deflection: float = 2e-3,
+    ):
+        n = int(robot_model.nq)
+        k = np.asarray(nominal_stiffness, dtype=float)
+        if k.shape != (n,) or np.any(~np.isfinite(k)) or np.any(k <= 0.0):
+            raise ConfigError(f"nominal stiffness must be ({n},) positive [Nm/rad], got {k!r}")
+        if not dt > 0.0 or filter_time < 0.0:
+            raise ConfigError(f"need dt > 0 s and filter_time >= 0 s, got {dt!r}, {filter_time!r}")
+        self.inv_k = 1.0 / k
+        self.alpha = 1.0 if filter_time == 0.0 else dt / (filter_time + dt)
+        self.damping2 = float(damping) ** 2
+        self.max_deflection = float(max_deflection)
+        self.tau = np.zeros(n)
+        #: Latest blade force estimate (3,) [N], base frame.
+        self.force = np.zeros(3)
+        #: Latest joint deflection estimate (n,) [rad].
+        self.dq = np.zeros(n)
+        #: Latest unfiltered tip deflection (3,) [m].
+        self.raw = np.zeros(3)
+        self._A = np.zeros((3, 3))
+        self.available = True
+
+    def reset(self) -> None:
+        self.force[:] = 0.0
+        self.dq[:] = 0.0
+        self.raw[:] = 0.0
+
+    def estimate(self, state: BladeState, tau_ext: np.ndarray) -> np.ndarray:
+        """Unfiltered tip deflection (3,) [m] for external torques ``tau_ext`` at ``state``."""
+        J = state.jacobian[:3]
+        A = self._A
+        np.matmul(J, J.T, out=A)
+        A.flat[::4] += self.damping2
+        np.negative(np.linalg.solve(A, J @ tau_ext), out=self.force)
+        np.multiply(self.inv_k, self.force @ J, out=self.dq)
+        np.matmul(J, self.dq, out=self.raw)
+        norm = float(np.sqrt(self.raw @ self.raw))
+        if norm > self.max_deflection:
+            self.raw *= self.max_deflection / norm
+        return self.raw
+
+    def update(
+        self, state_cmd: BladeState, q_meas: np.ndarray, driver: RobotDriver, deflection
+    ) -> None:
+        """Loop hook: fill ``deflection`` (3,) in place (kept when no torques are reported)."""
+        if not driver.external_torque(self.tau):
+            self.available = False
+            return
+        raw = self.estimate(state_cmd, self.tau)
+        deflection += self.alpha * (raw - deflection)

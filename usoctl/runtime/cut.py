@@ -1,0 +1,164 @@
+"""Building a cut from a plan and running it: plan + cell -> fixtures, controller, program,
+driver, loop, log and summary."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..control.backends import QPBackend, make_backend
+from ..control.controller import DiffIKController
+from ..control.virtual_fixtures import (
+    BladeOrientation,
+    DepthFloor,
+    Fixture,
+    Kerf,
+    LineCorridor,
+)
+from ..drivers.base import RobotDriver
+from ..drivers.kinematic import KinematicPlant
+from ..errors import ConfigError
+from ..model.cell import CellSpec, load_cell
+from ..model.joint_limits import JointLimits
+from ..model.kinematics import RobotModel
+from ..model.tool import ToolSpec
+from ..motion import CutProgram, Phase
+from ..plan import Plan
+from .loop import ControlLoop, RunResult
+from .runlog import TickLogWriter, tick_columns
+from .summary import summarize
+from .supervisor import SupervisorLimits
+
+#: Robots accepted by :func:`make_driver` (and ``usoctl run --robot``).
+ROBOTS = ("kinematic", "mujoco", "fri")
+
+
+@dataclass
+class CutSetup:
+    """Everything a run needs, built from a plan and a cell."""
+
+    plan: Plan
+    cell: CellSpec
+    robot: RobotModel
+    controller: DiffIKController
+    program: CutProgram
+
+
+def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
+    """The fixture set of a planned straight cut: corridor, floor, orientation, kerf.
+
+    The kerf holds the part of the blade that can ever be below the surface: from the edge up
+    to the floor depth.
+    """
+    frame = plan.plan_frame
+    tol = plan.tolerances
+    return [
+        LineCorridor(frame, tol.lateral, tool.edge_ends()),
+        DepthFloor(frame, plan.floor_depth, tool.edge_corners()),
+        BladeOrientation(frame, tol.orientation),
+        Kerf(
+            frame,
+            plan.length,
+            tol.lateral + tool.blade_thickness / 2,
+            tool.blade_width / 2 + tol.lateral,
+            tool.blade_vertices(plan.floor_depth),
+        ),
+    ]
+
+
+def joint_limits(robot: RobotModel, cell: CellSpec) -> JointLimits:
+    """The cell's joint limits: datasheet positions minus the margin, scaled velocities."""
+    return JointLimits(
+        robot.q_lower, robot.q_upper, cell.joint_limit_margin, robot.v_max * cell.velocity_scale
+    )
+
+
+def build_cut(
+    plan: Plan,
+    cell: CellSpec | None = None,
+    tick_s: float = 1e-3,
+    backend: str | QPBackend = "daqp",
+    robot: RobotModel | None = None,
+    solver: str | None = None,
+) -> CutSetup:
+    """Build the robot model, fixtures, controller and motion program for ``plan``.
+
+    Args:
+        plan: The validated plan.
+        cell: The cell (``None``: the shipped ``robots/cell.toml``).
+        tick_s: Control period [s].
+        backend: A backend name (:data:`usoctl.control.backends.BACKENDS`) or object.
+        robot: Kinematics to reuse (``None``: loaded from the cell with the plan's tool).
+        solver: The qpsolvers solver for ``backend="qpsolvers"``.
+    """
+    cell = cell or load_cell()
+    robot = robot or RobotModel.load(cell, plan.tool)
+    qp_backend = make_backend(backend, solver) if isinstance(backend, str) else backend
+    controller = DiffIKController(
+        robot,
+        fixtures_for_plan(plan, robot.tool),
+        joint_limits(robot, cell),
+        tick_s,
+        cell.home,
+        backend=qp_backend,
+    )
+    program = CutProgram(plan, robot.tip_pose(cell.home))
+    return CutSetup(plan, cell, robot, controller, program)
+
+
+def make_driver(
+    kind: str,
+    setup: CutSetup,
+    port: int = 30200,
+    host: str = "0.0.0.0",
+    fri_version: str = "2.5",
+) -> RobotDriver:
+    """The robot: ``kinematic`` (measured = commanded), ``mujoco`` (servo dynamics) or ``fri``
+    (a KUKA controller, real or ``usoctl sim-robot``, on UDP ``host:port``).
+
+    Raises:
+        ConfigError: an unknown kind.
+    """
+    if kind == "kinematic":
+        return KinematicPlant(setup.robot.nq)
+    if kind == "mujoco":
+        from ..drivers.mujoco_plant import MujocoPlant
+
+        return MujocoPlant(setup.cell, setup.robot.tool)
+    if kind == "fri":
+        from ..drivers.fri import FriDriver
+
+        return FriDriver(setup.controller.limits, host=host, port=port, version=fri_version)
+    raise ConfigError(f"unknown robot {kind!r}; allowed: {', '.join(ROBOTS)}")
+
+
+def run_cut(
+    setup: CutSetup,
+    driver: RobotDriver,
+    log_folder: Path,
+    realtime: bool = False,
+    progress: Callable[[float, float, Phase], None] | None = None,
+    limits: SupervisorLimits | None = None,
+    loop_hook: Callable[[int], None] | None = None,
+) -> tuple[RunResult, dict]:
+    """Run the cut, write the log and summary, return the result and the summary dict."""
+    ctrl = setup.controller
+    columns = tick_columns(setup.robot.nq, ctrl.fixture_names)
+    meta = {"plan": setup.plan.summary_dict(), "tick_s": ctrl.dt, "robot": driver.name}
+    log = TickLogWriter(log_folder, columns, meta=meta)
+    loop = ControlLoop(
+        setup.robot, ctrl, driver, setup.program, log, limits, realtime=realtime, progress=progress
+    )
+    loop.before_tick = loop_hook
+    try:
+        result = loop.run(setup.cell.home)
+    finally:
+        log.close()
+    summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder)
+    timing = driver.timing()
+    if timing is not None:
+        summary["fri"] = {**timing, "events": driver.event_texts()}
+    (log_folder / "summary.json").write_text(json.dumps(summary, indent=1))
+    return result, summary

@@ -1,0 +1,309 @@
+"""The control loop: one short tick sequence around the supervisor's checks.
+
+One tick ``k`` (program time :math:`t = (k + 1)\\,dt`):
+
+1. sample the motion target for ``t``; arm the fixtures from the first insertion on;
+2. the controller computes the next verified command from the current one
+   (:meth:`~usoctl.control.controller.DiffIKController.update`);
+3. the supervisor checks the command (finite, inside the margined joint limits); it is sent;
+4. work that can wait is done now, while the robot moves and before the next measurement is
+   awaited: the log row of the previous tick is completed and this tick's is begun, the
+   per-fixture minimum margins are updated, progress is reported;
+5. the measured joints are read (for FRI: the next monitoring message, blocking);
+6. the blade state at the new command is computed (kinematics + Jacobian for the next tick)
+   and the supervisor checks the measurement, the measured blade against the floor, stalls and
+   the reply latency.
+
+The reply latency of a tick is the time from the measurement (5 of the previous tick) to the
+command leaving (3): steps 6, 1, 2, 3; everything in step 4 is off that path. Any fault ends
+the run in the defined safe state: the driver keeps the last verified command, nothing
+unverified is ever sent, and the tick that faulted is neither counted nor logged.
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..control.controller import DiffIKController
+from ..control.virtual_fixtures import DepthFloor
+from ..drivers.base import RobotDriver
+from ..errors import SolverError
+from ..model.kinematics import RobotModel
+from ..motion import CutProgram, Phase
+from .runlog import TickLogWriter, TickRecord
+from .supervisor import Fault, FaultReport, Supervisor, SupervisorLimits
+
+#: Stages of a tick's reply latency, in :attr:`RunResult.tick_stages_ns` column order.
+TICK_STAGES = ("measurement", "controller", "command")
+
+
+@dataclass
+class RunResult:
+    """What a run did.
+
+    Attributes:
+        completed: True when the whole program ran without fault.
+        fault: The fault that stopped the run (``None`` if none).
+        fault_message: Human-readable detail.
+        ticks: Ticks executed.
+        tick_ns: (ticks,) reply latency of each tick [ns] (measurement to command sent).
+        tick_cpu_ns: (ticks,) CPU time the loop's thread used in that span [ns]; the rest of
+            the latency it was not running (preempted, or waiting for the GIL).
+        tick_stages_ns: (ticks, 3) the latency split into :data:`TICK_STAGES` [ns]:
+            supervising the measurement (and the next blade state), the controller (target
+            and step), checking and sending the command.
+        deadline_misses: Ticks whose latency exceeded ``dt``.
+        shortened, holds: Steps the controller shortened / held to respect the fixtures.
+        min_margins: Smallest nonlinear margin of each fixture over the commanded states.
+        floor_violation: Deepest excursion of a blade corner below the floor, commanded or
+            measured [m] (0 when never).
+    """
+
+    completed: bool = False
+    fault: Fault | None = None
+    fault_message: str = ""
+    ticks: int = 0
+    tick_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    tick_cpu_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    tick_stages_ns: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.int64))
+    deadline_misses: int = 0
+    shortened: int = 0
+    holds: int = 0
+    min_margins: dict[str, float] = field(default_factory=dict)
+    floor_violation: float = 0.0
+
+
+class ControlLoop:
+    """Runs a :class:`~usoctl.motion.CutProgram` through a controller on a robot driver.
+
+    Args:
+        robot: Kinematics.
+        controller: The QP controller (its fixtures are armed from the first insertion on).
+        driver: The robot (simulated plant or FRI).
+        program: The timed targets.
+        log: Tick log writer (``None``: no log); its columns are
+            ``tick_columns(robot.nq, controller.fixture_names)``.
+        limits: Supervisor thresholds.
+        realtime: Pace ticks to the wall clock (else run as fast as possible); late ticks are
+            then faults.
+        progress: Callback ``progress(t_s, duration_s, phase)`` called about every 0.5 s of
+            program time (off the reply path).
+    """
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        controller: DiffIKController,
+        driver: RobotDriver,
+        program: CutProgram,
+        log: TickLogWriter | None = None,
+        limits: SupervisorLimits | None = None,
+        realtime: bool = False,
+        progress: Callable[[float, float, Phase], None] | None = None,
+    ):
+        self.robot = robot
+        self.controller = controller
+        self.driver = driver
+        self.program = program
+        self.log = log
+        self.realtime = realtime
+        self.progress = progress
+        floor = next((f for f in controller.fixtures if isinstance(f, DepthFloor)), None)
+        self.supervisor = Supervisor(
+            robot, controller.limits, floor, controller.dt, limits, realtime=realtime
+        )
+        #: Test hook: called at the start of every tick with the tick index (fault injection).
+        self.before_tick: Callable[[int], None] | None = None
+        #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
+        #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
+        #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
+        self.compensator = None
+
+    def run(self, q_start: np.ndarray) -> RunResult:
+        """Run the program from the robot's start; always ends with ``driver.stop()``."""
+        ctrl, drv, prog, sup = self.controller, self.driver, self.program, self.supervisor
+        dt = ctrl.dt
+        n_ticks = int(np.ceil(prog.duration / dt)) + 1
+        result = RunResult(
+            tick_ns=np.zeros(n_ticks, dtype=np.int64),
+            tick_cpu_ns=np.zeros(n_ticks, dtype=np.int64),
+            tick_stages_ns=np.zeros((n_ticks, 3), dtype=np.int64),
+        )
+        # Collect and freeze before the robot connects: a collection during the first cycles
+        # takes 8-14 ms and would miss 1 ms replies.
+        gc.collect()
+        gc.freeze()
+        try:
+            q_meas = drv.start(np.asarray(q_start, dtype=float))
+        except Exception as e:  # connection or protocol failure: nothing was commanded
+            return self._refuse_start(result, FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}"))
+        refusal = sup.check_start(q_meas, prog.segments[0].start)
+        if refusal is not None:
+            return self._refuse_start(result, refusal)
+        q_cmd = q_meas.copy()
+        q_next = np.zeros_like(q_cmd)
+        state = self.robot.state(q_cmd)
+        target = np.eye(4)
+        record = TickRecord(self.robot.nq, ctrl.fixture_names)
+        min_margins = np.full(len(ctrl.fixtures), np.inf)
+        progress_every = max(1, int(0.5 / dt))
+        gc_was_enabled = gc.isenabled()
+        # The log writer thread needs the GIL for a moment every block: with the default 5 ms
+        # switch interval it falls behind a loop that runs faster than real time.
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(2e-4)
+        gc.disable()
+        clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
+        t_wall0 = clock()
+        # t_recv / cpu_recv: when the last measurement arrived (waiting for it is not latency);
+        # t_free: when the measurement was supervised (the start of the controller stage).
+        t_recv = t_free = t_wall0
+        cpu_recv = cpu_clock()
+        measurement_ns = 0
+        # The record holds a counted tick's command half whose measurement half is still in
+        # the buffers (q_meas, state, the supervisor's measured blade): completed and logged
+        # after the next command left, or when the run ends.
+        row_pending = False
+        fault: FaultReport | None = None
+        try:
+            for k in range(n_ticks):
+                if self.before_tick is not None:
+                    self.before_tick(k)
+                t_next = (k + 1) * dt
+                phase, pass_index = prog.sample(t_next, target)
+                if phase >= Phase.INSERT and not ctrl.armed:
+                    ctrl.armed = True
+                try:
+                    status = ctrl.update(state, target, q_next)
+                except SolverError as e:
+                    fault = FaultReport(Fault.SOLVER_FAILURE, str(e))
+                    break
+                t_solved = clock()
+                sup.count_step(status)
+                fault = sup.check_command(q_next)
+                if fault is not None:
+                    break
+                try:
+                    drv.command(q_next, dt)
+                except Exception as e:  # a driver fault must end in the safe state too
+                    fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
+                    break
+                t_sent = clock()
+                latency = t_sent - t_recv
+                result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
+                stages = result.tick_stages_ns[k]
+                stages[0], stages[1], stages[2] = (
+                    measurement_ns,
+                    t_solved - t_free,
+                    t_sent - t_solved,
+                )
+                # -- off the reply path: the robot moves, the next measurement is not due yet.
+                if self.log is not None:
+                    if row_pending:
+                        self._finish_row(record, q_meas, state)
+                        row_pending = False
+                    record.set_header(t_next, phase, pass_index, status, latency * 1e-3)
+                    record.q_cmd[:] = q_next
+                    record.target[:] = target[:3, 3]
+                if ctrl.armed:
+                    margins = ctrl.fixture_margins(record.margins)
+                    np.minimum(min_margins, margins, out=min_margins)
+                else:
+                    record.margins[:] = np.nan
+                if self.progress is not None and k % progress_every == 0:
+                    self.progress(t_next, prog.duration, phase)
+                # -- the next measurement, and its supervision (on the reply path again).
+                try:
+                    drv.measured(q_meas)
+                except Exception as e:
+                    fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
+                    break
+                t_recv = clock()
+                cpu_recv = cpu_clock()
+                q_cmd[:] = q_next
+                self.robot.update(q_cmd, state)
+                fault = sup.check_measurement(q_meas, q_cmd)
+                if fault is not None:
+                    break
+                if self.compensator is not None:
+                    self.compensator.update(state, q_meas, drv, ctrl.deflection)
+                fault = (
+                    sup.check_blade(state, q_meas, ctrl.deflection, ctrl.armed)
+                    or sup.check_stall()
+                    or sup.check_latency(latency)
+                )
+                if fault is not None:
+                    break
+                result.tick_ns[k] = latency
+                result.ticks = k + 1
+                row_pending = self.log is not None
+                t_free = clock()
+                measurement_ns = t_free - t_recv
+                if self.realtime:
+                    deadline = t_wall0 + int((k + 1) * dt * 1e9)
+                    cpu_wait = cpu_clock()
+                    while clock() < deadline:
+                        pass
+                    waited = clock() - t_free
+                    t_recv += waited  # waiting is not latency
+                    t_free += waited
+                    cpu_recv += cpu_clock() - cpu_wait
+                if phase == Phase.DONE:
+                    result.completed = True
+                    break
+        finally:
+            sys.setswitchinterval(switch_interval)
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
+            # A fault stops before the next measurement is read or the state updated: the last
+            # counted tick's row is still whole in the buffers.
+            if row_pending:
+                self._finish_row(record, q_meas, state)
+            drv.stop()
+        if fault is not None:
+            self._fault(result, fault)
+        result.tick_ns = result.tick_ns[: result.ticks]
+        result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
+        result.tick_stages_ns = result.tick_stages_ns[: result.ticks]
+        result.deadline_misses = sup.deadline_misses
+        result.shortened, result.holds = sup.shortened, sup.holds
+        result.floor_violation = sup.floor_violation
+        result.min_margins = {
+            name: float(v)
+            for name, v in zip(ctrl.fixture_names, min_margins, strict=True)
+            if np.isfinite(v)
+        }
+        return result
+
+    def _finish_row(self, record: TickRecord, q_meas: np.ndarray, state) -> None:
+        """Complete the pending row with the measurement half and hand it to the log."""
+        sup = self.supervisor
+        record.q_meas[:] = q_meas
+        record.tip_cmd[:] = state.position
+        record.tip_meas[:] = sup.measured_blade.position
+        record.set_floor_margin(sup.floor_margin_measured)
+        assert self.log is not None
+        self.log.append(record.values)
+
+    def _refuse_start(self, result: RunResult, report: FaultReport) -> RunResult:
+        self._fault(result, report)
+        gc.unfreeze()
+        self.driver.stop()
+        result.tick_ns = result.tick_ns[:0]
+        result.tick_cpu_ns = result.tick_cpu_ns[:0]
+        result.tick_stages_ns = result.tick_stages_ns[:0]
+        return result
+
+    @staticmethod
+    def _fault(result: RunResult, report: FaultReport) -> None:
+        # Safe state: the driver keeps the last verified command (nothing new is sent).
+        result.fault = report.fault
+        result.fault_message = report.message
+        result.completed = False
