@@ -6,6 +6,8 @@ Helpers that build scenes and short constraint sets are in ``tests/scenes.py``.
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from usoctl.model.cell import CellSpec, load_cell
@@ -37,3 +39,32 @@ def default_plan() -> Plan:
 def limits(robot: RobotModel, cell: CellSpec) -> JointLimits:
     """The cell's joint limits (margined positions, scaled velocities)."""
     return joint_limits(robot, cell)
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--busy-core",
+        action="store_true",
+        help="run a busy-loop process pinned to CPU 0 for the whole session (a loaded machine)",
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Only the controlling process starts the load (not every xdist worker).
+    if config.getoption("--busy-core") and not hasattr(config, "workerinput"):
+        import subprocess
+        import sys
+
+        load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            os.sched_setaffinity(load.pid, {0})
+        except (AttributeError, OSError):
+            pass  # not pinned: it still loads one core
+        config._busy_core = load  # type: ignore[attr-defined]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    load = getattr(config, "_busy_core", None)
+    if load is not None:
+        load.kill()
+        load.wait()

@@ -98,7 +98,9 @@ def write_short_constraint_set(
         "target_mm = 4.0": f"target_mm = {depth_mm}",
         "per_pass_mm = 4.0": f"per_pass_mm = {per_pass_mm or depth_mm}",
         "cutting_mm_s = 3.0": f"cutting_mm_s = {cutting_mm_s}",
-        "insertion_mm_s = 1.0": "insertion_mm_s = 2.0",
+        "insertion_mm_s = 1.0": "insertion_mm_s = 5.0",
+        "retraction_mm_s = 5.0": "retraction_mm_s = 20.0",
+        "approach_height_mm = 10.0": "approach_height_mm = 3.0",
         "approach_mm_s = 20.0": "approach_mm_s = 50.0",
         "max_acceleration_mm_s2 = 50.0": "max_acceleration_mm_s2 = 200.0",
         "max_jerk_mm_s3 = 500.0": "max_jerk_mm_s3 = 5000.0",
@@ -107,4 +109,30 @@ def write_short_constraint_set(
         if old not in text:
             raise ValueError(f"the default constraint set no longer contains {old!r}")
         text = text.replace(old, new)
+    Path(path).write_text(text)
+
+
+def write_cell(path, **timing) -> None:
+    """Write a copy of the shipped cell file with other ``[timing]`` values.
+
+    Args:
+        path: Output TOML path (anywhere: the robot, MJCF and tool files are referenced by
+            absolute paths).
+        **timing: ``[timing]`` keys and values, e.g. ``preflight_s=0.5``.
+    """
+    import re
+    from pathlib import Path
+
+    from usoctl.resources import robot_file, robots_dir
+
+    text = robot_file("cell.toml").read_text()
+    for key in ("urdf", "mjcf", "tool"):
+        line = re.search(rf'^{key} = "([^"]+)"$', text, flags=re.M)
+        assert line is not None, key
+        absolute = (robots_dir() / line.group(1)).as_posix()
+        text, n = re.subn(rf"^{key} = .*$", f'{key} = "{absolute}"', text, flags=re.M)
+        assert n == 1, key
+    for key, value in timing.items():
+        text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
+        assert n == 1, f"no [timing] key {key!r} in the shipped cell file"
     Path(path).write_text(text)

@@ -12,10 +12,17 @@ import pytest
 from usoctl.drivers import KinematicPlant
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
-from usoctl.runtime.cut import build_cut, run_cut
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
 
-CASES = [(speed, depth) for speed in (1.0, 2.0, 3.0) for depth in (4.0, 8.0)]
+#: The README's task (3 mm/s, 4 mm) runs by default; the other speeds and the two-pass 8 mm
+#: cut (up to a minute or two each on a slow machine) are in the slow set that CI runs too.
+CASES = [
+    pytest.param(speed, depth, marks=[] if (speed, depth) == (3.0, 4.0) else [pytest.mark.slow])
+    for speed in (1.0, 2.0, 3.0)
+    for depth in (4.0, 8.0)
+]
 
 
 @pytest.mark.parametrize(("speed", "depth"), CASES)

@@ -25,8 +25,9 @@ from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
 from usoctl.resources import default_constraint_set
-from usoctl.runtime.cut import CutSetup, build_cut, run_cut
+from usoctl.runtime.cut import CutSetup, build_cut
 from usoctl.runtime.loop import RunResult
+from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
 from usoctl.runtime.supervisor import Fault, SupervisorLimits
 
@@ -167,7 +168,7 @@ def run(
     folder: Path,
     **kwargs,
 ) -> tuple[RunResult, dict, dict[str, np.ndarray]]:
-    """Run the cut through :func:`usoctl.runtime.cut.run_cut` and read back log and summary.
+    """Run the cut through :func:`usoctl.runtime.run.run_cut` and read back log and summary.
 
     Returns:
         (result, summary dict read from ``summary.json``, tick log columns).

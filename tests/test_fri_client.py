@@ -1,25 +1,37 @@
 """End to end over loopback UDP: ``usoctl sim-robot`` in a subprocess + FriDriver + run_cut.
 
 The cut over FRI must give the same result as the in-process simulation on the kinematic
-plant (the simulated controller applies every command exactly, one cycle later).
+plant (the simulated controller applies every command exactly, one cycle later). These are
+correctness tests: the simulated controller runs on its virtual clock (it waits for each reply
+and judges it on time), so that CPU load cannot decide them, and the timing preflight is off
+unless a test is about it. One test runs the wall clock, with a relaxed reply window; the
+strict timing figures are ``bench/fri_timing.py``'s.
 """
 
 from __future__ import annotations
 
-import time
+import json
 
 import numpy as np
 import pytest
-from scenes import write_short_constraint_set
+from scenes import write_cell, write_short_constraint_set
 
+from usoctl.cli import main
 from usoctl.drivers import KinematicPlant
 from usoctl.drivers.fri import FriDriver
+from usoctl.errors import PreflightRefused
+from usoctl.model.cell import TimingSpec
 from usoctl.plan import load_plan
-from usoctl.runtime.cut import build_cut, run_cut
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
 from usoctl.sim.fri_process import SimRobotProcess
 
 METRICS = ("rmse_mm", "max_lateral_mm", "depth_mm", "max_depth_mm", "length_mm", "time_s")
+#: No timing preflight: correctness tests must not depend on the machine's speed.
+NO_PREFLIGHT = TimingSpec(preflight_s=0.0)
+#: A patient client: a loaded machine may deschedule the simulated controller for a while.
+RECEIVE_TIMEOUT_MS = 2000.0
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +41,29 @@ def short_plan(tmp_path_factory):
     return load_plan(path)
 
 
-def run_over_fri(tmp_path, plan, period_ms=5, version="2.5", sim_options=(), rt=0):
+@pytest.fixture(scope="module")
+def shorter_plan(tmp_path_factory):
+    """A 5 mm line: for the cases that run many cycles per second of program."""
+    path = tmp_path_factory.mktemp("plan") / "shorter.toml"
+    write_short_constraint_set(path, length_mm=5.0)
+    return load_plan(path)
+
+
+def run_over_fri(
+    tmp_path, plan, period_ms=5, version="2.5", sim_options=(), clock="virtual", timing=None
+):
     setup = build_cut(plan, tick_s=period_ms * 1e-3)
     driver = FriDriver(
-        setup.controller.limits, host="127.0.0.1", port=0, version=version, rt_priority=rt
+        setup.controller.limits,
+        host="127.0.0.1",
+        port=0,
+        version=version,
+        receive_timeout_ms=RECEIVE_TIMEOUT_MS,
     )
-    options = ["--send-period-ms", period_ms, "--fri-version", version, *sim_options]
-    if rt:
-        options += ["--rt-priority", rt + 10]
-    sim = SimRobotProcess(driver.port, options, stats_path=tmp_path / "sim.json")
+    options = ["--send-period-ms", period_ms, "--fri-version", version, "--clock", clock]
+    sim = SimRobotProcess(driver.port, [*options, *sim_options], stats_path=tmp_path / "sim.json")
     try:
-        result, summary = run_cut(setup, driver, tmp_path / "run")
+        result, summary = run_cut(setup, driver, tmp_path / "run", timing=timing or NO_PREFLIGHT)
     finally:
         driver.stop()
         sim.close()
@@ -67,11 +91,20 @@ def check_same_metrics(summary, reference, tol_mm=2e-3):
 
 
 def test_short_cut_at_5_ms_matches_the_in_process_simulation(tmp_path, short_plan):
-    setup, result, summary, driver, stats = run_over_fri(tmp_path, short_plan, 5, "2.5")
+    # As `usoctl run --robot fri` runs it: real-time scheduling asked for, the timing preflight
+    # (a p99 up to the whole period allowed here), then the cut.
+    timing = TimingSpec(preflight_s=0.5, max_reply_p99_share=1.0)
+    setup, result, summary, driver, stats = run_over_fri(
+        tmp_path, short_plan, 5, "2.5", timing=timing
+    )
     assert result.completed, summary["fault_message"]
+    preflight = summary["preflight"]
+    assert preflight["passed"] and preflight["replies"] == 100  # 0.5 s of 5 ms cycles
+    assert preflight["rehearsed_tick_us"]["median"] > 0.0
     assert summary["floor_violation_mm"] == 0.0
     check_same_metrics(summary, in_process(tmp_path, short_plan, 5))
     check_safe(setup, stats)
+    assert stats["clock"] == "virtual"
     t = driver.timing()
     assert t["period_ms"] == 5.0
     assert t["garbage"] == t["foreign"] == t["refused"] == 0
@@ -83,15 +116,11 @@ def test_short_cut_at_5_ms_matches_the_in_process_simulation(tmp_path, short_pla
     np.testing.assert_allclose(stats["q_final"], q_last, atol=1e-12)
 
 
-def test_short_cut_at_1_ms_fri_1_15(tmp_path, short_plan):
-    # CI shares its two cores with other tests: the controller accepts replies up to 4 ms late
-    # here (the strict 1 ms figures are bench/fri_timing.py's job).
-    setup, result, summary, driver, stats = run_over_fri(
-        tmp_path, short_plan, 1, "1.15", ["--reply-window-ms", 4], rt=10
-    )
+def test_short_cut_at_1_ms_fri_1_15(tmp_path, shorter_plan):
+    setup, result, summary, driver, stats = run_over_fri(tmp_path, shorter_plan, 1, "1.15")
     assert result.completed, (summary["fault_message"], driver.timing(), stats["transitions"])
     assert summary["floor_violation_mm"] == 0.0
-    check_same_metrics(summary, in_process(tmp_path, short_plan, 1), tol_mm=5e-3)
+    check_same_metrics(summary, in_process(tmp_path, shorter_plan, 1), tol_mm=5e-3)
     check_safe(setup, stats)
     assert driver.timing()["period_ms"] == 1.0
 
@@ -105,14 +134,77 @@ def test_short_cut_on_the_mujoco_plant(tmp_path, short_plan):
     check_safe(setup, stats)
 
 
+def test_short_cut_on_the_wall_clock_with_a_relaxed_reply_window(tmp_path, shorter_plan):
+    # The controller's real schedule (a message every 5 ms of the wall clock); replies count as
+    # on time within 200 ms, so that a loaded machine's scheduling does not decide the test.
+    setup, result, summary, _, stats = run_over_fri(
+        tmp_path, shorter_plan, 5, "2.5", ["--reply-window-ms", 200], clock="wall"
+    )
+    assert result.completed, (summary["fault_message"], stats["transitions"])
+    assert stats["clock"] == "wall"
+    check_same_metrics(summary, in_process(tmp_path, shorter_plan, 5))
+    check_safe(setup, stats)
+
+
+@pytest.mark.slow
 def test_full_default_cut_at_5_ms(tmp_path):
     plan = load_plan()
-    t0 = time.perf_counter()
     setup, result, summary, _, stats = run_over_fri(tmp_path, plan, 5, "2.5")
-    wall = time.perf_counter() - t0
     assert result.completed, summary["fault_message"]
     assert summary["floor_violation_mm"] == 0.0
     assert summary["passes"] == 1
     check_same_metrics(summary, in_process(tmp_path, plan, 5))
     check_safe(setup, stats)
-    assert wall < 70.0
+
+
+def test_a_pc_too_slow_for_the_period_is_refused_before_any_command(tmp_path, short_plan):
+    # Allowed p99: 1e-6 of 5 ms = 5 ns, which no reply meets: the preflight must refuse, with
+    # the figures, and nothing may have been commanded (the session never went active).
+    timing = TimingSpec(preflight_s=0.2, max_reply_p99_share=1e-6)
+    with pytest.raises(PreflightRefused, match=r"p99 reply .* ms for a 5 ms period") as info:
+        run_over_fri(tmp_path, short_plan, 5, "2.5", ["--overlay-after-s", 30], timing=timing)
+    report = info.value.report
+    assert not report["passed"] and report["replies"] == 40
+    assert report["reply_us"]["p99"] > report["allowed_p99_us"]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["fault"] == "timing_preflight" and not summary["completed"]
+    assert summary["ticks"] == 0 and summary["preflight"] == report
+    assert read_log(tmp_path / "run")["t_s"].size == 0
+    stats = json.loads((tmp_path / "sim.json").read_text())
+    assert stats["commands_applied"] == 0 and stats["max_step_ratio"] == 0.0
+    assert stats["final_state"] in ("MONITORING_WAIT", "MONITORING_READY")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("share", [1.0, 1e-6])
+def test_check_runs_the_timing_preflight_without_commanding(tmp_path, capsys, share):
+    cell = tmp_path / "cell.toml"
+    # 0.5 s (100 cycles): the controller judges its quality from 50 replies on.
+    write_cell(cell, preflight_s=0.5, max_reply_p99_share=share)
+    port = _free_port()
+    sim = SimRobotProcess(
+        port,
+        ["--send-period-ms", 5, "--clock", "virtual", "--overlay-after-s", 30],
+        stats_path=tmp_path / "sim.json",
+    )
+    try:
+        fri = ["--robot", "fri", "--tick-ms", "5", "--fri-host", "127.0.0.1", "--port", str(port)]
+        code = main(["check", *fri, "--cell", str(cell), "--json"])
+    finally:
+        sim.close()
+    out = json.loads(capsys.readouterr().out)
+    report = out["preflight"]
+    assert report["replies"] == 100
+    if share == 1.0:
+        assert code == 0 and out["passed"] and report["passed"]
+    else:
+        assert code == 2 and not out["passed"]
+        assert "allowed 0%" in report["refusal"] and "use a longer period" in report["refusal"]
+    assert sim.stats()["commands_applied"] == 0

@@ -5,6 +5,10 @@ must leave the cut intact; faults it does not (safety stop, session fallback, qu
 silent controller, a refused command) must end in the supervisor's safe state with a driver
 fault that says what happened. In every case the simulated controller never received a command
 beyond the joint limits or above the velocity limit.
+
+The simulated controller runs on its virtual clock (delay and jitter act on it too), so the
+injected fault, not the machine's load, decides each outcome; the tests about lateness itself
+(a late client) run the wall clock. The timing preflight is off (it has its own tests).
 """
 
 from __future__ import annotations
@@ -21,11 +25,15 @@ from scenes import write_short_constraint_set
 
 from usoctl.drivers.fri import DriverFault, FriDriver, MonitoringMessage, encode_monitoring
 from usoctl.drivers.fri.messages import CommandEncoder
+from usoctl.model.cell import TimingSpec
 from usoctl.model.joint_limits import JointLimits
 from usoctl.plan import load_plan
-from usoctl.runtime.cut import build_cut, run_cut
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.run import run_cut
 from usoctl.runtime.supervisor import Fault
 from usoctl.sim.fri_process import SimRobotProcess
+
+NO_PREFLIGHT = TimingSpec(preflight_s=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -36,22 +44,22 @@ def plan(tmp_path_factory):
 
 
 def run(
-    tmp_path, plan, sim_options=(), period_ms=5, hook=None, tick_ms=None, window_ms=20, **driver_kw
+    tmp_path, plan, sim_options=(), period_ms=5, hook=None, tick_ms=None, clock="virtual", **kw
 ):
     """Cut ``plan`` over FRI against a sim-robot; ``hook(k, sim, driver)`` runs every tick.
 
-    The controller accepts replies within ``window_ms`` (CI shares its cores: the network
-    faults under test, not the CPU load, must decide the outcome); ``None``: one period.
+    ``kw`` go to the :class:`FriDriver` (a patient ``receive_timeout_ms`` by default).
     """
     setup = build_cut(plan, tick_s=(tick_ms or period_ms) * 1e-3)
-    driver = FriDriver(setup.controller.limits, host="127.0.0.1", port=0, **driver_kw)
-    options = ["--send-period-ms", period_ms, "--seed", 1, *sim_options]
-    if window_ms is not None:
-        options += ["--reply-window-ms", window_ms]
+    kw.setdefault("receive_timeout_ms", 2000.0)
+    driver = FriDriver(setup.controller.limits, host="127.0.0.1", port=0, **kw)
+    options = ["--send-period-ms", period_ms, "--seed", 1, "--clock", clock, *sim_options]
     sim = SimRobotProcess(driver.port, options, stats_path=tmp_path / "sim.json")
     try:
         loop_hook = (lambda k: hook(k, sim, driver)) if hook else None
-        result, summary = run_cut(setup, driver, tmp_path / "run", loop_hook=loop_hook)
+        result, summary = run_cut(
+            setup, driver, tmp_path / "run", loop_hook=loop_hook, timing=NO_PREFLIGHT
+        )
     finally:
         driver.stop()
         sim.close()
@@ -159,9 +167,38 @@ def test_late_client_drops_the_quality_and_holds(tmp_path, plan):
         if k >= 100:
             time.sleep(0.008)  # the client misses every 5 ms deadline from now on
 
-    result, summary, driver, stats = run(tmp_path, plan, hook=hook, window_ms=None)
+    result, summary, driver, stats = run(tmp_path, plan, hook=hook, clock="wall")
     assert_held(result, summary, r"quality (FAIR|POOR) < GOOD|left COMMANDING_ACTIVE")
     assert driver.timing()["late"] > 0
+    assert any("quality" in text for _, text in stats["transitions"])
+
+
+def test_a_client_slower_than_the_period_completes_on_the_virtual_clock(tmp_path, plan):
+    # The same 8 ms per tick at a 5 ms period: the virtual clock waits for every reply, so
+    # the cut completes with the controller judging every reply on time (the property that
+    # makes these tests independent of the machine's speed).
+    def hook(k, sim, driver):
+        if 100 <= k < 150:
+            time.sleep(0.008)
+
+    result, summary, driver, stats = run(tmp_path, plan, hook=hook)
+    assert result.completed, summary["fault_message"]
+    assert driver.timing()["late"] >= 50  # late on the wall clock...
+    assert stats["quality_min_active"] == 3  # ...on time on the virtual one: EXCELLENT
+
+
+def test_a_client_that_stops_answering_times_out_on_the_virtual_clock(tmp_path, plan):
+    # Past the virtual clock's wait (0.05 s here) a reply is missing: the quality drops and
+    # the controller ends the session; the client holds.
+    def hook(k, sim, driver):
+        if k >= 100:
+            time.sleep(0.08)
+
+    result, summary, _, stats = run(
+        tmp_path, plan, ["--virtual-timeout-s", 0.05], hook=hook, receive_timeout_ms=5000.0
+    )
+    assert_held(result, summary, r"quality (FAIR|POOR) < GOOD|left COMMANDING_ACTIVE")
+    assert stats["virtual_timeouts"] > 0
     assert any("quality" in text for _, text in stats["transitions"])
 
 
@@ -189,7 +226,9 @@ def test_wrong_fri_version_never_commands(tmp_path, plan):
     driver = FriDriver(
         setup.controller.limits, host="127.0.0.1", port=0, version="2.5", start_timeout_s=2.0
     )
-    sim = SimRobotProcess(driver.port, ["--fri-version", "1.15"], stats_path=tmp_path / "s.json")
+    sim = SimRobotProcess(
+        driver.port, ["--fri-version", "1.15", "--clock", "wall"], stats_path=tmp_path / "s.json"
+    )
     try:
         with pytest.raises(DriverFault, match=r"controller speaks 1\.x"):
             driver.start(setup.cell.home)
@@ -200,9 +239,11 @@ def test_wrong_fri_version_never_commands(tmp_path, plan):
 
 
 def _session(tmp_path, limits, period_ms=5):
-    driver = FriDriver(limits, host="127.0.0.1", port=0)
+    driver = FriDriver(limits, host="127.0.0.1", port=0, receive_timeout_ms=2000.0)
     sim = SimRobotProcess(
-        driver.port, ["--send-period-ms", period_ms], stats_path=tmp_path / "sim.json"
+        driver.port,
+        ["--send-period-ms", period_ms, "--clock", "virtual"],
+        stats_path=tmp_path / "sim.json",
     )
     return driver, sim
 

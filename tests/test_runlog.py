@@ -125,7 +125,8 @@ CHILD = """
 import sys
 from pathlib import Path
 from usoctl.plan import load_plan
-from usoctl.runtime.cut import build_cut, make_driver, run_cut
+from usoctl.runtime.cut import build_cut, make_driver
+from usoctl.runtime.run import run_cut
 setup = build_cut(load_plan())
 driver = make_driver("kinematic", setup)
 print("start", flush=True)

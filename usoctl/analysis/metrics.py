@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -284,7 +285,7 @@ class CutMetrics:
         Args:
             profile: Also include ``profile_edges_mm`` and ``profile_depth_mm`` as lists.
         """
-        out = {k: _json_number(getattr(self, k)) for k in METRIC_KEYS}
+        out: dict[str, Any] = {k: _json_number(getattr(self, k)) for k in METRIC_KEYS}
         if profile:
             out["profile_edges_mm"] = [_json_number(v) for v in self.profile_edges_mm]
             out["profile_depth_mm"] = [_json_number(v) for v in self.profile_depth_mm]
@@ -389,7 +390,7 @@ def row_values(m: CutMetrics | Mapping[str, float | int | None]) -> dict[str, fl
         Dict of floats (NaN for missing values).
     """
     d = m.to_dict() if isinstance(m, CutMetrics) else dict(m)
-    out = {k: (math.nan if d.get(k) is None else float(d[k])) for k in METRIC_KEYS}
+    out = {k: (math.nan if (v := d.get(k)) is None else float(v)) for k in METRIC_KEYS}
     ln, tm = out["length_mm"], out["time_s"]
     out["speed_mm_s"] = (
         ln / tm if (math.isfinite(ln) and math.isfinite(tm) and tm > 0) else math.nan

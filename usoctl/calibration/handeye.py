@@ -425,7 +425,7 @@ def solve_hand_eye(
         outliers = bad
         used = np.setdiff1d(np.arange(n), bad)
         try:
-            check_hand_eye_data(A[used], M[used], [_label(labels, i) for i in used])
+            check_hand_eye_data(A[used], M[used], [_label(labels, int(i)) for i in used])
         except DataError as e:
             notes.append(f"outliers flagged but not dropped: {e}")
             used = np.arange(n)

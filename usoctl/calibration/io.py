@@ -15,6 +15,7 @@ import csv
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -130,6 +131,14 @@ def read_record(path: str | Path, text_columns: tuple[str, ...] = ()) -> Record:
     )
 
 
+class FlangeModel(Protocol):
+    """What :func:`flange_poses` needs of a robot model."""
+
+    def flange_pose(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) flange pose [m] at joint angles ``q`` [rad]."""
+        ...
+
+
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix (Shepperd)."""
     R = np.asarray(R, dtype=float)
@@ -148,8 +157,8 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    return q if q[0] >= 0 else -q
+    quat = np.array(q)
+    return quat if quat[0] >= 0 else -quat
 
 
 def poses(record: Record, prefix: str) -> np.ndarray:
@@ -183,7 +192,9 @@ def poses(record: Record, prefix: str) -> np.ndarray:
     return T
 
 
-def flange_poses(record: Record, prefix: str = "ee_", model: object | None = None) -> np.ndarray:
+def flange_poses(
+    record: Record, prefix: str = "ee_", model: FlangeModel | None = None
+) -> np.ndarray:
     """(N, 4, 4) flange-in-base poses [mm]: from ``ee_*`` pose columns or joints ``q1..q7``.
 
     Args:
@@ -211,7 +222,7 @@ def flange_poses(record: Record, prefix: str = "ee_", model: object | None = Non
     out = np.empty((len(q_deg), 4, 4))
     for i, q in enumerate(q_deg):
         try:
-            T = np.array(model.flange_pose(np.deg2rad(q)), dtype=float)  # type: ignore[attr-defined]
+            T = np.array(model.flange_pose(np.deg2rad(q)), dtype=float)
         except Exception as e:  # the model's own errors (limits) name the joint
             raise DataError(f"{record.where(i)}: joint angles {q.tolist()} [deg]: {e}") from e
         T[:3, 3] *= 1e3  # m -> mm

@@ -29,7 +29,8 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..errors import DataError
-from .handeye import project_so3, skew
+from ..transforms import rotation_exp, skew
+from .handeye import project_so3
 
 MIN_POSES = 10
 MIN_SPREAD_DEG = 15.0
@@ -227,7 +228,7 @@ def simulate_pivot(
     """Synthetic pivoting: orientations with rotation vectors uniform in ``+-cone_deg`` per axis
     about a nominal, tip fixed at a divot ~1.5 m from the tracker; body-frame marker noise.
     """
-    from .handeye import perturb_body, rotation_exp
+    from .handeye import perturb_body
 
     tip = np.array([5.0, -3.0, 180.0]) if tip_mm is None else np.asarray(tip_mm, float)
     divot = np.array([100.0, -50.0, -1500.0])

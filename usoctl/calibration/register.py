@@ -65,9 +65,9 @@ def register_points(
     if "label" not in record.labels:
         raise DataError(f"{record.path}: missing column 'label' (entry/end/surface)")
     labels = [s.lower() for s in record.labels["label"]]
-    for i, lab in enumerate(labels):
-        if lab not in LABELS:
-            raise DataError(f"{record.where(i)}: label {lab!r} not allowed; allowed: {LABELS}")
+    for i, label in enumerate(labels):
+        if label not in LABELS:
+            raise DataError(f"{record.where(i)}: label {label!r} not allowed; allowed: {LABELS}")
     P = points(record, ("x", "y", "z"))
     T = np.asarray(tracker_in_base, dtype=float)
     P = P @ T[:3, :3].T + T[:3, 3]

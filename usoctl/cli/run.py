@@ -20,50 +20,14 @@ TICK_MS_RANGE = (0.1, 20.0)
 
 def register(subparsers) -> None:
     """Add the ``run`` subcommand."""
-    from ..control.backends import BACKENDS
-    from ..runtime.cut import ROBOTS
-
     p = subparsers.add_parser(
         "run",
         help="cut a planned osteotomy on the simulated robot",
         description="Run the whole cut (approach, insert/cut/retract passes) on a simulated "
         "LBR Med 14 and print a summary with the paper's metrics.",
     )
-    p.add_argument("constraints", nargs="?", help="constraint set (TOML); default: the shipped one")
-    p.add_argument("--depth", type=float, metavar="MM", help="override the target depth [mm]")
-    p.add_argument("--speed", type=float, metavar="MM_S", help="override the cutting speed [mm/s]")
-    p.add_argument(
-        "--pass-depth", type=float, metavar="MM", help="override the depth per pass [mm]"
-    )
-    p.add_argument(
-        "--robot",
-        choices=ROBOTS,
-        default="kinematic",
-        help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
-        "(a real one or `usoctl sim-robot`; --tick-ms must equal its send period)",
-    )
-    add_fri_arguments(p)
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="daqp",
-        help="QP backend: DAQP called directly (default), mink (reference, slower), or any "
-        "installed qpsolvers solver (--solver)",
-    )
-    p.add_argument(
-        "--solver",
-        metavar="NAME",
-        help="the qpsolvers solver of --backend qpsolvers (default osqp)",
-    )
-    p.add_argument("--tick-ms", type=float, default=1.0, help="control period [ms] (default 1)")
+    add_cut_arguments(p)
     p.add_argument("--realtime", action="store_true", help="pace ticks to the wall clock")
-    p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
-    p.add_argument(
-        "--calibration",
-        metavar="CELL",
-        help="cell calibration file (usoctl calibrate): its marker_in_flange and tip_in_marker "
-        "replace the tool file's tip position",
-    )
     p.add_argument(
         "--log", metavar="PATH", help="run folder for the tick log (default: runs/<time>)"
     )
@@ -79,11 +43,60 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_run)
 
 
-def add_fri_arguments(p: argparse.ArgumentParser) -> None:
-    """The FRI connection options (``run`` and ``check``)."""
+def add_cut_arguments(p: argparse.ArgumentParser) -> None:
+    """What defines a cut and its robot (``run`` and ``check``)."""
+    from ..control.backends import BACKENDS
+    from ..runtime.cut import ROBOTS
+
+    p.add_argument("constraints", nargs="?", help="constraint set (TOML); default: the shipped one")
+    p.add_argument("--depth", type=float, metavar="MM", help="override the target depth [mm]")
+    p.add_argument("--speed", type=float, metavar="MM_S", help="override the cutting speed [mm/s]")
+    p.add_argument(
+        "--pass-depth", type=float, metavar="MM", help="override the depth per pass [mm]"
+    )
+    p.add_argument(
+        "--robot",
+        choices=ROBOTS,
+        default="kinematic",
+        help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
+        "(a real one or `usoctl sim-robot`; --tick-ms must equal its send period)",
+    )
     p.add_argument("--port", type=int, default=30200, help="FRI: local UDP port (default 30200)")
     p.add_argument("--fri-host", default="0.0.0.0", help="FRI: local address to bind")
     p.add_argument("--fri-version", choices=["1.15", "2.5"], default="2.5", help="FRI version")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="daqp",
+        help="QP backend: DAQP called directly (default), mink (reference, slower), or any "
+        "installed qpsolvers solver (--solver)",
+    )
+    p.add_argument(
+        "--solver",
+        metavar="NAME",
+        help="the qpsolvers solver of --backend qpsolvers (default osqp)",
+    )
+    p.add_argument("--tick-ms", type=float, default=1.0, help="control period [ms] (default 1)")
+    p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
+    p.add_argument(
+        "--calibration",
+        metavar="CELL",
+        help="cell calibration file (usoctl calibrate): its marker_in_flange and tip_in_marker "
+        "replace the tool file's tip position",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="SCHED_FIFO priority of the control thread (default: the cell file's [timing])",
+    )
+    p.add_argument(
+        "--cpu",
+        type=int,
+        action="append",
+        metavar="K",
+        help="pin the control thread to CPU K (repeat for several; default: the cell file's)",
+    )
 
 
 def progress_bar(t: float, duration: float, phase: Phase) -> None:
@@ -115,13 +128,21 @@ def load_setup(args):
             tool=plan.tool,
         )
     cell = load_cell(args.cell)
-    backend = getattr(args, "backend", "daqp")
-    solver = getattr(args, "solver", None)
-    return build_cut(plan, cell, args.tick_ms * 1e-3, backend=backend, solver=solver)
+    if args.rt_priority is not None or args.cpu:
+        if args.rt_priority is not None and not 0 <= args.rt_priority <= 99:
+            raise UsageError(f"--rt-priority {args.rt_priority} not allowed; allowed: 0 to 99")
+        timing = dataclasses.replace(
+            cell.timing,
+            rt_priority=cell.timing.rt_priority if args.rt_priority is None else args.rt_priority,
+            cpus=tuple(args.cpu) if args.cpu else cell.timing.cpus,
+        )
+        cell = dataclasses.replace(cell, timing=timing)
+    return build_cut(plan, cell, args.tick_ms * 1e-3, backend=args.backend, solver=args.solver)
 
 
 def cmd_run(args) -> int:
-    from ..runtime.cut import make_driver, run_cut
+    from ..runtime.cut import make_driver
+    from ..runtime.run import run_cut
     from ..runtime.runlog import new_run_folder
 
     setup = load_setup(args)

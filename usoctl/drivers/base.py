@@ -3,15 +3,40 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class ReplyTiming:
+    """What a networked robot's controller saw of our replies while we only monitored.
+
+    Attributes:
+        period_s: The controller's cycle (send period x receive multiplier) [s].
+        latency_ns: (replies,) reply latency of each answered message, receive to send [ns].
+        quality_min: Lowest connection quality the controller reported after it first
+            reported GOOD or better (the lowest seen, if it never did).
+        quality_last: The quality of the last message.
+        session_state: The controller's session state at the end.
+        notes: What else happened (real-time scheduling granted or refused, ...).
+    """
+
+    period_s: float
+    latency_ns: np.ndarray
+    quality_min: str
+    quality_last: str
+    session_state: str
+    notes: tuple[str, ...] = ()
 
 
 class RobotDriver(abc.ABC):
     """A robot that takes joint position commands and reports measured joint positions.
 
     The loop calls :meth:`start` once, then per tick :meth:`command` followed by
-    :meth:`measured`, and :meth:`stop` at the end (also after a fault).
+    :meth:`measured`, and :meth:`stop` at the end (also after a fault). A networked robot may
+    first be :meth:`monitor`\\ ed, with nothing commanded, to judge the PC's timing.
     """
 
     #: Name for logs and the summary.
@@ -28,6 +53,11 @@ class RobotDriver(abc.ABC):
     @abc.abstractmethod
     def measured(self, out: np.ndarray) -> np.ndarray:
         """Fill ``out`` (n,) with the latest measured joint positions [rad]."""
+
+    def monitor(self, cycles: int, work: Callable[[], None]) -> ReplyTiming | None:
+        """Answer ``cycles`` controller messages without moving the robot, calling ``work()``
+        before each answer; return the reply timing. ``None``: a plant with no timing."""
+        return None
 
     def external_torque(self, out: np.ndarray) -> bool:
         """Fill ``out`` (n,) with the measured external joint torques [Nm], if the robot reports

@@ -1,14 +1,34 @@
-"""The cell file (``robots/cell.toml``): which robot and tool files, home pose, guard settings."""
+"""The cell file (``robots/cell.toml``): robot and tool files, home pose, guards, timing."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..config import Table, load_toml
 from ..resources import robot_file
+
+
+@dataclass(frozen=True)
+class TimingSpec:
+    """The cell's ``[timing]``: the FRI timing preflight and real-time scheduling.
+
+    Attributes:
+        preflight_s: Before the first command over FRI, the client answers the controller
+            this long (in controller time: ``preflight_s / period`` messages), each reply after
+            one rehearsed control tick, and measures its reply latency [s]; 0 skips it.
+        max_reply_p99_share: The cut is refused when the p99 of those reply latencies exceeds
+            this share of the send period, in (0, 1].
+        rt_priority: SCHED_FIFO priority asked for the control thread (0: do not ask).
+        cpus: CPUs to pin the control thread to (empty: do not pin).
+    """
+
+    preflight_s: float = 2.0
+    max_reply_p99_share: float = 0.5
+    rt_priority: int = 0
+    cpus: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -24,6 +44,7 @@ class CellSpec:
         velocity_scale: Factor on the datasheet joint velocity limits, in (0, 1].
         servo_bandwidth_hz: MuJoCo plant position-servo natural frequency [Hz].
         servo_damping_ratio: MuJoCo plant servo damping ratio [-].
+        timing: FRI timing preflight and real-time scheduling (``[timing]``, optional).
         source: File the spec was read from.
     """
 
@@ -35,6 +56,7 @@ class CellSpec:
     velocity_scale: float
     servo_bandwidth_hz: float
     servo_damping_ratio: float
+    timing: TimingSpec = field(default_factory=TimingSpec)
     source: str = ""
 
 
@@ -65,8 +87,27 @@ def load_cell(path: str | Path | None = None) -> CellSpec:
     bandwidth = mj.number("servo_bandwidth_hz", gt=0.0, le=200.0)
     damping = mj.number("servo_damping_ratio", gt=0.0, le=5.0)
     mj.finish()
+    timing = _timing(root.table("timing", required=False))
     root.finish()
     for key, file in (("robot.urdf", urdf), ("robot.mjcf", mjcf), ("robot.tool", tool)):
         if not file.is_file():
             raise root.error(key, f"file {str(file)!r} does not exist")
-    return CellSpec(urdf, mjcf, tool, home, margin, vscale, bandwidth, damping, str(path))
+    return CellSpec(urdf, mjcf, tool, home, margin, vscale, bandwidth, damping, timing, str(path))
+
+
+def _timing(table: Table) -> TimingSpec:
+    """The optional ``[timing]`` table (every key optional, defaults of :class:`TimingSpec`)."""
+    d = TimingSpec()
+    preflight = table.number("preflight_s", d.preflight_s, ge=0.0, le=60.0)
+    share = table.number("max_reply_p99_share", d.max_reply_p99_share, gt=0.0, le=1.0)
+    priority = table.number("rt_priority", d.rt_priority, ge=0.0, le=99.0)
+    if priority != int(priority):
+        raise table.error("rt_priority", f"value {priority:g} not allowed; must be an integer")
+    cpus = table.value("cpus") if table.has("cpus") else []
+    table.allow("cpus")
+    if not isinstance(cpus, list) or any(
+        isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in cpus
+    ):
+        raise table.error("cpus", f"expected a list of CPU numbers >= 0, got {cpus!r}")
+    table.finish()
+    return TimingSpec(preflight, share, int(priority), tuple(cpus))

@@ -1,12 +1,11 @@
-"""Building a cut from a plan and running it: plan + cell -> fixtures, controller, program,
-driver, loop, log and summary."""
+"""Building a cut from a plan: plan + cell -> fixtures, controller, motion program, driver.
+
+Running it is :func:`usoctl.runtime.run.run_cut`.
+"""
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 from ..control.backends import QPBackend, make_backend
 from ..control.controller import DiffIKController
@@ -24,12 +23,8 @@ from ..model.cell import CellSpec, load_cell
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
 from ..model.tool import ToolSpec
-from ..motion import CutProgram, Phase
+from ..motion import CutProgram
 from ..plan import Plan
-from .loop import ControlLoop, RunResult
-from .runlog import TickLogWriter, tick_columns
-from .summary import summarize
-from .supervisor import SupervisorLimits
 
 #: Robots accepted by :func:`make_driver` (and ``usoctl run --robot``).
 ROBOTS = ("kinematic", "mujoco", "fri")
@@ -132,33 +127,3 @@ def make_driver(
 
         return FriDriver(setup.controller.limits, host=host, port=port, version=fri_version)
     raise ConfigError(f"unknown robot {kind!r}; allowed: {', '.join(ROBOTS)}")
-
-
-def run_cut(
-    setup: CutSetup,
-    driver: RobotDriver,
-    log_folder: Path,
-    realtime: bool = False,
-    progress: Callable[[float, float, Phase], None] | None = None,
-    limits: SupervisorLimits | None = None,
-    loop_hook: Callable[[int], None] | None = None,
-) -> tuple[RunResult, dict]:
-    """Run the cut, write the log and summary, return the result and the summary dict."""
-    ctrl = setup.controller
-    columns = tick_columns(setup.robot.nq, ctrl.fixture_names)
-    meta = {"plan": setup.plan.summary_dict(), "tick_s": ctrl.dt, "robot": driver.name}
-    log = TickLogWriter(log_folder, columns, meta=meta)
-    loop = ControlLoop(
-        setup.robot, ctrl, driver, setup.program, log, limits, realtime=realtime, progress=progress
-    )
-    loop.before_tick = loop_hook
-    try:
-        result = loop.run(setup.cell.home)
-    finally:
-        log.close()
-    summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder)
-    timing = driver.timing()
-    if timing is not None:
-        summary["fri"] = {**timing, "events": driver.event_texts()}
-    (log_folder / "summary.json").write_text(json.dumps(summary, indent=1))
-    return result, summary

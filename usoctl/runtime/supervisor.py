@@ -49,6 +49,8 @@ class Fault(enum.Enum):
     STALLED = "stalled"
     LATE_TICKS = "late_ticks"
     DRIVER = "driver_error"
+    #: Refused before the first command: the PC cannot answer the robot in time.
+    TIMING_PREFLIGHT = "timing_preflight"
 
 
 @dataclass(frozen=True)

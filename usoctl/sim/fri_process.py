@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import IO
 
 
 def child_env() -> dict[str, str]:
@@ -51,8 +52,8 @@ class SimRobotProcess:
             cmd += ["--stats", str(self.stats_path)]
         cmd += [str(o) for o in options]
         self.stderr = ""
-        self._log = None
-        err = subprocess.DEVNULL
+        self._log: IO[bytes] | None = None
+        err: int | IO[bytes] = subprocess.DEVNULL
         if self.stats_path is not None:
             self._log = err = open(self.stats_path.with_suffix(".log"), "w+b")
         try:

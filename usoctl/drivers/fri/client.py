@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import socket
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from ...errors import DriverFault
 from ...model.joint_limits import JointLimits
 from ...realtime import RealtimeGrant, request_realtime
-from ..base import RobotDriver
+from ..base import ReplyTiming, RobotDriver
 from .messages import (
     CommandEncoder,
     FriIdentifierError,
@@ -128,6 +129,67 @@ class FriDriver(RobotDriver):
 
     # -- public interface --------------------------------------------------------------------
 
+    def monitor(self, cycles: int, work: Callable[[], None]) -> ReplyTiming:
+        """Answer ``cycles`` messages, calling ``work()`` before each answer, moving nothing.
+
+        The timing preflight: each answer is what the protocol asks in its session state (a
+        header while monitoring, the interpolator position in COMMANDING_WAIT, in
+        COMMANDING_ACTIVE the hold position: the interpolator position when the session went
+        active), sent after ``work()`` (a rehearsed control tick), so that the measured reply
+        latency is the one the cut will have. IDLE messages are not answered nor counted.
+
+        Args:
+            cycles: Messages to answer.
+            work: Called before each answer.
+
+        Returns:
+            The reply latencies and the qualities the controller reported.
+
+        Raises:
+            DriverFault: no message for ``start_timeout_s``.
+        """
+        self._ensure_realtime()
+        first = self._n_latency
+        state: int | None = None
+        lowest = lowest_after_good = None
+        answered = 0
+        while answered < cycles:
+            if not self._receive(self.start_timeout_s, drain=True):
+                raise self._silent(state)
+            msg = self._msg
+            if msg.session_state != state:
+                state = msg.session_state
+                self._event(
+                    f"session {SessionState(state).name}, quality {Quality(msg.quality).name}"
+                )
+            if not self._needs_reply() or state == SessionState.IDLE:
+                continue
+            quality = msg.quality
+            lowest = quality if lowest is None else min(lowest, quality)
+            if lowest_after_good is not None:
+                lowest_after_good = min(lowest_after_good, quality)
+            elif quality >= Quality.GOOD:
+                lowest_after_good = quality
+            work()
+            if state == SessionState.COMMANDING_ACTIVE:
+                if not self._commanding:
+                    self._q_hold[:] = self._ipo_position(msg)
+                    self._commanding = True
+                self._send_joint(self._q_hold)
+            else:
+                self._answer_by_state()
+            answered += 1
+        idx = np.arange(first, self._n_latency) % _LATENCY_CAPACITY
+        worst = lowest_after_good if lowest_after_good is not None else lowest
+        return ReplyTiming(
+            period_s=self._period_s,
+            latency_ns=self._latency_ns[idx].copy(),
+            quality_min=Quality(worst if worst is not None else Quality.POOR).name,
+            quality_last=Quality(self._msg.quality).name,
+            session_state=SessionState(self._msg.session_state).name,
+            notes=tuple(self._grant.notes) if self._grant is not None else (),
+        )
+
     def start(self, q0: np.ndarray) -> np.ndarray:
         """Follow the session to COMMANDING_ACTIVE and return ``ipoData.jointPosition`` [rad].
 
@@ -138,26 +200,13 @@ class FriDriver(RobotDriver):
         Raises:
             DriverFault: COMMANDING_ACTIVE not reached within ``start_timeout_s``.
         """
-        if self.rt_priority:
-            self._raise_priority()
+        self._ensure_realtime()
         deadline = time.perf_counter() + self.start_timeout_s
         state = None
         while True:
             remaining = deadline - time.perf_counter()
             if remaining <= 0 or not self._receive(remaining, drain=True):
-                why = (
-                    f"; last decode error: {self.last_decode_error}"
-                    if self.last_decode_error
-                    else ""
-                )
-                seen = (
-                    f"last state {SessionState(state).name}" if state is not None else "no message"
-                )
-                self._close()
-                raise DriverFault(
-                    f"FRI session not in COMMANDING_ACTIVE after {self.start_timeout_s:g} s "
-                    f"({seen}, {self.counts['messages']} messages){why}"
-                )
+                raise self._silent(state, "COMMANDING_ACTIVE not reached")
             msg = self._msg
             if msg.session_state != state:
                 state = msg.session_state
@@ -167,12 +216,7 @@ class FriDriver(RobotDriver):
             if not self._needs_reply():
                 continue
             if state == SessionState.COMMANDING_ACTIVE:
-                q = (
-                    msg.ipo_joint_position
-                    if msg.has_ipo_joint_position
-                    else msg.measured_joint_position
-                )
-                self._q_hold[:] = q
+                self._q_hold[:] = self._ipo_position(msg)
                 self._q_meas[:] = msg.measured_joint_position
                 self._commanding = True
                 self._pending = True
@@ -305,10 +349,27 @@ class FriDriver(RobotDriver):
     def _event(self, text: str) -> None:
         self.events.append((time.monotonic(), text))
 
-    def _raise_priority(self) -> None:
-        self._grant = request_realtime(self.rt_priority)
-        for note in self._grant.notes:
-            self._event(note)
+    def _ensure_realtime(self) -> None:
+        """Ask for the real-time priority once (monitor or start, whichever comes first)."""
+        if self.rt_priority and self._grant is None:
+            self._grant = request_realtime(self.rt_priority)
+            for note in self._grant.notes:
+                self._event(note)
+
+    def _silent(self, state: int | None, what: str = "no message") -> DriverFault:
+        """The fault for a controller that sent nothing usable in time (socket closed)."""
+        why = f"; last decode error: {self.last_decode_error}" if self.last_decode_error else ""
+        seen = f"last state {SessionState(state).name}" if state is not None else "no message"
+        self._close()
+        return DriverFault(
+            f"FRI session: {what} within {self.start_timeout_s:g} s "
+            f"({seen}, {self.counts['messages']} messages){why}"
+        )
+
+    @staticmethod
+    def _ipo_position(msg: MonitoringMessage) -> np.ndarray:
+        """The interpolator position (the measured one if the controller does not send it)."""
+        return msg.ipo_joint_position if msg.has_ipo_joint_position else msg.measured_joint_position
 
     def _close(self) -> None:
         if self._grant is not None:
@@ -362,12 +423,7 @@ class FriDriver(RobotDriver):
             self._pending = False
             return
         if state == SessionState.COMMANDING_WAIT:
-            q = (
-                msg.ipo_joint_position
-                if msg.has_ipo_joint_position
-                else msg.measured_joint_position
-            )
-            self._q_hold[:] = q
+            self._q_hold[:] = self._ipo_position(msg)
             self._pending = True
             self._send_joint(self._q_hold)
             return
@@ -377,6 +433,8 @@ class FriDriver(RobotDriver):
         self._send(self._encoder.joint_position(self._seq, self._pending_seq, q))
 
     def _send(self, data: bytes) -> None:
+        if self._peer is None:  # only answers are sent: a message came from the peer first
+            raise DriverFault("no controller to answer: no monitoring message received yet")
         try:
             self._sock.sendto(data, self._peer)
         except OSError as e:

@@ -201,10 +201,10 @@ class MonitoringMessage:
         self.reflected_sequence_counter = 0
         self.has_robot_info = False
         self.number_of_joints = self.n_joints
-        self.safety_state = SafetyState.NORMAL
+        self.safety_state: int = SafetyState.NORMAL
         self.drive_states.clear()
-        self.operation_mode = OperationMode.AUT
-        self.control_mode = ControlMode.POSITION
+        self.operation_mode: int = OperationMode.AUT
+        self.control_mode: int = ControlMode.POSITION
         self.has_measured_joint_position = False
         self.has_measured_torque = False
         self.has_commanded_joint_position = False
@@ -213,13 +213,13 @@ class MonitoringMessage:
         self.has_timestamp = False
         self.timestamp_sec = 0
         self.timestamp_nanosec = 0
-        self.session_state = SessionState.IDLE
-        self.quality = Quality.POOR
+        self.session_state: int = SessionState.IDLE
+        self.quality: int = Quality.POOR
         self.send_period_ms = 0
         self.receive_multiplier = 0
         self.has_ipo_joint_position = False
-        self.client_command_mode = ClientCommandMode.NO_COMMAND_MODE
-        self.overlay_type = OverlayType.NO_OVERLAY
+        self.client_command_mode: int = ClientCommandMode.NO_COMMAND_MODE
+        self.overlay_type: int = OverlayType.NO_OVERLAY
         self.tracking_performance = math.nan
         self.message_length = -1
 

@@ -1,0 +1,178 @@
+"""The timing preflight: before the first command, can this PC answer the robot in time?
+
+Over FRI the controller judges every reply; a PC that answers late loses the session (quality
+below GOOD) in the middle of a cut, with the blade in the bone. So before anything is
+commanded the client answers the controller for ``preflight_s`` of controller time
+(:class:`~usoctl.model.cell.TimingSpec`), each reply sent after one *rehearsed* control tick
+(:class:`TickRehearsal`: the loop's own controller code on a copy of the controller, following
+the program from its start on the kinematic model), and measures its reply latency, receive to
+send. The cut is refused, nothing commanded, when the p99 of those latencies exceeds
+``max_reply_p99_share`` of the period or the controller's quality is below GOOD at the end.
+
+The garbage collector is collected, frozen and disabled meanwhile, as in the loop, so that the
+preflight measures what the run will see.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+
+import numpy as np
+
+from ..control.controller import DiffIKController
+from ..drivers.base import ReplyTiming, RobotDriver
+from ..errors import PreflightRefused, SolverError
+from ..model.cell import TimingSpec
+from ..motion import CutProgram, Phase
+from .cut import CutSetup
+
+#: Qualities the controller accepts for commanding.
+COMMANDING_QUALITIES = ("GOOD", "EXCELLENT")
+
+
+class TickRehearsal:
+    """The loop's control tick on a copy of the controller, for the timing preflight.
+
+    Shares the robot model, fixtures, limits and backend of ``setup`` (all stateless between
+    ticks) but has its own controller state, program and blade state, so that the real run
+    starts from scratch.
+
+    Args:
+        setup: The cut about to run.
+    """
+
+    def __init__(self, setup: CutSetup):
+        ctrl = setup.controller
+        self.robot = setup.robot
+        self.controller = DiffIKController(
+            setup.robot,
+            ctrl.fixtures,
+            ctrl.limits,
+            ctrl.dt,
+            setup.cell.home,
+            ctrl.gains,
+            backend=ctrl.backend,
+        )
+        self.program = CutProgram(setup.plan, setup.robot.tip_pose(setup.cell.home))
+        self.home = np.asarray(setup.cell.home, dtype=float)
+        self.state = setup.robot.state(self.home)
+        self.target = np.eye(4)
+        self.q_next = np.zeros(setup.robot.nq)
+        self.k = 0
+        self.tick_ns: list[int] = []
+
+    def tick(self) -> None:
+        """One tick: target, controller step, next blade state (from the start at the end)."""
+        t0 = time.perf_counter_ns()
+        ctrl = self.controller
+        phase, _ = self.program.sample((self.k + 1) * ctrl.dt, self.target)
+        if phase == Phase.DONE:  # start over (a preflight longer than the program)
+            self.k = 0
+            ctrl.armed = False
+            self.robot.update(self.home, self.state)
+            return
+        if phase >= Phase.INSERT:
+            ctrl.armed = True
+        ctrl.update(self.state, self.target, self.q_next)
+        self.robot.update(self.q_next, self.state)
+        self.k += 1
+        self.tick_ns.append(time.perf_counter_ns() - t0)
+
+
+def _us(ns: np.ndarray) -> dict[str, float | None]:
+    us = np.asarray(ns, dtype=float) * 1e-3
+    if not us.size:
+        return {"median": None, "p99": None, "max": None}
+    return {
+        "median": float(np.median(us)),
+        "p99": float(np.percentile(us, 99)),
+        "max": float(us.max()),
+    }
+
+
+def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dict:
+    """The preflight's report: the figures, the allowance, and why it failed (if it did).
+
+    Returns:
+        JSON-able dict with ``passed`` and, when refused, ``refusal`` (the message).
+    """
+    period_ms = timing.period_s * 1e3
+    reply = _us(timing.latency_ns)
+    allowed_us = spec.max_reply_p99_share * timing.period_s * 1e6
+    report = {
+        "period_ms": period_ms,
+        "replies": int(timing.latency_ns.size),
+        "reply_us": reply,
+        "allowed_p99_us": allowed_us,
+        "max_reply_p99_share": spec.max_reply_p99_share,
+        "rehearsed_tick_us": _us(np.asarray(rehearsal_ns)),
+        "quality_min": timing.quality_min,
+        "quality_last": timing.quality_last,
+        "session_state": timing.session_state,
+        "notes": list(timing.notes),
+        "passed": True,
+    }
+    refusal = ""
+    advice = "use a longer period (--tick-ms), a real-time kernel or fewer background jobs"
+    if not timing.latency_ns.size or timing.period_s <= 0.0:
+        refusal = "the controller sent no message to answer during the timing preflight"
+    elif reply["p99"] is not None and reply["p99"] > allowed_us:
+        refusal = (
+            f"p99 reply {reply['p99'] * 1e-3:.2f} ms for a {period_ms:g} ms period: allowed "
+            f"{spec.max_reply_p99_share:.0%} ({allowed_us * 1e-3:.2f} ms); median "
+            f"{reply['median'] * 1e-3:.2f} ms, max {reply['max'] * 1e-3:.2f} ms over "
+            f"{report['replies']} replies; {advice}"
+        )
+    elif timing.quality_last not in COMMANDING_QUALITIES:
+        refusal = (
+            f"the controller judged the connection {timing.quality_last} after "
+            f"{report['replies']} replies (p99 reply {reply['p99'] * 1e-3:.2f} ms for a "
+            f"{period_ms:g} ms period); commanding needs GOOD or EXCELLENT; {advice}"
+        )
+    if refusal:
+        report["passed"] = False
+        report["refusal"] = refusal
+    return report
+
+
+def timing_preflight(setup: CutSetup, driver: RobotDriver, spec: TimingSpec) -> dict | None:
+    """Run the preflight on ``driver``; return its report (``None``: nothing to check).
+
+    Raises:
+        PreflightRefused: the PC cannot answer in time, or the rehearsed tick failed; the
+            report is attached. Nothing was commanded (the robot holds where it is).
+    """
+    if spec.preflight_s <= 0.0:
+        return None
+    rehearsal = TickRehearsal(setup)
+    cycles = max(1, round(spec.preflight_s / setup.controller.dt))
+    failure: list[str] = []
+
+    def work() -> None:
+        if failure:
+            return
+        try:
+            rehearsal.tick()
+        except SolverError as e:
+            failure.append(str(e))
+
+    gc.collect()
+    gc.freeze()
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        timing = driver.monitor(cycles, work)
+    finally:
+        if enabled:
+            gc.enable()
+        gc.unfreeze()
+    if timing is None:
+        return None
+    report = judge(timing, spec, rehearsal.tick_ns)
+    if failure:
+        report["passed"] = False
+        report["refusal"] = f"the rehearsed control tick failed: {failure[0]}"
+    if not report["passed"]:
+        raise PreflightRefused(f"timing preflight refused the cut: {report['refusal']}", report)
+    return report
