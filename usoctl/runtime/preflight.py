@@ -98,12 +98,11 @@ def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dic
         JSON-able dict with ``passed`` and, when refused, ``refusal`` (the message).
     """
     period_ms = timing.period_s * 1e3
-    reply = _us(timing.latency_ns)
     allowed_us = spec.max_reply_p99_share * timing.period_s * 1e6
     report = {
         "period_ms": period_ms,
         "replies": int(timing.latency_ns.size),
-        "reply_us": reply,
+        "reply_us": _us(timing.latency_ns),
         "allowed_p99_us": allowed_us,
         "max_reply_p99_share": spec.max_reply_p99_share,
         "rehearsed_tick_us": _us(np.asarray(rehearsal_ns)),
@@ -115,21 +114,24 @@ def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dic
     }
     refusal = ""
     advice = "use a longer period (--tick-ms), a real-time kernel or fewer background jobs"
-    if not timing.latency_ns.size or timing.period_s <= 0.0:
+    lat_us = timing.latency_ns * 1e-3
+    if not lat_us.size or timing.period_s <= 0.0:
         refusal = "the controller sent no message to answer during the timing preflight"
-    elif reply["p99"] is not None and reply["p99"] > allowed_us:
-        refusal = (
-            f"p99 reply {reply['p99'] * 1e-3:.2f} ms for a {period_ms:g} ms period: allowed "
-            f"{spec.max_reply_p99_share:.0%} ({allowed_us * 1e-3:.2f} ms); median "
-            f"{reply['median'] * 1e-3:.2f} ms, max {reply['max'] * 1e-3:.2f} ms over "
-            f"{report['replies']} replies; {advice}"
-        )
-    elif timing.quality_last not in COMMANDING_QUALITIES:
-        refusal = (
-            f"the controller judged the connection {timing.quality_last} after "
-            f"{report['replies']} replies (p99 reply {reply['p99'] * 1e-3:.2f} ms for a "
-            f"{period_ms:g} ms period); commanding needs GOOD or EXCELLENT; {advice}"
-        )
+    else:
+        median, p99, worst = (float(v) for v in np.percentile(lat_us, [50, 99, 100]))
+        if p99 > allowed_us:
+            refusal = (
+                f"p99 reply {p99 * 1e-3:.2f} ms for a {period_ms:g} ms period: allowed "
+                f"{spec.max_reply_p99_share:.0%} ({allowed_us * 1e-3:.2f} ms); median "
+                f"{median * 1e-3:.2f} ms, max {worst * 1e-3:.2f} ms over "
+                f"{report['replies']} replies; {advice}"
+            )
+        elif timing.quality_last not in COMMANDING_QUALITIES:
+            refusal = (
+                f"the controller judged the connection {timing.quality_last} after "
+                f"{report['replies']} replies (p99 reply {p99 * 1e-3:.2f} ms for a "
+                f"{period_ms:g} ms period); commanding needs GOOD or EXCELLENT; {advice}"
+            )
     if refusal:
         report["passed"] = False
         report["refusal"] = refusal
