@@ -583,3 +583,38 @@ def test_daqp_infeasible_rows_carry_the_problem():
     out = np.zeros(n)
     DaqpBackend().solve(qp, None, None, out)
     np.testing.assert_allclose(out, 0.0, atol=1e-12)
+
+
+def test_the_tick_profile_splits_every_latency_into_its_stages(tmp_path: Path):
+    # A tick made slow on purpose (a sleep in the controller stage) must be the worst one, and
+    # show its time in that stage, off the CPU (the thread slept).
+    setup = short_setup(tmp_path)
+    slow_tick = 50
+
+    def hook(k: int) -> None:
+        if k == slow_tick:
+            time.sleep(0.02)
+
+    plant = RecordingPlant()
+    result, summary, _ = run(setup, plant, tmp_path, loop_hook=hook)
+    assert result.completed
+    stages = result.tick_stages_ns
+    assert stages.shape == (result.ticks, 4)
+    np.testing.assert_array_equal(stages.sum(axis=1), result.tick_ns)
+    assert np.all(stages[:, 0] == 0)  # the kinematic plant stamps no receive time
+    # The thread's CPU time tracks the wall-clock span (typically within a microsecond; the
+    # thread CPU clock of a virtual machine is off by up to ~0.1 ms now and then).
+    assert np.median(np.abs(result.tick_cpu_ns - result.tick_ns)) <= 5_000
+    profile = summary["tick_profile"]
+    assert profile["stages"] == ["receive", "measurement", "controller", "command"]
+    worst = profile["worst"]
+    assert len(worst) == 10
+    assert [w["latency_us"] for w in worst] == sorted(
+        (w["latency_us"] for w in worst), reverse=True
+    )
+    top = worst[0]
+    assert top["tick"] == slow_tick and top["t_s"] == pytest.approx((slow_tick + 1) * 1e-3)
+    assert top["controller_us"] >= 20e3 and top["off_cpu_us"] >= 15e3
+    assert top["latency_us"] == pytest.approx(
+        sum(top[f"{s}_us"] for s in profile["stages"]), abs=1e-6
+    )

@@ -242,14 +242,21 @@ class DiffIKController:
 
     def _solve(self, state: BladeState, target: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Solve this tick's QP into ``dq``; return the current fixture margins."""
-        if not self.backend.uses_controller_qp and self.deflection.any():
-            raise ConfigError(
-                f"deflection compensation needs a backend that solves the controller's QP "
-                f"('daqp' or 'qpsolvers'), not {self.backend.name!r}"
-            )
-        self.build(state, target)
-        self.backend.solve(self.qp, state, target, dq)
-        return self.qp.margins
+        qp = self.qp
+        if self.backend.uses_controller_qp:
+            self.build(state, target)
+        else:  # the backend builds its own QP: it needs only the step bounds and the arming
+            if self.deflection.any():
+                raise ConfigError(
+                    f"deflection compensation needs a backend that solves the controller's QP "
+                    f"('daqp' or 'qpsolvers'), not {self.backend.name!r}"
+                )
+            self.step_bounds(state.q, qp.lb, qp.ub)
+            qp.active_rows = self.rows if self.armed else 0
+            if self.armed:
+                qp.margins[:] = self.margins(state)
+        self.backend.solve(qp, state, target, dq)
+        return qp.margins
 
     def _within_taylor_bound(self, dq: np.ndarray) -> bool:
         r"""True when the step is small enough that no fixture can be crossed, by Taylor's bound.

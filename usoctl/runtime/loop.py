@@ -40,7 +40,7 @@ from .runlog import TickLogWriter, TickRecord
 from .supervisor import Fault, FaultReport, Supervisor, SupervisorLimits
 
 #: Stages of a tick's reply latency, in :attr:`RunResult.tick_stages_ns` column order.
-TICK_STAGES = ("measurement", "controller", "command")
+TICK_STAGES = ("receive", "measurement", "controller", "command")
 
 
 @dataclass
@@ -52,12 +52,15 @@ class RunResult:
         fault: The fault that stopped the run (``None`` if none).
         fault_message: Human-readable detail.
         ticks: Ticks executed.
-        tick_ns: (ticks,) reply latency of each tick [ns] (measurement to command sent).
-        tick_cpu_ns: (ticks,) CPU time the loop's thread used in that span [ns]; the rest of
-            the latency it was not running (preempted, or waiting for the GIL).
-        tick_stages_ns: (ticks, 3) the latency split into :data:`TICK_STAGES` [ns]:
-            supervising the measurement (and the next blade state), the controller (target
-            and step), checking and sending the command.
+        tick_ns: (ticks,) reply latency of each tick [ns]: from the measurement's arrival (for
+            FRI the datagram, stamped by the driver) to the command sent.
+        tick_cpu_ns: (ticks,) CPU time the loop's thread used from the driver's return of the
+            measurement to the command sent [ns]; the rest of that span it was not running
+            (preempted, or waiting for the GIL).
+        tick_stages_ns: (ticks, 4) the latency split into :data:`TICK_STAGES` [ns]: the
+            driver reading the measurement (FRI: decoding the message), supervising it (and
+            the next blade state), the controller (target and step), checking and sending the
+            command.
         deadline_misses: Ticks whose latency exceeded ``dt``.
         shortened, holds: Steps the controller shortened / held to respect the fixtures.
         min_margins: Smallest nonlinear margin of each fixture over the commanded states.
@@ -71,7 +74,7 @@ class RunResult:
     ticks: int = 0
     tick_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     tick_cpu_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    tick_stages_ns: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.int64))
+    tick_stages_ns: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))
     deadline_misses: int = 0
     shortened: int = 0
     holds: int = 0
@@ -133,7 +136,7 @@ class ControlLoop:
         result = RunResult(
             tick_ns=np.zeros(n_ticks, dtype=np.int64),
             tick_cpu_ns=np.zeros(n_ticks, dtype=np.int64),
-            tick_stages_ns=np.zeros((n_ticks, 3), dtype=np.int64),
+            tick_stages_ns=np.zeros((n_ticks, len(TICK_STAGES)), dtype=np.int64),
         )
         # Collect and freeze before the robot connects: a collection during the first cycles
         # takes 8-14 ms and would miss 1 ms replies.
@@ -161,11 +164,12 @@ class ControlLoop:
         gc.disable()
         clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
         t_wall0 = clock()
-        # t_recv / cpu_recv: when the last measurement arrived (waiting for it is not latency);
-        # t_free: when the measurement was supervised (the start of the controller stage).
-        t_recv = t_free = t_wall0
+        # t_arrival: when the last measurement arrived (the driver's stamp, else t_recv: when
+        # the driver returned it); waiting for it is not latency. t_free: when it was
+        # supervised (the start of the controller stage).
+        t_arrival = t_recv = t_free = t_wall0
         cpu_recv = cpu_clock()
-        measurement_ns = 0
+        receive_ns = measurement_ns = 0
         # The record holds a counted tick's command half whose measurement half is still in
         # the buffers (q_meas, state, the supervisor's measured blade): completed and logged
         # after the next command left, or when the run ends.
@@ -195,10 +199,11 @@ class ControlLoop:
                     fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
                     break
                 t_sent = clock()
-                latency = t_sent - t_recv
+                latency = t_sent - t_arrival
                 result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
                 stages = result.tick_stages_ns[k]
-                stages[0], stages[1], stages[2] = (
+                stages[0], stages[1], stages[2], stages[3] = (
+                    receive_ns,
                     measurement_ns,
                     t_solved - t_free,
                     t_sent - t_solved,
@@ -225,6 +230,8 @@ class ControlLoop:
                     fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
                     break
                 t_recv = clock()
+                t_arrival = drv.last_receive_ns or t_recv
+                receive_ns = t_recv - t_arrival
                 cpu_recv = cpu_clock()
                 q_cmd[:] = q_next
                 self.robot.update(q_cmd, state)
@@ -251,7 +258,7 @@ class ControlLoop:
                     while clock() < deadline:
                         pass
                     waited = clock() - t_free
-                    t_recv += waited  # waiting is not latency
+                    t_arrival += waited  # waiting is not latency
                     t_free += waited
                     cpu_recv += cpu_clock() - cpu_wait
                 if phase == Phase.DONE:

@@ -53,8 +53,11 @@ def tick_profile(result: RunResult, dt: float, worst: int = WORST_TICKS) -> dict
 
     Returns:
         ``{"stages": [...], "worst": [{tick, t_s, latency_us, <stage>_us, cpu_us,
-        off_cpu_us}, ...]}`` slowest first; ``off_cpu_us`` is the latency the loop's thread
-        was not running (preempted by another process or thread, or waiting for the GIL).
+        off_cpu_us}, ...]}`` slowest first; ``off_cpu_us`` is the time after the driver's
+        receive stage that the loop's thread was not running (preempted by another process or
+        thread, or waiting for the GIL). The thread CPU clock of a virtual machine is off by up
+        to ~0.1 ms now and then (measured on the development machine): off-CPU times below
+        that say little.
     """
     lat = result.tick_ns
     order = np.argsort(lat)[::-1][:worst]
@@ -63,9 +66,10 @@ def tick_profile(result: RunResult, dt: float, worst: int = WORST_TICKS) -> dict
         row = {"tick": int(k), "t_s": round((int(k) + 1) * dt, 6), "latency_us": lat[k] * 1e-3}
         for name, v in zip(TICK_STAGES, result.tick_stages_ns[k], strict=True):
             row[f"{name}_us"] = v * 1e-3
-        cpu = min(int(result.tick_cpu_ns[k]), int(lat[k]))
+        on_path = int(lat[k]) - int(result.tick_stages_ns[k][0])  # after the driver returned
+        cpu = min(int(result.tick_cpu_ns[k]), on_path)
         row["cpu_us"] = cpu * 1e-3
-        row["off_cpu_us"] = (int(lat[k]) - cpu) * 1e-3
+        row["off_cpu_us"] = (on_path - cpu) * 1e-3
         rows.append(row)
     return {"stages": list(TICK_STAGES), "worst": rows}
 

@@ -294,6 +294,10 @@ class FriDriver(RobotDriver):
         out[:] = self._ext_torque
         return True
 
+    @property
+    def last_receive_ns(self) -> int:  # type: ignore[override]
+        return self._t_rx_ns
+
     def event_texts(self) -> list[str]:
         return [text for _, text in self.events]
 
