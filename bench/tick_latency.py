@@ -6,16 +6,26 @@ QP build, solve, nonlinear verification, next blade state: kinematics + Jacobian
 alternating order so that machine drift hits both alike. Prints median / p99 / max [us] and the
 ratio of the medians (mink over default); ``--save`` writes them as JSON.
 
+``--peer DIR`` adds the default controller of another checkout (e.g. the last release:
+``git worktree add /tmp/peer <commit>``), loaded in the same process under another package
+name and run in the same rotation, so that a change is timed against its base in one run.
+
     python bench/tick_latency.py                       # 10 s of the cut (10,000 ticks)
     python bench/tick_latency.py --seconds 30 --save bench/results/tick_latency.json
+    python bench/tick_latency.py --peer /tmp/peer      # this tree vs another checkout
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import importlib
 import json
 import platform
+import re
+import shutil
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,11 +38,46 @@ from usoctl.runtime.cut import build_cut
 TARGET_MEDIAN_US, TARGET_P99_US, TARGET_RATIO = 40.0, 100.0, 3.0
 
 
+PEER_PACKAGE = "usoctl_peer"
+
+
+def load_peer(checkout: Path, into: Path):
+    """Another checkout's ``usoctl`` as the package ``usoctl_peer`` (a renamed copy in ``into``).
+
+    Returns:
+        ``(build_cut, load_plan, Phase)`` of the peer, for the layout it has (``session`` before
+        the layout change, ``runtime.cut`` after it).
+    """
+    target = into / PEER_PACKAGE
+    shutil.copytree(checkout / "usoctl", target, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("robots", "constraints"):  # the shipped data, as the wheel installs it
+        if (checkout / name).is_dir() and not (target / name).exists():
+            shutil.copytree(checkout / name, target / name)
+    for path in target.rglob("*.py"):
+        text = path.read_text()
+        renamed = re.sub(r"\busoctl(?=[.\s])", PEER_PACKAGE, text)
+        if renamed != text:
+            path.write_text(renamed)
+    sys.path.insert(0, str(into))
+    for module in ("runtime.cut", "session"):
+        try:
+            cut = importlib.import_module(f"{PEER_PACKAGE}.{module}")
+            break
+        except ModuleNotFoundError:
+            continue
+    else:
+        raise SystemExit(f"{checkout}: no usoctl.runtime.cut or usoctl.session to build a cut")
+    plan = importlib.import_module(f"{PEER_PACKAGE}.plan")
+    motion = importlib.import_module(f"{PEER_PACKAGE}.motion")
+    return cut.build_cut, plan.load_plan, motion.Phase
+
+
 class Runner:
     """One backend following the cut on its own commanded state."""
 
-    def __init__(self, backend: str):
-        setup = build_cut(load_plan(), backend=backend)
+    def __init__(self, backend: str, api=None):
+        build, load, self.phase_type = api or (build_cut, load_plan, Phase)
+        setup = build(load(), backend=backend)
         self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
         self.state = self.robot.state(setup.cell.home)
         self.q_next = np.zeros(self.robot.nq)
@@ -42,7 +87,7 @@ class Runner:
     def tick(self, k: int, record: bool) -> None:
         t0 = time.perf_counter_ns()
         phase, _ = self.program.sample((k + 1) * self.ctrl.dt, self.target)
-        if phase >= Phase.INSERT:
+        if phase >= self.phase_type.INSERT:
             self.ctrl.armed = True
         self.ctrl.update(self.state, self.target, self.q_next)
         self.robot.update(self.q_next, self.state)
@@ -103,8 +148,17 @@ def main(argv: list[str] | None = None) -> int:
         help="run the backends one after the other instead of alternating tick by tick "
         "(no cache sharing between them; drift is not shared either)",
     )
+    parser.add_argument(
+        "--peer",
+        type=Path,
+        metavar="DIR",
+        help="also time the default controller of this checkout, in the same rotation",
+    )
     args = parser.parse_args(argv)
     runners = {"daqp": Runner("daqp"), "mink": Runner("mink")}
+    scratch = tempfile.TemporaryDirectory() if args.peer else None
+    if args.peer:
+        runners["peer"] = Runner("daqp", load_peer(args.peer.resolve(), Path(scratch.name)))
     first = runners["daqp"]
     start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
     n = int(args.seconds / first.ctrl.dt)
@@ -116,10 +170,11 @@ def main(argv: list[str] | None = None) -> int:
                 for k in range(start + args.warmup + n):
                     runners[name].tick(k, k >= start + args.warmup)
         else:
+            names = list(runners)
             for k in range(start + args.warmup + n):
                 record = k >= start + args.warmup
-                order = ("daqp", "mink") if k % 2 == 0 else ("mink", "daqp")
-                for name in order:
+                shift = k % len(names)  # rotate the order: each goes first as often
+                for name in names[shift:] + names[:shift]:
                     runners[name].tick(k, record)
     finally:
         gc.enable()
@@ -133,6 +188,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{s['ticks']}"
         )
     print(f"ratio of medians mink / daqp: {ratio:.2f}x")
+    if "peer" in results:
+        for key in ("median_us", "p99_us"):
+            peer = results["daqp"][key] / results["peer"][key]
+            print(f"this tree / peer ({args.peer}), {key[:-3]}: {peer:.3f}")
     d = results["daqp"]
     for label, ok in (
         (f"median <= {TARGET_MEDIAN_US:g} us", d["median_us"] <= TARGET_MEDIAN_US),
@@ -154,6 +213,11 @@ def main(argv: list[str] | None = None) -> int:
             "backends": results,
             "ratio_median_mink_over_default": ratio,
         }
+        if "peer" in results:
+            out["peer"] = str(args.peer)
+            out["ratio_this_over_peer"] = {
+                key: results["daqp"][key] / results["peer"][key] for key in ("median_us", "p99_us")
+            }
         Path(args.save).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save).write_text(json.dumps(out, indent=1))
         print(f"saved {args.save}")

@@ -1,4 +1,4 @@
-"""Deflection compensation (usoctl.compensation) against the elastic plant."""
+"""Deflection compensation (usoctl.runtime.compensation) against the elastic plant."""
 
 from __future__ import annotations
 

@@ -17,60 +17,52 @@ from usoctl.control.controller import DiffIKController
 from usoctl.control.virtual_fixtures import BladeOrientation, DepthFloor, Kerf, LineCorridor
 from usoctl.errors import ConfigError
 from usoctl.model.joint_limits import JointLimits
-from usoctl.model.kinematics import RobotModel
-from usoctl.plan import load_plan
 from usoctl.runtime.cut import fixtures_for_plan
 
-ROBOT = RobotModel.load()
-PLAN = load_plan()
-CELL = ROBOT.cell
-LIMITS = JointLimits(
-    ROBOT.q_lower, ROBOT.q_upper, CELL.joint_limit_margin, ROBOT.v_max * CELL.velocity_scale
-)
 DT = 1e-3
 FIXTURE_TOL = 1e-9  # [m] or [sin]: the guarantee checked with the nonlinear kinematics
 FIXTURE_TYPES = [LineCorridor, DepthFloor, BladeOrientation, Kerf]
 PROPERTY = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def scene(seed: int):
+def scene(robot, default_plan, seed: int):
     rng = np.random.default_rng(seed)
-    q = random_configuration(ROBOT, rng)
-    plan = plan_around_blade(PLAN, ROBOT, q, rng)
-    return rng, q, plan, fixtures_for_plan(plan, ROBOT.tool)
+    q = random_configuration(robot, rng)
+    plan = plan_around_blade(default_plan, robot, q, rng)
+    return rng, q, plan, fixtures_for_plan(plan, robot.tool)
 
 
-def controller(fixtures) -> DiffIKController:
-    ctrl = DiffIKController(ROBOT, fixtures, LIMITS, DT, CELL.home)
+def controller(robot, limits, fixtures) -> DiffIKController:
+    ctrl = DiffIKController(robot, fixtures, limits, DT, robot.cell.home)
     ctrl.armed = True
     return ctrl
 
 
 @pytest.mark.parametrize("kind", FIXTURE_TYPES)
-def test_fixture_gradient_matches_finite_differences(kind):
+def test_fixture_gradient_matches_finite_differences(robot, default_plan, kind):
     for seed in range(5):
-        _, q, _, fixtures = scene(seed)
+        _, q, _, fixtures = scene(robot, default_plan, seed)
         fixture = next(f for f in fixtures if isinstance(f, kind))
-        state = ROBOT.state(q)
+        state = robot.state(q)
         margins = np.empty(fixture.rows)
-        gradient = np.empty((fixture.rows, ROBOT.nq))
+        gradient = np.empty((fixture.rows, robot.nq))
         fixture.evaluate(state, margins, gradient)
         np.testing.assert_allclose(margins, fixture.margins(state), atol=1e-15)
         eps = 1e-6
         fd = np.empty_like(gradient)
-        for i in range(ROBOT.nq):
-            dq = np.zeros(ROBOT.nq)
+        for i in range(robot.nq):
+            dq = np.zeros(robot.nq)
             dq[i] = eps
             fd[:, i] = (
-                fixture.margins(ROBOT.state(q + dq)) - fixture.margins(ROBOT.state(q - dq))
+                fixture.margins(robot.state(q + dq)) - fixture.margins(robot.state(q - dq))
             ) / (2 * eps)
         np.testing.assert_allclose(gradient, fd, atol=1e-8)
 
 
-def test_scenes_start_strictly_inside_every_fixture():
+def test_scenes_start_strictly_inside_every_fixture(robot, default_plan):
     for seed in range(50):
-        _, q, _, fixtures = scene(seed)
-        state = ROBOT.state(q)
+        _, q, _, fixtures = scene(robot, default_plan, seed)
+        state = robot.state(q)
         for f in fixtures:
             assert f.margins(state).min() > 0.0, (seed, f.name)
 
@@ -78,54 +70,56 @@ def test_scenes_start_strictly_inside_every_fixture():
 @pytest.mark.parametrize("kind", FIXTURE_TYPES)
 @PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), far=st.booleans())
-def test_next_state_satisfies_the_fixture_for_any_target(kind, seed, far):
-    rng, q, _, fixtures = scene(seed)
+def test_next_state_satisfies_the_fixture_for_any_target(
+    robot, limits, default_plan, kind, seed, far
+):
+    rng, q, _, fixtures = scene(robot, default_plan, seed)
     fixture = next(f for f in fixtures if isinstance(f, kind))
-    ctrl = controller([fixture])
-    state = ROBOT.state(q)
-    q_next = np.zeros(ROBOT.nq)
+    ctrl = controller(robot, limits, [fixture])
+    state = robot.state(q)
+    q_next = np.zeros(robot.nq)
     for _ in range(25):
         # Far targets (up to 5 cm, 0.6 rad) lie outside the fixture almost always.
         target = random_target(
             state.pose(), rng, reach=0.05 if far else 0.002, angle=0.6 if far else 0.02
         )
         ctrl.update(state, target, q_next)  # raises SolverError if the QP were infeasible
-        nxt = ROBOT.state(q_next)
+        nxt = robot.state(q_next)
         assert fixture.margins(nxt).min() >= -FIXTURE_TOL
-        assert np.all(LIMITS.position_margins(q_next) >= -1e-12)
-        assert np.all(np.abs(q_next - state.q) <= LIMITS.v_max * DT + 1e-12)
+        assert np.all(limits.position_margins(q_next) >= -1e-12)
+        assert np.all(np.abs(q_next - state.q) <= limits.v_max * DT + 1e-12)
         state = nxt
 
 
 @PROPERTY
 @given(seed=st.integers(0, 2**31 - 1))
-def test_all_fixtures_together_hold_and_stay_feasible(seed):
-    rng, q, _, fixtures = scene(seed)
-    ctrl = controller(fixtures)
-    state = ROBOT.state(q)
-    q_next = np.zeros(ROBOT.nq)
+def test_all_fixtures_together_hold_and_stay_feasible(robot, limits, default_plan, seed):
+    rng, q, _, fixtures = scene(robot, default_plan, seed)
+    ctrl = controller(robot, limits, fixtures)
+    state = robot.state(q)
+    q_next = np.zeros(robot.nq)
     for _ in range(25):
         target = random_target(state.pose(), rng, reach=0.05, angle=0.6)
         ctrl.update(state, target, q_next)
-        state = ROBOT.state(q_next)
+        state = robot.state(q_next)
         assert ctrl.margins(state).min() >= -FIXTURE_TOL
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_target_below_the_floor_stops_on_the_floor_never_past(seed):
-    _, q, plan, fixtures = scene(seed)
+def test_target_below_the_floor_stops_on_the_floor_never_past(robot, limits, default_plan, seed):
+    _, q, plan, fixtures = scene(robot, default_plan, seed)
     floor = next(f for f in fixtures if isinstance(f, DepthFloor))
-    ctrl = controller(fixtures)
-    state = ROBOT.state(q)
+    ctrl = controller(robot, limits, fixtures)
+    state = robot.state(q)
     # 3 mm below the floor, straight down along the inward normal, cutting orientation.
     target = state.pose()
     depth_now = -(state.position - plan.entry) @ plan.normal
     target[:3, 3] -= (plan.floor_depth - depth_now + 0.003) * plan.normal
-    q_next = np.zeros(ROBOT.nq)
+    q_next = np.zeros(robot.nq)
     lowest = []
     for _ in range(4000):
         ctrl.update(state, target, q_next)
-        state = ROBOT.state(q_next)
+        state = robot.state(q_next)
         lowest.append(floor.margins(state).min())
     lowest = np.array(lowest)
     assert lowest.min() >= -FIXTURE_TOL  # never past
@@ -133,19 +127,19 @@ def test_target_below_the_floor_stops_on_the_floor_never_past(seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_lateral_target_stops_on_the_corridor(seed):
-    _, q, plan, fixtures = scene(seed)
+def test_lateral_target_stops_on_the_corridor(robot, limits, default_plan, seed):
+    _, q, plan, fixtures = scene(robot, default_plan, seed)
     corridor = next(f for f in fixtures if isinstance(f, LineCorridor))
-    ctrl = controller(fixtures)
-    state = ROBOT.state(q)
+    ctrl = controller(robot, limits, fixtures)
+    state = robot.state(q)
     lateral = plan.plan_frame[:3, 1]
     target = state.pose()
     target[:3, 3] += 0.002 * lateral
-    q_next = np.zeros(ROBOT.nq)
+    q_next = np.zeros(robot.nq)
     margins = []
     for _ in range(3000):
         ctrl.update(state, target, q_next)
-        state = ROBOT.state(q_next)
+        state = robot.state(q_next)
         margins.append(corridor.margins(state).min())
     assert min(margins) >= -FIXTURE_TOL
     # It stops on the first lateral boundary it meets: the corridor, or the kerf when the
@@ -168,35 +162,35 @@ def test_constructor_errors_name_the_value():
         JointLimits(np.zeros(7), np.ones(7), 0.6, np.ones(7))
 
 
-def test_joint_bounds_never_exceed_velocity_or_margined_limits():
+def test_joint_bounds_never_exceed_velocity_or_margined_limits(limits):
     rng = np.random.default_rng(3)
     lb, ub = np.zeros(7), np.zeros(7)
     for _ in range(200):
-        q = rng.uniform(LIMITS.lower, LIMITS.upper)
-        LIMITS.bounds(q, DT, lb, ub)
+        q = rng.uniform(limits.lower, limits.upper)
+        limits.bounds(q, DT, lb, ub)
         assert np.all(lb <= ub)
-        assert np.all(q + ub <= LIMITS.upper + 1e-15)
-        assert np.all(q + lb >= LIMITS.lower - 1e-15)
-        assert np.all(ub <= LIMITS.v_max * DT) and np.all(lb >= -LIMITS.v_max * DT)
+        assert np.all(q + ub <= limits.upper + 1e-15)
+        assert np.all(q + lb >= limits.lower - 1e-15)
+        assert np.all(ub <= limits.v_max * DT) and np.all(lb >= -limits.v_max * DT)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1))
-def test_small_steps_skip_the_extra_kinematics_and_still_hold(seed):
+def test_small_steps_skip_the_extra_kinematics_and_still_hold(robot, limits, default_plan, seed):
     # Cutting-speed steps are proven by the Taylor bound instead of a second forward
     # kinematics; the nonlinear fixtures must hold all the same, also pressed on a boundary.
-    rng, q, plan, fixtures = scene(seed)
-    ctrl = controller(fixtures)
+    rng, q, plan, fixtures = scene(robot, default_plan, seed)
+    ctrl = controller(robot, limits, fixtures)
     calls = [0]
-    real = ROBOT.update_pose
+    real = robot.update_pose
 
     def counting(q_, state_):
         calls[0] += 1
         return real(q_, state_)
 
     ctrl.robot = type("Counting", (), {"update_pose": staticmethod(counting)})()
-    state = ROBOT.state(q)
-    q_next = np.zeros(ROBOT.nq)
+    state = robot.state(q)
+    q_next = np.zeros(robot.nq)
     down = -plan.normal * 3e-6  # 3 mm/s into the floor, at 1 kHz
     skipped = 0
     for _ in range(300):
@@ -205,6 +199,6 @@ def test_small_steps_skip_the_extra_kinematics_and_still_hold(seed):
         before = calls[0]
         ctrl.update(state, target, q_next)
         skipped += calls[0] == before
-        state = ROBOT.state(q_next)
+        state = robot.state(q_next)
         assert ctrl.margins(state).min() >= -FIXTURE_TOL
     assert skipped > 0

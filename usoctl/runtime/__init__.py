@@ -1,6 +1,7 @@
 """Runtime: building a cut from a plan, the control loop, its supervisor, the run log.
 
-- :mod:`.cut`: plan + cell -> fixtures, controller, program, driver; :func:`~.cut.run_cut`.
+- :mod:`.cut`: plan + cell -> fixtures, controller, program, driver.
+- :mod:`.run`: :func:`~.run.run_cut`: real-time request, timing preflight, loop, summary.
 - :mod:`.loop`: :class:`~.loop.ControlLoop`, the tick sequence.
 - :mod:`.supervisor`: faults, thresholds, and the checks (start, command, measurement).
 - :mod:`.runlog`: the run folder and its tick log (binary rows, written by a thread).
