@@ -157,3 +157,18 @@ def test_run_reads_the_cell_calibration_for_the_tip(tmp_path, capsys):
     save_cell_calibration(CellCalibration(np.eye(4), None, None, source=""), path)
     assert main(["run", str(plan), "--calibration", str(path), "--json"]) == 2
     assert "marker_in_flange" in capsys.readouterr().err
+
+
+def test_any_qpsolvers_solver_runs_the_cut(tmp_path, capfd):
+    # --backend qpsolvers --solver osqp: every step checked with the full kinematics (OSQP
+    # stops at a tolerance), the cut completes, and nothing but the JSON goes to stdout (capfd:
+    # a solver's C library writes to the file descriptor, past Python's sys.stdout).
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan, length_mm=5.0)
+    backend = ["--backend", "qpsolvers", "--solver", "osqp"]
+    code, s = run_json(capfd, str(plan), *backend, "--log", str(tmp_path / "l"))
+    assert code == 0 and s["completed"], s["fault_message"]
+    assert s["floor_violation_mm"] == 0.0 and s["rmse_mm"] <= 1e-3
+    assert abs(s["depth_mm"] - 1.0) <= 0.01
+    assert main(["run", str(plan), "--backend", "daqp", "--solver", "osqp", "--json"]) == 2
+    assert "only chosen with the 'qpsolvers' backend" in capfd.readouterr().err

@@ -41,7 +41,7 @@ def test_daqp_and_mink_backends_return_the_same_step(robot, limits, default_plan
 
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_qpsolvers_backend_returns_the_direct_step(robot, limits, default_plan, solver):
-    # The same QP through qpsolvers: DAQP exactly, OSQP (ADMM + polishing) to its tolerance.
+    # The same QP through qpsolvers: DAQP exactly, OSQP (ADMM) to its tolerance.
     rng = np.random.default_rng(7)
     atol = 1e-9 if solver == "daqp" else 1e-6
     for _ in range(5):

@@ -21,14 +21,15 @@ from ..qp import QPProblem
 from .base import QPBackend
 from .daqp_backend import DAQP_PRIMAL_TOL
 
-#: Settings per solver: tight tolerances (the rows are in metres), and for OSQP the polishing
-#: step that turns its ADMM iterate into an active-set solution.
+#: Settings per solver: tight tolerances (the rows are in metres). OSQP runs without its
+#: polishing step, which osqp 1.x reports on stdout even when not verbose (it would corrupt
+#: ``usoctl run --json``); its ADMM iterate meets 1e-9, and every step is verified anyway.
 SOLVER_SETTINGS: dict[str, dict[str, Any]] = {
     "daqp": {"primal_tol": DAQP_PRIMAL_TOL},
     "osqp": {
         "eps_abs": 1e-9,
         "eps_rel": 0.0,
-        "polishing": True,
+        "polishing": False,
         "max_iter": 20000,
         "raise_error": False,  # an unsolved problem is reported as no solution
     },
