@@ -31,6 +31,7 @@ from usoctl.drivers.fri import FriDriver
 from usoctl.errors import PreflightRefused
 from usoctl.model.cell import TimingSpec
 from usoctl.plan import load_plan
+from usoctl.realtime import pin_process
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.loop import TICK_STAGES
@@ -57,14 +58,6 @@ def _plan(kind: str, folder: Path):
     path = folder / "short.toml"
     path.write_text(text)
     return load_plan(path)
-
-
-def _pin(pid: int, cpu: int) -> None:
-    try:
-        if (os.cpu_count() or 1) > 1:
-            os.sched_setaffinity(pid, {cpu})
-    except (AttributeError, OSError):
-        pass
 
 
 def breakdown(result, dt: float) -> dict:
@@ -106,11 +99,11 @@ def one_run(period_ms: int, plan_kind: str, load: str, rt: bool) -> dict:
         if rt:
             options += ["--rt-priority", 30]
         sim = SimRobotProcess(driver.port, options, stats_path=folder / "sim.json")
-        _pin(sim.proc.pid, 1)
+        pin_process(sim.proc.pid, {1})
         busy = None
         if load != "none":
             busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-            _pin(busy.pid, 0 if load == "same" else 1)
+            pin_process(busy.pid, {0 if load == "same" else 1})
         timing = TimingSpec(
             rt_priority=20 if rt else 0, cpus=(0,) if (os.cpu_count() or 1) > 1 else ()
         )

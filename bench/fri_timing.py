@@ -30,16 +30,9 @@ sys.path.insert(0, str(ROOT))
 from usoctl.drivers.fri import DriverFault, FriDriver  # noqa: E402
 from usoctl.model.cell import load_cell  # noqa: E402
 from usoctl.model.kinematics import RobotModel  # noqa: E402
+from usoctl.realtime import pin_process  # noqa: E402
 from usoctl.runtime.cut import joint_limits  # noqa: E402
 from usoctl.sim.fri_process import SimRobotProcess  # noqa: E402
-
-
-def _pin(cpu: int) -> None:
-    try:
-        if os.cpu_count() and os.cpu_count() > 1:
-            os.sched_setaffinity(0, {cpu})
-    except (AttributeError, OSError):
-        pass
 
 
 def one_run(period_ms: int, seconds: float, load: bool, rt: bool) -> dict:
@@ -54,18 +47,12 @@ def one_run(period_ms: int, seconds: float, load: bool, rt: bool) -> dict:
         if rt:
             options += ["--rt-priority", 30]
         sim = SimRobotProcess(driver.port, options, stats_path=Path(tmp) / "sim.json")
-        try:
-            os.sched_setaffinity(sim.proc.pid, {other})
-        except (AttributeError, OSError):
-            pass
+        pin_process(sim.proc.pid, {other})
         try:
             if load:
                 load_proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                try:
-                    os.sched_setaffinity(load_proc.pid, {other})
-                except (AttributeError, OSError):
-                    pass
-            _pin(0)
+                pin_process(load_proc.pid, {other})
+            pin_process(0, {0})
             dt = period_ms * 1e-3
             q0 = driver.start(cell.home)
             out = np.zeros(7)

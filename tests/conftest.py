@@ -6,8 +6,6 @@ Helpers that build scenes and short constraint sets are in ``tests/scenes.py``.
 
 from __future__ import annotations
 
-import os
-
 import pytest
 
 from usoctl.model.cell import CellSpec, load_cell
@@ -55,11 +53,10 @@ def pytest_configure(config: pytest.Config) -> None:
         import subprocess
         import sys
 
+        from usoctl.realtime import pin_process
+
         load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        try:
-            os.sched_setaffinity(load.pid, {0})
-        except (AttributeError, OSError):
-            pass  # not pinned: it still loads one core
+        pin_process(load.pid, {0})  # if refused, it still loads one core
         config._busy_core = load  # type: ignore[attr-defined]
 
 

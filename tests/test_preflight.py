@@ -16,7 +16,7 @@ from usoctl.drivers.base import ReplyTiming
 from usoctl.errors import ConfigError, PreflightRefused
 from usoctl.model.cell import TimingSpec, load_cell
 from usoctl.motion import Phase
-from usoctl.realtime import request_realtime
+from usoctl.realtime import pin_process, request_realtime
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.preflight import TickRehearsal, judge, timing_preflight
 
@@ -141,3 +141,13 @@ def test_realtime_requests_are_granted_or_refused_and_always_undone():
     finally:
         grant.restore()
     assert os.sched_getscheduler(0) == policy and os.sched_getaffinity(0) == cpus
+
+
+def test_pinning_another_process_needs_an_existing_cpu():
+    cpus = os.sched_getaffinity(0)
+    try:
+        assert pin_process(0, {min(cpus)}) and os.sched_getaffinity(0) == {min(cpus)}
+        assert not pin_process(0, {(os.cpu_count() or 1) + 7})
+        assert not pin_process(0, set())
+    finally:
+        os.sched_setaffinity(0, cpus)

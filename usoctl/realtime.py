@@ -84,3 +84,19 @@ def request_realtime(priority: int = 0, cpus: Iterable[int] | None = None) -> Re
             grant.priority = priority
             grant.notes.append(f"SCHED_FIFO priority {priority}")
     return grant
+
+
+def pin_process(pid: int, cpus: Iterable[int]) -> bool:
+    """Pin process ``pid`` (0: the calling thread) to ``cpus``, if the machine has them.
+
+    For benchmarks and load generators that place other processes. Returns False (and leaves
+    the process where it is) when the OS refuses or a CPU does not exist.
+    """
+    wanted = set(cpus)
+    if not wanted or max(wanted) >= (os.cpu_count() or 1):
+        return False
+    try:
+        os.sched_setaffinity(pid, wanted)
+    except (AttributeError, OSError, ValueError):
+        return False
+    return True
