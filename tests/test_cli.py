@@ -165,7 +165,7 @@ def test_any_qpsolvers_solver_runs_the_cut(tmp_path, capfd):
     # a solver's C library writes to the file descriptor, past Python's sys.stdout).
     plan = tmp_path / "short.toml"
     write_short_constraint_set(plan, length_mm=5.0)
-    backend = ["--backend", "qpsolvers", "--solver", "osqp"]
+    backend = ["--backend", "qpsolvers", "--solver", "osqp", "--tick-ms", "5"]
     code, s = run_json(capfd, str(plan), *backend, "--log", str(tmp_path / "l"))
     assert code == 0 and s["completed"], s["fault_message"]
     assert s["floor_violation_mm"] == 0.0 and s["rmse_mm"] <= 1e-3

@@ -14,30 +14,34 @@ refusal before the first command.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from ..errors import UsoctlError
-from . import analyze, calibrate, check, run, sim_robot
 from .common import EXIT_FAULT, EXIT_OK, EXIT_USAGE
 
-__all__ = ["EXIT_FAULT", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]
+__all__ = ["EXIT_FAULT", "EXIT_OK", "EXIT_USAGE", "SUBCOMMANDS", "build_parser", "main"]
+
+#: The modules of the subcommands, in help order (imported when the parser is built, so that
+#: ``python -m usoctl.cli.sim_robot`` loads only what the simulated controller needs).
+SUBCOMMANDS = ("run", "check", "analyze", "calibrate", "sim_robot")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``usoctl`` argument parser with every subcommand."""
+def build_parser(subcommands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
+    """The ``usoctl`` argument parser with the given subcommands (default: every one)."""
     parser = argparse.ArgumentParser(
         prog="usoctl",
         description="Control software of a robotic ultrasonic osteotomy cell (KUKA LBR Med 14).",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for module in (run, check, analyze, calibrate, sim_robot):
-        module.register(sub)
+    for name in subcommands:
+        importlib.import_module(f"{__name__}.{name}").register(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, subcommands: tuple[str, ...] = SUBCOMMANDS) -> int:
     """Run ``usoctl`` with ``argv`` (default: the process arguments); return the exit code."""
-    parser = build_parser()
+    parser = build_parser(subcommands)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

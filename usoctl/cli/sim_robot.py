@@ -1,4 +1,8 @@
-"""``usoctl sim-robot``: the simulated KUKA Sunrise controller speaking FRI over UDP."""
+"""``usoctl sim-robot``: the simulated KUKA Sunrise controller speaking FRI over UDP.
+
+``python -m usoctl.cli.sim_robot sim-robot ...`` runs it without loading the other
+subcommands (the subprocess of :class:`usoctl.sim.fri_process.SimRobotProcess`).
+"""
 
 from __future__ import annotations
 
@@ -169,3 +173,11 @@ def cmd_sim_robot(args) -> int:
         verbose=args.verbose,
     )
     return SimController(options).run()
+
+
+if __name__ == "__main__":
+    import sys
+
+    from . import main
+
+    sys.exit(main(subcommands=("sim_robot",)))

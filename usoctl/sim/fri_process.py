@@ -46,7 +46,8 @@ class SimRobotProcess:
     def __init__(self, client_port: int, options=(), stats_path=None, host: str = "127.0.0.1"):
         import subprocess
 
-        cmd = [sys.executable, "-m", "usoctl", "sim-robot", "--client", f"{host}:{client_port}"]
+        cmd = [sys.executable, "-m", "usoctl.cli.sim_robot", "sim-robot"]
+        cmd += ["--client", f"{host}:{client_port}"]
         self.stats_path = Path(stats_path) if stats_path is not None else None
         if self.stats_path is not None:
             cmd += ["--stats", str(self.stats_path)]
