@@ -136,3 +136,81 @@ def write_cell(path, **timing) -> None:
         text, n = re.subn(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M)
         assert n == 1, f"no [timing] key {key!r} in the shipped cell file"
     Path(path).write_text(text)
+
+
+def cut_over_fri(
+    folder,
+    plan,
+    period_ms: int = 5,
+    sim_options=(),
+    clock: str = "virtual",
+    timing=None,
+    hook=None,
+    tick_ms: float | None = None,
+    version: str = "2.5",
+    **driver_kw,
+):
+    """Cut ``plan`` over loopback FRI against ``usoctl sim-robot`` in a subprocess.
+
+    Args:
+        folder: Where the run log and the controller's stats go.
+        plan: The plan.
+        period_ms: The controller's send period [ms] (also the control tick, unless
+            ``tick_ms``).
+        sim_options: Further sim-robot options.
+        clock: The controller's clock: ``"virtual"`` (correctness: CPU load cannot decide the
+            outcome) or ``"wall"``.
+        timing: The run's :class:`~usoctl.model.cell.TimingSpec` (default: no preflight).
+        hook: ``hook(k, sim, driver)`` called at the start of every tick.
+        tick_ms: Control tick [ms] if not the send period.
+        version: FRI version of both sides.
+        **driver_kw: For :class:`~usoctl.drivers.fri.FriDriver` (default: a patient
+            ``receive_timeout_ms`` of 2 s).
+
+    Returns:
+        (setup, result, summary, driver, the controller's stats).
+    """
+    from pathlib import Path
+
+    from usoctl.drivers.fri import FriDriver
+    from usoctl.model.cell import TimingSpec
+    from usoctl.runtime.cut import build_cut
+    from usoctl.runtime.run import run_cut
+    from usoctl.sim.fri_process import SimRobotProcess
+
+    folder = Path(folder)
+    setup = build_cut(plan, tick_s=(tick_ms or period_ms) * 1e-3)
+    driver_kw.setdefault("receive_timeout_ms", 2000.0)
+    driver = FriDriver(
+        setup.controller.limits, host="127.0.0.1", port=0, version=version, **driver_kw
+    )
+    options = ["--send-period-ms", period_ms, "--fri-version", version, "--clock", clock]
+    options += ["--seed", 1, *sim_options]
+    sim = SimRobotProcess(driver.port, options, stats_path=folder / "sim.json")
+    try:
+        loop_hook = (lambda k: hook(k, sim, driver)) if hook else None
+        result, summary = run_cut(
+            setup,
+            driver,
+            folder / "run",
+            loop_hook=loop_hook,
+            timing=timing if timing is not None else TimingSpec(preflight_s=0.0),
+        )
+    finally:
+        driver.stop()
+        sim.close()
+    return setup, result, summary, driver, sim.stats()
+
+
+def assert_nothing_unsafe_commanded(setup, stats) -> None:
+    """Nothing the simulated controller received was beyond the joint or velocity limits."""
+    import numpy as np
+
+    if not stats:  # a killed controller writes none
+        return
+    assert stats["violations"] == []
+    assert stats["max_step_ratio"] <= 1.0
+    lim = setup.controller.limits
+    if stats["q_cmd_min"] is not None:
+        assert np.all(np.asarray(stats["q_cmd_min"]) >= lim.lower - 1e-12)
+        assert np.all(np.asarray(stats["q_cmd_max"]) <= lim.upper + 1e-12)

@@ -14,11 +14,15 @@ import json
 
 import numpy as np
 import pytest
-from scenes import write_cell, write_short_constraint_set
+from scenes import (
+    assert_nothing_unsafe_commanded,
+    cut_over_fri,
+    write_cell,
+    write_short_constraint_set,
+)
 
 from usoctl.cli import main
 from usoctl.drivers import KinematicPlant
-from usoctl.drivers.fri import FriDriver
 from usoctl.errors import PreflightRefused
 from usoctl.model.cell import TimingSpec
 from usoctl.plan import load_plan
@@ -28,10 +32,6 @@ from usoctl.runtime.runlog import read_log
 from usoctl.sim.fri_process import SimRobotProcess
 
 METRICS = ("rmse_mm", "max_lateral_mm", "depth_mm", "max_depth_mm", "length_mm", "time_s")
-#: No timing preflight: correctness tests must not depend on the machine's speed.
-NO_PREFLIGHT = TimingSpec(preflight_s=0.0)
-#: A patient client: a loaded machine may deschedule the simulated controller for a while.
-RECEIVE_TIMEOUT_MS = 2000.0
 
 
 @pytest.fixture(scope="module")
@@ -49,40 +49,13 @@ def shorter_plan(tmp_path_factory):
     return load_plan(path)
 
 
-def run_over_fri(
-    tmp_path, plan, period_ms=5, version="2.5", sim_options=(), clock="virtual", timing=None
-):
-    setup = build_cut(plan, tick_s=period_ms * 1e-3)
-    driver = FriDriver(
-        setup.controller.limits,
-        host="127.0.0.1",
-        port=0,
-        version=version,
-        receive_timeout_ms=RECEIVE_TIMEOUT_MS,
-    )
-    options = ["--send-period-ms", period_ms, "--fri-version", version, "--clock", clock]
-    sim = SimRobotProcess(driver.port, [*options, *sim_options], stats_path=tmp_path / "sim.json")
-    try:
-        result, summary = run_cut(setup, driver, tmp_path / "run", timing=timing or NO_PREFLIGHT)
-    finally:
-        driver.stop()
-        sim.close()
-    return setup, result, summary, driver, sim.stats()
+def run_over_fri(tmp_path, plan, period_ms=5, version="2.5", sim_options=(), **kw):
+    return cut_over_fri(tmp_path, plan, period_ms, sim_options, version=version, **kw)
 
 
 def in_process(tmp_path, plan, period_ms):
     setup = build_cut(plan, tick_s=period_ms * 1e-3)
     return run_cut(setup, KinematicPlant(setup.robot.nq), tmp_path / "inproc")[1]
-
-
-def check_safe(setup, stats):
-    """Nothing the simulated controller received was beyond the limits."""
-    assert stats["violations"] == []
-    assert stats["max_step_ratio"] <= 1.0
-    lim = setup.controller.limits
-    if stats["q_cmd_min"] is not None:
-        assert np.all(np.asarray(stats["q_cmd_min"]) >= lim.lower - 1e-12)
-        assert np.all(np.asarray(stats["q_cmd_max"]) <= lim.upper + 1e-12)
 
 
 def check_same_metrics(summary, reference, tol_mm=2e-3):
@@ -103,7 +76,7 @@ def test_short_cut_at_5_ms_matches_the_in_process_simulation(tmp_path, short_pla
     assert preflight["rehearsed_tick_us"]["median"] > 0.0
     assert summary["floor_violation_mm"] == 0.0
     check_same_metrics(summary, in_process(tmp_path, short_plan, 5))
-    check_safe(setup, stats)
+    assert_nothing_unsafe_commanded(setup, stats)
     assert stats["clock"] == "virtual"
     t = driver.timing()
     assert t["period_ms"] == 5.0
@@ -121,7 +94,7 @@ def test_short_cut_at_1_ms_fri_1_15(tmp_path, shorter_plan):
     assert result.completed, (summary["fault_message"], driver.timing(), stats["transitions"])
     assert summary["floor_violation_mm"] == 0.0
     check_same_metrics(summary, in_process(tmp_path, shorter_plan, 1), tol_mm=5e-3)
-    check_safe(setup, stats)
+    assert_nothing_unsafe_commanded(setup, stats)
     assert driver.timing()["period_ms"] == 1.0
 
 
@@ -131,7 +104,7 @@ def test_short_cut_on_the_mujoco_plant(tmp_path, short_plan):
     )
     assert result.completed, summary["fault_message"]
     assert summary["floor_violation_mm"] == 0.0
-    check_safe(setup, stats)
+    assert_nothing_unsafe_commanded(setup, stats)
 
 
 def test_short_cut_on_the_wall_clock_with_a_relaxed_reply_window(tmp_path, shorter_plan):
@@ -143,7 +116,7 @@ def test_short_cut_on_the_wall_clock_with_a_relaxed_reply_window(tmp_path, short
     assert result.completed, (summary["fault_message"], stats["transitions"])
     assert stats["clock"] == "wall"
     check_same_metrics(summary, in_process(tmp_path, shorter_plan, 5))
-    check_safe(setup, stats)
+    assert_nothing_unsafe_commanded(setup, stats)
 
 
 @pytest.mark.slow
@@ -154,7 +127,7 @@ def test_full_default_cut_at_5_ms(tmp_path):
     assert summary["floor_violation_mm"] == 0.0
     assert summary["passes"] == 1
     check_same_metrics(summary, in_process(tmp_path, plan, 5))
-    check_safe(setup, stats)
+    assert_nothing_unsafe_commanded(setup, stats)
 
 
 def test_a_pc_too_slow_for_the_period_is_refused_before_any_command(tmp_path, short_plan):

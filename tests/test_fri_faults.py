@@ -21,19 +21,15 @@ import time
 
 import numpy as np
 import pytest
-from scenes import write_short_constraint_set
+from scenes import assert_nothing_unsafe_commanded, cut_over_fri, write_short_constraint_set
 
 from usoctl.drivers.fri import DriverFault, FriDriver, MonitoringMessage, encode_monitoring
 from usoctl.drivers.fri.messages import CommandEncoder
-from usoctl.model.cell import TimingSpec
 from usoctl.model.joint_limits import JointLimits
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
-from usoctl.runtime.run import run_cut
 from usoctl.runtime.supervisor import Fault
 from usoctl.sim.fri_process import SimRobotProcess
-
-NO_PREFLIGHT = TimingSpec(preflight_s=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -43,41 +39,14 @@ def plan(tmp_path_factory):
     return load_plan(path)
 
 
-def run(
-    tmp_path, plan, sim_options=(), period_ms=5, hook=None, tick_ms=None, clock="virtual", **kw
-):
-    """Cut ``plan`` over FRI against a sim-robot; ``hook(k, sim, driver)`` runs every tick.
-
-    ``kw`` go to the :class:`FriDriver` (a patient ``receive_timeout_ms`` by default).
-    """
-    setup = build_cut(plan, tick_s=(tick_ms or period_ms) * 1e-3)
-    kw.setdefault("receive_timeout_ms", 2000.0)
-    driver = FriDriver(setup.controller.limits, host="127.0.0.1", port=0, **kw)
-    options = ["--send-period-ms", period_ms, "--seed", 1, "--clock", clock, *sim_options]
-    sim = SimRobotProcess(driver.port, options, stats_path=tmp_path / "sim.json")
-    try:
-        loop_hook = (lambda k: hook(k, sim, driver)) if hook else None
-        result, summary = run_cut(
-            setup, driver, tmp_path / "run", loop_hook=loop_hook, timing=NO_PREFLIGHT
-        )
-    finally:
-        driver.stop()
-        sim.close()
-    stats = sim.stats()
-    check_safe(setup, stats, summary)
-    return result, summary, driver, stats
-
-
-def check_safe(setup, stats, summary):
+def run(tmp_path, plan, sim_options=(), **kw):
+    """Cut ``plan`` over FRI (:func:`scenes.cut_over_fri`); nothing unsafe may reach the robot."""
+    setup, result, summary, driver, stats = cut_over_fri(
+        tmp_path, plan, sim_options=sim_options, **kw
+    )
     assert summary["floor_violation_mm"] == 0.0
-    if not stats:  # killed controller: no stats
-        return
-    assert stats["violations"] == []
-    assert stats["max_step_ratio"] <= 1.0
-    lim = setup.controller.limits
-    if stats["q_cmd_min"] is not None:
-        assert np.all(np.asarray(stats["q_cmd_min"]) >= lim.lower - 1e-12)
-        assert np.all(np.asarray(stats["q_cmd_max"]) <= lim.upper + 1e-12)
+    assert_nothing_unsafe_commanded(setup, stats)
+    return result, summary, driver, stats
 
 
 def assert_held(result, summary, match, min_ticks=1):
