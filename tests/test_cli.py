@@ -172,3 +172,22 @@ def test_any_qpsolvers_solver_runs_the_cut(tmp_path, capfd):
     assert abs(s["depth_mm"] - 1.0) <= 0.01
     assert main(["run", str(plan), "--backend", "daqp", "--solver", "osqp", "--json"]) == 2
     assert "only chosen with the 'qpsolvers' backend" in capfd.readouterr().err
+
+
+def test_check_validates_the_plan_without_running_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # `usoctl run` would log to ./runs
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan)
+    assert main(["check", str(plan)]) == 0
+    assert "valid; kinematic robot: no timing to check" in capsys.readouterr().out
+    assert main(["check", str(plan), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["passed"] and out["plan"]["length_mm"] == 10.0 and "preflight" not in out
+    bad = tmp_path / "bad.toml"
+    bad.write_text(plan.read_text().replace("cutting_mm_s = 5.0", "cutting_mm_s = 50.0"))
+    assert main(["check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "speeds.cutting_mm_s" in err and "50" in err
+    # Nothing ran, so nothing was logged (a run logs to ./runs by default):
+    assert not (tmp_path / "runs").exists()
+    assert main(["run", str(plan), "--json"]) == 0 and (tmp_path / "runs").is_dir()

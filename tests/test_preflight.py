@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scenes import write_cell
 
+from usoctl.drivers import KinematicPlant
 from usoctl.drivers.base import ReplyTiming
 from usoctl.errors import ConfigError, PreflightRefused
 from usoctl.model.cell import TimingSpec, load_cell
@@ -69,6 +70,7 @@ class ScriptedDriver:
     """A networked robot stand-in: ``monitor`` calls the work and returns a given timing."""
 
     name = "scripted"
+    networked = True
 
     def __init__(self, latency_us):
         self.latency_us = latency_us
@@ -92,6 +94,8 @@ def test_preflight_rehearses_one_tick_per_reply_and_refuses_with_the_report(defa
     # The cut's own controller is untouched: the rehearsal works on a copy.
     assert not setup.controller.armed and setup.controller.trust == setup.controller.max_step
     assert timing_preflight(setup, ScriptedDriver([100.0]), TimingSpec(preflight_s=0.0)) is None
+    # A simulated plant has no controller judging its replies: nothing to check.
+    assert timing_preflight(setup, KinematicPlant(), TimingSpec(preflight_s=1.0)) is None
 
 
 def test_the_rehearsal_follows_the_program_from_its_start(default_plan):

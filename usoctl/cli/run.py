@@ -199,6 +199,20 @@ def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
     )
 
 
+def _preflight_rows(report: dict | None) -> list[tuple[str, str]]:
+    if not report:
+        return []
+    reply = report["reply_us"]
+    verdict = "passed" if report["passed"] else "REFUSED"
+    return [
+        (
+            "timing preflight",
+            f"{verdict}: reply p99 {reply['p99']:.0f} us (allowed {report['allowed_p99_us']:.0f}"
+            f" us), {report['replies']} replies at {report['period_ms']:g} ms",
+        )
+    ]
+
+
 def format_summary(s: dict) -> str:
     """The human-readable summary table of a run."""
 
@@ -224,6 +238,8 @@ def format_summary(s: dict) -> str:
             " / ".join(f(s["tick_us"][k], "{:.0f}") for k in ("median", "p99", "max")) + " us",
         ),
         ("deadline misses", str(s["deadline_misses"])),
+        *_preflight_rows(s.get("preflight")),
+        *(("real-time", note) for note in s.get("realtime", [])),
         ("steps shortened / held", f"{s['steps_shortened']} / {s['steps_held']}"),
         ("log", s["log"]),
     ]

@@ -41,6 +41,9 @@ class RobotDriver(abc.ABC):
 
     #: Name for logs and the summary.
     name: str = "robot"
+    #: Whether a robot controller judges the timing of our replies (FRI): only then does the
+    #: run start with the timing preflight (:meth:`monitor`).
+    networked: bool = False
     #: ``time.perf_counter_ns()`` when the last measurement arrived, if the driver stamps it
     #: (FRI: the datagram's receipt, before decoding); 0 when it does not.
     last_receive_ns: int = 0

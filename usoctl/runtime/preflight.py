@@ -145,7 +145,7 @@ def timing_preflight(setup: CutSetup, driver: RobotDriver, spec: TimingSpec) -> 
         PreflightRefused: the PC cannot answer in time, or the rehearsed tick failed; the
             report is attached. Nothing was commanded (the robot holds where it is).
     """
-    if spec.preflight_s <= 0.0:
+    if spec.preflight_s <= 0.0 or not driver.networked:
         return None
     rehearsal = TickRehearsal(setup)
     cycles = max(1, round(spec.preflight_s / setup.controller.dt))

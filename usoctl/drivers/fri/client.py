@@ -57,6 +57,7 @@ class FriDriver(RobotDriver):
     """
 
     name = "fri"
+    networked = True
 
     def __init__(
         self,
