@@ -64,9 +64,10 @@ def check_same_metrics(summary, reference, tol_mm=2e-3):
 
 
 def test_short_cut_at_5_ms_matches_the_in_process_simulation(tmp_path, short_plan):
-    # As `usoctl run --robot fri` runs it: real-time scheduling asked for, the timing preflight
-    # (a p99 up to the whole period allowed here), then the cut.
-    timing = TimingSpec(preflight_s=0.5, max_reply_p99_share=1.0)
+    # As `usoctl run --robot fri` runs it: real-time scheduling asked for, the timing preflight,
+    # then the cut. The verdict is not under test here (its own tests give it the latencies):
+    # any p99 passes, so that a loaded machine cannot fail this test.
+    timing = TimingSpec(preflight_s=0.5, max_reply_p99_share=1e6)
     setup, result, summary, driver, stats = run_over_fri(
         tmp_path, short_plan, 5, "2.5", timing=timing
     )
@@ -156,11 +157,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("share", [1.0, 1e-6])
-def test_check_runs_the_timing_preflight_without_commanding(tmp_path, capsys, share):
+def test_check_refuses_a_pc_too_slow_for_the_period_without_commanding(tmp_path, capsys):
+    # Allowed p99: 1e-6 of the period (the verdict is certain): exit 2, the figures, no command.
     cell = tmp_path / "cell.toml"
     # 0.5 s (100 cycles): the controller judges its quality from 50 replies on.
-    write_cell(cell, preflight_s=0.5, max_reply_p99_share=share)
+    write_cell(cell, preflight_s=0.5, max_reply_p99_share=1e-6)
     port = _free_port()
     sim = SimRobotProcess(
         port,
@@ -174,10 +175,7 @@ def test_check_runs_the_timing_preflight_without_commanding(tmp_path, capsys, sh
         sim.close()
     out = json.loads(capsys.readouterr().out)
     report = out["preflight"]
+    assert code == 2 and not out["passed"] and not report["passed"]
     assert report["replies"] == 100
-    if share == 1.0:
-        assert code == 0 and out["passed"] and report["passed"]
-    else:
-        assert code == 2 and not out["passed"]
-        assert "allowed 0%" in report["refusal"] and "use a longer period" in report["refusal"]
+    assert "allowed 0%" in report["refusal"] and "use a longer period" in report["refusal"]
     assert sim.stats()["commands_applied"] == 0

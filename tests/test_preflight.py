@@ -155,3 +155,16 @@ def test_pinning_another_process_needs_an_existing_cpu():
         assert not pin_process(0, set())
     finally:
         os.sched_setaffinity(0, cpus)
+
+
+def test_the_check_table_shows_the_figures_and_the_refusal():
+    from usoctl.cli.check import format_report
+
+    spec = TimingSpec(max_reply_p99_share=0.5)
+    passed = format_report(judge(timing(np.full(100, 300.0)), spec, [100, 110, 120]))
+    assert "timing preflight               passed" in passed
+    assert "reply median / p99 / max       300 / 300 / 300 us" in passed
+    assert "allowed p99                    2500 us" in passed and "refused" not in passed
+    refused = format_report(judge(timing(np.full(100, 3000.0)), spec, []))
+    assert "REFUSED" in refused and "p99 reply 3.00 ms for a 5 ms period" in refused
+    assert "rehearsed tick median / p99    n/a / n/a us" in refused
