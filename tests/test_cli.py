@@ -62,10 +62,13 @@ def test_overrides_depth_speed_pass_depth(tmp_path, capsys):
         "0.8",
         "--speed",
         "4",
+        "--tick-ms",
+        "5",  # the overrides are under test, not the tick: 5x fewer ticks
         "--log",
         str(tmp_path / "log"),
     )
     assert code == 0
+    assert s["tick_ms"] == 5.0
     assert s["passes"] == 3  # ceil(2 / 0.8)
     assert abs(s["depth_mm"] - 2.0) <= 0.01
     assert s["plan"]["speeds"]["cutting_mm_s"] == 4.0
@@ -86,7 +89,8 @@ def test_mujoco_plant_completes_without_floor_violation(tmp_path, capsys):
 def test_table_output_and_plots(tmp_path, capsys):
     plan = tmp_path / "short.toml"
     write_short_constraint_set(plan)
-    code = main(["run", str(plan), "--log", str(tmp_path / "log"), "--plot", "--quiet"])
+    args = ["run", str(plan), "--tick-ms", "5", "--log", str(tmp_path / "log"), "--plot"]
+    code = main([*args, "--quiet"])
     out = capsys.readouterr().out
     assert code == 0
     assert "trajectory RMSE" in out and "floor violation" in out and "completed" in out
@@ -127,7 +131,7 @@ def test_console_script_is_installed_and_finds_the_shipped_data(tmp_path):
     plan = tmp_path / "short.toml"
     write_short_constraint_set(plan)
     out = subprocess.run(
-        ["usoctl", "run", str(plan), "--json", "--log", str(tmp_path / "log")],
+        ["usoctl", "run", str(plan), "--json", "--tick-ms", "5", "--log", str(tmp_path / "log")],
         capture_output=True,
         text=True,
         check=True,

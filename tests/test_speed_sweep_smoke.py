@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parent.parent / "bench" / "speed_sweep.py"
 KEYS = {
     "speed_mm_s",
@@ -26,6 +28,7 @@ KEYS = {
 }
 
 
+@pytest.mark.slow  # a minute of elastic-plant simulation on a slow machine
 def test_smoke_writes_json(tmp_path, capsys):
     spec = importlib.util.spec_from_file_location("speed_sweep", BENCH)
     module = importlib.util.module_from_spec(spec)
