@@ -13,6 +13,7 @@ injected fault, not the machine's load, decides each outcome; the tests about la
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import socket
@@ -25,9 +26,11 @@ from scenes import assert_nothing_unsafe_commanded, cut_over_fri, write_short_co
 
 from usoctl.drivers.fri import DriverFault, FriDriver, MonitoringMessage, encode_monitoring
 from usoctl.drivers.fri.messages import CommandEncoder
+from usoctl.model.cell import TimingSpec
 from usoctl.model.joint_limits import JointLimits
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
+from usoctl.runtime.run import run_cut
 from usoctl.runtime.supervisor import Fault
 from usoctl.sim.fri_process import SimRobotProcess
 
@@ -286,3 +289,15 @@ def test_bind_failure_is_a_driver_fault():
         with pytest.raises(DriverFault, match="cannot bind"):
             FriDriver(setup_limits, host="127.0.0.1", port=port)
     assert os.getpid() > 0
+
+
+def test_a_silent_controller_during_the_preflight_is_a_driver_fault(tmp_path, plan):
+    # Nobody sends: the preflight waits start_timeout_s, the run ends as a failed start would,
+    # and the summary is written.
+    setup = build_cut(plan, tick_s=5e-3)
+    driver = FriDriver(setup.controller.limits, host="127.0.0.1", port=0, start_timeout_s=0.3)
+    result, summary = run_cut(setup, driver, tmp_path / "run", timing=TimingSpec(preflight_s=0.5))
+    assert not result.completed and result.fault == Fault.DRIVER and result.ticks == 0
+    assert "DriverFault" in result.fault_message and "no message" in result.fault_message
+    assert json.loads((tmp_path / "run" / "summary.json").read_text()) == summary
+    assert summary["fault"] == "driver_error" and "preflight" not in summary

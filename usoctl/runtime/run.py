@@ -32,7 +32,9 @@ def run_cut(
     """Run the cut, write the log and summary, return the result and the summary dict.
 
     In order: ask for real-time scheduling (the cell's ``[timing]``, or ``timing``), run the
-    timing preflight on a networked robot, run the loop, write ``summary.json``.
+    timing preflight on a networked robot, run the loop, write ``summary.json``. A robot that
+    cannot be reached during the preflight ends the run as a failed start does (fault
+    ``driver_error``, nothing commanded).
 
     Raises:
         PreflightRefused: the PC cannot answer the robot in time; nothing was commanded. The
@@ -54,6 +56,9 @@ def run_cut(
             refused = e
             driver.stop()
             result = RunResult(fault=Fault.TIMING_PREFLIGHT, fault_message=str(e))
+        except Exception as e:  # the robot is silent or unreachable: as a failed start
+            driver.stop()
+            result = RunResult(fault=Fault.DRIVER, fault_message=f"{type(e).__name__}: {e}")
         else:
             loop = ControlLoop(
                 setup.robot,
