@@ -177,7 +177,8 @@ class FriDriver(RobotDriver):
                     self._q_hold[:] = self._ipo_position(msg)
                     self._commanding = True
                 self._send_joint(self._q_hold)
-            else:
+            else:  # (again) not active: the hold position is taken anew when it is
+                self._commanding = False
                 self._answer_by_state()
             answered += 1
         idx = np.arange(first, self._n_latency) % _LATENCY_CAPACITY
