@@ -26,6 +26,7 @@ from ..errors import PreflightRefused, SolverError
 from ..model.cell import TimingSpec
 from ..motion import CutProgram, Phase
 from .cut import CutSetup
+from .summary import latency_figures_us
 
 #: Qualities the controller accepts for commanding.
 COMMANDING_QUALITIES = ("GOOD", "EXCELLENT")
@@ -80,17 +81,6 @@ class TickRehearsal:
         self.tick_ns.append(time.perf_counter_ns() - t0)
 
 
-def _us(ns: np.ndarray) -> dict[str, float | None]:
-    us = np.asarray(ns, dtype=float) * 1e-3
-    if not us.size:
-        return {"median": None, "p99": None, "max": None}
-    return {
-        "median": float(np.median(us)),
-        "p99": float(np.percentile(us, 99)),
-        "max": float(us.max()),
-    }
-
-
 def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dict:
     """The preflight's report: the figures, the allowance, and why it failed (if it did).
 
@@ -99,13 +89,14 @@ def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dic
     """
     period_ms = timing.period_s * 1e3
     allowed_us = spec.max_reply_p99_share * timing.period_s * 1e6
+    reply = latency_figures_us(timing.latency_ns)
     report = {
         "period_ms": period_ms,
         "replies": int(timing.latency_ns.size),
-        "reply_us": _us(timing.latency_ns),
+        "reply_us": reply,
         "allowed_p99_us": allowed_us,
         "max_reply_p99_share": spec.max_reply_p99_share,
-        "rehearsed_tick_us": _us(np.asarray(rehearsal_ns)),
+        "rehearsed_tick_us": latency_figures_us(np.asarray(rehearsal_ns)),
         "quality_min": timing.quality_min,
         "quality_last": timing.quality_last,
         "session_state": timing.session_state,
@@ -114,24 +105,22 @@ def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dic
     }
     refusal = ""
     advice = "use a longer period (--tick-ms), a real-time kernel or fewer background jobs"
-    lat_us = timing.latency_ns * 1e-3
-    if not lat_us.size or timing.period_s <= 0.0:
+    median, p99, worst = reply["median"], reply["p99"], reply["max"]
+    if median is None or p99 is None or worst is None or timing.period_s <= 0.0:
         refusal = "the controller sent no message to answer during the timing preflight"
-    else:
-        median, p99, worst = (float(v) for v in np.percentile(lat_us, [50, 99, 100]))
-        if p99 > allowed_us:
-            refusal = (
-                f"p99 reply {p99 * 1e-3:.2f} ms for a {period_ms:g} ms period: allowed "
-                f"{spec.max_reply_p99_share:.0%} ({allowed_us * 1e-3:.2f} ms); median "
-                f"{median * 1e-3:.2f} ms, max {worst * 1e-3:.2f} ms over "
-                f"{report['replies']} replies; {advice}"
-            )
-        elif timing.quality_last not in COMMANDING_QUALITIES:
-            refusal = (
-                f"the controller judged the connection {timing.quality_last} after "
-                f"{report['replies']} replies (p99 reply {p99 * 1e-3:.2f} ms for a "
-                f"{period_ms:g} ms period); commanding needs GOOD or EXCELLENT; {advice}"
-            )
+    elif p99 > allowed_us:
+        refusal = (
+            f"p99 reply {p99 * 1e-3:.2f} ms for a {period_ms:g} ms period: allowed "
+            f"{spec.max_reply_p99_share:.0%} ({allowed_us * 1e-3:.2f} ms); median "
+            f"{median * 1e-3:.2f} ms, max {worst * 1e-3:.2f} ms over "
+            f"{report['replies']} replies; {advice}"
+        )
+    elif timing.quality_last not in COMMANDING_QUALITIES:
+        refusal = (
+            f"the controller judged the connection {timing.quality_last} after "
+            f"{report['replies']} replies (p99 reply {p99 * 1e-3:.2f} ms for a "
+            f"{period_ms:g} ms period); commanding needs GOOD or EXCELLENT; {advice}"
+        )
     if refusal:
         report["passed"] = False
         report["refusal"] = refusal

@@ -34,13 +34,13 @@ def trial_metrics(
     return ticks["t_s"], tip_mm, frame_mm, metrics
 
 
-def _percentiles_us(ns: np.ndarray) -> dict[str, float | None]:
-    us = ns * 1e-3
-    return {
-        "median": float(np.median(us)) if us.size else None,
-        "p99": float(np.percentile(us, 99)) if us.size else None,
-        "max": float(us.max()) if us.size else None,
-    }
+def latency_figures_us(ns: np.ndarray) -> dict[str, float | None]:
+    """Median, p99 and max [us] of durations ``ns`` [ns] (``None`` each when there are none)."""
+    us = np.asarray(ns, dtype=float) * 1e-3
+    if not us.size:
+        return {"median": None, "p99": None, "max": None}
+    median, p99, worst = (float(v) for v in np.percentile(us, [50, 99, 100]))
+    return {"median": median, "p99": p99, "max": worst}
 
 
 def tick_profile(result: RunResult, dt: float, worst: int = WORST_TICKS) -> dict:
@@ -88,7 +88,7 @@ def summarize(
         "passes": program.passes,
         "ticks": result.ticks,
         "tick_ms": dt * 1e3,
-        "tick_us": _percentiles_us(result.tick_ns),
+        "tick_us": latency_figures_us(result.tick_ns),
         "tick_profile": tick_profile(result, dt),
         "deadline_misses": result.deadline_misses,
         "steps_shortened": result.shortened,
@@ -100,4 +100,4 @@ def summarize(
     }
 
 
-__all__ = ["summarize", "tick_profile", "trial_metrics"]
+__all__ = ["latency_figures_us", "summarize", "tick_profile", "trial_metrics"]

@@ -315,10 +315,8 @@ class SimController:
         sock = self.sock
         while self.running:
             now = time.perf_counter()
+            self._deliver_due(now)
             q = self.out_queue
-            while q and q[0][0] <= now:
-                _, seq, data, needs_reply = heapq.heappop(q)
-                self._deliver(seq, data, needs_reply)
             if now >= t:
                 self._drain()
                 return
@@ -332,7 +330,7 @@ class SimController:
                 self._drain()
 
     def _deliver_due(self, now: float) -> None:
-        """Virtual clock: send the delayed messages due at virtual time ``now``."""
+        """Send the delayed messages due at ``now`` (wall or virtual time)."""
         q = self.out_queue
         while q and q[0][0] <= now:
             _, seq, data, needs_reply = heapq.heappop(q)

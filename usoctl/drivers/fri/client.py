@@ -158,11 +158,7 @@ class FriDriver(RobotDriver):
             if not self._receive(self.start_timeout_s, drain=True):
                 raise self._silent(state)
             msg = self._msg
-            if msg.session_state != state:
-                state = msg.session_state
-                self._event(
-                    f"session {SessionState(state).name}, quality {Quality(msg.quality).name}"
-                )
+            state = self._note_state(state)
             if not self._needs_reply() or state == SessionState.IDLE:
                 continue
             quality = msg.quality
@@ -210,11 +206,7 @@ class FriDriver(RobotDriver):
             if remaining <= 0 or not self._receive(remaining, drain=True):
                 raise self._silent(state, "COMMANDING_ACTIVE not reached")
             msg = self._msg
-            if msg.session_state != state:
-                state = msg.session_state
-                self._event(
-                    f"session {SessionState(state).name}, quality {Quality(msg.quality).name}"
-                )
+            state = self._note_state(state)
             if not self._needs_reply():
                 continue
             if state == SessionState.COMMANDING_ACTIVE:
@@ -371,6 +363,16 @@ class FriDriver(RobotDriver):
             f"FRI session: {what} within {self.start_timeout_s:g} s "
             f"({seen}, {self.counts['messages']} messages){why}"
         )
+
+    def _note_state(self, state: int | None) -> int:
+        """The current message's session state, noted as an event when it changed."""
+        msg = self._msg
+        if msg.session_state != state:
+            self._event(
+                f"session {SessionState(msg.session_state).name}, "
+                f"quality {Quality(msg.quality).name}"
+            )
+        return msg.session_state
 
     @staticmethod
     def _ipo_position(msg: MonitoringMessage) -> np.ndarray:
