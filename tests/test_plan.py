@@ -134,7 +134,7 @@ def test_short_blade_is_refused():
         load_plan(tool=short)
     with pytest.raises(ConfigError, match=r"depth\.target_mm.*blade length 3 mm"):
         default_plan().with_overrides(tool=short)
-    assert default_plan().with_overrides(target_depth_mm=2.0, tool=short).passes == 1
+    assert default_plan().with_overrides(target_depth_mm=1.5, tool=short).passes == 1
 
 
 BAD_FILES = [

@@ -39,6 +39,11 @@ JERK_MM_S3 = {"gt": 0.0, "le": 20000.0}
 LATERAL_MM = {"gt": 0.0, "le": 2.0}
 FLOOR_MARGIN_MM = {"ge": 0.0, "le": 1.0}
 ORIENTATION_DEG = {"gt": 0.0, "le": 10.0}
+SURFACE_CLEARANCE_MM = {"ge": 0.0, "le": 5.0}  # plus: < approach_height_mm
+END_OVERRUN_MM = {"ge": 0.0, "le": 5.0}
+#: [mm] Defaults of the optional tolerances.
+DEFAULT_SURFACE_CLEARANCE_MM = 0.5
+DEFAULT_END_OVERRUN_MM = 0.0
 MIN_LINE_NORMAL_ANGLE_DEG = 45.0
 """The line must make at least this angle with the surface normal (it runs along the surface)."""
 
@@ -75,11 +80,17 @@ class Tolerances:
         lateral: Half-width of the corridor around the cut plane for the cutting edge [m].
         floor_margin: The depth floor lies this far below the target depth [m].
         orientation: Max tilt of the blade plane/axis from the cut plane [rad].
+        surface_clearance: Outside the kerf slot every blade point stays this far above the
+            surface plane [m] (the bone keep-out, armed for the whole procedure).
+        end_overrun: The blade's edge may pass each end of the line by this much [m]
+            (0: the kerf in bone is exactly the planned line).
     """
 
     lateral: float
     floor_margin: float
     orientation: float
+    surface_clearance: float = DEFAULT_SURFACE_CLEARANCE_MM / 1000.0
+    end_overrun: float = DEFAULT_END_OVERRUN_MM / 1000.0
 
 
 @dataclass(frozen=True)
@@ -125,8 +136,12 @@ class Plan:
 
     @property
     def floor_depth(self) -> float:
-        """Depth of the floor fixture below the surface [m]."""
+        """Depth of the final floor below the surface [m] (the last pass's floor)."""
         return self.target_depth + self.tolerances.floor_margin
+
+    def pass_floor_depths(self) -> np.ndarray:
+        """Floor of each pass, (passes,) [m]: its own depth plus the floor margin."""
+        return self.pass_depths() + self.tolerances.floor_margin
 
     @property
     def passes(self) -> int:
@@ -174,11 +189,11 @@ class Plan:
             tool = self.tool if self.tool is not None else load_tool()
         changes["tool"] = tool
         if target_depth_mm is not None:
-            _check_depth(target_depth_mm, self.tolerances.floor_margin, tool, None, "--depth")
+            _check_depth(target_depth_mm, self.tolerances, tool, None, "--depth")
         else:
             _check_depth(
                 self.target_depth * MM_PER_M,
-                self.tolerances.floor_margin,
+                self.tolerances,
                 tool,
                 self.source or None,
                 "depth.target_mm",
@@ -207,6 +222,7 @@ class Plan:
             "passes": self.passes,
             "pass_depths_mm": mm(self.pass_depths()),
             "floor_depth_mm": mm(self.floor_depth),
+            "pass_floor_depths_mm": mm(self.pass_floor_depths()),
             "approach_height_mm": mm(self.approach_height),
             "speeds": {
                 "approach_mm_s": mm(s.approach),
@@ -220,6 +236,8 @@ class Plan:
                 "lateral_mm": mm(t.lateral),
                 "floor_margin_mm": mm(t.floor_margin),
                 "orientation_deg": round(math.degrees(t.orientation), 9),
+                "surface_clearance_mm": mm(t.surface_clearance),
+                "end_overrun_mm": mm(t.end_overrun),
             },
         }
 
@@ -230,16 +248,44 @@ def _flag(flag: str, value: float, bounds: dict[str, float]) -> float:
 
 
 def _check_depth(
-    target_mm: float, floor_margin: float, tool: ToolSpec, path: str | None, key: str
+    target_mm: float, tolerances: Tolerances, tool: ToolSpec, path: str | None, key: str
 ) -> None:
-    """Refuse a target depth (plus the floor margin) that is not shallower than the blade."""
-    floor_mm = target_mm + floor_margin * MM_PER_M
+    """Refuse a target depth whose immersed blade part would not fit on the blade.
+
+    The blade part that may be below the surface clearance at the final floor, tilted by up
+    to twice the orientation tolerance (the orientation fixture's cone), must be shorter than
+    the blade (:meth:`ToolSpec.immersion_height`).
+    """
+    floor_mm = target_mm + tolerances.floor_margin * MM_PER_M
     blade_mm = tool.blade_length * MM_PER_M
-    if not floor_mm < blade_mm:
+    immersed_mm = (
+        tool.immersion_height(
+            floor_mm / MM_PER_M, tolerances.surface_clearance, 2.0 * tolerances.orientation
+        )
+        * MM_PER_M
+    )
+    if not immersed_mm < blade_mm:
         raise ConfigError(
             f"depth deeper than the blade: value {target_mm:g} mm plus the floor margin "
-            f"{floor_margin * MM_PER_M:g} mm = {floor_mm:g} mm must be < the blade length "
-            f"{blade_mm:g} mm (tool {tool.name!r}, {tool.source or 'built in code'})",
+            f"{tolerances.floor_margin * MM_PER_M:g} mm = {floor_mm:g} mm; with the surface "
+            f"clearance {tolerances.surface_clearance * MM_PER_M:g} mm and a tilt of up to "
+            f"{2.0 * math.degrees(tolerances.orientation):g} deg the blade would be immersed "
+            f"over {immersed_mm:.3g} mm; it must be < the blade length {blade_mm:g} mm "
+            f"(tool {tool.name!r}, {tool.source or 'built in code'})",
+            path=path,
+            key=key,
+        )
+
+
+def _check_line_fits_blade(
+    length: float, tool: ToolSpec, path: str | None, key: str, value: Any
+) -> None:
+    """Refuse a line not longer than the blade's edge: the edge must fit between its ends."""
+    if not length > tool.blade_width:
+        raise ConfigError(
+            f"value {value!r} gives a line {length * MM_PER_M:g} mm long; it must be longer "
+            f"than the blade's edge, {tool.blade_width * MM_PER_M:g} mm (tool {tool.name!r}), "
+            "which cuts between the line's ends",
             path=path,
             key=key,
         )
@@ -343,11 +389,27 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
         lateral=tol.number("lateral_mm", **LATERAL_MM) / MM_PER_M,
         floor_margin=tol.number("floor_margin_mm", **FLOOR_MARGIN_MM) / MM_PER_M,
         orientation=math.radians(tol.number("orientation_deg", **ORIENTATION_DEG)),
+        surface_clearance=tol.number(
+            "surface_clearance_mm", DEFAULT_SURFACE_CLEARANCE_MM, **SURFACE_CLEARANCE_MM
+        )
+        / MM_PER_M,
+        end_overrun=tol.number("end_overrun_mm", DEFAULT_END_OVERRUN_MM, **END_OVERRUN_MM)
+        / MM_PER_M,
     )
+    if not tolerances.surface_clearance < approach_height_mm / MM_PER_M:
+        raise tol.error(
+            "surface_clearance_mm",
+            f"value {tolerances.surface_clearance * MM_PER_M:g} mm must be < "
+            f"depth.approach_height_mm = {approach_height_mm:g} mm (the approach ends above "
+            "the clearance)",
+        )
     tol.finish()
     root.finish()
 
-    _check_depth(target_mm, tolerances.floor_margin, tool, str(path), "depth.target_mm")
+    _check_depth(target_mm, tolerances, tool, str(path), "depth.target_mm")
+    line_key = "line.end_mm" if "end_mm" in root.data["line"] else "line.length_mm"
+    length = float(np.linalg.norm((end - entry) - np.dot(end - entry, normal) * normal))
+    _check_line_fits_blade(length, tool, str(path), line_key, root.data["line"].get(line_key[5:]))
     return Plan(
         name=name,
         source=str(path),

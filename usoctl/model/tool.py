@@ -11,6 +11,9 @@ from ..config import Table, load_toml
 from ..resources import robot_file
 from ..transforms import pose_from_rpy
 
+#: [m] The keep-out's slot part of the blade reaches this much above the clearance plane.
+IMMERSION_ALLOWANCE = 0.5e-3
+
 
 @dataclass(frozen=True)
 class ToolSpec:
@@ -51,6 +54,20 @@ class ToolSpec:
         """The two ends of the cutting edge on the blade's mid-plane, (2, 3) [m]."""
         w = self.blade_width / 2
         return np.array([[-w, 0.0, 0.0], [w, 0.0, 0.0]])
+
+    def immersion_height(self, floor_depth: float, clearance: float, tilt: float) -> float:
+        r"""Height from the edge of the blade part that may be below the clearance plane [m].
+
+        With the edge on the floor (depth :math:`D_f`) and the blade axis tilted by at most
+        :math:`\theta` from the normal, a blade point at height :math:`h` above the edge is
+        at least :math:`h \cos\theta - D_f` above the surface, so everything above
+        :math:`H = (D_f + c)/\cos\theta` + :data:`IMMERSION_ALLOWANCE` clears the clearance
+        plane :math:`c`.
+
+        Args:
+            floor_depth: :math:`D_f` [m]. clearance: :math:`c` [m]. tilt: :math:`\theta` [rad].
+        """
+        return (floor_depth + clearance) / float(np.cos(tilt)) + IMMERSION_ALLOWANCE
 
     def blade_vertices(self, height: float | None = None) -> np.ndarray:
         """Vertices of the blade box up to ``height`` [m] from the edge, (8, 3), tip frame.
