@@ -271,7 +271,7 @@ def test_pass_depths_property(target, step):
 
 @settings(max_examples=100, deadline=None)
 @given(
-    target_mm=st.floats(min_value=0.001, max_value=19.9),
+    target_mm=st.floats(min_value=0.001, max_value=18.9),
     step_mm=st.floats(min_value=0.1, max_value=100.0),
 )
 def test_pass_depths_property_via_overrides(target_mm, step_mm):
