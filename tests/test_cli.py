@@ -168,7 +168,7 @@ def test_any_qpsolvers_solver_runs_the_cut(tmp_path, capfd):
     # stops at a tolerance), the cut completes, and nothing but the JSON goes to stdout (capfd:
     # a solver's C library writes to the file descriptor, past Python's sys.stdout).
     plan = tmp_path / "short.toml"
-    write_short_constraint_set(plan, length_mm=5.0)
+    write_short_constraint_set(plan, length_mm=8.0)
     backend = ["--backend", "qpsolvers", "--solver", "osqp", "--tick-ms", "5"]
     code, s = run_json(capfd, str(plan), *backend, "--log", str(tmp_path / "l"))
     assert code == 0 and s["completed"], s["fault_message"]

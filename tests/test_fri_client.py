@@ -45,7 +45,7 @@ def short_plan(tmp_path_factory):
 def shorter_plan(tmp_path_factory):
     """A 5 mm line: for the cases that run many cycles per second of program."""
     path = tmp_path_factory.mktemp("plan") / "shorter.toml"
-    write_short_constraint_set(path, length_mm=5.0)
+    write_short_constraint_set(path, length_mm=8.0)
     return load_plan(path)
 
 

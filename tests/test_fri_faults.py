@@ -38,7 +38,7 @@ from usoctl.sim.fri_process import SimRobotProcess
 @pytest.fixture(scope="module")
 def plan(tmp_path_factory):
     path = tmp_path_factory.mktemp("plan") / "short.toml"
-    write_short_constraint_set(path, length_mm=5.0)
+    write_short_constraint_set(path, length_mm=8.0)
     return load_plan(path)
 
 

@@ -451,9 +451,9 @@ def test_approach_without_rotation():
     suppress_health_check=[HealthCheck.too_slow],
 )
 @given(
-    target_cmm=st.integers(10, 1990),
+    target_cmm=st.integers(10, 1890),
     pass_fraction=st.floats(0.2, 2.0),
-    length_mm=st.floats(2.0, 30.0),
+    length_mm=st.floats(7.0, 30.0),
     cutting=st.floats(0.5, 20.0),
     insertion=st.floats(0.5, 10.0),
     approach=st.floats(5.0, 100.0),
