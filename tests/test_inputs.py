@@ -1,0 +1,180 @@
+"""Bad input through the command line: exit 2 and one line on stderr, never a traceback.
+
+Every case runs ``usoctl.cli.main`` the way the ``usoctl`` command does and checks the exit
+code (2: bad input; 1 is only for a run the supervisor stopped), that stderr is ONE line naming
+the file or flag, the key and the value and what is allowed, and that no traceback escaped.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+from scenes import write_short_constraint_set
+
+from usoctl.cli import main
+from usoctl.config import MAX_FILE_BYTES, load_toml
+from usoctl.errors import ConfigError
+from usoctl.plan import load_plan
+
+ENTRY = "entry_mm = [550.0, -50.0, 150.0]"
+END = "end_mm = [550.0, -40.0, 150.0]"  # the short set's line: 10 mm along +y
+NORMAL = "normal = [0.0, 0.0, 1.0]"
+TARGET = "target_mm = 1.0"
+
+
+def _main(argv: list[str]) -> int:
+    """``main(argv)``; argparse's exit (``SystemExit``) as its code."""
+    try:
+        return main([str(a) for a in argv])
+    except SystemExit as e:
+        assert isinstance(e.code, int)
+        return e.code
+
+
+def refused(capsys, argv: list, *parts: str) -> str:
+    """Run ``argv``: exit 2, one line on stderr holding every one of ``parts``; the line."""
+    code = _main(argv)
+    captured = capsys.readouterr()
+    err = captured.err
+    assert "Traceback" not in err + captured.out
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    for part in parts:
+        assert part in err, (part, err)
+    return lines[0]
+
+
+@pytest.fixture
+def short(tmp_path) -> Path:
+    """A valid short constraint set."""
+    path = tmp_path / "short.toml"
+    write_short_constraint_set(path)
+    return path
+
+
+def edited(short: Path, name: str, old: str, new: str) -> Path:
+    """A copy of the short set named ``name`` with ``old`` replaced by ``new``."""
+    text = short.read_text()
+    assert old in text, old
+    path = short.with_name(name)
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+# --- 1. Files: every TOML reader goes through config.load_toml ------------------------------
+
+
+def test_invalid_utf8_names_the_line(capsys, short):
+    bad = short.with_name("latin1.toml")
+    bad.write_bytes(short.read_bytes().replace(b"(paper task)", b"(caf\xe9)"))
+    line = next(i for i, x in enumerate(short.read_text().splitlines(), 1) if "paper task" in x)
+    refused(capsys, ["check", bad], "latin1.toml", "not UTF-8", r"b'\xe9'", f"line {line},")
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le", "utf-16-be"])
+def test_utf16_is_refused(capsys, short, encoding):
+    bad = short.with_name(f"{encoding}.toml")
+    bad.write_bytes(short.read_text().encode(encoding))  # "utf-16": with a byte-order mark
+    refused(capsys, ["check", bad], f"{encoding}.toml", "UTF-16", "expected a UTF-8 TOML")
+
+
+@pytest.mark.parametrize(
+    "data",
+    [bytes(range(256)) * 8, bytes(range(128, 256)) * 8, b"\x89PNG\r\n\x1a\n" + bytes(500)],
+    ids=["all_bytes", "high_bytes", "png"],
+)
+def test_binary_garbage_is_refused(capsys, tmp_path, data):
+    bad = tmp_path / "garbage.toml"
+    bad.write_bytes(data)
+    line = refused(capsys, ["check", bad], "garbage.toml", "expected a UTF-8 TOML")
+    assert "binary" in line or "not UTF-8" in line
+
+
+def test_utf8_bom_is_accepted(capsys, short):
+    with_bom = short.with_name("bom.toml")
+    with_bom.write_bytes(b"\xef\xbb\xbf" + short.read_bytes())
+    assert _main(["check", with_bom]) == 0
+    assert "valid" in capsys.readouterr().out
+    a, b = load_plan(with_bom).summary_dict(), load_plan(short).summary_dict()
+    a.pop("source"), b.pop("source")
+    assert a == b
+
+
+def test_directory_is_refused(capsys, tmp_path):
+    refused(capsys, ["check", tmp_path], str(tmp_path), "is a directory", "expected a UTF-8")
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="no /proc")
+def test_proc_files_are_refused(capsys):
+    refused(capsys, ["check", "/proc/self/status"], "/proc/self/status", "not valid TOML")
+    refused(capsys, ["run", "/proc/self/mem"], "/proc/self/mem", "cannot read the file")
+
+
+def test_devices_and_pipes_are_not_opened(capsys, tmp_path):
+    refused(capsys, ["check", os.devnull], os.devnull, "character device")
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)  # opening it would block until a writer comes
+    refused(capsys, ["check", fifo], "fifo.toml", "named pipe")
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root reads any file")
+def test_unreadable_file_is_refused(capsys, short):
+    short.chmod(0)
+    try:
+        refused(capsys, ["check", short], "short.toml", "cannot read the file", "ermission")
+    finally:
+        short.chmod(0o644)
+
+
+def test_missing_file_is_refused(capsys, tmp_path):
+    refused(capsys, ["run", tmp_path / "nope.toml"], "nope.toml", "file not found")
+
+
+def test_huge_file_is_refused(capsys, short):
+    big = short.with_name("big.toml")
+    big.write_text(short.read_text() + "#" * MAX_FILE_BYTES + "\n")
+    refused(capsys, ["check", big], "big.toml", f"larger than {MAX_FILE_BYTES} bytes")
+
+
+def test_deep_nesting_and_huge_integer_literals_are_refused(capsys, tmp_path):
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    refused(capsys, ["check", deep], "deep.toml", "nested too deeply")
+    digits = tmp_path / "digits.toml"
+    digits.write_text("x = 1" + "0" * 5000 + "\n")
+    refused(capsys, ["check", digits], "digits.toml", "not valid TOML", "digits")
+
+
+def test_load_toml_raises_config_error_with_the_path(tmp_path):
+    path = tmp_path / "x.toml"
+    path.write_bytes(b"a = 1\n\xff\n")
+    with pytest.raises(ConfigError) as info:
+        load_toml(path)
+    assert info.value.path == str(path) and "line 2" in str(info.value)
+
+
+# --- 2. Numbers -------------------------------------------------------------------------------
+
+
+def test_integer_too_large_for_a_float_names_the_key(capsys, short):
+    bad = edited(short, "bigint.toml", TARGET, "target_mm = 1" + "0" * 400)
+    refused(capsys, ["check", bad], "bigint.toml", "depth.target_mm", "401 digits", "too large")
+    bad = edited(short, "bigvec.toml", ENTRY, f"entry_mm = [550, {-(10**400)}, 150]")
+    refused(capsys, ["run", bad], "bigvec.toml", "line.entry_mm[1]", "too large")
+
+
+def test_float_literal_too_large_reads_as_inf_and_is_refused(capsys, short):
+    bad = edited(short, "inf.toml", ENTRY, "entry_mm = [1e400, -50.0, 150.0]")
+    refused(capsys, ["check", bad], "inf.toml", "line.entry_mm", "inf", "finite")
+
+
+# --- 5. Other command-line arguments ----------------------------------------------------------
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux /proc")
+def test_proc_as_cell_file(capsys, short):
+    refused(capsys, ["check", short, "--cell", "/proc/self/status"], "not valid TOML")
