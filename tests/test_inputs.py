@@ -11,13 +11,14 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from scenes import write_short_constraint_set
 
 from usoctl.cli import main
 from usoctl.config import MAX_FILE_BYTES, load_toml
 from usoctl.errors import ConfigError
-from usoctl.plan import load_plan
+from usoctl.plan import MAX_PLANE_OFFSET_MM, WORKSPACE_MM, load_plan
 
 ENTRY = "entry_mm = [550.0, -50.0, 150.0]"
 END = "end_mm = [550.0, -40.0, 150.0]"  # the short set's line: 10 mm along +y
@@ -170,6 +171,97 @@ def test_integer_too_large_for_a_float_names_the_key(capsys, short):
 def test_float_literal_too_large_reads_as_inf_and_is_refused(capsys, short):
     bad = edited(short, "inf.toml", ENTRY, "entry_mm = [1e400, -50.0, 150.0]")
     refused(capsys, ["check", bad], "inf.toml", "line.entry_mm", "inf", "finite")
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no overflow in a norm
+def test_huge_or_tiny_direction_and_normal_are_normalised(short):
+    direction = edited(short, "dir.toml", END, "direction = [0, 1e200, 1e-3]\nlength_mm = 10.0")
+    plan = load_plan(direction)
+    np.testing.assert_allclose(plan.end, [0.55, -0.04, 0.15], atol=1e-12)
+    normal = load_plan(edited(short, "n.toml", NORMAL, "normal = [1e200, 0, 1e200]")).normal
+    np.testing.assert_allclose(normal, [2**-0.5, 0.0, 2**-0.5], atol=1e-15)
+    tiny = load_plan(edited(short, "tiny.toml", NORMAL, "normal = [0, 0, 1e-300]")).normal
+    np.testing.assert_array_equal(tiny, [0.0, 0.0, 1.0])
+    subnormal = edited(short, "sub.toml", END, "direction = [0, 5e-324, 0]\nlength_mm = 10.0")
+    np.testing.assert_allclose(load_plan(subnormal).end, [0.55, -0.04, 0.15], atol=1e-12)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_entry_far_outside_the_workspace_is_refused(capsys, short, command):
+    bad = edited(short, "far.toml", ENTRY, "entry_mm = [1e300, 0, 0]")
+    refused(capsys, [command, bad], "far.toml", "line.entry_mm", "1e+300", f"{WORKSPACE_MM:g} mm")
+
+
+def test_workspace_bound_on_every_point(capsys, short):
+    bad = edited(short, "end.toml", END, f"end_mm = [550.0, -40.0, {-WORKSPACE_MM - 1:.1f}]")
+    refused(capsys, ["check", bad], "line.end_mm", f"z = {-WORKSPACE_MM - 1:g} mm", "workspace")
+    near = f"entry_mm = [550.0, {WORKSPACE_MM - 5:.1f}, 150.0]"
+    both = edited(short, "both.toml", ENTRY, near)
+    both = edited(both, "len.toml", END, "direction = [0.0, 1.0, 0.0]\nlength_mm = 10.0")
+    refused(capsys, ["check", both], "len.toml", "line.length_mm", "y = 5005 mm")
+
+
+# --- 3. No silent projection: the line lies in the surface plane ------------------------------
+
+
+def test_end_off_the_surface_plane_is_refused(capsys, tmp_path):
+    # The case: 100 mm above the plane, 45 deg out of it; it used to be projected.
+    path = tmp_path / "default.toml"
+    from usoctl.resources import default_constraint_set
+
+    path.write_text(
+        default_constraint_set()
+        .read_text()
+        .replace("end_mm = [550.0, 50.0, 150.0]", "end_mm = [550, 50, 250]")
+    )
+    refused(
+        capsys,
+        ["check", path],
+        "default.toml",
+        "line.end_mm",
+        "[550, 50, 250]",
+        "100 mm above",
+        f"at most {MAX_PLANE_OFFSET_MM:g} mm",
+        "not projected",
+    )
+
+
+def test_end_within_the_plane_tolerance_is_accepted(capsys, short):
+    ok = edited(short, "ok.toml", END, "end_mm = [550.0, -40.0, 150.05]")
+    assert _main(["check", ok]) == 0
+    capsys.readouterr()
+    bad = edited(short, "bad.toml", END, "end_mm = [550.0, -40.0, 149.8]")
+    refused(capsys, ["check", bad], "line.end_mm", "0.2 mm below", "at most 0.1 mm")
+
+
+def test_direction_out_of_the_plane_names_the_angle(capsys, short):
+    # 0.05 mm over 10 mm is allowed; 0.5 mm (2.86 deg) is not: the limit is 0.573 deg.
+    ok = edited(short, "ok.toml", END, "direction = [0.0, 1.0, 0.005]\nlength_mm = 10.0")
+    assert _main(["check", ok]) == 0
+    capsys.readouterr()
+    bad = edited(short, "bad.toml", END, "direction = [0.0, 1.0, 0.05]\nlength_mm = 10.0")
+    refused(
+        capsys,
+        ["check", bad],
+        "line.direction",
+        "[0.0, 1.0, 0.05]",
+        "2.86 deg",
+        "at most 0.573 deg",
+        "0.1 mm over the length",
+    )
+
+
+def test_normal_tilted_against_the_line_is_refused(capsys, short):
+    bad = edited(short, "tilt.toml", NORMAL, "normal = [0.0, 0.1, 1.0]")  # end 1 mm off
+    refused(capsys, ["check", bad], "line.end_mm", "0.995 mm above", "[0.0, 0.1, 1.0]")
+
+
+def test_normal_parallel_to_the_line_has_its_own_message(capsys, short):
+    bad = edited(short, "par.toml", NORMAL, "normal = [0.0, 1.0, 0.0]")
+    refused(
+        capsys, ["check", bad], "line.normal", "parallel to the line", "0.0 deg", "at most 0.1 mm"
+    )
 
 
 # --- 5. Other command-line arguments ----------------------------------------------------------

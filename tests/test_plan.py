@@ -189,7 +189,7 @@ BAD_FILES = [
         "normal_parallel",
         "normal = [0.0, 0.0, 1.0]",
         "normal = [0.0, 1.0, 0.3]",
-        ["line.normal", "[0.0, 1.0, 0.3]", "parallel", "45 deg"],
+        ["line.normal", "[0.0, 1.0, 0.3]", "parallel", "16.7 deg", "at most 0.1 mm"],
     ),
     ("zero_normal", "normal = [0.0, 0.0, 1.0]", "normal = [0, 0, 0]", ["line.normal", "[0, 0, 0]"]),
     (

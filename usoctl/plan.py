@@ -44,8 +44,17 @@ END_OVERRUN_MM = {"ge": 0.0, "le": 5.0}
 #: [mm] Defaults of the optional tolerances.
 DEFAULT_SURFACE_CLEARANCE_MM = 0.5
 DEFAULT_END_OVERRUN_MM = 0.0
-MIN_LINE_NORMAL_ANGLE_DEG = 45.0
-"""The line must make at least this angle with the surface normal (it runs along the surface)."""
+WORKSPACE_MM = 5000.0
+"""[mm] Every coordinate of ``entry_mm`` and ``end_mm`` must lie within +- this of the robot
+base. A point farther away is certainly out of reach of the arm (0.8 m); the bound catches
+typos and absurd values before they reach the motion planning, it is no reachability check."""
+MAX_PLANE_OFFSET_MM = 0.1
+"""[mm] The line runs in the surface: its end may lie at most this far off the surface plane
+(the plane through ``entry_mm`` perpendicular to ``normal``). A line out of the plane is
+refused, never projected onto it (a projected cut would not end where the file says)."""
+PARALLEL_NORMAL_DEG = 45.0
+"""[deg] A line out of the surface plane that makes less than this angle with the normal is
+reported as a normal (nearly) parallel to the line, rather than as an end off the plane."""
 
 _DEPTH_EPS = 1e-12
 """[m] A last pass shallower than this is float noise and is merged into the previous one."""
@@ -291,9 +300,43 @@ def _check_line_fits_blade(
         )
 
 
+def _unit(v: np.ndarray) -> np.ndarray | None:
+    """``v / |v|`` without overflow or underflow (scaled by its largest entry first).
+
+    Returns:
+        The unit vector, or ``None`` for a zero vector.
+    """
+    scale = float(np.max(np.abs(v)))
+    if scale == 0.0:
+        return None
+    u = v / scale
+    return u / float(np.linalg.norm(u))
+
+
+def _check_in_workspace(line: Table, key: str, point_mm: np.ndarray, what: str) -> None:
+    """Refuse a point with a coordinate beyond :data:`WORKSPACE_MM` from the robot base."""
+    i = int(np.argmax(np.abs(point_mm)))
+    if not abs(point_mm[i]) <= WORKSPACE_MM:
+        raise line.error(
+            key,
+            f"value {line.data[key]!r}: {what} has {'xyz'[i]} = {point_mm[i]:g} mm, outside the "
+            f"workspace; allowed: every coordinate within -{WORKSPACE_MM:g} to "
+            f"{WORKSPACE_MM:g} mm of the robot base (farther is out of the arm's reach)",
+        )
+
+
 def _read_line(line: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Entry, end [m] and unit normal from the ``[line]`` table."""
+    """Entry, end [m] and unit normal from the ``[line]`` table.
+
+    The line must lie in the surface plane (the plane through ``entry_mm`` perpendicular to
+    ``normal``): its end at most :data:`MAX_PLANE_OFFSET_MM` off the plane. Both points lie
+    within :data:`WORKSPACE_MM` of the robot base in every coordinate.
+
+    Raises:
+        ConfigError: naming the key, its value and what is allowed.
+    """
     entry = line.vector("entry_mm", 3)
+    _check_in_workspace(line, "entry_mm", entry, "the entry point")
     has_end = line.has("end_mm")
     has_direction = line.has("direction") or line.has("length_mm")
     if has_end and has_direction:
@@ -303,44 +346,80 @@ def _read_line(line: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         )
     if has_direction:
         line_key = "direction"
-        direction = line.vector("direction", 3)
-        if not np.linalg.norm(direction) > 0.0:
+        direction = _unit(line.vector("direction", 3))
+        if direction is None:
             raise line.error("direction", f"value {line.data['direction']!r} must not be zero")
         length = line.number("length_mm", **LENGTH_MM)
-        end = entry + length * direction / np.linalg.norm(direction)
+        end = entry + length * direction
+        _check_in_workspace(line, "length_mm", end, "the line's end (entry_mm + length_mm)")
     else:
         line_key = "end_mm"
         end = line.vector("end_mm", 3)
-        distance = float(np.linalg.norm(end - entry))
-        if distance == 0.0:
+        _check_in_workspace(line, "end_mm", end, "the end point")
+        length = float(np.linalg.norm(end - entry))
+        if length == 0.0:
             raise line.error(
                 "end_mm", f"value {line.data['end_mm']!r} equals entry_mm: the line has no length"
             )
-        if distance > LENGTH_MM["le"]:
+        if length > LENGTH_MM["le"]:
             raise line.error(
                 "end_mm",
-                f"value {line.data['end_mm']!r} is {distance:g} mm from entry_mm; "
+                f"value {line.data['end_mm']!r} is {length:g} mm from entry_mm; "
                 f"the line must be at most {LENGTH_MM['le']:g} mm long",
             )
-    normal = line.vector("normal", 3)
-    norm = float(np.linalg.norm(normal))
-    if not norm > 0.0:
+    normal = _unit(line.vector("normal", 3))
+    if normal is None:
         raise line.error("normal", f"value {line.data['normal']!r} must not be zero")
-    normal = normal / norm
-    d = end - entry
-    cos = abs(float(np.dot(d, normal))) / float(np.linalg.norm(d))
-    angle = math.degrees(math.acos(min(1.0, cos)))
-    if angle < MIN_LINE_NORMAL_ANGLE_DEG:
-        raise line.error(
-            "normal",
-            f"value {line.data['normal']!r} is (nearly) parallel to the line "
-            f"(from entry_mm, {line_key} = {line.data[line_key]!r}): the angle between them is "
-            f"{angle:.1f} deg, "
-            f"it must be at least {MIN_LINE_NORMAL_ANGLE_DEG:g} deg (the line runs along the "
-            "surface, the normal points out of it)",
-        )
+    _check_in_plane(line, line_key, entry, end, normal)
     line.finish()
     return entry / MM_PER_M, end / MM_PER_M, normal
+
+
+def _check_in_plane(
+    line: Table, line_key: str, entry: np.ndarray, end: np.ndarray, normal: np.ndarray
+) -> None:
+    """Refuse a line whose end is more than :data:`MAX_PLANE_OFFSET_MM` off the surface plane.
+
+    Args:
+        line: The ``[line]`` table (for messages).
+        line_key: ``"end_mm"`` or ``"direction"``: the form the file gives the line in.
+        entry: (3,) entry point [mm].
+        end: (3,) end point [mm].
+        normal: (3,) unit surface normal.
+    """
+    d = end - entry
+    length = float(np.linalg.norm(d))
+    offset = float(np.dot(d, normal))  # [mm] signed height of the end above the plane
+    if abs(offset) <= MAX_PLANE_OFFSET_MM:
+        return
+    out_of_plane_deg = math.degrees(math.asin(min(1.0, abs(offset) / length)))
+    allowed = f"allowed: at most {MAX_PLANE_OFFSET_MM:g} mm off the plane"
+    plane = "the surface plane (through entry_mm, perpendicular to the normal)"
+    if 90.0 - out_of_plane_deg < PARALLEL_NORMAL_DEG:
+        raise line.error(
+            "normal",
+            f"value {line.data['normal']!r} is (nearly) parallel to the line (from entry_mm, "
+            f"{line_key} = {line.data[line_key]!r}): the angle between them is "
+            f"{90.0 - out_of_plane_deg:.1f} deg, so the line's end is {abs(offset):.3g} mm off "
+            f"{plane}; the line must run along the surface, the normal point out of it; "
+            f"{allowed}",
+        )
+    side = "above" if offset > 0 else "below"
+    if line_key == "end_mm":
+        raise line.error(
+            "end_mm",
+            f"value {line.data['end_mm']!r} is {abs(offset):.3g} mm {side} {plane}, normal "
+            f"{line.data['normal']!r}; {allowed} (the line is not projected onto the surface: "
+            "move end_mm into the plane or correct the normal)",
+        )
+    allowed_deg = math.degrees(math.asin(min(1.0, MAX_PLANE_OFFSET_MM / length)))
+    raise line.error(
+        "direction",
+        f"value {line.data['direction']!r} is {out_of_plane_deg:.3g} deg out of {plane}, "
+        f"normal {line.data['normal']!r}: over length_mm = {length:g} its end would be "
+        f"{abs(offset):.3g} mm {side} the plane; allowed: at most {allowed_deg:.3g} deg "
+        f"({MAX_PLANE_OFFSET_MM:g} mm over the length)",
+    )
 
 
 def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> Plan:
