@@ -7,6 +7,7 @@ the file or flag, the key and the value and what is allowed, and that no traceba
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -264,7 +265,115 @@ def test_normal_parallel_to_the_line_has_its_own_message(capsys, short):
     )
 
 
+# --- 4. The run folder ------------------------------------------------------------------------
+
+
+def test_log_naming_a_file_is_refused(capsys, short, tmp_path):
+    file = tmp_path / "log.txt"
+    file.write_text("keep me")
+    refused(capsys, ["run", short, "--log", file, "--json"], "--log", "log.txt", "is a file")
+    refused(capsys, ["run", short, "--log", file / "sub", "--json"], "--log", "cannot create")
+    assert file.read_text() == "keep me"
+
+
+def test_log_never_overwrites_a_run_log(capsys, short, tmp_path):
+    folder = tmp_path / "log"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")  # a non-empty folder without a run log: used
+    argv = ["run", short, "--log", folder, "--json", "--tick-ms", "5"]
+    assert _main(argv) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["completed"] and (folder / "notes.txt").read_text() == "mine"
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    refused(capsys, argv, "--log", "already holds a run's log", "ticks.json", "overwritten")
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+
+
 # --- 5. Other command-line arguments ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0", "1e400"])
+def test_bad_tick_ms(capsys, short, value):
+    refused(capsys, ["check", short, "--tick-ms", value], "--tick-ms", "allowed: 0.1 to 20 ms")
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--depth", "nan"), ("--speed", "inf"), ("--pass-depth", "-inf")]
+)
+def test_non_finite_overrides(capsys, short, flag, value):
+    refused(capsys, ["check", short, f"{flag}={value}"], flag, value, "finite")
+
+
+def test_argument_errors_are_one_line(capsys, short):
+    refused(capsys, ["run", short, "--tick-ms", "abc"], "--tick-ms", "'abc'", "usoctl run --help")
+    refused(capsys, ["check", short, "--robot", "fri", "--port", "70000"], "--port", "1 to 65535")
+    refused(capsys, ["check", short, "--cpu", "-1"], "--cpu", "'-1'", "0 to 4095")
+    refused(capsys, ["check", short, "--cpu", str(10**30)], "--cpu", "0 to 4095")
+    refused(capsys, ["check", short, "--no-such-flag"], "unrecognized arguments")
+    refused(capsys, ["calibrate"], "calibrate")
+
+
+def test_plot_naming_a_file_is_refused_before_the_run(capsys, short, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    file = tmp_path / "plots"
+    file.write_text("")
+    log = tmp_path / "log"
+    refused(capsys, ["run", short, "--plot", file, "--log", log, "--json"], "--plot", "is a file")
+    assert not (log / "ticks.bin").exists()
+
+
+def _track(tmp_path: Path) -> Path:
+    path = tmp_path / "trial.csv"
+    rows = "".join(f"{0.1 * i:.1f},550,{-50 + i},150\n" for i in range(30))
+    path.write_text("t,x,y,z\n" + rows)
+    return path
+
+
+LINE = ["--start", "550,-50,150", "--end", "550,50,150", "--normal", "0,0,1"]
+
+
+def test_calibrate_bad_outputs_and_noise(capsys, tmp_path, short):
+    poses = tmp_path / "poses.csv"
+    poses.write_text("x,y,z,qw,qx,qy,qz\n0,0,0,1,0,0,0\n")
+    refused(capsys, ["calibrate", "pivot", poses, "--noise-mm", "nan"], "--noise-mm", "'nan'")
+    refused(capsys, ["calibrate", "pivot", poses, "--out", tmp_path], "--out", "is a folder")
+    refused(
+        capsys,
+        ["calibrate", "hand-eye", poses, "--out", tmp_path / "no" / "cal.toml"],
+        "--out",
+        "does not exist",
+    )
+    cal = tmp_path / "cal.toml"
+    cal.write_text("[calibration]\n")
+    argv = ["calibrate", "tip", poses, "--calibration", cal, "--tool-out", tmp_path]
+    refused(capsys, argv, "--tool-out", "is a folder")
+    argv = ["calibrate", "tip", poses, "--calibration", cal, "--tool", tmp_path, "--tool-out"]
+    refused(capsys, [*argv, tmp_path / "t.toml"], str(tmp_path), "is a directory")
+
+
+def test_register_checks_the_input_line(capsys, tmp_path, short):
+    from usoctl.calibration.calibration_file import CellCalibration, save_cell_calibration
+
+    cal = tmp_path / "cal.toml"
+    save_cell_calibration(CellCalibration(np.eye(4), None, None), cal)
+    points = tmp_path / "points.csv"
+    points.write_text("label,x,y,z\nentry,550,-50,150\n")
+    bad = edited(short, "bad.toml", NORMAL, 'normal = "up"')
+    argv = ["register", points, "--calibration", cal, "--constraints", bad]
+    refused(capsys, [*argv, "--out", tmp_path / "o.toml"], "bad.toml", "line.normal", "'up'")
+    refused(capsys, [*argv, "--out", tmp_path], "--out", "is a folder")
+
+
+def test_main_reports_any_usoctl_error_on_one_line(capsys, short, monkeypatch):
+    from usoctl.cli import check
+    from usoctl.errors import DataError
+
+    def broken(args):
+        raise DataError("first line\n  second line")
+
+    monkeypatch.setattr(check, "load_setup", broken)
+    line = refused(capsys, ["check", short], "first line | second line")
+    assert line.startswith("usoctl check: error: ")
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="Linux /proc")

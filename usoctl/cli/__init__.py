@@ -8,7 +8,9 @@ package.
 - ``sim-robot`` (:mod:`.sim_robot`): the simulated KUKA controller.
 
 Exit codes (:mod:`.common`): 0 success, 1 the supervisor stopped the run, 2 bad input or a
-refusal before the first command.
+refusal before the first command. Every error of usoctl (:class:`~usoctl.errors.UsoctlError`:
+a bad file or value, a bad argument, a refusal) is reported as one line on stderr, never a
+traceback; so are argument errors (:class:`.common.OneLineParser`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import importlib
 import sys
 
 from ..errors import UsoctlError
-from .common import EXIT_FAULT, EXIT_OK, EXIT_USAGE
+from .common import EXIT_FAULT, EXIT_OK, EXIT_USAGE, OneLineParser, report_error
 
 __all__ = ["EXIT_FAULT", "EXIT_OK", "EXIT_USAGE", "SUBCOMMANDS", "build_parser", "main"]
 
@@ -29,7 +31,7 @@ SUBCOMMANDS = ("run", "check", "analyze", "calibrate", "sim_robot")
 
 def build_parser(subcommands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
     """The ``usoctl`` argument parser with the given subcommands (default: every one)."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="usoctl",
         description="Control software of a robotic ultrasonic osteotomy cell (KUKA LBR Med 14).",
     )
@@ -40,14 +42,23 @@ def build_parser(subcommands: tuple[str, ...] = SUBCOMMANDS) -> argparse.Argumen
 
 
 def main(argv: list[str] | None = None, subcommands: tuple[str, ...] = SUBCOMMANDS) -> int:
-    """Run ``usoctl`` with ``argv`` (default: the process arguments); return the exit code."""
+    """Run ``usoctl`` with ``argv`` (default: the process arguments); return the exit code.
+
+    Returns:
+        The subcommand's exit code; :data:`EXIT_USAGE` for any :class:`UsoctlError` (a
+        :class:`~usoctl.errors.ConfigError`, :class:`~usoctl.errors.UsageError` or
+        :class:`~usoctl.errors.DataError` for bad input, or a refusal before the first
+        command), reported as one line on stderr.
+
+    Raises:
+        SystemExit: for ``--help`` (0) and argument errors (2, one line on stderr).
+    """
     parser = build_parser(subcommands)
     args = parser.parse_args(argv)
     try:
         return args.func(args)
     except UsoctlError as e:
-        print(f"usoctl {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return report_error(f"usoctl {args.command}", e)
 
 
 if __name__ == "__main__":

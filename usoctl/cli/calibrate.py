@@ -1,7 +1,8 @@
 """``usoctl calibrate {hand-eye, pivot, tip}`` and ``usoctl register``.
 
-Handlers return an exit code: 0 success, 2 bad input (the message names the file, row and
-value).
+Handlers return an exit code: 0 success, 2 bad input (one line on stderr naming the file, row
+or flag and the value). Output files are checked before any work: not a folder, in an existing
+folder.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from ..calibration.calibration_file import (
     save_cell_calibration,
 )
 from ..calibration.register import register_points, write_registered
-from ..errors import UsoctlError
-from .common import EXIT_USAGE
+from ..errors import UsageError, UsoctlError
+from .common import non_negative_float, output_file, report_error
 
 
 def _now() -> str:
@@ -40,10 +41,21 @@ def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
 
 def _run(fn, args: argparse.Namespace) -> int:
     try:
+        for flag in ("out", "tool_out"):
+            if getattr(args, flag, None):
+                output_file(f"--{flag.replace('_', '-')}", getattr(args, flag))
         return fn(args)
     except UsoctlError as e:
-        print(f"usoctl: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        command = " ".join(filter(None, (args.command, getattr(args, "calibrate_command", None))))
+        return report_error(f"usoctl {command}", e)
+
+
+def _write(flag: str, path: str | Path, write, *write_args) -> Any:
+    """``write(*write_args)``; a file that cannot be written is a :class:`UsageError`."""
+    try:
+        return write(*write_args)
+    except OSError as e:
+        raise UsageError(f"{flag} {str(path)!r}: cannot write the file: {e.strerror or e}") from e
 
 
 def _rows(record: io.Record, idx: list[int]) -> list[int]:
@@ -106,7 +118,7 @@ def _hand_eye(args: argparse.Namespace) -> int:
             },
             inputs={Path(args.poses).name: rec.sha256},
         )
-        save_cell_calibration(cal, args.out)
+        _write("--out", args.out, save_cell_calibration, cal, args.out)
         payload["out"] = str(args.out)
     text = (
         f"hand-eye: {r.n_used} of {r.n_poses} poses used\n"
@@ -166,7 +178,7 @@ def _pivot(args: argparse.Namespace) -> int:
                 residuals={"pivot_rmse_mm": r.rmse_mm},
                 inputs={Path(args.poses).name: rec.sha256},
             )
-        save_cell_calibration(cal, args.out)
+        _write("--out", args.out, save_cell_calibration, cal, args.out)
         payload["out"] = str(args.out)
     text = (
         f"pivot: {r.n_used} of {len(T)} poses, spread {r.spread_deg:.1f} deg\n"
@@ -185,6 +197,12 @@ def _pivot(args: argparse.Namespace) -> int:
 
 
 def _tip(args: argparse.Namespace) -> int:
+    from ..model.tool import load_tool
+    from ..resources import robot_file
+
+    tool_in = args.tool or robot_file("osteotome.toml")
+    if args.tool_out:
+        load_tool(tool_in)  # the tool file to copy is valid (ConfigError naming it)
     cal = load_cell_calibration(args.calibration)
     rec = io.read_record(args.points)
     A = io.flange_poses(rec)
@@ -201,10 +219,8 @@ def _tip(args: argparse.Namespace) -> int:
         "input_sha256": rec.sha256,
     }
     if args.tool_out:
-        from ..resources import robot_file
-
-        tool_in = args.tool or robot_file("osteotome.toml")
-        tip.write_tool_tip(tool_in, args.tool_out, r.tip_in_flange_mm)
+        write_args = (tool_in, args.tool_out, r.tip_in_flange_mm)
+        _write("--tool-out", args.tool_out, tip.write_tool_tip, *write_args)
         payload["tool_out"] = str(args.tool_out)
     text = (
         f"tip: {r.n_used} of {len(A)} rows, spread {r.spread_deg:.1f} deg\n"
@@ -221,14 +237,18 @@ def _tip(args: argparse.Namespace) -> int:
 
 
 def _register(args: argparse.Namespace) -> int:
-    from ..config import load_toml
+    from ..config import Table, load_toml
 
     cal = load_cell_calibration(args.calibration)
     rec = io.read_record(args.points, text_columns=("label",))
-    line = load_toml(args.constraints).get("line", {})
-    planned = np.asarray(line["normal"], float) if "normal" in line else None
+    # The [line] values the registration reads from the input, checked as load_plan would.
+    line = Table(load_toml(args.constraints), args.constraints).table("line")
+    line.vector("entry_mm", 3)
+    if line.has("end_mm"):
+        line.vector("end_mm", 3)
+    planned = line.vector("normal", 3) if line.has("normal") else None
     reg = register_points(rec, cal.tracker_in_base, planned)
-    written = write_registered(args.constraints, args.out, reg)
+    written = _write("--out", args.out, write_registered, args.constraints, args.out, reg)
     payload = {
         "entry_mm": reg.entry_mm.tolist(),
         "end_mm": None if reg.end_mm is None else reg.end_mm.tolist(),
@@ -261,10 +281,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     he.add_argument("--no-refine", action="store_true", help="closed form (Shah 2013) only")
     he.add_argument("--keep-outliers", action="store_true", help="flag but do not drop")
     d = handeye.Noise()
-    he.add_argument("--tracker-noise-mm", type=float, default=d.tracker_trans_mm)
-    he.add_argument("--tracker-noise-deg", type=float, default=d.tracker_rot_deg)
-    he.add_argument("--robot-noise-mm", type=float, default=d.robot_trans_mm)
-    he.add_argument("--robot-noise-deg", type=float, default=d.robot_rot_deg)
+    he.add_argument("--tracker-noise-mm", type=non_negative_float, default=d.tracker_trans_mm)
+    he.add_argument("--tracker-noise-deg", type=non_negative_float, default=d.tracker_rot_deg)
+    he.add_argument("--robot-noise-mm", type=non_negative_float, default=d.robot_trans_mm)
+    he.add_argument("--robot-noise-deg", type=non_negative_float, default=d.robot_rot_deg)
     he.set_defaults(func=lambda a: _run(_hand_eye, a))
 
     pv = sub.add_parser("pivot", help="pivot calibration: tip in the marker frame")
@@ -272,8 +292,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pv.add_argument("--json", action="store_true")
     pv.add_argument("--out", help="write a cell calibration file with tip_in_marker_mm")
     pv.add_argument("--calibration", help="cell file to copy the other transforms from")
-    pv.add_argument("--noise-mm", type=float, default=0.07, help="per-axis [mm] (weights)")
-    pv.add_argument("--noise-deg", type=float, default=0.06, help="per-axis [deg] (weights)")
+    pv.add_argument(
+        "--noise-mm", type=non_negative_float, default=0.07, help="per-axis [mm] (weights)"
+    )
+    pv.add_argument(
+        "--noise-deg", type=non_negative_float, default=0.06, help="per-axis [deg] (weights)"
+    )
     pv.set_defaults(func=lambda a: _run(_pivot, a))
 
     tp = sub.add_parser("tip", help="tip calibration: tip in the flange frame (digitizer)")

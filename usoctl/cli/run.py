@@ -12,10 +12,13 @@ import numpy as np
 
 from ..errors import UsageError
 from ..motion import Phase
-from .common import EXIT_FAULT, EXIT_OK
+from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
 
 #: Allowed control periods [ms].
 TICK_MS_RANGE = (0.1, 20.0)
+#: The files of a run's log in its folder (:mod:`usoctl.runtime.runlog`, ``run_cut``): a
+#: ``--log`` folder holding one of them already holds a run's log, which is not overwritten.
+RUN_LOG_FILES = ("ticks.json", "ticks.bin", "summary.json")
 
 
 def register(subparsers) -> None:
@@ -29,7 +32,10 @@ def register(subparsers) -> None:
     add_cut_arguments(p)
     p.add_argument("--realtime", action="store_true", help="pace ticks to the wall clock")
     p.add_argument(
-        "--log", metavar="PATH", help="run folder for the tick log (default: runs/<time>)"
+        "--log",
+        metavar="PATH",
+        help="run folder for the tick log, created if missing; not one that holds a run's log "
+        "already (default: a new runs/<time>)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument(
@@ -61,7 +67,9 @@ def add_cut_arguments(p: argparse.ArgumentParser) -> None:
         help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
         "(a real one or `usoctl sim-robot`; --tick-ms must equal its send period)",
     )
-    p.add_argument("--port", type=int, default=30200, help="FRI: local UDP port (default 30200)")
+    p.add_argument(
+        "--port", type=port_number, default=30200, help="FRI: local UDP port (default 30200)"
+    )
     p.add_argument("--fri-host", default="0.0.0.0", help="FRI: local address to bind")
     p.add_argument("--fri-version", choices=["1.15", "2.5"], default="2.5", help="FRI version")
     p.add_argument(
@@ -92,7 +100,7 @@ def add_cut_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--cpu",
-        type=int,
+        type=cpu_number,
         action="append",
         metavar="K",
         help="pin the control thread to CPU K (repeat for several; default: the cell file's)",
@@ -146,21 +154,44 @@ def cmd_run(args) -> int:
     from ..runtime.runlog import new_run_folder
 
     setup = load_setup(args)
+    folder = log_folder(args.log) if args.log else new_run_folder()
+    plot_dir = None
+    if args.plot is not None:
+        plot_dir = output_folder("--plot", args.plot) if args.plot else folder
     driver = make_driver(
         args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
     )
-    folder = Path(args.log) if args.log else new_run_folder()
     progress = None if (args.quiet or args.json) else progress_bar
     result, summary = run_cut(setup, driver, folder, realtime=args.realtime, progress=progress)
     if progress is not None:
         sys.stderr.write("\n")
-    if args.plot is not None:
-        summary["plots"] = [str(p) for p in _plot(setup, folder, Path(args.plot or folder))]
+    if plot_dir is not None:
+        summary["plots"] = [str(p) for p in _plot(setup, folder, plot_dir)]
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
     return EXIT_OK if result.completed else EXIT_FAULT
+
+
+def log_folder(path: str) -> Path:
+    """The run folder of ``--log PATH``, created if missing (before the robot is connected).
+
+    An existing folder is used as it is, unless it already holds a run's log
+    (:data:`RUN_LOG_FILES`): that log is never overwritten.
+
+    Raises:
+        UsageError: ``PATH`` is a file, holds a run's log, or cannot be created.
+    """
+    folder = Path(path)
+    if folder.is_dir():
+        taken = [name for name in RUN_LOG_FILES if (folder / name).exists()]
+        if taken:
+            raise UsageError(
+                f"--log {path!r}: the folder already holds a run's log ({', '.join(taken)}), "
+                "which would be overwritten; allowed: a new folder or one without a run log"
+            )
+    return output_folder("--log", path)
 
 
 def calibrated_tool(path: str, cell_path: str | None):
