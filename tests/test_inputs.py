@@ -151,6 +151,22 @@ def test_deep_nesting_and_huge_integer_literals_are_refused(capsys, tmp_path):
     refused(capsys, ["check", digits], "digits.toml", "not valid TOML", "digits")
 
 
+def test_every_toml_reader_checks_its_file(capsys, short, tmp_path):
+    utf16 = tmp_path / "cell16.toml"
+    utf16.write_bytes("[robot]\n".encode("utf-16"))
+    refused(capsys, ["check", short, "--cell", tmp_path], "is a directory")
+    refused(capsys, ["check", short, "--cell", utf16], "cell16.toml", "UTF-16")
+    refused(capsys, ["run", short, "--calibration", utf16], "cell16.toml", "UTF-16")
+    line = ["--start", "550,-50,150", "--end", "550,50,150", "--normal", "0,0,1"]
+    track = tmp_path / "t.csv"
+    track.write_text("t,x,y,z\n0,550,-50,150\n0.1,550,-49,150\n")
+    refused(capsys, ["analyze", track, "--constraints", utf16], "cell16.toml", "UTF-16")
+    refused(
+        capsys, ["analyze", track, *line, "--target-depth", "4", "--calibration", tmp_path], "dir"
+    )
+    refused(capsys, ["calibrate", "tip", track, "--calibration", utf16], "UTF-16")
+
+
 def test_load_toml_raises_config_error_with_the_path(tmp_path):
     path = tmp_path / "x.toml"
     path.write_bytes(b"a = 1\n\xff\n")
@@ -330,6 +346,35 @@ def _track(tmp_path: Path) -> Path:
 
 
 LINE = ["--start", "550,-50,150", "--end", "550,50,150", "--normal", "0,0,1"]
+
+
+def test_analyze_bad_files_exit_2(capsys, tmp_path):
+    depth = ["--target-depth", "4"]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y,z\n0,1,2,oops\n")
+    refused(capsys, ["analyze", bad, *LINE, *depth], "bad.csv, line 2", "'oops'")
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes(b"t,x,y,z\n0,1,2,3\xe9\n")
+    refused(capsys, ["analyze", latin, *LINE, *depth], "latin.csv", "not UTF-8", r"b'\xe9'")
+    utf16 = tmp_path / "u16.csv"
+    utf16.write_bytes("t,x,y,z\n0,1,2,3\n".encode("utf-16"))
+    refused(capsys, ["analyze", utf16, *LINE, *depth], "u16.csv", "not UTF-8")
+    refused(capsys, ["analyze", tmp_path, *LINE, *depth], str(tmp_path))
+    refused(capsys, ["analyze", tmp_path / "none.csv", *LINE, *depth], "none.csv")
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_analyze_bad_arguments_exit_2(capsys, tmp_path):
+    track = _track(tmp_path)
+    depth = ["--target-depth", "4"]
+    file = tmp_path / "afile"
+    file.write_text("")
+    refused(capsys, ["analyze", track, *LINE, *depth, "--plot", file], "--plot", "is a file")
+    far = ["--start", "1e300,-50,150", *LINE[2:]]
+    refused(capsys, ["analyze", track, *far, *depth], "--start", "5000 mm")
+    big_normal = [*LINE[:4], "--normal", "0,0,1e300"]
+    assert _main(["analyze", track, *big_normal, *depth, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["line_length_mm"] == 100.0
 
 
 def test_calibrate_bad_outputs_and_noise(capsys, tmp_path, short):

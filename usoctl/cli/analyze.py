@@ -10,7 +10,8 @@ Each FILE is a plain ``t,x,y,z`` CSV (base frame, [s], [mm]), an NDI Track/ToolB
 a PLUS sequence metafile (see :mod:`usoctl.analysis.track_files`); tracker-frame formats need
 ``--calibration``. The metric definitions are in :mod:`usoctl.analysis.metrics`.
 
-Exit codes: 0 success, 1 bad input file (data, calibration or constraint set), 2 bad arguments.
+Exit codes: 0 success, 2 bad input (a file, a value in it, an argument), reported as one line
+on stderr naming the file or flag and the value.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ import numpy as np
 from ..analysis import metrics as mt
 from ..analysis import plots
 from ..analysis.track_files import Track, read_track
-from ..errors import UsageError, UsoctlError
-from .common import EXIT_USAGE, positive_float
+from ..errors import DataError, UsageError, UsoctlError
+from ..plan import WORKSPACE_MM
+from .common import output_folder, positive_float, report_error
 
 MM_PER_M = 1000.0
 
@@ -74,6 +76,24 @@ def _vec3(text: str) -> np.ndarray:
     return v
 
 
+def _point(text: str) -> np.ndarray:
+    """A point X,Y,Z [mm] within the workspace bound of the constraint sets."""
+    v = _vec3(text)
+    if not np.all(np.abs(v) <= WORKSPACE_MM):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: allowed: every coordinate within -{WORKSPACE_MM:g} to {WORKSPACE_MM:g} mm "
+            "of the robot base"
+        )
+    return v
+
+
+def _normal(text: str) -> np.ndarray:
+    """A normal NX,NY,NZ, scaled by its largest entry (so that its norm cannot overflow)."""
+    v = _vec3(text)
+    scale = float(np.max(np.abs(v)))
+    return v / scale if scale > 0.0 else v
+
+
 def register(subparsers) -> None:
     """Add the ``analyze`` subcommand to an ``argparse`` subparsers object."""
     p = subparsers.add_parser(
@@ -87,9 +107,9 @@ def register(subparsers) -> None:
     p.add_argument("files", nargs="+", metavar="FILE", help="tracked trial(s)")
     plan = p.add_argument_group("plan (either --constraints or --start/--end/--normal)")
     plan.add_argument("--constraints", metavar="FILE", help="constraint set (TOML) of the cut")
-    plan.add_argument("--start", type=_vec3, metavar="X,Y,Z", help="line start, base [mm]")
-    plan.add_argument("--end", type=_vec3, metavar="X,Y,Z", help="line end, base [mm]")
-    plan.add_argument("--normal", type=_vec3, metavar="NX,NY,NZ", help="outward normal")
+    plan.add_argument("--start", type=_point, metavar="X,Y,Z", help="line start, base [mm]")
+    plan.add_argument("--end", type=_point, metavar="X,Y,Z", help="line end, base [mm]")
+    plan.add_argument("--normal", type=_normal, metavar="NX,NY,NZ", help="outward normal")
     plan.add_argument(
         "--target-depth",
         type=positive_float,
@@ -159,7 +179,14 @@ def _calibration(args):
 
 
 def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
-    track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
+    try:
+        track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
+    except UnicodeDecodeError as e:  # a text reader of track_files met a non-UTF-8 byte
+        raise DataError(
+            f"{path}: not UTF-8 text: byte {e.object[e.start : e.start + 1]!r} is not valid "
+            "UTF-8 (UTF-16 or binary data?); allowed: a UTF-8 CSV (plain or NDI export) or a "
+            "PLUS .mha/.mhd file"
+        ) from e
     if track.frame == "tracker" and args.calibration is not None and cal[1] is None:
         raise UsageError(f"{args.calibration}: no tip_in_marker_mm, needed for {path}")
     tip = track.tip_in_base(*cal)
@@ -240,9 +267,11 @@ def run_analyze(args) -> int:
     """Run ``usoctl analyze``; print the table or JSON to stdout, errors to stderr.
 
     Returns:
-        0 on success, 1 for a bad input file, 2 for bad arguments.
+        0 on success, 2 for bad input (a file or an argument; one line on stderr).
     """
     try:
+        if args.plot:
+            output_folder("--plot", args.plot)
         plan = _plan_from_args(args)
         cal = _calibration(args)
         trials = _unique_names([_analyse_file(f, args, plan, cal) for f in args.files])
@@ -251,10 +280,6 @@ def run_analyze(args) -> int:
         if args.plot:
             for p in _write_plots(trials, groups, plan, args.plot):
                 print(f"wrote {p}", file=sys.stderr)
-    except UsageError as e:
-        print(f"usoctl analyze: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except UsoctlError as e:
-        print(f"usoctl analyze: error: {e}", file=sys.stderr)
-        return 1
+    except UsoctlError as e:  # UsageError, DataError, ConfigError: all bad input
+        return report_error("usoctl analyze", e)
     return 0
