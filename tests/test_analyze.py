@@ -149,7 +149,7 @@ def test_ndi_export_with_calibration(tmp_path, capsys):
     exp = _expected(t[keep], tip[keep], dropped=1)
     for k, v in exp.items():
         assert out[k] == pytest.approx(v, abs=1e-6), k
-    assert main(argv[:-3]) == 1  # tracker poses without a calibration
+    assert main(argv[:-3]) == 2  # tracker poses without a calibration
     assert "calibration" in capsys.readouterr().err
 
 
@@ -163,7 +163,7 @@ def test_errors_and_exit_codes(tmp_path, capsys):
     capsys.readouterr()
     bad = tmp_path / "bad.csv"
     bad.write_text("t,x,y,z\n0,1,2,oops\n")
-    assert main(["analyze", str(bad), *LINE, "--target-depth", "4"]) == 1
+    assert main(["analyze", str(bad), *LINE, "--target-depth", "4"]) == 2
     err = capsys.readouterr().err
     assert "bad.csv, line 2" in err and "'oops'" in err
     with pytest.raises(SystemExit):

@@ -42,7 +42,11 @@ def test_run_json_reports_the_cut(tmp_path, capsys):
     assert s["floor_violation_mm"] == 0.0
     assert s["rmse_mm"] <= 1e-3
     assert abs(s["depth_mm"] - 1.0) <= 0.01
-    assert abs(s["length_mm"] - 10.0) <= 0.01
+    # The tip travels the line less the edge's width; the edge cuts exactly the line.
+    assert abs(s["length_mm"] - (10.0 - 6.4)) <= 0.01
+    assert abs(s["kerf_length_mm"] - 10.0) <= 0.01 and s["kerf_start_mm"] >= -1e-6
+    assert s["kerf_end_mm"] <= 10.0 + 1e-6 and abs(s["edge_max_depth_mm"] - 1.0) <= 0.01
+    assert s["envelope"]["passed"] and s["envelope"]["holds"] == 0
     assert s["passes"] == 1
     # The log holds every tick and the summary file equals what was printed.
     ticks = read_log(tmp_path / "log")

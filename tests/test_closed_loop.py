@@ -39,15 +39,21 @@ def test_paper_task_on_the_kinematic_plant(tmp_path, speed, depth):
     assert summary["max_lateral_mm"] <= 1e-3
     assert abs(summary["depth_mm"] - depth) <= 0.01
     assert abs(summary["max_depth_mm"] - depth) <= 0.01
-    assert abs(summary["length_mm"] - 100.0) <= 0.01
+    # The tip travels the line less the edge's width, the edge cuts exactly the line.
+    assert abs(summary["length_mm"] - (100.0 - 6.4)) <= 0.01
+    assert abs(summary["kerf_length_mm"] - 100.0) <= 2.1e-3  # the line less 2 x EDGE_INSET
+    assert -1e-6 <= summary["kerf_start_mm"] and summary["kerf_end_mm"] <= 100.0 + 1e-6
 
     ticks = read_log(tmp_path / "run")
     assert len(ticks["t_s"]) == result.ticks
     # Every tick: the measured blade corners stay above the floor.
     assert np.all(ticks["floor_margin_meas_m"] >= -1e-9)
+    # The keep-out from the first tick, the procedure's fixtures from the first insertion.
+    assert np.all(ticks["margin_bone_keep_out"] >= -1e-9)
     armed = ticks["phase"] >= Phase.INSERT
-    for name in ("line_corridor", "depth_floor", "blade_orientation", "kerf"):
+    for name in ("line_corridor", "depth_floor", "blade_orientation"):
         assert np.all(ticks[f"margin_{name}"][armed] >= -1e-9), name
+        assert np.all(np.isnan(ticks[f"margin_{name}"][~armed])), name
     # Every tick below the surface: the tip within 1 um of the cut plane.
     frame = plan.plan_frame
     tip = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"])

@@ -137,7 +137,12 @@ def test_per_fixture_margins_are_the_minimum_of_each_fixtures_rows(robot, limits
     state = robot.state(q)
     ctrl.update(state, random_target(state.pose(), rng, reach=1e-4, angle=1e-3), np.zeros(7))
     out = ctrl.fixture_margins(np.zeros(len(ctrl.fixtures)))
-    assert ctrl.fixture_names == ["line_corridor", "depth_floor", "blade_orientation", "kerf"]
+    assert ctrl.fixture_names == [
+        "bone_keep_out",  # armed from the start: first
+        "line_corridor",
+        "depth_floor",
+        "blade_orientation",
+    ]
     start = 0
     for fixture, value in zip(ctrl.fixtures, out, strict=True):
         assert value == ctrl.last_margins[start : start + fixture.rows].min()

@@ -2,7 +2,11 @@
 
 Safe state (:mod:`usoctl.runtime.loop`): the run stops (``completed`` False, the right
 :class:`Fault`), nothing after the fault tick is commanded (the robot keeps the last verified
-command) or logged, and the tick log and ``summary.json`` are still written.
+command), every tick whose command was sent is logged (the fault tick too, when its command had
+left), nothing after it, and the tick log and ``summary.json`` are still written.
+
+Faults are injected into the run itself (from its first tick, ``loop_hook``), after the
+envelope preflight rehearsed the unmodified program.
 """
 
 from __future__ import annotations
@@ -19,14 +23,14 @@ from usoctl.control.backends import DaqpBackend
 from usoctl.control.controller import VERIFY_TOLERANCE, StepStatus
 from usoctl.control.qp import QPProblem
 from usoctl.drivers import KinematicPlant
-from usoctl.errors import SolverError
+from usoctl.errors import PreflightRefused, SolverError
 from usoctl.model.cell import load_cell
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import CutSetup, build_cut
-from usoctl.runtime.loop import RunResult
+from usoctl.runtime.loop import ControlLoop, RunResult
 from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
 from usoctl.runtime.supervisor import Fault, SupervisorLimits
@@ -215,11 +219,13 @@ def assert_safe_stop(
     assert result.fault == fault, result.fault_message
     assert result.fault_message
     assert plant.stopped, "driver.stop() not called after the fault"
+    sent = fault_tick + (1 if command_sent_at_fault else 0)
     # Nothing commanded past the fault tick.
-    assert len(plant.commands) == fault_tick + (1 if command_sent_at_fault else 0)
-    # Every executed tick before the fault is logged, nothing after it.
+    assert len(plant.commands) == sent
+    assert result.ticks == sent
+    # Every tick whose command was sent is logged, nothing after it.
     rows = ticks["t_s"].size
-    assert rows == fault_tick
+    assert rows == sent
     if rows:
         np.testing.assert_allclose(ticks["t_s"], dt * np.arange(1, rows + 1), rtol=0, atol=1e-12)
         # The logged commands are exactly what the robot received.
@@ -239,17 +245,18 @@ def test_solver_failure_at_tick_k(tmp_path: Path):
     calls = [0]
 
     def failing_solve(qp: QPProblem, state, target, out: np.ndarray) -> None:
-        calls[0] += 1
-        if calls[0] == k + 1:
-            raise SolverError("injected DAQP failure", qp.as_dict())
+        if live:
+            calls[0] += 1
+            if calls[0] == k + 1:
+                raise SolverError("injected DAQP failure", qp.as_dict())
         real_solve(qp, state, target, out)
 
+    live: list[int] = []
     backend.solve = failing_solve
     plant = RecordingPlant()
-    result, summary, ticks = run(setup, plant, tmp_path)
+    result, summary, ticks = run(setup, plant, tmp_path, loop_hook=live.append)
     assert_safe_stop(result, summary, ticks, plant, Fault.SOLVER_FAILURE, k, False, 1e-3)
     assert "injected DAQP failure" in result.fault_message
-    assert result.ticks == k
     # The robot stays at the last verified command: measured = that command.
     np.testing.assert_array_equal(plant.q, plant.commands[-1])
     np.testing.assert_array_equal(q_meas(ticks)[-1], plant.commands[-1])
@@ -262,14 +269,14 @@ def test_tracking_error_frozen_measurement(tmp_path: Path):
     freeze = 100
     plant = RecordingPlant(freeze_from=freeze)
     result, summary, ticks = run(setup, plant, tmp_path)
-    fault_tick = result.ticks
+    fault_tick = result.ticks - 1  # its command had left
     assert fault_tick > freeze
     assert_safe_stop(result, summary, ticks, plant, Fault.TRACKING_ERROR, fault_tick, True, 1e-3)
     # The logged measurements are frozen from the freeze on, within the limit until the end.
     meas, cmd = q_meas(ticks), q_cmd(ticks)
     np.testing.assert_array_equal(meas[freeze:], np.broadcast_to(meas[freeze], meas[freeze:].shape))
     limit = SupervisorLimits().tracking_error
-    assert np.abs(meas - cmd).max() <= limit
+    assert np.abs(meas - cmd)[:-1].max() <= limit < np.abs(meas - cmd)[-1].max()
     # The command of the fault tick is the one that pushed the error past the limit.
     assert np.abs(plant.commands[-1] - meas[freeze]).max() > limit
     assert "measured" in result.fault_message and "limit" in result.fault_message
@@ -281,8 +288,9 @@ def test_bad_measurement_nan(tmp_path: Path):
     plant = RecordingPlant(nan_from=k)
     result, summary, ticks = run(setup, plant, tmp_path)
     assert_safe_stop(result, summary, ticks, plant, Fault.BAD_MEASUREMENT, k, True, 1e-3)
-    assert result.ticks == k
-    assert np.all(np.isfinite(q_meas(ticks)))
+    # The fault tick is logged with the bad measurement it received.
+    assert np.all(np.isfinite(q_meas(ticks)[:-1]))
+    assert np.isnan(q_meas(ticks)[-1, 2]) and np.isfinite(q_meas(ticks)[-1, :2]).all()
     assert "nan" in result.fault_message.lower()
 
 
@@ -297,7 +305,8 @@ def test_driver_exception(tmp_path: Path, where: str):
     result, summary, ticks = run(setup, plant, tmp_path)
     # A failing command() accepted nothing; a failing measured() came after the command.
     assert_safe_stop(result, summary, ticks, plant, Fault.DRIVER, k, where == "measured", 1e-3)
-    assert result.ticks == k
+    if where == "measured":  # logged without the measurement that never came
+        assert np.all(np.isnan(q_meas(ticks)[-1]))
     expected = "RuntimeError: FRI connection lost" if where == "command" else "OSError"
     assert expected in result.fault_message
     if where == "command":
@@ -318,9 +327,31 @@ def _joint1_home(offset_rad: float) -> tuple[np.ndarray, float]:
     return home, lower
 
 
+def loop_only(setup: CutSetup, plant: RecordingPlant) -> RunResult:
+    """The control loop alone (no envelope preflight, no log), for the loop's own guards."""
+    loop = ControlLoop(setup.robot, setup.controller, plant, setup.program, log=None)
+    return loop.run(setup.cell.home)
+
+
+def assert_refused_before_motion(setup: CutSetup, folder: Path, *words: str) -> dict:
+    """``run_cut`` refuses ``setup`` in its envelope preflight: nothing commanded, exit as a
+    :class:`PreflightRefused` naming ``words``; the summary is written. Returns it."""
+    plant = RecordingPlant()
+    with pytest.raises(PreflightRefused) as info:
+        run_cut(setup, plant, folder / "refused")
+    assert plant.commands == [] and plant.stopped
+    for word in words:
+        assert word in str(info.value)
+    summary = json.loads((folder / "refused" / "summary.json").read_text())
+    assert summary["completed"] is False and summary["fault"] == Fault.PLAN_REFUSED.value
+    assert summary["envelope"]["passed"] is False and summary["ticks"] == 0
+    return summary
+
+
 def test_start_just_outside_the_joint_margin_comes_back_in_one_tick(tmp_path: Path):
     # Less than one velocity step outside the margin: the lower bound asks the step to come
-    # back, within the velocity limit; the run goes on (stopped here by a driver fault).
+    # back, within the velocity limit; the loop goes on (stopped here by a driver fault). The
+    # envelope preflight refuses such a start (the joint is at its limit minus margin).
     assert load_cell().joint_limit_margin > 0  # otherwise there is no margin to start outside
     probe = short_setup(tmp_path)
     step = float(probe.controller.limits.v_max[0] * probe.controller.dt)
@@ -328,17 +359,19 @@ def test_start_just_outside_the_joint_margin_comes_back_in_one_tick(tmp_path: Pa
     setup = short_setup(tmp_path, home)
     k = 40
     plant = RecordingPlant(raise_on_command=k)
-    result, summary, ticks = run(setup, plant, tmp_path)
-    assert_safe_stop(result, summary, ticks, plant, Fault.DRIVER, k, False, 1e-3)
-    a1 = q_cmd(ticks)[:, 0]
+    result = loop_only(setup, plant)
+    assert result.fault == Fault.DRIVER and len(plant.commands) == k
+    a1 = np.array(plant.commands)[:, 0]
     assert a1[0] >= lower - 1e-12, "first command still outside the joint margin"
     assert a1[0] - home[0] <= step + 1e-12, "came back faster than the velocity limit"
     assert np.all(a1 >= lower - 1e-12)
+    assert_refused_before_motion(short_setup(tmp_path, home), tmp_path, "joint A1", "limit")
 
 
 def test_start_far_outside_the_joint_margin_is_a_joint_limit_fault(tmp_path: Path):
     # More than a velocity step outside: no QP could bring the joint back in one tick, so the
-    # supervisor refuses the start at tick 0, naming the joint, before anything is commanded.
+    # supervisor refuses the start at tick 0, naming the joint, before anything is commanded;
+    # run_cut's envelope preflight refuses it first.
     home, _ = _joint1_home(np.deg2rad(0.5))
     setup = short_setup(tmp_path, home)
     backend = setup.controller.backend
@@ -351,11 +384,16 @@ def test_start_far_outside_the_joint_margin_is_a_joint_limit_fault(tmp_path: Pat
 
     backend.solve = spy
     plant = RecordingPlant()
-    result, summary, ticks = run(setup, plant, tmp_path)
-    assert_safe_stop(result, summary, ticks, plant, Fault.JOINT_LIMIT, 0, False, 1e-3)
-    assert result.ticks == 0 and calls[0] == 0
+    result = loop_only(setup, plant)
+    assert result.fault == Fault.JOINT_LIMIT and result.ticks == 0 and calls[0] == 0
     assert "A1" in result.fault_message
+    assert plant.commands == []
     np.testing.assert_array_equal(plant.q, home)  # never moved
+    summary = assert_refused_before_motion(setup, tmp_path, "joint A1", "start position")
+    assert (
+        "0.000 s into the approach" in summary["fault_message"]
+        or "t = 0" in (summary["fault_message"])
+    )
 
 
 def test_joint_limit_last_check_before_the_command(tmp_path: Path):
@@ -396,7 +434,7 @@ def test_late_ticks_in_realtime_mode(tmp_path: Path):
     plant = RecordingPlant()
     result, summary, ticks = run(setup, plant, tmp_path, realtime=True, loop_hook=slow)
     limit = SupervisorLimits().late_ticks
-    fault_tick = ticks["t_s"].size
+    fault_tick = ticks["t_s"].size - 1  # its command had left
     # Fault at the (limit + 1)-th consecutive late tick: first_late + limit unless the machine
     # was already late just before.
     assert first_late <= fault_tick <= first_late + limit
@@ -471,7 +509,18 @@ def test_target_below_the_floor_stops_on_the_floor(tmp_path: Path):
 
     prog.sample = deep_sample
     plant = RecordingPlant()
-    result, summary, ticks = run(setup, plant, tmp_path)
+    # With the cell's guards the run stops: the tip cannot follow a target 5 mm away.
+    result, _, _ = run(setup, plant, tmp_path / "guarded")
+    assert result.fault == Fault.TARGET_NOT_FOLLOWED, result.fault_message
+    assert "from its target" in result.fault_message
+    # Without that guard (target distance 10 mm) the blade runs along the floor to the end.
+    setup = short_setup(tmp_path)
+    plan, prog = setup.plan, setup.program
+    real_sample = prog.sample
+    prog.sample = deep_sample
+    plant = RecordingPlant()
+    limits = SupervisorLimits(target_distance=0.01)
+    result, summary, ticks = run(setup, plant, tmp_path, limits=limits)
     assert result.completed, result.fault_message
     assert result.fault is None
     assert result.holds == 0
@@ -481,7 +530,7 @@ def test_target_below_the_floor_stops_on_the_floor(tmp_path: Path):
     assert summary["floor_violation_mm"] == pytest.approx(result.floor_violation * 1e3)
     assert result.min_margins["depth_floor"] >= -VERIFY_TOLERANCE
     cut = ticks["phase"] == Phase.CUT
-    assert cut.sum() > 500
+    assert cut.sum() > 400
     target = np.column_stack([ticks[f"target_{a}_m"] for a in "xyz"])
     tip = np.column_stack([ticks[f"tip_cmd_{a}_m"] for a in "xyz"])
     target_depth = (plan.entry - target[cut]) @ plan.normal
@@ -527,11 +576,14 @@ def test_measured_blade_below_the_floor(tmp_path: Path):
     plant = OffsetPlant(k, offset)
     result, summary, ticks = run(setup, plant, tmp_path)
     assert_safe_stop(result, summary, ticks, plant, Fault.FIXTURE_VIOLATION, k, True, 1e-3)
-    assert result.floor_violation > 1e-4
-    assert summary["floor_violation_mm"] == pytest.approx(result.floor_violation * 1e3)
-    assert "below the floor" in result.fault_message
-    # Up to the fault the measured blade was above the floor.
-    assert ticks["floor_margin_meas_m"].min() >= -VERIFY_TOLERANCE
+    assert result.measured_floor_violation > 1e-4 and result.floor_violation == 0.0
+    assert summary["measured_floor_violation_mm"] == pytest.approx(
+        result.measured_floor_violation * 1e3
+    )
+    assert "measured blade" in result.fault_message and "depth_floor" in result.fault_message
+    # Up to the fault the measured blade was above the floor; the fault tick is logged.
+    assert ticks["floor_margin_meas_m"][:-1].min() >= -VERIFY_TOLERANCE
+    assert ticks["floor_margin_meas_m"][-1] < -1e-4
 
 
 def test_daqp_infeasible_bounds_carry_the_problem():

@@ -14,14 +14,20 @@ from hypothesis import strategies as st
 from scenes import plan_around_blade, random_configuration, random_target
 
 from usoctl.control.controller import DiffIKController
-from usoctl.control.virtual_fixtures import BladeOrientation, DepthFloor, Kerf, LineCorridor
+from usoctl.control.virtual_fixtures import (
+    BladeOrientation,
+    BoneKeepOut,
+    DepthFloor,
+    Kerf,
+    LineCorridor,
+)
 from usoctl.errors import ConfigError
 from usoctl.model.joint_limits import JointLimits
 from usoctl.runtime.cut import fixtures_for_plan
 
 DT = 1e-3
 FIXTURE_TOL = 1e-9  # [m] or [sin]: the guarantee checked with the nonlinear kinematics
-FIXTURE_TYPES = [LineCorridor, DepthFloor, BladeOrientation, Kerf]
+FIXTURE_TYPES = [LineCorridor, DepthFloor, BladeOrientation, BoneKeepOut]
 PROPERTY = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -44,6 +50,7 @@ def test_fixture_gradient_matches_finite_differences(robot, default_plan, kind):
         _, q, _, fixtures = scene(robot, default_plan, seed)
         fixture = next(f for f in fixtures if isinstance(f, kind))
         state = robot.state(q)
+        fixture.prepare(state, state.pose())  # the keep-out picks its mode (the slot here)
         margins = np.empty(fixture.rows)
         gradient = np.empty((fixture.rows, robot.nq))
         fixture.evaluate(state, margins, gradient)
@@ -64,7 +71,7 @@ def test_scenes_start_strictly_inside_every_fixture(robot, default_plan):
         _, q, _, fixtures = scene(robot, default_plan, seed)
         state = robot.state(q)
         for f in fixtures:
-            assert f.margins(state).min() > 0.0, (seed, f.name)
+            assert f.clearance_margin(state) > 0.0, (seed, f.name)
 
 
 @pytest.mark.parametrize("kind", FIXTURE_TYPES)
@@ -85,7 +92,7 @@ def test_next_state_satisfies_the_fixture_for_any_target(
         )
         ctrl.update(state, target, q_next)  # raises SolverError if the QP were infeasible
         nxt = robot.state(q_next)
-        assert fixture.margins(nxt).min() >= -FIXTURE_TOL
+        assert fixture.clearance_margin(nxt) >= -FIXTURE_TOL
         assert np.all(limits.position_margins(q_next) >= -1e-12)
         assert np.all(np.abs(q_next - state.q) <= limits.v_max * DT + 1e-12)
         state = nxt

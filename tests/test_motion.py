@@ -21,6 +21,7 @@ from usoctl.model.kinematics import RobotModel
 from usoctl.motion import (
     ANGULAR_ACCELERATION,
     ANGULAR_JERK,
+    EDGE_INSET,
     CutProgram,
     Phase,
     Segment,
@@ -212,8 +213,12 @@ def check_program(
     n_expected = math.ceil(round(plan.target_depth / plan.pass_depth, 9))
     assert program.passes == n_expected
     # APPROACH, then per pass: INSERT (one or more stages) CUT RETRACT, and RETURN between.
-    expected: list[tuple[Phase, int]] = [(Phase.APPROACH, -1)]
-    i = 1
+    n_approach = 0
+    while segs[n_approach].phase == Phase.APPROACH:
+        n_approach += 1
+    assert 1 <= n_approach <= 3  # lift (when low), travel, descent (when the safe height is higher)
+    expected: list[tuple[Phase, int]] = [(Phase.APPROACH, -1)] * n_approach
+    i = n_approach
     for k in range(n_expected):
         n_insert = 0
         while i + n_insert < len(segs) and segs[i + n_insert].phase == Phase.INSERT:
@@ -231,6 +236,14 @@ def check_program(
     np.testing.assert_allclose(rot_cut.T @ rot_cut, np.eye(3), atol=EXACT)
     assert np.linalg.det(rot_cut) == pytest.approx(1.0, abs=EXACT)
 
+    # The tip cuts from half the edge after the line's start to half of it before its end.
+    half_edge = plan.tool.blade_width / 2 + EDGE_INSET
+    assert program.tip_start == pytest.approx(half_edge, abs=EXACT)
+    assert program.tip_end == pytest.approx(plan.length - half_edge, abs=EXACT)
+    cut_start = entry + program.tip_start * x_axis
+    cut_end = entry + program.tip_end * x_axis
+    vertices = plan.tool.blade_vertices()
+    clearance = plan.tolerances.surface_clearance
     start, end = np.eye(4), np.eye(4)
     t = 0.0
     for i, seg in enumerate(segs):
@@ -265,11 +278,18 @@ def check_program(
 
         if seg.phase == Phase.APPROACH:
             assert seg.pass_index == -1
-            # Ends above the entry at the approach height, with the cutting orientation.
-            np.testing.assert_allclose(
-                end[:3, 3], entry + plan.approach_height * normal, rtol=0, atol=EXACT
-            )
-            np.testing.assert_allclose(end[:3, :3], rot_cut, rtol=0, atol=EXACT)
+            # The whole blade stays above the clearance (the keep-out is armed).
+            pose = np.eye(4)
+            for time_s in np.linspace(0.0, seg.duration, 50):
+                seg.pose_at(float(time_s), pose)
+                lowest = ((vertices @ pose[:3, :3].T + pose[:3, 3]) - entry) @ normal
+                assert lowest.min() >= clearance - EXACT, (i, time_s, lowest.min())
+            if i == n_approach - 1:
+                # Ends above the entry at the approach height, with the cutting orientation.
+                np.testing.assert_allclose(
+                    end[:3, 3], cut_start + plan.approach_height * normal, rtol=0, atol=EXACT
+                )
+                np.testing.assert_allclose(end[:3, :3], rot_cut, rtol=0, atol=EXACT)
             # The rotation: geodesic, within the angular limits.
             angles = rotation_angles(seg, dt, positions.shape[0])
             w, dw, ddw = (np.abs(np.diff(angles, n=d)) / dt**d for d in (1, 2, 3))
@@ -299,12 +319,14 @@ def check_program(
             last = segs[i + 1].phase != Phase.INSERT
             if first:  # the insertion starts above the entry at the approach height
                 np.testing.assert_allclose(
-                    start[:3, 3], entry + plan.approach_height * normal, rtol=0, atol=EXACT
+                    start[:3, 3], cut_start + plan.approach_height * normal, rtol=0, atol=EXACT
                 )
             if last:  # and ends exactly at the pass depth
                 bottom = float(np.dot(entry - end[:3, 3], normal))
                 assert bottom == pytest.approx(depth, abs=EXACT)
-                np.testing.assert_allclose(end[:3, 3], entry - depth * normal, rtol=0, atol=EXACT)
+                np.testing.assert_allclose(
+                    end[:3, 3], cut_start - depth * normal, rtol=0, atol=EXACT
+                )
             else:  # an earlier stage stays out of the bone
                 assert height.min() >= -EXACT
         elif seg.phase == Phase.CUT:
@@ -312,12 +334,11 @@ def check_program(
             assert np.abs(lateral).max() <= EXACT
             assert np.abs(up).max() <= EXACT
             assert np.all(np.diff(along) >= -EXACT), "the cut went backwards"
-            np.testing.assert_allclose(start[:3, 3], entry - depth * normal, rtol=0, atol=EXACT)
-            np.testing.assert_allclose(
-                end[:3, 3], entry + plan.length * x_axis - depth * normal, rtol=0, atol=EXACT
-            )
+            np.testing.assert_allclose(start[:3, 3], cut_start - depth * normal, rtol=0, atol=EXACT)
+            np.testing.assert_allclose(end[:3, 3], cut_end - depth * normal, rtol=0, atol=EXACT)
             # Cruise at exactly the cutting speed, as long as a time-optimal profile does.
-            cruise = expected_cruise_time(plan.length, sp.cutting, sp.max_acceleration, sp.max_jerk)
+            travel = program.tip_end - program.tip_start
+            cruise = expected_cruise_time(travel, sp.cutting, sp.max_acceleration, sp.max_jerk)
             at_speed = np.abs(speed - sp.cutting) <= SPEED_TOL
             assert at_speed.sum() * dt == pytest.approx(cruise, abs=2.5 * dt), (cruise, dt)
             if cruise > 5 * dt:
@@ -330,16 +351,13 @@ def check_program(
             assert np.abs(lateral).max() <= EXACT
             assert np.all(np.diff(up) >= -EXACT), "retraction moved inward"
             np.testing.assert_allclose(
-                end[:3, 3],
-                entry + plan.length * x_axis + plan.approach_height * normal,
-                rtol=0,
-                atol=EXACT,
+                end[:3, 3], cut_end + plan.approach_height * normal, rtol=0, atol=EXACT
             )
         elif seg.phase == Phase.RETURN:
             assert np.abs(lateral).max() <= EXACT
             assert np.abs(up).max() <= EXACT
             np.testing.assert_allclose(
-                end[:3, 3], entry + plan.approach_height * normal, rtol=0, atol=EXACT
+                end[:3, 3], cut_start + plan.approach_height * normal, rtol=0, atol=EXACT
             )
     assert program.duration == pytest.approx(t, abs=1e-12)
     # Every pass bottom; the last exactly the target.

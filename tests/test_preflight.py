@@ -101,7 +101,7 @@ def test_preflight_rehearses_one_tick_per_reply_and_refuses_with_the_report(defa
 def test_the_rehearsal_follows_the_program_from_its_start(default_plan):
     setup = build_cut(default_plan, tick_s=5e-3)
     rehearsal = TickRehearsal(setup)
-    insert = setup.program.segments[1].t0
+    insert = next(s for s in setup.program.segments if s.phase == Phase.INSERT).t0
     for _ in range(int(np.ceil(insert / 5e-3)) + 5):
         rehearsal.tick()
     assert rehearsal.controller.armed  # reached the insertion: the fixtures are armed

@@ -17,7 +17,7 @@ from usoctl.errors import DataError
 from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
 from usoctl.sim.fri_process import child_env
 
-FIXTURES = ["line_corridor", "depth_floor", "blade_orientation", "kerf"]
+FIXTURES = ["bone_keep_out", "line_corridor", "depth_floor", "blade_orientation"]
 
 
 def write_rows(writer: TickLogWriter, rows: np.ndarray) -> None:
@@ -147,7 +147,7 @@ def test_log_survives_sigkill(tmp_path: Path):
         cwd=tmp_path,
         env=child_env(),
     )
-    guard = threading.Timer(60.0, proc.kill)  # never leave a child behind
+    guard = threading.Timer(180.0, proc.kill)  # never leave a child behind
     guard.start()
     try:
         first = proc.stdout.readline()
@@ -155,8 +155,9 @@ def test_log_survives_sigkill(tmp_path: Path):
         time.sleep(1.5)
         bin_path = folder / "ticks.bin"
         width = len(json.loads((folder / "ticks.json").read_text())["columns"]) * 8
-        # On a loaded machine, wait (at most 10 s more) for a few blocks to be written.
-        deadline = time.monotonic() + 10.0
+        # The envelope preflight rehearses the whole program first (~10-30 s); on a loaded
+        # machine, wait (at most 90 s more) for a few blocks to be written.
+        deadline = time.monotonic() + 90.0
         while bin_path.stat().st_size < 300 * width and time.monotonic() < deadline:
             time.sleep(0.05)
         assert proc.poll() is None, "the child ended before the kill"

@@ -3,14 +3,23 @@
 Every segment starts and ends at rest and is a ruckig time-optimal profile under the
 procedure's speed, acceleration and jerk limits:
 
-- ``approach``: from the start pose to the approach pose above the entry point (position and
-  the geodesic rotation angle, time-synchronised);
+- ``approach``, in up to three segments that keep the whole blade above the surface (the bone
+  keep-out, :mod:`usoctl.control.virtual_fixtures.keep_out`, is armed from the first tick): a
+  *lift* along the normal to the safe height :math:`z_s` when the start is lower (orientation
+  kept), a *travel* to the point :math:`z_s` above the entry with the geodesic rotation to the
+  cutting orientation (position and angle time-synchronised), a *descent* along the normal to
+  the approach height. At or above :math:`z_s` = clearance + the blade's radius around the
+  tip + :data:`SAFE_HEIGHT_MARGIN` no blade point can be below the clearance, whatever the
+  orientation, and the straight travel between two such points stays there;
 - per pass: ``insert`` along the inward normal (at the approach speed down to
   :data:`SURFACE_CLEARANCE` above the surface, then at the insertion speed to the pass depth),
   ``cut`` along the line at the cutting speed, ``retract`` along the normal back to the
   approach height at the retraction speed, and (between passes) ``return`` above the surface
   to the entry at the approach speed.
 
+The tip cuts from half the edge's width after the line's start to half of it before its end
+(each :data:`EDGE_INSET` further in), so that the whole edge stays between the line's ends: the
+kerf in bone is the planned line.
 Passes = ceil(target / pass depth); the last one ends exactly at the target depth.
 """
 
@@ -23,11 +32,17 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
 from .errors import PlanningError
+from .model.tool import ToolSpec
 from .plan import Plan
 from .transforms import rotation_exp, rotation_log
 
 #: Height above the surface where the insertion speed takes over [m].
 SURFACE_CLEARANCE = 1e-3
+#: Margin of the approach's safe height over the blade's radius and the clearance [m].
+SAFE_HEIGHT_MARGIN = 1e-3
+#: The edge's planned ends stay this far inside the line's ends [m], so that the nominal cut
+#: never presses on the keep-out's end walls (the kerf is the line less twice this).
+EDGE_INSET = 1e-6
 #: Rotation limits of the approach [rad/s^2], [rad/s^3].
 ANGULAR_ACCELERATION = 1.0
 ANGULAR_JERK = 10.0
@@ -124,34 +139,62 @@ class CutProgram:
     Args:
         plan: The validated plan.
         start_pose: (4, 4) tip pose the robot is at when the program starts [m].
+        tool: The blade (its edge width and radius); ``None``: the plan's tool.
         angular_speed: Max rotation speed of the approach [rad/s].
+
+    Raises:
+        PlanningError: no tool to plan with, or ruckig cannot plan a segment.
     """
 
-    def __init__(self, plan: Plan, start_pose: np.ndarray, angular_speed: float = 0.25):
+    def __init__(
+        self,
+        plan: Plan,
+        start_pose: np.ndarray,
+        tool: ToolSpec | None = None,
+        angular_speed: float = 0.25,
+    ):
+        tool = tool if tool is not None else plan.tool
+        if tool is None:
+            raise PlanningError("the cut program needs the tool (its blade); the plan has none")
         self.plan = plan
         frame = plan.plan_frame
         sp = plan.speeds
         a, j = sp.max_acceleration, sp.max_jerk
         entry, x_axis, normal = frame[:3, 3], frame[:3, 0], frame[:3, 2]
         rot_cut = cutting_orientation(frame)
-        above_entry = entry + plan.approach_height * normal
-        above_surface = entry + min(SURFACE_CLEARANCE, plan.approach_height) * normal
+        half_edge = tool.blade_width / 2
+        #: [m] Along the line, where the tip cuts from and to (the edge within the ends).
+        self.tip_start = half_edge + EDGE_INSET
+        self.tip_end = plan.length - half_edge - EDGE_INSET
+        cut_start = entry + self.tip_start * x_axis
+        cut_end = entry + self.tip_end * x_axis
+        above_entry = cut_start + plan.approach_height * normal
+        above_surface = cut_start + min(SURFACE_CLEARANCE, plan.approach_height) * normal
+        radius = float(np.linalg.norm(tool.blade_vertices(), axis=1).max())
+        #: [m] Tip height above the surface at which no blade point can be below the clearance.
+        self.safe_height = plan.tolerances.surface_clearance + radius + SAFE_HEIGHT_MARGIN
         self.segments: list[Segment] = []
 
-        def straight(phase, pass_index, p0, p1, speed):
+        def straight(phase, pass_index, p0, p1, speed, rotation=rot_cut):
             delta = p1 - p0
             length = float(np.linalg.norm(delta))
             direction = delta / length if length > 0 else np.zeros(3)
             traj = _profile([length], [speed], a, j)
             self.segments.append(
-                Segment(phase, pass_index, p0, direction, length, rot_cut, np.zeros(3), traj)
+                Segment(phase, pass_index, p0, direction, length, rotation, np.zeros(3), traj)
             )
 
-        # Approach: translate and rotate, time-synchronised by ruckig.
+        # Approach: lift (if low), travel and rotate at the safe height, descend.
         p_start = start_pose[:3, 3].copy()
         r_start = start_pose[:3, :3].copy()
+        start_height = float(np.dot(p_start - entry, normal))
+        if start_height < self.safe_height:
+            lifted = p_start + (self.safe_height - start_height) * normal
+            straight(Phase.APPROACH, -1, p_start, lifted, sp.approach, r_start)
+            p_start = lifted
+        travel_end = cut_start + max(plan.approach_height, self.safe_height) * normal
         rotvec = rotation_log(r_start.T @ rot_cut)
-        delta = above_entry - p_start
+        delta = travel_end - p_start
         length = float(np.linalg.norm(delta))
         angle = float(np.linalg.norm(rotvec))
         traj = _profile(
@@ -164,17 +207,18 @@ class CutProgram:
         self.segments.append(
             Segment(Phase.APPROACH, -1, p_start, direction, length, r_start, rotvec, traj)
         )
-        line_end = entry + plan.length * x_axis
+        if self.safe_height > plan.approach_height:
+            straight(Phase.APPROACH, -1, travel_end, above_entry, sp.approach)
         depths = plan.pass_depths()
         for k, depth in enumerate(depths):
-            bottom_start = entry - depth * normal
-            bottom_end = line_end - depth * normal
+            bottom_start = cut_start - depth * normal
+            bottom_end = cut_end - depth * normal
             # Down to just above the surface at the approach speed, then into the bone at the
             # insertion speed.
             straight(Phase.INSERT, k, above_entry, above_surface, sp.approach)
             straight(Phase.INSERT, k, above_surface, bottom_start, sp.insertion)
             straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting)
-            above_end = line_end + plan.approach_height * normal
+            above_end = cut_end + plan.approach_height * normal
             straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction)
             if k + 1 < len(depths):
                 straight(Phase.RETURN, k, above_end, above_entry, sp.approach)

@@ -27,7 +27,6 @@ whatever the target.
 from __future__ import annotations
 
 import enum
-import itertools
 from collections.abc import Sequence
 
 import numpy as np
@@ -39,7 +38,7 @@ from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
 from .backends import DaqpBackend, QPBackend
 from .qp import ControllerGains, QPProblem
-from .virtual_fixtures import CompiledPointFixtures, Fixture, PointFixture, tightened
+from .virtual_fixtures import Fixture, FixtureSet, tightened
 
 #: Accepted fixture violation of a verified step [m or sin]: below the 1e-9 test bound.
 VERIFY_TOLERANCE = 5e-10
@@ -95,34 +94,27 @@ class DiffIKController:
         self.dt = float(dt)
         self.posture = np.asarray(posture, dtype=float).copy()
         self.gains = gains or ControllerGains()
+        # The fixtures armed from the start (the bone keep-out) come first: the QP's active rows
+        # are always a prefix, the rest added while :attr:`armed`.
+        self.fixtures = [f for f in fixtures if f.armed_from_start] + [
+            f for f in fixtures if not f.armed_from_start
+        ]
+        #: Fixtures armed from the first tick (the first ones of :attr:`fixtures`).
+        self.start_fixtures = sum(1 for f in self.fixtures if f.armed_from_start)
+        #: Whether the procedure's fixtures (all but the first :attr:`start_fixtures`) are armed.
         self.armed = False
         n = robot.nq
         self.rows = sum(f.rows for f in self.fixtures)
+        self.start_rows = sum(f.rows for f in self.fixtures[: self.start_fixtures])
         self.qp = QPProblem(n, self.rows)
         #: Names of the fixtures, in row order (the per-fixture margins follow it).
         self.fixture_names = [f.name for f in self.fixtures]
         starts = np.cumsum([0] + [f.rows for f in self.fixtures])
-        self._slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
         self._fixture_starts = starts[:-1].astype(np.intp)
-        # The point fixtures (corridor, floor, kerf) are evaluated together, in a few
-        # vectorised operations; their rows are scattered to their places in the QP.
-        points = [f for f in self.fixtures if isinstance(f, PointFixture)]
-        self._points = CompiledPointFixtures(points) if points else None
-        self._point_rows = np.concatenate(
-            [
-                np.arange(r.start, r.stop)
-                for f, r in zip(self.fixtures, self._slices, strict=True)
-                if isinstance(f, PointFixture)
-            ]
-            or [np.zeros(0, dtype=np.intp)]
+        self._groups = (
+            FixtureSet(self.fixtures[: self.start_fixtures], n, 0),
+            FixtureSet(self.fixtures[self.start_fixtures :], n, self.start_rows),
         )
-        self._others = [
-            (f, r)
-            for f, r in zip(self.fixtures, self._slices, strict=True)
-            if not isinstance(f, PointFixture)
-        ]
-        self._point_margins = np.zeros(self._point_rows.size)
-        self._point_gradient = np.zeros((self._point_rows.size, n))
         self._weights = np.r_[
             np.full(3, self.gains.position_cost), np.full(3, self.gains.orientation_cost)
         ]
@@ -141,7 +133,8 @@ class DiffIKController:
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()
         self._curvature = max(robot.reach, 1.0)
-        self.last_margins = np.zeros(self.rows)
+        self.last_margins = np.full(self.rows, np.nan)
+        self._trial_margins = np.zeros(self.rows)
         self.backend = backend if backend is not None else DaqpBackend()
         self.backend.attach(robot, self.fixtures, self.gains, self.posture, self.dt)
 
@@ -186,19 +179,27 @@ class DiffIKController:
         np.matmul(we, wj, out=qp.c)
         qp.c += wp2 * posture_error
         self.step_bounds(state.q, qp.lb, qp.ub)
-        if self.armed:
-            if self._points is not None:
-                self._points.evaluate(state, self._point_margins, self._point_gradient)
-                qp.margins[self._point_rows] = self._point_margins
-                qp.G[self._point_rows] = self._point_gradient
-            for fixture, rows in self._others:
-                fixture.evaluate(state, qp.margins[rows], qp.G[rows])
-            np.negative(qp.G, out=qp.G)
-            tightened(qp.margins, out=qp.h)
-            qp.active_rows = self.rows
-        else:
-            qp.active_rows = 0
+        m = self._activate()
+        if m:
+            for group in self._groups[: 1 + self.armed]:
+                group.evaluate(state, qp.margins, qp.G)
+            np.negative(qp.G[:m], out=qp.G[:m])
+            tightened(qp.margins[:m], out=qp.h[:m])
         return qp
+
+    def _activate(self) -> int:
+        """Set this tick's active rows and fixtures in the QP; return the number of rows."""
+        qp = self.qp
+        if self.armed:
+            qp.active_rows, qp.active_fixtures = self.rows, len(self.fixtures)
+        else:
+            qp.active_rows, qp.active_fixtures = self.start_rows, self.start_fixtures
+        return qp.active_rows
+
+    def prepare(self, state: BladeState, target: np.ndarray) -> None:
+        """Let the active fixtures make this tick's choices (:meth:`Fixture.prepare`)."""
+        for fixture in self.fixtures[: self.qp.active_fixtures]:
+            fixture.prepare(state, target)
 
     # -- one tick ----------------------------------------------------------------------------
 
@@ -212,13 +213,14 @@ class DiffIKController:
         np.minimum(ub, np.maximum(self.trust, lb), out=ub)
         lb[:] = self._lb_limits
 
-    def margins(self, state: BladeState) -> np.ndarray:
-        """Nonlinear margins of every fixture at ``state`` (rows,) [m or sin]."""
-        out = np.empty(self.rows)
-        if self._points is not None:
-            out[self._point_rows] = self._points.margins(state, self._point_margins)
-        for fixture, rows in self._others:
-            out[rows] = fixture.margins(state)
+    def margins(self, state: BladeState, out: np.ndarray | None = None) -> np.ndarray:
+        """Nonlinear margins (rows,) [m or sin] at ``state``: of the fixtures active this tick;
+        the rows of fixtures not armed are NaN."""
+        out = np.empty(self.rows) if out is None else out
+        for group in self._groups[: 1 + self.armed]:
+            group.margins(state, out)
+        if not self.armed:
+            out[self.start_rows :] = np.nan
         return out
 
     def fixture_margins(self, out: np.ndarray) -> np.ndarray:
@@ -228,7 +230,7 @@ class DiffIKController:
             out: (len(fixtures),) output, in the order of :attr:`fixture_names`.
 
         Returns:
-            ``out``; meaningful only while :attr:`armed`.
+            ``out``; NaN for the fixtures not armed.
         """
         if self.rows:
             np.minimum.reduceat(self.last_margins, self._fixture_starts, out=out)
@@ -243,6 +245,8 @@ class DiffIKController:
     def _solve(self, state: BladeState, target: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Solve this tick's QP into ``dq``; return the current fixture margins."""
         qp = self.qp
+        self._activate()
+        self.prepare(self._compensated(state), target)
         if self.backend.uses_controller_qp:
             self.build(state, target)
         else:  # the backend builds its own QP: it needs only the step bounds and the arming
@@ -252,9 +256,7 @@ class DiffIKController:
                     f"('daqp' or 'qpsolvers'), not {self.backend.name!r}"
                 )
             self.step_bounds(state.q, qp.lb, qp.ub)
-            qp.active_rows = self.rows if self.armed else 0
-            if self.armed:
-                qp.margins[:] = self.margins(state)
+            self.margins(state, qp.margins)
         self.backend.solve(qp, state, target, dq)
         return qp.margins
 
@@ -307,32 +309,36 @@ class DiffIKController:
         np.maximum(dq, self.qp.lb, out=dq)
         np.minimum(dq, self.qp.ub, out=dq)
         status = StepStatus.OK
-        if self.armed and self._within_taylor_bound(dq):
+        m = self.qp.active_rows
+        if not m:
+            np.add(state.q, dq, out=q_next)
+            return status
+        last = self.last_margins
+        last[m:] = np.nan
+        if self._within_taylor_bound(dq):
             # Proven without the extra forward kinematics (see _within_taylor_bound).
             np.add(state.q, dq, out=q_next)
-            np.subtract(current, self.qp.G @ dq, out=self.last_margins)  # linear prediction
+            np.subtract(current[:m], self.qp.G[:m] @ dq, out=last[:m])  # linear prediction
             self._adapt_trust(1.0, dq)
             return status
-        if self.armed:
-            # A fixed acceptance floor (not relative to the current margin, which would let a
-            # violation creep by the tolerance every tick); a state already past it (only
-            # possible from outside, e.g. a measured state) must not get worse.
-            floor = np.minimum(current, -VERIFY_TOLERANCE)
-            alpha = 1.0
-            for _ in range(30):
-                np.add(state.q, alpha * dq, out=q_next)
-                self.robot.update_pose(q_next, self._trial)
-                self._trial.position += self.deflection
-                trial = self.margins(self._trial)
-                if np.all(trial >= floor):
-                    self.last_margins[:] = trial
-                    self._adapt_trust(alpha, dq)
-                    return status
-                alpha *= 0.5
-                status = StepStatus.SHORTENED
-            q_next[:] = state.q
-            self.last_margins[:] = current
-            self._adapt_trust(0.0, dq)
-            return StepStatus.HOLD
-        np.add(state.q, dq, out=q_next)
-        return status
+        # A fixed acceptance floor (not relative to the current margin, which would let a
+        # violation creep by the tolerance every tick); a state already past it (only
+        # possible from outside, e.g. a measured state) must not get worse.
+        floor = np.minimum(current[:m], -VERIFY_TOLERANCE)
+        trial = self._trial_margins
+        alpha = 1.0
+        for _ in range(30):
+            np.add(state.q, alpha * dq, out=q_next)
+            self.robot.update_pose(q_next, self._trial)
+            self._trial.position += self.deflection
+            self.margins(self._trial, trial)
+            if np.all(trial[:m] >= floor):
+                last[:m] = trial[:m]
+                self._adapt_trust(alpha, dq)
+                return status
+            alpha *= 0.5
+            status = StepStatus.SHORTENED
+        q_next[:] = state.q
+        last[:m] = current[:m]
+        self._adapt_trust(0.0, dq)
+        return StepStatus.HOLD

@@ -54,7 +54,9 @@ class QPProblem:
         G: (m, n) fixture rows; only the first :attr:`active_rows` are in use.
         h: (m,) right-hand side of the rows [m or sin].
         margins: (m,) nonlinear fixture margins at the current state [m or sin].
-        active_rows: Rows in use this tick (0 while the fixtures are not armed).
+        active_rows: Rows in use this tick: the first ones (the fixtures armed from the
+            start), all while the procedure's fixtures are armed.
+        active_fixtures: Fixtures whose rows are in use (the first ones, in row order).
         upper, lower, sense: (n + m,) DAQP's stacked bounds (simple bounds first, then rows).
     """
 
@@ -67,6 +69,7 @@ class QPProblem:
         self.h = np.zeros(rows)
         self.margins = np.zeros(rows)
         self.active_rows = rows
+        self.active_fixtures = 0
         self.upper = np.zeros(nq + rows)
         self.lower = np.full(nq + rows, -INF)
         self.sense = np.zeros(nq + rows, dtype=np.int32)

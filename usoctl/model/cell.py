@@ -32,6 +32,30 @@ class TimingSpec:
 
 
 @dataclass(frozen=True)
+class GuardSpec:
+    """The cell's ``[supervisor]``: thresholds of the run's supervisor (all optional).
+
+    Attributes:
+        tracking_error: Max |measured - commanded| per joint [rad].
+        measured_violation: Max violation of a position fixture (keep-out, corridor, floor) by
+            the measured (or estimated true) blade [m].
+        measured_tilt: Max violation of the orientation fixture by the measured blade [rad].
+        target_distance: The commanded tip may lag its target by at most this much ...
+        target_ticks: ... for at most this many consecutive ticks.
+        stall_ticks: Consecutive controller holds before the run is stopped.
+        late_ticks: Consecutive late replies before the run is stopped (real time only).
+    """
+
+    tracking_error: float = float(np.deg2rad(1.0))
+    measured_violation: float = 1e-4
+    measured_tilt: float = float(np.deg2rad(0.5))
+    target_distance: float = 1e-3
+    target_ticks: int = 50
+    stall_ticks: int = 200
+    late_ticks: int = 10
+
+
+@dataclass(frozen=True)
 class CellSpec:
     """The simulated (or real) cell around the robot.
 
@@ -45,6 +69,7 @@ class CellSpec:
         servo_bandwidth_hz: MuJoCo plant position-servo natural frequency [Hz].
         servo_damping_ratio: MuJoCo plant servo damping ratio [-].
         timing: FRI timing preflight and real-time scheduling (``[timing]``, optional).
+        guards: Supervisor thresholds (``[supervisor]``, optional).
         source: File the spec was read from.
     """
 
@@ -58,6 +83,7 @@ class CellSpec:
     servo_damping_ratio: float
     timing: TimingSpec = field(default_factory=TimingSpec)
     source: str = ""
+    guards: GuardSpec = field(default_factory=GuardSpec)
 
 
 def _resolve(base: Path, name: str) -> Path:
@@ -88,11 +114,45 @@ def load_cell(path: str | Path | None = None) -> CellSpec:
     damping = mj.number("servo_damping_ratio", gt=0.0, le=5.0)
     mj.finish()
     timing = _timing(root.table("timing", required=False))
+    guards = _guards(root.table("supervisor", required=False))
     root.finish()
     for key, file in (("robot.urdf", urdf), ("robot.mjcf", mjcf), ("robot.tool", tool)):
         if not file.is_file():
             raise root.error(key, f"file {str(file)!r} does not exist")
-    return CellSpec(urdf, mjcf, tool, home, margin, vscale, bandwidth, damping, timing, str(path))
+    return CellSpec(
+        urdf, mjcf, tool, home, margin, vscale, bandwidth, damping, timing, str(path), guards
+    )
+
+
+def _count(table: Table, key: str, default: int, le: float) -> int:
+    value = table.number(key, default, ge=1.0, le=le)
+    if value != int(value):
+        raise table.error(key, f"value {value:g} not allowed; must be an integer")
+    return int(value)
+
+
+def _guards(table: Table) -> GuardSpec:
+    """The optional ``[supervisor]`` table (every key optional, defaults of :class:`GuardSpec`)."""
+    d = GuardSpec()
+    guards = GuardSpec(
+        tracking_error=np.deg2rad(
+            table.number("tracking_error_deg", np.rad2deg(d.tracking_error), gt=0.0, le=10.0)
+        ),
+        measured_violation=table.number(
+            "measured_violation_mm", d.measured_violation * 1e3, gt=0.0, le=2.0
+        )
+        * 1e-3,
+        measured_tilt=np.deg2rad(
+            table.number("measured_tilt_deg", np.rad2deg(d.measured_tilt), gt=0.0, le=5.0)
+        ),
+        target_distance=table.number("target_distance_mm", d.target_distance * 1e3, gt=0.0, le=50.0)
+        * 1e-3,
+        target_ticks=_count(table, "target_distance_ticks", d.target_ticks, 10000),
+        stall_ticks=_count(table, "stall_ticks", d.stall_ticks, 100000),
+        late_ticks=_count(table, "late_ticks", d.late_ticks, 1000),
+    )
+    table.finish()
+    return guards
 
 
 def _timing(table: Table) -> TimingSpec:
@@ -106,8 +166,8 @@ def _timing(table: Table) -> TimingSpec:
     cpus = table.value("cpus") if table.has("cpus") else []
     table.allow("cpus")
     if not isinstance(cpus, list) or any(
-        isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in cpus
+        isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 4095 for c in cpus
     ):
-        raise table.error("cpus", f"expected a list of CPU numbers >= 0, got {cpus!r}")
+        raise table.error("cpus", f"expected a list of CPU numbers in [0, 4095], got {cpus!r}")
     table.finish()
     return TimingSpec(preflight, share, int(priority), tuple(cpus))

@@ -7,13 +7,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..control.backends import QPBackend, make_backend
 from ..control.controller import DiffIKController
 from ..control.virtual_fixtures import (
     BladeOrientation,
+    BoneKeepOut,
     DepthFloor,
     Fixture,
-    Kerf,
     LineCorridor,
 )
 from ..drivers.base import RobotDriver
@@ -42,24 +44,37 @@ class CutSetup:
 
 
 def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
-    """The fixture set of a planned straight cut: corridor, floor, orientation, kerf.
+    """The fixture set of a planned straight cut: keep-out, corridor, floor, orientation.
 
-    The kerf holds the part of the blade that can ever be below the surface: from the edge up
-    to the floor depth.
+    The bone keep-out (armed from the first tick) lets the blade into the bone only through
+    the kerf slot over the line; the slot holds the blade part that can be below the
+    clearance at the final floor, tilted by up to the orientation fixture's cone
+    (:meth:`ToolSpec.immersion_height`). The floor starts at the first pass's
+    (:func:`usoctl.runtime.arming.FixtureSchedule` moves it pass by pass).
     """
     frame = plan.plan_frame
     tol = plan.tolerances
+    immersed = tool.immersion_height(plan.floor_depth, tol.surface_clearance, 2 * tol.orientation)
+    if not immersed < tool.blade_length:
+        raise ConfigError(
+            f"the blade part below the surface clearance, {immersed * 1e3:.3g} mm, must be "
+            f"shorter than the blade, {tool.blade_length * 1e3:g} mm (tool {tool.name!r})"
+        )
+    slot = tool.blade_vertices(immersed)
     return [
-        LineCorridor(frame, tol.lateral, tool.edge_ends()),
-        DepthFloor(frame, plan.floor_depth, tool.edge_corners()),
-        BladeOrientation(frame, tol.orientation),
-        Kerf(
+        BoneKeepOut(
             frame,
             plan.length,
             tol.lateral + tool.blade_thickness / 2,
-            tool.blade_width / 2 + tol.lateral,
-            tool.blade_vertices(plan.floor_depth),
+            tol.end_overrun,
+            tol.surface_clearance,
+            blade_vertices=tool.blade_vertices(),
+            slot_vertices=slot,
+            upper_vertices=np.vstack([slot[4:], tool.blade_vertices()[4:]]),
         ),
+        LineCorridor(frame, tol.lateral, tool.edge_ends()),
+        DepthFloor(frame, float(plan.pass_floor_depths()[0]), tool.edge_corners()),
+        BladeOrientation(frame, tol.orientation),
     ]
 
 
@@ -99,7 +114,7 @@ def build_cut(
         cell.home,
         backend=qp_backend,
     )
-    program = CutProgram(plan, robot.tip_pose(cell.home))
+    program = CutProgram(plan, robot.tip_pose(cell.home), robot.tool)
     return CutSetup(plan, cell, robot, controller, program)
 
 

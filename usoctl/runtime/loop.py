@@ -1,23 +1,27 @@
 """The control loop: one short tick sequence around the supervisor's checks.
 
-One tick ``k`` (program time :math:`t = (k + 1)\\,dt`):
+One tick ``k`` (program time :math:`t = (k + 1) dt`):
 
-1. sample the motion target for ``t``; arm the fixtures from the first insertion on;
+1. sample the motion target for ``t``; the fixture schedule (:mod:`.arming`) arms the
+   procedure's fixtures at the first insertion and moves the pass floor (the bone keep-out is
+   armed from the first tick);
 2. the controller computes the next verified command from the current one
    (:meth:`~usoctl.control.controller.DiffIKController.update`);
-3. the supervisor checks the command (finite, inside the margined joint limits); it is sent;
+3. the blade state at the command is computed (kinematics + Jacobian: the next tick starts
+   from it) and the supervisor checks the command (finite, inside the margined joint limits,
+   the commanded blade inside every armed fixture, the tip following its target); it is sent;
 4. work that can wait is done now, while the robot moves and before the next measurement is
    awaited: the log row of the previous tick is completed and this tick's is begun, the
    per-fixture minimum margins are updated, progress is reported;
-5. the measured joints are read (for FRI: the next monitoring message, blocking);
-6. the blade state at the new command is computed (kinematics + Jacobian for the next tick)
-   and the supervisor checks the measurement, the measured blade against the floor, stalls and
-   the reply latency.
+5. the measured joints are read (for FRI: the next monitoring message, blocking) and the
+   supervisor checks the measurement, the measured blade against every armed fixture, stalls
+   and the reply latency.
 
 The reply latency of a tick is the time from the measurement (5 of the previous tick) to the
-command leaving (3): steps 6, 1, 2, 3; everything in step 4 is off that path. Any fault ends
-the run in the defined safe state: the driver keeps the last verified command, nothing
-unverified is ever sent, and the tick that faulted is neither counted nor logged.
+command leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Any
+fault ends the run in the defined safe state: the driver keeps the last verified command and
+nothing unverified is ever sent. Every tick whose command was sent is logged, also the one
+that faulted (with NaN for a measurement that never came).
 """
 
 from __future__ import annotations
@@ -31,14 +35,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control.controller import DiffIKController
-from ..control.virtual_fixtures import DepthFloor
 from ..drivers.base import RobotDriver
 from ..errors import SolverError
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
+from .arming import FixtureSchedule
 from .runlog import TickLogWriter, TickRecord
 from .supervisor import Fault, FaultReport, Supervisor, SupervisorLimits
 
+#: [m] A run whose commanded blade went deeper than this below a floor never completes.
+FLOOR_VIOLATION_LIMIT = 1e-9
 #: Stages of a tick's reply latency, in :attr:`RunResult.tick_stages_ns` column order.
 TICK_STAGES = ("receive", "measurement", "controller", "command")
 
@@ -63,9 +69,15 @@ class RunResult:
             command.
         deadline_misses: Ticks whose latency exceeded ``dt``.
         shortened, holds: Steps the controller shortened / held to respect the fixtures.
+        first_shortened, first_hold: Tick of the first of them (-1: none).
         min_margins: Smallest nonlinear margin of each fixture over the commanded states.
-        floor_violation: Deepest excursion of a blade corner below the floor, commanded or
-            measured [m] (0 when never).
+        floor_violation: Deepest excursion of a commanded blade corner below its pass floor
+            [m] (0 when never; a run with more than :data:`FLOOR_VIOLATION_LIMIT` never
+            completes).
+        measured_floor_violation: The same for the measured (estimated true) blade [m].
+        joint_headroom: (n,) smallest distance of each commanded joint to its margined limit
+            [rad].
+        fault_tick, fault_time, fault_phase: Tick, program time [s] and phase of the fault.
     """
 
     completed: bool = False
@@ -80,6 +92,13 @@ class RunResult:
     holds: int = 0
     min_margins: dict[str, float] = field(default_factory=dict)
     floor_violation: float = 0.0
+    measured_floor_violation: float = 0.0
+    joint_headroom: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    first_shortened: int = -1
+    first_hold: int = -1
+    fault_tick: int = -1
+    fault_time: float = 0.0
+    fault_phase: Phase | None = None
 
 
 class ControlLoop:
@@ -87,7 +106,7 @@ class ControlLoop:
 
     Args:
         robot: Kinematics.
-        controller: The QP controller (its fixtures are armed from the first insertion on).
+        controller: The QP controller (its fixtures are armed by a :class:`FixtureSchedule`).
         driver: The robot (simulated plant or FRI).
         program: The timed targets.
         log: Tick log writer (``None``: no log); its columns are
@@ -117,10 +136,10 @@ class ControlLoop:
         self.log = log
         self.realtime = realtime
         self.progress = progress
-        floor = next((f for f in controller.fixtures if isinstance(f, DepthFloor)), None)
         self.supervisor = Supervisor(
-            robot, controller.limits, floor, controller.dt, limits, realtime=realtime
+            robot, controller.limits, controller.fixtures, controller.dt, limits, realtime=realtime
         )
+        self.schedule = FixtureSchedule(controller, program.plan)
         #: Test hook: called at the start of every tick with the tick index (fault injection).
         self.before_tick: Callable[[int], None] | None = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
@@ -138,6 +157,7 @@ class ControlLoop:
             tick_cpu_ns=np.zeros(n_ticks, dtype=np.int64),
             tick_stages_ns=np.zeros((n_ticks, len(TICK_STAGES)), dtype=np.int64),
         )
+        schedule = self.schedule
         # Collect and freeze before the robot connects: a collection during the first cycles
         # takes 8-14 ms and would miss 1 ms replies.
         gc.collect()
@@ -146,12 +166,13 @@ class ControlLoop:
             q_meas = drv.start(np.asarray(q_start, dtype=float))
         except Exception as e:  # connection or protocol failure: nothing was commanded
             return self._refuse_start(result, FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}"))
-        refusal = sup.check_start(q_meas, prog.segments[0].start)
+        refusal = sup.check_start(q_meas, prog.segments[0].start, ctrl.start_fixtures)
         if refusal is not None:
             return self._refuse_start(result, refusal)
         q_cmd = q_meas.copy()
         q_next = np.zeros_like(q_cmd)
         state = self.robot.state(q_cmd)
+        state_next = self.robot.new_state()
         target = np.eye(4)
         record = TickRecord(self.robot.nq, ctrl.fixture_names)
         min_margins = np.full(len(ctrl.fixtures), np.inf)
@@ -170,27 +191,38 @@ class ControlLoop:
         t_arrival = t_recv = t_free = t_wall0
         cpu_recv = cpu_clock()
         receive_ns = measurement_ns = 0
-        # The record holds a counted tick's command half whose measurement half is still in
-        # the buffers (q_meas, state, the supervisor's measured blade): completed and logged
-        # after the next command left, or when the run ends.
+        # The record holds a sent tick's command half whose measurement half is still in the
+        # buffers (q_meas, the supervisor's measured blade): completed and logged after the
+        # next command left, or when the run ends.
         row_pending = False
+        measured = True  # whether q_meas holds the measurement of the pending row's command
         fault: FaultReport | None = None
+        last_phase, last_pass = -1, -2
+        phase = Phase.APPROACH
+        k = -1
         try:
             for k in range(n_ticks):
                 if self.before_tick is not None:
                     self.before_tick(k)
                 t_next = (k + 1) * dt
                 phase, pass_index = prog.sample(t_next, target)
-                if phase >= Phase.INSERT and not ctrl.armed:
-                    ctrl.armed = True
+                if phase != last_phase or pass_index != last_pass:
+                    last_phase, last_pass = phase, pass_index
+                    fault = schedule.update(phase, pass_index, state)
+                    if fault is not None:
+                        break
                 try:
                     status = ctrl.update(state, target, q_next)
                 except SolverError as e:
                     fault = FaultReport(Fault.SOLVER_FAILURE, str(e))
                     break
-                t_solved = clock()
                 sup.count_step(status)
-                fault = sup.check_command(q_next)
+                self.robot.update(q_next, state_next)
+                t_solved = clock()
+                active = ctrl.qp.active_fixtures
+                fault = sup.check_command(
+                    q_next, state_next, target, active, ctrl.deflection, state.q
+                )
                 if fault is not None:
                     break
                 try:
@@ -200,6 +232,8 @@ class ControlLoop:
                     break
                 t_sent = clock()
                 latency = t_sent - t_arrival
+                result.tick_ns[k] = latency
+                result.ticks = k + 1  # a tick counts once its command is sent
                 result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
                 stages = result.tick_stages_ns[k]
                 stages[0], stages[1], stages[2], stages[3] = (
@@ -209,18 +243,18 @@ class ControlLoop:
                     t_sent - t_solved,
                 )
                 # -- off the reply path: the robot moves, the next measurement is not due yet.
+                state, state_next = state_next, state
+                q_cmd[:] = q_next
                 if self.log is not None:
                     if row_pending:
-                        self._finish_row(record, q_meas, state)
-                        row_pending = False
+                        self._finish_row(record, q_meas, measured)
                     record.set_header(t_next, phase, pass_index, status, latency * 1e-3)
                     record.q_cmd[:] = q_next
                     record.target[:] = target[:3, 3]
-                if ctrl.armed:
-                    margins = ctrl.fixture_margins(record.margins)
-                    np.minimum(min_margins, margins, out=min_margins)
-                else:
-                    record.margins[:] = np.nan
+                    record.tip_cmd[:] = state.position
+                    row_pending, measured = True, False
+                margins = ctrl.fixture_margins(record.margins)
+                np.fmin(min_margins, margins, out=min_margins)
                 if self.progress is not None and k % progress_every == 0:
                     self.progress(t_next, prog.duration, phase)
                 # -- the next measurement, and its supervision (on the reply path again).
@@ -229,27 +263,23 @@ class ControlLoop:
                 except Exception as e:
                     fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
                     break
+                measured = True
                 t_recv = clock()
                 t_arrival = drv.last_receive_ns or t_recv
                 receive_ns = t_recv - t_arrival
                 cpu_recv = cpu_clock()
-                q_cmd[:] = q_next
-                self.robot.update(q_cmd, state)
                 fault = sup.check_measurement(q_meas, q_cmd)
                 if fault is not None:
                     break
                 if self.compensator is not None:
                     self.compensator.update(state, q_meas, drv, ctrl.deflection)
                 fault = (
-                    sup.check_blade(state, q_meas, ctrl.deflection, ctrl.armed)
+                    sup.check_blade(state, q_meas, ctrl.deflection, active)
                     or sup.check_stall()
                     or sup.check_latency(latency)
                 )
                 if fault is not None:
                     break
-                result.tick_ns[k] = latency
-                result.ticks = k + 1
-                row_pending = self.log is not None
                 t_free = clock()
                 measurement_ns = t_free - t_recv
                 if self.realtime:
@@ -269,33 +299,52 @@ class ControlLoop:
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()
-            # A fault stops before the next measurement is read or the state updated: the last
-            # counted tick's row is still whole in the buffers.
             if row_pending:
-                self._finish_row(record, q_meas, state)
+                self._finish_row(record, q_meas, measured)
             drv.stop()
         if fault is not None:
             self._fault(result, fault)
+            result.fault_tick = k
+            result.fault_time = (k + 1) * dt
+            result.fault_phase = phase
         result.tick_ns = result.tick_ns[: result.ticks]
         result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
         result.tick_stages_ns = result.tick_stages_ns[: result.ticks]
         result.deadline_misses = sup.deadline_misses
         result.shortened, result.holds = sup.shortened, sup.holds
+        result.first_shortened, result.first_hold = sup.first_shortened, sup.first_hold
         result.floor_violation = sup.floor_violation
+        result.measured_floor_violation = sup.measured_floor_violation
+        result.joint_headroom = sup.joint_headroom.copy()
         result.min_margins = {
             name: float(v)
             for name, v in zip(ctrl.fixture_names, min_margins, strict=True)
             if np.isfinite(v)
         }
+        if result.completed and result.floor_violation > FLOOR_VIOLATION_LIMIT:
+            # Unreachable by construction (the supervisor stops a commanded crossing first);
+            # kept so that no code path can report such a run as completed.
+            self._fault(
+                result,
+                FaultReport(
+                    Fault.FIXTURE_VIOLATION,
+                    f"the commanded blade went {result.floor_violation * 1e3:.6f} mm below "
+                    "the floor",
+                ),
+            )
         return result
 
-    def _finish_row(self, record: TickRecord, q_meas: np.ndarray, state) -> None:
+    def _finish_row(self, record: TickRecord, q_meas: np.ndarray, measured: bool) -> None:
         """Complete the pending row with the measurement half and hand it to the log."""
         sup = self.supervisor
-        record.q_meas[:] = q_meas
-        record.tip_cmd[:] = state.position
-        record.tip_meas[:] = sup.measured_blade.position
-        record.set_floor_margin(sup.floor_margin_measured)
+        if measured:
+            record.q_meas[:] = q_meas
+            record.tip_meas[:] = sup.measured_blade.position
+            record.set_floor_margin(sup.floor_margin_measured)
+        else:  # the run ended before this command's measurement came
+            record.q_meas[:] = np.nan
+            record.tip_meas[:] = np.nan
+            record.set_floor_margin(np.nan)
         assert self.log is not None
         self.log.append(record.values)
 

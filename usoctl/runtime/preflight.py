@@ -25,7 +25,8 @@ from ..drivers.base import ReplyTiming, RobotDriver
 from ..errors import PreflightRefused, SolverError
 from ..model.cell import TimingSpec
 from ..motion import CutProgram, Phase
-from .cut import CutSetup
+from .arming import FixtureSchedule
+from .cut import CutSetup, fixtures_for_plan
 from .summary import latency_figures_us
 
 #: Qualities the controller accepts for commanding.
@@ -48,14 +49,17 @@ class TickRehearsal:
         self.robot = setup.robot
         self.controller = DiffIKController(
             setup.robot,
-            ctrl.fixtures,
+            fixtures_for_plan(setup.plan, setup.robot.tool),
             ctrl.limits,
             ctrl.dt,
             setup.cell.home,
             ctrl.gains,
             backend=ctrl.backend,
         )
-        self.program = CutProgram(setup.plan, setup.robot.tip_pose(setup.cell.home))
+        self.program = CutProgram(
+            setup.plan, setup.robot.tip_pose(setup.cell.home), setup.robot.tool
+        )
+        self.schedule = FixtureSchedule(self.controller, setup.plan)
         self.home = np.asarray(setup.cell.home, dtype=float)
         self.state = setup.robot.state(self.home)
         self.target = np.eye(4)
@@ -67,14 +71,13 @@ class TickRehearsal:
         """One tick: target, controller step, next blade state (from the start at the end)."""
         t0 = time.perf_counter_ns()
         ctrl = self.controller
-        phase, _ = self.program.sample((self.k + 1) * ctrl.dt, self.target)
+        phase, pass_index = self.program.sample((self.k + 1) * ctrl.dt, self.target)
         if phase == Phase.DONE:  # start over (a preflight longer than the program)
             self.k = 0
-            ctrl.armed = False
+            self.schedule = FixtureSchedule(ctrl, self.program.plan)
             self.robot.update(self.home, self.state)
             return
-        if phase >= Phase.INSERT:
-            ctrl.armed = True
+        self.schedule.update(phase, pass_index, self.state)
         ctrl.update(self.state, self.target, self.q_next)
         self.robot.update(self.q_next, self.state)
         self.k += 1

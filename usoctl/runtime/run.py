@@ -12,6 +12,7 @@ from ..model.cell import TimingSpec
 from ..motion import Phase
 from ..realtime import request_realtime
 from .cut import CutSetup
+from .envelope import envelope_preflight
 from .loop import ControlLoop, RunResult
 from .preflight import timing_preflight
 from .runlog import TickLogWriter, tick_columns
@@ -31,54 +32,66 @@ def run_cut(
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
-    In order: ask for real-time scheduling (the cell's ``[timing]``, or ``timing``), run the
-    timing preflight on a networked robot, run the loop, write ``summary.json``. A robot that
-    cannot be reached during the preflight ends the run as a failed start does (fault
-    ``driver_error``, nothing commanded).
+    In order: rehearse the whole program on the kinematic model
+    (:func:`~usoctl.runtime.envelope.envelope_preflight`), ask for real-time scheduling (the
+    cell's ``[timing]``, or ``timing``), run the timing preflight on a networked robot, run the
+    loop, write ``summary.json``. A robot that cannot be reached during the timing preflight
+    ends the run as a failed start does (fault ``driver_error``, nothing commanded).
 
     Raises:
-        PreflightRefused: the PC cannot answer the robot in time; nothing was commanded. The
-            summary (``"fault": "timing_preflight"``, the figures under ``"preflight"``) is
-            written first.
+        PreflightRefused: the rehearsal found a tick that would fail (``"fault":
+            "plan_refused"``, the report under ``"envelope"``), or the PC cannot answer the
+            robot in time (``"timing_preflight"``, the figures under ``"preflight"``); nothing
+            was commanded. The summary is written first.
     """
     timing = timing if timing is not None else setup.cell.timing
     ctrl = setup.controller
     columns = tick_columns(setup.robot.nq, ctrl.fixture_names)
     meta = {"plan": setup.plan.summary_dict(), "tick_s": ctrl.dt, "robot": driver.name}
     log = TickLogWriter(log_folder, columns, meta=meta)
-    grant = request_realtime(timing.rt_priority, timing.cpus)
+    envelope = envelope_preflight(setup, limits)
     refused: PreflightRefused | None = None
+    if not envelope["passed"]:
+        refused = PreflightRefused(f"plan refused before motion: {envelope['refusal']}", envelope)
+    grant = request_realtime(timing.rt_priority, timing.cpus)
     preflight = None
     try:
-        try:
-            preflight = timing_preflight(setup, driver, timing)
-        except PreflightRefused as e:
-            refused = e
+        if refused is not None:
             driver.stop()
-            result = RunResult(fault=Fault.TIMING_PREFLIGHT, fault_message=str(e))
-        except Exception as e:  # the robot is silent or unreachable: as a failed start
-            driver.stop()
-            result = RunResult(fault=Fault.DRIVER, fault_message=f"{type(e).__name__}: {e}")
+            result = RunResult(fault=Fault.PLAN_REFUSED, fault_message=str(refused))
         else:
-            loop = ControlLoop(
-                setup.robot,
-                ctrl,
-                driver,
-                setup.program,
-                log,
-                limits,
-                realtime=realtime,
-                progress=progress,
-            )
-            loop.before_tick = loop_hook
-            result = loop.run(setup.cell.home)
+            try:
+                preflight = timing_preflight(setup, driver, timing)
+            except PreflightRefused as e:
+                refused = e
+                driver.stop()
+                result = RunResult(fault=Fault.TIMING_PREFLIGHT, fault_message=str(e))
+            except Exception as e:  # the robot is silent or unreachable: as a failed start
+                driver.stop()
+                result = RunResult(fault=Fault.DRIVER, fault_message=f"{type(e).__name__}: {e}")
+            else:
+                loop = ControlLoop(
+                    setup.robot,
+                    ctrl,
+                    driver,
+                    setup.program,
+                    log,
+                    limits if limits is not None else SupervisorLimits.from_cell(setup.cell),
+                    realtime=realtime,
+                    progress=progress,
+                )
+                loop.before_tick = loop_hook
+                result = loop.run(setup.cell.home)
     finally:
         log.close()
         grant.restore()
-    summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder)
+    summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder, setup.robot)
     summary["realtime"] = grant.notes
-    if refused is not None or preflight is not None:
-        summary["preflight"] = refused.report if refused is not None else preflight
+    summary["envelope"] = envelope
+    if preflight is not None:
+        summary["preflight"] = preflight
+    elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:
+        summary["preflight"] = refused.report
     timing_figures = driver.timing()
     if timing_figures is not None:
         summary["fri"] = {**timing_figures, "events": driver.event_texts()}

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..analysis.metrics import CutMetrics, compute_metrics
+from ..model.kinematics import RobotModel
 from ..motion import CutProgram
 from ..plan import Plan
 from .loop import TICK_STAGES, RunResult
@@ -32,6 +33,51 @@ def trial_metrics(
         ticks["t_s"], tip_mm, frame_mm, plan.length * 1e3, plan.target_depth * 1e3
     )
     return ticks["t_s"], tip_mm, frame_mm, metrics
+
+
+def blade_edge_metrics(plan: Plan, robot: RobotModel, log_folder: Path) -> dict[str, float]:
+    """The bone cut by the blade's edge (not only its tip), from the logged measured joints.
+
+    For every logged tick the four corners of the cutting edge are placed with the robot's
+    kinematics; those below the surface plane span the kerf along the line.
+
+    Returns:
+        ``kerf_start_mm`` / ``kerf_end_mm`` (along the line from the entry; 0 and the line's
+        length when the edge stayed within its ends), ``kerf_length_mm`` (their difference;
+        0 when the edge never went below the surface) and ``edge_max_depth_mm`` (the deepest
+        edge corner below the surface).
+    """
+    ticks = read_log(log_folder)
+    q = np.column_stack([ticks[f"q_meas_{i + 1}"] for i in range(robot.nq)])
+    q = q[np.all(np.isfinite(q), axis=1)]
+    frame = plan.plan_frame
+    origin, axes = frame[:3, 3], frame[:3, :3]
+    corners = robot.tool.edge_corners()
+    reach = float(np.linalg.norm(corners, axis=1).max())
+    x_min, x_max, deepest = np.inf, -np.inf, 0.0
+    for qk in q:
+        pose = robot.tip_pose(qk)
+        if float((pose[:3, 3] - origin) @ axes[:, 2]) > reach:
+            continue  # no edge corner can be below the surface
+        coords = (corners @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
+        below = coords[:, 2] < 0.0
+        if below.any():
+            x_min = min(x_min, float(coords[below, 0].min()))
+            x_max = max(x_max, float(coords[below, 0].max()))
+            deepest = max(deepest, float(-coords[:, 2].min()))
+    if not np.isfinite(x_min):
+        return {
+            "kerf_start_mm": 0.0,
+            "kerf_end_mm": 0.0,
+            "kerf_length_mm": 0.0,
+            "edge_max_depth_mm": 0.0,
+        }
+    return {
+        "kerf_start_mm": x_min * 1e3,
+        "kerf_end_mm": x_max * 1e3,
+        "kerf_length_mm": (x_max - x_min) * 1e3,
+        "edge_max_depth_mm": deepest * 1e3,
+    }
 
 
 def latency_figures_us(ns: np.ndarray) -> dict[str, float | None]:
@@ -75,16 +121,26 @@ def tick_profile(result: RunResult, dt: float, worst: int = WORST_TICKS) -> dict
 
 
 def summarize(
-    plan: Plan, program: CutProgram, dt: float, result: RunResult, log_folder: Path
+    plan: Plan,
+    program: CutProgram,
+    dt: float,
+    result: RunResult,
+    log_folder: Path,
+    robot: RobotModel | None = None,
 ) -> dict:
-    """The run summary: the paper's metrics on the measured tip track, timing, faults."""
+    """The run summary: the paper's metrics on the measured tip track, the kerf cut by the
+    blade's edge (with ``robot``), timing, faults."""
     _, _, _, metrics = trial_metrics(plan, log_folder)
+    edge = blade_edge_metrics(plan, robot, log_folder) if robot is not None else {}
     return {
         "completed": result.completed,
         "fault": result.fault.value if result.fault else None,
         "fault_message": result.fault_message,
         **metrics.to_dict(),
+        **edge,
         "floor_violation_mm": result.floor_violation * 1e3,
+        "measured_floor_violation_mm": result.measured_floor_violation * 1e3,
+        "joint_headroom_deg": [float(v) for v in np.rad2deg(result.joint_headroom)],
         "passes": program.passes,
         "ticks": result.ticks,
         "tick_ms": dt * 1e3,
@@ -100,4 +156,4 @@ def summarize(
     }
 
 
-__all__ = ["latency_figures_us", "summarize", "tick_profile", "trial_metrics"]
+__all__ = ["blade_edge_metrics", "latency_figures_us", "summarize", "tick_profile", "trial_metrics"]

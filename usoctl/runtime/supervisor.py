@@ -6,13 +6,16 @@ defined safe state: the robot keeps the last verified command, nothing more is s
 of one tick, in the loop's order:
 
 1. :meth:`Supervisor.check_start` (once, before the first command): the measured start lies
-   within one velocity step of the margined joint limits and the tip at the program's start.
+   within one velocity step of the margined joint limits, the tip at the program's start, and
+   the blade outside the bone (the keep-out holds).
 2. :meth:`Supervisor.count_step`: the controller's status (holds and shortened steps).
-3. :meth:`Supervisor.check_command`: the last check before a command leaves: finite and inside
-   the joint limits minus margin.
+3. :meth:`Supervisor.check_command`: the last check before a command leaves: finite, inside
+   the joint limits minus margin, the commanded blade inside every armed fixture (an
+   independent check of the controller's verification, on the blade state the next tick
+   starts from), and the tip following its target.
 4. :meth:`Supervisor.check_measurement`: the measurement is finite and tracks the command.
-5. :meth:`Supervisor.check_blade`: the measured (or estimated true) blade is above the floor,
-   with the deepest excursion of either blade recorded as :attr:`Supervisor.floor_violation`.
+5. :meth:`Supervisor.check_blade`: the measured (or estimated true) blade is inside every armed
+   fixture within the cell's thresholds (``[supervisor]``).
 6. :meth:`Supervisor.check_stall`: the fixtures have not held the blade for too long.
 7. :meth:`Supervisor.check_latency`: the tick answered within its period (realtime only).
 
@@ -22,13 +25,15 @@ Messages are formatted only when a check fails; the passing path computes number
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..control.controller import StepStatus
-from ..control.virtual_fixtures import DepthFloor
+from ..control.virtual_fixtures import DepthFloor, Fixture, FixtureSet
 from ..model.blade import BladeState
+from ..model.cell import CellSpec, GuardSpec
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
 
@@ -36,6 +41,13 @@ from ..model.kinematics import RobotModel
 START_POSE_TOLERANCE = 1e-3
 #: Round-off allowed on the joint limits of a command [rad].
 JOINT_LIMIT_ROUNDOFF = 1e-12
+#: [m or sin] A fixture margin below this counts as "the blade is on it" in a fault message.
+BLOCKING_MARGIN = 1e-6
+#: [rad] A joint this close to its limit minus margin counts as "at its limit" in messages.
+BLOCKING_JOINT_MARGIN = 1e-3
+#: A commanded blade may pass a fixture by at most this much [m or sin]: twice the
+#: controller's verification tolerance (the rest is float round-off of an independent FK).
+COMMAND_VIOLATION_TOLERANCE = 1e-9
 
 
 class Fault(enum.Enum):
@@ -49,6 +61,10 @@ class Fault(enum.Enum):
     STALLED = "stalled"
     LATE_TICKS = "late_ticks"
     DRIVER = "driver_error"
+    #: The commanded tip stayed too far from its target (out of reach, blocked).
+    TARGET_NOT_FOLLOWED = "target_not_followed"
+    #: Refused before the first command: the preflight found a tick that would fail.
+    PLAN_REFUSED = "plan_refused"
     #: Refused before the first command: the PC cannot answer the robot in time.
     TIMING_PREFLIGHT = "timing_preflight"
 
@@ -67,15 +83,39 @@ class SupervisorLimits:
 
     Attributes:
         tracking_error: Max |measured - commanded| per joint [rad].
-        measured_fixture_violation: Max violation of a fixture by the *measured* blade [m].
+        measured_fixture_violation: Max violation of a position fixture by the *measured*
+            blade [m].
+        measured_tilt: Max violation of an orientation fixture by the measured blade [rad].
+        target_distance: Max distance of the commanded tip from its target [m] ...
+        target_ticks: ... for more than this many consecutive ticks.
         stall_ticks: Consecutive controller holds before the run is stopped.
         late_ticks: Consecutive deadline misses before the run is stopped (realtime only).
+        joint_contact: A command within this much of a margined joint limit is a fault [rad]
+            (``None``: only past the limit; the preflight sets it).
     """
 
     tracking_error: float = float(np.deg2rad(1.0))
     measured_fixture_violation: float = 1e-4
+    measured_tilt: float = float(np.deg2rad(0.5))
+    target_distance: float = 1e-3
+    target_ticks: int = 50
     stall_ticks: int = 200
     late_ticks: int = 10
+    joint_contact: float | None = None
+
+    @classmethod
+    def from_cell(cls, cell: CellSpec | GuardSpec) -> SupervisorLimits:
+        """The thresholds of a cell file's ``[supervisor]``."""
+        g = cell.guards if isinstance(cell, CellSpec) else cell
+        return cls(
+            tracking_error=g.tracking_error,
+            measured_fixture_violation=g.measured_violation,
+            measured_tilt=g.measured_tilt,
+            target_distance=g.target_distance,
+            target_ticks=g.target_ticks,
+            stall_ticks=g.stall_ticks,
+            late_ticks=g.late_ticks,
+        )
 
 
 class Supervisor:
@@ -84,18 +124,24 @@ class Supervisor:
     Args:
         robot: Kinematics (for the measured blade and the start pose).
         joint_limits: The controller's joint limits (margined positions, scaled velocities).
-        floor: The depth floor fixture (``None``: no floor to guard).
+        fixtures: The controller's fixtures, in its order (the first ``active`` of them are
+            armed at each check).
         dt: Control period [s].
         limits: Thresholds.
         realtime: Whether late ticks are faults (else only counted).
 
     Attributes:
         holds, shortened: Steps the controller held / shortened.
+        first_hold, first_shortened: Tick of the first of them (-1: none).
         deadline_misses: Ticks whose reply latency exceeded ``dt``.
-        floor_violation: Deepest excursion of a blade corner below the floor, commanded or
-            measured [m] (0 when never).
+        floor_violation: Deepest excursion of a commanded blade corner below the (pass) floor
+            [m] (0 when never; the fixtures on the deflection-compensated blade when
+            compensating).
+        measured_floor_violation: The same for the measured (estimated true) blade [m].
+        joint_headroom: (n,) smallest distance of each commanded joint to its margined limit
+            over the run [rad].
         measured_blade: Blade state at the measured joints (position only; shifted by the
-            deflection estimate) after :meth:`check_blade`; the commanded one without a floor.
+            deflection estimate) after :meth:`check_blade`.
         floor_margin_measured: Floor margin of :attr:`measured_blade` [m] (inf without floor).
     """
 
@@ -103,36 +149,54 @@ class Supervisor:
         self,
         robot: RobotModel,
         joint_limits: JointLimits,
-        floor: DepthFloor | None,
+        fixtures: Sequence[Fixture],
         dt: float,
         limits: SupervisorLimits | None = None,
         realtime: bool = False,
     ):
         self.robot = robot
         self.joint_limits = joint_limits
-        self.floor = floor
+        self.fixtures = list(fixtures)
+        self.floor = next((f for f in self.fixtures if isinstance(f, DepthFloor)), None)
+        self._floor_index = self.fixtures.index(self.floor) if self.floor is not None else -1
         self.dt = float(dt)
         self.limits = limits or SupervisorLimits()
         self.realtime = realtime
         self.holds = 0
         self.shortened = 0
+        self.steps = 0
+        self.first_hold = self.first_shortened = -1
         self.deadline_misses = 0
         self.floor_violation = 0.0
+        self.measured_floor_violation = 0.0
+        self.joint_headroom = np.full(robot.nq, np.inf)
         self.measured_blade = robot.new_state()
         self.floor_margin_measured = np.inf
+        self.floor_margin_commanded = np.inf
+        self._shifted = robot.new_state()
         self._stall = 0
         self._late = 0
+        self._far = 0
         self._period_ns = self.dt * 1e9
+        self._set = FixtureSet(self.fixtures, robot.nq)
+        self._minima = np.zeros(len(self.fixtures))
+        self._measured_limit = [
+            self.limits.measured_tilt if f.unit == "sin" else self.limits.measured_fixture_violation
+            for f in self.fixtures
+        ]
 
     # -- before the first command ------------------------------------------------------------
 
-    def check_start(self, q_meas: np.ndarray, planned_tip: np.ndarray) -> FaultReport | None:
+    def check_start(
+        self, q_meas: np.ndarray, planned_tip: np.ndarray, active: int = 0
+    ) -> FaultReport | None:
         """The robot may start here: near the limits at most one velocity step out, at the
-        program's start pose.
+        program's start pose, the blade inside the fixtures armed from the start.
 
         Args:
             q_meas: (n,) measured start configuration [rad].
             planned_tip: (3,) tip position the program starts from [m].
+            active: Fixtures armed from the start (the first ones).
         """
         lim = self.joint_limits
         # Farther outside the margined limits than one velocity step cannot be recovered by
@@ -154,33 +218,129 @@ class Supervisor:
                 f"the robot's tip is {off * 1e3:.2f} mm from the planned start pose (allowed "
                 f"{START_POSE_TOLERANCE * 1e3:g} mm): move it to the cell's home configuration",
             )
+        state = self.robot.state(q_meas)
+        for fixture in self.fixtures[:active]:
+            margin = fixture.clearance_margin(state)
+            if margin < 0.0:
+                return FaultReport(
+                    Fault.FIXTURE_VIOLATION,
+                    f"at the start the blade is {_amount(fixture, -margin)} past the "
+                    f"{fixture.name} fixture (armed from the first tick): move the robot clear",
+                )
         return None
 
     # -- every tick --------------------------------------------------------------------------
 
     def count_step(self, status: StepStatus) -> None:
         """Count the controller's outcome (a hold extends the stall, anything else ends it)."""
+        self.steps += 1
         if status == StepStatus.HOLD:
+            if not self.holds:
+                self.first_hold = self.steps - 1
             self.holds += 1
             self._stall += 1
         else:
             if status == StepStatus.SHORTENED:
+                if not self.shortened:
+                    self.first_shortened = self.steps - 1
                 self.shortened += 1
             self._stall = 0
 
-    def check_command(self, q_next: np.ndarray) -> FaultReport | None:
-        """The last check before a command leaves: finite and inside the margined limits."""
+    def check_command(
+        self,
+        q_next: np.ndarray,
+        state_next: BladeState,
+        target: np.ndarray,
+        active: int,
+        deflection: np.ndarray | None = None,
+        q_prev: np.ndarray | None = None,
+    ) -> FaultReport | None:
+        """The last check before a command leaves.
+
+        Args:
+            q_next: (n,) the command [rad].
+            state_next: Blade state at ``q_next`` (pose; the next tick starts from it).
+            target: (4, 4) the tip target it was computed for [m].
+            active: Fixtures armed this tick (the first ones).
+            deflection: (3,) the controller's deflection estimate [m] (its fixtures act on the
+                shifted blade), or ``None``.
+            q_prev: (n,) the previous command [rad] (only for the words of a fault).
+        """
         if not np.all(np.isfinite(q_next)):
             return FaultReport(Fault.SOLVER_FAILURE, f"non-finite command {q_next}")
         margins = self.joint_limits.position_margins(q_next)
-        if np.any(margins < -JOINT_LIMIT_ROUNDOFF):
+        np.minimum(self.joint_headroom, margins, out=self.joint_headroom)
+        contact = self.limits.joint_contact
+        if np.any(margins < (-JOINT_LIMIT_ROUNDOFF if contact is None else contact)):
             j = int(np.argmin(margins))
+            if contact is not None and margins[j] >= -JOINT_LIMIT_ROUNDOFF:
+                lim = self.joint_limits
+                near = (
+                    lim.lower[j]
+                    if q_next[j] - lim.lower[j] < lim.upper[j] - q_next[j]
+                    else (lim.upper[j])
+                )
+                return FaultReport(
+                    Fault.JOINT_LIMIT,
+                    f"joint A{j + 1} reaches its limit: commanded {np.rad2deg(q_next[j]):.3f} deg,"
+                    f" {np.rad2deg(margins[j]):.3f} deg from its limit minus margin "
+                    f"{np.rad2deg(near):.3f} deg (allowed: at least "
+                    f"{np.rad2deg(contact):.3f} deg from it)",
+                )
             return FaultReport(
                 Fault.JOINT_LIMIT,
                 f"command of joint A{j + 1} = {np.rad2deg(q_next[j]):.3f} deg is "
                 f"{np.rad2deg(-margins[j]):.4f} deg past its limit minus margin",
             )
+        blade = state_next
+        if deflection is not None and deflection.any():
+            blade = self._shifted
+            blade.rotation[:] = state_next.rotation
+            np.add(state_next.position, deflection, out=blade.position)
+        minima = self._set.minima(blade, self._minima)
+        if self._floor_index >= 0:
+            self.floor_margin_commanded = float(minima[self._floor_index])
+            if active > self._floor_index and -minima[self._floor_index] > self.floor_violation:
+                self.floor_violation = float(-minima[self._floor_index])
+        if active and minima[:active].min() < -COMMAND_VIOLATION_TOLERANCE:
+            i = int(np.argmin(minima[:active]))
+            return FaultReport(
+                Fault.FIXTURE_VIOLATION,
+                f"the commanded blade would be {_amount(self.fixtures[i], -minima[i])} past "
+                f"the {self.fixtures[i].name} fixture",
+            )
+        distance = float(np.linalg.norm(state_next.position - target[:3, 3]))
+        if distance > self.limits.target_distance:
+            self._far += 1
+            if self._far > self.limits.target_ticks:
+                return FaultReport(
+                    Fault.TARGET_NOT_FOLLOWED,
+                    f"the tip is {distance * 1e3:.3f} mm from its target for {self._far} ticks "
+                    f"(allowed {self.limits.target_distance * 1e3:g} mm for "
+                    f"{self.limits.target_ticks} ticks): "
+                    + self._what_blocks(q_next, q_prev, minima[:active]),
+                )
+        else:
+            self._far = 0
         return None
+
+    def _what_blocks(
+        self, q_next: np.ndarray, q_prev: np.ndarray | None, minima: np.ndarray
+    ) -> str:
+        """Words for what keeps the tip from its target: fixtures, joint speeds, joint limits."""
+        causes = []
+        for fixture, margin in zip(self.fixtures, minima, strict=False):
+            if margin < BLOCKING_MARGIN:
+                causes.append(f"the blade is on the {fixture.name} fixture")
+        lim = self.joint_limits
+        if q_prev is not None:
+            fast = np.abs(q_next - q_prev) >= 0.999 * lim.v_max * self.dt
+            causes += [f"joint A{j + 1} at its velocity limit" for j in np.flatnonzero(fast)]
+        near = lim.position_margins(q_next) < BLOCKING_JOINT_MARGIN
+        causes += [f"joint A{j + 1} at its limit minus margin" for j in np.flatnonzero(near)]
+        if not causes:
+            return "the target is out of reach or moves faster than the arm can follow"
+        return "; ".join(causes) + " (too fast for the arm here, out of reach, or blocked)"
 
     def check_measurement(self, q_meas: np.ndarray, q_cmd: np.ndarray) -> FaultReport | None:
         """The measurement is finite and within the tracking limit of the command."""
@@ -201,41 +361,53 @@ class Supervisor:
         state_cmd: BladeState,
         q_meas: np.ndarray,
         deflection: np.ndarray,
-        armed: bool,
+        active: int,
     ) -> FaultReport | None:
-        """The measured blade (shifted by the deflection estimate) stays above the floor.
-
-        Records the deepest excursion of the commanded or measured blade in
-        :attr:`floor_violation` (armed or not); a fault only while the fixtures are armed.
+        """The measured blade (shifted by the deflection estimate) is inside every armed
+        fixture, within the cell's thresholds.
 
         Args:
             state_cmd: Blade state at the command just sent.
             q_meas: (n,) measured joints [rad].
             deflection: (3,) estimated true-minus-commanded tip offset [m].
-            armed: Whether the fixtures are armed.
+            active: Fixtures armed (the first ones).
         """
         meas = self.measured_blade
-        if self.floor is None:
-            meas.position[:] = state_cmd.position
-            return None
-        floor_cmd = self.floor.margins(state_cmd).min()
         if np.array_equal(q_meas, state_cmd.q) and not deflection.any():
-            meas.position[:] = state_cmd.position  # ideal plant: no second FK
-            floor_meas = floor_cmd
-        else:
-            self.robot.update_pose(q_meas, meas)
-            meas.position += deflection  # guard the estimated true blade
-            floor_meas = self.floor.margins(meas).min()
-        self.floor_margin_measured = floor_meas
-        worst = -min(floor_cmd, floor_meas)
-        if worst > self.floor_violation:
-            self.floor_violation = worst
-        if armed and -floor_meas > self.limits.measured_fixture_violation:
-            return FaultReport(
-                Fault.FIXTURE_VIOLATION,
-                f"measured blade corner {(-floor_meas) * 1e3:.4f} mm below the floor",
-            )
-        return None
+            # Ideal plant: the measured blade is the commanded one, checked before sending.
+            meas.position[:] = state_cmd.position
+            meas.rotation[:] = state_cmd.rotation
+            self.floor_margin_measured = self.floor_margin_commanded
+            return None
+        self.robot.update_pose(q_meas, meas)
+        meas.position += deflection  # guard the estimated true blade
+        minima = self._set.minima(meas, self._minima, any_mode=True)
+        if self._floor_index >= 0:
+            self.floor_margin_measured = float(minima[self._floor_index])
+            if active > self._floor_index:
+                self.measured_floor_violation = max(
+                    self.measured_floor_violation, float(-minima[self._floor_index])
+                )
+        worst, worst_ratio, worst_margin = -1, 1.0, 0.0
+        for i in range(active):
+            fixture = self.fixtures[i]
+            margin = float(minima[i])
+            limit = self._measured_limit[i]
+            if fixture.unit == "sin":
+                violation = float(np.arcsin(min(1.0, max(0.0, -margin))))
+            else:
+                violation = -margin
+            if violation > worst_ratio * limit:  # the fixture crossed the most, for its limit
+                worst, worst_ratio, worst_margin = i, violation / limit, margin
+        if worst < 0:
+            return None
+        fixture = self.fixtures[worst]
+        limit = self._measured_limit[worst]
+        return FaultReport(
+            Fault.FIXTURE_VIOLATION,
+            f"the measured blade is {_amount(fixture, -worst_margin)} past the "
+            f"{fixture.name} fixture (allowed {_amount(fixture, limit, angle=True)})",
+        )
 
     def check_stall(self) -> FaultReport | None:
         """The fixtures held the blade for more than ``stall_ticks`` consecutive ticks."""
@@ -256,3 +428,11 @@ class Supervisor:
             if self._late > self.limits.late_ticks:
                 return FaultReport(Fault.LATE_TICKS, f"{self._late} consecutive late ticks")
         return None
+
+
+def _amount(fixture: Fixture, value: float, angle: bool = False) -> str:
+    """A fixture violation in words: mm for position fixtures, deg for orientation ones."""
+    if fixture.unit == "sin":
+        deg = np.rad2deg(value if angle else np.arcsin(min(1.0, max(-1.0, value))))
+        return f"{deg:.4f} deg"
+    return f"{value * 1e3:.4f} mm"

@@ -91,8 +91,7 @@ class MinkBackend(QPBackend):
         self.frame_task.set_target(mink.SE3.from_matrix(target))
         self.bounds.lb[:] = qp.lb
         self.bounds.ub[:] = qp.ub
-        armed = qp.active_rows > 0
-        limits = [self.bounds, *(self.fixture_limits if armed else [])]
+        limits = [self.bounds, *self.fixture_limits[: qp.active_fixtures]]
         try:
             velocity = mink.solve_ik(
                 self.configuration,

@@ -8,7 +8,9 @@ from plain numbers (a plan frame, tolerances, blade points) by the runtime
 
 from .base import LINEARISATION_ALLOWANCE, Constraint, Fixture, tightened
 from .corridor import LineCorridor
+from .fixture_set import FixtureSet
 from .floor import DepthFloor
+from .keep_out import BoneKeepOut, ClearancePlane
 from .kerf import Kerf
 from .orientation import BladeOrientation
 from .points import CompiledPointFixtures, PointFixture
@@ -16,10 +18,13 @@ from .points import CompiledPointFixtures, PointFixture
 __all__ = [
     "LINEARISATION_ALLOWANCE",
     "BladeOrientation",
+    "BoneKeepOut",
+    "ClearancePlane",
     "CompiledPointFixtures",
     "Constraint",
     "DepthFloor",
     "Fixture",
+    "FixtureSet",
     "Kerf",
     "LineCorridor",
     "PointFixture",

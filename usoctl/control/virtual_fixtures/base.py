@@ -53,6 +53,19 @@ class Fixture(abc.ABC):
     rows: int = 0
     #: Unit of the margins, for messages: "m" or "sin".
     unit: str = "m"
+    #: Armed from the program's first tick (else from the first insertion on).
+    armed_from_start: bool = False
+
+    def prepare(self, state: BladeState, target: np.ndarray) -> None:  # noqa: B027
+        """Called once per tick before the rows are built (``target``: 4x4 tip pose [m]).
+
+        A fixture whose rows depend on a choice (:class:`~.keep_out.BoneKeepOut`'s mode)
+        makes it here; the rows and margins until the next call follow it.
+        """
+
+    def clearance_margin(self, state: BladeState) -> float:
+        """Signed distance of ``state`` to the fixture's allowed set: its smallest margin."""
+        return float(self.margins(state).min())
 
     @abc.abstractmethod
     def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:

@@ -21,6 +21,10 @@ class DepthFloor(PointFixture):
     Applying it to all four corners (not only the tip frame) means a tilted blade cannot dip
     one corner below the floor.
 
+    The floor of a cut in passes is the current pass's (:meth:`set_floor_depth`): it only
+    deepens between passes, with the blade above the surface, so the change never puts the
+    blade outside the fixture.
+
     Args:
         plan_frame: (4, 4) plan frame in the base frame [m].
         floor_depth: Depth of the floor below the surface [m], > 0.
@@ -36,6 +40,16 @@ class DepthFloor(PointFixture):
         self.floor_depth = float(floor_depth)
         self.points = np.asarray(corners, dtype=float)
         self.rows = len(self.points)
+
+    def set_floor_depth(self, floor_depth: float) -> None:
+        """Move the floor to ``floor_depth`` [m] below the surface (> 0).
+
+        Every compiled set holding the floor's rows re-reads them (:meth:`changed`).
+        """
+        if not floor_depth > 0.0:
+            raise ConfigError(f"floor depth {floor_depth!r} m must be > 0")
+        self.floor_depth = float(floor_depth)
+        self.changed()
 
     def row_spec(self):
         k = np.arange(len(self.points))

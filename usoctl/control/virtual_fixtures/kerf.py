@@ -11,12 +11,13 @@ from .points import AXIS_X, AXIS_Y, PointFixture
 class Kerf(PointFixture):
     r"""Keeps every vertex of the blade inside the kerf column over the planned line.
 
-    The kerf is the slot the blade cuts: laterally :math:`|y| \le w + t/2` (corridor
-    tolerance plus half the blade thickness), along the line
-    :math:`-a \le x \le L + a` (the line plus half the blade width and the tolerance).
-    Applied to the eight vertices of the part of the blade that can be below the surface,
-    it means the blade can only go in and out of the bone along the kerf: no lateral escape
-    on insertion or retraction, no overrun past the line's ends. For vertex :math:`v_k` with
+    The kerf is the slot the blade cuts: laterally :math:`|y| \le h_y` (corridor tolerance
+    plus half the blade thickness), along the line :math:`-a \le x \le L + a` (the line's
+    ends, with the overrun tolerance :math:`a`, 0 by default). Applied to the eight vertices of
+    the part of the blade that can be below the surface, it means the blade can only go in and
+    out of the bone along the kerf: no lateral escape on insertion or retraction, and the edge
+    (the whole blade, not only the tip) never passes an end of the line by more than
+    :math:`a`. For vertex :math:`v_k` with
     :math:`x_k = x^T (v_k - o)`, :math:`y_k = y^T(v_k - o)`:
 
     .. math::

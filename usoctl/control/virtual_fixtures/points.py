@@ -40,10 +40,17 @@ class PointFixture(Fixture):
 
     plan_frame: np.ndarray
     points: np.ndarray
+    _compiled_in: list[CompiledPointFixtures]  # set by the compiled sets that hold its rows
 
     def row_spec(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(point index, plan axis 0/1/2, sign +-1, constant [m]) of every row, each (rows,)."""
         raise NotImplementedError
+
+    def changed(self) -> None:
+        """Call after a parameter changed: every compiled set holding its rows re-reads them
+        (the controller's, the supervisor's, its own), so that none checks stale rows."""
+        for compiled in getattr(self, "_compiled_in", ()):
+            compiled.refresh()
 
     def _compiled(self) -> CompiledPointFixtures:
         compiled = getattr(self, "_compiled_self", None)
@@ -72,12 +79,24 @@ class CompiledPointFixtures:
         for f in fixtures[1:]:
             if not np.array_equal(f.plan_frame, frame):
                 raise ConfigError(f"fixture {f.name!r} uses another plan frame")
+        self.fixtures = list(fixtures)
         self.origin = frame[:3, 3].copy()
         self.axes = frame[:3, :3].copy()  # columns x, y, z
+        for f in self.fixtures:  # so that a fixture's change reaches this set (changed())
+            if not hasattr(f, "_compiled_in"):
+                f._compiled_in = []
+            f._compiled_in.append(self)
+        self.refresh()
+        self.rows = self.index.size
+        # [a]_x for the three plan axes, stacked as (3, 3, 3): skews[a] = [axis a]_x.
+        self._skews = np.stack([skew(self.axes[:, a]) for a in range(3)])
+
+    def refresh(self) -> None:
+        """Re-read the rows of the fixtures (after a parameter changed, e.g. a pass floor)."""
         # All points of all fixtures, and every row mapped onto them.
         points, index, axis, sign, const = [], [], [], [], []
         offset = 0
-        for f in fixtures:
+        for f in self.fixtures:
             k, a, s, c = f.row_spec()
             points.append(f.points)
             index.append(k + offset)
@@ -90,9 +109,6 @@ class CompiledPointFixtures:
         self.axis = np.concatenate(axis).astype(np.intp)
         self.sign = np.concatenate(sign).astype(float)
         self.const = np.concatenate(const).astype(float)
-        self.rows = self.index.size
-        # [a]_x for the three plan axes, stacked as (3, 3, 3): skews[a] = [axis a]_x.
-        self._skews = np.stack([skew(self.axes[:, a]) for a in range(3)])
 
     def _coordinates(self, state: BladeState) -> tuple[np.ndarray, np.ndarray]:
         offsets = self.points @ state.rotation.T  # (k, 3) r_k in the base frame

@@ -1,0 +1,159 @@
+"""The envelope preflight: the whole program rehearsed on the kinematic model before any motion.
+
+Before the first command of every run (kinematic, MuJoCo, FRI) the program is executed from
+the cell's home on the kinematic model (measured = commanded) with the run's own controller
+code, fixtures, fixture schedule and supervisor, at the run's tick. The run is refused, nothing
+commanded, when any tick would
+
+- fail the QP, or not follow the target (the tip farther than the cell's
+  ``target_distance_mm`` from it for ``target_distance_ticks``),
+- bring a joint within :data:`JOINT_CONTACT` of its limit minus margin,
+- have the fixtures hold the blade (:data:`MAX_HOLDS`) or shorten more than
+  :data:`MAX_SHORTENED_SHARE` of the steps,
+- put the commanded blade past any armed fixture (the bone keep-out from the first tick),
+  or arm a fixture the blade is outside of.
+
+A line end farther from the robot's first joint than its kinematic chain is long is refused
+at once ("out of reach"). The report names the phase, the time and the reason, and gives the
+smallest margin of each fixture and the headroom of each joint over the rehearsal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from ..drivers.kinematic import KinematicPlant
+from ..motion import CutProgram, Phase
+from .cut import CutSetup, build_cut
+from .loop import ControlLoop, RunResult
+from .supervisor import SupervisorLimits
+
+#: [rad] A commanded joint this close to its limit minus margin refuses the plan.
+JOINT_CONTACT = 1e-3
+#: Controller holds (the fixtures blocking the target) a plan may have.
+MAX_HOLDS = 0
+#: Share of the steps the controller may shorten.
+MAX_SHORTENED_SHARE = 0.01
+
+
+def _phase_words(program: CutProgram, phase: Phase | None, t: float) -> str:
+    """``"2.10 s into the approach"`` / ``"0.52 s into the cut of pass 2"`` for time ``t``."""
+    if phase is None:
+        return f"at t = {t:.3f} s"
+    for seg in program.segments:
+        if seg.t0 <= t < seg.t0 + seg.duration or seg is program.segments[-1]:
+            first = next(
+                s
+                for s in program.segments
+                if s.phase == seg.phase and s.pass_index == seg.pass_index
+            )
+            where = seg.phase.name.lower()
+            if seg.pass_index >= 0:
+                where += f" of pass {seg.pass_index + 1}"
+            return f"{t - first.t0:.2f} s into the {where} (t = {t:.3f} s)"
+    return f"at t = {t:.3f} s"
+
+
+def _out_of_reach(setup: CutSetup) -> str:
+    robot, plan = setup.robot, setup.plan
+    base = robot.frame_pose(setup.cell.home, 1)[:3, 3]  # the first joint's origin
+    chain = robot.reach
+    for name, point in (("entry", plan.entry), ("end", plan.end)):
+        distance = float(np.linalg.norm(point - base))
+        if distance > chain:
+            return (
+                f"{name} {distance:.3f} m from the robot's first joint: out of reach (the arm "
+                f"with the tool is at most {chain:.3f} m long)"
+            )
+    return ""
+
+
+def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) -> dict:
+    """Rehearse ``setup``'s program on the kinematic model; judge every tick.
+
+    Args:
+        setup: The cut about to run (its controller and fixtures are not touched: the
+            rehearsal builds its own from the same plan, cell, robot and backend).
+        limits: Supervisor thresholds (``None``: the cell's), with :data:`JOINT_CONTACT`.
+
+    Returns:
+        JSON-able report: ``passed``, ``refusal`` (one message naming the phase, time and
+        reason; ``""`` when passed), ``min_fixture_margin`` (per fixture, mm or deg),
+        ``joint_headroom_deg`` (per joint), ``holds``, ``shortened``, ``ticks``,
+        ``program_duration_s``, ``preflight_s`` (wall time) and ``cost_ratio`` (the two).
+    """
+    t0 = time.perf_counter()
+    refusal = _out_of_reach(setup)
+    report: dict = {"passed": False, "refusal": refusal}
+    result: RunResult | None = None
+    program = setup.program
+    if not refusal:
+        ctrl = setup.controller
+        rehearsal = build_cut(setup.plan, setup.cell, ctrl.dt, ctrl.backend, robot=setup.robot)
+        program = rehearsal.program
+        base = limits if limits is not None else SupervisorLimits.from_cell(setup.cell)
+        loop = ControlLoop(
+            rehearsal.robot,
+            rehearsal.controller,
+            KinematicPlant(setup.robot.nq),
+            program,
+            log=None,
+            limits=dataclasses.replace(base, joint_contact=JOINT_CONTACT),
+        )
+        result = loop.run(setup.cell.home)
+        refusal = _judge(result, program, ctrl.dt)
+    report["passed"] = not refusal
+    report["refusal"] = refusal
+    if result is not None:
+        fixtures = rehearsal.controller.fixtures
+        units = {f.name: f.unit for f in fixtures}
+        report["min_fixture_margin"] = {
+            name: ({"sin": round(v, 9)} if units[name] == "sin" else {"mm": round(v * 1e3, 6)})
+            for name, v in result.min_margins.items()
+        }
+        report["joint_headroom_deg"] = [
+            round(float(v), 4) for v in np.rad2deg(result.joint_headroom)
+        ]
+        report["holds"] = result.holds
+        report["shortened"] = result.shortened
+        report["ticks"] = result.ticks
+    report["program_duration_s"] = program.duration
+    elapsed = time.perf_counter() - t0
+    report["preflight_s"] = elapsed
+    report["cost_ratio"] = elapsed / program.duration if program.duration > 0 else None
+    return report
+
+
+def _judge(result: RunResult, program: CutProgram, dt: float) -> str:
+    """The refusal for a rehearsal's result (``""`` when it passes)."""
+    when = _phase_words(program, result.fault_phase, result.fault_time)
+    if result.fault is not None:
+        return f"{result.fault_message}, {when} [{result.fault.value}]"
+    if not result.completed:
+        return f"the rehearsal did not reach the end of the program, {when}"
+    if result.holds > MAX_HOLDS:
+        first = _phase_words(
+            program, _phase_at(program, result.first_hold, dt), (result.first_hold + 1) * dt
+        )
+        return (
+            f"the fixtures would hold the blade on {result.holds} ticks (allowed {MAX_HOLDS}), "
+            f"first {first}: the program leads the blade against a fixture [held]"
+        )
+    if result.shortened > MAX_SHORTENED_SHARE * max(result.ticks, 1):
+        t = (result.first_shortened + 1) * dt
+        first = _phase_words(program, _phase_at(program, result.first_shortened, dt), t)
+        return (
+            f"the controller would shorten {result.shortened} of {result.ticks} steps (allowed "
+            f"{MAX_SHORTENED_SHARE:.0%}), first {first}: the program leads the blade along a "
+            "fixture's boundary [shortened]"
+        )
+    return ""
+
+
+def _phase_at(program: CutProgram, tick: int, dt: float) -> Phase:
+    out = np.eye(4)
+    phase, _ = program.sample((tick + 1) * dt, out)
+    return phase
