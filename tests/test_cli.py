@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 
@@ -187,10 +188,18 @@ def test_check_validates_the_plan_without_running_it(tmp_path, capsys, monkeypat
     plan = tmp_path / "short.toml"
     write_short_constraint_set(plan)
     assert main(["check", str(plan)]) == 0
-    assert "valid; kinematic robot: no timing to check" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "valid" in text and "kinematic robot: no timing to check" in text
+    assert re.search(r"envelope preflight +passed", text) and "min margin depth_floor" in text
+    assert "joint headroom A1..A7" in text
     assert main(["check", str(plan), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["passed"] and out["plan"]["length_mm"] == 10.0 and "preflight" not in out
+    envelope = out["envelope"]
+    assert envelope["passed"] and envelope["refusal"] == ""
+    assert envelope["min_fixture_margin"]["depth_floor"]["mm"] == pytest.approx(0.05, abs=1e-6)
+    assert len(envelope["joint_headroom_deg"]) == 7 and min(envelope["joint_headroom_deg"]) > 0
+    assert 0 < envelope["cost_ratio"] < 1
     bad = tmp_path / "bad.toml"
     bad.write_text(plan.read_text().replace("cutting_mm_s = 5.0", "cutting_mm_s = 50.0"))
     assert main(["check", str(bad)]) == 2

@@ -158,7 +158,7 @@ def _free_port() -> int:
 
 
 def test_check_refuses_a_pc_too_slow_for_the_period_without_commanding(tmp_path, capsys):
-    # Allowed p99: 1e-6 of the period (the verdict is certain): exit 2, the figures, no command.
+    # Allowed p99: 1e-6 of the period (the verdict is certain): exit 1, the figures, no command.
     cell = tmp_path / "cell.toml"
     # 0.5 s (100 cycles): the controller judges its quality from 50 replies on.
     write_cell(cell, preflight_s=0.5, max_reply_p99_share=1e-6)
@@ -175,7 +175,7 @@ def test_check_refuses_a_pc_too_slow_for_the_period_without_commanding(tmp_path,
         sim.close()
     out = json.loads(capsys.readouterr().out)
     report = out["preflight"]
-    assert code == 2 and not out["passed"] and not report["passed"]
+    assert code == 1 and not out["passed"] and not report["passed"]
     assert report["replies"] == 100
     assert "allowed 0%" in report["refusal"] and "use a longer period" in report["refusal"]
     assert sim.stats()["commands_applied"] == 0

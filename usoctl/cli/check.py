@@ -1,9 +1,13 @@
 """``usoctl check``: the checks before a cut, without moving the robot.
 
-Loads and validates the plan and builds the cut exactly as ``usoctl run`` would; for a robot
-over FRI it then runs the timing preflight (the client answers the controller for the cell's
-``preflight_s`` while rehearsing the control tick, and measures its reply latency) and prints
-the figures. Exit 0 when every check passed, 2 when one refused (the message says why).
+Loads and validates the plan and builds the cut exactly as ``usoctl run`` would, then runs the
+envelope preflight (the whole program rehearsed on the kinematic model: the verdict, the
+smallest margin of each fixture, the headroom of each joint); for a robot over FRI it then runs
+the timing preflight (the client answers the controller for the cell's ``preflight_s`` while
+rehearsing the control tick, and measures its reply latency) and prints the figures.
+
+Exit 0 when every check passed, 1 when a preflight refused the cut (the report says why), 2 for
+bad input (the plan, the cell, a flag).
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ from __future__ import annotations
 import json
 
 from ..errors import PreflightRefused
-from .common import EXIT_OK, EXIT_USAGE
+from .common import EXIT_FAULT, EXIT_OK
 from .run import add_cut_arguments, load_setup
 
 
@@ -19,14 +23,40 @@ def register(subparsers) -> None:
     """Add the ``check`` subcommand."""
     p = subparsers.add_parser(
         "check",
-        help="check a plan and the PC's timing before a cut (nothing moves)",
-        description="Validate the plan and build the cut as `usoctl run` would; over FRI, "
-        "measure the reply latency while rehearsing the control tick and refuse when the PC "
-        "cannot answer in time (the cell file's [timing]). Nothing is commanded.",
+        help="check a plan, its whole program and the PC's timing before a cut (nothing moves)",
+        description="Validate the plan and build the cut as `usoctl run` would; rehearse the "
+        "whole program on the kinematic model with the real controller, fixtures and "
+        "supervisor and print the verdict, the smallest margin of each fixture and the joint "
+        "headroom; over FRI, measure the reply latency while rehearsing the control tick and "
+        "refuse when the PC cannot answer in time (the cell file's [timing]). Nothing is "
+        "commanded. Exit 0: accepted, 1: refused, 2: bad input.",
     )
     add_cut_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_check)
+
+
+def format_envelope(report: dict) -> str:
+    """The envelope preflight's verdict, fixture margins and joint headroom as a small table."""
+    rows = [("envelope preflight", "passed" if report["passed"] else "REFUSED")]
+    if not report["passed"]:
+        rows.append(("refused", report["refusal"]))
+    for name, margin in report.get("min_fixture_margin", {}).items():
+        ((unit, value),) = margin.items()
+        rows.append((f"min margin {name}", f"{value:.6g} {unit}"))
+    headroom = report.get("joint_headroom_deg")
+    if headroom:
+        rows.append(("joint headroom A1..A7", " ".join(f"{v:.1f}" for v in headroom) + " deg"))
+    ratio = report.get("cost_ratio")
+    rows.append(
+        (
+            "rehearsal",
+            f"{report['preflight_s']:.2f} s for a {report['program_duration_s']:.2f} s program"
+            + (f" (ratio {ratio:.3f})" if ratio is not None else ""),
+        )
+    )
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
 def format_report(report: dict) -> str:
@@ -56,11 +86,18 @@ def format_report(report: dict) -> str:
 def cmd_check(args) -> int:
     from ..realtime import request_realtime
     from ..runtime.cut import make_driver
+    from ..runtime.envelope import envelope_preflight
     from ..runtime.preflight import timing_preflight
 
     setup = load_setup(args)  # plan, overrides and cell validated; the cut builds
-    out: dict = {"plan": setup.plan.summary_dict(), "robot": args.robot, "passed": True}
-    if args.robot == "fri":
+    envelope = envelope_preflight(setup)
+    out: dict = {
+        "plan": setup.plan.summary_dict(),
+        "robot": args.robot,
+        "passed": envelope["passed"],
+        "envelope": envelope,
+    }
+    if envelope["passed"] and args.robot == "fri":
         timing = setup.cell.timing
         driver = make_driver(
             "fri", setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
@@ -79,10 +116,13 @@ def cmd_check(args) -> int:
             out["passed"] = report["passed"]
     if args.json:
         print(json.dumps(out))
-    elif "preflight" in out:
-        print(format_report(out["preflight"]))
-    elif args.robot == "fri":
-        print(f"plan {setup.plan.name!r}: valid; timing preflight off (cell preflight_s = 0)")
     else:
-        print(f"plan {setup.plan.name!r}: valid; {args.robot} robot: no timing to check")
-    return EXIT_OK if out["passed"] else EXIT_USAGE
+        print(f"plan {setup.plan.name!r}: valid")
+        print(format_envelope(envelope))
+        if "preflight" in out:
+            print(format_report(out["preflight"]))
+        elif args.robot == "fri" and envelope["passed"]:
+            print("timing preflight off (cell preflight_s = 0)")
+        elif envelope["passed"]:
+            print(f"{args.robot} robot: no timing to check")
+    return EXIT_OK if out["passed"] else EXIT_FAULT

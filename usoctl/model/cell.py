@@ -37,8 +37,10 @@ class GuardSpec:
 
     Attributes:
         tracking_error: Max |measured - commanded| per joint [rad].
-        measured_violation: Max violation of a position fixture (keep-out, corridor, floor) by
-            the measured (or estimated true) blade [m].
+        measured_violation: Max violation of the keep-out or the floor by the measured (or
+            estimated true) blade [m].
+        measured_corridor: Max violation of the line corridor by the measured blade [m] (the
+            elastic arm's lateral sway in free air; in the bone the keep-out's slot applies).
         measured_tilt: Max violation of the orientation fixture by the measured blade [rad].
         target_distance: The commanded tip may lag its target by at most this much ...
         target_ticks: ... for at most this many consecutive ticks.
@@ -48,6 +50,7 @@ class GuardSpec:
 
     tracking_error: float = float(np.deg2rad(1.0))
     measured_violation: float = 1e-4
+    measured_corridor: float = 2.5e-4
     measured_tilt: float = float(np.deg2rad(0.5))
     target_distance: float = 1e-3
     target_ticks: int = 50
@@ -140,6 +143,10 @@ def _guards(table: Table) -> GuardSpec:
         ),
         measured_violation=table.number(
             "measured_violation_mm", d.measured_violation * 1e3, gt=0.0, le=2.0
+        )
+        * 1e-3,
+        measured_corridor=table.number(
+            "measured_corridor_mm", d.measured_corridor * 1e3, gt=0.0, le=2.0
         )
         * 1e-3,
         measured_tilt=np.deg2rad(

@@ -15,7 +15,8 @@ of one tick, in the loop's order:
    starts from), and the tip following its target.
 4. :meth:`Supervisor.check_measurement`: the measurement is finite and tracks the command.
 5. :meth:`Supervisor.check_blade`: the measured (or estimated true) blade is inside every armed
-   fixture within the cell's thresholds (``[supervisor]``).
+   fixture within the cell's thresholds (``[supervisor]``); above the clearance plane, where it
+   cannot touch the bone, inside the keep-out.
 6. :meth:`Supervisor.check_stall`: the fixtures have not held the blade for too long.
 7. :meth:`Supervisor.check_latency`: the tick answered within its period (realtime only).
 
@@ -31,7 +32,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..control.controller import StepStatus
-from ..control.virtual_fixtures import DepthFloor, Fixture, FixtureSet
+from ..control.virtual_fixtures import (
+    BoneKeepOut,
+    DepthFloor,
+    Fixture,
+    FixtureSet,
+    LineCorridor,
+)
 from ..model.blade import BladeState
 from ..model.cell import CellSpec, GuardSpec
 from ..model.joint_limits import JointLimits
@@ -85,6 +92,7 @@ class SupervisorLimits:
         tracking_error: Max |measured - commanded| per joint [rad].
         measured_fixture_violation: Max violation of a position fixture by the *measured*
             blade [m].
+        measured_corridor: Max violation of the line corridor by the measured blade [m].
         measured_tilt: Max violation of an orientation fixture by the measured blade [rad].
         target_distance: Max distance of the commanded tip from its target [m] ...
         target_ticks: ... for more than this many consecutive ticks.
@@ -96,6 +104,7 @@ class SupervisorLimits:
 
     tracking_error: float = float(np.deg2rad(1.0))
     measured_fixture_violation: float = 1e-4
+    measured_corridor: float = 2.5e-4
     measured_tilt: float = float(np.deg2rad(0.5))
     target_distance: float = 1e-3
     target_ticks: int = 50
@@ -110,6 +119,7 @@ class SupervisorLimits:
         return cls(
             tracking_error=g.tracking_error,
             measured_fixture_violation=g.measured_violation,
+            measured_corridor=g.measured_corridor,
             measured_tilt=g.measured_tilt,
             target_distance=g.target_distance,
             target_ticks=g.target_ticks,
@@ -158,6 +168,7 @@ class Supervisor:
         self.joint_limits = joint_limits
         self.fixtures = list(fixtures)
         self.floor = next((f for f in self.fixtures if isinstance(f, DepthFloor)), None)
+        self.keep_out = next((f for f in self.fixtures if isinstance(f, BoneKeepOut)), None)
         self._floor_index = self.fixtures.index(self.floor) if self.floor is not None else -1
         self.dt = float(dt)
         self.limits = limits or SupervisorLimits()
@@ -180,10 +191,15 @@ class Supervisor:
         self._period_ns = self.dt * 1e9
         self._set = FixtureSet(self.fixtures, robot.nq)
         self._minima = np.zeros(len(self.fixtures))
-        self._measured_limit = [
-            self.limits.measured_tilt if f.unit == "sin" else self.limits.measured_fixture_violation
-            for f in self.fixtures
-        ]
+        self._measured_limit = [self._measured_limit_of(f) for f in self.fixtures]
+
+    def _measured_limit_of(self, fixture: Fixture) -> float:
+        """The measured blade's allowed violation of ``fixture`` [m, or rad for orientation]."""
+        if fixture.unit == "sin":
+            return self.limits.measured_tilt
+        if isinstance(fixture, LineCorridor):
+            return self.limits.measured_corridor
+        return self.limits.measured_fixture_violation
 
     # -- before the first command ------------------------------------------------------------
 
@@ -388,9 +404,14 @@ class Supervisor:
                 self.measured_floor_violation = max(
                     self.measured_floor_violation, float(-minima[self._floor_index])
                 )
+        # Above the clearance plane the blade cannot touch the bone: there (an elastic arm
+        # sways in free air) only the keep-out is supervised on the measured blade.
+        in_air = self.keep_out is not None and not self.keep_out.near_bone(meas)
         worst, worst_ratio, worst_margin = -1, 1.0, 0.0
         for i in range(active):
             fixture = self.fixtures[i]
+            if in_air and fixture is not self.keep_out:
+                continue
             margin = float(minima[i])
             limit = self._measured_limit[i]
             if fixture.unit == "sin":
