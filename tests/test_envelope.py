@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from scenes import plan_around_blade, random_configuration, random_target
 
@@ -176,7 +176,10 @@ def test_random_plans_are_refused_before_motion_or_complete_cleanly(tmp_path_fac
         assert str(e).startswith("plan refused before motion: ") and len(str(e)) > 40
         summary = json.loads((tmp_path / "log" / "summary.json").read_text())
         assert summary["fault"] == "plan_refused" and summary["ticks"] == 0
+        tag = str(e).rsplit("[", 1)[-1].rstrip("]") if str(e).endswith("]") else "other"
+        event(f"refused: {tag}")  # --hypothesis-show-statistics counts the outcomes
         return
+    event("completed")
     assert result.completed, result.fault_message
     assert summary["floor_violation_mm"] == 0.0 or summary["floor_violation_mm"] <= 1e-6
     check_log_independently(plan, tmp_path / "log", tick_s)

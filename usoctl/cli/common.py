@@ -111,23 +111,21 @@ def probability(text: str) -> float:
     return v
 
 
-def port_number(text: str) -> int:
-    """An argparse type: a UDP port, 1 to 65535."""
+def _integer_in(text: str, low: int, high: int) -> int:
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r}: allowed: 1 to 65535")
+    if not low <= v <= high:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: {low} to {high}")
     return v
+
+
+def port_number(text: str) -> int:
+    """An argparse type: a UDP port, 1 to 65535."""
+    return _integer_in(text, 1, 65535)
 
 
 def cpu_number(text: str) -> int:
     """An argparse type: a CPU number, 0 to :data:`MAX_CPU`."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= v <= MAX_CPU:
-        raise argparse.ArgumentTypeError(f"{text!r}: allowed: 0 to {MAX_CPU}")
-    return v
+    return _integer_in(text, 0, MAX_CPU)

@@ -86,7 +86,8 @@ class FaultReport:
 
 @dataclass(frozen=True)
 class SupervisorLimits:
-    """Thresholds of the supervisor.
+    """Thresholds of the supervisor (the cell file's ``[supervisor]``, :meth:`from_cell`, plus
+    the preflight's own).
 
     Attributes:
         tracking_error: Max |measured - commanded| per joint [rad].
@@ -102,14 +103,15 @@ class SupervisorLimits:
             (``None``: only past the limit; the preflight sets it).
     """
 
-    tracking_error: float = float(np.deg2rad(1.0))
-    measured_fixture_violation: float = 1e-4
-    measured_corridor: float = 2.5e-4
-    measured_tilt: float = float(np.deg2rad(0.5))
-    target_distance: float = 1e-3
-    target_ticks: int = 50
-    stall_ticks: int = 200
-    late_ticks: int = 10
+    # The defaults are the cell file's (GuardSpec), in one place.
+    tracking_error: float = GuardSpec.tracking_error
+    measured_fixture_violation: float = GuardSpec.measured_violation
+    measured_corridor: float = GuardSpec.measured_corridor
+    measured_tilt: float = GuardSpec.measured_tilt
+    target_distance: float = GuardSpec.target_distance
+    target_ticks: int = GuardSpec.target_ticks
+    stall_ticks: int = GuardSpec.stall_ticks
+    late_ticks: int = GuardSpec.late_ticks
     joint_contact: float | None = None
 
     @classmethod

@@ -118,6 +118,11 @@ class BoneKeepOut(Fixture):
         n_above = self.above.rows
         self._mode_rows = (slice(0, n_above), slice(n_above, self.rows))
         self._inert = (self._mode_rows[1], self._mode_rows[0])  # rows inert in each mode
+        # Each mode's rows on their own: only the chosen mode's gradient is computed.
+        self._mode_sets = (
+            CompiledPointFixtures([self.above]),
+            CompiledPointFixtures([self.kerf, self.upper]),
+        )
         self._origin = self.above.plan_frame[:3, 3].copy()
         self._normal = self.above.plan_frame[:3, 2].copy()
         self._clearance = float(clearance)
@@ -155,12 +160,15 @@ class BoneKeepOut(Fixture):
             self.mode = self.ABOVE if above >= slot else self.SLOT
 
     def margins(self, state: BladeState) -> np.ndarray:
-        out = self._rows.margins(state, np.empty(self.rows))
+        out = np.empty(self.rows)
+        rows = self._mode_rows[self.mode]
+        self._mode_sets[self.mode].margins(state, out[rows])
         out[self._inert[self.mode]] = INERT_MARGIN
         return out
 
     def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
-        self._rows.evaluate(state, margins, gradient)
+        rows = self._mode_rows[self.mode]
+        self._mode_sets[self.mode].evaluate(state, margins[rows], gradient[rows])
         inert = self._inert[self.mode]
         margins[inert] = INERT_MARGIN
         gradient[inert] = 0.0
