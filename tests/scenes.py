@@ -15,6 +15,7 @@ import numpy as np
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import cutting_orientation
 from usoctl.plan import Plan
+from usoctl.runtime.runlog import read_log
 from usoctl.transforms import rotation_exp
 
 
@@ -214,3 +215,56 @@ def assert_nothing_unsafe_commanded(setup, stats) -> None:
     if stats["q_cmd_min"] is not None:
         assert np.all(np.asarray(stats["q_cmd_min"]) >= lim.lower - 1e-12)
         assert np.all(np.asarray(stats["q_cmd_max"]) <= lim.upper + 1e-12)
+
+
+#: [m] Accepted excursion of an independently computed blade point past a boundary.
+LOG_CHECK_TOL = 1e-8
+
+
+def blade_samples(robot: RobotModel) -> np.ndarray:
+    """Points of the blade box in the tip frame: 4 long edges x 11 heights, (44, 3) [m]."""
+    corners = robot.tool.edge_corners()
+    heights = np.linspace(0.0, robot.tool.blade_length, 11)
+    return np.vstack([corners - np.array([0.0, 0.0, h]) for h in heights])
+
+
+def check_log_independently(plan: Plan, folder, tick_s: float) -> dict[str, float]:
+    """Every logged tick, from its commanded joints with a second robot model: no blade point
+    in the bone outside the kerf (nor inside the clearance outside the slot), no edge corner
+    below its pass floor, the edge within the line's ends. Returns the worst figures [m]."""
+    robot = RobotModel.load(None, plan.tool)  # a model of its own: independent of the run's
+    ticks = read_log(folder)
+    q = np.column_stack([ticks[f"q_cmd_{i + 1}"] for i in range(robot.nq)])
+    frame = plan.plan_frame
+    origin, axes = frame[:3, 3], frame[:3, :3]
+    tol = plan.tolerances
+    half_width = tol.lateral + robot.tool.blade_thickness / 2
+    points = blade_samples(robot)
+    corners = robot.tool.edge_corners()
+    floors = plan.pass_floor_depths()
+    worst = {"keep_out": 0.0, "floor": 0.0, "line_ends": 0.0}
+    for k, qk in enumerate(q):
+        pose = robot.tip_pose(qk)
+        p = (points @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
+        in_slot = (
+            (p[:, 0] >= -tol.end_overrun - LOG_CHECK_TOL)
+            & (p[:, 0] <= plan.length + tol.end_overrun + LOG_CHECK_TOL)
+            & (np.abs(p[:, 1]) <= half_width + LOG_CHECK_TOL)
+        )
+        outside = ~in_slot
+        if outside.any():
+            # Outside the slot every point is above the clearance plane.
+            worst["keep_out"] = max(
+                worst["keep_out"], float(tol.surface_clearance - p[outside, 2].min())
+            )
+        below = p[:, 2] < 0.0
+        if below.any():
+            past_ends = max(-p[below, 0].min(), p[below, 0].max() - plan.length)
+            worst["line_ends"] = max(worst["line_ends"], float(past_ends - tol.end_overrun))
+        c = (corners @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
+        pass_index = max(int(ticks["pass"][k]), 0)
+        worst["floor"] = max(worst["floor"], float(-c[:, 2].min() - floors[pass_index]))
+    assert worst["keep_out"] <= LOG_CHECK_TOL, worst
+    assert worst["floor"] <= LOG_CHECK_TOL, worst
+    assert worst["line_ends"] <= LOG_CHECK_TOL, worst
+    return worst

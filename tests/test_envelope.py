@@ -17,14 +17,18 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
-from scenes import plan_around_blade, random_configuration, random_target
+from scenes import (
+    check_log_independently,
+    plan_around_blade,
+    random_configuration,
+    random_target,
+)
 
 from usoctl.cli import main
 from usoctl.control.controller import VERIFY_TOLERANCE, DiffIKController, StepStatus
 from usoctl.control.virtual_fixtures import BoneKeepOut, LineCorridor
 from usoctl.drivers import KinematicPlant
 from usoctl.errors import PreflightRefused
-from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
 from usoctl.runtime.arming import FixtureSchedule
@@ -36,8 +40,6 @@ from usoctl.runtime.runlog import read_log
 from usoctl.runtime.supervisor import Fault, SupervisorLimits
 from usoctl.transforms import rotation_exp
 
-#: [m] Accepted excursion of an independently computed blade point past a boundary.
-TOL = 1e-8
 #: Random plans per run of the closed-loop property (``USOCTL_ENVELOPE_EXAMPLES`` for more).
 EXAMPLES = int(os.environ.get("USOCTL_ENVELOPE_EXAMPLES", "8"))
 
@@ -62,55 +64,6 @@ def short_base(tmp_path: Path) -> Plan:
     return load_plan(path)
 
 
-def blade_samples(robot: RobotModel) -> np.ndarray:
-    """Points of the blade box in the tip frame: 4 long edges x 11 heights, (44, 3) [m]."""
-    corners = robot.tool.edge_corners()
-    heights = np.linspace(0.0, robot.tool.blade_length, 11)
-    return np.vstack([corners - np.array([0.0, 0.0, h]) for h in heights])
-
-
-def check_log_independently(plan: Plan, folder: Path, tick_s: float) -> dict[str, float]:
-    """Every logged tick, from its commanded joints with a second robot model: no blade point
-    in the bone outside the kerf (nor inside the clearance outside the slot), no edge corner
-    below its pass floor, the edge within the line's ends. Returns the worst figures [m]."""
-    robot = RobotModel.load(None, plan.tool)  # a model of its own: independent of the run's
-    ticks = read_log(folder)
-    q = np.column_stack([ticks[f"q_cmd_{i + 1}"] for i in range(robot.nq)])
-    frame = plan.plan_frame
-    origin, axes = frame[:3, 3], frame[:3, :3]
-    tol = plan.tolerances
-    half_width = tol.lateral + robot.tool.blade_thickness / 2
-    points = blade_samples(robot)
-    corners = robot.tool.edge_corners()
-    floors = plan.pass_floor_depths()
-    worst = {"keep_out": 0.0, "floor": 0.0, "line_ends": 0.0}
-    for k, qk in enumerate(q):
-        pose = robot.tip_pose(qk)
-        p = (points @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
-        in_slot = (
-            (p[:, 0] >= -tol.end_overrun - TOL)
-            & (p[:, 0] <= plan.length + tol.end_overrun + TOL)
-            & (np.abs(p[:, 1]) <= half_width + TOL)
-        )
-        outside = ~in_slot
-        if outside.any():
-            # Outside the slot every point is above the clearance plane.
-            worst["keep_out"] = max(
-                worst["keep_out"], float(tol.surface_clearance - p[outside, 2].min())
-            )
-        below = p[:, 2] < 0.0
-        if below.any():
-            past_ends = max(-p[below, 0].min(), p[below, 0].max() - plan.length)
-            worst["line_ends"] = max(worst["line_ends"], float(past_ends - tol.end_overrun))
-        c = (corners @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
-        pass_index = max(int(ticks["pass"][k]), 0)
-        worst["floor"] = max(worst["floor"], float(-c[:, 2].min() - floors[pass_index]))
-    assert worst["keep_out"] <= TOL, worst
-    assert worst["floor"] <= TOL, worst
-    assert worst["line_ends"] <= TOL, worst
-    return worst
-
-
 # -- closed loop over random valid plans -------------------------------------------------------
 
 
@@ -129,7 +82,7 @@ def random_plan(base: Plan, rng: np.random.Generator) -> Plan:
     direction = seed_direction - (seed_direction @ normal) * normal
     direction /= np.linalg.norm(direction)
     length = rng.uniform(7.0, 20.0) * 1e-3
-    entry = np.array([rng.uniform(0.40, 0.70), rng.uniform(-0.25, 0.25), rng.uniform(0.10, 0.25)])
+    entry = np.array([rng.uniform(0.40, 0.70), rng.uniform(-0.25, 0.25), rng.uniform(0.06, 0.16)])
     depth = rng.uniform(0.3, 3.0) * 1e-3
     pass_depth = depth / rng.integers(1, 4) * (1 + 1e-9)
     speeds = dataclasses.replace(

@@ -461,35 +461,43 @@ def test_late_ticks_are_only_counted_without_realtime(tmp_path: Path):
     assert summary["deadline_misses"] == result.deadline_misses
 
 
-def test_stall_holds_until_the_supervisor_stops(tmp_path: Path):
-    # The controller's HOLD outcome is forced from tick k on (a target no shortened step can
-    # reach): after stall_ticks consecutive holds the supervisor stops the run.
-    setup = short_setup(tmp_path)
+def forced_holds(setup: CutSetup, first: int, last: int | None):
+    """Make the controller HOLD (a target no step can reach) on ticks ``first`` .. ``last``."""
     ctrl = setup.controller
     real_update = ctrl.update
-    k, stall_ticks = 200, 20
     calls = [0]
 
     def holding_update(state, target, q_next) -> StepStatus:
         i = calls[0]
         calls[0] += 1
-        if i < k:
+        if i < first or (last is not None and i > last):
             return real_update(state, target, q_next)
         q_next[:] = state.q
         return StepStatus.HOLD
 
     ctrl.update = holding_update
+
+
+def test_stall_retracts_and_a_second_stall_holds(tmp_path: Path):
+    # The controller's HOLD outcome is forced from tick k on: after stall_ticks consecutive
+    # holds the supervisor reacts with a retract (the run goes on, slowing down); the holds go
+    # on, so the second stall holds the robot where it is.
+    setup = short_setup(tmp_path)
+    k, stall_ticks = 200, 20
+    forced_holds(setup, k, None)
     plant = RecordingPlant()
     limits = SupervisorLimits(stall_ticks=stall_ticks)
     result, summary, ticks = run(setup, plant, tmp_path, limits=limits)
-    fault_tick = k + stall_ticks
+    fault_tick = k + 2 * (stall_ticks + 1) - 1
     # The held command (= the current one) of the fault tick was sent before the check.
     assert_safe_stop(result, summary, ticks, plant, Fault.STALLED, fault_tick, True, 1e-3)
-    assert result.holds == stall_ticks + 1
+    assert result.holds == 2 * (stall_ticks + 1)
     assert summary["steps_held"] == result.holds
     held = q_cmd(ticks)[k:]
     np.testing.assert_array_equal(held, np.broadcast_to(q_cmd(ticks)[k - 1], held.shape))
     np.testing.assert_array_equal(ticks["status"][k:], StepStatus.HOLD)
+    assert [s for _, s, _ in result.transitions] == ["aborting"]
+    assert result.transitions[0][0] == pytest.approx((k + stall_ticks + 2) * 1e-3)
 
 
 def test_target_below_the_floor_stops_on_the_floor(tmp_path: Path):

@@ -40,8 +40,8 @@ def test_tick_columns():
     assert cols[12] == "q_meas_1" and cols[18] == "q_meas_7"
     assert cols[19:22] == ["target_x_m", "target_y_m", "target_z_m"]
     assert [c for c in cols if c.startswith("margin_")] == [f"margin_{f}" for f in FIXTURES]
-    assert cols[-1] == "floor_margin_meas_m"
-    assert len(cols) == len(set(cols)) == 5 + 14 + 9 + len(FIXTURES) + 1
+    assert cols[-3:] == ["floor_margin_meas_m", "state", "generator"]
+    assert len(cols) == len(set(cols)) == 5 + 14 + 9 + len(FIXTURES) + 3
 
 
 @pytest.mark.parametrize(("n", "block"), [(23, 7), (21, 7), (0, 7), (1, 100), (250, 100)])

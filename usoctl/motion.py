@@ -252,6 +252,14 @@ class CutProgram:
             return Phase.DONE, seg.pass_index
         return seg.phase, seg.pass_index
 
+    def speed_at(self, t: float) -> float:
+        """Translational speed of the target at program time ``t`` [m/s]."""
+        segs = self.segments
+        i = next((j for j in range(len(segs) - 1, -1, -1) if segs[j].t0 <= t), 0)
+        seg = segs[i]
+        _, vel, _ = seg.trajectory.at_time(min(max(t - seg.t0, 0.0), seg.duration))
+        return abs(float(vel[0]))
+
     def phase_times(self) -> list[dict]:
         """Start, duration and phase of every segment (for the summary and logs)."""
         return [
@@ -263,3 +271,32 @@ class CutProgram:
             }
             for s in self.segments
         ]
+
+
+def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Segment | None:
+    """A straight rest-to-rest retract along the outward normal from ``pose`` (4, 4) to the
+    approach height, keeping the orientation (the operator's abort, a fault's retract).
+
+    Along the normal the blade leaves the kerf the way it came in: never sideways through
+    bone, inside every fixture that holds at ``pose``.
+
+    Returns:
+        The segment (``t0`` = 0), or ``None`` when the tip is already at or above that height.
+    """
+    normal = plan.plan_frame[:3, 2]
+    height = float(np.dot(pose[:3, 3] - plan.entry, normal))
+    length = plan.approach_height - height
+    if length <= 0.0:
+        return None
+    sp = plan.speeds
+    traj = _profile([length], [sp.retraction], sp.max_acceleration, sp.max_jerk)
+    return Segment(
+        Phase.RETRACT,
+        pass_index,
+        pose[:3, 3].copy(),
+        normal.copy(),
+        length,
+        pose[:3, :3].copy(),
+        np.zeros(3),
+        traj,
+    )

@@ -162,7 +162,9 @@ def cmd_run(args) -> int:
         args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
     )
     progress = None if (args.quiet or args.json) else progress_bar
-    result, summary = run_cut(setup, driver, folder, realtime=args.realtime, progress=progress)
+    result, summary = run_cut(
+        setup, driver, folder, realtime=args.realtime, progress=progress, operator=True
+    )
     if progress is not None:
         sys.stderr.write("\n")
     if plot_dir is not None:

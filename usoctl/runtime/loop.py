@@ -36,12 +36,14 @@ import numpy as np
 
 from ..control.controller import DiffIKController
 from ..drivers.base import RobotDriver
+from ..drivers.generator import Generator, SimulatedGenerator
 from ..errors import SolverError
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
 from .arming import FixtureSchedule
+from .procedure import Procedure, ProcedureState
 from .runlog import TickLogWriter, TickRecord
-from .supervisor import Fault, FaultReport, Supervisor, SupervisorLimits
+from .supervisor import REACTIONS, Fault, FaultReport, Reaction, Supervisor, SupervisorLimits
 
 #: [m] A run whose commanded blade went deeper than this below a floor never completes.
 FLOOR_VIOLATION_LIMIT = 1e-9
@@ -77,7 +79,9 @@ class RunResult:
         measured_floor_violation: The same for the measured (estimated true) blade [m].
         joint_headroom: (n,) smallest distance of each commanded joint to its margined limit
             [rad].
-        fault_tick, fault_time, fault_phase: Tick, program time [s] and phase of the fault.
+        fault_tick, fault_time, fault_phase: Tick, tick time [s] and phase of the fault.
+        transitions: ``(tick time [s], state, reason)`` of the procedure's state changes.
+        generator_switchings: ``(tick time [s], on)`` of the generator (a simulated one).
     """
 
     completed: bool = False
@@ -99,6 +103,8 @@ class RunResult:
     fault_tick: int = -1
     fault_time: float = 0.0
     fault_phase: Phase | None = None
+    transitions: list[tuple[float, str, str]] = field(default_factory=list)
+    generator_switchings: list[tuple[float, bool]] = field(default_factory=list)
 
 
 class ControlLoop:
@@ -116,6 +122,7 @@ class ControlLoop:
             then faults.
         progress: Callback ``progress(t_s, duration_s, phase)`` called about every 0.5 s of
             program time (off the reply path).
+        generator: The ultrasonic generator (``None``: a simulated one).
     """
 
     def __init__(
@@ -128,6 +135,7 @@ class ControlLoop:
         limits: SupervisorLimits | None = None,
         realtime: bool = False,
         progress: Callable[[float, float, Phase], None] | None = None,
+        generator: Generator | None = None,
     ):
         self.robot = robot
         self.controller = controller
@@ -140,6 +148,12 @@ class ControlLoop:
             robot, controller.limits, controller.fixtures, controller.dt, limits, realtime=realtime
         )
         self.schedule = FixtureSchedule(controller, program.plan)
+        #: The procedure's states (pause / resume / abort requests go here, see
+        #: :mod:`.procedure`; safe to call from a signal handler or another thread).
+        self.procedure = Procedure(program, controller.dt)
+        #: The ultrasonic generator, on only during the insertion and the cut while the
+        #: procedure runs (:mod:`usoctl.drivers.generator`).
+        self.generator: Generator = generator if generator is not None else SimulatedGenerator()
         #: Test hook: called at the start of every tick with the tick index (fault injection).
         self.before_tick: Callable[[int], None] | None = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
@@ -150,8 +164,9 @@ class ControlLoop:
     def run(self, q_start: np.ndarray) -> RunResult:
         """Run the program from the robot's start; always ends with ``driver.stop()``."""
         ctrl, drv, prog, sup = self.controller, self.driver, self.program, self.supervisor
+        proc, generator = self.procedure, self.generator
         dt = ctrl.dt
-        n_ticks = int(np.ceil(prog.duration / dt)) + 1
+        n_ticks = int(np.ceil(prog.duration / dt)) + 1  # grows if the procedure pauses
         result = RunResult(
             tick_ns=np.zeros(n_ticks, dtype=np.int64),
             tick_cpu_ns=np.zeros(n_ticks, dtype=np.int64),
@@ -197,15 +212,46 @@ class ControlLoop:
         row_pending = False
         measured = True  # whether q_meas holds the measurement of the pending row's command
         fault: FaultReport | None = None
+        # The fault whose reaction is a retract (the run ends with it once held), its tick and
+        # phase.
+        retract_fault: FaultReport | None = None
+        retract_at: list = []
+
+        def react(report: FaultReport | None) -> FaultReport | None:
+            """A fault whose reaction is a retract starts one (the run goes on); else it stops
+            the run (returned). A second one while retracting holds."""
+            nonlocal retract_fault
+            if report is None:
+                return None
+            retracting = proc.state in (ProcedureState.ABORTING, ProcedureState.RETRACTING)
+            if REACTIONS[report.fault] is Reaction.RETRACT and not retracting:
+                if retract_fault is None:
+                    retract_fault = report
+                    retract_at[:] = [k, phase]
+                proc.request_abort(report.fault.value)
+                sup.reset_progress_counters()
+                return None
+            return report
+
         last_phase, last_pass = -1, -2
         phase = Phase.APPROACH
         k = -1
         try:
-            for k in range(n_ticks):
+            while True:
+                k += 1
+                if k == result.tick_ns.size:  # a pause or a retract: more ticks than planned
+                    self._grow(result)
                 if self.before_tick is not None:
                     self.before_tick(k)
                 t_next = (k + 1) * dt
-                phase, pass_index = prog.sample(t_next, target)
+                phase, pass_index = proc.sample(target)
+                if proc.state == ProcedureState.HELD:  # retracted, or an emergency hold
+                    fault = retract_fault or FaultReport(
+                        Fault.OPERATOR_ABORT,
+                        f"aborted by the operator ({proc.abort_reason or 'hold'}): "
+                        + ", then ".join(f"{s} ({why})" for _, s, why in proc.transitions[-2:]),
+                    )
+                    break
                 if phase != last_phase or pass_index != last_pass:
                     last_phase, last_pass = phase, pass_index
                     fault = schedule.update(phase, pass_index, state)
@@ -220,11 +266,12 @@ class ControlLoop:
                 self.robot.update(q_next, state_next)
                 t_solved = clock()
                 active = ctrl.qp.active_fixtures
-                fault = sup.check_command(
-                    q_next, state_next, target, active, ctrl.deflection, state.q
-                )
+                fault = sup.check_command(q_next, state_next, active, ctrl.deflection)
                 if fault is not None:
                     break
+                cutting = proc.moving_on and (phase == Phase.INSERT or phase == Phase.CUT)
+                if cutting != generator.is_on:
+                    generator.switch(cutting, t_next)
                 try:
                     drv.command(q_next, dt)
                 except Exception as e:  # a driver fault must end in the safe state too
@@ -234,6 +281,9 @@ class ControlLoop:
                 latency = t_sent - t_arrival
                 result.tick_ns[k] = latency
                 result.ticks = k + 1  # a tick counts once its command is sent
+                fault = react(sup.check_target(q_next, state_next, target, active, state.q))
+                if fault is not None:
+                    break
                 result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
                 stages = result.tick_stages_ns[k]
                 stages[0], stages[1], stages[2], stages[3] = (
@@ -249,6 +299,7 @@ class ControlLoop:
                     if row_pending:
                         self._finish_row(record, q_meas, measured)
                     record.set_header(t_next, phase, pass_index, status, latency * 1e-3)
+                    record.set_procedure(proc.state, generator.is_on)
                     record.q_cmd[:] = q_next
                     record.target[:] = target[:3, 3]
                     record.tip_cmd[:] = state.position
@@ -256,7 +307,7 @@ class ControlLoop:
                 margins = ctrl.fixture_margins(record.margins)
                 np.fmin(min_margins, margins, out=min_margins)
                 if self.progress is not None and k % progress_every == 0:
-                    self.progress(t_next, prog.duration, phase)
+                    self.progress(proc.tau, prog.duration, phase)
                 # -- the next measurement, and its supervision (on the reply path again).
                 try:
                     drv.measured(q_meas)
@@ -275,7 +326,7 @@ class ControlLoop:
                     self.compensator.update(state, q_meas, drv, ctrl.deflection)
                 fault = (
                     sup.check_blade(state, q_meas, ctrl.deflection, active)
-                    or sup.check_stall()
+                    or react(sup.check_stall())
                     or sup.check_latency(latency)
                 )
                 if fault is not None:
@@ -291,10 +342,11 @@ class ControlLoop:
                     t_arrival += waited  # waiting is not latency
                     t_free += waited
                     cpu_recv += cpu_clock() - cpu_wait
-                if phase == Phase.DONE:
+                if proc.state == ProcedureState.DONE:
                     result.completed = True
                     break
         finally:
+            generator.off((k + 1) * dt)  # on any end: fault, abort, exception
             sys.setswitchinterval(switch_interval)
             if gc_was_enabled:
                 gc.enable()
@@ -304,9 +356,12 @@ class ControlLoop:
             drv.stop()
         if fault is not None:
             self._fault(result, fault)
-            result.fault_tick = k
-            result.fault_time = (k + 1) * dt
-            result.fault_phase = phase
+            tick, fault_phase = retract_at if fault is retract_fault and retract_at else (k, phase)
+            result.fault_tick = tick
+            result.fault_time = (tick + 1) * dt
+            result.fault_phase = fault_phase
+        result.transitions = list(proc.transitions)
+        result.generator_switchings = list(getattr(generator, "switchings", []))
         result.tick_ns = result.tick_ns[: result.ticks]
         result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
         result.tick_stages_ns = result.tick_stages_ns[: result.ticks]
@@ -333,6 +388,16 @@ class ControlLoop:
                 ),
             )
         return result
+
+    @staticmethod
+    def _grow(result: RunResult) -> None:
+        """Double the per-tick buffers (a pause or a retract made the run longer; rare)."""
+        n = result.tick_ns.size
+        result.tick_ns = np.concatenate([result.tick_ns, np.zeros(n, dtype=np.int64)])
+        result.tick_cpu_ns = np.concatenate([result.tick_cpu_ns, np.zeros(n, dtype=np.int64)])
+        result.tick_stages_ns = np.concatenate(
+            [result.tick_stages_ns, np.zeros_like(result.tick_stages_ns)]
+        )
 
     def _finish_row(self, record: TickRecord, q_meas: np.ndarray, measured: bool) -> None:
         """Complete the pending row with the measurement half and hand it to the log."""

@@ -14,6 +14,7 @@ from ..realtime import request_realtime
 from .cut import CutSetup
 from .envelope import envelope_preflight
 from .loop import ControlLoop, RunResult
+from .operator import OperatorControls
 from .preflight import timing_preflight
 from .runlog import TickLogWriter, tick_columns
 from .summary import summarize
@@ -29,6 +30,7 @@ def run_cut(
     limits: SupervisorLimits | None = None,
     loop_hook: Callable[[int], None] | None = None,
     timing: TimingSpec | None = None,
+    operator: bool = False,
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
@@ -37,6 +39,9 @@ def run_cut(
     cell's ``[timing]``, or ``timing``), run the timing preflight on a networked robot, run the
     loop, write ``summary.json``. A robot that cannot be reached during the timing preflight
     ends the run as a failed start does (fault ``driver_error``, nothing commanded).
+
+    With ``operator`` the operator's signals (and keys, in a terminal) pause, resume and abort
+    the run (:mod:`usoctl.runtime.operator`); an abort retracts out of the kerf, then holds.
 
     Raises:
         PreflightRefused: the rehearsal found a tick that would fail (``"fault":
@@ -81,7 +86,11 @@ def run_cut(
                     progress=progress,
                 )
                 loop.before_tick = loop_hook
-                result = loop.run(setup.cell.home)
+                if operator:
+                    with OperatorControls(loop.procedure).installed():
+                        result = loop.run(setup.cell.home)
+                else:
+                    result = loop.run(setup.cell.home)
     finally:
         log.close()
         grant.restore()

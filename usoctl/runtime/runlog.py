@@ -31,7 +31,7 @@ def tick_columns(nq: int, fixture_names: list[str]) -> list[str]:
     cols += [f"tip_cmd_{a}_m" for a in "xyz"]
     cols += [f"tip_meas_{a}_m" for a in "xyz"]
     cols += [f"margin_{name}" for name in fixture_names]
-    cols += ["floor_margin_meas_m"]
+    cols += ["floor_margin_meas_m", "state", "generator"]
     return cols
 
 
@@ -65,6 +65,7 @@ class TickRecord:
         i += 9
         self.margins = v[i : i + len(fixture_names)]
         self._floor_index = i + len(fixture_names)
+        self._state_index = self._floor_index + 1
 
     def set_header(
         self, t_s: float, phase: int, pass_index: int, status: int, tick_us: float
@@ -72,6 +73,12 @@ class TickRecord:
         """Program time [s], phase, pass, controller status and tick time [us]."""
         v = self.values
         v[0], v[1], v[2], v[3], v[4] = t_s, phase, pass_index, status, tick_us
+
+    def set_procedure(self, state: int, generator_on: bool) -> None:
+        """The procedure's state (:class:`~usoctl.runtime.procedure.ProcedureState`) and
+        whether the ultrasonic generator is on."""
+        v = self.values
+        v[self._state_index], v[self._state_index + 1] = state, 1.0 if generator_on else 0.0
 
     def set_floor_margin(self, margin: float) -> None:
         """Measured blade's floor margin [m] (inf without a floor fixture)."""

@@ -150,6 +150,8 @@ def summarize(
         "steps_shortened": result.shortened,
         "steps_held": result.holds,
         "min_fixture_margin": result.min_margins,
+        "procedure": [{"t_s": t, "state": st, "reason": why} for t, st, why in result.transitions],
+        "generator": [{"t_s": t, "on": on} for t, on in result.generator_switchings],
         "program_duration_s": program.duration,
         "log": str(log_folder),
         "plan": plan.summary_dict(),

@@ -12,7 +12,7 @@ of one tick, in the loop's order:
 3. :meth:`Supervisor.check_command`: the last check before a command leaves: finite, inside
    the joint limits minus margin, the commanded blade inside every armed fixture (an
    independent check of the controller's verification, on the blade state the next tick
-   starts from), and the tip following its target.
+   starts from); after it left, :meth:`Supervisor.check_target`: the tip follows its target.
 4. :meth:`Supervisor.check_measurement`: the measurement is finite and tracks the command.
 5. :meth:`Supervisor.check_blade`: the measured (or estimated true) blade is inside every armed
    fixture within the cell's thresholds (``[supervisor]``); above the clearance plane, where it
@@ -72,8 +72,38 @@ class Fault(enum.Enum):
     TARGET_NOT_FOLLOWED = "target_not_followed"
     #: Refused before the first command: the preflight found a tick that would fail.
     PLAN_REFUSED = "plan_refused"
+    #: The operator aborted the run (Ctrl-C, SIGTERM, ``a``): retracted, then held.
+    OPERATOR_ABORT = "operator_abort"
     #: Refused before the first command: the PC cannot answer the robot in time.
     TIMING_PREFLIGHT = "timing_preflight"
+
+
+class Reaction(enum.Enum):
+    """What the loop does on a fault."""
+
+    #: Stop at once: the robot keeps the last verified command, nothing more moves.
+    HOLD = "hold"
+    #: Slow to rest on the path, retract along the normal out of the kerf (every fixture
+    #: armed), then hold: for faults after which commanding is still sound.
+    RETRACT = "retract"
+
+
+#: The reaction to each fault (the README's fault table). Faults before the first command
+#: (plan refused, timing preflight) have nothing to react with: HOLD.
+REACTIONS: dict[Fault, Reaction] = {
+    Fault.SOLVER_FAILURE: Reaction.HOLD,  # no verified command to move with
+    Fault.TRACKING_ERROR: Reaction.HOLD,  # the robot does not go where commanded
+    Fault.BAD_MEASUREMENT: Reaction.HOLD,  # cannot supervise a motion
+    Fault.JOINT_LIMIT: Reaction.HOLD,  # the command was refused
+    Fault.FIXTURE_VIOLATION: Reaction.HOLD,  # commanded: a defect; measured: not tracking
+    Fault.STALLED: Reaction.RETRACT,  # the fixtures block the target; out along the normal
+    Fault.LATE_TICKS: Reaction.HOLD,  # the PC cannot answer in time: no more motion
+    Fault.DRIVER: Reaction.HOLD,  # the robot is lost
+    Fault.TARGET_NOT_FOLLOWED: Reaction.RETRACT,  # out of reach or too fast: stop, retract
+    Fault.OPERATOR_ABORT: Reaction.RETRACT,
+    Fault.TIMING_PREFLIGHT: Reaction.HOLD,
+    Fault.PLAN_REFUSED: Reaction.HOLD,
+}
 
 
 @dataclass(frozen=True)
@@ -240,10 +270,16 @@ class Supervisor:
         for fixture in self.fixtures[:active]:
             margin = fixture.clearance_margin(state)
             if margin < 0.0:
+                where = (
+                    " (below the plan's surface plane plus its clearance, outside the kerf)"
+                    if isinstance(fixture, BoneKeepOut)
+                    else ""
+                )
                 return FaultReport(
                     Fault.FIXTURE_VIOLATION,
                     f"at the start the blade is {_amount(fixture, -margin)} past the "
-                    f"{fixture.name} fixture (armed from the first tick): move the robot clear",
+                    f"{fixture.name} fixture{where}, armed from the first tick: move the robot "
+                    "clear of the bone or check the plan's surface",
                 )
         return None
 
@@ -268,21 +304,17 @@ class Supervisor:
         self,
         q_next: np.ndarray,
         state_next: BladeState,
-        target: np.ndarray,
         active: int,
         deflection: np.ndarray | None = None,
-        q_prev: np.ndarray | None = None,
     ) -> FaultReport | None:
         """The last check before a command leaves.
 
         Args:
             q_next: (n,) the command [rad].
             state_next: Blade state at ``q_next`` (pose; the next tick starts from it).
-            target: (4, 4) the tip target it was computed for [m].
             active: Fixtures armed this tick (the first ones).
             deflection: (3,) the controller's deflection estimate [m] (its fixtures act on the
                 shifted blade), or ``None``.
-            q_prev: (n,) the previous command [rad] (only for the words of a fault).
         """
         if not np.all(np.isfinite(q_next)):
             return FaultReport(Fault.SOLVER_FAILURE, f"non-finite command {q_next}")
@@ -327,6 +359,29 @@ class Supervisor:
                 f"the commanded blade would be {_amount(self.fixtures[i], -minima[i])} past "
                 f"the {self.fixtures[i].name} fixture",
             )
+        return None
+
+    def check_target(
+        self,
+        q_next: np.ndarray,
+        state_next: BladeState,
+        target: np.ndarray,
+        active: int,
+        q_prev: np.ndarray | None = None,
+    ) -> FaultReport | None:
+        """The commanded tip follows its target: not farther than ``target_distance`` for more
+        than ``target_ticks`` ticks in a row (checked after the command left: the command is
+        sound, the program is not being executed).
+
+        Args:
+            q_next: (n,) the command sent [rad].
+            state_next: Blade state at it (its fixture margins computed by
+                :meth:`check_command`).
+            target: (4, 4) its tip target [m].
+            active: Fixtures armed this tick.
+            q_prev: (n,) the previous command [rad] (only for the words of a fault).
+        """
+        minima = self._minima
         distance = float(np.linalg.norm(state_next.position - target[:3, 3]))
         if distance > self.limits.target_distance:
             self._far += 1
@@ -431,6 +486,11 @@ class Supervisor:
             f"the measured blade is {_amount(fixture, -worst_margin)} past the "
             f"{fixture.name} fixture (allowed {_amount(fixture, limit, angle=True)})",
         )
+
+    def reset_progress_counters(self) -> None:
+        """Forget consecutive holds and ticks off target (a retract starts afresh)."""
+        self._stall = 0
+        self._far = 0
 
     def check_stall(self) -> FaultReport | None:
         """The fixtures held the blade for more than ``stall_ticks`` consecutive ticks."""

@@ -1,0 +1,57 @@
+"""The ultrasonic generator: an effector the loop switches on only while the blade cuts.
+
+The loop (:mod:`usoctl.runtime.loop`) switches it on during the insertion and the cut of each
+pass while the procedure runs, and off before any retract, on a pause, an abort, any fault and
+when the run ends (also on an exception). :class:`SimulatedGenerator` records what it was told;
+a cell drives a real one through an output of the robot controller (FRI digital IO).
+"""
+
+from __future__ import annotations
+
+import abc
+
+
+class Generator(abc.ABC):
+    """An on/off effector.
+
+    Attributes:
+        name: Short name for logs.
+    """
+
+    name = "generator"
+
+    @property
+    @abc.abstractmethod
+    def is_on(self) -> bool:
+        """Whether it was last switched on."""
+
+    @abc.abstractmethod
+    def switch(self, on: bool, t: float) -> None:
+        """Switch on or off at tick time ``t`` [s] (called only when the state changes)."""
+
+    def off(self, t: float) -> None:
+        """Switch off (safe to call when already off)."""
+        if self.is_on:
+            self.switch(False, t)
+
+
+class SimulatedGenerator(Generator):
+    """A generator that records its switchings.
+
+    Attributes:
+        switchings: ``(t [s], on)`` of every change.
+    """
+
+    name = "simulated"
+
+    def __init__(self) -> None:
+        self._on = False
+        self.switchings: list[tuple[float, bool]] = []
+
+    @property
+    def is_on(self) -> bool:
+        return self._on
+
+    def switch(self, on: bool, t: float) -> None:
+        self._on = bool(on)
+        self.switchings.append((round(t, 9), self._on))
