@@ -318,7 +318,6 @@ def refused(setup: CutSetup, tmp_path: Path, capsys, *words: str) -> None:
     ("entry_mm", "direction", "words"),
     [
         ((1500.0, 0.0, 150.0), (0.0, 1.0), ("entry 1.507 m", "out of reach")),
-        ((550.0, 50.0, 150.0), (1.0, 0.0), ("joint A7 reaches its limit", "into the approach")),
         ((350.0, -50.0, 150.0), (0.0, 1.0), ("joint A4 reaches its limit", "into the approach")),
     ],
 )
@@ -347,3 +346,38 @@ def test_unexecutable_plans_are_refused_with_the_reason(
     summary = json.loads((log / "summary.json").read_text())
     assert summary["ticks"] == 0 and summary["fault"] == "plan_refused"
     assert read_log(log)["t_s"].size == 0
+
+
+def test_a_plan_refused_one_way_is_cut_with_the_blade_turned(tmp_path):
+    # Along +x at y = 50 mm the wrist reaches A7's limit; turned 180 deg about its axis the
+    # blade cuts the same kerf with A7 on its other side: accepted, and the cut is clean.
+    base = short_base(tmp_path)
+    entry = np.array([0.55, 0.05, 0.15])
+    plan = dataclasses.replace(base, entry=entry, end=entry + np.array([0.012, 0.0, 0.0]))
+    setup = build_cut(plan, tick_s=4e-3)
+    first = envelope_preflight(setup)
+    assert not first["passed"] and "joint A7 reaches its limit" in first["refusal"]
+    plant = CountingPlant()
+    result, summary = run_cut(setup, plant, tmp_path / "log")
+    assert result.completed, result.fault_message
+    assert summary["blade_turned"] and summary["envelope"]["blade_turned"]
+    assert "turned 180 deg" in summary["envelope"]["note"]
+    check_log_independently(plan, tmp_path / "log", 4e-3)
+    assert summary["kerf_length_mm"] == pytest.approx(12.0, abs=3e-3)
+
+
+def test_every_fixture_is_symmetric_under_the_blade_turn(robot, default_plan):
+    # The turned blade (180 deg about the tip z axis) has the same margin in every fixture:
+    # the turn changes the wrist, not the cut.
+    turn = np.diag([-1.0, -1.0, 1.0])
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        q = random_configuration(robot, rng)
+        plan = plan_around_blade(default_plan, robot, q, rng)
+        state = robot.state(q)
+        turned = robot.state(q)
+        turned.rotation[:] = state.rotation @ turn
+        for fixture in fixtures_for_plan(plan, robot.tool):
+            assert fixture.clearance_margin(turned) == pytest.approx(
+                fixture.clearance_margin(state), abs=1e-12
+            ), fixture.name

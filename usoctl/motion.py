@@ -59,9 +59,18 @@ class Phase(enum.IntEnum):
     DONE = 5
 
 
-def cutting_orientation(plan_frame: np.ndarray) -> np.ndarray:
-    """Tip orientation for cutting: tip x along the line, tip z into the bone (3, 3)."""
+def cutting_orientation(plan_frame: np.ndarray, turned: bool = False) -> np.ndarray:
+    """Tip orientation for cutting: tip x along the line, tip z into the bone (3, 3).
+
+    Args:
+        plan_frame: (4, 4) plan frame.
+        turned: The blade turned 180 deg about its axis (tip x against the line): the same cut
+            (the blade box, its edge and every fixture are symmetric under that turn) with
+            the wrist on its other side, e.g. when the first way puts A7 at its limit.
+    """
     x, z = plan_frame[:3, 0], plan_frame[:3, 2]
+    if turned:
+        x = -x
     zb = -z
     yb = np.cross(zb, x)
     return np.column_stack([x, yb, zb])
@@ -141,6 +150,8 @@ class CutProgram:
         start_pose: (4, 4) tip pose the robot is at when the program starts [m].
         tool: The blade (its edge width and radius); ``None``: the plan's tool.
         angular_speed: Max rotation speed of the approach [rad/s].
+        blade_turned: Cut with the blade turned 180 deg about its axis
+            (:func:`cutting_orientation`).
 
     Raises:
         PlanningError: no tool to plan with, or ruckig cannot plan a segment.
@@ -152,6 +163,7 @@ class CutProgram:
         start_pose: np.ndarray,
         tool: ToolSpec | None = None,
         angular_speed: float = 0.25,
+        blade_turned: bool = False,
     ):
         tool = tool if tool is not None else plan.tool
         if tool is None:
@@ -161,7 +173,8 @@ class CutProgram:
         sp = plan.speeds
         a, j = sp.max_acceleration, sp.max_jerk
         entry, x_axis, normal = frame[:3, 3], frame[:3, 0], frame[:3, 2]
-        rot_cut = cutting_orientation(frame)
+        self.blade_turned = bool(blade_turned)
+        rot_cut = cutting_orientation(frame, self.blade_turned)
         half_edge = tool.blade_width / 2
         #: [m] Along the line, where the tip cuts from and to (the edge within the ends).
         self.tip_start = half_edge + EDGE_INSET

@@ -41,6 +41,10 @@ def format_envelope(report: dict) -> str:
     rows = [("envelope preflight", "passed" if report["passed"] else "REFUSED")]
     if not report["passed"]:
         rows.append(("refused", report["refusal"]))
+        if report.get("turned_refusal"):
+            rows.append(("blade turned 180 deg", f"refused too: {report['turned_refusal']}"))
+    elif report.get("blade_turned"):
+        rows.append(("blade", "turned 180 deg about its axis (the other way was refused)"))
     for name, margin in report.get("min_fixture_margin", {}).items():
         ((unit, value),) = margin.items()
         rows.append((f"min margin {name}", f"{value:.6g} {unit}"))
@@ -86,22 +90,28 @@ def format_report(report: dict) -> str:
 def cmd_check(args) -> int:
     from ..realtime import request_realtime
     from ..runtime.cut import make_driver
-    from ..runtime.envelope import envelope_preflight
+    from ..runtime.envelope import plan_envelope
     from ..runtime.preflight import timing_preflight
+    from .fri_tick import tick_from_robot
 
     setup = load_setup(args)  # plan, overrides and cell validated; the cut builds
-    envelope = envelope_preflight(setup)
+    driver = None
+    if args.robot == "fri":
+        driver = make_driver(
+            "fri", setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
+        )
+        setup = tick_from_robot(args, setup, driver)  # the rehearsal runs at the robot's tick
+    envelope = plan_envelope(setup)
     out: dict = {
         "plan": setup.plan.summary_dict(),
         "robot": args.robot,
         "passed": envelope["passed"],
         "envelope": envelope,
     }
-    if envelope["passed"] and args.robot == "fri":
+    if driver is not None and not envelope["passed"]:
+        driver.stop()
+    if driver is not None and envelope["passed"]:
         timing = setup.cell.timing
-        driver = make_driver(
-            "fri", setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
-        )
         grant = request_realtime(timing.rt_priority, timing.cpus)
         try:
             report = timing_preflight(setup, driver, timing)

@@ -92,6 +92,7 @@ def build_cut(
     backend: str | QPBackend = "daqp",
     robot: RobotModel | None = None,
     solver: str | None = None,
+    blade_turned: bool = False,
 ) -> CutSetup:
     """Build the robot model, fixtures, controller and motion program for ``plan``.
 
@@ -102,6 +103,8 @@ def build_cut(
         backend: A backend name (:data:`usoctl.control.backends.BACKENDS`) or object.
         robot: Kinematics to reuse (``None``: loaded from the cell with the plan's tool).
         solver: The qpsolvers solver for ``backend="qpsolvers"``.
+        blade_turned: Cut with the blade turned 180 deg about its axis
+            (:func:`usoctl.motion.cutting_orientation`).
     """
     cell = cell or load_cell()
     robot = robot or RobotModel.load(cell, plan.tool)
@@ -114,7 +117,7 @@ def build_cut(
         cell.home,
         backend=qp_backend,
     )
-    program = CutProgram(plan, robot.tip_pose(cell.home), robot.tool)
+    program = CutProgram(plan, robot.tip_pose(cell.home), robot.tool, blade_turned=blade_turned)
     return CutSetup(plan, cell, robot, controller, program)
 
 

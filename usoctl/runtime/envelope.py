@@ -92,7 +92,14 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
     program = setup.program
     if not refusal:
         ctrl = setup.controller
-        rehearsal = build_cut(setup.plan, setup.cell, ctrl.dt, ctrl.backend, robot=setup.robot)
+        rehearsal = build_cut(
+            setup.plan,
+            setup.cell,
+            ctrl.dt,
+            ctrl.backend,
+            robot=setup.robot,
+            blade_turned=setup.program.blade_turned,
+        )
         program = rehearsal.program
         base = limits if limits is not None else SupervisorLimits.from_cell(setup.cell)
         loop = ControlLoop(
@@ -124,6 +131,42 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
     elapsed = time.perf_counter() - t0
     report["preflight_s"] = elapsed
     report["cost_ratio"] = elapsed / program.duration if program.duration > 0 else None
+    return report
+
+
+def plan_envelope(setup: CutSetup, limits: SupervisorLimits | None = None) -> dict:
+    """The envelope preflight, trying the blade turned 180 deg about its axis when refused.
+
+    The turned blade cuts the same kerf (the blade and every fixture are symmetric under the
+    turn) with the wrist on its other side: a plan refused because A7 (or another joint)
+    reaches its limit may be accepted that way. When only the turned program is accepted,
+    ``setup.program`` is replaced by it (nothing has moved yet).
+
+    Returns:
+        The accepted rehearsal's report (or the first refusal's, with the turned one's refusal
+        under ``"turned_refusal"``), with ``"blade_turned"``.
+    """
+    report = envelope_preflight(setup, limits)
+    report["blade_turned"] = setup.program.blade_turned
+    if report["passed"] or report.get("ticks") is None:  # accepted, or out of reach
+        return report
+    turned = CutProgram(
+        setup.plan,
+        setup.robot.tip_pose(setup.cell.home),
+        setup.robot.tool,
+        blade_turned=not setup.program.blade_turned,
+    )
+    first = setup.program
+    setup.program = turned
+    second = envelope_preflight(setup, limits)
+    if second["passed"]:
+        second["blade_turned"] = turned.blade_turned
+        second["note"] = "cut with the blade turned 180 deg about its axis: " + report["refusal"]
+        second["preflight_s"] += report["preflight_s"]
+        return second
+    setup.program = first
+    report["turned_refusal"] = second["refusal"]
+    report["preflight_s"] += second["preflight_s"]
     return report
 
 

@@ -57,7 +57,10 @@ class TickRehearsal:
             backend=ctrl.backend,
         )
         self.program = CutProgram(
-            setup.plan, setup.robot.tip_pose(setup.cell.home), setup.robot.tool
+            setup.plan,
+            setup.robot.tip_pose(setup.cell.home),
+            setup.robot.tool,
+            blade_turned=setup.program.blade_turned,
         )
         self.schedule = FixtureSchedule(self.controller, setup.plan)
         self.home = np.asarray(setup.cell.home, dtype=float)

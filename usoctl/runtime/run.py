@@ -12,7 +12,7 @@ from ..model.cell import TimingSpec
 from ..motion import Phase
 from ..realtime import request_realtime
 from .cut import CutSetup
-from .envelope import envelope_preflight
+from .envelope import plan_envelope
 from .loop import ControlLoop, RunResult
 from .operator import OperatorControls
 from .preflight import timing_preflight
@@ -35,7 +35,8 @@ def run_cut(
     """Run the cut, write the log and summary, return the result and the summary dict.
 
     In order: rehearse the whole program on the kinematic model
-    (:func:`~usoctl.runtime.envelope.envelope_preflight`), ask for real-time scheduling (the
+    (:func:`~usoctl.runtime.envelope.plan_envelope`; with the blade turned 180 deg when only
+    that way is accepted), ask for real-time scheduling (the
     cell's ``[timing]``, or ``timing``), run the timing preflight on a networked robot, run the
     loop, write ``summary.json``. A robot that cannot be reached during the timing preflight
     ends the run as a failed start does (fault ``driver_error``, nothing commanded).
@@ -54,7 +55,7 @@ def run_cut(
     columns = tick_columns(setup.robot.nq, ctrl.fixture_names)
     meta = {"plan": setup.plan.summary_dict(), "tick_s": ctrl.dt, "robot": driver.name}
     log = TickLogWriter(log_folder, columns, meta=meta)
-    envelope = envelope_preflight(setup, limits)
+    envelope = plan_envelope(setup, limits)
     refused: PreflightRefused | None = None
     if not envelope["passed"]:
         refused = PreflightRefused(f"plan refused before motion: {envelope['refusal']}", envelope)
@@ -97,6 +98,7 @@ def run_cut(
     summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder, setup.robot)
     summary["realtime"] = grant.notes
     summary["envelope"] = envelope
+    summary["blade_turned"] = setup.program.blade_turned
     if preflight is not None:
         summary["preflight"] = preflight
     elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:
