@@ -2,9 +2,9 @@
 
 One tick ``k`` (program time :math:`t = (k + 1) dt`):
 
-1. sample the motion target for ``t``; the fixture schedule (:mod:`.arming`) arms the
-   procedure's fixtures at the first insertion and moves the pass floor (the bone keep-out is
-   armed from the first tick);
+1. sample the target (:mod:`.procedure`: the cut program, paused, resumed or aborted on
+   request); the fixture schedule (:mod:`.arming`) arms the procedure's fixtures at the first
+   insertion and moves the pass floor (the bone keep-out is armed from the first tick);
 2. the controller computes the next verified command from the current one
    (:meth:`~usoctl.control.controller.DiffIKController.update`);
 3. the blade state at the command is computed (kinematics + Jacobian: the next tick starts
@@ -18,9 +18,12 @@ One tick ``k`` (program time :math:`t = (k + 1) dt`):
    and the reply latency.
 
 The reply latency of a tick is the time from the measurement (5 of the previous tick) to the
-command leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Any
-fault ends the run in the defined safe state: the driver keeps the last verified command and
-nothing unverified is ever sent. Every tick whose command was sent is logged, also the one
+command leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Every
+fault ends in the defined state chosen for it (:data:`~.supervisor.REACTIONS`): *hold* (the run
+ends, the driver keeps the last verified command) or *retract* (the procedure slows to rest,
+retracts along the normal with every fixture armed, then holds). Nothing unverified is ever
+sent; the ultrasonic generator is on only during the insertion and the cut while the
+procedure runs, and off at any end. Every tick whose command was sent is logged, also the one
 that faulted (with NaN for a measurement that never came).
 """
 
