@@ -16,11 +16,15 @@ from usoctl.drivers.fri.messages import (
     CommandEncoder,
     CommandMessage,
     FriIdentifierError,
+    IoDirection,
+    IoType,
+    IoValue,
     MonitoringMessage,
     decode_command,
     decode_monitoring,
     encode_command,
     encode_monitoring,
+    encode_write_io,
 )
 from usoctl.drivers.fri.wire import (
     FriDecodeError,
@@ -296,8 +300,9 @@ def test_oversized_and_empty_are_rejected():
     [
         (b"\x22\x08\x08\x04", b"\x22\x08\x08\x07", "sessionState 7"),
         (b"\x08\x04\x10\x03", b"\x08\x04\x10\x09", "quality 9"),
-        (b"\x18\x05\x20\x01", b"\x18\x00\x20\x01", "sendPeriod 0"),
-        (b"\x18\x05\x20\x01", b"\x18\x05\x20\x00", "receiveMultiplier 0"),
+        (b"\x18\x05\x20\x01", b"\x18\x00\x20\x01", "sendPeriod 0 ms out of range 1..100"),
+        (b"\x18\x05\x20\x01", b"\x18\x65\x20\x01", "sendPeriod 101 ms"),
+        (b"\x18\x05\x20\x01", b"\x18\x05\x20\x65", "receiveMultiplier 101 out of range"),
         (b"\x12\x16\x08\x07", b"\x12\x16\x08\x06", "numberOfJoints 6"),
         (b"\x10\x00\x28\x02", b"\x10\x05\x28\x02", "safetyState 5"),
         (b"\x28\x02\x30\x02", b"\x28\x03\x30\x02", "driveState 3"),
@@ -311,6 +316,97 @@ def test_oversized_and_empty_are_rejected():
 def test_out_of_range_values_are_rejected(old, new, match):
     with pytest.raises(FriDecodeError, match=match):
         decode_monitoring(_mutate(golden_monitoring(), old, new))
+
+
+# -- every value the schema allows and no command depends on is accepted ----------------------
+
+
+def test_receive_multiplier_0_means_1():
+    data = _mutate(golden_monitoring(), b"\x18\x05\x20\x01", b"\x18\x05\x20\x00")
+    assert decode_monitoring(data).receive_multiplier == 1
+    absent = _mutate(golden_monitoring(), b"\x18\x05\x20\x01", b"\x18\x05")
+    absent = absent.replace(b"\x22\x08\x08\x04", b"\x22\x06\x08\x04", 1)
+    assert decode_monitoring(absent).receive_multiplier == 0  # absent: the client takes 1
+
+
+@pytest.mark.parametrize(("period", "multiplier"), [(1, 1), (100, 1), (5, 100), (10, 0)])
+def test_the_whole_range_of_send_period_and_receive_multiplier_is_accepted(period, multiplier):
+    m = full_monitoring("2.5")
+    m.send_period_ms, m.receive_multiplier = period, multiplier
+    d = decode_monitoring(encode_monitoring(m))
+    assert (d.send_period_ms, d.receive_multiplier) == (period, multiplier or 0)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -0.5, 2.0])
+def test_any_tracking_performance_is_accepted(value):
+    m = full_monitoring("2.5")
+    m.tracking_performance = value
+    d = decode_monitoring(encode_monitoring(m))
+    assert d.tracking_performance == value or (
+        math.isnan(value) and math.isnan(d.tracking_performance)
+    )
+
+
+@pytest.mark.parametrize("nanosec", [999_999_999, 1_000_000_000, 2**32 - 1])
+def test_any_timestamp_is_accepted(nanosec):
+    m = full_monitoring("2.5")
+    m.timestamp_sec, m.timestamp_nanosec = 2**32 - 1, nanosec
+    d = decode_monitoring(encode_monitoring(m))
+    assert (d.timestamp_sec, d.timestamp_nanosec) == (2**32 - 1, nanosec)
+
+
+# -- digital IO: monitorData.readIORequest, commandData.writeIORequest -------------------------
+
+IOS = [
+    IoValue("USGenerator.On", IoType.BOOLEAN, IoDirection.OUTPUT, 1),
+    IoValue("USGenerator.Ready", IoType.BOOLEAN, IoDirection.INPUT, 0),
+    IoValue("Cell.Mask", IoType.DIGITAL, IoDirection.OUTPUT, 2**64 - 1),
+    IoValue("Cell.Pressure", IoType.ANALOG, IoDirection.INPUT, None, -1.5),
+]
+
+
+def test_io_values_round_trip_in_monitoring_and_command():
+    m = full_monitoring("2.5")
+    m.io_values[:] = IOS
+    d = decode_monitoring(encode_monitoring(m))
+    assert d.io_values == IOS
+    assert decode_monitoring(encode_monitoring(full_monitoring("2.5"))).io_values == []
+    c = CommandMessage()
+    c.has_joint_position = True
+    c.joint_position[:] = Q
+    c.io_values[:] = IOS[:1]
+    data = encode_command(c)
+    assert CommandEncoder().joint_position(0, 0, Q, encode_write_io(IOS[:1])) == data
+    d = decode_command(data)
+    np.testing.assert_array_equal(d.joint_position, Q)
+    assert d.io_values == IOS[:1]
+    decode_command(CommandEncoder().joint_position(0, 0, Q), d)  # reset, not merged
+    assert d.io_values == []
+
+
+def test_golden_io_value():
+    # FriIOValue {name "A.B", type BOOLEAN 0, direction OUTPUT 1, digitalValue 1}
+    io = _ld(0x0A, b"A.B") + b"\x10\x00" + b"\x18\x01" + b"\x20\x01"
+    data = golden_command().replace(
+        _ld(0x12, _ld(0x0A, _jv(Q))), _ld(0x12, _ld(0x0A, _jv(Q)) + _ld(0x2A, io)), 1
+    )
+    d = decode_command(data)
+    assert d.io_values == [IoValue("A.B", IoType.BOOLEAN, IoDirection.OUTPUT, 1)]
+    assert encode_command(d) == data
+    # The optional type and direction default to BOOLEAN, INPUT; the name is required.
+    bare = data.replace(_ld(0x2A, io), _ld(0x2A, _ld(0x0A, b"A.B")), 1)
+    bare = bare.replace(bytes((0x12, 0x41 + len(io) + 2)), bytes((0x12, 0x41 + 7)), 1)
+    assert decode_command(bare).io_values == [IoValue("A.B")]
+    for bad, match in (
+        (io.replace(_ld(0x0A, b"A.B"), b""), "lacks its required name"),
+        (io.replace(b"\x10\x00", b"\x10\x03"), "writeIORequest.type 3"),
+        (io.replace(b"\x18\x01", b"\x18\x02"), "writeIORequest.direction 2"),
+    ):
+        msg = golden_command().replace(
+            _ld(0x12, _ld(0x0A, _jv(Q))), _ld(0x12, _ld(0x0A, _jv(Q)) + _ld(0x2A, bad)), 1
+        )
+        with pytest.raises(FriDecodeError, match=match):
+            decode_command(msg)
 
 
 def test_wrong_joint_count_and_missing_required_fields():
@@ -345,11 +441,18 @@ def test_version_mismatch_is_named():
 
 # -- fuzzing: only the typed error escapes ----------------------------------------------------
 
+
+def _with_io(m: MonitoringMessage) -> MonitoringMessage:
+    m.io_values[:] = IOS
+    return m
+
+
 VALID = [
     golden_monitoring(),
     golden_command(),
     encode_monitoring(full_monitoring("1.15"), "1.15"),
-    encode_monitoring(full_monitoring("2.5"), "2.5"),
+    encode_monitoring(_with_io(full_monitoring("2.5")), "2.5"),
+    CommandEncoder().joint_position(1, 2, Q, encode_write_io(IOS)),
 ]
 
 

@@ -7,12 +7,31 @@ not from KUKA's SDK. The decoders fill preallocated :class:`MonitoringMessage` /
 malformed and out-of-range messages with :class:`FriDecodeError` -- and never raise anything
 else, whatever the bytes. The per-cycle command path is :class:`CommandEncoder`: a preallocated
 body template into which the joint targets are packed.
+
+What the decoder accepts (a value the robot may legally send is accepted; a value that would
+make a command unsafe is refused, the field named):
+
+- values the client forms or checks its commands with are bounded: ``sessionState``,
+  ``quality``, ``safetyState``, ``driveState``, ``operationMode``, ``controlMode``,
+  ``clientCommandMode``, ``overlayType`` and the IO ``type`` / ``direction`` within their
+  enums; ``numberOfJoints`` the robot's; every joint array exactly ``numberOfJoints`` finite
+  values, positions within +-2 pi [rad], torques within +-1e4 [Nm]; ``sendPeriod`` 1..100 [ms]
+  and ``receiveMultiplier`` 1..100 (Sunrise's ranges: the velocity check of every command is
+  v_max times their product). ``receiveMultiplier`` 0 means 1, as in KUKA's client.
+- values no command depends on are accepted as the schema types them: the header counters,
+  ``timestamp`` (any uint32 ``sec`` / ``nanosec``), ``trackingPerformance`` (any double), IO
+  names (any bytes; invalid UTF-8 replaced), ``digitalValue`` (any uint64), ``analogValue`` (any
+  double), unknown fields (skipped, proto2).
+- structure: the required fields (header, connectionInfo's state and quality, an IO value's
+  name), a ``messageLength`` equal to the datagram's, no joint array given twice.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
+import re
 import struct
 
 import numpy as np
@@ -48,6 +67,10 @@ MAX_TORQUE = 1.0e4
 """Largest plausible |joint torque| [Nm]."""
 VERSIONS = ("1.15", "2.5")
 """FRI versions this codec speaks."""
+MAX_SEND_PERIOD_MS = 100
+"""Longest ``sendPeriod`` accepted [ms] (Sunrise's configuration allows 1 to 100 ms)."""
+MAX_RECEIVE_MULTIPLIER = 100
+"""Largest ``receiveMultiplier`` accepted."""
 
 
 class FriIdentifierError(FriDecodeError):
@@ -126,6 +149,68 @@ class OverlayType(enum.IntEnum):
     CARTESIAN = 2
 
 
+class IoType(enum.IntEnum):
+    """Type of an FRI IO value (``FriIOValue.type``)."""
+
+    BOOLEAN = 0
+    DIGITAL = 1
+    ANALOG = 2
+
+
+class IoDirection(enum.IntEnum):
+    """Direction of an FRI IO value (``FriIOValue.direction``)."""
+
+    INPUT = 0
+    OUTPUT = 1
+
+
+MAX_IO_VALUES = 10
+"""IO values one message may carry towards KUKA's client library (its fixed arrays)."""
+MAX_IO_NAME_BYTES = 63
+"""Longest IO name KUKA's client library holds [B] (``"IOGroupName.IOName"``)."""
+
+
+@dataclasses.dataclass(slots=True)
+class IoValue:
+    """One ``FriIOValue``: an IO of the robot controller configured for FRI.
+
+    Attributes:
+        name: Full name, ``"IOGroupName.IOName"``.
+        type: :class:`IoType` value.
+        direction: :class:`IoDirection` value.
+        digital: ``digitalValue`` (BOOLEAN: 0 or 1; DIGITAL: the integer), None if absent.
+        analog: ``analogValue`` (ANALOG), None if absent.
+    """
+
+    name: str
+    type: int = IoType.BOOLEAN
+    direction: int = IoDirection.INPUT
+    digital: int | None = None
+    analog: float | None = None
+
+
+_IO_NAME = re.compile(r"^[^\s.]+\.[^\s.]+$")
+
+
+def check_io_name(name: str, what: str = "IO name") -> str:
+    """Return ``name`` if it is a valid FRI IO name: ``"IOGroupName.IOName"``, at most
+    :data:`MAX_IO_NAME_BYTES` bytes of UTF-8, no white space.
+
+    Raises:
+        ConfigError: Naming ``what``, the name and what is allowed.
+    """
+    if not isinstance(name, str) or not _IO_NAME.match(name):
+        raise ConfigError(
+            f"{what} {name!r} not allowed; allowed: IOGroupName.IOName (one dot, no spaces)"
+        )
+    size = len(name.encode("utf-8"))
+    if size > MAX_IO_NAME_BYTES:
+        raise ConfigError(
+            f"{what} {name!r} is {size} bytes; allowed: at most {MAX_IO_NAME_BYTES} bytes"
+        )
+    return name
+
+
 def check_version(version: str) -> str:
     """Return ``version`` if this codec speaks it.
 
@@ -163,6 +248,7 @@ class MonitoringMessage:
         "has_robot_info",
         "has_timestamp",
         "identifier",
+        "io_values",
         "ipo_joint_position",
         "measured_joint_position",
         "measured_torque",
@@ -192,6 +278,7 @@ class MonitoringMessage:
         self.external_torque = np.zeros(n_joints)
         self.ipo_joint_position = np.zeros(n_joints)
         self.drive_states: list[int] = []
+        self.io_values: list[IoValue] = []  # monitorData.readIORequest
         self.clear()
 
     def clear(self) -> None:
@@ -221,6 +308,7 @@ class MonitoringMessage:
         self.client_command_mode: int = ClientCommandMode.NO_COMMAND_MODE
         self.overlay_type: int = OverlayType.NO_OVERLAY
         self.tracking_performance = math.nan
+        self.io_values.clear()
         self.message_length = -1
 
 
@@ -236,6 +324,7 @@ class CommandMessage:
         "has_joint_torque",
         "has_wrench",
         "identifier",
+        "io_values",
         "joint_position",
         "joint_torque",
         "message_length",
@@ -250,6 +339,7 @@ class CommandMessage:
         self.joint_position = np.zeros(n_joints)
         self.joint_torque = np.zeros(n_joints)
         self.wrench = np.zeros(6)
+        self.io_values: list[IoValue] = []  # commandData.writeIORequest
         self.clear()
 
     def clear(self) -> None:
@@ -260,6 +350,7 @@ class CommandMessage:
         self.has_joint_position = False
         self.has_joint_torque = False
         self.has_wrench = False
+        self.io_values.clear()
         self.message_length = -1
 
 
@@ -404,12 +495,44 @@ def _decode_timestamp(buf, pos: int, end: int, out: MonitoringMessage) -> None:
             v = as_uint32(v)
             if field == 1:
                 out.timestamp_sec = v
-            else:
-                if v >= 1_000_000_000:
-                    raise FriDecodeError(f"timestamp nanosec {v} out of range")
+            else:  # no command depends on it: any uint32 is taken as sent
                 out.timestamp_nanosec = v
         else:
             pos = skip_field(buf, pos, end, wt)
+
+
+def _decode_io_value(buf, pos: int, end: int, what: str) -> IoValue:
+    """One FriIOValue (``what``: readIORequest / writeIORequest)."""
+    io = IoValue("")
+    named = False
+    while pos < end:
+        field, wt, pos = _key(buf, pos, end)
+        if field == 1:
+            _expect(wt, LENGTH, f"{what}.name")
+            stop, pos = read_length(buf, pos, end)
+            io.name = bytes(buf[pos:stop]).decode("utf-8", errors="replace")
+            named = True
+            pos = stop
+        elif field in (2, 3, 4):
+            _expect(wt, VARINT, f"{what} field {field}")
+            v, pos = decode_varint(buf, pos, end)
+            if field == 2:
+                io.type = _enum(v, 2, f"{what}.type")
+            elif field == 3:
+                io.direction = _enum(v, 1, f"{what}.direction")
+            else:
+                io.digital = v  # uint64
+        elif field == 5:
+            _expect(wt, FIXED64, f"{what}.analogValue")
+            if pos + 8 > end:
+                raise FriDecodeError(f"{what}: truncated analogValue")
+            io.analog = struct.unpack_from("<d", buf, pos)[0]
+            pos += 8
+        else:
+            pos = skip_field(buf, pos, end, wt)
+    if not named:
+        raise FriDecodeError(f"{what} lacks its required name")
+    return io
 
 
 # monitorData field -> (attribute, presence flag, range bound, 1.x only)
@@ -446,6 +569,11 @@ def _decode_monitor_data(buf, pos: int, end: int, out: MonitoringMessage, v2: bo
             stop, pos = read_length(buf, pos, end)
             _decode_timestamp(buf, pos, stop, out)
             pos = stop
+        elif field == 8:
+            _expect(wt, LENGTH, "readIORequest")
+            stop, pos = read_length(buf, pos, end)
+            out.io_values.append(_decode_io_value(buf, pos, stop, "readIORequest"))
+            pos = stop
         elif field in (9, 10) and not v2:
             raise FriDecodeError(
                 f"monitorData field {field} exists in FRI 2.x only: the controller speaks 2.x, "
@@ -468,13 +596,19 @@ def _decode_connection_info(buf, pos: int, end: int, out: MonitoringMessage) -> 
                 out.quality = _enum(v, 3, "quality")
             elif field == 3:
                 v = as_uint32(v)
-                if not 1 <= v <= 100:
-                    raise FriDecodeError(f"sendPeriod {v} ms out of range 1..100")
+                if not 1 <= v <= MAX_SEND_PERIOD_MS:
+                    raise FriDecodeError(
+                        f"sendPeriod {v} ms out of range 1..{MAX_SEND_PERIOD_MS} ms (the step "
+                        "limit of every command is v_max x the cycle)"
+                    )
                 out.send_period_ms = v
             else:
-                v = as_uint32(v)
-                if not 1 <= v <= 100:
-                    raise FriDecodeError(f"receiveMultiplier {v} out of range 1..100")
+                v = as_uint32(v) or 1  # 0 means 1, as in KUKA's client
+                if v > MAX_RECEIVE_MULTIPLIER:
+                    raise FriDecodeError(
+                        f"receiveMultiplier {v} out of range 0..{MAX_RECEIVE_MULTIPLIER} (0 "
+                        "means 1; the step limit of every command is v_max x the cycle)"
+                    )
                 out.receive_multiplier = v
             seen |= 1 << field
         else:
@@ -508,10 +642,8 @@ def _decode_ipo(buf, pos: int, end: int, out: MonitoringMessage, v2: bool) -> No
             _expect(wt, FIXED64, "trackingPerformance")
             if pos + 8 > end:
                 raise FriDecodeError("truncated trackingPerformance")
-            v = struct.unpack_from("<d", buf, pos)[0]
-            if not math.isfinite(v):
-                raise FriDecodeError(f"trackingPerformance {v} not finite")
-            out.tracking_performance = v
+            # No command depends on it: any double is taken as sent (NaN reads as absent).
+            out.tracking_performance = struct.unpack_from("<d", buf, pos)[0]
             pos += 8
         elif field in (2, 3) and not v2:
             raise FriDecodeError(
@@ -643,6 +775,11 @@ def _decode_command_data(buf, pos: int, end: int, out: CommandMessage) -> None:
             out.wrench[:] = _repeated_doubles(buf, pos, stop, 6, "cartesianWrenchFeedForward")
             out.has_wrench = True
             pos = stop
+        elif field == 5:
+            _expect(wt, LENGTH, "writeIORequest")
+            stop, pos = read_length(buf, pos, end)
+            out.io_values.append(_decode_io_value(buf, pos, stop, "writeIORequest"))
+            pos = stop
         else:
             pos = skip_field(buf, pos, end, wt)
 
@@ -709,7 +846,30 @@ def encode_header(identifier: int, sequence: int, reflected: int) -> bytes:
 
 
 def _joint_values(field: int, values) -> bytes:
-    return field_bytes(field, repeated_doubles(1, values))
+    """A JointValues field: the doubles packed by one struct (the per-message hot path)."""
+    vals = values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
+    n = len(vals)
+    args: list = [0x09, 0.0] * n
+    args[1::2] = vals
+    return field_bytes(field, _jv_struct(n).pack(*args))
+
+
+def encode_io_value(field: int, io: IoValue) -> bytes:
+    """One FriIOValue as field ``field`` (monitorData.readIORequest 8, commandData.
+    writeIORequest 5)."""
+    body = field_bytes(1, io.name.encode("utf-8"))
+    body += field_varint(2, int(io.type)) + field_varint(3, int(io.direction))
+    if io.digital is not None:
+        body += field_varint(4, int(io.digital) & 0xFFFFFFFFFFFFFFFF)
+    if io.analog is not None:
+        body += field_double(5, float(io.analog))
+    return field_bytes(field, body)
+
+
+def encode_write_io(values) -> bytes:
+    """The ``commandData.writeIORequest`` fields of ``values`` (IoValue), for
+    :meth:`CommandEncoder.joint_position`."""
+    return b"".join(encode_io_value(5, io) for io in values)
 
 
 def _with_end(body: bytes, with_length: bool) -> bytes:
@@ -727,9 +887,10 @@ def _with_end(body: bytes, with_length: bool) -> bytes:
 def encode_monitoring(
     msg: MonitoringMessage, version: str = "2.5", with_length: bool = True
 ) -> bytes:
-    """Encode an FRIMonitoringMessage (the simulated controller's side; not per-cycle tuned).
+    """Encode an FRIMonitoringMessage (the simulated controller's side, once per cycle).
 
-    Only present fields (``has_*``) are written; ``commandedJointPosition`` only for 1.15.
+    Only present fields (``has_*``) are written; ``commandedJointPosition`` only for 1.15;
+    ``msg.io_values`` as ``monitorData.readIORequest``.
 
     Args:
         msg: The message.
@@ -752,6 +913,7 @@ def encode_monitoring(
             continue
         if getattr(msg, flag):
             md.append(_joint_values(field, getattr(msg, attr)))
+    md.extend(encode_io_value(8, io) for io in msg.io_values)
     if msg.has_timestamp:
         ts = field_varint(1, msg.timestamp_sec) + field_varint(2, msg.timestamp_nanosec)
         md.append(field_bytes(15, ts))
@@ -768,7 +930,7 @@ def encode_monitoring(
         ipo.append(_joint_values(1, msg.ipo_joint_position))
     ipo.append(field_varint(10, int(msg.client_command_mode)))
     ipo.append(field_varint(11, int(msg.overlay_type)))
-    if math.isfinite(msg.tracking_performance):
+    if not math.isnan(msg.tracking_performance):
         ipo.append(field_double(12, msg.tracking_performance))
     out.append(field_bytes(5, b"".join(ipo)))
     return _with_end(b"".join(out), with_length)
@@ -789,6 +951,7 @@ def encode_command(msg: CommandMessage, with_length: bool = False) -> bytes:
         cd.append(field_bytes(2, repeated_doubles(1, msg.wrench)))
     if msg.has_joint_torque:
         cd.append(_joint_values(3, msg.joint_torque))
+    cd.extend(encode_io_value(5, io) for io in msg.io_values)
     if cd:
         out.append(field_bytes(2, b"".join(cd)))
     return _with_end(b"".join(out), with_length)
@@ -798,7 +961,8 @@ class CommandEncoder:
     """Per-cycle FRICommandMessage encoder: a preallocated body template for the joint targets.
 
     The message is ``header`` (three varints, encoded per call) followed by the fixed-size
-    ``commandData { jointPosition { value x n } }`` template into which the doubles are packed.
+    ``commandData { jointPosition { value x n } }`` template into which the doubles are packed
+    (and, when given, the pre-encoded ``writeIORequest`` fields after it).
 
     Args:
         n_joints: Number of joints.
@@ -823,9 +987,18 @@ class CommandEncoder:
         h += field_varint(3, reflected & 0xFFFFFFFF)
         return b"\x0a" + bytes((len(h),)) + h
 
-    def joint_position(self, sequence: int, reflected: int, q) -> bytes:
-        """A command message with joint position targets ``q`` (n,) [rad] (not validated here)."""
+    def joint_position(self, sequence: int, reflected: int, q, io: bytes = b"") -> bytes:
+        """A command message with joint position targets ``q`` (n,) [rad] (not validated here).
+
+        Args:
+            sequence: Our sequence counter.
+            reflected: The sequence counter of the message answered.
+            q: Joint targets (n,) [rad].
+            io: Pre-encoded ``writeIORequest`` fields (:func:`encode_write_io`), or none.
+        """
         args = self._args
         args[1::2] = q
         self._jv.pack_into(self._body, 4, *args)
-        return self.header_only(sequence, reflected) + self._body
+        if not io:
+            return self.header_only(sequence, reflected) + self._body
+        return self.header_only(sequence, reflected) + field_bytes(2, bytes(self._body[2:]) + io)

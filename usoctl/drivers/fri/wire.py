@@ -86,9 +86,16 @@ def as_uint32(value: int) -> int:
     return value & 0xFFFFFFFF
 
 
+_KEYS: dict[int, bytes] = {}  # encoded keys, by tag (FRI uses a few dozen)
+
+
 def key(field: int, wire_type: int) -> bytes:
     """The encoded key (tag) of ``field`` with ``wire_type``."""
-    return encode_varint((field << 3) | wire_type)
+    tag = (field << 3) | wire_type
+    k = _KEYS.get(tag)
+    if k is None:
+        k = _KEYS[tag] = encode_varint(tag)
+    return k
 
 
 def field_varint(field: int, value: int) -> bytes:
