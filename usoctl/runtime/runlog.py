@@ -168,18 +168,55 @@ class TickLogWriter:
 
 
 def read_log(folder: str | Path) -> dict[str, np.ndarray]:
-    """Read a run's tick log into a dict column name -> (N,) array."""
+    """Read a run's tick log into a dict column name -> (N,) array.
+
+    A torn last row (a process killed mid-write) is left out; :func:`read_log_checked` also
+    says how many bytes it dropped.
+
+    Raises:
+        DataError: ``folder`` holds no readable tick log (naming the folder and the file).
+    """
+    return read_log_checked(folder)[0]
+
+
+def read_log_checked(folder: str | Path) -> tuple[dict[str, np.ndarray], int]:
+    """Read a run's tick log and report a torn tail.
+
+    A process killed with SIGKILL can leave ``ticks.bin`` with a partial last row (a size
+    that is not a multiple of the row width); those bytes are dropped.
+
+    Args:
+        folder: The run folder (``ticks.json`` and ``ticks.bin``).
+
+    Returns:
+        (dict column name -> (N,) array of the whole rows, bytes of a torn last row dropped:
+        0 for a whole file).
+
+    Raises:
+        DataError: a file is missing or unreadable, or ``ticks.json`` names no columns
+            (naming the folder and what is allowed).
+    """
     folder = Path(folder)
     try:
         header = json.loads((folder / "ticks.json").read_text())
         raw = (folder / "ticks.bin").read_bytes()
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise DataError(f"{folder}: not a usoctl run log: {e}") from e
-    columns = header["columns"]
+    columns = header.get("columns") if isinstance(header, dict) else None
+    if not (
+        isinstance(columns, list)
+        and columns
+        and all(isinstance(c, str) for c in columns)
+        and len(set(columns)) == len(columns)
+    ):
+        raise DataError(
+            f"{folder / 'ticks.json'}: not a usoctl run log header; allowed: a JSON object "
+            'whose "columns" is a non-empty list of distinct column names'
+        )
     width = len(columns) * 8
-    usable = len(raw) - len(raw) % width
-    rows = np.frombuffer(raw[:usable], dtype="<f8").reshape(-1, len(columns))
-    return {name: rows[:, i] for i, name in enumerate(columns)}
+    dropped = len(raw) % width
+    rows = np.frombuffer(raw[: len(raw) - dropped], dtype="<f8").reshape(-1, len(columns))
+    return {name: rows[:, i] for i, name in enumerate(columns)}, dropped
 
 
 def new_run_folder(root: str | Path = "runs") -> Path:
