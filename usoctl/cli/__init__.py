@@ -3,7 +3,8 @@ package.
 
 - ``run`` (:mod:`.run`): cut a planned osteotomy (simulated robot or FRI).
 - ``check`` (:mod:`.check`): the checks before a cut, without moving the robot.
-- ``analyze`` (:mod:`.analyze`): the paper's metrics of tracked trials.
+- ``analyze`` (:mod:`.analyze`): the paper's metrics of tracked trials (or of run logs).
+- ``replay`` (:mod:`.replay`): the summary, state timeline and metrics of a past run.
 - ``calibrate``, ``register`` (:mod:`.calibrate`): cell calibration.
 - ``sim-robot`` (:mod:`.sim_robot`): the simulated KUKA controller.
 
@@ -26,7 +27,7 @@ __all__ = ["EXIT_FAULT", "EXIT_OK", "EXIT_USAGE", "SUBCOMMANDS", "build_parser",
 
 #: The modules of the subcommands, in help order (imported when the parser is built, so that
 #: ``python -m usoctl.cli.sim_robot`` loads only what the simulated controller needs).
-SUBCOMMANDS = ("run", "check", "analyze", "calibrate", "sim_robot")
+SUBCOMMANDS = ("run", "check", "analyze", "replay", "calibrate", "sim_robot")
 
 
 def build_parser(subcommands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:

@@ -6,9 +6,12 @@ Usage::
                    [--target-depth MM] [--bin-mm MM] [--calibration FILE] [--tool NAME]
                    [--frame-rate HZ] [--group] [--json] [--plot DIR] [--tolerance-mm MM]
 
-Each FILE is a plain ``t,x,y,z`` CSV (base frame, [s], [mm]), an NDI Track/ToolBox CSV export or
-a PLUS sequence metafile (see :mod:`usoctl.analysis.track_files`); tracker-frame formats need
-``--calibration``. The metric definitions are in :mod:`usoctl.analysis.metrics`.
+Each FILE is a plain ``t,x,y,z`` CSV (base frame, [s], [mm]), an NDI Track/ToolBox CSV export,
+a PLUS sequence metafile (see :mod:`usoctl.analysis.track_files`) or a run folder of ``usoctl
+run`` (a folder holding ``ticks.json``: its measured tip track; a torn last row is dropped);
+tracker-frame formats need ``--calibration``. Without a plan on the command line, the plan of
+the first run folder among the FILEs is used. The metric definitions are in
+:mod:`usoctl.analysis.metrics`.
 
 Exit codes: 0 success, 2 bad input (a file, a value in it, an argument), reported as one line
 on stderr naming the file or flag and the value.
@@ -104,8 +107,12 @@ def register(subparsers) -> None:
             "trials: plain CSV t,x,y,z [s, mm, base frame], NDI Track/ToolBox CSV, PLUS .mha/.mhd."
         ),
     )
-    p.add_argument("files", nargs="+", metavar="FILE", help="tracked trial(s)")
-    plan = p.add_argument_group("plan (either --constraints or --start/--end/--normal)")
+    p.add_argument(
+        "files", nargs="+", metavar="FILE", help="tracked trial(s), or run folder(s) of usoctl run"
+    )
+    plan = p.add_argument_group(
+        "plan (either --constraints or --start/--end/--normal; default: a run folder's plan)"
+    )
     plan.add_argument("--constraints", metavar="FILE", help="constraint set (TOML) of the cut")
     plan.add_argument("--start", type=_point, metavar="X,Y,Z", help="line start, base [mm]")
     plan.add_argument("--end", type=_point, metavar="X,Y,Z", help="line end, base [mm]")
@@ -144,6 +151,19 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_analyze)
 
 
+def _plan_mm(plan, args, source: str) -> PlanMM:
+    """The :class:`PlanMM` of a :class:`~usoctl.plan.Plan`, with ``--target-depth`` and
+    ``--tolerance-mm`` applied."""
+    depth = args.target_depth if args.target_depth is not None else plan.target_depth * MM_PER_M
+    frame = np.array(plan.plan_frame, dtype=float)
+    frame[:3, 3] *= MM_PER_M
+    tol = args.tolerance_mm
+    if tol is None:
+        tol = plan.tolerances.lateral * MM_PER_M
+    floor = depth + plan.tolerances.floor_margin * MM_PER_M
+    return PlanMM(frame, plan.length * MM_PER_M, depth, tol, floor, source)
+
+
 def _plan_from_args(args) -> PlanMM:
     line_args = (args.start, args.end, args.normal)
     if args.constraints is not None:
@@ -151,15 +171,15 @@ def _plan_from_args(args) -> PlanMM:
             raise UsageError("give either --constraints or --start/--end/--normal, not both")
         from ..plan import load_plan
 
-        plan = load_plan(args.constraints)
-        depth = args.target_depth if args.target_depth is not None else plan.target_depth * MM_PER_M
-        frame = np.array(plan.plan_frame, dtype=float)
-        frame[:3, 3] *= MM_PER_M
-        tol = args.tolerance_mm
-        if tol is None:
-            tol = plan.tolerances.lateral * MM_PER_M
-        floor = depth + plan.tolerances.floor_margin * MM_PER_M
-        return PlanMM(frame, plan.length * MM_PER_M, depth, tol, floor, str(args.constraints))
+        return _plan_mm(load_plan(args.constraints), args, str(args.constraints))
+    if all(a is None for a in line_args):
+        from .replay import is_run_folder, plan_from_log_header, read_json_object
+
+        folder = next((Path(f) for f in args.files if is_run_folder(f)), None)
+        if folder is not None:
+            header = read_json_object(folder / "ticks.json", "a tick log header of usoctl run")
+            plan = plan_from_log_header(header, folder / "ticks.json")
+            return _plan_mm(plan, args, f"{folder / 'ticks.json'} (the run's plan)")
     if any(a is None for a in (*line_args, args.target_depth)):
         raise UsageError(
             "the plan is missing: give --constraints FILE, or all of --start X,Y,Z --end X,Y,Z "
@@ -178,9 +198,38 @@ def _calibration(args):
     return cal.tracker_in_base, cal.tip_in_marker_mm
 
 
+def read_run_log_track(folder: str | Path) -> Track:
+    """The measured tip track of a run folder of ``usoctl run`` (base frame, [mm]).
+
+    A torn last row (a killed run) is dropped and said in the track's ``source``.
+
+    Raises:
+        DataError: the folder holds no readable tick log or no measured tip columns.
+    """
+    from ..runtime.runlog import read_log_checked
+
+    ticks, dropped = read_log_checked(folder)
+    columns = ["t_s", *(f"tip_meas_{a}_m" for a in "xyz")]
+    missing = [c for c in columns if c not in ticks]
+    if missing:
+        raise DataError(
+            f"{Path(folder) / 'ticks.json'}: no column {', '.join(missing)}; allowed: the tick "
+            "log of usoctl run"
+        )
+    tip_mm = np.column_stack([ticks[c] for c in columns[1:]]) * MM_PER_M
+    source = f"{folder} (usoctl run log, {ticks['t_s'].size} ticks, measured tip"
+    source += f"; a torn last row ({dropped} bytes) was dropped)" if dropped else ")"
+    return Track(ticks["t_s"], "base", tip_mm, None, 0, source, "runlog")
+
+
 def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
+    from .replay import is_run_folder
+
     try:
-        track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
+        if is_run_folder(path):
+            track = read_run_log_track(path)
+        else:
+            track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
     except UnicodeDecodeError as e:  # a text reader of track_files met a non-UTF-8 byte
         raise DataError(
             f"{path}: not UTF-8 text: byte {e.object[e.start : e.start + 1]!r} is not valid "

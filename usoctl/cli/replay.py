@@ -1,0 +1,585 @@
+"""``usoctl replay``: the summary, the state timeline and the metrics of a past run.
+
+Usage::
+
+    usoctl replay LOG [--json] [--plot DIR]
+
+``LOG`` is a run folder written by ``usoctl run`` (:mod:`usoctl.runtime.runlog`):
+``ticks.json`` (the columns and the run's plan), ``ticks.bin`` (one float64 row per tick) and,
+when the run ended, ``summary.json``. Replay prints
+
+- the summary figures: from ``summary.json``; for a run killed before it could write one
+  (SIGKILL, power loss) the ones the log holds are recomputed from it (the tip track's metrics,
+  the commanded blade's floor violation from the logged ``margin_depth_floor``); the kerf cut
+  by the blade's edge needs the cell's kinematics and is left out (``None``);
+- the state timeline from the log's ``state``, ``phase`` and ``generator`` columns: every
+  change with its program time (with the reason ``summary.json`` gives for a state change),
+  the pauses, and how the run ended (completed, its fault, or killed);
+- the paper's metrics recomputed from the logged measured tip track
+  (:func:`usoctl.runtime.summary.trial_metrics`, with the plan rebuilt from ``ticks.json``).
+
+A killed run's log is readable up to its last flushed block; a torn last row (a size of
+``ticks.bin`` that is not a multiple of the row width) is dropped, and replay says so.
+
+Exit codes: 0 the run completed, 1 it was stopped (a fault or the operator) or killed (no
+``summary.json``), 2 ``LOG`` is not a run folder or holds a malformed file (one line on stderr
+naming the file and what is allowed).
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import DataError
+from ..plan import Plan, Speeds, Tolerances
+from .common import EXIT_FAULT, EXIT_OK, output_folder
+
+#: Columns replay needs in a tick log (``state`` and ``generator`` are used when present).
+REQUIRED_COLUMNS = ("t_s", "phase", "pass", "tip_meas_x_m", "tip_meas_y_m", "tip_meas_z_m")
+#: The column of the depth floor's margin [m] (the commanded blade; NaN while unarmed).
+FLOOR_MARGIN_COLUMN = "margin_depth_floor"
+#: The summary figures replay reports, in order.
+FIGURES = (
+    "completed",
+    "fault",
+    "fault_message",
+    "rmse_mm",
+    "depth_mm",
+    "length_mm",
+    "kerf_length_mm",
+    "edge_max_depth_mm",
+    "floor_violation_mm",
+    "ticks",
+    "duration_s",
+)
+_LOG_HELP = "a run folder written by usoctl run --log (ticks.json, ticks.bin)"
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """A past run read from its folder.
+
+    Attributes:
+        folder: The run folder.
+        ticks: Column name -> (N,) array of the whole rows of ``ticks.bin``.
+        dropped_bytes: Bytes of a torn last row that were dropped (0: the file was whole).
+        header: ``ticks.json`` (columns, ``plan``, ``tick_s``, ``robot``).
+        plan: The run's plan, rebuilt from the header's ``plan``.
+        summary: ``summary.json``, or ``None`` for a killed run.
+    """
+
+    folder: Path
+    ticks: dict[str, np.ndarray]
+    dropped_bytes: int
+    header: dict[str, Any]
+    plan: Plan
+    summary: dict[str, Any] | None
+
+    @property
+    def killed(self) -> bool:
+        """Whether the run ended without writing its summary."""
+        return self.summary is None
+
+    @property
+    def completed(self) -> bool:
+        """Whether the run completed (its summary says so)."""
+        return self.summary is not None and self.summary.get("completed") is True
+
+    @property
+    def last_t_s(self) -> float | None:
+        """Program time of the last whole row [s], or ``None`` for an empty log."""
+        t = self.ticks["t_s"]
+        return float(t[-1]) if t.size else None
+
+
+def register(subparsers) -> None:
+    """Add the ``replay`` subcommand to an ``argparse`` subparsers object."""
+    p = subparsers.add_parser(
+        "replay",
+        help="summary, state timeline and metrics of a past run (also a killed one)",
+        description="Read a run folder of usoctl run (also of a run killed with SIGKILL) and "
+        "print its summary figures, the timeline of its states, phases and generator "
+        "switchings, and the paper's metrics recomputed from the logged tip track.",
+    )
+    p.add_argument("log", metavar="LOG", help="run folder (usoctl run --log)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument(
+        "--plot", metavar="DIR", help="write the side/top view PNGs of usoctl run --plot to DIR"
+    )
+    p.set_defaults(func=cmd_replay)
+
+
+# -- reading the run folder -----------------------------------------------------------------
+
+
+def is_run_folder(path: str | Path) -> bool:
+    """Whether ``path`` is a folder holding a tick log header (``ticks.json``)."""
+    return Path(path).is_dir() and (Path(path) / "ticks.json").is_file()
+
+
+def read_json_object(path: Path, what: str) -> dict[str, Any]:
+    """A JSON file that must hold an object.
+
+    Raises:
+        DataError: the file is unreadable or not a JSON object (naming it and ``what`` is
+            allowed).
+    """
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DataError(f"{path}: unreadable: {e}; allowed: {what}") from e
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: not a JSON object; allowed: {what}")
+    return data
+
+
+def _json_float(v: Any) -> float | None:
+    if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+        return float(v)
+    return None
+
+
+def _number(table: dict[str, Any], key: str, where: str, positive: bool = False) -> float:
+    v = table.get(key)
+    x = _json_float(v)
+    if x is None or (positive and x <= 0):
+        raise DataError(
+            f"{where}: {key} = {v!r}; allowed: a finite number{' > 0' if positive else ''}"
+        )
+    return x
+
+
+def _vector(table: dict[str, Any], key: str, where: str) -> np.ndarray:
+    v = table.get(key)
+    if not (
+        isinstance(v, list)
+        and len(v) == 3
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+        and all(math.isfinite(x) for x in v)
+    ):
+        raise DataError(f"{where}: {key} = {v!r}; allowed: three finite numbers")
+    return np.array(v, dtype=float)
+
+
+def _table(table: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+    v = table.get(key)
+    if not isinstance(v, dict):
+        raise DataError(f"{where}: {key} = {v!r}; allowed: a table (JSON object)")
+    return v
+
+
+def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
+    """The plan of a run, rebuilt from its log header's ``plan`` (``Plan.summary_dict``).
+
+    Args:
+        header: ``ticks.json`` as a dict.
+        path: The header's file (for messages).
+
+    Returns:
+        The :class:`~usoctl.plan.Plan` in SI units (``tool`` is ``None``: only its name is
+        logged).
+
+    Raises:
+        DataError: the header holds no plan, or a value of it is missing or malformed (naming
+            the file, the key and what is allowed).
+    """
+    where = f"{path}: plan"
+    meta = header.get("plan")
+    if not isinstance(meta, dict):
+        raise DataError(
+            f"{path}: no plan in the header; allowed: the header of a run written by usoctl run"
+        )
+    entry, end = _vector(meta, "entry_mm", where) / 1e3, _vector(meta, "end_mm", where) / 1e3
+    normal = _vector(meta, "normal", where)
+    norm = float(np.linalg.norm(normal))
+    d = end - entry
+    along = d - (d @ normal) * normal / norm**2 if norm > 0 else d
+    if norm == 0.0 or float(np.linalg.norm(along)) <= 1e-9:
+        raise DataError(
+            f"{where}: entry_mm, end_mm and normal make no line; allowed: a line of non-zero "
+            "length across a non-zero normal"
+        )
+    sp, tol = _table(meta, "speeds", where), _table(meta, "tolerances", where)
+    speeds = Speeds(
+        *(
+            _number(sp, key, f"{where}.speeds", positive=True) / 1e3
+            for key in (
+                "approach_mm_s",
+                "insertion_mm_s",
+                "cutting_mm_s",
+                "retraction_mm_s",
+                "max_acceleration_mm_s2",
+                "max_jerk_mm_s3",
+            )
+        )
+    )
+    twhere = f"{where}.tolerances"
+    tolerances = Tolerances(
+        lateral=_number(tol, "lateral_mm", twhere, positive=True) / 1e3,
+        floor_margin=_number(tol, "floor_margin_mm", twhere) / 1e3,
+        orientation=math.radians(_number(tol, "orientation_deg", twhere, positive=True)),
+        **{
+            name: _number(tol, f"{name}_mm", twhere) / 1e3
+            for name in ("surface_clearance", "end_overrun")
+            if f"{name}_mm" in tol
+        },
+    )
+    return Plan(
+        name=str(meta.get("name", "")),
+        source=str(meta.get("source", "")),
+        entry=entry,
+        end=end,
+        normal=normal / norm,
+        target_depth=_number(meta, "target_depth_mm", where, positive=True) / 1e3,
+        pass_depth=_number(meta, "pass_depth_mm", where, positive=True) / 1e3,
+        approach_height=_number(meta, "approach_height_mm", where, positive=True) / 1e3,
+        speeds=speeds,
+        tolerances=tolerances,
+    )
+
+
+def read_run_folder(path: str | Path) -> RunFolder:
+    """Read a run folder: its tick log (a torn tail dropped), plan and summary.
+
+    Raises:
+        DataError: ``path`` is not a run folder, or a file of it is malformed (naming the
+            file and what is allowed).
+    """
+    from ..runtime.runlog import read_log_checked
+
+    folder = Path(path)
+    if not folder.is_dir():
+        what = "does not exist" if not folder.exists() else "is a file, not a folder"
+        raise DataError(f"{path}: {what}; allowed: {_LOG_HELP}")
+    for name in ("ticks.json", "ticks.bin"):
+        if not (folder / name).is_file():
+            raise DataError(f"{path}: not a run folder: no {name}; allowed: {_LOG_HELP}")
+    header = read_json_object(folder / "ticks.json", "a tick log header written by usoctl run")
+    ticks, dropped = read_log_checked(folder)
+    missing = [c for c in REQUIRED_COLUMNS if c not in ticks]
+    if missing:
+        raise DataError(
+            f"{folder / 'ticks.json'}: no column {', '.join(missing)}; allowed: the tick log "
+            "of usoctl run"
+        )
+    plan = plan_from_log_header(header, folder / "ticks.json")
+    summary = None
+    if (folder / "summary.json").exists():
+        summary = read_json_object(folder / "summary.json", "the summary written by usoctl run")
+    return RunFolder(folder, ticks, dropped, header, plan, summary)
+
+
+# -- what replay reports --------------------------------------------------------------------
+
+
+def _enum_name(kind: type[enum.IntEnum], value: float) -> str:
+    if math.isfinite(value) and value == int(value):
+        try:
+            return kind(int(value)).name.lower()
+        except ValueError:
+            pass
+    return f"unknown ({value:g})"
+
+
+def _changes(values: np.ndarray, initial: float | None = None) -> np.ndarray:
+    """Indices of the rows whose value differs from the row before (row 0 unless it equals
+    ``initial``); NaN equals NaN."""
+    if not values.size:
+        return np.zeros(0, dtype=int)
+    prev = np.concatenate([[np.nan if initial is None else initial], values[:-1]])
+    same = (values == prev) | (np.isnan(values) & np.isnan(prev))
+    if initial is None:
+        same[0] = False
+    return np.flatnonzero(~same)
+
+
+def killed_note(run: RunFolder) -> str:
+    """``"killed: no summary; log readable up to t = ... s[; a torn last row (N bytes) was
+    dropped]"``."""
+    t = run.last_t_s
+    text = "killed: no summary; " + (
+        f"log readable up to t = {t:.3f} s" if t is not None else "no tick in the log"
+    )
+    if run.dropped_bytes:
+        text += f"; a torn last row ({run.dropped_bytes} bytes) was dropped"
+    return text
+
+
+def _tick_s(run: RunFolder) -> float:
+    """The run's control period [s] (the header's ``tick_s``; 1 ms if it has none)."""
+    tick = _json_float(run.header.get("tick_s"))
+    return tick if tick is not None and tick > 0 else 1e-3
+
+
+def _transitions(run: RunFolder, tick: float) -> dict[tuple[str, int], tuple[float, str]]:
+    """``summary.json``'s ``procedure`` entries: (state, tick number) -> (time, reason)."""
+    out: dict[tuple[str, int], tuple[float, str]] = {}
+    for p in (run.summary or {}).get("procedure") or []:
+        t = _json_float(p.get("t_s")) if isinstance(p, dict) else None
+        if t is not None and isinstance(p.get("state"), str):
+            out.setdefault((p["state"], round(t / tick)), (t, str(p.get("reason", ""))))
+    return out
+
+
+def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
+    """The state timeline of a run, from its log's ``state``, ``phase`` and ``generator``.
+
+    Returns:
+        ``{"events": [...], "pauses": [...]}``. Events in time order, each ``{"t_s", "kind",
+        "value"}``: kind ``"state"`` (a :class:`~usoctl.runtime.procedure.ProcedureState`
+        name, with the ``"reason"`` from ``summary.json`` when it gives one; a change the log
+        holds no tick of, such as the HELD the loop ends on, from ``summary.json``),
+        ``"phase"`` (a :class:`~usoctl.motion.Phase` name, with the 1-based ``"pass"`` of a
+        pass's phases), ``"generator"`` (``"on"``/``"off"``) and, last, ``"end"``
+        (``"completed"``, the fault's name with its ``"reason"``, or ``"killed"``). Pauses:
+        ``{"start_s", "end_s", "duration_s"}`` from entering PAUSING (or PAUSED) to leaving
+        PAUSED (``end_s`` is ``None`` when the log ends paused).
+    """
+    from ..motion import Phase
+    from ..runtime.procedure import ProcedureState
+
+    ticks = run.ticks
+    t = ticks["t_s"]
+    events: list[tuple[float, int, dict[str, Any]]] = []  # (t, order, event)
+    for i in _changes(ticks["phase"]):
+        name = _enum_name(Phase, float(ticks["phase"][i]))
+        event: dict[str, Any] = {"t_s": float(t[i]), "kind": "phase", "value": name}
+        if name in ("insert", "cut", "retract") and ticks["pass"][i] >= 0:
+            event["pass"] = int(ticks["pass"][i]) + 1
+        events.append((float(t[i]), 1, event))
+    pauses: list[dict[str, Any]] = []
+    if "state" in ticks:
+        tick = _tick_s(run)
+        transitions = _transitions(run, tick)
+        changes = [
+            (float(t[i]), _enum_name(ProcedureState, float(ticks["state"][i])))
+            for i in _changes(ticks["state"])
+        ]
+        states: list[dict[str, Any]] = []
+        for t_i, name in changes:
+            event = {"t_s": t_i, "kind": "state", "value": name}
+            known = transitions.pop((name, round(t_i / tick)), None)
+            if known is not None:
+                event["reason"] = known[1]
+            states.append(event)
+        # A state the log holds no tick of (the last one: the loop ends as it is entered).
+        states += [
+            {"t_s": t_i, "kind": "state", "value": name, "reason": reason}
+            for (name, _), (t_i, reason) in transitions.items()
+        ]
+        states.sort(key=lambda e: e["t_s"])
+        paused = (ProcedureState.PAUSING.name.lower(), ProcedureState.PAUSED.name.lower())
+        for event in states:
+            events.append((event["t_s"], 0, event))
+            t_i, name = event["t_s"], event["value"]
+            if name in paused and (not pauses or pauses[-1]["end_s"] is not None):
+                pauses.append({"start_s": t_i, "end_s": None, "duration_s": None})
+            elif name not in paused and pauses and pauses[-1]["end_s"] is None:
+                pauses[-1]["end_s"] = t_i
+                pauses[-1]["duration_s"] = t_i - pauses[-1]["start_s"]
+    if "generator" in ticks:
+        for i in _changes(ticks["generator"], initial=0.0):
+            on = float(ticks["generator"][i]) == 1.0
+            event = {"t_s": float(t[i]), "kind": "generator", "value": "on" if on else "off"}
+            events.append((float(t[i]), 2, event))
+    events.sort(key=lambda e: (e[0], e[1]))
+    out = [e for _, _, e in events]
+    end_t = run.last_t_s
+    if out and (end_t is None or out[-1]["t_s"] > end_t):
+        end_t = out[-1]["t_s"]  # a last state change the loop ended on before logging it
+    if run.summary is None:
+        reason = "no summary.json: the process ended before the run did"
+        out.append({"t_s": end_t, "kind": "end", "value": "killed", "reason": reason})
+    elif run.completed:
+        out.append({"t_s": end_t, "kind": "end", "value": "completed"})
+    else:
+        fault = run.summary.get("fault")
+        out.append(
+            {
+                "t_s": end_t,
+                "kind": "end",
+                "value": str(fault) if fault is not None else "stopped",
+                "reason": str(run.summary.get("fault_message") or ""),
+            }
+        )
+    return {"events": out, "pauses": pauses}
+
+
+def summary_figures(run: RunFolder, metrics: dict[str, Any]) -> dict[str, Any]:
+    """The run's summary figures (:data:`FIGURES`), with ``"source"``: where they come from.
+
+    From ``summary.json`` when the run wrote one; for a killed run from the log: the tip
+    track's ``metrics``, the floor violation of the commanded blade from the logged depth
+    floor margin, no kerf figures (they need the cell's kinematics).
+    """
+    t = run.last_t_s
+    duration = t if t is not None else 0.0
+    if run.summary is not None:
+        s = run.summary
+        out = {k: s.get(k) for k in FIGURES if k != "duration_s"}
+        out["completed"] = run.completed
+        out["duration_s"] = duration
+        out["source"] = "summary.json"
+        return out
+    floor = run.ticks.get(FLOOR_MARGIN_COLUMN)
+    violation = None
+    if floor is not None:
+        armed = floor[np.isfinite(floor)]
+        violation = max(0.0, -float(armed.min())) * 1e3 if armed.size else 0.0
+    return {
+        "completed": False,
+        "fault": None,
+        "fault_message": None,
+        "rmse_mm": metrics.get("rmse_mm"),
+        "depth_mm": metrics.get("depth_mm"),
+        "length_mm": metrics.get("length_mm"),
+        "kerf_length_mm": None,
+        "edge_max_depth_mm": None,
+        "floor_violation_mm": violation,
+        "ticks": int(run.ticks["t_s"].size),
+        "duration_s": duration,
+        "source": "log (killed: no summary)",
+    }
+
+
+def notes(run: RunFolder) -> list[str]:
+    """What a reader of the replay must know about the log: killed, a torn row, lost rows."""
+    out = []
+    if run.killed:
+        out.append(killed_note(run))
+    elif run.dropped_bytes:
+        out.append(f"a torn last row ({run.dropped_bytes} bytes) was dropped")
+    if run.summary is not None:
+        expected = run.summary.get("ticks")
+        held = int(run.ticks["t_s"].size)
+        if isinstance(expected, int) and expected != held:
+            out.append(f"the log holds {held} of the summary's {expected} ticks")
+    return out
+
+
+def replay(path: str | Path) -> tuple[RunFolder, dict[str, Any]]:
+    """Everything ``usoctl replay`` reports of the run folder ``path``.
+
+    Returns:
+        (the :class:`RunFolder`, the report as a JSON-able dict with ``log``, ``status``
+        (``"completed"``, ``"stopped"`` or ``"killed"``), ``notes``, ``summary``,
+        ``timeline``, ``metrics`` and ``plan``).
+
+    Raises:
+        DataError: ``path`` is not a run folder or holds a malformed file.
+    """
+    from ..runtime.summary import trial_metrics
+
+    run = read_run_folder(path)
+    metrics = trial_metrics(run.plan, run.folder)[3].to_dict()
+    status = "killed" if run.killed else "completed" if run.completed else "stopped"
+    report = {
+        "log": str(run.folder),
+        "status": status,
+        "notes": notes(run),
+        "summary": summary_figures(run, metrics),
+        "timeline": timeline(run),
+        "metrics": metrics,
+        "plan": run.header["plan"],
+    }
+    return run, report
+
+
+# -- output ---------------------------------------------------------------------------------
+
+
+def _fmt(v: Any, fmt: str = "{:.4f}", unit: str = "") -> str:
+    x = _json_float(v)
+    return "n/a" if x is None else fmt.format(x) + unit
+
+
+def _event_line(e: dict[str, Any]) -> str:
+    t = "      end" if e["t_s"] is None else f"{e['t_s']:9.3f}"
+    text = f"{e['kind']} {e['value']}"
+    if "pass" in e:
+        text += f" (pass {e['pass']})"
+    if e.get("reason"):
+        text += f": {e['reason']}"
+    return f"  {t} s  {text}"
+
+
+def format_replay(report: dict[str, Any]) -> str:
+    """The replay as text: summary figures, timeline, pauses, metrics."""
+    s, plan = report["summary"], report["plan"]
+    if report["status"] == "completed":
+        status = "completed"
+    elif report["status"] == "killed":
+        status = "KILLED"
+    else:
+        status = f"STOPPED: {s['fault']}: {s['fault_message']}"
+    rows = [
+        ("run", report["log"]),
+        ("status", status),
+        *(("note", n) for n in report["notes"]),
+        ("plan", f"{plan.get('name', '')} ({plan.get('source', '')})"),
+        ("figures from", s["source"]),
+        ("trajectory RMSE", _fmt(s["rmse_mm"], unit=" mm")),
+        ("depth (mean of 1 mm bins)", _fmt(s["depth_mm"], unit=" mm")),
+        ("executed length", _fmt(s["length_mm"], "{:.2f}", " mm")),
+        ("kerf length (blade edge)", _fmt(s["kerf_length_mm"], "{:.2f}", " mm")),
+        ("edge max depth", _fmt(s["edge_max_depth_mm"], unit=" mm")),
+        ("floor violation", _fmt(s["floor_violation_mm"], unit=" mm")),
+        ("ticks", str(s["ticks"])),
+        ("duration", _fmt(s["duration_s"], "{:.3f}", " s")),
+    ]
+    width = max(len(k) for k, _ in rows)
+    lines = [f"{k:<{width}}  {v}" for k, v in rows]
+    lines += ["", "timeline (program time):"]
+    lines += [_event_line(e) for e in report["timeline"]["events"]]
+    pauses = report["timeline"]["pauses"]
+    if pauses:
+        lines += ["", "pauses:"]
+        for p in pauses:
+            end = "end of log" if p["end_s"] is None else f"{p['end_s']:.3f} s"
+            lines.append(
+                f"  {p['start_s']:.3f} s to {end}"
+                + ("" if p["duration_s"] is None else f" ({p['duration_s']:.3f} s)")
+            )
+    m = report["metrics"]
+    lines += [
+        "",
+        "metrics (recomputed from the logged tip track):",
+        f"  RMSE {_fmt(m['rmse_mm'])} mm, max lateral {_fmt(m['max_lateral_mm'])} mm, "
+        f"depth {_fmt(m['depth_mm'])} ± {_fmt(m['depth_std_mm'])} mm, "
+        f"max depth {_fmt(m['max_depth_mm'])} mm, overcut {_fmt(m['overcut_mm'])} mm",
+        f"  length {_fmt(m['length_mm'], '{:.2f}')} mm, time in bone "
+        f"{_fmt(m['time_s'], '{:.2f}')} s, {m['samples_in_bone']} of {m['samples']} samples "
+        f"in the bone, {m['empty_bins']} of {m['bins']} depth bins empty",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_replay(args) -> int:
+    """Run ``usoctl replay``; print the replay (text or JSON) to stdout.
+
+    Returns:
+        0 the run completed, 1 it was stopped or killed. Bad input raises a
+        :class:`~usoctl.errors.DataError` or :class:`~usoctl.errors.UsageError`, which
+        :func:`usoctl.cli.main` reports as one line (exit 2).
+    """
+    from .run import _plot  # the plots of usoctl run --plot (it needs only the plan)
+
+    plot_dir = output_folder("--plot", args.plot) if args.plot else None
+    run, report = replay(args.log)
+    if plot_dir is not None:
+        report["plots"] = [str(p) for p in _plot(run, run.folder, plot_dir)]
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_replay(report))
+        for p in report.get("plots", []):
+            print(f"wrote {p}", file=sys.stderr)
+    return EXIT_OK if run.completed else EXIT_FAULT
