@@ -231,3 +231,64 @@ def test_sigterm_mid_cut_retracts_and_exits_1(tmp_path):
     tip = np.column_stack([ticks[f"tip_cmd_{a}_m"] for a in "xyz"])
     assert (tip[-1] - plan.entry) @ plan.normal == pytest.approx(plan.approach_height, abs=1e-6)
     check_log_independently(plan, log, 1e-3)
+
+
+class OutputRecorder(KinematicPlant):
+    """A kinematic plant with a controller output (as FRI's), recording what was set."""
+
+    def __init__(self) -> None:
+        super().__init__(7)
+        self.outputs: list[tuple[int, bool]] = []
+        self.commands = 0
+
+    def command(self, q_cmd: np.ndarray, dt: float) -> None:
+        self.commands += 1
+        super().command(q_cmd, dt)
+
+    def set_digital_output(self, name: str, value: bool) -> None:
+        assert name == "Ultrasound.Enable"
+        self.outputs.append((self.commands, value))
+
+
+def test_the_cell_can_switch_the_generator_through_a_controller_output(tmp_path):
+    import dataclasses
+
+    from usoctl.drivers.generator import OutputGenerator
+    from usoctl.runtime.cut import make_generator
+    from usoctl.runtime.run import run_cut
+
+    setup = build_cut(short_plan(tmp_path))
+    setup.cell = dataclasses.replace(setup.cell, generator_output="Ultrasound.Enable")
+    plant = OutputRecorder()
+    assert isinstance(make_generator(setup.cell, plant), OutputGenerator)
+    assert not isinstance(make_generator(setup.cell, KinematicPlant()), OutputGenerator)
+    result, summary = run_cut(setup, plant, tmp_path / "log")
+    assert result.completed
+    ticks = read_log(tmp_path / "log")
+    insert = int(np.flatnonzero(ticks["phase"] == Phase.INSERT)[0])
+    retract = int(np.flatnonzero(ticks["phase"] == Phase.RETRACT)[0])
+    # Set with the first insertion command, cleared with the first retract command.
+    assert plant.outputs == [(insert, True), (retract, False)]
+    assert [g["on"] for g in summary["generator"]] == [True, False]
+
+
+def test_a_failing_generator_output_stops_the_run(tmp_path):
+    setup = build_cut(short_plan(tmp_path))
+
+    class Broken(OutputRecorder):
+        def set_digital_output(self, name: str, value: bool) -> None:
+            raise OSError("output lost")
+
+    from usoctl.drivers.generator import OutputGenerator
+
+    plant = Broken()
+    loop = ControlLoop(
+        setup.robot,
+        setup.controller,
+        plant,
+        setup.program,
+        generator=OutputGenerator(plant, "Ultrasound.Enable"),
+    )
+    result = loop.run(setup.cell.home)
+    assert result.fault == Fault.DRIVER and "output lost" in result.fault_message
+    assert not result.completed

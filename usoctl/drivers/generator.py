@@ -9,6 +9,7 @@ a cell drives a real one through an output of the robot controller (FRI digital 
 from __future__ import annotations
 
 import abc
+from typing import Protocol
 
 
 class Generator(abc.ABC):
@@ -53,5 +54,41 @@ class SimulatedGenerator(Generator):
         return self._on
 
     def switch(self, on: bool, t: float) -> None:
+        self._on = bool(on)
+        self.switchings.append((round(t, 9), self._on))
+
+
+class OutputDriver(Protocol):
+    """A driver that sets a controller output with its commands (FRI digital IO)."""
+
+    def set_digital_output(self, name: str, value: bool) -> None: ...
+
+
+class OutputGenerator(Generator):
+    """A generator switched by a boolean output of the robot controller (FRI digital IO).
+
+    The value goes out with the next joint command
+    (:meth:`usoctl.drivers.fri.FriDriver.set_digital_output`).
+
+    Args:
+        driver: The robot driver.
+        output: The output's name, ``"IOGroupName.IOName"`` (the cell file's
+            ``[generator] fri_output``).
+    """
+
+    name = "fri_output"
+
+    def __init__(self, driver: OutputDriver, output: str):
+        self.driver = driver
+        self.output = output
+        self._on = False
+        self.switchings: list[tuple[float, bool]] = []
+
+    @property
+    def is_on(self) -> bool:
+        return self._on
+
+    def switch(self, on: bool, t: float) -> None:
+        self.driver.set_digital_output(self.output, bool(on))
         self._on = bool(on)
         self.switchings.append((round(t, 9), self._on))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,6 +74,9 @@ class CellSpec:
         servo_damping_ratio: MuJoCo plant servo damping ratio [-].
         timing: FRI timing preflight and real-time scheduling (``[timing]``, optional).
         guards: Supervisor thresholds (``[supervisor]``, optional).
+        generator_output: The controller's boolean output that switches the ultrasonic
+            generator over FRI, ``"IOGroupName.IOName"`` (``[generator] fri_output``; ``""``:
+            a simulated generator).
         source: File the spec was read from.
     """
 
@@ -87,6 +91,7 @@ class CellSpec:
     timing: TimingSpec = field(default_factory=TimingSpec)
     source: str = ""
     guards: GuardSpec = field(default_factory=GuardSpec)
+    generator_output: str = ""
 
 
 def _resolve(base: Path, name: str) -> Path:
@@ -118,12 +123,32 @@ def load_cell(path: str | Path | None = None) -> CellSpec:
     mj.finish()
     timing = _timing(root.table("timing", required=False))
     guards = _guards(root.table("supervisor", required=False))
+    generator = root.table("generator", required=False)
+    generator_output = generator.string("fri_output", "")
+    if generator_output and not re.fullmatch(r"[A-Za-z_][\w]*\.[A-Za-z_][\w]*", generator_output):
+        raise generator.error(
+            "fri_output",
+            f"value {generator_output!r} not allowed; write 'IOGroupName.IOName' (letters, "
+            "digits, '_'), or '' for a simulated generator",
+        )
+    generator.finish()
     root.finish()
     for key, file in (("robot.urdf", urdf), ("robot.mjcf", mjcf), ("robot.tool", tool)):
         if not file.is_file():
             raise root.error(key, f"file {str(file)!r} does not exist")
     return CellSpec(
-        urdf, mjcf, tool, home, margin, vscale, bandwidth, damping, timing, str(path), guards
+        urdf,
+        mjcf,
+        tool,
+        home,
+        margin,
+        vscale,
+        bandwidth,
+        damping,
+        timing,
+        str(path),
+        guards,
+        generator_output,
     )
 
 

@@ -19,6 +19,7 @@ from ..control.virtual_fixtures import (
     LineCorridor,
 )
 from ..drivers.base import RobotDriver
+from ..drivers.generator import Generator, OutputGenerator, SimulatedGenerator
 from ..drivers.kinematic import KinematicPlant
 from ..errors import ConfigError
 from ..model.cell import CellSpec, load_cell
@@ -119,6 +120,13 @@ def build_cut(
     )
     program = CutProgram(plan, robot.tip_pose(cell.home), robot.tool, blade_turned=blade_turned)
     return CutSetup(plan, cell, robot, controller, program)
+
+
+def make_generator(cell: CellSpec, driver: RobotDriver) -> Generator:
+    """The ultrasonic generator: the cell's FRI output over FRI, else a simulated one."""
+    if cell.generator_output and hasattr(driver, "set_digital_output"):
+        return OutputGenerator(driver, cell.generator_output)
+    return SimulatedGenerator()
 
 
 def make_driver(

@@ -219,6 +219,7 @@ class ControlLoop:
         # phase.
         retract_fault: FaultReport | None = None
         retract_at: list = []
+        off_error = ""
 
         def react(report: FaultReport | None) -> FaultReport | None:
             """A fault whose reaction is a retract starts one (the run goes on); else it stops
@@ -274,7 +275,13 @@ class ControlLoop:
                     break
                 cutting = proc.moving_on and (phase == Phase.INSERT or phase == Phase.CUT)
                 if cutting != generator.is_on:
-                    generator.switch(cutting, t_next)
+                    try:
+                        generator.switch(cutting, t_next)
+                    except Exception as e:  # the generator's output is lost: stop here
+                        fault = FaultReport(
+                            Fault.DRIVER, f"generator {generator.name}: {type(e).__name__}: {e}"
+                        )
+                        break
                 try:
                     drv.command(q_next, dt)
                 except Exception as e:  # a driver fault must end in the safe state too
@@ -349,7 +356,10 @@ class ControlLoop:
                     result.completed = True
                     break
         finally:
-            generator.off((k + 1) * dt)  # on any end: fault, abort, exception
+            try:
+                generator.off((k + 1) * dt)  # on any end: fault, abort, exception
+            except Exception as e:  # keep the run's own outcome; say that the off failed
+                off_error = f"; switching the generator off failed: {type(e).__name__}: {e}"
             sys.setswitchinterval(switch_interval)
             if gc_was_enabled:
                 gc.enable()
@@ -357,6 +367,10 @@ class ControlLoop:
             if row_pending:
                 self._finish_row(record, q_meas, measured)
             drv.stop()
+        if off_error:
+            fault = fault or FaultReport(Fault.DRIVER, off_error[2:])
+            if fault.message != off_error[2:]:
+                fault = FaultReport(fault.fault, fault.message + off_error)
         if fault is not None:
             self._fault(result, fault)
             tick, fault_phase = retract_at if fault is retract_fault and retract_at else (k, phase)

@@ -11,7 +11,7 @@ from ..errors import PreflightRefused
 from ..model.cell import TimingSpec
 from ..motion import Phase
 from ..realtime import request_realtime
-from .cut import CutSetup
+from .cut import CutSetup, make_generator
 from .envelope import plan_envelope
 from .loop import ControlLoop, RunResult
 from .operator import OperatorControls
@@ -85,6 +85,7 @@ def run_cut(
                     limits if limits is not None else SupervisorLimits.from_cell(setup.cell),
                     realtime=realtime,
                     progress=progress,
+                    generator=make_generator(setup.cell, driver),
                 )
                 loop.before_tick = loop_hook
                 if operator:
