@@ -653,7 +653,7 @@ def test_the_tick_profile_splits_every_latency_into_its_stages(tmp_path: Path):
 
     def hook(k: int) -> None:
         if k == slow_tick:
-            time.sleep(0.02)
+            time.sleep(0.1)  # longer than a preemption on a loaded machine (load 6 on 2 cores)
 
     plant = RecordingPlant()
     result, summary, _ = run(setup, plant, tmp_path, loop_hook=hook)
@@ -663,8 +663,9 @@ def test_the_tick_profile_splits_every_latency_into_its_stages(tmp_path: Path):
     np.testing.assert_array_equal(stages.sum(axis=1), result.tick_ns)
     assert np.all(stages[:, 0] == 0)  # the kinematic plant stamps no receive time
     # The thread's CPU time tracks the wall-clock span (typically within a microsecond; the
-    # thread CPU clock of a virtual machine is off by up to ~0.1 ms now and then).
-    assert np.median(np.abs(result.tick_cpu_ns - result.tick_ns)) <= 5_000
+    # thread CPU clock of a virtual machine is off by up to ~0.1 ms now and then, and a
+    # loaded machine preempts the loop: 5-6 us median measured at load 6 on 2 cores).
+    assert np.median(np.abs(result.tick_cpu_ns - result.tick_ns)) <= 25_000
     profile = summary["tick_profile"]
     assert profile["stages"] == ["receive", "measurement", "controller", "command"]
     worst = profile["worst"]
@@ -674,7 +675,7 @@ def test_the_tick_profile_splits_every_latency_into_its_stages(tmp_path: Path):
     )
     top = worst[0]
     assert top["tick"] == slow_tick and top["t_s"] == pytest.approx((slow_tick + 1) * 1e-3)
-    assert top["controller_us"] >= 20e3 and top["off_cpu_us"] >= 15e3
+    assert top["controller_us"] >= 100e3 and top["off_cpu_us"] >= 75e3
     assert top["latency_us"] == pytest.approx(
         sum(top[f"{s}_us"] for s in profile["stages"]), abs=1e-6
     )
