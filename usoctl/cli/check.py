@@ -16,7 +16,7 @@ import json
 
 from ..errors import PreflightRefused
 from .common import EXIT_FAULT, EXIT_OK
-from .run import add_cut_arguments, load_setup
+from .run import TICK_MS_RANGE, add_cut_arguments, load_setup
 
 
 def register(subparsers) -> None:
@@ -100,7 +100,7 @@ def cmd_check(args) -> int:
         driver = make_driver(
             "fri", setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
         )
-        setup = tick_from_robot(args, setup, driver)  # the rehearsal runs at the robot's tick
+        setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)  # rehearse at its tick
     envelope = plan_envelope(setup)
     out: dict = {
         "plan": setup.plan.summary_dict(),

@@ -65,7 +65,7 @@ def add_cut_arguments(p: argparse.ArgumentParser) -> None:
         choices=ROBOTS,
         default="kinematic",
         help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
-        "(a real one or `usoctl sim-robot`; --tick-ms must equal its send period)",
+        "(a real one or `usoctl sim-robot`; the tick defaults to its FRI cycle)",
     )
     p.add_argument(
         "--port", type=port_number, default=30200, help="FRI: local UDP port (default 30200)"
@@ -84,7 +84,12 @@ def add_cut_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="the qpsolvers solver of --backend qpsolvers (default osqp)",
     )
-    p.add_argument("--tick-ms", type=float, default=1.0, help="control period [ms] (default 1)")
+    p.add_argument(
+        "--tick-ms",
+        type=float,
+        help="control period [ms] (default 1; --robot fri: the robot's sendPeriod x "
+        "receiveMultiplier, which an explicit value must equal)",
+    )
     p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
     p.add_argument(
         "--calibration",
@@ -124,8 +129,9 @@ def load_setup(args):
     from ..runtime.cut import build_cut
 
     low, high = TICK_MS_RANGE
-    if not low <= args.tick_ms <= high:
-        raise UsageError(f"--tick-ms {args.tick_ms!r} not allowed; allowed: {low:g} to {high:g} ms")
+    tick_ms = 1.0 if args.tick_ms is None else args.tick_ms  # fri: fri_tick.tick_from_robot
+    if not low <= tick_ms <= high:
+        raise UsageError(f"--tick-ms {tick_ms!r} not allowed; allowed: {low:g} to {high:g} ms")
     tool = calibrated_tool(args.calibration, args.cell) if args.calibration else None
     plan = load_plan(args.constraints, tool=tool)
     if args.depth is not None or args.speed is not None or args.pass_depth is not None:
@@ -145,13 +151,14 @@ def load_setup(args):
             cpus=tuple(args.cpu) if args.cpu else cell.timing.cpus,
         )
         cell = dataclasses.replace(cell, timing=timing)
-    return build_cut(plan, cell, args.tick_ms * 1e-3, backend=args.backend, solver=args.solver)
+    return build_cut(plan, cell, tick_ms * 1e-3, backend=args.backend, solver=args.solver)
 
 
 def cmd_run(args) -> int:
     from ..runtime.cut import make_driver
     from ..runtime.run import run_cut
     from ..runtime.runlog import new_run_folder
+    from .fri_tick import tick_from_robot
 
     setup = load_setup(args)
     folder = log_folder(args.log) if args.log else new_run_folder()
@@ -161,6 +168,7 @@ def cmd_run(args) -> int:
     driver = make_driver(
         args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
     )
+    setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
     progress = None if (args.quiet or args.json) else progress_bar
     result, summary = run_cut(
         setup, driver, folder, realtime=args.realtime, progress=progress, operator=True

@@ -24,9 +24,27 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, p
 
 
+def _digital_input(text: str) -> tuple[str, bool]:
+    name, sep, value = text.rpartition("=")
+    if not sep or value not in ("0", "1"):
+        raise argparse.ArgumentTypeError(f"expected NAME=0 or NAME=1, got {text!r}")
+    return name, value == "1"
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n} not allowed; allowed: 0 or more")
+    return n
+
+
 def register(subparsers) -> None:
     """Add the ``sim-robot`` subcommand."""
     from ..sim.fri_controller import CLOCKS, SEND_PERIODS_MS, SimRobotOptions
+    from ..sim.ipo_motion import IPO_MOTION_FORM
 
     d = SimRobotOptions()
     p = subparsers.add_parser(
@@ -115,6 +133,35 @@ def register(subparsers) -> None:
         help="the application starts the motion overlay S seconds after the session is "
         f"MONITORING_READY (default {d.overlay_after_s:g})",
     )
+    p.add_argument(
+        "--idle-preamble",
+        type=_non_negative_int,
+        default=d.idle_preamble,
+        metavar="N",
+        help="send N IDLE messages before the session opens (default 0: the first message is "
+        "MONITORING_WAIT, as on a cell)",
+    )
+    p.add_argument(
+        "--ipo-motion",
+        metavar="SPEC",
+        help="the robot program's motion under the overlay while COMMANDING_ACTIVE (default: "
+        f"hold position): {IPO_MOTION_FORM}",
+    )
+    p.add_argument(
+        "--digital-output",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a boolean output Group.Name the client may set over FRI (repeat for several)",
+    )
+    p.add_argument(
+        "--digital-input",
+        action="append",
+        default=[],
+        type=_digital_input,
+        metavar="NAME=0|1",
+        help="a boolean input Group.Name reported with a fixed value (repeat for several)",
+    )
     p.add_argument("--cell", help="cell file (default: the shipped robots/cell.toml)")
     p.add_argument(
         "--duration",
@@ -171,6 +218,10 @@ def cmd_sim_robot(args) -> int:
         rt_priority=args.rt_priority,
         stats=args.stats,
         verbose=args.verbose,
+        idle_preamble=args.idle_preamble,
+        ipo_motion=args.ipo_motion,
+        digital_outputs=tuple(args.digital_output),
+        digital_inputs=tuple(args.digital_input),
     )
     return SimController(options).run()
 

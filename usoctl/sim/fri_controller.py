@@ -1,13 +1,33 @@
 """A simulated KUKA Sunrise controller speaking FRI over UDP (``usoctl sim-robot``).
 
 It plays the robot side of FRI: it sends a monitoring message every send period, walks the
-session states IDLE -> MONITORING_WAIT -> MONITORING_READY -> COMMANDING_WAIT ->
-COMMANDING_ACTIVE, judges the connection quality from the replies' timing and reflected
-counters, applies the commanded joint positions to a plant (kinematic: measured = commanded; or
-the MuJoCo servo plant), and ends the session (back to MONITORING_READY) on a limit or velocity
-violation, a quality drop or a safety stop, as a real controller would. Packet loss, delay,
-jitter, duplicates, a safety stop and a session fallback can be injected; ``stats`` names a
-JSON file for what it saw, written at exit.
+session states as a cell does, judges the connection quality from the replies' timing and
+reflected counters, forms the commanded position from its interpolator and the client's
+overlay, moves a plant (kinematic: measured = commanded; or the MuJoCo servo plant), and ends
+the session (back to MONITORING_READY) on a limit or velocity violation, a quality drop or a
+safety stop, as a real controller would. Packet loss, delay, jitter, duplicates, a safety stop
+and a session fallback can be injected; ``stats`` names a JSON file for what it saw, written
+at exit.
+
+Session states (KUKA's FRI state machine): the controller sends nothing until the robot
+application opens the session; its first message is MONITORING_WAIT (with
+``idle_preamble`` N: N IDLE messages first, as older versions of this simulator did).
+MONITORING_WAIT -> MONITORING_READY once the quality is GOOD or better; -> COMMANDING_WAIT
+when the application starts its motion with the overlay (``overlay_after_s``); ->
+COMMANDING_ACTIVE after ``WAIT_S`` with the client commanding the interpolator position; back
+to MONITORING_READY (or MONITORING_WAIT on a low quality) when the session ends; at exit one
+IDLE message: the session is closed.
+
+Interpolator and overlay (joint position mode): ``ipoData.jointPosition`` is the position
+commanded by the robot program's interpolator -- a position hold, or the scripted
+``ipo_motion`` (one joint on a slow sine while COMMANDING_ACTIVE) -- never the client's
+command. A client's joint position answering message k is an overlay on the interpolator
+position k reported: overlay = command - ipo(k); the commanded position is the current
+interpolator position + the newest overlay (so over a hold, exactly the client's command; an
+SDK-style client commanding "ipo + offset" gets ipo + offset). It is reported in 1.15 as
+``monitorData.commandedJointPosition``; 2.5 has no such field (the stats have it). The measured
+position follows the commanded one through the plant. When the session ends, the robot stops
+where it is commanded: the interpolator holds there.
 
 Two clocks (:attr:`SimRobotOptions.clock`):
 
@@ -28,6 +48,17 @@ the last 0.5 s (at least 50) that got a reply reflecting their sequence counter 
 period plus the configured network delay and jitter (times receiveMultiplier; or
 ``reply_window_ms``): f >= 0.95 EXCELLENT, >= 0.75 GOOD, >= 0.5 FAIR, else POOR (POOR until 50
 messages were judged).
+
+Tracking performance (ours): 0 outside COMMANDING_ACTIVE (as KUKA documents it); inside,
+``1 / (1 + e)`` with e the largest |commanded - measured| of a joint in units of its velocity
+limit times the send period (1.0 on the kinematic plant).
+
+Digital IO: the boolean outputs and inputs configured (``digital_outputs``,
+``digital_inputs``) are reported in every message (``monitorData.readIORequest``); a
+``writeIORequest`` in an on-time reply while commanding (COMMANDING_WAIT or _ACTIVE, also
+during a safety stop) sets an output, reported from the next message on. Writes to an unknown
+IO, an input or with a wrong type are ignored and counted. Outputs keep their value when the
+session ends, as on a real controller.
 """
 
 from __future__ import annotations
@@ -47,16 +78,21 @@ from pathlib import Path
 import numpy as np
 
 from ..drivers.fri.messages import (
+    MAX_IO_VALUES,
     ClientCommandMode,
     CommandMessage,
     ControlMode,
     DriveState,
+    IoDirection,
+    IoType,
+    IoValue,
     MonitoringMessage,
     OperationMode,
     OverlayType,
     Quality,
     SafetyState,
     SessionState,
+    check_io_name,
     decode_command,
     encode_monitoring,
 )
@@ -65,11 +101,11 @@ from ..errors import ConfigError
 from ..model.cell import load_cell
 from ..model.kinematics import RobotModel
 from ..realtime import request_realtime
+from .ipo_motion import SineMotion, parse_ipo_motion
 
 SPIN_S = 3e-4  # busy-wait the last part of every period [s]
 WINDOW_S = 0.5  # the quality is judged over the messages of the last WINDOW_S [s]
 MIN_JUDGED = 50  # messages judged before the quality can rise above POOR
-IDLE_CYCLES = 10  # messages sent in IDLE before monitoring starts
 WAIT_S = 0.1  # COMMANDING_WAIT -> COMMANDING_ACTIVE after this long [s]
 QUALITY_GRACE = 3  # messages in COMMANDING_ACTIVE reporting a low quality before the fallback
 STOP_CYCLES = 10  # messages with a safety stop before the session ends
@@ -110,6 +146,12 @@ class SimRobotOptions:
         rt_priority: SCHED_FIFO priority to ask for (0: do not ask).
         stats: JSON file for what the controller saw, written at exit (None: none).
         verbose: Print state changes on stderr.
+        idle_preamble: IDLE messages sent before the session opens (0: the first message is
+            MONITORING_WAIT, as on a cell).
+        ipo_motion: The robot program's motion, ``"sine:A4:0.05rad:10s"``
+            (:func:`~usoctl.sim.ipo_motion.parse_ipo_motion`; None: a position hold).
+        digital_outputs: Boolean outputs ``"Group.Name"`` the client may set (start: false).
+        digital_inputs: Boolean inputs ``("Group.Name", value)`` reported with a fixed value.
     """
 
     client: tuple[str, int] = ("127.0.0.1", 30200)
@@ -135,6 +177,10 @@ class SimRobotOptions:
     rt_priority: int = 0
     stats: str | None = None
     verbose: bool = False
+    idle_preamble: int = 0
+    ipo_motion: str | None = None
+    digital_outputs: tuple[str, ...] = ()
+    digital_inputs: tuple[tuple[str, bool], ...] = ()
 
     def __post_init__(self) -> None:
         if self.send_period_ms not in SEND_PERIODS_MS:
@@ -149,6 +195,22 @@ class SimRobotOptions:
             )
         if not self.virtual_timeout_s > 0.0:
             raise ConfigError(f"virtual timeout {self.virtual_timeout_s!r} s must be > 0 s")
+        if not (isinstance(self.idle_preamble, int) and self.idle_preamble >= 0):
+            raise ConfigError(
+                f"IDLE preamble {self.idle_preamble!r} messages not allowed; allowed: 0 or more"
+            )
+        if self.ipo_motion is not None:
+            parse_ipo_motion(self.ipo_motion)
+        names = [check_io_name(n, "--digital-output") for n in self.digital_outputs]
+        names += [check_io_name(n, "--digital-input") for n, _ in self.digital_inputs]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ConfigError(f"IO {', '.join(dup)} configured twice; allowed: unique names")
+        if len(names) > MAX_IO_VALUES:
+            raise ConfigError(
+                f"{len(names)} IO configured; allowed: at most {MAX_IO_VALUES} (what KUKA's "
+                "client library holds)"
+            )
 
 
 class SimController:
@@ -182,8 +244,23 @@ class SimController:
 
             self.plant = MujocoPlant(self.cell, load_tool(self.cell.tool))
             self.plant.start(self.cell.home)
-        self.q_ipo = np.array(self.cell.home, dtype=float)
+        self.q_ipo = np.array(self.cell.home, dtype=float)  # the robot program's [rad]
+        self.q_cmd = self.q_ipo.copy()  # interpolator + the client's overlay [rad]
         self.q_meas = self.q_ipo.copy()
+        self.overlay = np.zeros(self.n)  # newest applied command - ipo it answered [rad]
+        self.motion: SineMotion | None = None
+        if o.ipo_motion is not None:
+            self.motion = self._check_motion(parse_ipo_motion(o.ipo_motion, self.n))
+        self.ipo_start = self.q_ipo.copy()  # where the motion started [rad]
+        self.t_motion = 0.0  # time of the motion [s]
+        # ipoData.jointPosition of the recent messages, by sequence counter (overlays answer
+        # one of them; older replies are late anyway)
+        self.ipo_hist = np.zeros((max(256, 2 * round(self.window_s / self.period) + 8), self.n))
+        self.io: dict[str, IoValue] = {}
+        for name in o.digital_outputs:
+            self.io[name] = IoValue(name, IoType.BOOLEAN, IoDirection.OUTPUT, 0)
+        for name, value in o.digital_inputs:
+            self.io[name] = IoValue(name, IoType.BOOLEAN, IoDirection.INPUT, int(bool(value)))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((o.bind, 0))
         self.sock.setblocking(False)
@@ -194,7 +271,7 @@ class SimController:
         self.cmd = CommandMessage(self.n)
         # (deliver_at, seq, bytes, needs_reply) for delayed messages
         self.out_queue: list[tuple[float, int, bytes, bool]] = []
-        self.state = SessionState.IDLE
+        self.state = SessionState.IDLE if o.idle_preamble else SessionState.MONITORING_WAIT
         self.safety = SafetyState.NORMAL
         self.quality = Quality.POOR
         self.t_state = 0.0
@@ -210,7 +287,8 @@ class SimController:
         self.window_ok = 0
         self.client_seq = 0
         self.newest_cmd_seq = -1
-        self.pending: tuple[bool, np.ndarray] | None = None  # newest on-time command
+        # newest on-time command: (has joint position, position, reflected counter, IO writes)
+        self.pending: tuple[bool, np.ndarray, int, list[IoValue]] | None = None
         self.k_applied = 0
         self.last_reply_wall: float | None = None
         self.running = True
@@ -241,6 +319,12 @@ class SimController:
             "min_limit_distance_rad": None,
             "q_cmd_min": None,
             "q_cmd_max": None,
+            "idle_preamble": o.idle_preamble,
+            "ipo_motion": o.ipo_motion,
+            "max_overlay_rad": 0.0,
+            "tracking_min_active": None,
+            "io_changes": [],
+            "io_refused": [],
         }
         self._q_min = np.full(self.n, np.inf)
         self._q_max = np.full(self.n, -np.inf)
@@ -266,6 +350,8 @@ class SimController:
         sys.stderr.flush()
         self.t0 = time.perf_counter()
         k = 0
+        if self.state == SessionState.MONITORING_WAIT:
+            self._event(0.0, "MONITORING_WAIT (session opened)")
         try:
             while self.running:
                 if self.virtual:
@@ -293,11 +379,12 @@ class SimController:
                 if self.virtual:
                     self._await_reply(now)
                 k += 1
+            self._send_closed(k)
         finally:
+            self.sock.close()
+            self._write_stats(k)  # before SIGTERM may kill again: a client may stop us now
             for s, h in old.items():
                 signal.signal(s, h)
-            self.sock.close()
-            self._write_stats(k)
         return 0
 
     def _event(self, elapsed: float, text: str) -> None:
@@ -305,7 +392,38 @@ class SimController:
         if self.options.verbose:
             sys.stderr.write(f"sim-robot: {elapsed:8.3f} s  {text}\n")
 
+    def _check_motion(self, motion: SineMotion) -> SineMotion:
+        """The scripted interpolator motion, if the robot can run it from home.
+
+        Raises:
+            ConfigError: It leaves the joint's limits or exceeds its velocity limit.
+        """
+        j, a = motion.joint, motion.amplitude_rad
+        home = self.q_ipo[j]
+        if home - a < self.q_lower[j] or home + a > self.q_upper[j]:
+            raise ConfigError(
+                f"--ipo-motion {motion.text!r}: A{j + 1} would reach "
+                f"[{np.rad2deg(home - a):.2f}, {np.rad2deg(home + a):.2f}] deg; allowed: within "
+                f"[{np.rad2deg(self.q_lower[j]):.2f}, {np.rad2deg(self.q_upper[j]):.2f}] deg"
+            )
+        if motion.peak_velocity > self.v_max[j]:
+            raise ConfigError(
+                f"--ipo-motion {motion.text!r}: A{j + 1} peak velocity "
+                f"{motion.peak_velocity:.3g} rad/s; allowed: at most {self.v_max[j]:.3g} rad/s"
+            )
+        return motion
+
     def _set_state(self, state: SessionState, elapsed: float, why: str = "") -> None:
+        S = SessionState
+        commanding = (S.COMMANDING_WAIT, S.COMMANDING_ACTIVE)
+        if self.state in commanding and state not in commanding:
+            # The overlay ends: the robot stops where it is commanded; the program holds there.
+            self.q_ipo[:] = self.q_cmd
+            self.overlay[:] = 0.0
+        if state == S.COMMANDING_ACTIVE:
+            self.ipo_start[:] = self.q_ipo
+            self.t_motion = 0.0
+            self.overlay[:] = 0.0
         self.state = state
         self.t_state = elapsed
         self._event(elapsed, state.name + (f" ({why})" if why else ""))
@@ -398,7 +516,12 @@ class SimController:
         self.stats["replies_on_time"] += 1
         if seq > self.newest_cmd_seq:
             self.newest_cmd_seq = seq
-            self.pending = (cmd.has_joint_position, cmd.joint_position.copy())
+            self.pending = (
+                cmd.has_joint_position,
+                cmd.joint_position.copy(),
+                seq,
+                list(cmd.io_values),
+            )
 
     def _judge(self, now: float) -> None:
         """Judge the messages whose reply window has passed; update the quality."""
@@ -437,51 +560,97 @@ class SimController:
         self._set_state(SessionState.MONITORING_READY, elapsed, text)
 
     def _step(self, k: int) -> None:
-        """Apply the newest on-time command (after checking it), step the plant by a period."""
+        """Advance the interpolator, apply the newest on-time command (after checking it) as an
+        overlay, step the plant by a period."""
+        S = SessionState
         pending, self.pending = self.pending, None
-        if pending is not None and pending[0] and self.safety == SafetyState.NORMAL:
-            q = pending[1]
-            if self.state == SessionState.COMMANDING_ACTIVE:
-                self._apply(k, q)
-            elif self.state == SessionState.COMMANDING_WAIT:
-                if np.max(np.abs(q - self.q_ipo)) > 1e-9 or not np.all(np.isfinite(q)):
+        normal = self.safety == SafetyState.NORMAL
+        active = self.state == S.COMMANDING_ACTIVE
+        if active and normal and self.motion is not None:
+            self.t_motion += self.period
+            j = self.motion.joint
+            self.q_ipo[j] = self.ipo_start[j] + self.motion.offset(self.t_motion)
+        if pending is not None:
+            has_q, q, reflected, writes = pending
+            if writes:
+                self._write_io(k, writes)
+            ipo_then = self.ipo_hist[reflected % len(self.ipo_hist)]
+            if has_q and normal and active:
+                self._apply(k, q, ipo_then)
+            elif has_q and normal and self.state == S.COMMANDING_WAIT:
+                if np.max(np.abs(q - ipo_then)) > 1e-9 or not np.all(np.isfinite(q)):
                     self._violation(
                         k, "command differs from the interpolator position in COMMANDING_WAIT"
                     )
                 else:
                     self.wait_ok += 1
+        if self.state == S.COMMANDING_ACTIVE:
+            if normal:  # a safety stop brakes: the commanded position stays
+                np.add(self.q_ipo, self.overlay, out=self.q_cmd)
+        else:
+            self.q_cmd[:] = self.q_ipo
         if self.plant is not None:
-            self.plant.command(self.q_ipo, self.period)
+            self.plant.command(self.q_cmd, self.period)
             self.plant.measured(self.q_meas)
         else:
-            self.q_meas[:] = self.q_ipo
+            self.q_meas[:] = self.q_cmd
 
-    def _apply(self, k: int, q: np.ndarray) -> None:
+    def _apply(self, k: int, q: np.ndarray, ipo_then: np.ndarray) -> None:
+        """Check the client's command ``q``, the answer to a message that reported the
+        interpolator at ``ipo_then``; take its overlay (or end the session)."""
         if not np.all(np.isfinite(q)):
             self._violation(k, f"non-finite command {q.tolist()}")
             return
-        dist = np.minimum(q - self.q_lower, self.q_upper - q)
+        overlay = q - ipo_then
+        target = self.q_ipo + overlay
+        dist = np.minimum(target - self.q_lower, self.q_upper - target)
         if np.any(dist < 0.0):
             j = int(np.argmin(dist))
             self._violation(
-                k, f"joint A{j + 1} command {np.rad2deg(q[j]):.3f} deg beyond its limit"
+                k, f"joint A{j + 1} command {np.rad2deg(target[j]):.3f} deg beyond its limit"
             )
             return
         cycles = max(1, k - self.k_applied)
-        ratio = float(np.max(np.abs(q - self.q_ipo) / (self.v_max * self.period * cycles)))
+        ratio = float(np.max(np.abs(target - self.q_cmd) / (self.v_max * self.period * cycles)))
         if ratio > 1.0 + 1e-9:
             self._violation(k, f"joint step {ratio:.2f} x the velocity limit")
             return
         st = self.stats
         st["commands_applied"] += 1
         st["max_step_ratio"] = max(st["max_step_ratio"], ratio)
+        st["max_overlay_rad"] = max(st["max_overlay_rad"], float(np.max(np.abs(overlay))))
         d = float(dist.min())
         if st["min_limit_distance_rad"] is None or d < st["min_limit_distance_rad"]:
             st["min_limit_distance_rad"] = d
-        np.minimum(self._q_min, q, out=self._q_min)
-        np.maximum(self._q_max, q, out=self._q_max)
-        self.q_ipo[:] = q
+        np.minimum(self._q_min, target, out=self._q_min)
+        np.maximum(self._q_max, target, out=self._q_max)
+        self.overlay[:] = overlay
         self.k_applied = k
+
+    def _write_io(self, k: int, writes: list[IoValue]) -> None:
+        """Set the outputs a reply writes (while commanding); refuse the others (counted)."""
+        S = SessionState
+        commanding = self.state in (S.COMMANDING_WAIT, S.COMMANDING_ACTIVE)
+        for w in writes:
+            io = self.io.get(w.name)
+            why = ""
+            if not commanding:
+                why = f"written in {self.state.name} (outputs are written while commanding)"
+            elif io is None:
+                why = "unknown IO"
+            elif io.direction != IoDirection.OUTPUT:
+                why = "an input"
+            elif w.type != io.type or w.digital not in (0, 1):
+                why = f"type {w.type} value {w.digital} (a BOOLEAN output takes 0 or 1)"
+            if why:
+                refused = self.stats["io_refused"]
+                if len(refused) < 100:
+                    refused.append([round(k * self.period, 4), w.name, why])
+                continue
+            assert io is not None
+            if io.digital != w.digital:
+                io.digital = w.digital
+                self.stats["io_changes"].append([round(k * self.period, 4), w.name, w.digital])
 
     def _advance(self, k: int, elapsed: float) -> None:
         """Session state machine, once per message."""
@@ -514,9 +683,9 @@ class SimController:
             qmin = self.stats["quality_min_active"]
             self.stats["quality_min_active"] = q if qmin is None else min(qmin, q)
         if self.state == S.IDLE:
-            if k >= IDLE_CYCLES:
+            if k >= o.idle_preamble:
                 self._reset_quality()
-                self._set_state(S.MONITORING_WAIT, elapsed)
+                self._set_state(S.MONITORING_WAIT, elapsed, "session opened")
         elif self.state == S.MONITORING_WAIT:
             if good:
                 self._set_state(S.MONITORING_READY, elapsed)
@@ -556,8 +725,8 @@ class SimController:
         m.measured_joint_position[:] = self.q_meas
         m.has_measured_torque = True
         m.measured_torque[:] = 0.0
-        m.has_commanded_joint_position = True
-        m.commanded_joint_position[:] = self.q_ipo
+        m.has_commanded_joint_position = self.version == "1.15"  # 1.x only
+        m.commanded_joint_position[:] = self.q_cmd
         m.has_commanded_torque = True
         m.commanded_torque[:] = 0.0
         m.has_external_torque = True
@@ -572,9 +741,11 @@ class SimController:
         m.receive_multiplier = self.multiplier
         m.has_ipo_joint_position = True
         m.ipo_joint_position[:] = self.q_ipo
+        self.ipo_hist[k % len(self.ipo_hist)] = self.q_ipo
         m.client_command_mode = ClientCommandMode.POSITION
         m.overlay_type = OverlayType.JOINT
-        m.tracking_performance = 1.0
+        m.tracking_performance = self._tracking_performance()
+        m.io_values[:] = self.io.values()
         data = encode_monitoring(m, self.version)
         self.stats["messages"] += 1
         if self.state != SessionState.IDLE:
@@ -596,6 +767,29 @@ class SimController:
             else:
                 self._deliver(k, data, needs_reply)
 
+    def _tracking_performance(self) -> float:
+        """Our heuristic (module docstring): 0 unless COMMANDING_ACTIVE, 1 tracking exactly."""
+        if self.state != SessionState.COMMANDING_ACTIVE:
+            return 0.0
+        lag = float(np.max(np.abs(self.q_cmd - self.q_meas) / (self.v_max * self.period)))
+        tp = 1.0 / (1.0 + lag)
+        tmin = self.stats["tracking_min_active"]
+        self.stats["tracking_min_active"] = tp if tmin is None else min(tmin, tp)
+        return tp
+
+    def _send_closed(self, k: int) -> None:
+        """The last message: IDLE, the session is closed (needs no reply)."""
+        m = self.msg
+        m.sequence_counter = k & 0xFFFFFFFF
+        state = m.session_state
+        m.session_state = SessionState.IDLE
+        m.tracking_performance = 0.0
+        data = encode_monitoring(m, self.version)
+        m.session_state = state
+        self._sendto(data)
+        self.stats["messages"] += 1
+        self._event(k * self.period, "IDLE (session closed)")
+
     def _sendto(self, data: bytes) -> None:
         try:
             self.sock.sendto(data, self.client)
@@ -612,6 +806,9 @@ class SimController:
             st["q_cmd_max"] = self._q_max.tolist()
         st["q_lower"] = self.q_lower.tolist()
         st["q_upper"] = self.q_upper.tolist()
-        st["q_final"] = self.q_ipo.tolist()
+        st["q_final"] = self.q_cmd.tolist()  # the commanded position at the end
+        st["q_ipo_final"] = self.q_ipo.tolist()
+        st["q_meas_final"] = self.q_meas.tolist()
+        st["io_final"] = {name: io.digital for name, io in self.io.items()}
         if self.options.stats:
             Path(self.options.stats).write_text(json.dumps(st, indent=1))

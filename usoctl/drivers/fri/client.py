@@ -6,6 +6,14 @@ sends it as the reply to that message. Before anything leaves, the target is che
 inside the joint limits minus margin, step within the velocity limit times the FRI cycle); a
 refused target is replaced by the hold position and a :class:`DriverFault` is raised, so that
 the loop's supervisor ends the run in its safe state. Nothing is clamped silently.
+
+The session may start either way a controller starts it: with IDLE messages before
+MONITORING_WAIT, or (as on a cell) directly with MONITORING_WAIT; IDLE is never answered. The
+targets are absolute joint positions over the robot program's position hold: commanding starts
+from ``ipoData.jointPosition`` when the session goes active, and an interpolator that moves
+under the overlay is refused (the plan assumes the robot goes where it is commanded). Digital
+outputs set with :meth:`FriDriver.set_digital_output` ride on every following joint command
+(``writeIORequest``); :meth:`FriDriver.digital_inputs` reads the newest ``readIORequest``.
 """
 
 from __future__ import annotations
@@ -16,24 +24,33 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ...errors import DriverFault
+from ...errors import ConfigError, DriverFault
 from ...model.joint_limits import JointLimits
 from ...realtime import RealtimeGrant, request_realtime
 from ..base import ReplyTiming, RobotDriver
 from .messages import (
+    MAX_IO_VALUES,
     CommandEncoder,
     FriIdentifierError,
+    IoDirection,
+    IoType,
+    IoValue,
     MonitoringMessage,
     Quality,
     SafetyState,
     SessionState,
+    check_io_name,
     check_version,
     decode_monitoring,
+    encode_write_io,
 )
 from .wire import FriDecodeError
 
 _RECV_BYTES = 2048  # > 1500, so that an oversized datagram is seen as such
 _LATENCY_CAPACITY = 1 << 18  # reply latencies kept (a ring) [cycles]
+#: How far ``ipoData.jointPosition`` may move from where the session went active [rad]: the
+#: targets are absolute, over a position hold of the robot program.
+IPO_HOLD_TOLERANCE_RAD = 1e-4
 
 
 class FriDriver(RobotDriver):
@@ -102,6 +119,9 @@ class FriDriver(RobotDriver):
         self._pending_seq = 0
         self._t_rx_ns = 0
         self._q_hold = np.zeros(n_joints)  # last target sent (the hold position) [rad]
+        self._ipo_start = np.zeros(n_joints)  # ipoData.jointPosition when it went active [rad]
+        self._outputs: dict[str, bool] = {}  # digital outputs set, sent with every command
+        self._io_bytes = b""  # their writeIORequest fields
         self._q_meas = np.zeros(n_joints)
         self._ext_torque = np.zeros(n_joints)
         self._has_ext_torque = False
@@ -171,6 +191,7 @@ class FriDriver(RobotDriver):
             if state == SessionState.COMMANDING_ACTIVE:
                 if not self._commanding:
                     self._q_hold[:] = self._ipo_position(msg)
+                    self._ipo_start[:] = self._q_hold
                     self._commanding = True
                 self._send_joint(self._q_hold)
             else:  # (again) not active: the hold position is taken anew when it is
@@ -211,11 +232,92 @@ class FriDriver(RobotDriver):
                 continue
             if state == SessionState.COMMANDING_ACTIVE:
                 self._q_hold[:] = self._ipo_position(msg)
-                self._q_meas[:] = msg.measured_joint_position
+                self._ipo_start[:] = self._q_hold
+                self._q_meas[:] = self._measured_position(msg)
                 self._commanding = True
                 self._pending = True
                 return self._q_hold.copy()
             self._answer_by_state()
+
+    def wait_for_cycle(self, timeout_s: float | None = None) -> float:
+        """The controller's FRI cycle, ``sendPeriod x receiveMultiplier`` [s].
+
+        Waits for the first monitoring message that tells its ``sendPeriod`` (answering the
+        messages meanwhile as their session state asks, except COMMANDING_ACTIVE, which is
+        :meth:`start`'s), so that the control tick can be chosen before the cut is built.
+
+        Args:
+            timeout_s: Longest wait [s] (``None``: ``start_timeout_s``).
+
+        Raises:
+            DriverFault: No message telling the send period in time (the socket is closed).
+        """
+        if self._period_s > 0.0:
+            return self._period_s
+        wait = self.start_timeout_s if timeout_s is None else float(timeout_s)
+        deadline = time.perf_counter() + wait
+        state = None
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0 or not self._receive(remaining, drain=True):
+                raise self._silent(state, "no message with a sendPeriod", wait)
+            state = self._note_state(state)
+            if self._needs_reply() and state != SessionState.COMMANDING_ACTIVE:
+                self._answer_by_state()
+            if self._period_s > 0.0:
+                return self._period_s
+
+    def set_digital_output(self, name: str, value: bool) -> None:
+        """Set the controller's boolean output ``name`` with the following joint commands.
+
+        The value rides on every joint command from now on (``commandData.writeIORequest``,
+        COMMANDING_WAIT and COMMANDING_ACTIVE; a monitoring reply is a header only); the
+        controller reports the output in its next messages (:meth:`digital_outputs`).
+
+        Args:
+            name: ``"IOGroupName.IOName"``, a BOOLEAN output the controller reports.
+            value: The output's value.
+
+        Raises:
+            ConfigError: ``name`` is not an IO name, or more than 10 outputs would be set.
+            DriverFault: The controller has not reported ``name`` as a boolean output (or has
+                sent no message yet).
+        """
+        check_io_name(name, "digital output")
+        if not self.counts["messages"]:
+            raise DriverFault(
+                f"digital output {name!r}: no monitoring message yet, the controller's IO are "
+                "unknown"
+            )
+        outputs = {
+            io.name
+            for io in self._msg.io_values
+            if io.direction == IoDirection.OUTPUT and io.type == IoType.BOOLEAN
+        }
+        if name not in outputs:
+            allowed = ", ".join(sorted(outputs)) or "none"
+            raise DriverFault(
+                f"digital output {name!r} is not a boolean output the controller reports; "
+                f"allowed: {allowed}"
+            )
+        if name not in self._outputs and len(self._outputs) >= MAX_IO_VALUES:
+            raise ConfigError(
+                f"digital output {name!r}: at most {MAX_IO_VALUES} outputs can be set over FRI"
+            )
+        self._outputs[name] = bool(value)
+        self._io_bytes = encode_write_io(
+            IoValue(n, IoType.BOOLEAN, IoDirection.OUTPUT, int(v)) for n, v in self._outputs.items()
+        )
+        self._event(f"digital output {name} = {bool(value)}")
+
+    def digital_inputs(self) -> dict:
+        """The controller's inputs in its newest message: ``{name: value}`` (BOOLEAN: bool,
+        DIGITAL: int, ANALOG: float); empty before the first message."""
+        return self._io_dict(IoDirection.INPUT)
+
+    def digital_outputs(self) -> dict:
+        """The controller's outputs as its newest message reports them: ``{name: value}``."""
+        return self._io_dict(IoDirection.OUTPUT)
 
     def command(self, q_cmd: np.ndarray, dt: float) -> None:
         """Send ``q_cmd`` (n,) [rad] as the reply to the last monitoring message.
@@ -241,8 +343,9 @@ class FriDriver(RobotDriver):
 
         Raises:
             DriverFault: No message for ``receive_timeout_ms``; the session left
-                COMMANDING_ACTIVE; quality below GOOD or safety state not NORMAL (the hold
-                position is sent first).
+                COMMANDING_ACTIVE; a message without ``measuredJointPosition``, an
+                interpolator that moved from its hold (``ipoData.jointPosition``), quality
+                below GOOD or safety state not NORMAL (the hold position is sent first).
         """
         timeout = self.receive_timeout_ms * 1e-3
         while True:
@@ -254,12 +357,18 @@ class FriDriver(RobotDriver):
             if self._needs_reply():
                 break
             out[:] = msg.measured_joint_position  # an intermediate message (receiveMultiplier)
+        state = msg.session_state
+        if state == SessionState.COMMANDING_ACTIVE and not msg.has_measured_joint_position:
+            self._pending = True
+            self._send_joint(self._q_hold)
+            text = "monitoring message without monitorData.measuredJointPosition: holding"
+            self._event(text)
+            raise DriverFault(text)
         self._q_meas[:] = msg.measured_joint_position
         self._has_ext_torque = msg.has_external_torque
         if msg.has_external_torque:
             self._ext_torque[:] = msg.external_torque
         out[:] = msg.measured_joint_position
-        state = msg.session_state
         if state != SessionState.COMMANDING_ACTIVE:
             self._commanding = False
             self._answer_by_state()
@@ -267,6 +376,18 @@ class FriDriver(RobotDriver):
             self._event(text)
             raise DriverFault(text)
         self._pending = True
+        if msg.has_ipo_joint_position:
+            moved = np.abs(msg.ipo_joint_position - self._ipo_start)
+            if moved.max() > IPO_HOLD_TOLERANCE_RAD:
+                j = int(np.argmax(moved))
+                self._send_joint(self._q_hold)
+                text = (
+                    f"ipoData.jointPosition A{j + 1} moved {np.rad2deg(moved[j]):.4f} deg "
+                    "since the session went active; allowed: a position hold (at most "
+                    f"{np.rad2deg(IPO_HOLD_TOLERANCE_RAD):.4f} deg): holding"
+                )
+                self._event(text)
+                raise DriverFault(text)
         if msg.safety_state != SafetyState.NORMAL:
             self._send_joint(self._q_hold)
             text = f"safety state {SafetyState(msg.safety_state).name}: holding the last position"
@@ -354,15 +475,31 @@ class FriDriver(RobotDriver):
             for note in self._grant.notes:
                 self._event(note)
 
-    def _silent(self, state: int | None, what: str = "no message") -> DriverFault:
+    def _silent(
+        self, state: int | None, what: str = "no message", wait_s: float | None = None
+    ) -> DriverFault:
         """The fault for a controller that sent nothing usable in time (socket closed)."""
         why = f"; last decode error: {self.last_decode_error}" if self.last_decode_error else ""
         seen = f"last state {SessionState(state).name}" if state is not None else "no message"
+        wait = self.start_timeout_s if wait_s is None else wait_s
         self._close()
         return DriverFault(
-            f"FRI session: {what} within {self.start_timeout_s:g} s "
+            f"FRI session: {what} within {wait:g} s "
             f"({seen}, {self.counts['messages']} messages){why}"
         )
+
+    def _io_dict(self, direction: int) -> dict:
+        out: dict = {}
+        for io in self._msg.io_values if self.counts["messages"] else ():
+            if io.direction != direction:
+                continue
+            if io.type == IoType.BOOLEAN:
+                out[io.name] = bool(io.digital)
+            elif io.type == IoType.DIGITAL:
+                out[io.name] = int(io.digital or 0)
+            else:
+                out[io.name] = io.analog
+        return out
 
     def _note_state(self, state: int | None) -> int:
         """The current message's session state, noted as an event when it changed."""
@@ -376,8 +513,29 @@ class FriDriver(RobotDriver):
 
     @staticmethod
     def _ipo_position(msg: MonitoringMessage) -> np.ndarray:
-        """The interpolator position (the measured one if the controller does not send it)."""
-        return msg.ipo_joint_position if msg.has_ipo_joint_position else msg.measured_joint_position
+        """The interpolator position (the measured one if the controller does not send it).
+
+        Raises:
+            DriverFault: The message has neither: there is no position to hold.
+        """
+        if msg.has_ipo_joint_position:
+            return msg.ipo_joint_position
+        return FriDriver._measured_position(msg)
+
+    @staticmethod
+    def _measured_position(msg: MonitoringMessage) -> np.ndarray:
+        """``monitorData.measuredJointPosition``.
+
+        Raises:
+            DriverFault: The message has none.
+        """
+        if not msg.has_measured_joint_position:
+            raise DriverFault(
+                f"monitoring message in {SessionState(msg.session_state).name} has neither "
+                "ipoData.jointPosition nor monitorData.measuredJointPosition: no position to "
+                "command"
+            )
+        return msg.measured_joint_position
 
     def _close(self) -> None:
         if self._grant is not None:
@@ -438,7 +596,7 @@ class FriDriver(RobotDriver):
         self._send(self._encoder.header_only(self._seq, msg.sequence_counter))
 
     def _send_joint(self, q: np.ndarray) -> None:
-        self._send(self._encoder.joint_position(self._seq, self._pending_seq, q))
+        self._send(self._encoder.joint_position(self._seq, self._pending_seq, q, self._io_bytes))
 
     def _send(self, data: bytes) -> None:
         if self._peer is None:  # only answers are sent: a message came from the peer first
