@@ -149,6 +149,7 @@ def cut_over_fri(
     hook=None,
     tick_ms: float | None = None,
     version: str = "2.5",
+    cell=None,
     **driver_kw,
 ):
     """Cut ``plan`` over loopback FRI against ``usoctl sim-robot`` in a subprocess.
@@ -165,6 +166,7 @@ def cut_over_fri(
         hook: ``hook(k, sim, driver)`` called at the start of every tick.
         tick_ms: Control tick [ms] if not the send period.
         version: FRI version of both sides.
+        cell: The cell (``None``: the shipped one).
         **driver_kw: For :class:`~usoctl.drivers.fri.FriDriver` (default: a patient
             ``receive_timeout_ms`` of 2 s).
 
@@ -180,7 +182,7 @@ def cut_over_fri(
     from usoctl.sim.fri_process import SimRobotProcess
 
     folder = Path(folder)
-    setup = build_cut(plan, tick_s=(tick_ms or period_ms) * 1e-3)
+    setup = build_cut(plan, cell, tick_s=(tick_ms or period_ms) * 1e-3)
     driver_kw.setdefault("receive_timeout_ms", 2000.0)
     driver = FriDriver(
         setup.controller.limits, host="127.0.0.1", port=0, version=version, **driver_kw

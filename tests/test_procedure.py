@@ -292,3 +292,28 @@ def test_a_failing_generator_output_stops_the_run(tmp_path):
     result = loop.run(setup.cell.home)
     assert result.fault == Fault.DRIVER and "output lost" in result.fault_message
     assert not result.completed
+
+
+def test_the_generator_switches_a_digital_output_over_fri(tmp_path):
+    # Over loopback FRI against sim-robot: the cell names the controller's output; it is set
+    # with the first insertion command and cleared with the first retract command.
+    import dataclasses
+
+    from scenes import assert_nothing_unsafe_commanded, cut_over_fri
+
+    from usoctl.model.cell import load_cell
+
+    cell = dataclasses.replace(load_cell(), generator_output="USGenerator.On")
+    options = ["--digital-output", "USGenerator.On"]
+    setup, result, summary, driver, stats = cut_over_fri(
+        tmp_path, short_plan(tmp_path), sim_options=options, cell=cell
+    )
+    assert result.completed, result.fault_message
+    assert [g["on"] for g in summary["generator"]] == [True, False]
+    events = [e for e in summary["fri"]["events"] if "digital output" in e]
+    assert events == [
+        "digital output USGenerator.On = True",
+        "digital output USGenerator.On = False",
+    ]
+    assert driver.digital_outputs() == {"USGenerator.On": False}
+    assert_nothing_unsafe_commanded(setup, stats)
