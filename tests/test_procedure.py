@@ -317,3 +317,60 @@ def test_the_generator_switches_a_digital_output_over_fri(tmp_path):
     ]
     assert driver.digital_outputs() == {"USGenerator.On": False}
     assert_nothing_unsafe_commanded(setup, stats)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="needs a pseudo-terminal")
+def test_keys_in_a_terminal_pause_resume_and_abort(tmp_path):
+    import os
+    import pty
+
+    path = tmp_path / "short.toml"
+    write_short_constraint_set(path, length_mm=12.0, cutting_mm_s=1.0)
+    log = tmp_path / "log"
+    main_fd, child_fd = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(path), str(log)],
+        stdin=child_fd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=child_env(),
+    )
+    os.close(child_fd)
+    try:
+
+        def wait_for(predicate, timeout=120.0):
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                time.sleep(0.1)
+                if (log / "ticks.bin").exists() and (log / "ticks.json").exists():
+                    rows = read_log(log)
+                    if rows["t_s"].size and predicate(rows):
+                        return
+            raise AssertionError("the run did not get there in time")
+
+        wait_for(lambda rows: (rows["phase"] == Phase.CUT).any())
+        os.write(main_fd, b"p")
+        wait_for(lambda rows: (rows["state"] == ProcedureState.PAUSED).any())
+        os.write(main_fd, b"p")
+        wait_for(lambda rows: rows["state"][-1] == ProcedureState.RUNNING)
+        os.write(main_fd, b"a")
+        _, err = proc.communicate(timeout=60)
+    finally:
+        os.close(main_fd)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err
+    summary = json.loads((log / "summary.json").read_text())
+    states = [p["state"] for p in summary["procedure"]]
+    assert states == [
+        "pausing",
+        "paused",
+        "resuming",
+        "running",
+        "aborting",
+        "retracting",
+        "held",
+    ], states
+    assert summary["fault"] == "operator_abort" and "key 'a'" in summary["fault_message"]
