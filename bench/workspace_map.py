@@ -6,8 +6,8 @@ x axis), each a SHORT plan (12 mm line, 1 mm deep in one pass, fast speeds: appr
 insertion 5, cutting 10, retraction 20 mm/s, 500 mm/s^2, 5000 mm/s^3) so that one plan takes a
 second or two, at a coarse control tick (``--tick-ms``, default 4 ms). For each plan:
 
-1. :func:`usoctl.runtime.envelope.envelope_preflight` (timed with ``time.perf_counter_ns``):
-   accepted or refused, and why;
+1. :func:`usoctl.runtime.envelope.plan_envelope` (tried with the blade turned when refused;
+   timed with ``time.perf_counter_ns``): accepted or refused, and why;
 2. for each accepted plan (or every ``--complete-every`` N-th one) the cut on the kinematic
    robot through :func:`usoctl.runtime.run.run_cut` (which rehearses the plan once more) into a
    temporary log folder: whether it completed; from the tick log
@@ -60,7 +60,7 @@ from usoctl.model.cell import CellSpec, load_cell
 from usoctl.model.kinematics import RobotModel
 from usoctl.plan import MM_PER_M, Plan, load_plan
 from usoctl.runtime.cut import build_cut, make_driver
-from usoctl.runtime.envelope import envelope_preflight
+from usoctl.runtime.envelope import plan_envelope
 from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
 
@@ -190,7 +190,7 @@ class Mapper:
         plan = short_plan(self.base, site)
         setup = build_cut(plan, self.cell, self.tick_s, robot=self.robot)
         t0 = time.perf_counter_ns()
-        report = envelope_preflight(setup)
+        report = plan_envelope(setup)
         wall_s = (time.perf_counter_ns() - t0) * 1e-9
         duration = report["program_duration_s"]
         row = {
