@@ -113,6 +113,8 @@ def _read_bytes(path: Path, name: str) -> bytes:
         raise ConfigError(f"file not found; {_ALLOWED}", path=name) from e
     except OSError as e:
         raise ConfigError(f"cannot read the file: {_os_reason(e)}", path=name) from e
+    except ValueError as e:  # a zero byte in the name
+        raise ConfigError(f"not a file name: {e}; {_ALLOWED}", path=shown(name)) from e
     for is_kind, kind in _FILE_KIND:
         if is_kind(mode):  # a pipe or a device could block or never end: not even opened
             raise ConfigError(f"is {kind}, not a file; {_ALLOWED}", path=name) from None
@@ -170,13 +172,13 @@ def _check_integers(value: Any, path: str, key: str) -> None:
         try:
             float(value)
         except OverflowError as e:
-            raise ConfigError(_too_large(value), path=path, key=key) from e
+            raise ConfigError(_too_large(value), path=path, key=printable_key(key)) from e
 
 
 def _too_large(value: float) -> str:
     """The message for an integer too large for a float (``value`` is an int)."""
     return (
-        f"value {_shown(value)} is too large: an integer of {len(str(abs(value)))} digits; "
+        f"value {shown(value)} is too large: an integer of {len(str(abs(value)))} digits; "
         f"allowed: numbers within +-{sys.float_info.max:.3g}"
     )
 
@@ -189,12 +191,20 @@ def _as_float(value: int) -> float:
         return math.inf
 
 
-def _shown(value: Any, limit: int = 80) -> str:
+def shown(value: Any, limit: int = 80) -> str:
     """``repr(value)`` for a message, shortened when longer than ``limit`` characters."""
     text = repr(value)
     if len(text) <= limit:
         return text
     return f"{text[: limit - 20]}...{text[-12:]} ({len(text)} characters)"
+
+
+def printable_key(key: str) -> str:
+    """``key`` for a message: as it is, or quoted and escaped (``repr``) if it holds a line
+    break, a control character or white space at an end, or is empty; shortened when long."""
+    if key and key.isprintable() and key.strip() == key:
+        return key if len(key) <= 80 else shown(key)
+    return shown(key)
 
 
 class Table:
@@ -216,7 +226,7 @@ class Table:
         return f"{self.name}.{key}" if self.name else key
 
     def error(self, key: str, message: str) -> ConfigError:
-        return ConfigError(message, path=self.path, key=self._key(key))
+        return ConfigError(message, path=self.path, key=printable_key(self._key(key)))
 
     def has(self, key: str) -> bool:
         return key in self.data
@@ -239,7 +249,8 @@ class Table:
             if other_stem == stem and other != key:
                 raise self.error(
                     other,
-                    f"wrong unit {other_unit or 'none'!r} in {other} = {_shown(self.data[other])}: "
+                    f"wrong unit {other_unit or 'none'!r} in {printable_key(other)} = "
+                    f"{shown(self.data[other])}: "
                     f"write {key!r} (unit {unit.replace('_', '/') or 'none'})",
                 )
         if default is not _REQUIRED:
@@ -249,15 +260,15 @@ class Table:
     def table(self, key: str, required: bool = True) -> Table:
         raw = self._raw(key, _REQUIRED if required else {})
         if not isinstance(raw, dict):
-            raise self.error(key, f"expected a table, got {type(raw).__name__} {_shown(raw)}")
+            raise self.error(key, f"expected a table, got {type(raw).__name__} {shown(raw)}")
         return Table(raw, self.path, self._key(key))
 
     def string(self, key: str, default: Any = None, choices: Iterable[str] | None = None) -> str:
         raw = self._raw(key, _REQUIRED if default is None else default)
         if not isinstance(raw, str):
-            raise self.error(key, f"expected a string, got {_shown(raw)}")
+            raise self.error(key, f"expected a string, got {shown(raw)}")
         if choices is not None and raw not in choices:
-            raise self.error(key, f"value {_shown(raw)} not allowed; allowed: {sorted(choices)}")
+            raise self.error(key, f"value {shown(raw)} not allowed; allowed: {sorted(choices)}")
         return raw
 
     def number(
@@ -273,7 +284,7 @@ class Table:
         """A finite float within bounds (``gt`` < x, ``ge`` <= x, x <= ``le``, x < ``lt``)."""
         raw = self._raw(key, _REQUIRED if default is None else default)
         if isinstance(raw, bool) or not isinstance(raw, (int, float)):
-            raise self.error(key, f"expected a number, got {_shown(raw)}")
+            raise self.error(key, f"expected a number, got {shown(raw)}")
         try:
             value = float(raw)
         except OverflowError as e:
@@ -303,7 +314,7 @@ class Table:
             or len(raw) != size
             or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in raw)
         ):
-            raise self.error(key, f"expected a list of {size} numbers, got {_shown(raw)}")
+            raise self.error(key, f"expected a list of {size} numbers, got {shown(raw)}")
         for v in raw:
             if isinstance(v, int) and not math.isfinite(_as_float(v)):
                 raise self.error(key, _too_large(v))
@@ -329,10 +340,11 @@ class Table:
             if used_stem == stem and unit != used_unit:
                 raise self.error(
                     key,
-                    f"wrong unit {unit or 'none'!r} in {key} = {_shown(value)}: write {used!r} "
+                    f"wrong unit {unit or 'none'!r} in {printable_key(key)} = {shown(value)}: "
+                    f"write {used!r} "
                     f"(unit {used_unit.replace('_', '/') or 'none'})",
                 )
-        what = "table" if isinstance(value, dict) else f"key (value {_shown(value)})"
+        what = "table" if isinstance(value, dict) else f"key (value {shown(value)})"
         raise self.error(key, f"unknown {what}; allowed here: {sorted(self._used)}")
 
 

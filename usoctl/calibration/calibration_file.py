@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Table, load_toml
+from ..config import Table, load_toml, shown
 from ..errors import ConfigError
 
 ROTATION_TOL = 1e-6
@@ -108,7 +108,7 @@ def _matrix(t: Table, key: str, required: bool) -> np.ndarray | None:
         or any(not isinstance(row, list) or len(row) != 4 for row in raw)
         or any(isinstance(v, bool) or not isinstance(v, (int, float)) for row in raw for v in row)
     ):
-        raise t.error(key, f"expected a 4x4 list of numbers (mm), got {raw!r}")
+        raise t.error(key, f"expected a 4x4 list of numbers (mm), got {shown(raw)}")
     try:
         return check_rigid(raw, key)
     except ValueError as e:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Table, load_toml
+from ..config import Table, load_toml, shown
 from ..resources import robot_file
 
 
@@ -128,14 +128,18 @@ def load_cell(path: str | Path | None = None) -> CellSpec:
     if generator_output and not re.fullmatch(r"[A-Za-z_][\w]*\.[A-Za-z_][\w]*", generator_output):
         raise generator.error(
             "fri_output",
-            f"value {generator_output!r} not allowed; write 'IOGroupName.IOName' (letters, "
+            f"value {shown(generator_output)} not allowed; write 'IOGroupName.IOName' (letters, "
             "digits, '_'), or '' for a simulated generator",
         )
     generator.finish()
     root.finish()
     for key, file in (("robot.urdf", urdf), ("robot.mjcf", mjcf), ("robot.tool", tool)):
-        if not file.is_file():
-            raise root.error(key, f"file {str(file)!r} does not exist")
+        try:
+            exists = file.is_file()
+        except OSError as e:  # a name too long for the file system
+            raise root.error(key, f"file {shown(str(file), 300)}: {e.strerror}") from e
+        if not exists:
+            raise root.error(key, f"file {shown(str(file), 300)} does not exist")
     return CellSpec(
         urdf,
         mjcf,
@@ -200,6 +204,6 @@ def _timing(table: Table) -> TimingSpec:
     if not isinstance(cpus, list) or any(
         isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 4095 for c in cpus
     ):
-        raise table.error("cpus", f"expected a list of CPU numbers in [0, 4095], got {cpus!r}")
+        raise table.error("cpus", f"expected a list of CPU numbers in [0, 4095], got {shown(cpus)}")
     table.finish()
     return TimingSpec(preflight, share, int(priority), tuple(cpus))
