@@ -27,6 +27,7 @@ naming the file, the line, the column and the value and what is allowed.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import re
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import shown
 from ..errors import DataError
 from ..transforms import quat_to_rot
 
@@ -121,7 +123,9 @@ def _parse_float(path: Path, line: int, column: str, s: str) -> float:
         return float(s)
     except ValueError:
         raise _err(
-            path, line, f"column {column!r}: {s!r} is not a number (a decimal number is allowed)"
+            path,
+            line,
+            f"column {shown(column)}: {shown(s)} is not a number (a decimal number is allowed)",
         ) from None
 
 
@@ -142,9 +146,10 @@ def detect_format(path: str | Path) -> str:
     """
     path = Path(path)
     try:
-        head = path.open("rb").read(65536)
+        with path.open("rb") as f:
+            head = f.read(65536)
     except OSError as e:
-        raise _err(path, None, f"cannot read: {e.strerror}") from e
+        raise _err(path, None, f"cannot read: {e.strerror or type(e).__name__}") from e
     if head.lstrip().startswith(b"ObjectType") or b"Seq_Frame" in head:
         return "plus"
     text = head.decode("latin-1")
@@ -171,13 +176,45 @@ _CSV_NAMES = {
 }
 
 
+_CSV_ALLOWED = "allowed: a UTF-8 CSV (plain t,x,y,z or an NDI export)"
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise _err(path, None, f"cannot read: {e.strerror or type(e).__name__}") from e
+
+
+def _csv_text(path: Path) -> str:
+    """The file as UTF-8 text (a leading byte-order mark skipped); errors name the byte."""
+    raw = _read_bytes(path)
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise _err(
+            path, None, f"not UTF-8: UTF-16 text (byte-order mark {raw[:2]!r}); {_CSV_ALLOWED}"
+        )
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise _err(
+            path,
+            line,
+            f"not UTF-8 text: byte {raw[e.start : e.start + 1]!r} is not valid UTF-8 (UTF-16 "
+            f"or binary data?); {_CSV_ALLOWED}",
+        ) from e
+
+
 def _csv_rows(path: Path) -> list[tuple[int, list[str]]]:
-    with path.open(newline="", encoding="utf-8-sig") as f:
+    lines = io.StringIO(_csv_text(path), newline="")
+    try:
         rows = [
             (i, [c.strip() for c in r])
-            for i, r in enumerate(csv.reader(f), start=1)
+            for i, r in enumerate(csv.reader(lines), start=1)
             if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")
         ]
+    except csv.Error as e:  # a field longer than csv.field_size_limit()
+        raise _err(path, None, f"not a CSV file: {e}; {_CSV_ALLOWED}") from e
     if not rows:
         raise _err(path, None, "empty file (no data row)")
     return rows
@@ -189,7 +226,11 @@ def _csv_columns(path: Path, line: int, header: list[str]) -> list[int]:
     for key, aliases in _CSV_NAMES.items():
         hits = [i for i, n in enumerate(names) if n in aliases]
         if not hits:
-            raise _err(path, line, f"missing column {key!r} in header {header} (needs t, x, y, z)")
+            raise _err(
+                path,
+                line,
+                f"missing column {key!r} in header {shown(header, 120)} (needs t, x, y, z)",
+            )
         cols.append(hits[0])
     return cols
 
@@ -254,7 +295,7 @@ def _ndi_offsets_from_header(path: Path, line: int, header: list[str], start: in
             raise _err(
                 path,
                 line,
-                f"missing column {name!r} for tool {header[start]!r} "
+                f"missing column {name!r} for tool {shown(header[start])} "
                 f"(an NDI group needs {', '.join(_NDI_REQUIRED)})",
             )
     return offsets
@@ -266,7 +307,7 @@ def _ndi_offsets_from_row(path: Path, line: int, row: list[str], start: int) -> 
         (j for j in (3, 4) if start + j < len(row) and not _is_number(row[start + j])), None
     )
     if state is None:
-        raise _err(path, line, f"cannot find the State column of tool {row[start]!r}")
+        raise _err(path, line, f"cannot find the State column of tool {shown(row[start])}")
     offsets = {"Frame": 1, "Face": state - 1, "State": state}
     if state == 4:
         offsets["Time [sec]"] = 2
@@ -279,12 +320,12 @@ def _select_tool(path: Path, labels: list[str], tool: str | None) -> str:
     if tool is None:
         if len(labels) == 1:
             return labels[0]
-        raise _err(path, None, f"several tools {labels}: pick one with --tool NAME")
+        raise _err(path, None, f"several tools {shown(labels, 160)}: pick one with --tool NAME")
     hits = [lb for lb in labels if tool.lower() in lb.lower()]
     if len(hits) == 1:
         return hits[0]
     what = "ambiguous" if hits else "unknown"
-    raise _err(path, None, f"{what} tool {tool!r}: the tools are {labels}")
+    raise _err(path, None, f"{what} tool {shown(tool)}: the tools are {shown(labels, 160)}")
 
 
 def _ndi_layout(path: Path, rows: list[tuple[int, list[str]]], tool: str | None):
@@ -360,7 +401,9 @@ def read_ndi_csv(path: str | Path, tool: str | None = None, frame_rate_hz: float
         ts.append(t)
         poses.append(pose)
     if not poses:
-        raise _err(path, None, f"no usable frame for tool {label!r} ({dropped} frames dropped)")
+        raise _err(
+            path, None, f"no usable frame for tool {shown(label)} ({dropped} frames dropped)"
+        )
     layout = "NDI Track CSV" if "Time [sec]" in offsets else "NDI ToolBox CSV (no time)"
     return Track(
         np.array(ts),
@@ -383,19 +426,27 @@ _PLUS_TOOL = re.compile(r"^(.+)ToTrackerTransform$")
 
 
 def _plus_header(path: Path) -> list[tuple[int, str, str]]:
-    """(line, key, value) of the header fields (up to ``ElementDataFile``)."""
+    """(line, key, value) of the header fields (up to ``ElementDataFile``; the image data
+    after it is not read)."""
+    try:
+        with path.open("rb") as f:
+            return _plus_fields(path, f)
+    except OSError as e:
+        raise _err(path, None, f"cannot read: {e.strerror or type(e).__name__}") from e
+
+
+def _plus_fields(path: Path, f) -> list[tuple[int, str, str]]:
     fields = []
-    with path.open("rb") as f:
-        for i, raw in enumerate(f, start=1):
-            text = raw.decode("latin-1").strip()
-            if not text or text.startswith("#"):
-                continue
-            if "=" not in text:
-                raise _err(path, i, f"{text[:60]!r} is not a 'Key = Value' header line")
-            key, value = (s.strip() for s in text.split("=", 1))
-            fields.append((i, key, value))
-            if key == "ElementDataFile":
-                break
+    for i, raw in enumerate(f, start=1):
+        text = raw.decode("latin-1").strip()
+        if not text or text.startswith("#"):
+            continue
+        if "=" not in text:
+            raise _err(path, i, f"{text[:60]!r} is not a 'Key = Value' header line")
+        key, value = (s.strip() for s in text.split("=", 1))
+        fields.append((i, key, value))
+        if key == "ElementDataFile":
+            break
     return fields
 
 
@@ -455,7 +506,7 @@ def read_plus_mha(path: str | Path, tool: str | None = None) -> Track:
         ts.append(t)
         poses.append(pose)
     if not poses:
-        raise _err(path, None, f"no usable frame for tool {name!r} ({dropped} frames dropped)")
+        raise _err(path, None, f"no usable frame for tool {shown(name)} ({dropped} frames dropped)")
     return Track(
         np.array(ts),
         "tracker",

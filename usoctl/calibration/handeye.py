@@ -53,6 +53,23 @@ MIN_SECOND_AXIS_DEG = 2.0
 COND_MAX = 1e3
 OUTLIER_P = 1e-4
 HUBER_SCALE = 2.5
+MAX_NOISE_MM = 100.0
+"""[mm] Largest per-axis position noise accepted (trackers and robots: below 1 mm)."""
+MAX_NOISE_DEG = 45.0
+"""[deg] Largest per-axis orientation noise accepted (trackers and robots: below 1 deg)."""
+
+
+def check_noise(name: str, value: float) -> float:
+    """``value`` if it is a per-axis noise in [0, :data:`MAX_NOISE_MM`] (``name`` ends in
+    ``_mm``) or [0, :data:`MAX_NOISE_DEG`] (``_deg``).
+
+    Raises:
+        DataError: naming the noise, its value and what is allowed.
+    """
+    unit, limit = ("mm", MAX_NOISE_MM) if name.endswith("_mm") else ("deg", MAX_NOISE_DEG)
+    if not (np.isfinite(value) and 0 <= value <= limit):
+        raise DataError(f"noise {name} = {value!r} not allowed; allowed: 0 to {limit:g} {unit}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -73,9 +90,7 @@ class Noise:
 
     def __post_init__(self) -> None:
         for name in ("tracker_trans_mm", "tracker_rot_deg", "robot_trans_mm", "robot_rot_deg"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise DataError(f"noise {name} = {v!r} not allowed; must be >= 0")
+            check_noise(name, getattr(self, name))
         if self.tracker_trans_mm + self.robot_trans_mm <= 0:
             raise DataError("noise: the translation noise of tracker and robot cannot both be 0")
         if self.tracker_rot_deg + self.robot_rot_deg <= 0:
@@ -297,8 +312,19 @@ def whitening(X: np.ndarray, noise: Noise) -> np.ndarray:
 
     Ad = adjoint(inverse(X))
     S = cov(noise.tracker_trans_mm, noise.tracker_rot_deg)
-    S = S + Ad @ cov(noise.robot_trans_mm, noise.robot_rot_deg) @ Ad.T
-    return np.linalg.inv(np.linalg.cholesky(S))
+    with np.errstate(over="ignore", invalid="ignore"):
+        S = S + Ad @ cov(noise.robot_trans_mm, noise.robot_rot_deg) @ Ad.T
+    try:
+        if not np.all(np.isfinite(S)):
+            raise np.linalg.LinAlgError("entries beyond a float")
+        return np.linalg.inv(np.linalg.cholesky(S))
+    except np.linalg.LinAlgError as e:  # S is positive definite in exact arithmetic
+        raise DataError(
+            f"hand-eye: the loop error covariance at the solution is not positive definite "
+            f"({e}): marker_in_flange translation {np.round(X[:3, 3], 3).tolist()} mm; "
+            "allowed: poses whose solution is a plausible marker mount (a few hundred mm from "
+            "the flange)"
+        ) from e
 
 
 def loop_errors(

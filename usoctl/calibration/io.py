@@ -19,11 +19,16 @@ from typing import Protocol
 
 import numpy as np
 
+from ..config import shown
 from ..errors import DataError
 from ..transforms import quat_to_rot
 
 QUAT_NORM_TOL = 1e-3
 """A quaternion whose norm differs from 1 by more than this is refused (not renormalised)."""
+
+MAX_POSITION_MM = 1e5
+"""[mm] Largest coordinate of a recorded position (100 m): trackers and robots record within a
+few metres, so a farther one is a unit or format error (and would ruin the solvers' numerics)."""
 
 POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 JOINT_FIELDS = tuple(f"q{i}" for i in range(1, 8))
@@ -75,11 +80,18 @@ def read_record(path: str | Path, text_columns: tuple[str, ...] = ()) -> Record:
     try:
         raw = path.read_bytes()
     except OSError as e:
-        raise DataError(f"{name}: cannot read the record: {e}") from e
+        raise DataError(
+            f"{name}: cannot read the record: {e.strerror or type(e).__name__}; allowed: a CSV "
+            "file with a header line"
+        ) from e
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        raise DataError(f"{name}: not a UTF-8 text file: {e}") from e
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise DataError(
+            f"{name}: line {line}: not UTF-8 text: byte {raw[e.start : e.start + 1]!r} is not "
+            "valid UTF-8 (UTF-16 or binary data?); allowed: a UTF-8 CSV file"
+        ) from e
     header: list[str] | None = None
     values: dict[str, list[float]] = {}
     labels: dict[str, list[str]] = {}
@@ -92,7 +104,9 @@ def read_record(path: str | Path, text_columns: tuple[str, ...] = ()) -> Record:
             header = cells
             dup = {c for c in header if header.count(c) > 1}
             if dup or any(not c for c in header):
-                raise DataError(f"{name}: line {lineno}: bad header {header!r} (empty/duplicated)")
+                raise DataError(
+                    f"{name}: line {lineno}: bad header {shown(header, 120)} (empty/duplicated)"
+                )
             values = {c: [] for c in header if c not in text_columns}
             labels = {c: [] for c in header if c in text_columns}
             continue
@@ -110,12 +124,12 @@ def read_record(path: str | Path, text_columns: tuple[str, ...] = ()) -> Record:
                 v = float(cell)
             except ValueError as e:
                 raise DataError(
-                    f"{name}: row {i + 1} (line {lineno}): column {col!r} value {cell!r} "
+                    f"{name}: row {i + 1} (line {lineno}): column {shown(col)} value {shown(cell)} "
                     "is not a number"
                 ) from e
             if not np.isfinite(v):
                 raise DataError(
-                    f"{name}: row {i + 1} (line {lineno}): column {col!r} value {cell!r} "
+                    f"{name}: row {i + 1} (line {lineno}): column {shown(col)} value {shown(cell)} "
                     "is not finite"
                 )
             values[col].append(v)
@@ -173,9 +187,9 @@ def poses(record: Record, prefix: str) -> np.ndarray:
     if missing:
         raise DataError(
             f"{record.path}: missing columns {missing}; pose columns are {names}"
-            f" (have {sorted(record.columns)})"
+            f" (have {shown(sorted(record.columns), 120)})"
         )
-    t = np.stack([record.columns[n] for n in names[:3]], axis=1)
+    t = _positions(record, names[:3])
     q = np.stack([record.columns[n] for n in names[3:]], axis=1)
     norms = np.linalg.norm(q, axis=1)
     bad = np.flatnonzero(np.abs(norms - 1.0) > QUAT_NORM_TOL)
@@ -212,7 +226,7 @@ def flange_poses(
         raise DataError(
             f"{record.path}: no flange poses: need columns "
             f"{[prefix + f for f in POSE_FIELDS]} or joint angles {list(JOINT_FIELDS)} [deg] "
-            f"(have {sorted(record.columns)})"
+            f"(have {shown(sorted(record.columns), 120)})"
         )
     if model is None:
         from ..model.kinematics import RobotModel  # lazy: pinocchio is slow to import
@@ -240,6 +254,24 @@ def points(record: Record, names: tuple[str, str, str]) -> np.ndarray:
     if missing:
         raise DataError(
             f"{record.path}: missing columns {missing}; need {list(names)} [mm] "
-            f"(have {sorted(record.columns)})"
+            f"(have {shown(sorted(record.columns), 120)})"
         )
-    return np.stack([record.columns[n] for n in names], axis=1)
+    return _positions(record, names)
+
+
+def _positions(record: Record, names: tuple[str, ...] | list[str]) -> np.ndarray:
+    """(N, 3) positions [mm] from three columns, each coordinate within
+    :data:`MAX_POSITION_MM`.
+
+    Raises:
+        DataError: a coordinate beyond the bound (naming the row, column and value).
+    """
+    p = np.stack([record.columns[n] for n in names], axis=1)
+    far = np.argwhere(np.abs(p) > MAX_POSITION_MM)
+    if far.size:
+        i, j = (int(v) for v in far[0])
+        raise DataError(
+            f"{record.where(i)}: column {names[j]!r} value {p[i, j]:g} mm is too far; allowed: "
+            f"within +-{MAX_POSITION_MM:g} mm (positions in mm, not um)"
+        )
+    return p

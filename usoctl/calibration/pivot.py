@@ -30,7 +30,7 @@ from scipy.stats import chi2
 
 from ..errors import DataError
 from ..transforms import rotation_exp, skew
-from .handeye import project_so3
+from .handeye import check_noise, project_so3
 
 MIN_POSES = 10
 MIN_SPREAD_DEG = 15.0
@@ -159,8 +159,11 @@ def solve_pivot(
         labels: Row labels for messages.
 
     Raises:
-        DataError: too few poses, too little spread, or an ill-conditioned system.
+        DataError: too few poses, too little spread, an ill-conditioned system, or a noise
+            out of range (:func:`~usoctl.calibration.handeye.check_noise`).
     """
+    check_noise("noise_trans_mm", noise_trans_mm)
+    check_noise("noise_rot_deg", noise_rot_deg)
     T = np.asarray(marker_in_tracker, dtype=float)
     n = len(T)
     if n < MIN_POSES:

@@ -13,6 +13,9 @@ tracker-frame formats need ``--calibration``. Without a plan on the command line
 the first run folder among the FILEs is used. The metric definitions are in
 :mod:`usoctl.analysis.metrics`.
 
+Negative values are typed as they are: ``--start -550,-50,150 --normal -0.05,0,1`` (the
+``--normal=-0.05,0,1`` form works too; :class:`~usoctl.cli.common.OneLineParser`).
+
 Exit codes: 0 success, 2 bad input (a file, a value in it, an argument), reported as one line
 on stderr naming the file or flag and the value.
 """
@@ -30,11 +33,15 @@ import numpy as np
 from ..analysis import metrics as mt
 from ..analysis import plots
 from ..analysis.track_files import Track, read_track
+from ..config import shown
 from ..errors import DataError, UsageError, UsoctlError
 from ..plan import WORKSPACE_MM
-from .common import output_folder, positive_float, report_error
+from .common import number_in, output_folder, positive_float, report_error
 
 MM_PER_M = 1000.0
+#: [mm] Allowed ``--bin-mm``: the depth profile of the longest line the workspace holds has
+#: at most a few million bins.
+BIN_MM_RANGE = (0.01, 1000.0)
 
 
 @dataclass(frozen=True)
@@ -73,9 +80,9 @@ def _vec3(text: str) -> np.ndarray:
     try:
         v = np.array([float(p) for p in parts])
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected three numbers X,Y,Z") from None
+        raise argparse.ArgumentTypeError(f"{shown(text)}: expected three numbers X,Y,Z") from None
     if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected three finite numbers X,Y,Z")
+        raise argparse.ArgumentTypeError(f"{shown(text)}: expected three finite numbers X,Y,Z")
     return v
 
 
@@ -84,8 +91,8 @@ def _point(text: str) -> np.ndarray:
     v = _vec3(text)
     if not np.all(np.abs(v) <= WORKSPACE_MM):
         raise argparse.ArgumentTypeError(
-            f"{text!r}: allowed: every coordinate within -{WORKSPACE_MM:g} to {WORKSPACE_MM:g} mm "
-            "of the robot base"
+            f"{shown(text)}: allowed: every coordinate within -{WORKSPACE_MM:g} to "
+            f"{WORKSPACE_MM:g} mm of the robot base"
         )
     return v
 
@@ -124,7 +131,11 @@ def register(subparsers) -> None:
         help="target depth D [mm] (required with --start; overrides the constraint set's)",
     )
     p.add_argument(
-        "--bin-mm", type=positive_float, default=1.0, metavar="MM", help="depth bin [mm] (1)"
+        "--bin-mm",
+        type=number_in(*BIN_MM_RANGE, "mm"),
+        default=1.0,
+        metavar="MM",
+        help=f"depth bin [mm] (1; {BIN_MM_RANGE[0]:g} to {BIN_MM_RANGE[1]:g})",
     )
     p.add_argument("--calibration", metavar="FILE", help="cell calibration (tracker formats)")
     p.add_argument("--tool", metavar="NAME", help="tool to use: part of its label")
@@ -225,17 +236,10 @@ def read_run_log_track(folder: str | Path) -> Track:
 def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
     from .replay import is_run_folder
 
-    try:
-        if is_run_folder(path):
-            track = read_run_log_track(path)
-        else:
-            track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
-    except UnicodeDecodeError as e:  # a text reader of track_files met a non-UTF-8 byte
-        raise DataError(
-            f"{path}: not UTF-8 text: byte {e.object[e.start : e.start + 1]!r} is not valid "
-            "UTF-8 (UTF-16 or binary data?); allowed: a UTF-8 CSV (plain or NDI export) or a "
-            "PLUS .mha/.mhd file"
-        ) from e
+    if is_run_folder(path):
+        track = read_run_log_track(path)
+    else:
+        track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
     if track.frame == "tracker" and args.calibration is not None and cal[1] is None:
         raise UsageError(f"{args.calibration}: no tip_in_marker_mm, needed for {path}")
     tip = track.tip_in_base(*cal)

@@ -24,7 +24,11 @@ from ..calibration.calibration_file import (
 )
 from ..calibration.register import register_points, write_registered
 from ..errors import UsageError, UsoctlError
-from .common import non_negative_float, output_file, report_error
+from .common import number_in, output_file, report_error
+
+#: Argument types of the per-axis noise options.
+NOISE_MM = number_in(0.0, handeye.MAX_NOISE_MM, "mm")
+NOISE_DEG = number_in(0.0, handeye.MAX_NOISE_DEG, "deg")
 
 
 def _now() -> str:
@@ -281,10 +285,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     he.add_argument("--no-refine", action="store_true", help="closed form (Shah 2013) only")
     he.add_argument("--keep-outliers", action="store_true", help="flag but do not drop")
     d = handeye.Noise()
-    he.add_argument("--tracker-noise-mm", type=non_negative_float, default=d.tracker_trans_mm)
-    he.add_argument("--tracker-noise-deg", type=non_negative_float, default=d.tracker_rot_deg)
-    he.add_argument("--robot-noise-mm", type=non_negative_float, default=d.robot_trans_mm)
-    he.add_argument("--robot-noise-deg", type=non_negative_float, default=d.robot_rot_deg)
+    he.add_argument("--tracker-noise-mm", type=NOISE_MM, default=d.tracker_trans_mm)
+    he.add_argument("--tracker-noise-deg", type=NOISE_DEG, default=d.tracker_rot_deg)
+    he.add_argument("--robot-noise-mm", type=NOISE_MM, default=d.robot_trans_mm)
+    he.add_argument("--robot-noise-deg", type=NOISE_DEG, default=d.robot_rot_deg)
     he.set_defaults(func=lambda a: _run(_hand_eye, a))
 
     pv = sub.add_parser("pivot", help="pivot calibration: tip in the marker frame")
@@ -292,12 +296,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pv.add_argument("--json", action="store_true")
     pv.add_argument("--out", help="write a cell calibration file with tip_in_marker_mm")
     pv.add_argument("--calibration", help="cell file to copy the other transforms from")
-    pv.add_argument(
-        "--noise-mm", type=non_negative_float, default=0.07, help="per-axis [mm] (weights)"
-    )
-    pv.add_argument(
-        "--noise-deg", type=non_negative_float, default=0.06, help="per-axis [deg] (weights)"
-    )
+    pv.add_argument("--noise-mm", type=NOISE_MM, default=0.07, help="per-axis [mm] (weights)")
+    pv.add_argument("--noise-deg", type=NOISE_DEG, default=0.06, help="per-axis [deg] (weights)")
     pv.set_defaults(func=lambda a: _run(_pivot, a))
 
     tp = sub.add_parser("tip", help="tip calibration: tip in the flange frame (digitizer)")
