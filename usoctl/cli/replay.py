@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import shown
 from ..errors import DataError
 from ..plan import Plan, Speeds, Tolerances
 from .common import EXIT_FAULT, EXIT_OK, output_folder
@@ -122,29 +123,51 @@ def register(subparsers) -> None:
 
 def is_run_folder(path: str | Path) -> bool:
     """Whether ``path`` is a folder holding a tick log header (``ticks.json``)."""
-    return Path(path).is_dir() and (Path(path) / "ticks.json").is_file()
+    try:
+        return Path(path).is_dir() and (Path(path) / "ticks.json").is_file()
+    except OSError:  # a name too long for the file system: no folder
+        return False
 
 
 def read_json_object(path: Path, what: str) -> dict[str, Any]:
     """A JSON file that must hold an object.
 
     Raises:
-        DataError: the file is unreadable or not a JSON object (naming it and ``what`` is
-            allowed).
+        DataError: the file is unreadable, not UTF-8 JSON or not a JSON object (naming it and
+            ``what`` is allowed).
     """
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DataError(f"{path}: unreadable: {e}; allowed: {what}") from e
+    except (OSError, ValueError, RecursionError) as e:
+        raise DataError(f"{path}: {json_reason(e)}; allowed: {what}") from e
     if not isinstance(data, dict):
         raise DataError(f"{path}: not a JSON object; allowed: {what}")
     return data
 
 
+def json_reason(e: BaseException) -> str:
+    """Why a JSON file could not be read, in a few words (``e`` from reading or decoding)."""
+    if isinstance(e, OSError):
+        return f"cannot read the file: {e.strerror or type(e).__name__}"
+    if isinstance(e, UnicodeDecodeError):
+        return f"not UTF-8 text: byte {e.object[e.start : e.start + 1]!r} at offset {e.start}"
+    if isinstance(e, json.JSONDecodeError):
+        return f"not valid JSON: {e}"
+    if isinstance(e, RecursionError):
+        return "not valid JSON: arrays or objects nested too deeply"
+    # int() of a number of more digits than sys.get_int_max_str_digits()
+    return f"not valid JSON: a number of more than {sys.get_int_max_str_digits()} digits"
+
+
 def _json_float(v: Any) -> float | None:
-    if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
-        return float(v)
-    return None
+    """``v`` as a float if it is a finite JSON number (not a bool, not beyond a float)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond +-1.8e308
+        return None
+    return x if math.isfinite(x) else None
 
 
 def _number(table: dict[str, Any], key: str, where: str, positive: bool = False) -> float:
@@ -152,27 +175,22 @@ def _number(table: dict[str, Any], key: str, where: str, positive: bool = False)
     x = _json_float(v)
     if x is None or (positive and x <= 0):
         raise DataError(
-            f"{where}: {key} = {v!r}; allowed: a finite number{' > 0' if positive else ''}"
+            f"{where}: {key} = {shown(v)}; allowed: a finite number{' > 0' if positive else ''}"
         )
     return x
 
 
 def _vector(table: dict[str, Any], key: str, where: str) -> np.ndarray:
     v = table.get(key)
-    if not (
-        isinstance(v, list)
-        and len(v) == 3
-        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
-        and all(math.isfinite(x) for x in v)
-    ):
-        raise DataError(f"{where}: {key} = {v!r}; allowed: three finite numbers")
+    if not (isinstance(v, list) and len(v) == 3 and all(_json_float(x) is not None for x in v)):
+        raise DataError(f"{where}: {key} = {shown(v)}; allowed: three finite numbers")
     return np.array(v, dtype=float)
 
 
 def _table(table: dict[str, Any], key: str, where: str) -> dict[str, Any]:
     v = table.get(key)
     if not isinstance(v, dict):
-        raise DataError(f"{where}: {key} = {v!r}; allowed: a table (JSON object)")
+        raise DataError(f"{where}: {key} = {shown(v)}; allowed: a table (JSON object)")
     return v
 
 
@@ -256,12 +274,15 @@ def read_run_folder(path: str | Path) -> RunFolder:
     from ..runtime.runlog import read_log_checked
 
     folder = Path(path)
-    if not folder.is_dir():
-        what = "does not exist" if not folder.exists() else "is a file, not a folder"
-        raise DataError(f"{path}: {what}; allowed: {_LOG_HELP}")
-    for name in ("ticks.json", "ticks.bin"):
-        if not (folder / name).is_file():
-            raise DataError(f"{path}: not a run folder: no {name}; allowed: {_LOG_HELP}")
+    try:
+        if not folder.is_dir():
+            what = "does not exist" if not folder.exists() else "is a file, not a folder"
+            raise DataError(f"{path}: {what}; allowed: {_LOG_HELP}")
+        for name in ("ticks.json", "ticks.bin"):
+            if not (folder / name).is_file():
+                raise DataError(f"{path}: not a run folder: no {name}; allowed: {_LOG_HELP}")
+    except OSError as e:  # a name too long for the file system
+        raise DataError(f"{path}: {e.strerror}; allowed: {_LOG_HELP}") from e
     header = read_json_object(folder / "ticks.json", "a tick log header written by usoctl run")
     ticks, dropped = read_log_checked(folder)
     missing = [c for c in REQUIRED_COLUMNS if c not in ticks]
@@ -270,11 +291,42 @@ def read_run_folder(path: str | Path) -> RunFolder:
             f"{folder / 'ticks.json'}: no column {', '.join(missing)}; allowed: the tick log "
             "of usoctl run"
         )
+    bad = np.flatnonzero(~np.isfinite(ticks["t_s"]))
+    if bad.size:
+        i = int(bad[0])
+        raise DataError(
+            f"{folder / 'ticks.bin'}: row {i + 1}: t_s = {float(ticks['t_s'][i])!r}; allowed: "
+            "a finite program time [s] in every row (the tick log of usoctl run)"
+        )
     plan = plan_from_log_header(header, folder / "ticks.json")
     summary = None
     if (folder / "summary.json").exists():
         summary = read_json_object(folder / "summary.json", "the summary written by usoctl run")
+        _check_summary(summary, folder / "summary.json")
     return RunFolder(folder, ticks, dropped, header, plan, summary)
+
+
+def _check_summary(summary: dict[str, Any], path: Path) -> None:
+    """Refuse a ``summary.json`` whose keys replay reads have the wrong type.
+
+    Raises:
+        DataError: naming the file, the key, its value and what is allowed.
+    """
+    expected: dict[str, tuple[type | tuple[type, ...], str]] = {
+        "completed": (bool, "true or false"),
+        "fault": ((str, type(None)), "a fault name or null"),
+        "fault_message": ((str, type(None)), "a string"),
+        "procedure": (list, "a list of state changes"),
+    }
+    for key, (kind, allowed) in expected.items():
+        if key in summary and not isinstance(summary[key], kind):
+            raise DataError(f"{path}: {key} = {shown(summary[key])}; allowed: {allowed}")
+    for i, p in enumerate(summary.get("procedure") or []):
+        if not (isinstance(p, dict) and isinstance(p.get("state"), str)):
+            raise DataError(
+                f"{path}: procedure[{i}] = {shown(p)}; allowed: an object with the state's name "
+                '("state"), its time ("t_s") and "reason"'
+            )
 
 
 # -- what replay reports --------------------------------------------------------------------
@@ -319,14 +371,20 @@ def _tick_s(run: RunFolder) -> float:
     return tick if tick is not None and tick > 0 else 1e-3
 
 
-def _transitions(run: RunFolder, tick: float) -> dict[tuple[str, int], tuple[float, str]]:
+def _transitions(run: RunFolder, tick: float) -> dict[tuple[str, int | None], tuple[float, str]]:
     """``summary.json``'s ``procedure`` entries: (state, tick number) -> (time, reason)."""
-    out: dict[tuple[str, int], tuple[float, str]] = {}
+    out: dict[tuple[str, int | None], tuple[float, str]] = {}
     for p in (run.summary or {}).get("procedure") or []:
         t = _json_float(p.get("t_s")) if isinstance(p, dict) else None
         if t is not None and isinstance(p.get("state"), str):
-            out.setdefault((p["state"], round(t / tick)), (t, str(p.get("reason", ""))))
+            out.setdefault((p["state"], _tick_number(t, tick)), (t, str(p.get("reason", ""))))
     return out
+
+
+def _tick_number(t: float, tick: float) -> int | None:
+    """The number of the tick at program time ``t`` [s] (``None`` beyond any tick)."""
+    n = t / tick
+    return round(n) if math.isfinite(n) else None
 
 
 def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
@@ -352,8 +410,9 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
     for i in _changes(ticks["phase"]):
         name = _enum_name(Phase, float(ticks["phase"][i]))
         event: dict[str, Any] = {"t_s": float(t[i]), "kind": "phase", "value": name}
-        if name in ("insert", "cut", "retract") and ticks["pass"][i] >= 0:
-            event["pass"] = int(ticks["pass"][i]) + 1
+        pass_index = float(ticks["pass"][i])
+        if name in ("insert", "cut", "retract") and 0 <= pass_index < 2**31:
+            event["pass"] = int(pass_index) + 1
         events.append((float(t[i]), 1, event))
     pauses: list[dict[str, Any]] = []
     if "state" in ticks:
@@ -366,7 +425,7 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
         states: list[dict[str, Any]] = []
         for t_i, name in changes:
             event = {"t_s": t_i, "kind": "state", "value": name}
-            known = transitions.pop((name, round(t_i / tick)), None)
+            known = transitions.pop((name, _tick_number(t_i, tick)), None)
             if known is not None:
                 event["reason"] = known[1]
             states.append(event)

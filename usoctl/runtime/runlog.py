@@ -198,10 +198,25 @@ def read_log_checked(folder: str | Path) -> tuple[dict[str, np.ndarray], int]:
     """
     folder = Path(folder)
     try:
-        header = json.loads((folder / "ticks.json").read_text())
+        header = json.loads((folder / "ticks.json").read_text(encoding="utf-8"))
         raw = (folder / "ticks.bin").read_bytes()
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except OSError as e:
         raise DataError(f"{folder}: not a usoctl run log: {e}") from e
+    except (ValueError, RecursionError) as e:  # not UTF-8, not JSON, nested or long numbers
+        if isinstance(e, UnicodeDecodeError):
+            reason = f"byte {e.object[e.start : e.start + 1]!r} at offset {e.start} is not UTF-8"
+        elif isinstance(e, json.JSONDecodeError):
+            reason = str(e)
+        elif isinstance(e, RecursionError):
+            reason = "arrays or objects nested too deeply"
+        else:  # int() of more digits than sys.get_int_max_str_digits()
+            import sys
+
+            reason = f"a number of more than {sys.get_int_max_str_digits()} digits"
+        raise DataError(
+            f"{folder / 'ticks.json'}: not a usoctl run log header: not UTF-8 JSON ({reason}); "
+            "allowed: the ticks.json written by usoctl run"
+        ) from e
     columns = header.get("columns") if isinstance(header, dict) else None
     if not (
         isinstance(columns, list)
