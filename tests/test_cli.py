@@ -187,12 +187,12 @@ def test_check_validates_the_plan_without_running_it(tmp_path, capsys, monkeypat
     monkeypatch.chdir(tmp_path)  # `usoctl run` would log to ./runs
     plan = tmp_path / "short.toml"
     write_short_constraint_set(plan)
-    assert main(["check", str(plan)]) == 0
+    assert main(["check", str(plan), "--tick-ms", "5"]) == 0
     text = capsys.readouterr().out
     assert "valid" in text and "kinematic robot: no timing to check" in text
     assert re.search(r"envelope preflight +passed", text) and "min margin depth_floor" in text
     assert "joint headroom A1..A7" in text
-    assert main(["check", str(plan), "--json"]) == 0
+    assert main(["check", str(plan), "--json", "--tick-ms", "5"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["passed"] and out["plan"]["length_mm"] == 10.0 and "preflight" not in out
     envelope = out["envelope"]

@@ -40,8 +40,10 @@ from usoctl.runtime.runlog import read_log
 from usoctl.runtime.supervisor import Fault, SupervisorLimits
 from usoctl.transforms import rotation_exp
 
-#: Random plans per run of the closed-loop property (``USOCTL_ENVELOPE_EXAMPLES`` for more).
-EXAMPLES = int(os.environ.get("USOCTL_ENVELOPE_EXAMPLES", "8"))
+#: Random plans per run of the closed-loop property (``USOCTL_ENVELOPE_EXAMPLES`` for more;
+#: the slow set runs :data:`SLOW_EXAMPLES` more).
+EXAMPLES = int(os.environ.get("USOCTL_ENVELOPE_EXAMPLES", "4"))
+SLOW_EXAMPLES = 20
 
 
 class CountingPlant(KinematicPlant):
@@ -113,10 +115,8 @@ def random_plan(base: Plan, rng: np.random.Generator) -> Plan:
     )
 
 
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1))
-def test_random_plans_are_refused_before_motion_or_complete_cleanly(tmp_path_factory, seed):
-    tmp_path = tmp_path_factory.mktemp("plan")
+def refused_or_clean(tmp_path: Path, seed: int) -> None:
+    """A random valid plan is refused before any motion, or completes with every tick clean."""
     plan = random_plan(short_base(tmp_path), np.random.default_rng(seed))
     tick_s = 4e-3
     setup = build_cut(plan, tick_s=tick_s)
@@ -141,6 +141,19 @@ def test_random_plans_are_refused_before_motion_or_complete_cleanly(tmp_path_fac
     assert summary["kerf_start_mm"] >= -overrun - 1e-5
     assert summary["kerf_end_mm"] <= plan.length * 1e3 + overrun + 1e-5
     assert summary["edge_max_depth_mm"] <= plan.floor_depth * 1e3 + 1e-5
+
+
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_random_plans_are_refused_before_motion_or_complete_cleanly(tmp_path_factory, seed):
+    refused_or_clean(tmp_path_factory.mktemp("plan"), seed)
+
+
+@pytest.mark.slow
+@settings(max_examples=SLOW_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_more_random_plans_are_refused_before_motion_or_complete_cleanly(tmp_path_factory, seed):
+    refused_or_clean(tmp_path_factory.mktemp("plan"), seed)
 
 
 # -- the keep-out and the arming, at the controller -------------------------------------------
