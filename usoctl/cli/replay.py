@@ -40,7 +40,7 @@ import numpy as np
 
 from ..config import shown
 from ..errors import DataError
-from ..plan import Plan, Speeds, Tolerances
+from ..plan import LENGTH_MM, WORKSPACE_MM, Plan, Speeds, Tolerances
 from .common import EXIT_FAULT, EXIT_OK, output_folder
 
 #: Columns replay needs in a tick log (``state`` and ``generator`` are used when present).
@@ -215,15 +215,30 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
         raise DataError(
             f"{path}: no plan in the header; allowed: the header of a run written by usoctl run"
         )
-    entry, end = _vector(meta, "entry_mm", where) / 1e3, _vector(meta, "end_mm", where) / 1e3
+    points = {key: _vector(meta, key, where) for key in ("entry_mm", "end_mm")}
+    for key, point in points.items():
+        if not np.all(np.abs(point) <= WORKSPACE_MM):
+            raise DataError(
+                f"{where}: {key} = {shown(meta[key])}; allowed: every coordinate within "
+                f"-{WORKSPACE_MM:g} to {WORKSPACE_MM:g} mm of the robot base"
+            )
+    entry, end = points["entry_mm"] / 1e3, points["end_mm"] / 1e3
     normal = _vector(meta, "normal", where)
+    scale = float(np.max(np.abs(normal)))
+    normal = normal / scale if scale > 0.0 else normal  # its norm neither over- nor underflows
     norm = float(np.linalg.norm(normal))
     d = end - entry
     along = d - (d @ normal) * normal / norm**2 if norm > 0 else d
-    if norm == 0.0 or float(np.linalg.norm(along)) <= 1e-9:
+    length_mm = float(np.linalg.norm(along)) * 1e3
+    if norm == 0.0 or length_mm <= 1e-6:
         raise DataError(
             f"{where}: entry_mm, end_mm and normal make no line; allowed: a line of non-zero "
             "length across a non-zero normal"
+        )
+    if length_mm > LENGTH_MM["le"]:
+        raise DataError(
+            f"{where}: entry_mm, end_mm and normal make a line {length_mm:g} mm long; allowed: "
+            f"at most {LENGTH_MM['le']:g} mm (the constraint sets' bound)"
         )
     sp, tol = _table(meta, "speeds", where), _table(meta, "tolerances", where)
     speeds = Speeds(
