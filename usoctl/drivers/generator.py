@@ -13,37 +13,17 @@ from typing import Protocol
 
 
 class Generator(abc.ABC):
-    """An on/off effector.
+    """An on/off effector that records its switchings.
+
+    Subclasses apply a switch to the hardware (:meth:`_apply`); the state and the record are
+    kept here.
 
     Attributes:
         name: Short name for logs.
-    """
-
-    name = "generator"
-
-    @property
-    @abc.abstractmethod
-    def is_on(self) -> bool:
-        """Whether it was last switched on."""
-
-    @abc.abstractmethod
-    def switch(self, on: bool, t: float) -> None:
-        """Switch on or off at tick time ``t`` [s] (called only when the state changes)."""
-
-    def off(self, t: float) -> None:
-        """Switch off (safe to call when already off)."""
-        if self.is_on:
-            self.switch(False, t)
-
-
-class SimulatedGenerator(Generator):
-    """A generator that records its switchings.
-
-    Attributes:
         switchings: ``(t [s], on)`` of every change.
     """
 
-    name = "simulated"
+    name = "generator"
 
     def __init__(self) -> None:
         self._on = False
@@ -51,11 +31,32 @@ class SimulatedGenerator(Generator):
 
     @property
     def is_on(self) -> bool:
+        """Whether it was last switched on."""
         return self._on
 
+    @abc.abstractmethod
+    def _apply(self, on: bool) -> None:
+        """Switch the hardware (raise when that fails: the state then stays as it was)."""
+
     def switch(self, on: bool, t: float) -> None:
+        """Switch on or off at tick time ``t`` [s] (called only when the state changes)."""
+        self._apply(bool(on))
         self._on = bool(on)
         self.switchings.append((round(t, 9), self._on))
+
+    def off(self, t: float) -> None:
+        """Switch off (safe to call when already off)."""
+        if self._on:
+            self.switch(False, t)
+
+
+class SimulatedGenerator(Generator):
+    """A generator that only records its switchings."""
+
+    name = "simulated"
+
+    def _apply(self, on: bool) -> None:
+        pass
 
 
 class OutputDriver(Protocol):
@@ -79,16 +80,9 @@ class OutputGenerator(Generator):
     name = "fri_output"
 
     def __init__(self, driver: OutputDriver, output: str):
+        super().__init__()
         self.driver = driver
         self.output = output
-        self._on = False
-        self.switchings: list[tuple[float, bool]] = []
 
-    @property
-    def is_on(self) -> bool:
-        return self._on
-
-    def switch(self, on: bool, t: float) -> None:
-        self.driver.set_digital_output(self.output, bool(on))
-        self._on = bool(on)
-        self.switchings.append((round(t, 9), self._on))
+    def _apply(self, on: bool) -> None:
+        self.driver.set_digital_output(self.output, on)

@@ -378,7 +378,7 @@ class ControlLoop:
             result.fault_time = (tick + 1) * dt
             result.fault_phase = fault_phase
         result.transitions = list(proc.transitions)
-        result.generator_switchings = list(getattr(generator, "switchings", []))
+        result.generator_switchings = list(generator.switchings)
         result.tick_ns = result.tick_ns[: result.ticks]
         result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
         result.tick_stages_ns = result.tick_stages_ns[: result.ticks]
