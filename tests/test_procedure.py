@@ -192,6 +192,7 @@ sys.exit(main(["run", sys.argv[1], "--log", sys.argv[2], "--quiet", "--realtime"
 """
 
 
+@pytest.mark.slow  # a real-time subprocess run: ~7 s
 @pytest.mark.skipif(not hasattr(signal, "SIGTERM"), reason="needs SIGTERM")
 def test_sigterm_mid_cut_retracts_and_exits_1(tmp_path):
     path = tmp_path / "short.toml"
@@ -319,6 +320,7 @@ def test_the_generator_switches_a_digital_output_over_fri(tmp_path):
     assert_nothing_unsafe_commanded(setup, stats)
 
 
+@pytest.mark.slow  # a real-time subprocess run: ~8 s
 @pytest.mark.skipif(sys.platform == "win32", reason="needs a pseudo-terminal")
 def test_keys_in_a_terminal_pause_resume_and_abort(tmp_path):
     import os
