@@ -17,7 +17,7 @@ from ..control.virtual_fixtures import DepthFloor
 from ..model.blade import BladeState
 from ..motion import Phase
 from ..plan import Plan
-from .supervisor import Fault, FaultReport
+from .supervisor import Fault, FaultReport, violation_words
 
 #: A fixture can be armed with the blade at most this far outside it [m or sin] (the
 #: controller's verification tolerance).
@@ -70,13 +70,11 @@ class FixtureSchedule:
             for fixture in ctrl.fixtures[ctrl.start_fixtures :]:
                 margin = fixture.clearance_margin(state)
                 if margin < -ARMING_TOLERANCE:
-                    unit = "deg" if fixture.unit == "sin" else "mm"
-                    value = margin * (57.29577951308232 if unit == "deg" else 1e3)
                     return FaultReport(
                         Fault.FIXTURE_VIOLATION,
                         f"cannot arm the {fixture.name} fixture when the insertion starts: the "
-                        f"blade is {-value:.4f} {unit} outside it (the approach did not end "
-                        "inside the cutting fixtures)",
+                        f"blade is {violation_words(fixture, -margin)} outside it (the approach "
+                        "did not end inside the cutting fixtures)",
                     )
             ctrl.armed = True
         return None

@@ -201,6 +201,7 @@ class Supervisor:
         self.fixtures = list(fixtures)
         self.floor = next((f for f in self.fixtures if isinstance(f, DepthFloor)), None)
         self.keep_out = next((f for f in self.fixtures if isinstance(f, BoneKeepOut)), None)
+        self._keep_out_index = self.fixtures.index(self.keep_out) if self.keep_out else -1
         self._floor_index = self.fixtures.index(self.floor) if self.floor is not None else -1
         self.dt = float(dt)
         self.limits = limits or SupervisorLimits()
@@ -277,7 +278,7 @@ class Supervisor:
                 )
                 return FaultReport(
                     Fault.FIXTURE_VIOLATION,
-                    f"at the start the blade is {_amount(fixture, -margin)} past the "
+                    f"at the start the blade is {violation_words(fixture, -margin)} past the "
                     f"{fixture.name} fixture{where}, armed from the first tick: move the robot "
                     "clear of the bone or check the plan's surface",
                 )
@@ -354,10 +355,10 @@ class Supervisor:
                 self.floor_violation = float(-minima[self._floor_index])
         if active and minima[:active].min() < -COMMAND_VIOLATION_TOLERANCE:
             i = int(np.argmin(minima[:active]))
+            past = violation_words(self.fixtures[i], -minima[i])
             return FaultReport(
                 Fault.FIXTURE_VIOLATION,
-                f"the commanded blade would be {_amount(self.fixtures[i], -minima[i])} past "
-                f"the {self.fixtures[i].name} fixture",
+                f"the commanded blade would be {past} past the {self.fixtures[i].name} fixture",
             )
         return None
 
@@ -454,16 +455,22 @@ class Supervisor:
             return None
         self.robot.update_pose(q_meas, meas)
         meas.position += deflection  # guard the estimated true blade
-        minima = self._set.minima(meas, self._minima, any_mode=True)
+        minima = self._set.minima(meas, self._minima)
+        in_air = False
+        if self.keep_out is not None:
+            # The measured blade lags the commanded one: the distance to the keep-out's whole
+            # allowed set, not to the mode chosen for the command.
+            above, slot = self.keep_out.mode_margins(meas)
+            minima[self._keep_out_index] = max(above, slot)
+            in_air = above >= 0.0
         if self._floor_index >= 0:
             self.floor_margin_measured = float(minima[self._floor_index])
             if active > self._floor_index:
                 self.measured_floor_violation = max(
                     self.measured_floor_violation, float(-minima[self._floor_index])
                 )
-        # Above the clearance plane the blade cannot touch the bone: there (an elastic arm
-        # sways in free air) only the keep-out is supervised on the measured blade.
-        in_air = self.keep_out is not None and not self.keep_out.near_bone(meas)
+        # Above the clearance plane (in_air) the blade cannot touch the bone: there (an elastic
+        # arm sways in free air) only the keep-out is supervised on the measured blade.
         worst, worst_ratio, worst_margin = -1, 1.0, 0.0
         for i in range(active):
             fixture = self.fixtures[i]
@@ -483,8 +490,8 @@ class Supervisor:
         limit = self._measured_limit[worst]
         return FaultReport(
             Fault.FIXTURE_VIOLATION,
-            f"the measured blade is {_amount(fixture, -worst_margin)} past the "
-            f"{fixture.name} fixture (allowed {_amount(fixture, limit, angle=True)})",
+            f"the measured blade is {violation_words(fixture, -worst_margin)} past the "
+            f"{fixture.name} fixture (allowed {violation_words(fixture, limit, angle=True)})",
         )
 
     def reset_progress_counters(self) -> None:
@@ -513,7 +520,7 @@ class Supervisor:
         return None
 
 
-def _amount(fixture: Fixture, value: float, angle: bool = False) -> str:
+def violation_words(fixture: Fixture, value: float, angle: bool = False) -> str:
     """A fixture violation in words: mm for position fixtures, deg for orientation ones."""
     if fixture.unit == "sin":
         deg = np.rad2deg(value if angle else np.arcsin(min(1.0, max(-1.0, value))))

@@ -67,20 +67,8 @@ class FixtureSet:
         for fixture, rows in self.others:
             out[rows] = fixture.margins(state)
 
-    def minima(self, state: BladeState, out: np.ndarray, any_mode: bool = False) -> np.ndarray:
-        """Smallest margin of each fixture at ``state``, (len(fixtures),) into ``out``.
-
-        Args:
-            state: The blade state.
-            out: Output.
-            any_mode: For a fixture with modes (the keep-out) the distance to its whole
-                allowed set (:meth:`Fixture.clearance_margin`) instead of to the mode chosen
-                this tick, e.g. for a measured blade that lags the commanded one.
-        """
+    def minima(self, state: BladeState, out: np.ndarray) -> np.ndarray:
+        """Smallest margin of each fixture at ``state``, (len(fixtures),) into ``out``."""
         self.margins(state, self._own)
         np.minimum.reduceat(self._own[self._offset :], self._starts, out=out)
-        if any_mode:
-            for i, fixture in enumerate(self.fixtures):
-                if not isinstance(fixture, PointFixture):
-                    out[i] = fixture.clearance_margin(state)
         return out

@@ -135,10 +135,6 @@ class BoneKeepOut(Fixture):
         above, slot = self._mode_rows
         return float(m[above].min()), float(m[slot].min())
 
-    def near_bone(self, state: BladeState) -> bool:
-        """Whether a blade vertex is below the clearance plane (the blade at or in the bone)."""
-        return self.mode_margins(state)[0] < 0.0
-
     def clearance_margin(self, state: BladeState) -> float:
         """Signed distance to the allowed set: the better mode's smallest margin [m]."""
         return max(self.mode_margins(state))
