@@ -174,13 +174,13 @@ def test_qpsolvers_failure_is_a_solver_error(robot, limits):
 
 
 def test_unknown_backends_and_solvers_are_refused():
-    with pytest.raises(ConfigError, match="allowed: daqp, mink, qpsolvers"):
+    with pytest.raises(ConfigError, match="allowed: compiled, daqp, mink, qpsolvers"):
         make_backend("proxqp")
     with pytest.raises(ConfigError, match=r"not installed; available: \["):
         make_backend("qpsolvers", "no-such-solver")
     with pytest.raises(ConfigError, match="only chosen with the 'qpsolvers' backend"):
         make_backend("daqp", "osqp")
-    assert BACKENDS == ("daqp", "mink", "qpsolvers")
+    assert BACKENDS == ("compiled", "daqp", "mink", "qpsolvers")
 
 
 def test_bad_control_period_is_refused(robot, limits):

@@ -92,12 +92,15 @@ def short_plan(folder: Path) -> Plan:
     return load_plan(path)
 
 
-def short_setup(folder: Path, home: np.ndarray | None = None) -> CutSetup:
+def short_setup(
+    folder: Path, home: np.ndarray | None = None, backend: str = "compiled"
+) -> CutSetup:
     """The controller, program and robot of a short cut.
 
     Args:
         folder: Folder for the constraint file.
         home: Start configuration (7,) [rad]; ``None`` keeps the cell's home.
+        backend: The controller backend (:func:`usoctl.control.backends.make_backend`).
 
     Returns:
         The cut setup.
@@ -105,7 +108,7 @@ def short_setup(folder: Path, home: np.ndarray | None = None) -> CutSetup:
     cell = load_cell()
     if home is not None:
         cell = dataclasses.replace(cell, home=np.asarray(home, dtype=float))
-    return build_cut(short_plan(folder), cell)
+    return build_cut(short_plan(folder), cell, backend=backend)
 
 
 class RecordingPlant(KinematicPlant):
@@ -237,22 +240,36 @@ def assert_safe_stop(
     assert summary["ticks"] == result.ticks
 
 
-def test_solver_failure_at_tick_k(tmp_path: Path):
-    setup = short_setup(tmp_path)
-    backend = setup.controller.backend
-    real_solve = backend.solve
+@pytest.mark.parametrize("backend", ["compiled", "daqp"])
+def test_solver_failure_at_tick_k(tmp_path: Path, backend: str):
+    setup = short_setup(tmp_path, backend=backend)
     k = 150
     calls = [0]
-
-    def failing_solve(qp: QPProblem, state, target, out: np.ndarray) -> None:
-        if live:
-            calls[0] += 1
-            if calls[0] == k + 1:
-                raise SolverError("injected DAQP failure", qp.as_dict())
-        real_solve(qp, state, target, out)
-
     live: list[int] = []
-    backend.solve = failing_solve
+    compiled = setup.controller._compiled
+    assert (compiled is not None) == (backend == "compiled")
+    if compiled is not None:  # the compiled tick solves in its own DAQP workspace
+        real_compiled_solve = compiled.solve
+
+        def failing_compiled_solve() -> np.ndarray:
+            if live:
+                calls[0] += 1
+                if calls[0] == k + 1:
+                    raise SolverError("injected DAQP failure", setup.controller.qp.as_dict())
+            return real_compiled_solve()
+
+        compiled.solve = failing_compiled_solve
+    else:
+        real_solve = setup.controller.backend.solve
+
+        def failing_solve(qp: QPProblem, state, target, out: np.ndarray) -> None:
+            if live:
+                calls[0] += 1
+                if calls[0] == k + 1:
+                    raise SolverError("injected DAQP failure", qp.as_dict())
+            real_solve(qp, state, target, out)
+
+        setup.controller.backend.solve = failing_solve
     plant = RecordingPlant()
     result, summary, ticks = run(setup, plant, tmp_path, loop_hook=live.append)
     assert_safe_stop(result, summary, ticks, plant, Fault.SOLVER_FAILURE, k, False, 1e-3)

@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scenes import plan_around_blade, random_configuration, random_target
 
+from usoctl.control.backends import make_backend
 from usoctl.control.controller import DiffIKController
 from usoctl.control.virtual_fixtures import (
     BladeOrientation,
@@ -38,8 +39,16 @@ def scene(robot, default_plan, seed: int):
     return rng, q, plan, fixtures_for_plan(plan, robot.tool)
 
 
-def controller(robot, limits, fixtures) -> DiffIKController:
-    ctrl = DiffIKController(robot, fixtures, limits, DT, robot.cell.home)
+#: Every guarantee holds on both implementations of the tick: the compiled one (the default)
+#: and the reference (Python) one.
+TICKS = pytest.mark.parametrize("backend", ["compiled", "daqp"])
+
+
+def controller(robot, limits, fixtures, backend: str = "compiled") -> DiffIKController:
+    ctrl = DiffIKController(
+        robot, fixtures, limits, DT, robot.cell.home, backend=make_backend(backend)
+    )
+    assert ctrl.tick_path == ("compiled" if backend == "compiled" else "reference")
     ctrl.armed = True
     return ctrl
 
@@ -74,15 +83,16 @@ def test_scenes_start_strictly_inside_every_fixture(robot, default_plan):
             assert f.clearance_margin(state) > 0.0, (seed, f.name)
 
 
+@TICKS
 @pytest.mark.parametrize("kind", FIXTURE_TYPES)
 @PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), far=st.booleans())
 def test_next_state_satisfies_the_fixture_for_any_target(
-    robot, limits, default_plan, kind, seed, far
+    robot, limits, default_plan, kind, seed, far, backend
 ):
     rng, q, _, fixtures = scene(robot, default_plan, seed)
     fixture = next(f for f in fixtures if isinstance(f, kind))
-    ctrl = controller(robot, limits, [fixture])
+    ctrl = controller(robot, limits, [fixture], backend)
     state = robot.state(q)
     q_next = np.zeros(robot.nq)
     for _ in range(25):
@@ -98,11 +108,12 @@ def test_next_state_satisfies_the_fixture_for_any_target(
         state = nxt
 
 
+@TICKS
 @PROPERTY
 @given(seed=st.integers(0, 2**31 - 1))
-def test_all_fixtures_together_hold_and_stay_feasible(robot, limits, default_plan, seed):
+def test_all_fixtures_together_hold_and_stay_feasible(robot, limits, default_plan, seed, backend):
     rng, q, _, fixtures = scene(robot, default_plan, seed)
-    ctrl = controller(robot, limits, fixtures)
+    ctrl = controller(robot, limits, fixtures, backend)
     state = robot.state(q)
     q_next = np.zeros(robot.nq)
     for _ in range(25):
@@ -112,11 +123,14 @@ def test_all_fixtures_together_hold_and_stay_feasible(robot, limits, default_pla
         assert ctrl.margins(state).min() >= -FIXTURE_TOL
 
 
+@TICKS
 @pytest.mark.parametrize("seed", range(3))
-def test_target_below_the_floor_stops_on_the_floor_never_past(robot, limits, default_plan, seed):
+def test_target_below_the_floor_stops_on_the_floor_never_past(
+    robot, limits, default_plan, seed, backend
+):
     _, q, plan, fixtures = scene(robot, default_plan, seed)
     floor = next(f for f in fixtures if isinstance(f, DepthFloor))
-    ctrl = controller(robot, limits, fixtures)
+    ctrl = controller(robot, limits, fixtures, backend)
     state = robot.state(q)
     # 3 mm below the floor, straight down along the inward normal, cutting orientation.
     target = state.pose()
@@ -133,11 +147,12 @@ def test_target_below_the_floor_stops_on_the_floor_never_past(robot, limits, def
     assert lowest[-1] <= 1e-6  # converged onto the boundary (within 1 um)
 
 
+@TICKS
 @pytest.mark.parametrize("seed", range(3))
-def test_lateral_target_stops_on_the_corridor(robot, limits, default_plan, seed):
+def test_lateral_target_stops_on_the_corridor(robot, limits, default_plan, seed, backend):
     _, q, plan, fixtures = scene(robot, default_plan, seed)
     corridor = next(f for f in fixtures if isinstance(f, LineCorridor))
-    ctrl = controller(robot, limits, fixtures)
+    ctrl = controller(robot, limits, fixtures, backend)
     state = robot.state(q)
     lateral = plan.plan_frame[:3, 1]
     target = state.pose()
@@ -181,13 +196,16 @@ def test_joint_bounds_never_exceed_velocity_or_margined_limits(limits):
         assert np.all(ub <= limits.v_max * DT) and np.all(lb >= -limits.v_max * DT)
 
 
+@TICKS
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1))
-def test_small_steps_skip_the_extra_kinematics_and_still_hold(robot, limits, default_plan, seed):
+def test_small_steps_skip_the_extra_kinematics_and_still_hold(
+    robot, limits, default_plan, seed, backend
+):
     # Cutting-speed steps are proven by the Taylor bound instead of a second forward
     # kinematics; the nonlinear fixtures must hold all the same, also pressed on a boundary.
     rng, q, plan, fixtures = scene(robot, default_plan, seed)
-    ctrl = controller(robot, limits, fixtures)
+    ctrl = controller(robot, limits, fixtures, backend)
     calls = [0]
     real = robot.update_pose
 

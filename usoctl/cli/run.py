@@ -75,9 +75,10 @@ def add_cut_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--backend",
         choices=BACKENDS,
-        default="daqp",
-        help="QP backend: DAQP called directly (default), mink (reference, slower), or any "
-        "installed qpsolvers solver (--solver)",
+        default="compiled",
+        help="controller tick: compiled kernels + DAQP workspace (default), daqp (the reference "
+        "tick in Python), mink (the MuJoCo reference, slower), or any installed qpsolvers "
+        "solver (--solver)",
     )
     p.add_argument(
         "--solver",

@@ -22,6 +22,13 @@ controller holds (:math:`\Delta q = 0`, feasible whenever the current state is);
 shortened step a trust region keeps the next QP's step at the accepted length, so that a blade
 pressed on a boundary slides along it. So a command never leaves the controller past a fixture,
 whatever the target.
+
+**Two implementations of the same tick.** With the ``compiled`` backend (the default) the
+whole step runs in compiled kernels (:mod:`usoctl.control.compiled`: build, a DAQP workspace
+set up once, Taylor proof, nonlinear check); the methods below (:meth:`build`,
+:meth:`DiffIKController.margins`, ...) are the *reference* tick in Python and numpy, which every
+other backend uses, which runs when a fixture is not compiled (:attr:`tick_path` says which
+runs), and against which the compiled one is tested (same commands to 1e-12 rad).
 """
 
 from __future__ import annotations
@@ -36,7 +43,9 @@ from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
-from .backends import DaqpBackend, QPBackend
+from .backends import CompiledBackend, QPBackend
+from .compiled import CompiledTick, KernelUnsupported
+from .compiled.kernels import S_TRUST
 from .qp import ControllerGains, QPProblem
 from .virtual_fixtures import Fixture, FixtureSet, tightened
 
@@ -56,6 +65,9 @@ class StepStatus(enum.IntEnum):
     HOLD = 2
 
 
+_STATUSES = (StepStatus.OK, StepStatus.SHORTENED, StepStatus.HOLD)
+
+
 class DiffIKController:
     """Tracks a tip pose target under joint limits and (when armed) virtual fixtures.
 
@@ -66,8 +78,8 @@ class DiffIKController:
         dt: Control period [s].
         posture: (n,) posture target :math:`q_0` [rad] (the home configuration).
         gains: Objective weights.
-        backend: The QP backend (:func:`usoctl.control.backends.make_backend`); ``None``: DAQP
-            called directly.
+        backend: The QP backend (:func:`usoctl.control.backends.make_backend`); ``None``: the
+            compiled tick.
 
     Raises:
         ConfigError: ``dt`` not positive, or a fixture without rows.
@@ -135,8 +147,18 @@ class DiffIKController:
         self._curvature = max(robot.reach, 1.0)
         self.last_margins = np.full(self.rows, np.nan)
         self._trial_margins = np.zeros(self.rows)
-        self.backend = backend if backend is not None else DaqpBackend()
+        self.backend = backend if backend is not None else CompiledBackend()
         self.backend.attach(robot, self.fixtures, self.gains, self.posture, self.dt)
+        #: Which tick runs: ``"compiled"`` or ``"reference"`` (:attr:`tick_note` says why).
+        self.tick_path = "reference"
+        self.tick_note = f"backend {self.backend.name!r}"
+        self._compiled: CompiledTick | None = None
+        if getattr(self.backend, "compiled", False):
+            try:
+                self._compiled = CompiledTick(self, VERIFY_TOLERANCE, MIN_TRUST)
+                self.tick_path, self.tick_note = "compiled", "all fixtures compiled"
+            except KernelUnsupported as e:
+                self.tick_note = f"reference tick: {e}"
 
     # -- QP assembly -------------------------------------------------------------------------
 
@@ -239,6 +261,14 @@ class DiffIKController:
     def solve(self, state: BladeState, target: np.ndarray) -> np.ndarray:
         """The raw QP step (no verification), for tests and the backend comparison."""
         dq = np.zeros(self.robot.nq)
+        if self._compiled is not None:
+            self._activate()
+            self._compiled.trust = self.trust
+            mode = self._compiled.build(state, target)
+            if mode >= 0 and self._compiled.layout.keep_out is not None:
+                self._compiled.layout.keep_out.mode = mode
+            dq[:] = self._compiled.solve()
+            return dq
         self._solve(state, target, dq)
         return dq
 
@@ -303,6 +333,13 @@ class DiffIKController:
         Raises:
             SolverError: the QP has no solution (carries the problem).
         """
+        compiled = self._compiled
+        if compiled is not None:
+            self._activate()
+            compiled.scalars[S_TRUST] = self.trust
+            code = compiled.update(state, target, q_next)
+            self.trust = float(compiled.scalars[S_TRUST])
+            return _STATUSES[code]
         dq = self._dq
         current = self._solve(state, target, dq)
         # The bounds are exact (linear in q); only clip the solver's own round-off.

@@ -13,6 +13,7 @@ as buffers made once and filled in place every tick by
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +42,16 @@ class ControllerGains:
     damping: float = 1e-12
 
 
+def buffer_layout(nq: int, rows: int) -> tuple[int, ...]:
+    """Offsets in :attr:`QPProblem.buffer` of H, c, lb, ub, G, h, margins, upper, lower, end."""
+    n, m = nq, rows
+    sizes = (n * n, n, n, n, m * n, m, m, n + m, n + m)
+    offsets = [0]
+    for size in sizes:
+        offsets.append(offsets[-1] + size)
+    return tuple(offsets)
+
+
 class QPProblem:
     """Preallocated buffers of one tick's QP (filled in place, no allocation per tick).
 
@@ -58,20 +69,23 @@ class QPProblem:
             start), all while the procedure's fixtures are armed.
         active_fixtures: Fixtures whose rows are in use (the first ones, in row order).
         upper, lower, sense: (n + m,) DAQP's stacked bounds (simple bounds first, then rows).
+        buffer: The flat float buffer all the float arrays above are views of.
     """
 
     def __init__(self, nq: int, rows: int):
-        self.H = np.zeros((nq, nq))
-        self.c = np.zeros(nq)
-        self.lb = np.zeros(nq)
-        self.ub = np.zeros(nq)
-        self.G = np.zeros((rows, nq))
-        self.h = np.zeros(rows)
-        self.margins = np.zeros(rows)
+        n, m = nq, rows
+        # One flat buffer, the arrays its views (the compiled tick takes the buffer whole:
+        # :func:`buffer_layout`).
+        sizes = buffer_layout(n, m)
+        self.buffer = np.zeros(sizes[-1])
+        views = [self.buffer[a:b] for a, b in itertools.pairwise(sizes)]
+        self.H = views[0].reshape(n, n)
+        self.c, self.lb, self.ub = views[1], views[2], views[3]
+        self.G = views[4].reshape(m, n)
+        self.h, self.margins, self.upper, self.lower = views[5], views[6], views[7], views[8]
+        self.lower[:] = -INF
         self.active_rows = rows
         self.active_fixtures = 0
-        self.upper = np.zeros(nq + rows)
-        self.lower = np.full(nq + rows, -INF)
         self.sense = np.zeros(nq + rows, dtype=np.int32)
 
     def as_dict(self) -> dict:

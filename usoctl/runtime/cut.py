@@ -90,7 +90,7 @@ def build_cut(
     plan: Plan,
     cell: CellSpec | None = None,
     tick_s: float = 1e-3,
-    backend: str | QPBackend = "daqp",
+    backend: str | QPBackend = "compiled",
     robot: RobotModel | None = None,
     solver: str | None = None,
     blade_turned: bool = False,

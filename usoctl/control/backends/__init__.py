@@ -1,7 +1,10 @@
 """QP backends of the controller, one module each, behind :class:`~.base.QPBackend`.
 
-- ``daqp`` (:mod:`.daqp_backend`): DAQP called directly on the controller's buffers; the
-  default.
+- ``compiled`` (:class:`.daqp_backend.CompiledBackend`): the compiled tick
+  (:mod:`usoctl.control.compiled`: the QP built, solved in a persistent DAQP workspace and
+  verified in numba kernels); the default.
+- ``daqp`` (:mod:`.daqp_backend`): the reference tick in Python and numpy, DAQP called on the
+  controller's buffers.
 - ``mink`` (:mod:`.mink_backend`): the same tasks and fixtures through mink on the MJCF; the
   reference.
 - ``qpsolvers`` (:mod:`.qpsolvers_backend`): any solver qpsolvers has installed (``osqp``,
@@ -15,15 +18,15 @@ from __future__ import annotations
 
 from ...errors import ConfigError
 from .base import QPBackend
-from .daqp_backend import DaqpBackend
+from .daqp_backend import CompiledBackend, DaqpBackend
 
 #: Backend names accepted by :func:`make_backend` (and ``usoctl run --backend``).
-BACKENDS = ("daqp", "mink", "qpsolvers")
+BACKENDS = ("compiled", "daqp", "mink", "qpsolvers")
 
-__all__ = ["BACKENDS", "DaqpBackend", "QPBackend", "make_backend"]
+__all__ = ["BACKENDS", "CompiledBackend", "DaqpBackend", "QPBackend", "make_backend"]
 
 
-def make_backend(name: str = "daqp", solver: str | None = None) -> QPBackend:
+def make_backend(name: str = "compiled", solver: str | None = None) -> QPBackend:
     """A new backend by name.
 
     Args:
@@ -36,6 +39,8 @@ def make_backend(name: str = "daqp", solver: str | None = None) -> QPBackend:
     """
     if solver is not None and name != "qpsolvers":
         raise ConfigError(f"a solver ({solver!r}) is only chosen with the 'qpsolvers' backend")
+    if name == "compiled":
+        return CompiledBackend()
     if name == "daqp":
         return DaqpBackend()
     if name == "mink":

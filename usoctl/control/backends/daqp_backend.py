@@ -52,3 +52,16 @@ class DaqpBackend(QPBackend):
                 f"DAQP failed with exit flag {exitflag} (1 = optimal; -1 = infeasible)", problem
             )
         out[:] = x
+
+
+class CompiledBackend(DaqpBackend):
+    """DAQP behind the compiled tick (:mod:`usoctl.control.compiled`): the default.
+
+    The controller then builds, solves and verifies each step in compiled kernels with a DAQP
+    workspace set up once; fixtures the kernel does not compile make it run the reference
+    tick (with :class:`DaqpBackend`'s solve) instead. :meth:`solve` is DaqpBackend's, for the
+    reference path's callers.
+    """
+
+    name = "compiled"
+    compiled = True

@@ -21,6 +21,8 @@ frame in a few vectorised operations (the controller's hot path).
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from ...errors import ConfigError
@@ -29,6 +31,12 @@ from ...transforms import skew
 from .base import Fixture
 
 AXIS_X, AXIS_Y, AXIS_Z = 0, 1, 2
+
+
+class RowTables(Protocol):
+    """Anything that holds copies of point fixtures' rows and re-reads them on a change."""
+
+    def refresh(self) -> None: ...
 
 
 class PointFixture(Fixture):
@@ -40,7 +48,7 @@ class PointFixture(Fixture):
 
     plan_frame: np.ndarray
     points: np.ndarray
-    _compiled_in: list[CompiledPointFixtures]  # set by the compiled sets that hold its rows
+    _compiled_in: list[RowTables]  # set by the compiled sets / tables that hold its rows
 
     def row_spec(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(point index, plan axis 0/1/2, sign +-1, constant [m]) of every row, each (rows,)."""

@@ -1,0 +1,288 @@
+"""The compiled tick equals the reference tick: SE(3) log, random states, a whole cut.
+
+The compiled kernels (:mod:`usoctl.control.compiled`) re-implement the reference tick's maths;
+these tests hold them together on random states (hypothesis) and at every tick of a cut, check
+the fallback for fixtures the kernel does not compile, the persistent DAQP workspace's
+failures, and that the steady-state tick allocates nothing.
+
+**How equal.** From the same state the QP data (H, c, G, h, bounds) agree to 1e-14 (round-off:
+the kernels sum in another order than numpy's BLAS). The commands agree to :data:`EQUAL_RAD` =
+1e-9 rad and the commanded tip to :data:`EQUAL_M` = 1e-10 m, not 1e-12: the QP is
+ill-conditioned by design (the redundant self-motion is held only by the posture weight,
+:math:`w_p^2 = 10^{-8}`, and active fixture rows meet at small angles), so it amplifies a
+round-off of 1e-16 in its data by up to ~1e6-1e8, mostly along the self-motion, which does not
+move the blade (measured: up to 2e-10 rad and 1e-11 m on random states, 1.2e-11 rad along 9000
+ticks of the default cut). 1e-10 m is 0.1 nm.
+"""
+
+from __future__ import annotations
+
+import gc
+import tracemalloc
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scenes import plan_around_blade, random_configuration, random_target
+
+from usoctl.control.backends import make_backend
+from usoctl.control.compiled import kernels
+from usoctl.control.controller import DiffIKController, StepStatus
+from usoctl.control.virtual_fixtures import DepthFloor, Fixture
+from usoctl.errors import SolverError
+from usoctl.motion import Phase
+from usoctl.plan import load_plan
+from usoctl.runtime.cut import build_cut, fixtures_for_plan
+
+DT = 1e-3
+EQUAL_RAD = 1e-9  # [rad] (module docstring)
+EQUAL_M = 1e-10  # [m] the commanded tip position
+PROPERTY = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def pair(robot, limits, fixtures):
+    """The same controller twice: compiled and reference."""
+    made = []
+    for backend in ("compiled", "daqp"):
+        ctrl = DiffIKController(
+            robot, fixtures, limits, DT, robot.cell.home, backend=make_backend(backend)
+        )
+        made.append(ctrl)
+    assert made[0].tick_path == "compiled" and made[1].tick_path == "reference"
+    return made
+
+
+@PROPERTY
+@given(
+    angle=st.floats(0.0, 3.14159),
+    axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: np.linalg.norm(a) > 1e-3),
+    translation=st.tuples(*[st.floats(-0.5, 0.5)] * 3),
+    tiny=st.booleans(),
+)
+def test_se3_log_and_its_jacobian_equal_pinocchios(angle, axis, translation, tiny):
+    axis = np.asarray(axis) / np.linalg.norm(axis)
+    pose = pin.SE3(pin.exp3(axis * (angle * 1e-7 if tiny else angle)), np.asarray(translation))
+    R, p = pose.rotation.copy(), pose.translation.copy()
+    twist, w, jl, c = np.zeros(6), np.zeros(3), np.zeros((6, 6)), np.zeros((3, 3))
+    kernels.log6(R, p, twist, w)
+    kernels.jlog6(R, p, jl, w, c)
+    # Near pi the angle from the trace is ill-conditioned (d acos / dx = -1 / sin): both
+    # implementations are then only as exact as 1e-16 / sin(angle).
+    tol = 1e-12 if angle <= 3.0 else 1e-9
+    np.testing.assert_allclose(twist, pin.log6(pose).vector, rtol=0, atol=tol)
+    np.testing.assert_allclose(jl, pin.Jlog6(pose), rtol=0, atol=10 * tol)
+
+
+def test_log_of_a_rotation_whose_trace_rounds_above_three_is_finite():
+    # A product of rotations can have trace 3 + 1 ulp: the expansion must stay real.
+    R = np.eye(3) + np.array([[2e-16, 1.2e-12, 3e-14], [-1.2e-12, 2e-16, 1e-13], [0, 0, 2e-16]])
+    w = np.zeros(3)
+    assert np.trace(R) > 3.0
+    theta = kernels.log3(R, w)
+    assert np.isfinite(theta) and np.all(np.isfinite(w))
+
+
+@PROPERTY
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    armed=st.booleans(),
+    far=st.booleans(),
+    deflected=st.booleans(),
+)
+def test_compiled_step_equals_the_reference_on_random_states(
+    robot, limits, default_plan, seed, armed, far, deflected
+):
+    rng = np.random.default_rng(seed)
+    q = random_configuration(robot, rng)
+    plan = plan_around_blade(default_plan, robot, q, rng)
+    compiled, reference = pair(robot, limits, fixtures_for_plan(plan, robot.tool))
+    deflection = rng.normal(size=3) * 2e-5 if deflected else np.zeros(3)
+    state = robot.state(q)
+    commands = [np.zeros(robot.nq), np.zeros(robot.nq)]
+    for _ in range(12):
+        # Both step from the same state (the reference's last command).
+        target = random_target(
+            state.pose(), rng, reach=0.03 if far else 0.001, angle=0.4 if far else 0.01
+        )
+        statuses = []
+        for ctrl, q_next in zip((compiled, reference), commands, strict=True):
+            ctrl.armed = armed
+            ctrl.deflection[:] = deflection
+            statuses.append(ctrl.update(state, target, q_next))
+        assert statuses[0] == statuses[1]
+        for name in ("H", "c", "G", "h", "lb", "ub"):
+            a, b = getattr(compiled.qp, name), getattr(reference.qp, name)
+            m = compiled.qp.active_rows if name in ("G", "h") else len(a)
+            np.testing.assert_allclose(a[:m], b[:m], rtol=0, atol=1e-14, err_msg=name)
+        np.testing.assert_allclose(commands[0], commands[1], rtol=0, atol=EQUAL_RAD)
+        tips = [robot.tip_pose(c)[:3, 3] for c in commands]
+        np.testing.assert_allclose(tips[0], tips[1], rtol=0, atol=EQUAL_M)
+        np.testing.assert_allclose(
+            # [m or sin]: the orientation rows move with the joints' self-motion difference
+            compiled.last_margins,
+            reference.last_margins,
+            rtol=0,
+            atol=EQUAL_RAD,
+        )
+        assert compiled.trust == pytest.approx(reference.trust, rel=1e-6, abs=1e-15)
+        compiled.trust = reference.trust
+        robot.update(commands[1], state)
+
+
+def run_both(plan, ticks: int | None = None) -> tuple[float, float, int]:
+    """Both ticks along a cut, each on its own commands; the largest joint difference [rad]
+    and tip position difference [m] of the commands, and the number of ticks."""
+    setups = [build_cut(plan, backend=b) for b in ("compiled", "daqp")]
+    robot = setups[0].robot
+    states = [s.robot.state(s.cell.home) for s in setups]
+    commands = [np.zeros(robot.nq), np.zeros(robot.nq)]
+    targets = [np.eye(4), np.eye(4)]
+    dt = setups[0].controller.dt
+    n = ticks or int(np.ceil(setups[0].program.duration / dt))
+    worst, worst_tip = 0.0, 0.0
+    for k in range(n):
+        for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
+            phase, _ = s.program.sample((k + 1) * dt, target)
+            if phase >= Phase.INSERT:
+                s.controller.armed = True
+            s.controller.update(state, target, q_next)
+            s.robot.update(q_next, state)
+        worst = max(worst, float(np.abs(commands[0] - commands[1]).max()))
+        worst_tip = max(worst_tip, float(np.abs(states[0].position - states[1].position).max()))
+    return worst, worst_tip, n
+
+
+def test_compiled_and_reference_command_the_same_cut(tmp_path):
+    # The approach (large steps: the nonlinear check), the insertion and the first millimetres
+    # of the cut (Taylor-proven steps), keep-out mode switches included.
+    worst, worst_tip, n = run_both(load_plan(), ticks=9000)
+    assert worst <= EQUAL_RAD, f"largest difference {worst:.3e} rad over {n} ticks"
+    assert worst_tip <= EQUAL_M, f"largest tip difference {worst_tip:.3e} m over {n} ticks"
+
+
+@pytest.mark.slow
+def test_compiled_and_reference_command_the_same_whole_default_cut():
+    worst, worst_tip, n = run_both(load_plan())
+    assert worst <= EQUAL_RAD, f"largest difference {worst:.3e} rad over {n} ticks"
+    assert worst_tip <= EQUAL_M, f"largest tip difference {worst_tip:.3e} m over {n} ticks"
+
+
+def test_a_pass_floor_change_reaches_the_compiled_tables(robot, limits, default_plan):
+    rng = np.random.default_rng(5)
+    q = random_configuration(robot, rng)
+    plan = plan_around_blade(default_plan, robot, q, rng)
+    fixtures = fixtures_for_plan(plan, robot.tool)
+    compiled, reference = pair(robot, limits, fixtures)
+    floor = next(f for f in fixtures if isinstance(f, DepthFloor))
+    floor.set_floor_depth(floor.floor_depth * 0.5)  # after both controllers were built
+    for ctrl in (compiled, reference):
+        ctrl.armed = True
+    state = robot.state(q)
+    target = random_target(state.pose(), rng, reach=0.02, angle=0.1)
+    q_c, q_r = np.zeros(7), np.zeros(7)
+    compiled.update(state, target, q_c)
+    reference.update(state, target, q_r)
+    np.testing.assert_allclose(q_c, q_r, rtol=0, atol=EQUAL_RAD)
+    np.testing.assert_allclose(compiled.qp.h, reference.qp.h, rtol=0, atol=1e-15)
+
+
+class Sphere(Fixture):
+    """A fixture the kernel does not know: the tip inside a ball."""
+
+    name = "sphere"
+    rows = 1
+
+    def __init__(self, centre: np.ndarray, radius: float):
+        self.centre, self.radius = centre, radius
+
+    def margins(self, state):
+        return np.array([self.radius - np.linalg.norm(state.position - self.centre)])
+
+    def evaluate(self, state, margins, gradient):
+        d = state.position - self.centre
+        margins[0] = self.radius - np.linalg.norm(d)
+        gradient[0] = -(d / np.linalg.norm(d)) @ state.jacobian[:3]
+
+
+def test_a_fixture_the_kernel_does_not_compile_runs_the_reference_tick(robot, limits):
+    state = robot.state(robot.cell.home)
+    sphere = Sphere(state.position + np.array([0.001, 0, 0]), 0.01)
+    ctrl = DiffIKController(robot, [sphere], limits, DT, robot.cell.home)
+    assert ctrl.tick_path == "reference"
+    assert "sphere" in ctrl.tick_note and "not compiled" in ctrl.tick_note
+    ctrl.armed = True
+    q_next = np.zeros(7)
+    assert ctrl.update(state, state.pose(), q_next) == StepStatus.OK
+
+
+def test_a_failed_solve_in_the_workspace_is_a_solver_error_and_the_next_solve_recovers(
+    robot, limits, default_plan
+):
+    rng = np.random.default_rng(2)
+    q = random_configuration(robot, rng)
+    plan = plan_around_blade(default_plan, robot, q, rng)
+    ctrl, _ = pair(robot, limits, fixtures_for_plan(plan, robot.tool))
+    ctrl.armed = True
+    state = robot.state(q)
+    outside = state.copy()
+    outside.q[:] = limits.upper + 0.2  # far past the limits: the bounds cross
+    with pytest.raises(SolverError, match=r"exit flag -1.*bounds of joint A") as failure:
+        ctrl.update(outside, state.pose(), np.zeros(7))
+    assert "H" in failure.value.problem
+    # The next solve is the reference tick's from the same state (no stale working set).
+    reference = pair(robot, limits, ctrl.fixtures)[1]
+    reference.armed = True
+    reference.trust = ctrl.trust
+    q_next, q_reference = np.zeros(7), np.zeros(7)
+    assert ctrl.update(state, state.pose(), q_next) == StepStatus.OK
+    reference.update(state, state.pose(), q_reference)
+    np.testing.assert_allclose(q_next, q_reference, rtol=0, atol=EQUAL_RAD)
+
+
+def test_the_steady_state_tick_allocates_nothing(robot, limits):
+    # Run alone, 1000 ticks retain 0 B (measured); under pytest numba's dispatcher keeps a
+    # few one-off blocks (~2 KB in all, not per tick). So: no growth per tick, measured over
+    # two windows: a tick that kept even one float (24 B) would keep 24 KB over 1000 ticks.
+    setup = build_cut(load_plan())
+    ctrl, program = setup.controller, setup.program
+    assert ctrl.tick_path == "compiled"
+    state = setup.robot.state(setup.cell.home)
+    q_next, target = np.zeros(7), np.eye(4)
+    dt = ctrl.dt
+    start = int(np.ceil(program.segments[1].t0 / dt)) + 500  # armed, inserting
+    for k in range(start):
+        phase, _ = program.sample((k + 1) * dt, target)
+        ctrl.armed = ctrl.armed or phase >= Phase.INSERT
+        ctrl.update(state, target, q_next)
+        setup.robot.update(q_next, state)
+
+    def ticks(first: int, count: int) -> None:
+        for k in range(first, first + count):
+            program.sample((k + 1) * dt, target)
+            ctrl.update(state, target, q_next)
+            setup.robot.update(q_next, state)
+
+    def retained(before, after) -> int:
+        return sum(
+            s.size_diff
+            for s in after.compare_to(before, "traceback")
+            if s.size_diff > 0 and "tracemalloc.py" not in "".join(s.traceback.format())
+        )
+
+    gc.collect()
+    gc.disable()
+    tracemalloc.start(8)
+    try:
+        ticks(start, 100)
+        first = tracemalloc.take_snapshot()
+        ticks(start + 100, 1000)
+        second = tracemalloc.take_snapshot()
+        ticks(start + 1100, 1000)
+        third = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+        gc.enable()
+    assert retained(first, second) <= 4096
+    assert retained(second, third) <= 4096

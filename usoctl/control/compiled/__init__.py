@@ -1,0 +1,13 @@
+"""The compiled control tick: the reference tick's maths in numba kernels (issue: fast tick).
+
+- :mod:`.layout`: the controller's fixtures as flat row tables (:class:`KernelLayout`).
+- :mod:`.kernels`: the compiled build / finish / check of one step, and the SE(3) log.
+- :mod:`.tick`: :class:`CompiledTick`, the buffers, the DAQP workspace and the calls.
+"""
+
+from __future__ import annotations
+
+from .layout import KernelLayout, KernelUnsupported
+from .tick import CompiledTick
+
+__all__ = ["CompiledTick", "KernelLayout", "KernelUnsupported"]

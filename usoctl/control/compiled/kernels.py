@@ -1,0 +1,627 @@
+r"""The compiled control step (numba): the reference tick's maths in three calls.
+
+:func:`build` fills the whole QP of :class:`~usoctl.control.controller.DiffIKController` for
+one tick (the keep-out's mode choice, the fixture margins and rows, the task error and
+Jacobian, :math:`H`, :math:`c`, the step bounds with the trust region, DAQP's stacked bounds);
+:func:`finish` clips the solver's step to the bounds and proves it by Taylor's bound, or asks for
+the nonlinear check; :func:`check_trial` is that check at one shortened step. The maths is the
+reference path's, line by line (the docstrings of :mod:`usoctl.control.controller`,
+:mod:`usoctl.control.virtual_fixtures.points`, ``orientation`` and ``keep_out`` give it):
+
+- point row: :math:`m = s\,a^T(p_k - o) + c`, :math:`\nabla m = s\,(a^T J_v + (r_k \times a)^T
+  J_\omega)` with :math:`r_k = R \ell_k` (since :math:`r^T [a]_\times \omega = (r \times a)^T
+  \omega`);
+- orientation row: :math:`m = s\,u^T b + c`, :math:`\nabla m = s\,(b \times u)^T J_\omega`;
+- rows past the active count (fixtures not armed) get :math:`G = 0` and an infinite upper bound,
+  so that the QP's size never changes and DAQP's workspace is set up once.
+
+Nothing here allocates: every array is a view of the buffers made by
+:class:`~.tick.CompiledTick`.
+
+**The SE(3) logarithm and its Jacobian** (:func:`log6`, :func:`jlog6`), as Pinocchio defines
+them (the reference path calls ``pinocchio.log6`` and ``Jlog6``): the task error is
+:math:`e = \log_6(T_b^{-1} T^*)` and its Jacobian uses :math:`J_{\log_6}` of the inverse
+(mink's ``FrameTask``). With :math:`\theta` the rotation angle and :math:`\omega` the
+rotation vector (:func:`log3`):
+
+.. math::
+
+    J_{\log_3} = \alpha\, \omega\omega^T + d\, I + \tfrac12 [\omega]_\times,\quad
+    \alpha = \frac{1}{\theta^2} - \frac{\sin\theta}{2\theta(1-\cos\theta)},\quad
+    d = \frac{\theta \sin\theta}{2(1-\cos\theta)},
+
+    \log_6(R, p) = \big(a\, p - \tfrac12\, \omega \times p + b\,(\omega^T p)\,\omega,\ \omega\big),
+    \quad a = \frac{\theta\sin\theta}{2(1-\cos\theta)},\quad b = \alpha,
+
+and :math:`J_{\log_6} = \begin{bmatrix} J_{\log_3} & C J_{\log_3} \\ 0 & J_{\log_3}
+\end{bmatrix}` with :math:`C = v\,\omega^T + \beta\,\omega p^T + \beta(\omega^T p) I +
+\tfrac12 [p]_\times`, :math:`v = \dot\beta_\theta (\omega^T p)\,\omega - (\theta^2
+\dot\beta_\theta + 2\beta)\, p`, :math:`\beta = \alpha`, :math:`\dot\beta_\theta =
+-2/\theta^4 + (1 + \sin\theta/\theta)/(2\theta^2(1-\cos\theta))`. Below the Taylor thresholds
+(:data:`PREC2`, :data:`PREC3`: :math:`\epsilon^{1/3}`, :math:`\epsilon^{1/4}`) the series of
+Pinocchio are used, and near :math:`\theta = \pi` its axis extraction from the symmetric part.
+``tests/test_compiled.py`` holds both against ``pinocchio.log6`` / ``Jlog6`` on random poses.
+
+All the compiled functions live in this one module on purpose: numba's on-disk cache of a
+function is invalidated by a change of its own source file only, not of the files of the
+functions it calls (and inlines), so a kernel split across modules could run stale code.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+EPS = float(np.finfo(float).eps)
+#: Taylor thresholds of degree 2 and 3 (Pinocchio's ``TaylorSeriesExpansion::precision``).
+PREC2 = EPS ** (1.0 / 3.0)
+PREC3 = EPS ** (1.0 / 4.0)
+
+
+@njit(cache=True)
+def _axis_near_pi(R: np.ndarray, tr: float, out: np.ndarray) -> float:
+    """Rotation vector into ``out`` (3,) of a rotation near pi; returns the angle [rad]."""
+    best, i0 = -1e300, 0
+    for i in range(3):
+        val = 2.0 * R[i, i] - tr + 1.0
+        if val > best:
+            best, i0 = val, i
+    i1, i2 = (i0 + 1) % 3, (i0 + 2) % 3
+    sign = 1.0 if R[i2, i1] >= R[i1, i2] else -1.0
+    s = math.sqrt(best + EPS + EPS * EPS) * sign
+    out[i0] = s / 2.0
+    out[i1] = (R[i1, i0] + R[i0, i1]) / (2.0 * s)
+    out[i2] = (R[i2, i0] + R[i0, i2]) / (2.0 * s)
+    w = (R[i2, i1] - R[i1, i2]) / (2.0 * s)
+    norm = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2)
+    angle = 2.0 * math.atan2(norm, w)
+    for k in range(3):
+        out[k] = angle * out[k] / norm
+    return angle
+
+
+@njit(cache=True)
+def log3(R: np.ndarray, out: np.ndarray) -> float:
+    """Rotation vector :math:`\\omega` (3,) of ``R`` into ``out``; returns :math:`\\theta` [rad].
+
+    ``R`` is assumed orthonormal (products of rotations are, to round-off); Pinocchio also
+    re-orthonormalises, which changes the result by round-off only.
+    """
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    cos_value = (tr - 1.0) / 2.0
+    a0 = 0.5 * (R[2, 1] - R[1, 2])
+    a1 = 0.5 * (R[0, 2] - R[2, 0])
+    a2 = 0.5 * (R[1, 0] - R[0, 1])
+    if cos_value < -1.0 + PREC2:
+        return _axis_near_pi(R, tr, out)
+    # Round-off can put the trace of a rotation a few ulp above 3 (Pinocchio renormalises R
+    # first): clamp, so that the expansion stays real.
+    acos_expansion = math.sqrt(max(2.0 * (1.0 - cos_value), 0.0) + EPS * EPS)
+    if tr <= 3.0 - PREC2:
+        theta = math.acos(cos_value)
+    else:
+        theta = acos_expansion
+    if theta >= PREC2:
+        t = theta / math.sin(theta)
+    else:
+        n2 = a0 * a0 + a1 * a1 + a2 * a2
+        t = 1.0 + n2 / 6.0 + n2 * n2 * 3.0 / 40.0
+    out[0], out[1], out[2] = t * a0, t * a1, t * a2
+    return theta
+
+
+@njit(cache=True)
+def jlog3(theta: float, w: np.ndarray, out: np.ndarray) -> None:
+    """:math:`J_{\\log_3}` (3, 3) at rotation vector ``w`` of angle ``theta`` into ``out``."""
+    st, ct = math.sin(theta), math.cos(theta)
+    if theta < PREC3:
+        alpha = 1.0 / 12.0 + theta * theta / 720.0
+        diag = 0.5 * (2.0 - theta * theta / 6.0)
+    else:
+        st_1mct = st / (1.0 - ct)
+        alpha = 1.0 / (theta * theta) - st_1mct / (2.0 * theta)
+        diag = 0.5 * (theta * st_1mct)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = alpha * w[i] * w[j]
+        out[i, i] += diag
+    out[0, 1] -= 0.5 * w[2]
+    out[0, 2] += 0.5 * w[1]
+    out[1, 0] += 0.5 * w[2]
+    out[1, 2] -= 0.5 * w[0]
+    out[2, 0] -= 0.5 * w[1]
+    out[2, 1] += 0.5 * w[0]
+
+
+@njit(cache=True)
+def log6(R: np.ndarray, p: np.ndarray, out: np.ndarray, w: np.ndarray) -> None:
+    """Twist ``(v, omega)`` (6,) of the pose ``(R, p)`` into ``out``; ``w`` (3,) scratch."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    a0 = 0.5 * (R[2, 1] - R[1, 2])
+    a1 = 0.5 * (R[0, 2] - R[2, 0])
+    a2 = 0.5 * (R[1, 0] - R[0, 1])
+    t2 = a0 * a0 + a1 * a1 + a2 * a2
+    theta = log3(R, w)
+    if tr >= 3.0 - PREC2:
+        alpha = 1.0 - t2 / 12.0 - t2 * t2 / 720.0
+        beta = 1.0 / 12.0 + t2 / 720.0
+    else:
+        st, ct = math.sin(theta), math.cos(theta)
+        alpha = theta * st / (2.0 * (1.0 - ct))
+        beta = 1.0 / (theta * theta) - st / (2.0 * theta * (1.0 - ct))
+    wp = w[0] * p[0] + w[1] * p[1] + w[2] * p[2]
+    cx = w[1] * p[2] - w[2] * p[1]
+    cy = w[2] * p[0] - w[0] * p[2]
+    cz = w[0] * p[1] - w[1] * p[0]
+    out[0] = alpha * p[0] - 0.5 * cx + beta * wp * w[0]
+    out[1] = alpha * p[1] - 0.5 * cy + beta * wp * w[1]
+    out[2] = alpha * p[2] - 0.5 * cz + beta * wp * w[2]
+    out[3], out[4], out[5] = w[0], w[1], w[2]
+
+
+@njit(cache=True)
+def jlog6(R: np.ndarray, p: np.ndarray, out: np.ndarray, w: np.ndarray, C: np.ndarray) -> None:
+    """:math:`J_{\\log_6}` (6, 6) of the pose ``(R, p)`` into ``out``; ``w`` (3,), ``C`` (3, 3)
+    scratch."""
+    t = log3(R, w)
+    A = out[:3, :3]
+    jlog3(t, w, A)
+    out[3:, 3:] = A
+    out[3:, :3] = 0.0
+    t2 = t * t
+    if t < PREC3:
+        beta = 1.0 / 12.0 + t2 / 720.0
+        beta_dot_over_theta = 1.0 / 360.0
+    else:
+        tinv = 1.0 / t
+        t2inv = tinv * tinv
+        st, ct = math.sin(t), math.cos(t)
+        inv_2_2ct = 1.0 / (2.0 * (1.0 - ct))
+        beta = t2inv - st * tinv * inv_2_2ct
+        beta_dot_over_theta = -2.0 * t2inv * t2inv + (1.0 + st * tinv) * t2inv * inv_2_2ct
+    wp = w[0] * p[0] + w[1] * p[1] + w[2] * p[2]
+    k = t2 * beta_dot_over_theta + 2.0 * beta
+    for i in range(3):
+        v = beta_dot_over_theta * wp * w[i] - k * p[i]
+        for j in range(3):
+            C[i, j] = v * w[j] + beta * w[i] * p[j]
+        C[i, i] += wp * beta
+    C[0, 1] -= 0.5 * p[2]
+    C[0, 2] += 0.5 * p[1]
+    C[1, 0] += 0.5 * p[2]
+    C[1, 2] -= 0.5 * p[0]
+    C[2, 0] -= 0.5 * p[1]
+    C[2, 1] += 0.5 * p[0]
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k2 in range(3):
+                s += C[i, k2] * A[k2, j]
+            out[i, 3 + j] = s
+
+
+#: Row kinds.
+POINT, ORIENTATION = 0, 1
+#: Mode tag of a row that belongs to no keep-out mode.
+NO_MODE = -1
+#: Columns of :attr:`KernelLayout.rows`.
+KIND, POINT_INDEX, AXIS, MODE, DOT = range(5)
+#: Indices of the scalar settings in :attr:`KernelLayout.scalars`.
+# The tables' layout (written by :class:`~.layout.KernelLayout`); here, not there, so that a
+# change of them invalidates the compiled cache (module docstring).
+(
+    S_POSTURE_COST2,
+    S_DAMPING,
+    S_POSTURE_GAIN,
+    S_DT,
+    S_CURVATURE,
+    S_ROW_TOLERANCE,
+    S_VERIFY_TOLERANCE,
+    S_INERT,
+    S_ALLOWANCE,
+    S_FEASIBLE,
+    S_CLEARANCE,
+    S_MAX_STEP,
+    S_MIN_TRUST,
+    S_TRUST,
+) = range(14)
+N_SCALARS = 14
+
+#: "No bound" of DAQP.
+INF = 1e30
+#: :func:`finish` results.
+PROVEN, NEEDS_CHECK = 0, 1
+#: :func:`build` result when the joint step bounds cross (the limits demand a return faster
+#: than the velocity allows): the QP is infeasible. Checked here because DAQP's persistent
+#: workspace checks the bounds at setup only (``daqp.Model.update`` then ``solve`` reports a
+#: crossed bound as optimal, with a step outside it).
+BOUNDS_CROSSED = -2
+ABOVE, SLOT = 0, 1
+
+
+#: Entries of the ``dims`` array every kernel takes.
+D_N, D_ACTIVE, D_ROWS, D_POINTS, D_TARGET_POINTS = range(5)
+
+
+@njit(cache=True)
+def tables(dims, tf, ti):
+    """Views of the packed tables (:class:`~.layout.KernelLayout`): posture, weights, joint
+    lower/upper limits, velocity limits, plan frame (4, 4), row signs, row constants, blade
+    points (K, 3), rows (R, 5), target points (V,)."""
+    n, R, K, V = dims[D_N], dims[D_ROWS], dims[D_POINTS], dims[D_TARGET_POINTS]
+    posture = tf[0:n]
+    weights = tf[n : n + 6]
+    o = n + 6
+    lim_lower = tf[o : o + n]
+    lim_upper = tf[o + n : o + 2 * n]
+    v_max = tf[o + 2 * n : o + 3 * n]
+    o += 3 * n
+    frame = tf[o : o + 16].reshape((4, 4))
+    o += 16
+    sign = tf[o : o + R]
+    const = tf[o + R : o + 2 * R]
+    o += 2 * R
+    points = tf[o : o + 3 * K].reshape((K, 3))
+    rows = ti[0 : 5 * R].reshape((R, 5))
+    target_points = ti[5 * R : 5 * R + V]
+    return (
+        posture,
+        weights,
+        lim_lower,
+        lim_upper,
+        v_max,
+        frame,
+        sign,
+        const,
+        points,
+        rows,
+        (target_points),
+    )
+
+
+@njit(cache=True)
+def qp_views(dims, qpbuf):
+    """Views of :attr:`~usoctl.control.qp.QPProblem.buffer` (in the order of
+    :func:`~usoctl.control.qp.buffer_layout`): H, c, lb, ub, G, h, margins, upper, lower."""
+    n, m = dims[D_N], dims[D_ROWS]
+    o = 0
+    H = qpbuf[o : o + n * n].reshape((n, n))
+    o += n * n
+    c = qpbuf[o : o + n]
+    lb = qpbuf[o + n : o + 2 * n]
+    ub = qpbuf[o + 2 * n : o + 3 * n]
+    o += 3 * n
+    G = qpbuf[o : o + m * n].reshape((m, n))
+    o += m * n
+    h = qpbuf[o : o + m]
+    margins = qpbuf[o + m : o + 2 * m]
+    o += 2 * m
+    upper = qpbuf[o : o + n + m]
+    lower = qpbuf[o + n + m : o + 2 * (n + m)]
+    return H, c, lb, ub, G, h, margins, upper, lower
+
+
+def scratch_size(n: int, rows: int, points: int) -> int:
+    """Length of the kernels' scratch buffer."""
+    return 36 + 6 * points + 6 + 36 + 6 * n + n + rows
+
+
+@njit(cache=True)
+def scratch_views(dims, scratch):
+    """Views of the scratch buffer: (12, 3) small matrices, offsets and coordinates (K, 3),
+    task error (6,), Jlog6 (6, 6), task Jacobian (6, n), step (n,), trial margins (R,)."""
+    n, R, K = dims[D_N], dims[D_ROWS], dims[D_POINTS]
+    small = scratch[0:36].reshape((12, 3))
+    o = 36
+    offsets = scratch[o : o + 3 * K].reshape((K, 3))
+    coords = scratch[o + 3 * K : o + 6 * K].reshape((K, 3))
+    o += 6 * K
+    task6 = scratch[o : o + 6]
+    jl6 = scratch[o + 6 : o + 42].reshape((6, 6))
+    o += 42
+    je = scratch[o : o + 6 * n].reshape((6, n))
+    o += 6 * n
+    dq = scratch[o : o + n]
+    trial = scratch[o + n : o + n + R]
+    return small, offsets, coords, task6, jl6, je, dq, trial
+
+
+@njit(cache=True)
+def _coordinates(pos, rot, deflection, points, frame, offsets, coords):
+    """Offsets :math:`r_k = R\\ell_k` and plan coordinates of every blade point (K, 3)."""
+    for k in range(points.shape[0]):
+        for i in range(3):
+            offsets[k, i] = (
+                rot[i, 0] * points[k, 0] + rot[i, 1] * points[k, 1] + (rot[i, 2] * points[k, 2])
+            )
+        for a in range(3):
+            s = 0.0
+            for i in range(3):
+                s += frame[i, a] * (offsets[k, i] + (pos[i] + deflection[i] - frame[i, 3]))
+            coords[k, a] = s
+
+
+@njit(cache=True)
+def _row_margin(r, rows, sign, const, coords, rot, frame):
+    if rows[r, KIND] == ORIENTATION:
+        d = rows[r, DOT]
+        u = 0 if d < 2 else 2  # plan x or z
+        b = 1 if d % 2 == 0 else 2  # blade y or z
+        dot = frame[0, u] * rot[0, b] + frame[1, u] * rot[1, b] + frame[2, u] * rot[2, b]
+        return sign[r] * dot + const[r]
+    return sign[r] * coords[rows[r, POINT_INDEX], rows[r, AXIS]] + const[r]
+
+
+@njit(cache=True)
+def _margins(m, mode, rows, sign, const, coords, rot, frame, inert, out):
+    """Margins of the first ``m`` rows, the rows of the mode not chosen inert."""
+    for r in range(m):
+        tag = rows[r, MODE]
+        if tag != NO_MODE and tag != mode:
+            out[r] = inert
+        else:
+            out[r] = _row_margin(r, rows, sign, const, coords, rot, frame)
+
+
+@njit(cache=True)
+def _choose_mode(m, rows, sign, const, coords, rot, frame, target, points, target_points, s):
+    """The keep-out's mode (:meth:`BoneKeepOut.prepare`), or -1 without a keep-out."""
+    if target_points.size == 0:
+        return -1
+    above, slot = 1e300, 1e300
+    for r in range(m):
+        tag = rows[r, MODE]
+        if tag == NO_MODE:
+            continue
+        v = _row_margin(r, rows, sign, const, coords, rot, frame)
+        if tag == ABOVE:
+            above = min(above, v)
+        else:
+            slot = min(slot, v)
+    # Lowest whole-blade vertex of the target pose above the clearance plane.
+    nt0 = target[0, 0] * frame[0, 2] + target[1, 0] * frame[1, 2] + target[2, 0] * frame[2, 2]
+    nt1 = target[0, 1] * frame[0, 2] + target[1, 1] * frame[1, 2] + target[2, 1] * frame[2, 2]
+    nt2 = target[0, 2] * frame[0, 2] + target[1, 2] * frame[1, 2] + target[2, 2] * frame[2, 2]
+    lowest = 1e300
+    for j in range(target_points.size):
+        k = target_points[j]
+        lowest = min(lowest, points[k, 0] * nt0 + points[k, 1] * nt1 + points[k, 2] * nt2)
+    height = 0.0
+    for i in range(3):
+        height += frame[i, 2] * (target[i, 3] - frame[i, 3])
+    preferred = ABOVE if height + lowest - s[S_CLEARANCE] >= 0.0 else SLOT
+    tol = s[S_FEASIBLE]
+    feasible_above, feasible_slot = above >= -tol, slot >= -tol
+    if feasible_above if preferred == ABOVE else feasible_slot:
+        return preferred
+    other = SLOT if preferred == ABOVE else ABOVE
+    if feasible_above if other == ABOVE else feasible_slot:
+        return other
+    return ABOVE if above >= slot else SLOT
+
+
+@njit(cache=True)
+def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch):
+    """Fill this tick's QP; returns the keep-out's mode (-1: none) or :data:`BOUNDS_CROSSED`.
+
+    Args:
+        q, pos, rot, jac: The blade state (n,), (3,), (3, 3), (6, n).
+        target: (4, 4) tip pose target of the next tick [m].
+        deflection: (3,) deflection compensation [m] (the fixtures and the task act on the
+            shifted blade).
+        dims: (5,) int64: n, active rows (a prefix), all rows, blade points, target points.
+        tf, ti: The packed tables (:func:`tables`); ``s`` the scalar settings.
+        qpbuf: The QP's buffer (output, :func:`qp_views`); ``scratch`` the kernels' scratch.
+    """
+    n = q.size
+    m, m_all = dims[D_ACTIVE], dims[D_ROWS]
+    (
+        posture,
+        weights,
+        lim_lower,
+        lim_upper,
+        v_max,
+        frame,
+        sign,
+        const,
+        points,
+        rows,
+        (target_points),
+    ) = tables(dims, tf, ti)
+    H, c, lb, ub, G, h, margins, upper, lower = qp_views(dims, qpbuf)
+    scratch3, offsets, coords, task6, jl6, je, _, _ = scratch_views(dims, scratch)
+    _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+    mode = _choose_mode(m, rows, sign, const, coords, rot, frame, target, points, target_points, s)
+    # -- fixture rows: G = -grad m, h = m - min(eps, max(m, 0)) ------------------------------
+    inert = s[S_INERT]
+    allowance = s[S_ALLOWANCE]
+    _margins(m, mode, rows, sign, const, coords, rot, frame, inert, margins)
+    for r in range(m):
+        tag = rows[r, MODE]
+        if tag != NO_MODE and tag != mode:
+            for j in range(n):
+                G[r, j] = 0.0
+        elif rows[r, KIND] == ORIENTATION:
+            d = rows[r, DOT]
+            u = 0 if d < 2 else 2
+            b = 1 if d % 2 == 0 else 2
+            # (b x u) . J_w
+            x0 = rot[1, b] * frame[2, u] - rot[2, b] * frame[1, u]
+            x1 = rot[2, b] * frame[0, u] - rot[0, b] * frame[2, u]
+            x2 = rot[0, b] * frame[1, u] - rot[1, b] * frame[0, u]
+            for j in range(n):
+                G[r, j] = -sign[r] * (x0 * jac[3, j] + x1 * jac[4, j] + x2 * jac[5, j])
+        else:
+            k, a = rows[r, POINT_INDEX], rows[r, AXIS]
+            a0, a1, a2 = frame[0, a], frame[1, a], frame[2, a]
+            o0, o1, o2 = offsets[k, 0], offsets[k, 1], offsets[k, 2]
+            x0 = o1 * a2 - o2 * a1  # r_k x a
+            x1 = o2 * a0 - o0 * a2
+            x2 = o0 * a1 - o1 * a0
+            for j in range(n):
+                g = a0 * jac[0, j] + a1 * jac[1, j] + a2 * jac[2, j]
+                g += x0 * jac[3, j] + x1 * jac[4, j] + x2 * jac[5, j]
+                G[r, j] = -sign[r] * g
+        v = margins[r]
+        h[r] = v - min(max(v, 0.0), allowance)
+    for r in range(m, m_all):
+        for j in range(n):
+            G[r, j] = 0.0
+        h[r] = INF
+    # -- task: e = log6(T_b^-1 T*), J_e = -Jlog6((T_b^-1 T*)^-1) [R^T J_v; R^T J_w] ------------
+    # scratch3 rows: 0-2 R_rel, 3 p_rel, 4 w, 5 p_inv, 6-8 R_inv, 9-11 C
+    rel = scratch3[0:3]
+    prel = scratch3[3]
+    w = scratch3[4]
+    pinv = scratch3[5]
+    rinv = scratch3[6:9]
+    cbuf = scratch3[9:12]
+    for i in range(3):
+        for j in range(3):
+            rel[i, j] = (
+                rot[0, i] * target[0, j] + rot[1, i] * target[1, j] + rot[2, i] * (target[2, j])
+            )
+        prel[i] = (
+            rot[0, i] * (target[0, 3] - pos[0] - deflection[0])
+            + rot[1, i] * (target[1, 3] - pos[1] - deflection[1])
+            + rot[2, i] * (target[2, 3] - pos[2] - deflection[2])
+        )
+    log6(rel, prel, task6, w)
+    for i in range(3):
+        for j in range(3):
+            rinv[i, j] = rel[j, i]
+    for i in range(3):
+        pinv[i] = -(rel[0, i] * prel[0] + rel[1, i] * prel[1] + rel[2, i] * prel[2])
+    jlog6(rinv, pinv, jl6, w, cbuf)
+    # je = -jl6 @ [R^T J_v; R^T J_w], weighted by W
+    for col in range(n):
+        for i in range(3):
+            lv = rot[0, i] * jac[0, col] + rot[1, i] * jac[1, col] + rot[2, i] * jac[2, col]
+            lw = rot[0, i] * jac[3, col] + rot[1, i] * jac[4, col] + rot[2, i] * jac[5, col]
+            scratch3[0, i] = lv  # reuse rel's first row as (R^T J)[:, col] scratch
+            scratch3[1, i] = lw
+        for row in range(6):
+            acc = 0.0
+            for i in range(3):
+                acc += jl6[row, i] * scratch3[0, i] + jl6[row, 3 + i] * scratch3[1, i]
+            je[row, col] = -weights[row] * acc
+    # H = (W J_e)^T (W J_e) + (w_p^2 + lambda) I;  c = (W J_e)^T W e + w_p^2 g_p (q - q0)
+    wp2 = s[S_POSTURE_COST2]
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for row in range(6):
+                acc += je[row, i] * je[row, j]
+            H[i, j] = acc
+        H[i, i] += wp2 + s[S_DAMPING]
+        acc = 0.0
+        for row in range(6):
+            acc += weights[row] * task6[row] * je[row, i]
+        c[i] = acc + wp2 * (s[S_POSTURE_GAIN] * (q[i] - posture[i]))
+    # -- bounds: joint limits and velocity, with the trust region --------------------------
+    dt, trust = s[S_DT], s[S_TRUST]
+    crossed = False
+    for i in range(n):
+        step = v_max[i] * dt
+        lo = max(lim_lower[i] - q[i], -step)
+        hi = min(lim_upper[i] - q[i], step)
+        lb[i] = max(lo, min(-trust, hi))
+        ub[i] = min(hi, max(trust, lo))
+        upper[i] = ub[i]
+        lower[i] = lb[i]
+        crossed = crossed or lb[i] > ub[i]
+    for r in range(m_all):
+        upper[n + r] = h[r]
+        lower[n + r] = -INF
+    return BOUNDS_CROSSED if crossed else mode
+
+
+@njit(cache=True)
+def _adapt_trust(alpha, dq, s):
+    if alpha < 1.0:
+        biggest = 0.0
+        for i in range(dq.size):
+            biggest = max(biggest, abs(dq[i]))
+        s[S_TRUST] = max(alpha * biggest, s[S_MIN_TRUST])
+    else:
+        s[S_TRUST] = min(2.0 * s[S_TRUST], s[S_MAX_STEP])
+
+
+@njit(cache=True)
+def finish(q, x, dims, qpbuf, scratch, last, q_next, s):
+    """Clip the solver's step to the bounds; prove it by Taylor's bound when it is small.
+
+    Returns:
+        :data:`PROVEN` (``q_next`` and ``last`` filled, trust adapted) or
+        :data:`NEEDS_CHECK` (``dq`` filled; the caller checks the nonlinear margins).
+    """
+    n, m = q.size, dims[D_ACTIVE]
+    _, _, lb, ub, G, _, margins, _, _ = qp_views(dims, qpbuf)
+    dq = scratch_views(dims, scratch)[6]
+    l1 = 0.0
+    for i in range(n):
+        dq[i] = min(max(x[i], lb[i]), ub[i])
+        l1 += abs(dq[i])
+    if m == 0:  # nothing armed: the reference leaves the last margins as they were
+        for i in range(n):
+            q_next[i] = q[i] + dq[i]
+        return PROVEN
+    for r in range(m, last.size):
+        last[r] = np.nan
+    tol = s[S_ROW_TOLERANCE]
+    if tol >= 0.0 and 0.5 * s[S_CURVATURE] * l1 * l1 + tol <= s[S_VERIFY_TOLERANCE]:
+        for i in range(n):
+            q_next[i] = q[i] + dq[i]
+        for r in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += G[r, j] * dq[j]
+            last[r] = margins[r] - acc
+        _adapt_trust(1.0, dq, s)
+        return PROVEN
+    return NEEDS_CHECK
+
+
+@njit(cache=True)
+def trial_command(q, dims, scratch, alpha, q_next):
+    """``q_next = q + alpha dq``."""
+    dq = scratch_views(dims, scratch)[6]
+    for i in range(q.size):
+        q_next[i] = q[i] + alpha * dq[i]
+
+
+@njit(cache=True)
+def check_trial(pos, rot, mode, deflection, dims, tf, ti, qpbuf, scratch, last, alpha, s):
+    """Nonlinear margins at the trial state (pose ``pos``, ``rot``) against the floor.
+
+    The floor is :math:`\\min(m_{current}, -\\delta_v)`. Accepting fills ``last`` and adapts
+    the trust region. Returns True when the trial step is accepted.
+    """
+    m = dims[D_ACTIVE]
+    frame, sign, const, points, rows = tables(dims, tf, ti)[5:10]
+    margins = qp_views(dims, qpbuf)[6]
+    _, offsets, coords, _, _, _, dq, trial = scratch_views(dims, scratch)
+    _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+    _margins(m, mode, rows, sign, const, coords, rot, frame, s[S_INERT], trial)
+    verify = s[S_VERIFY_TOLERANCE]
+    for r in range(m):
+        if trial[r] < min(margins[r], -verify):
+            return False
+    for r in range(m):
+        last[r] = trial[r]
+    _adapt_trust(alpha, dq, s)
+    return True
+
+
+@njit(cache=True)
+def hold(q, dims, qpbuf, last, q_next, s):
+    """No shortened step held: hold the current command, trust to its minimum."""
+    m = dims[D_ACTIVE]
+    margins = qp_views(dims, qpbuf)[6]
+    for i in range(q.size):
+        q_next[i] = q[i]
+    for r in range(m):
+        last[r] = margins[r]
+    s[S_TRUST] = max(0.0, s[S_MIN_TRUST])

@@ -1,0 +1,160 @@
+"""The compiled tick of :class:`~usoctl.control.controller.DiffIKController`.
+
+One tick is: :func:`.kernels.build` (one compiled call fills the whole QP), one DAQP solve in a
+workspace set up once (:class:`daqp.Model`: ``update`` then ``solve``, hot-started from the
+previous working set), :func:`.kernels.finish` (clip, Taylor proof). Only a step too large for
+Taylor's bound (the fast approach, never the cut) takes the nonlinear check: Pinocchio's forward
+kinematics at the trial command and :func:`.kernels.check_trial`, halving as the reference does.
+
+The QP has all the controller's rows on every tick; the rows of fixtures not armed get a zero
+row and an infinite bound, so that the workspace's size never changes.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import daqp
+import numpy as np
+
+from ...errors import SolverError
+from ..backends.daqp_backend import DAQP_PRIMAL_TOL
+from . import kernels
+from .kernels import S_TRUST
+from .layout import KernelLayout
+
+if TYPE_CHECKING:
+    from ...model.blade import BladeState
+
+#: Halvings of a step before the controller holds (as the reference tick).
+MAX_HALVINGS = 30
+OK, SHORTENED, HOLD = 0, 1, 2
+
+
+class CompiledTick:
+    """Buffers, DAQP workspace and kernel calls of one controller's compiled tick.
+
+    Args:
+        controller: The :class:`~usoctl.control.controller.DiffIKController` (its fixtures,
+            limits, gains and QP buffers are used; the kernel writes the same QP buffers the
+            reference tick writes). Not imported here: the controller imports this module.
+        verify_tolerance: The controller's acceptance floor of a verified step [m or sin].
+        min_trust: Smallest trust region [rad].
+
+    Raises:
+        KernelUnsupported: a fixture the kernel does not compile.
+    """
+
+    def __init__(self, controller: Any, verify_tolerance: float, min_trust: float):
+        self.controller = controller
+        limits, n = controller.limits, controller.robot.nq
+        self.layout = KernelLayout(
+            controller.fixtures,
+            controller.posture,
+            controller._weights,
+            limits.lower,
+            limits.upper,
+            limits.v_max,
+        )
+        self.rows = controller.rows
+        row_tolerance = controller.backend.row_tolerance
+        self.scalars = self.layout.scalars(
+            controller.gains,
+            controller.dt,
+            controller._curvature,
+            -1.0 if row_tolerance is None else row_tolerance,
+            verify_tolerance,
+            controller.max_step,
+            min_trust,
+        )
+        self.dims = self.layout.dims
+        self.scratch = np.zeros(kernels.scratch_size(n, self.rows, len(self.layout.points)))
+        self.trial = controller.robot.new_state()
+        self.step = np.zeros(n)
+        self._qp = controller.qp
+        self.model = daqp.Model()
+        exitflag, _ = self.model.setup(
+            np.eye(n), np.zeros(n), np.zeros((self.rows, n)), np.full(n + self.rows, 1.0),
+            np.full(n + self.rows, -1.0), np.zeros(n + self.rows, dtype=np.int32),
+        )  # fmt: skip
+        if exitflag < 0:
+            raise SolverError(f"DAQP workspace setup failed with exit flag {exitflag}", {})
+        settings = self.model.settings
+        settings["primal_tol"] = DAQP_PRIMAL_TOL
+        self.model.settings = settings
+
+    @property
+    def trust(self) -> float:
+        return float(self.scalars[S_TRUST])
+
+    @trust.setter
+    def trust(self, value: float) -> None:
+        self.scalars[S_TRUST] = value
+
+    def build(self, state: BladeState, target: np.ndarray) -> int:
+        """Fill the controller's QP for this tick; return the keep-out mode (-1: none).
+
+        Raises:
+            SolverError: the joint step bounds cross (infeasible QP, as DAQP reports it).
+        """
+        lay = self.layout
+        self.dims[1] = self._qp.active_rows
+        mode = kernels.build(
+            state.q, state.position, state.rotation, state.jacobian, target,
+            self.controller.deflection, self.dims, lay.tf, lay.ti, self.scalars,
+            self._qp.buffer, self.scratch,
+        )  # fmt: skip
+        if mode == kernels.BOUNDS_CROSSED:
+            qp = self._qp
+            j = int(np.argmax(qp.lb - qp.ub))
+            problem = qp.as_dict()
+            problem["exitflag"] = -1
+            raise SolverError(
+                f"DAQP failed with exit flag -1 (1 = optimal; -1 = infeasible): the step bounds "
+                f"of joint A{j + 1} cross (lower {qp.lb[j]:.6g} rad > upper {qp.ub[j]:.6g} rad)",
+                problem,
+            )
+        return mode
+
+    def solve(self) -> np.ndarray:
+        """DAQP on the built QP (workspace reused, hot start); the raw step (n,) [rad]."""
+        qp = self._qp
+        self.model.update(H=qp.H, f=qp.c, A=qp.G, bupper=qp.upper, blower=qp.lower)
+        x, _, exitflag, _ = self.model.solve()
+        if exitflag < 1:
+            problem = qp.as_dict()
+            problem["exitflag"] = int(exitflag)
+            # A failed working set must not seed the next solve.
+            self.model.update(sense=np.zeros(qp.upper.size, dtype=np.int32))
+            raise SolverError(
+                f"DAQP failed with exit flag {exitflag} (1 = optimal; -1 = infeasible)", problem
+            )
+        return x
+
+    def update(self, state: BladeState, target: np.ndarray, q_next: np.ndarray) -> int:
+        """One verified step into ``q_next``; returns OK / SHORTENED / HOLD (0 / 1 / 2)."""
+        c, lay, s, dims = self.controller, self.layout, self.scalars, self.dims
+        mode = self.build(state, target)
+        if mode >= 0 and lay.keep_out is not None:
+            lay.keep_out.mode = mode
+        # The solver's fresh array is copied into one made once: a compiled call given a new
+        # array object each tick kept a few hundred bytes per call alive (measured).
+        self.step[:] = self.solve()
+        x = self.step
+        buf, scratch, last = self._qp.buffer, self.scratch, c.last_margins
+        if kernels.finish(state.q, x, dims, buf, scratch, last, q_next, s) == kernels.PROVEN:
+            return OK
+        status, alpha = OK, 1.0
+        trial = self.trial
+        for _ in range(MAX_HALVINGS):
+            kernels.trial_command(state.q, dims, scratch, alpha, q_next)
+            c.robot.update_pose(q_next, trial)
+            if kernels.check_trial(
+                trial.position, trial.rotation, mode, c.deflection, dims, lay.tf, lay.ti, buf,
+                scratch, last, alpha, s,
+            ):  # fmt: skip
+                return status
+            alpha *= 0.5
+            status = SHORTENED
+        kernels.hold(state.q, dims, buf, last, q_next, s)
+        return HOLD
