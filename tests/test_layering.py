@@ -6,6 +6,7 @@ against the intended direction::
 
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -23,8 +24,13 @@ import usoctl
 
 PACKAGE_DIR = Path(usoctl.__file__).resolve().parent
 
+#: Modules whose layer is their own, not their prefix's: the package root re-exports the
+#: public API (lazily, from usoctl.api).
+LAYER_OF_MODULE = {"usoctl": "api"}
+
 #: Module prefixes -> layer, most specific first.
 LAYER_OF_PREFIX = (
+    ("usoctl.api", "api"),
     ("usoctl.__main__", "cli"),
     ("usoctl.cli", "cli"),
     ("usoctl.runtime", "runtime"),
@@ -42,7 +48,20 @@ LAYER_OF_PREFIX = (
 
 #: Which layers a layer may import (itself included).
 ALLOWED = {
+    # The public API: what a lab's own code embeds (not the command line, not the simulator).
+    "api": {
+        "api",
+        "runtime",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "analysis",
+        "model",
+        "base",
+    },
     "cli": {
+        "api",
         "cli",
         "runtime",
         "control",
@@ -87,12 +106,14 @@ FORBIDDEN_LIBRARIES = {
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},
     "base": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "api": {"mink", "daqp", "qpsolvers", "ruckig", "pinocchio", "mujoco"},
 }
 
 #: The only modules directly in ``usoctl/``: shared basics and the procedure.
 TOP_LEVEL_MODULES = {
     "__init__",
     "__main__",
+    "api",
     "errors",
     "config",
     "resources",
@@ -104,6 +125,8 @@ TOP_LEVEL_MODULES = {
 
 
 def layer_of(module: str) -> str:
+    if module in LAYER_OF_MODULE:
+        return LAYER_OF_MODULE[module]
     for prefix, layer in LAYER_OF_PREFIX:
         if module == prefix or module.startswith(prefix + "."):
             return layer
@@ -261,3 +284,10 @@ def test_relative_imports_resolve_to_modules(graph):
     assert "usoctl.runtime.supervisor" in graph["usoctl.runtime.loop"]
     assert "usoctl.analysis.plots" in graph["usoctl.cli.analyze"]
     assert "pinocchio" in graph["usoctl.model.kinematics"]
+
+
+def test_the_public_api_sits_on_top(graph):
+    # The root re-exports from usoctl.api; nothing below the command line imports either.
+    assert "usoctl.api" in graph["usoctl"]
+    users = sorted(m for m, t in graph.items() if t & {"usoctl", "usoctl.api"} and m != "usoctl")
+    assert all(layer_of(m) in ("api", "cli") for m in users), users

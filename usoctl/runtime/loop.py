@@ -46,6 +46,7 @@ from ..motion import CutProgram, Phase
 from .arming import FixtureSchedule
 from .procedure import Procedure, ProcedureState
 from .runlog import TickLogWriter, TickRecord
+from .step import Step, TickStatus
 from .supervisor import REACTIONS, Fault, FaultReport, Reaction, Supervisor, SupervisorLimits
 
 #: [m] A run whose commanded blade went deeper than this below a floor never completes.
@@ -159,6 +160,9 @@ class ControlLoop:
         self.generator: Generator = generator if generator is not None else SimulatedGenerator()
         #: Test hook: called at the start of every tick with the tick index (fault injection).
         self.before_tick: Callable[[int], None] | None = None
+        #: Called with every sent tick's :class:`~.step.Step` (one object, filled in place),
+        #: off the reply path; an exception in it ends the run as a driver fault (hold).
+        self.on_tick: Callable[[Step], None] | None = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
         #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
         #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
@@ -195,6 +199,8 @@ class ControlLoop:
         record = TickRecord(self.robot.nq, ctrl.fixture_names)
         min_margins = np.full(len(ctrl.fixtures), np.inf)
         progress_every = max(1, int(0.5 / dt))
+        on_tick = self.on_tick
+        tick_step = Step.empty(self.robot.nq, ctrl.fixture_names)
         gc_was_enabled = gc.isenabled()
         # The log writer thread needs the GIL for a moment every block: with the default 5 ms
         # switch interval it falls behind a loop that runs faster than real time.
@@ -318,6 +324,19 @@ class ControlLoop:
                 np.fmin(min_margins, margins, out=min_margins)
                 if self.progress is not None and k % progress_every == 0:
                     self.progress(proc.tau, prog.duration, phase)
+                if on_tick is not None:
+                    self._fill_step(tick_step, k, t_next, status, phase, pass_index, q_next)
+                    tick_step.target[:] = target[:3, 3]
+                    tick_step.tip[:] = state.position
+                    tick_step.margins[:] = margins
+                    tick_step.generator_on = generator.is_on
+                    try:
+                        on_tick(tick_step)
+                    except Exception as e:  # the caller's code: end in the safe state too
+                        fault = FaultReport(
+                            Fault.DRIVER, f"on_tick callback: {type(e).__name__}: {e}"
+                        )
+                        break
                 # -- the next measurement, and its supervision (on the reply path again).
                 try:
                     drv.measured(q_meas)
@@ -405,6 +424,21 @@ class ControlLoop:
                 ),
             )
         return result
+
+    def _fill_step(
+        self,
+        step: Step,
+        k: int,
+        t: float,
+        status: int,
+        phase: Phase,
+        pass_index: int,
+        q_next: np.ndarray,
+    ) -> None:
+        """The header and command of the :class:`~.step.Step` handed to :attr:`on_tick`."""
+        step.tick, step.t, step.status = k, t, TickStatus(int(status))
+        step.phase, step.pass_index, step.procedure = phase, pass_index, self.procedure.state
+        step.command[:] = q_next
 
     @staticmethod
     def _grow(result: RunResult) -> None:

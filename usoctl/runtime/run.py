@@ -17,6 +17,7 @@ from .loop import ControlLoop, RunResult
 from .operator import OperatorControls
 from .preflight import timing_preflight
 from .runlog import TickLogWriter, tick_columns
+from .step import Step
 from .summary import summarize
 from .supervisor import Fault, SupervisorLimits
 
@@ -31,6 +32,7 @@ def run_cut(
     loop_hook: Callable[[int], None] | None = None,
     timing: TimingSpec | None = None,
     operator: bool = False,
+    on_tick: Callable[[Step], None] | None = None,
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
@@ -43,6 +45,8 @@ def run_cut(
 
     With ``operator`` the operator's signals (and keys, in a terminal) pause, resume and abort
     the run (:mod:`usoctl.runtime.operator`); an abort retracts out of the kerf, then holds.
+    ``on_tick`` is called with every sent tick's :class:`~usoctl.runtime.step.Step`
+    (:attr:`~usoctl.runtime.loop.ControlLoop.on_tick`).
 
     Raises:
         PreflightRefused: the rehearsal found a tick that would fail (``"fault":
@@ -88,6 +92,7 @@ def run_cut(
                     generator=make_generator(setup.cell, driver),
                 )
                 loop.before_tick = loop_hook
+                loop.on_tick = on_tick
                 if operator:
                     with OperatorControls(loop.procedure).installed():
                         result = loop.run(setup.cell.home)

@@ -1,0 +1,210 @@
+"""The public API: a cut stepped from the caller's own loop, with public names only.
+
+The stepped controller must be the run's controller: the same commands as the built-in loop,
+tick for tick, and every check of the loop (envelope preflight, start, measurement, blade,
+time), with a fault as a status, never an exception.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import usoctl
+from usoctl import Cut, Fault, Phase, ProcedureState, TickStatus
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+SHORT_CUT = EXAMPLES / "short_cut.toml"
+TICK_S = 4e-3
+
+
+@pytest.fixture(scope="module")
+def cut() -> Cut:
+    return Cut.from_plan(SHORT_CUT, tick_s=TICK_S)
+
+
+def drive(controller: usoctl.CutController, q0: np.ndarray, measure=None, max_ticks=10_000):
+    """The caller's loop: a robot that goes where commanded (``measure`` may disturb it)."""
+    q, steps = np.array(q0, dtype=float), []
+    for k in range(max_ticks):
+        step = controller.update(measure(k, q) if measure else q, k * controller.dt)
+        steps.append(step.copy())
+        if step.ended:
+            return steps
+        q = step.command.copy()
+    raise AssertionError("the run did not end")
+
+
+def test_a_stepped_cut_gives_the_loops_commands_tick_for_tick(cut, tmp_path):
+    outcome = cut.run("kinematic", log=tmp_path / "run")
+    assert outcome.completed and outcome.log == tmp_path / "run"
+    logged = usoctl.read_log(tmp_path / "run")
+    q_cmd = np.column_stack([logged[f"q_cmd_{j + 1}"] for j in range(cut.joints)])
+
+    controller = cut.new_controller()
+    assert controller.preflight()["passed"]
+    steps = drive(controller, cut.home)
+    last = steps[-1]
+    assert last.status is TickStatus.DONE and last.fault is None
+    commands = np.array([s.command for s in steps[:-1]])
+    assert commands.shape == q_cmd.shape == (outcome.result.ticks, cut.joints)
+    np.testing.assert_array_equal(commands, q_cmd)  # the same controller code, bit for bit
+    np.testing.assert_array_equal(last.command, commands[-1])  # done: hold the last one
+    # What each step says about itself holds.
+    floor = np.array([s.margin("depth_floor") for s in steps[:-1]])
+    armed = np.isfinite(floor)
+    assert armed.any() and not armed[0]  # armed at the insertion, not during the approach
+    assert floor[armed].min() >= -1e-9
+    assert all(np.all(s.margins[0] >= -1e-9) for s in steps)  # the keep-out from tick 0
+    on = [s.phase for s in steps if s.generator_on]
+    assert on and set(on) <= {Phase.INSERT, Phase.CUT}
+    np.testing.assert_allclose(steps[10].tip, cut.tip_position(steps[10].command), atol=1e-12)
+    assert [s.tick for s in steps[:3]] == [0, 1, 2]
+    result = controller.result()
+    assert result.completed and result.ticks == outcome.result.ticks
+    assert result.min_margins == pytest.approx(outcome.result.min_margins, abs=1e-12)
+    # Ended: every further call returns the same step and holds.
+    again = controller.update(np.full(cut.joints, np.nan), 99.0)
+    assert again.status is TickStatus.DONE
+    np.testing.assert_array_equal(again.command, last.command)
+
+
+def test_on_tick_streams_every_sent_tick(cut):
+    seen: list[tuple[int, float, int]] = []
+    outcome = cut.run("kinematic", on_tick=lambda s: seen.append((s.tick, s.t, int(s.status))))
+    assert outcome.completed and outcome.log is None
+    assert [k for k, _, _ in seen] == list(range(outcome.result.ticks))
+    assert seen[-1][1] == pytest.approx(outcome.result.ticks * TICK_S)
+
+
+def test_an_exception_in_on_tick_ends_the_run_in_the_safe_state(cut):
+    def boom(step: usoctl.Step) -> None:
+        if step.tick == 20:
+            raise RuntimeError("the GUI went away")
+
+    outcome = cut.run("kinematic", on_tick=boom)
+    assert not outcome.completed and outcome.fault is Fault.DRIVER
+    assert "on_tick callback: RuntimeError: the GUI went away" in outcome.result.fault_message
+    assert outcome.result.ticks == 21
+
+
+def test_a_measurement_off_its_command_is_a_fault_status_holding_the_last_command(cut):
+    def measure(k, q):
+        if k == 30:
+            q = q.copy()
+            q[1] += 0.05  # [rad] far beyond the tracking limit
+        return q
+
+    steps = drive(cut.new_controller(), cut.home, measure)
+    last = steps[-1]
+    assert last.status is TickStatus.FAULT and last.fault is Fault.TRACKING_ERROR
+    assert "joint A2" in last.message
+    np.testing.assert_array_equal(last.command, steps[-2].command)  # hold: nothing new
+    assert not last.generator_on
+
+
+def test_a_nan_measurement_is_a_bad_measurement(cut):
+    steps = drive(cut.new_controller(), cut.home, lambda k, q: q * np.nan if k == 5 else q)
+    assert steps[-1].fault is Fault.BAD_MEASUREMENT and len(steps) == 6
+
+
+def test_time_must_advance_and_late_ticks_are_counted_then_faults(cut):
+    controller = cut.new_controller()
+    q = cut.home
+    for k in range(3):
+        q = controller.update(q, k * TICK_S).command.copy()
+    step = controller.update(q, 2 * TICK_S)  # the same time again
+    assert step.status is TickStatus.FAULT and step.fault is Fault.BAD_MEASUREMENT
+    assert "does not advance" in step.message
+
+    late = usoctl.SupervisorLimits(late_ticks=2)
+    controller = Cut.from_plan(cut.plan, cut.cell, tick_s=TICK_S, limits=late).controller
+    q, t = cut.home, 0.0
+    statuses = []
+    for _ in range(6):
+        step = controller.update(q, t)
+        statuses.append(step.status)
+        q, t = step.command.copy(), t + 3 * TICK_S  # every tick two periods late
+        if step.ended:
+            break
+    assert step.fault is Fault.LATE_TICKS, statuses
+    assert controller.result().deadline_misses == 3  # the fault after late_ticks + 1
+
+    patient = cut.new_controller(realtime=False)
+    q, t = cut.home, 0.0
+    for _ in range(6):
+        step = patient.update(q, t)
+        q, t = step.command.copy(), t + 3 * TICK_S
+    assert not step.ended and patient.result().deadline_misses == 5
+
+
+def test_a_start_away_from_home_is_refused_with_nothing_commanded(cut):
+    away = cut.home.copy()
+    away[0] += 0.1
+    controller = cut.new_controller()
+    step = controller.update(away, 0.0)
+    assert step.status is TickStatus.REFUSED and step.fault is Fault.JOINT_LIMIT
+    assert "from the planned start pose" in step.message
+    np.testing.assert_array_equal(step.command, away)
+
+
+def test_a_plan_the_robot_cannot_execute_is_refused_before_the_first_command(cut, tmp_path):
+    far = tmp_path / "far.toml"
+    text = SHORT_CUT.read_text()
+    far.write_text(
+        text.replace(
+            "entry_mm = [550.0, -50.0, 150.0]", "entry_mm = [1550.0, -50.0, 150.0]"
+        ).replace("end_mm = [550.0, -40.0, 150.0]", "end_mm = [1550.0, -40.0, 150.0]")
+    )
+    refused = Cut.from_plan(far, tick_s=TICK_S)
+    step = refused.controller.update(refused.home, 0.0)
+    assert step.status is TickStatus.REFUSED and step.fault is Fault.PLAN_REFUSED
+    assert "out of reach" in step.message
+    np.testing.assert_array_equal(step.command, refused.home)
+    outcome = refused.run("kinematic")  # the built-in loop: an outcome, not an exception
+    assert outcome.fault is Fault.PLAN_REFUSED and outcome.result.ticks == 0
+
+
+def test_an_abort_retracts_then_ends_in_a_fault_status(cut):
+    controller = cut.new_controller()
+    aborted_at = {}
+
+    def measure(k, q):
+        if k == 1:
+            with pytest.raises(RuntimeError):
+                cut.new_controller().procedure  # noqa: B018 - not started: no procedure
+        if k > 1 and not aborted_at and controller.step.phase == Phase.CUT:
+            controller.procedure.request_abort("operator")
+            aborted_at["k"] = k
+        return q
+
+    steps = drive(controller, cut.home, measure)
+    assert aborted_at
+    states = {s.procedure for s in steps}
+    assert ProcedureState.RETRACTING in states
+    last = steps[-1]
+    assert last.status is TickStatus.FAULT and last.fault is Fault.OPERATOR_ABORT
+    assert last.procedure is ProcedureState.HELD
+    # Out of the kerf: the tip ends above the surface, with every fixture held.
+    surface_z = cut.plan.entry[2]
+    assert last.tip[2] > surface_z
+    assert min(s.margin("depth_floor") for s in steps if s.phase == Phase.RETRACT) >= -1e-9
+
+
+def test_the_public_names_are_importable_and_typed():
+    assert set(usoctl.__all__) <= set(dir(usoctl))
+    for name in usoctl.__all__:
+        assert getattr(usoctl, name) is not None
+    with pytest.raises(AttributeError):
+        _ = usoctl.not_a_name  # type: ignore[attr-defined]
+    assert (Path(usoctl.__file__).parent / "py.typed").exists()
+
+
+def test_import_usoctl_loads_no_robot_model():
+    code = "import sys, usoctl; print('pinocchio' in sys.modules, 'mujoco' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]

@@ -1,0 +1,256 @@
+"""The public face of a cut: :class:`Cut` (build it, run it on a driver, or step it).
+
+This is what ``usoctl`` exports (:mod:`usoctl`): a plan and a cell become a :class:`Cut`;
+:meth:`Cut.run` runs it on a robot driver with the built-in loop (the command line's
+``usoctl run``), :attr:`Cut.controller` steps it from the caller's own loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..drivers.base import RobotDriver
+from ..errors import ConfigError, PreflightRefused
+from ..model.cell import CellSpec, load_cell
+from ..model.kinematics import RobotModel
+from ..plan import Plan, load_plan
+from .cut import ROBOTS, CutSetup, build_cut, make_driver
+from .envelope import plan_envelope
+from .loop import RunResult
+from .run import run_cut
+from .step import Step
+from .stepper import CutController
+from .supervisor import Fault, SupervisorLimits
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOutcome:
+    """What :meth:`Cut.run` did.
+
+    Attributes:
+        result: The loop's :class:`~usoctl.runtime.loop.RunResult` (counters, timing, fault).
+        summary: The run summary (the paper's metrics on the measured tip, timing, faults;
+            the ``summary.json`` of the run folder).
+        log: The run folder (``None`` when the run was not logged to a folder of the caller).
+    """
+
+    result: RunResult
+    summary: dict
+    log: Path | None
+
+    @property
+    def completed(self) -> bool:
+        """Whether the whole program ran without fault."""
+        return self.result.completed
+
+    @property
+    def fault(self) -> Fault | None:
+        """The fault that stopped the run (``None`` if none)."""
+        return self.result.fault
+
+
+class Cut:
+    """One planned cut in one cell: fixtures, controller, motion program and supervisor.
+
+    Build it with :meth:`from_plan`. Every :meth:`run` and every :attr:`controller` gets a
+    freshly built controller and program of its own (the robot model is shared).
+
+    Args:
+        plan: The validated plan.
+        cell: The cell.
+        tick_s: Control period [s].
+        backend: The QP backend name (``"daqp"``, ``"mink"`` or ``"qpsolvers"``).
+        solver: The qpsolvers solver for ``backend="qpsolvers"``.
+        limits: Supervisor thresholds (``None``: the cell's ``[supervisor]``).
+    """
+
+    def __init__(
+        self,
+        plan: Plan,
+        cell: CellSpec,
+        tick_s: float = 1e-3,
+        backend: str = "daqp",
+        solver: str | None = None,
+        limits: SupervisorLimits | None = None,
+    ):
+        self.plan = plan
+        self.cell = cell
+        self.tick_s = float(tick_s)
+        self.backend = backend
+        self.solver = solver
+        self.limits = limits
+        self._robot = RobotModel.load(cell, plan.tool)
+        self._controller: CutController | None = None
+        first = self._setup()  # validates the plan against the cell (fixtures, program)
+        self.fixture_names: tuple[str, ...] = tuple(first.controller.fixture_names)
+        #: Program duration [s] (without pauses or retracts).
+        self.duration_s: float = first.program.duration
+
+    @classmethod
+    def from_plan(
+        cls,
+        plan: Plan | str | Path | None = None,
+        cell: CellSpec | str | Path | None = None,
+        *,
+        tick_s: float = 1e-3,
+        backend: str = "daqp",
+        solver: str | None = None,
+        limits: SupervisorLimits | None = None,
+    ) -> Cut:
+        """Build a cut from a plan (or a constraint-set file) and a cell (or a cell file).
+
+        Args:
+            plan: A :class:`~usoctl.plan.Plan`, a constraint-set TOML path, or ``None`` (the
+                shipped default: the paper's task).
+            cell: A :class:`~usoctl.model.cell.CellSpec`, a cell TOML path, or ``None`` (the
+                shipped ``robots/cell.toml``).
+            tick_s: Control period [s] (the robot's cycle).
+            backend: The QP backend name.
+            solver: The qpsolvers solver for ``backend="qpsolvers"``.
+            limits: Supervisor thresholds (``None``: the cell's).
+
+        Raises:
+            UsoctlError: a bad file, value or plan (a subclass naming what and where).
+        """
+        if not isinstance(cell, CellSpec):
+            cell = load_cell(cell)
+        if not isinstance(plan, Plan):
+            plan = load_plan(plan)
+        return cls(plan, cell, tick_s=tick_s, backend=backend, solver=solver, limits=limits)
+
+    def _setup(self) -> CutSetup:
+        return build_cut(
+            self.plan,
+            self.cell,
+            self.tick_s,
+            self.backend,
+            robot=self._robot,
+            solver=self.solver,
+        )
+
+    @property
+    def home(self) -> np.ndarray:
+        """(n,) the configuration every run starts from (the cell's home) [rad]."""
+        return self.cell.home.copy()
+
+    @property
+    def joints(self) -> int:
+        """Number of robot joints."""
+        return self._robot.nq
+
+    def tip_position(self, q: np.ndarray) -> np.ndarray:
+        """(3,) the blade tip at joints ``q`` (n,), robot base frame [m]."""
+        return self._robot.tip_pose(np.asarray(q, dtype=float))[:3, 3].copy()
+
+    def check(self) -> dict:
+        """Rehearse the whole program on the kinematic model (``usoctl check``).
+
+        Returns:
+            The envelope report: ``passed``, ``refusal`` (one message naming the phase, time
+            and reason), ``min_fixture_margin``, ``joint_headroom_deg``, ``blade_turned``...
+        """
+        return plan_envelope(self._setup(), self.limits)
+
+    @property
+    def controller(self) -> CutController:
+        """The cut's controller for the caller's own loop (built on first use).
+
+        ``step = cut.controller.update(measured_q, t)`` returns the command, a status and the
+        fixture margins (:class:`~usoctl.runtime.step.Step`); call
+        ``cut.controller.preflight()`` first to rehearse the program before connecting.
+        :meth:`new_controller` starts another run.
+        """
+        if self._controller is None:
+            self._controller = self.new_controller()
+        return self._controller
+
+    def new_controller(self, realtime: bool = True) -> CutController:
+        """A fresh controller for another stepped run (it becomes :attr:`controller`).
+
+        Args:
+            realtime: Whether late ticks are faults (else only counted).
+        """
+        self._controller = CutController(self._setup(), self.limits, realtime=realtime)
+        return self._controller
+
+    def driver(
+        self,
+        kind: str = "kinematic",
+        port: int = 30200,
+        host: str = "0.0.0.0",
+        fri_version: str = "2.5",
+    ) -> RobotDriver:
+        """A shipped robot driver for this cut: ``"kinematic"`` (measured = commanded),
+        ``"mujoco"`` (servo dynamics) or ``"fri"`` (a KUKA controller, real or ``usoctl
+        sim-robot``, on UDP ``host:port`` speaking FRI ``fri_version``).
+
+        Raises:
+            ConfigError: an unknown kind.
+        """
+        if kind not in ROBOTS:
+            raise ConfigError(f"unknown robot {kind!r}; allowed: {', '.join(ROBOTS)}")
+        return make_driver(kind, self._setup(), port=port, host=host, fri_version=fri_version)
+
+    def run(
+        self,
+        driver: RobotDriver | str = "kinematic",
+        log: str | Path | None = None,
+        on_tick: Callable[[Step], None] | None = None,
+        realtime: bool = False,
+        operator: bool = False,
+    ) -> RunOutcome:
+        """Run the cut on a robot with the built-in loop (what ``usoctl run`` does).
+
+        In order: the envelope rehearsal, real-time scheduling (the cell's ``[timing]``), the
+        timing preflight of a networked robot, the loop, the summary. A refusal before motion
+        is an outcome, not an exception (fault ``plan_refused`` or ``timing_preflight``,
+        nothing commanded).
+
+        Args:
+            driver: A :class:`~usoctl.drivers.base.RobotDriver`, or the name of a shipped one
+                (:meth:`driver`).
+            log: The run folder to write (``ticks.bin``, ``ticks.json``, ``summary.json``);
+                ``None``: a temporary one, removed after the summary is computed.
+            on_tick: Called with every sent tick's :class:`~usoctl.runtime.step.Step` (one
+                object filled in place; copy what you keep), off the robot's reply path:
+                keep it short. An exception in it ends the run (hold, fault
+                ``driver_error``).
+            realtime: Pace the ticks to the wall clock (late ticks are then faults).
+            operator: Let the operator's signals and keys pause, resume and abort.
+        """
+        robot = self.driver(driver) if isinstance(driver, str) else driver
+        if log is not None:
+            return self._run(robot, Path(log), on_tick, realtime, operator, keep=True)
+        with tempfile.TemporaryDirectory(prefix="usoctl-run-") as folder:
+            return self._run(robot, Path(folder), on_tick, realtime, operator, keep=False)
+
+    def _run(
+        self,
+        robot: RobotDriver,
+        folder: Path,
+        on_tick: Callable[[Step], None] | None,
+        realtime: bool,
+        operator: bool,
+        keep: bool,
+    ) -> RunOutcome:
+        try:
+            result, summary = run_cut(
+                self._setup(),
+                robot,
+                folder,
+                realtime=realtime,
+                limits=self.limits,
+                operator=operator,
+                on_tick=on_tick,
+            )
+        except PreflightRefused as e:
+            summary = json.loads((folder / "summary.json").read_text())
+            fault = Fault(summary["fault"])
+            result = RunResult(fault=fault, fault_message=str(e))
+        return RunOutcome(result, summary, folder if keep else None)
