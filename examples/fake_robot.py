@@ -22,12 +22,12 @@ class LaggingRobot(usoctl.RobotDriver):
 
     def __init__(self, tau_s: float = 0.002):
         self.tau_s = tau_s
-        self.q = np.zeros(0)
+        self.q: np.ndarray = np.zeros(0)
 
     def start(self, q0: np.ndarray) -> np.ndarray:
         """Connect; the robot stands at ``q0`` (n,) [rad]."""
         self.q = np.array(q0, dtype=float)
-        return self.q.copy()
+        return np.array(self.q)
 
     def command(self, q_cmd: np.ndarray, dt: float) -> None:
         """Move for ``dt`` [s] toward ``q_cmd`` (n,) [rad]: q += (1 - e^(-dt / tau)) (q_cmd - q)."""

@@ -39,7 +39,7 @@ def make_node(cut: usoctl.Cut):  # pragma: no cover - needs rclpy
 
         def on_joints(self, msg: JointState) -> None:
             t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-            step = self.controller.update(list(msg.position), t)
+            step = self.controller.update(msg.position, t)
             self.publisher.publish(Float64MultiArray(data=step.command.tolist()))
             if step.ended:
                 self.get_logger().info(f"{step.status.name}: {step.message}")

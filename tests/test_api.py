@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,12 @@ def cut() -> Cut:
     return Cut.from_plan(SHORT_CUT, tick_s=TICK_S)
 
 
-def drive(controller: usoctl.CutController, q0: np.ndarray, measure=None, max_ticks=10_000):
+def drive(
+    controller: usoctl.CutController,
+    q0: np.ndarray,
+    measure: Callable[[int, np.ndarray], np.ndarray] | None = None,
+    max_ticks: int = 10_000,
+) -> list[usoctl.Step]:
     """The caller's loop: a robot that goes where commanded (``measure`` may disturb it)."""
     q, steps = np.array(q0, dtype=float), []
     for k in range(max_ticks):
@@ -39,7 +45,7 @@ def drive(controller: usoctl.CutController, q0: np.ndarray, measure=None, max_ti
     raise AssertionError("the run did not end")
 
 
-def test_a_stepped_cut_gives_the_loops_commands_tick_for_tick(cut, tmp_path):
+def test_a_stepped_cut_gives_the_loops_commands_tick_for_tick(cut: Cut, tmp_path: Path) -> None:
     outcome = cut.run("kinematic", log=tmp_path / "run")
     assert outcome.completed and outcome.log == tmp_path / "run"
     logged = usoctl.read_log(tmp_path / "run")
@@ -73,7 +79,7 @@ def test_a_stepped_cut_gives_the_loops_commands_tick_for_tick(cut, tmp_path):
     np.testing.assert_array_equal(again.command, last.command)
 
 
-def test_on_tick_streams_every_sent_tick(cut):
+def test_on_tick_streams_every_sent_tick(cut: Cut) -> None:
     seen: list[tuple[int, float, int]] = []
     outcome = cut.run("kinematic", on_tick=lambda s: seen.append((s.tick, s.t, int(s.status))))
     assert outcome.completed and outcome.log is None
@@ -81,7 +87,7 @@ def test_on_tick_streams_every_sent_tick(cut):
     assert seen[-1][1] == pytest.approx(outcome.result.ticks * TICK_S)
 
 
-def test_an_exception_in_on_tick_ends_the_run_in_the_safe_state(cut):
+def test_an_exception_in_on_tick_ends_the_run_in_the_safe_state(cut: Cut) -> None:
     def boom(step: usoctl.Step) -> None:
         if step.tick == 20:
             raise RuntimeError("the GUI went away")
@@ -92,8 +98,10 @@ def test_an_exception_in_on_tick_ends_the_run_in_the_safe_state(cut):
     assert outcome.result.ticks == 21
 
 
-def test_a_measurement_off_its_command_is_a_fault_status_holding_the_last_command(cut):
-    def measure(k, q):
+def test_a_measurement_off_its_command_is_a_fault_status_holding_the_last_command(
+    cut: Cut,
+) -> None:
+    def measure(k: int, q: np.ndarray) -> np.ndarray:
         if k == 30:
             q = q.copy()
             q[1] += 0.05  # [rad] far beyond the tracking limit
@@ -107,12 +115,15 @@ def test_a_measurement_off_its_command_is_a_fault_status_holding_the_last_comman
     assert not last.generator_on
 
 
-def test_a_nan_measurement_is_a_bad_measurement(cut):
-    steps = drive(cut.new_controller(), cut.home, lambda k, q: q * np.nan if k == 5 else q)
+def test_a_nan_measurement_is_a_bad_measurement(cut: Cut) -> None:
+    def measure(k: int, q: np.ndarray) -> np.ndarray:
+        return q * np.nan if k == 5 else q
+
+    steps = drive(cut.new_controller(), cut.home, measure)
     assert steps[-1].fault is Fault.BAD_MEASUREMENT and len(steps) == 6
 
 
-def test_time_must_advance_and_late_ticks_are_counted_then_faults(cut):
+def test_time_must_advance_and_late_ticks_are_counted_then_faults(cut: Cut) -> None:
     controller = cut.new_controller()
     q = cut.home
     for k in range(3):
@@ -124,7 +135,7 @@ def test_time_must_advance_and_late_ticks_are_counted_then_faults(cut):
     late = usoctl.SupervisorLimits(late_ticks=2)
     controller = Cut.from_plan(cut.plan, cut.cell, tick_s=TICK_S, limits=late).controller
     q, t = cut.home, 0.0
-    statuses = []
+    statuses: list[TickStatus] = []
     for _ in range(6):
         step = controller.update(q, t)
         statuses.append(step.status)
@@ -142,7 +153,7 @@ def test_time_must_advance_and_late_ticks_are_counted_then_faults(cut):
     assert not step.ended and patient.result().deadline_misses == 5
 
 
-def test_a_start_away_from_home_is_refused_with_nothing_commanded(cut):
+def test_a_start_away_from_home_is_refused_with_nothing_commanded(cut: Cut) -> None:
     away = cut.home.copy()
     away[0] += 0.1
     controller = cut.new_controller()
@@ -152,7 +163,9 @@ def test_a_start_away_from_home_is_refused_with_nothing_commanded(cut):
     np.testing.assert_array_equal(step.command, away)
 
 
-def test_a_plan_the_robot_cannot_execute_is_refused_before_the_first_command(cut, tmp_path):
+def test_a_plan_the_robot_cannot_execute_is_refused_before_the_first_command(
+    tmp_path: Path,
+) -> None:
     far = tmp_path / "far.toml"
     text = SHORT_CUT.read_text()
     far.write_text(
@@ -169,11 +182,11 @@ def test_a_plan_the_robot_cannot_execute_is_refused_before_the_first_command(cut
     assert outcome.fault is Fault.PLAN_REFUSED and outcome.result.ticks == 0
 
 
-def test_an_abort_retracts_then_ends_in_a_fault_status(cut):
+def test_an_abort_retracts_then_ends_in_a_fault_status(cut: Cut) -> None:
     controller = cut.new_controller()
-    aborted_at = {}
+    aborted_at: dict[str, int] = {}
 
-    def measure(k, q):
+    def measure(k: int, q: np.ndarray) -> np.ndarray:
         if k == 1:
             with pytest.raises(RuntimeError):
                 cut.new_controller().procedure  # noqa: B018 - not started: no procedure
@@ -195,7 +208,7 @@ def test_an_abort_retracts_then_ends_in_a_fault_status(cut):
     assert min(s.margin("depth_floor") for s in steps if s.phase == Phase.RETRACT) >= -1e-9
 
 
-def test_the_public_names_are_importable_and_typed():
+def test_the_public_names_are_importable_and_typed() -> None:
     assert set(usoctl.__all__) <= set(dir(usoctl))
     for name in usoctl.__all__:
         assert getattr(usoctl, name) is not None
@@ -204,7 +217,7 @@ def test_the_public_names_are_importable_and_typed():
     assert (Path(usoctl.__file__).parent / "py.typed").exists()
 
 
-def test_import_usoctl_loads_no_robot_model():
+def test_import_usoctl_loads_no_robot_model() -> None:
     code = "import sys, usoctl; print('pinocchio' in sys.modules, 'mujoco' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]

@@ -33,8 +33,8 @@ def test_own_loop(monkeypatch, capsys):
 def test_own_loop_example_is_the_readmes():
     readme = (EXAMPLES.parent / "README.md").read_text()
     code = (EXAMPLES / "own_loop.py").read_text()
-    body = code[code.index("import usoctl") : code.index("floor_mm =")].strip()
-    assert body in readme
+    body = code[code.index("import sys") :].strip()  # all but the docstring
+    assert f"```python\n{body}\n```" in readme
 
 
 def test_fake_robot(monkeypatch, capsys):

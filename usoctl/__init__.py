@@ -86,15 +86,17 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    """The public names, imported from :mod:`usoctl.api` on first use (PEP 562)."""
-    if name in __all__:
-        from . import api
+if not TYPE_CHECKING:  # a type checker sees the imports above (and no catch-all)
 
-        value = getattr(api, name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'usoctl' has no attribute {name!r}")
+    def __getattr__(name: str) -> Any:
+        """The public names, imported from :mod:`usoctl.api` on first use (PEP 562)."""
+        if name in __all__:
+            from . import api
+
+            value = getattr(api, name)
+            globals()[name] = value
+            return value
+        raise AttributeError(f"module 'usoctl' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:

@@ -9,6 +9,8 @@ exceptions: only a failure the tick cannot turn into a status (the QP solver) ra
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class UsoctlError(Exception):
     """Root of every error raised by usoctl."""
@@ -50,7 +52,7 @@ class SolverError(UsoctlError, RuntimeError):
             solver's exit flag.
     """
 
-    def __init__(self, message: str, problem: dict | None = None):
+    def __init__(self, message: str, problem: dict[str, Any] | None = None):
         super().__init__(message)
         self.problem = problem or {}
 
@@ -78,6 +80,6 @@ class PreflightRefused(UsoctlError):
         report: The measured figures that led to the refusal (JSON-able dict).
     """
 
-    def __init__(self, message: str, report: dict | None = None):
+    def __init__(self, message: str, report: dict[str, Any] | None = None):
         super().__init__(message)
         self.report = report or {}

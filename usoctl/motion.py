@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
@@ -188,7 +189,14 @@ class CutProgram:
         self.safe_height = plan.tolerances.surface_clearance + radius + SAFE_HEIGHT_MARGIN
         self.segments: list[Segment] = []
 
-        def straight(phase, pass_index, p0, p1, speed, rotation=rot_cut):
+        def straight(
+            phase: Phase,
+            pass_index: int,
+            p0: np.ndarray,
+            p1: np.ndarray,
+            speed: float,
+            rotation: np.ndarray = rot_cut,
+        ) -> None:
             delta = p1 - p0
             length = float(np.linalg.norm(delta))
             direction = delta / length if length > 0 else np.zeros(3)
@@ -273,7 +281,7 @@ class CutProgram:
         _, vel, _ = seg.trajectory.at_time(min(max(t - seg.t0, 0.0), seg.duration))
         return abs(float(vel[0]))
 
-    def phase_times(self) -> list[dict]:
+    def phase_times(self) -> list[dict[str, Any]]:
         """Start, duration and phase of every segment (for the summary and logs)."""
         return [
             {

@@ -33,7 +33,7 @@ A metric without any sample to compute it from is NaN (``None`` in :meth:`CutMet
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -101,7 +101,8 @@ def to_plan_frame(points_mm: np.ndarray, plan_frame_mm: np.ndarray) -> np.ndarra
     P = np.asarray(points_mm, dtype=float)
     if P.ndim != 2 or P.shape[1] != 3:
         raise DataError(f"points must have shape (N, 3), got {P.shape}")
-    return (P - T[:3, 3]) @ T[:3, :3]
+    plan_points: np.ndarray = (P - T[:3, 3]) @ T[:3, :3]
+    return plan_points
 
 
 def plan_frame_from_points(
@@ -217,7 +218,7 @@ def cutting_time(t_s: np.ndarray, p_plan_mm: np.ndarray) -> float:
     return float(np.max(t) - np.min(t)) if t.size else math.nan
 
 
-def _nan_stat(fn, values: np.ndarray) -> float:
+def _nan_stat(fn: Callable[[np.ndarray], Any], values: np.ndarray) -> float:
     v = values[np.isfinite(values)]
     return float(fn(v)) if v.size else math.nan
 
@@ -279,7 +280,7 @@ class CutMetrics:
     profile_edges_mm: np.ndarray = field(repr=False, compare=False)
     profile_depth_mm: np.ndarray = field(repr=False, compare=False)
 
-    def to_dict(self, profile: bool = False) -> dict:
+    def to_dict(self, profile: bool = False) -> dict[str, Any]:
         """JSON-able dict of the scalar metrics (NaN becomes ``None``).
 
         Args:
@@ -298,7 +299,8 @@ def valid_rows(t_s: np.ndarray, tip_mm: np.ndarray) -> np.ndarray:
     P = np.asarray(tip_mm, dtype=float)
     if t.ndim != 1 or P.ndim != 2 or P.shape != (t.shape[0], 3):
         raise DataError(f"expected t_s (N,) and tip_mm (N, 3), got {t.shape} and {P.shape}")
-    return np.isfinite(t) & np.all(np.isfinite(P), axis=1)
+    mask: np.ndarray = np.isfinite(t) & np.all(np.isfinite(P), axis=1)
+    return mask
 
 
 def compute_metrics(
@@ -457,5 +459,8 @@ def format_table(
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         return "\n".join(lines) + "\n"
     widths = [max(len(c) for c in col) for col in zip(header, *rows, strict=True)]
-    fmt_row = lambda r: "  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True))  # noqa: E731
+
+    def fmt_row(r: Sequence[str]) -> str:
+        return "  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True))
+
     return "\n".join([fmt_row(header), *[fmt_row(r) for r in rows]]) + "\n"

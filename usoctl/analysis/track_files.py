@@ -30,6 +30,7 @@ import csv
 import io
 import math
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,7 +103,8 @@ class Track:
         T = np.asarray(tracker_in_base, dtype=float)
         tip = np.asarray(tip_in_marker_mm, dtype=float).reshape(3)
         p_tracker = self.poses_mm[:, :3, :3] @ tip + self.poses_mm[:, :3, 3]
-        return p_tracker @ T[:3, :3].T + T[:3, 3]
+        tips: np.ndarray = p_tracker @ T[:3, :3].T + T[:3, 3]
+        return tips
 
 
 def _err(path: Path, line: int | None, msg: str) -> DataError:
@@ -280,7 +282,9 @@ def _is_label(cell: str) -> bool:
     return cell.startswith("Port ")
 
 
-def _ndi_offsets_from_header(path: Path, line: int, header: list[str], start: int) -> dict:
+def _ndi_offsets_from_header(
+    path: Path, line: int, header: list[str], start: int
+) -> dict[str, int]:
     """Column offsets (relative to the label cell) of one tool group of the header."""
     end = next((j for j in range(start + 1, len(header)) if _is_label(header[j])), len(header))
     group = header[start + 1 : end]
@@ -301,7 +305,7 @@ def _ndi_offsets_from_header(path: Path, line: int, header: list[str], start: in
     return offsets
 
 
-def _ndi_offsets_from_row(path: Path, line: int, row: list[str], start: int) -> dict:
+def _ndi_offsets_from_row(path: Path, line: int, row: list[str], start: int) -> dict[str, int]:
     """Infer offsets without a header: State is the first non-numeric cell after Frame."""
     state = next(
         (j for j in (3, 4) if start + j < len(row) and not _is_number(row[start + j])), None
@@ -328,7 +332,9 @@ def _select_tool(path: Path, labels: list[str], tool: str | None) -> str:
     raise _err(path, None, f"{what} tool {shown(tool)}: the tools are {shown(labels, 160)}")
 
 
-def _ndi_layout(path: Path, rows: list[tuple[int, list[str]]], tool: str | None):
+def _ndi_layout(
+    path: Path, rows: list[tuple[int, list[str]]], tool: str | None
+) -> tuple[str, dict[str, int], list[tuple[int, list[str]]]]:
     """Return (label, offsets, data rows) for the selected tool."""
     has_header = not _is_number(rows[0][1][0]) if rows[0][1] else False
     ref_line, ref = rows[0]
@@ -346,7 +352,9 @@ def _ndi_layout(path: Path, rows: list[tuple[int, list[str]]], tool: str | None)
     return label, offsets, data
 
 
-def _ndi_row(path: Path, line: int, row: list[str], start: int, offsets: dict, frame_rate: float):
+def _ndi_row(
+    path: Path, line: int, row: list[str], start: int, offsets: dict[str, int], frame_rate: float
+) -> tuple[float, np.ndarray | None]:
     """(t [s], 4x4 pose or None if the frame has no valid pose) of one data row."""
     need = max(offsets.values())
     if start + need >= len(row):
@@ -435,7 +443,7 @@ def _plus_header(path: Path) -> list[tuple[int, str, str]]:
         raise _err(path, None, f"cannot read: {e.strerror or type(e).__name__}") from e
 
 
-def _plus_fields(path: Path, f) -> list[tuple[int, str, str]]:
+def _plus_fields(path: Path, f: Iterable[bytes]) -> list[tuple[int, str, str]]:
     fields = []
     for i, raw in enumerate(f, start=1):
         text = raw.decode("latin-1").strip()
@@ -450,8 +458,10 @@ def _plus_fields(path: Path, f) -> list[tuple[int, str, str]]:
     return fields
 
 
-def _plus_frames(path: Path, fields: list[tuple[int, str, str]]) -> dict[int, dict]:
-    frames: dict[int, dict] = {}
+def _plus_frames(
+    path: Path, fields: list[tuple[int, str, str]]
+) -> dict[int, dict[str, tuple[int, str]]]:
+    frames: dict[int, dict[str, tuple[int, str]]] = {}
     for line, key, value in fields:
         m = _PLUS_FIELD.match(key)
         if m:

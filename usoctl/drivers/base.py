@@ -5,6 +5,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -70,7 +71,7 @@ class RobotDriver(abc.ABC):
         them (FRI does); return False when it does not."""
         return False
 
-    def timing(self) -> dict | None:
+    def timing(self) -> dict[str, Any] | None:
         """Reply timing and packet counts of a networked robot (``None`` for a plant)."""
         return None
 

@@ -17,7 +17,8 @@ class KinematicPlant(RobotDriver):
 
     def start(self, q0: np.ndarray) -> np.ndarray:
         self._q[:] = q0
-        return self._q.copy()
+        start: np.ndarray = self._q.copy()
+        return start
 
     def command(self, q_cmd: np.ndarray, dt: float) -> None:
         self._q[:] = q_cmd

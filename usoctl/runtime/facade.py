@@ -12,6 +12,7 @@ import json
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +42,7 @@ class RunOutcome:
     """
 
     result: RunResult
-    summary: dict
+    summary: dict[str, Any]
     log: Path | None
 
     @property
@@ -137,18 +138,20 @@ class Cut:
     @property
     def home(self) -> np.ndarray:
         """(n,) the configuration every run starts from (the cell's home) [rad]."""
-        return self.cell.home.copy()
+        home: np.ndarray = self.cell.home.copy()
+        return home
 
     @property
     def joints(self) -> int:
         """Number of robot joints."""
-        return self._robot.nq
+        return int(self._robot.nq)
 
     def tip_position(self, q: np.ndarray) -> np.ndarray:
         """(3,) the blade tip at joints ``q`` (n,), robot base frame [m]."""
-        return self._robot.tip_pose(np.asarray(q, dtype=float))[:3, 3].copy()
+        tip: np.ndarray = self._robot.tip_pose(np.asarray(q, dtype=float))[:3, 3].copy()
+        return tip
 
-    def check(self) -> dict:
+    def check(self) -> dict[str, Any]:
         """Rehearse the whole program on the kinematic model (``usoctl check``).
 
         Returns:
@@ -239,6 +242,7 @@ class Cut:
         operator: bool,
         keep: bool,
     ) -> RunOutcome:
+        summary: dict[str, Any]
         try:
             result, summary = run_cut(
                 self._setup(),

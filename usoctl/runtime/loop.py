@@ -34,6 +34,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -224,7 +225,7 @@ class ControlLoop:
         # The fault whose reaction is a retract (the run ends with it once held), its tick and
         # phase.
         retract_fault: FaultReport | None = None
-        retract_at: list = []
+        retract_at: list[Any] = []
         off_error = ""
 
         def react(report: FaultReport | None) -> FaultReport | None:

@@ -16,6 +16,7 @@ import queue
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -98,7 +99,13 @@ class TickLogWriter:
         RunLogError: the folder or its files cannot be written.
     """
 
-    def __init__(self, folder: Path, columns: list[str], block_rows: int = 100, meta=None):
+    def __init__(
+        self,
+        folder: Path,
+        columns: list[str],
+        block_rows: int = 100,
+        meta: dict[str, Any] | None = None,
+    ):
         self.folder = Path(folder)
         self.columns = columns
         self.width = len(columns)
@@ -112,7 +119,7 @@ class TickLogWriter:
         self._block_rows = block_rows
         self._block = np.zeros((block_rows, self.width))
         self._fill = 0
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.Queue[np.ndarray | None] = queue.Queue()
         self.poll_s = 0.005
         self._thread = threading.Thread(target=self._run, name="usoctl-log-writer", daemon=True)
         self._thread.start()
@@ -124,7 +131,7 @@ class TickLogWriter:
             self._queue.put(self._block)
             self._block = np.zeros((self._block_rows, self.width))
             self._fill = 0
-        r = self._block[self._fill]
+        r: np.ndarray = self._block[self._fill]
         self._fill += 1
         return r
 
@@ -138,7 +145,7 @@ class TickLogWriter:
         # all queued blocks in one call.
         done = False
         while not done:
-            blocks = []
+            blocks: list[np.ndarray | None] = []
             while True:
                 try:
                     blocks.append(self._queue.get_nowait())
@@ -147,11 +154,12 @@ class TickLogWriter:
             if blocks and blocks[-1] is None:
                 blocks.pop()
                 done = True
-            if blocks:
-                data = b"".join(np.ascontiguousarray(b, dtype="<f8").tobytes() for b in blocks)
+            full = [b for b in blocks if b is not None]
+            if full:
+                data = b"".join(np.ascontiguousarray(b, dtype="<f8").tobytes() for b in full)
                 self._file.write(data)
                 self._file.flush()
-                self.rows_written += sum(len(b) for b in blocks)
+                self.rows_written += sum(len(b) for b in full)
             elif not done:
                 time.sleep(self.poll_s)
 

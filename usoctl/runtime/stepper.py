@@ -33,8 +33,10 @@ than its velocity limits) is a fault (:attr:`~usoctl.runtime.supervisor.Fault.BA
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ..errors import SolverError
 from ..motion import Phase
@@ -72,7 +74,7 @@ class CutController:
         self.dt = ctrl.dt
         self.fixture_names: tuple[str, ...] = tuple(ctrl.fixture_names)
         self.home = setup.cell.home.copy()
-        self._report: dict | None = None
+        self._report: dict[str, Any] | None = None
         self._procedure: Procedure | None = None
         self._supervisor: Supervisor | None = None
         self._schedule: FixtureSchedule | None = None
@@ -94,7 +96,7 @@ class CutController:
 
     # -- before the first command ------------------------------------------------------------
 
-    def preflight(self) -> dict:
+    def preflight(self) -> dict[str, Any]:
         """Rehearse the whole program (the envelope preflight), once; return its report.
 
         Slow (a fraction of the program's duration): call it before connecting to a robot
@@ -124,7 +126,7 @@ class CutController:
 
     # -- every tick --------------------------------------------------------------------------
 
-    def update(self, measured_q: np.ndarray, t: float) -> Step:
+    def update(self, measured_q: npt.ArrayLike, t: float) -> Step:
         """One tick: check the measurement, compute and check the next command.
 
         Args:
@@ -360,6 +362,6 @@ class CutController:
         return result
 
     @property
-    def report(self) -> dict | None:
+    def report(self) -> dict[str, Any] | None:
         """The envelope rehearsal's report (``None`` before :meth:`preflight`)."""
         return self._report
