@@ -291,3 +291,53 @@ def test_the_public_api_sits_on_top(graph):
     assert "usoctl.api" in graph["usoctl"]
     users = sorted(m for m, t in graph.items() if t & {"usoctl", "usoctl.api"} and m != "usoctl")
     assert all(layer_of(m) in ("api", "cli") for m in users), users
+
+
+def foreign_private_reads(root: Path = PACKAGE_DIR) -> list[str]:
+    """Reads of a private attribute (``x._name``) that the reading module does not define.
+
+    ``self._x`` and ``cls._x`` are a class's own; a name the module itself assigns or defines
+    is its own business; an imported library module's private name (``argparse._...``) is the
+    library's. Anything else reaches into another module's internals.
+    """
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        tree = ast.parse(path.read_text(), str(path))
+        own: set[str] = set()
+        libraries: set[str] = set()
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                own.add(node.name)
+            elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+                own.add(node.attr)
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                own.add(node.target.id)
+            elif isinstance(node, ast.Import):
+                libraries.update((a.asname or a.name).split(".")[0] for a in node.names)
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Attribute) or not node.attr.startswith("_"):
+                continue
+            if node.attr.startswith("__") and node.attr.endswith("__"):
+                continue
+            base = node.value
+            if isinstance(base, ast.Name) and base.id in ("self", "cls", *libraries):
+                continue
+            if node.attr not in own:
+                found.append(f"{path.relative_to(root.parent)}:{node.lineno}: {ast.unparse(node)}")
+    return found
+
+
+def test_no_module_reads_another_modules_private_attributes():
+    # The public names are enough for every caller, the loop included.
+    assert foreign_private_reads() == []
+
+
+def test_a_planted_private_read_is_caught(tmp_path):
+    package = tmp_path / "usoctl"
+    package.mkdir()
+    (package / "a.py").write_text("class A:\n    def __init__(self):\n        self._x = 1\n")
+    (package / "b.py").write_text("def f(a):\n    return a._x + a.controller._slices\n")
+    assert foreign_private_reads(package) == [
+        "usoctl/b.py:2: a._x",  # A's, in another module
+        "usoctl/b.py:2: a.controller._slices",
+    ]

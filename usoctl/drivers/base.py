@@ -33,11 +33,27 @@ class ReplyTiming:
 
 
 class RobotDriver(abc.ABC):
-    """A robot that takes joint position commands and reports measured joint positions.
+    """The interface of a robot to usoctl: joint position commands in, measured joints out.
 
-    The loop calls :meth:`start` once, then per tick :meth:`command` followed by
-    :meth:`measured`, and :meth:`stop` at the end (also after a fault). A networked robot may
-    first be :meth:`monitor`\\ ed, with nothing commanded, to judge the PC's timing.
+    Subclass it for a lab's own robot interface (a socket, a fieldbus, a middleware, a
+    simulator) and hand an instance to :meth:`usoctl.Cut.run`; the shipped drivers are the
+    kinematic plant, the MuJoCo plant and the KUKA FRI client. Implement :meth:`start`,
+    :meth:`command` and :meth:`measured`; the rest is optional.
+
+    The loop calls, from one thread:
+
+    1. :meth:`start` once, with the cell's home; it returns the measured start (the run is
+       refused, nothing commanded, unless the robot is there);
+    2. every tick: :meth:`command` with the next verified command, then :meth:`measured`
+       (which may block until the robot's next cycle: that wait paces the loop);
+    3. :meth:`stop` at every end: completed, faulted, refused, or after an exception.
+
+    Joint vectors are (n,) float arrays [rad] in the robot's joint order (A1 to A7). An
+    exception from :meth:`start`, :meth:`command` or :meth:`measured` is a driver fault: the
+    run ends at once, nothing more is sent, and the robot keeps the last command, so a robot
+    interface must hold its last command when no new one comes (the FRI controller does).
+    A networked robot may first be :meth:`monitor`\\ ed, with nothing commanded, to judge the
+    PC's timing.
     """
 
     #: Name for logs and the summary.
