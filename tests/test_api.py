@@ -25,7 +25,9 @@ TICK_S = 4e-3
 
 @pytest.fixture(scope="module")
 def cut() -> Cut:
-    return Cut.from_plan(SHORT_CUT, tick_s=TICK_S)
+    built = Cut.from_plan(SHORT_CUT, tick_s=TICK_S)
+    assert built.check()["passed"]  # rehearsed once: every controller of the cut reuses it
+    return built
 
 
 def drive(
@@ -46,13 +48,19 @@ def drive(
 
 
 def test_a_stepped_cut_gives_the_loops_commands_tick_for_tick(cut: Cut, tmp_path: Path) -> None:
-    outcome = cut.run("kinematic", log=tmp_path / "run")
+    seen: list[tuple[int, float]] = []
+    outcome = cut.run(
+        "kinematic", log=tmp_path / "run", on_tick=lambda s: seen.append((s.tick, s.t))
+    )
     assert outcome.completed and outcome.log == tmp_path / "run"
+    # on_tick saw every sent tick, in order.
+    assert [k for k, _ in seen] == list(range(outcome.result.ticks))
+    assert seen[-1][1] == pytest.approx(outcome.result.ticks * TICK_S)
     logged = usoctl.read_log(tmp_path / "run")
     q_cmd = np.column_stack([logged[f"q_cmd_{j + 1}"] for j in range(cut.joints)])
 
     controller = cut.new_controller()
-    assert controller.preflight()["passed"]
+    assert controller.preflight() == cut.check()
     steps = drive(controller, cut.home)
     last = steps[-1]
     assert last.status is TickStatus.DONE and last.fault is None
@@ -79,21 +87,13 @@ def test_a_stepped_cut_gives_the_loops_commands_tick_for_tick(cut: Cut, tmp_path
     np.testing.assert_array_equal(again.command, last.command)
 
 
-def test_on_tick_streams_every_sent_tick(cut: Cut) -> None:
-    seen: list[tuple[int, float, int]] = []
-    outcome = cut.run("kinematic", on_tick=lambda s: seen.append((s.tick, s.t, int(s.status))))
-    assert outcome.completed and outcome.log is None
-    assert [k for k, _, _ in seen] == list(range(outcome.result.ticks))
-    assert seen[-1][1] == pytest.approx(outcome.result.ticks * TICK_S)
-
-
 def test_an_exception_in_on_tick_ends_the_run_in_the_safe_state(cut: Cut) -> None:
     def boom(step: usoctl.Step) -> None:
         if step.tick == 20:
             raise RuntimeError("the GUI went away")
 
     outcome = cut.run("kinematic", on_tick=boom)
-    assert not outcome.completed and outcome.fault is Fault.DRIVER
+    assert not outcome.completed and outcome.fault is Fault.DRIVER and outcome.log is None
     assert "on_tick callback: RuntimeError: the GUI went away" in outcome.result.fault_message
     assert outcome.result.ticks == 21
 
@@ -113,6 +113,31 @@ def test_a_measurement_off_its_command_is_a_fault_status_holding_the_last_comman
     assert "joint A2" in last.message
     np.testing.assert_array_equal(last.command, steps[-2].command)  # hold: nothing new
     assert not last.generator_on
+
+
+def test_a_measured_blade_below_the_floor_is_a_fault_within_the_tracking_limit(cut: Cut) -> None:
+    # 0.05 deg on A2 (inside the tracking limit) from 20 ticks into the cut: the measured blade
+    # is below the floor; the stepper's measured-blade check stops on that measurement.
+    controller = cut.new_controller()
+    offset = np.deg2rad(0.05)
+    assert offset < usoctl.SupervisorLimits().tracking_error
+    cutting: list[int] = []
+
+    def measure(k: int, q: np.ndarray) -> np.ndarray:
+        if controller.step.phase == Phase.CUT:
+            cutting.append(k)
+        if len(cutting) > 20:
+            q = q.copy()
+            q[1] += offset
+        return q
+
+    steps = drive(controller, cut.home, measure)
+    last = steps[-1]
+    assert last.status is TickStatus.FAULT and last.fault is Fault.FIXTURE_VIOLATION
+    assert "measured blade" in last.message and "depth_floor" in last.message
+    assert len(steps) == cutting[20] + 1  # on the first offset measurement
+    result = controller.result()
+    assert result.measured_floor_violation > 1e-4 and result.floor_violation == 0.0
 
 
 def test_a_nan_measurement_is_a_bad_measurement(cut: Cut) -> None:
@@ -180,6 +205,33 @@ def test_a_plan_the_robot_cannot_execute_is_refused_before_the_first_command(
     np.testing.assert_array_equal(step.command, refused.home)
     outcome = refused.run("kinematic")  # the built-in loop: an outcome, not an exception
     assert outcome.fault is Fault.PLAN_REFUSED and outcome.result.ticks == 0
+
+
+def test_every_controller_of_a_cut_runs_the_program_its_rehearsal_accepted(tmp_path: Path) -> None:
+    # Along +x at y = 50 mm the wrist reaches A7's limit; the rehearsal accepts the blade
+    # turned 180 deg. The rehearsal runs once per cut: a later controller must get the turned
+    # program too, not the refused one.
+    path = tmp_path / "turned.toml"
+    path.write_text(
+        SHORT_CUT.read_text()
+        .replace("entry_mm = [550.0, -50.0, 150.0]", "entry_mm = [550.0, 50.0, 150.0]")
+        .replace("end_mm = [550.0, -40.0, 150.0]", "end_mm = [562.0, 50.0, 150.0]")
+    )
+    turned = Cut.from_plan(path, tick_s=TICK_S)
+    first = turned.new_controller()
+    report = first.preflight()
+    assert report["passed"] and report["blade_turned"], report
+    assert "joint A7 reaches its limit" in report["note"]
+    steps = drive(first, turned.home)
+    assert steps[-1].status is TickStatus.DONE, steps[-1].message
+    # The second controller (no rehearsal of its own) runs the same program: the same
+    # commands from the first tick (the approach already turns the wrist the other way).
+    second, q = turned.new_controller(), turned.home
+    for k in range(100):
+        step = second.update(q, k * TICK_S)
+        np.testing.assert_array_equal(step.command, steps[k].command)
+        q = step.command.copy()
+    assert second.report is not None and second.report["blade_turned"]
 
 
 def test_an_abort_retracts_then_ends_in_a_fault_status(cut: Cut) -> None:

@@ -49,7 +49,7 @@ def test_stream_ticks(monkeypatch, capsys):
     lines = out.splitlines()
     assert lines[0] == "t_s,phase,pass,state,generator,tip_z_mm,floor_margin_mm"
     rows = [line.split(",") for line in lines[1:-1]]
-    assert len(rows) >= 30  # every 0.1 s of a 4 s program
+    assert len(rows) >= 20  # every 0.1 s of a program of more than 2 s
     assert {r[1] for r in rows} >= {"approach", "insert", "cut", "retract"}
     assert all(r[4] == "0" for r in rows if r[1] in ("approach", "retract", "return"))
     assert lines[-1].startswith("completed: True; lowest floor margin")

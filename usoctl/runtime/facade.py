@@ -7,6 +7,7 @@ This is what ``usoctl`` exports (:mod:`usoctl`): a plan and a cell become a :cla
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import tempfile
@@ -20,6 +21,7 @@ from ..drivers.base import RobotDriver
 from ..errors import ConfigError, PreflightRefused
 from ..model.cell import CellSpec, load_cell
 from ..model.kinematics import RobotModel
+from ..motion import CutProgram
 from ..plan import Plan, load_plan
 from .cut import ROBOTS, CutSetup, build_cut, make_driver
 from .envelope import plan_envelope
@@ -80,18 +82,39 @@ class Cut:
         solver: str | None = None,
         limits: SupervisorLimits | None = None,
     ):
-        self.plan = plan
-        self.cell = cell
-        self.tick_s = float(tick_s)
-        self.backend = backend
-        self.solver = solver
-        self.limits = limits
+        self._plan = plan
+        self._cell = cell
+        self._tick_s = float(tick_s)
+        self._backend = backend
+        self._solver = solver
+        self._limits = limits
         self._robot = RobotModel.load(cell, plan.tool)
         self._controller: CutController | None = None
+        self._report: dict[str, Any] | None = None
         first = self._setup()  # validates the plan against the cell (fixtures, program)
         self.fixture_names: tuple[str, ...] = tuple(first.controller.fixture_names)
         #: Program duration [s] (without pauses or retracts).
         self.duration_s: float = first.program.duration
+
+    @property
+    def plan(self) -> Plan:
+        """The validated plan."""
+        return self._plan
+
+    @property
+    def cell(self) -> CellSpec:
+        """The cell."""
+        return self._cell
+
+    @property
+    def tick_s(self) -> float:
+        """Control period [s]."""
+        return self._tick_s
+
+    @property
+    def limits(self) -> SupervisorLimits | None:
+        """Supervisor thresholds (``None``: the cell's)."""
+        return self._limits
 
     @classmethod
     def from_plan(
@@ -127,13 +150,32 @@ class Cut:
 
     def _setup(self) -> CutSetup:
         return build_cut(
-            self.plan,
-            self.cell,
-            self.tick_s,
-            self.backend,
+            self._plan,
+            self._cell,
+            self._tick_s,
+            self._backend,
             robot=self._robot,
-            solver=self.solver,
+            solver=self._solver,
         )
+
+    def _envelope(self, setup: CutSetup) -> dict[str, Any]:
+        """The envelope report for ``setup`` (a fresh setup of this cut), rehearsed once.
+
+        The rehearsal is a function of the plan, cell, tick, backend and limits alone, all
+        fixed for a :class:`Cut`: every controller of the cut gets the first one's report, and
+        the program it chose (the blade turned or not).
+        """
+        if self._report is None:
+            self._report = plan_envelope(setup, self._limits)
+        elif self._report["blade_turned"] != setup.program.blade_turned:
+            robot = setup.robot
+            setup.program = CutProgram(
+                setup.plan,
+                robot.tip_pose(setup.cell.home),
+                robot.tool,
+                blade_turned=bool(self._report["blade_turned"]),
+            )
+        return copy.deepcopy(self._report)
 
     @property
     def home(self) -> np.ndarray:
@@ -157,8 +199,10 @@ class Cut:
         Returns:
             The envelope report: ``passed``, ``refusal`` (one message naming the phase, time
             and reason), ``min_fixture_margin``, ``joint_headroom_deg``, ``blade_turned``...
+            Rehearsed once per cut (the same inputs give the same rehearsal): the first
+            :meth:`check` or controller preflight computes it, the later ones reuse it.
         """
-        return plan_envelope(self._setup(), self.limits)
+        return self._envelope(self._setup())
 
     @property
     def controller(self) -> CutController:
@@ -179,7 +223,9 @@ class Cut:
         Args:
             realtime: Whether late ticks are faults (else only counted).
         """
-        self._controller = CutController(self._setup(), self.limits, realtime=realtime)
+        self._controller = CutController(
+            self._setup(), self._limits, realtime=realtime, envelope=self._envelope
+        )
         return self._controller
 
     def driver(
@@ -249,7 +295,7 @@ class Cut:
                 robot,
                 folder,
                 realtime=realtime,
-                limits=self.limits,
+                limits=self._limits,
                 operator=operator,
                 on_tick=on_tick,
             )

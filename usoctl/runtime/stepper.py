@@ -33,6 +33,7 @@ than its velocity limits) is a fault (:attr:`~usoctl.runtime.supervisor.Fault.BA
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -57,6 +58,8 @@ class CutController:
             program are this controller's own from now on (build one setup per run).
         limits: Supervisor thresholds (``None``: the cell's ``[supervisor]``).
         realtime: Whether late ticks are faults (else only counted).
+        envelope: The envelope rehearsal of ``setup`` (``None``:
+            :func:`~usoctl.runtime.envelope.plan_envelope` with ``limits``).
 
     Attributes:
         dt: Control period [s].
@@ -65,9 +68,14 @@ class CutController:
     """
 
     def __init__(
-        self, setup: CutSetup, limits: SupervisorLimits | None = None, realtime: bool = True
+        self,
+        setup: CutSetup,
+        limits: SupervisorLimits | None = None,
+        realtime: bool = True,
+        envelope: Callable[[CutSetup], dict[str, Any]] | None = None,
     ):
         self._setup = setup
+        self._envelope = envelope
         self._limits = limits if limits is not None else SupervisorLimits.from_cell(setup.cell)
         self._realtime = realtime
         ctrl = setup.controller
@@ -104,7 +112,10 @@ class CutController:
         blade turned 180 deg about its axis is accepted, the program becomes that one.
         """
         if self._report is None:
-            self._report = plan_envelope(self._setup, self._limits)
+            if self._envelope is not None:
+                self._report = self._envelope(self._setup)
+            else:
+                self._report = plan_envelope(self._setup, self._limits)
         return self._report
 
     @property
