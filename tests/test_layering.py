@@ -6,6 +6,7 @@ against the intended direction::
 
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -23,8 +24,13 @@ import usoctl
 
 PACKAGE_DIR = Path(usoctl.__file__).resolve().parent
 
+#: Modules whose layer is their own, not their prefix's: the package root re-exports the
+#: public API (lazily, from usoctl.api).
+LAYER_OF_MODULE = {"usoctl": "api"}
+
 #: Module prefixes -> layer, most specific first.
 LAYER_OF_PREFIX = (
+    ("usoctl.api", "api"),
     ("usoctl.__main__", "cli"),
     ("usoctl.cli", "cli"),
     ("usoctl.runtime", "runtime"),
@@ -42,7 +48,20 @@ LAYER_OF_PREFIX = (
 
 #: Which layers a layer may import (itself included).
 ALLOWED = {
+    # The public API: what a lab's own code embeds (not the command line, not the simulator).
+    "api": {
+        "api",
+        "runtime",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "analysis",
+        "model",
+        "base",
+    },
     "cli": {
+        "api",
         "cli",
         "runtime",
         "control",
@@ -87,12 +106,14 @@ FORBIDDEN_LIBRARIES = {
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},
     "base": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "api": {"mink", "daqp", "qpsolvers", "ruckig", "pinocchio", "mujoco"},
 }
 
 #: The only modules directly in ``usoctl/``: shared basics and the procedure.
 TOP_LEVEL_MODULES = {
     "__init__",
     "__main__",
+    "api",
     "errors",
     "config",
     "resources",
@@ -104,6 +125,8 @@ TOP_LEVEL_MODULES = {
 
 
 def layer_of(module: str) -> str:
+    if module in LAYER_OF_MODULE:
+        return LAYER_OF_MODULE[module]
     for prefix, layer in LAYER_OF_PREFIX:
         if module == prefix or module.startswith(prefix + "."):
             return layer
@@ -261,3 +284,60 @@ def test_relative_imports_resolve_to_modules(graph):
     assert "usoctl.runtime.supervisor" in graph["usoctl.runtime.loop"]
     assert "usoctl.analysis.plots" in graph["usoctl.cli.analyze"]
     assert "pinocchio" in graph["usoctl.model.kinematics"]
+
+
+def test_the_public_api_sits_on_top(graph):
+    # The root re-exports from usoctl.api; nothing below the command line imports either.
+    assert "usoctl.api" in graph["usoctl"]
+    users = sorted(m for m, t in graph.items() if t & {"usoctl", "usoctl.api"} and m != "usoctl")
+    assert all(layer_of(m) in ("api", "cli") for m in users), users
+
+
+def foreign_private_reads(root: Path = PACKAGE_DIR) -> list[str]:
+    """Reads of a private attribute (``x._name``) that the reading module does not define.
+
+    ``self._x`` and ``cls._x`` are a class's own; a name the module itself assigns or defines
+    is its own business; an imported library module's private name (``argparse._...``) is the
+    library's. Anything else reaches into another module's internals.
+    """
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        tree = ast.parse(path.read_text(), str(path))
+        own: set[str] = set()
+        libraries: set[str] = set()
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                own.add(node.name)
+            elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+                own.add(node.attr)
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                own.add(node.target.id)
+            elif isinstance(node, ast.Import):
+                libraries.update((a.asname or a.name).split(".")[0] for a in node.names)
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Attribute) or not node.attr.startswith("_"):
+                continue
+            if node.attr.startswith("__") and node.attr.endswith("__"):
+                continue
+            base = node.value
+            if isinstance(base, ast.Name) and base.id in ("self", "cls", *libraries):
+                continue
+            if node.attr not in own:
+                found.append(f"{path.relative_to(root.parent)}:{node.lineno}: {ast.unparse(node)}")
+    return found
+
+
+def test_no_module_reads_another_modules_private_attributes():
+    # The public names are enough for every caller, the loop included.
+    assert foreign_private_reads() == []
+
+
+def test_a_planted_private_read_is_caught(tmp_path):
+    package = tmp_path / "usoctl"
+    package.mkdir()
+    (package / "a.py").write_text("class A:\n    def __init__(self):\n        self._x = 1\n")
+    (package / "b.py").write_text("def f(a):\n    return a._x + a.controller._slices\n")
+    assert foreign_private_reads(package) == [
+        "usoctl/b.py:2: a._x",  # A's, in another module
+        "usoctl/b.py:2: a.controller._slices",
+    ]
