@@ -127,7 +127,8 @@ class DiffIKController:
             FixtureSet(self.fixtures[: self.start_fixtures], n, 0),
             FixtureSet(self.fixtures[self.start_fixtures :], n, self.start_rows),
         )
-        self._weights = np.r_[
+        #: (6,) weights W of the task rows (position, orientation).
+        self.task_weights = np.r_[
             np.full(3, self.gains.position_cost), np.full(3, self.gains.orientation_cost)
         ]
         self._target = pin.SE3.Identity()
@@ -144,7 +145,8 @@ class DiffIKController:
         #: fixtures act on the commanded blade shifted by it. Zero (off) by default.
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()
-        self._curvature = max(robot.reach, 1.0)
+        #: Bound on the second derivatives of every margin [m or sin] (Taylor proof).
+        self.curvature_bound = max(robot.reach, 1.0)
         self.last_margins = np.full(self.rows, np.nan)
         self._trial_margins = np.zeros(self.rows)
         self.backend = backend if backend is not None else CompiledBackend()
@@ -191,8 +193,8 @@ class DiffIKController:
         state = self._compensated(state)
         qp, g = self.qp, self.gains
         error, jac = self.task(state, target)
-        wj = self._weights[:, None] * jac
-        we = self._weights * error
+        wj = self.task_weights[:, None] * jac
+        we = self.task_weights * error
         posture_error = g.posture_gain * (state.q - self.posture)
         wp2 = g.posture_cost**2
         np.matmul(wj.T, wj, out=qp.H)
@@ -307,7 +309,7 @@ class DiffIKController:
         if tolerance is None:
             return False
         l1 = float(np.abs(dq).sum())
-        return 0.5 * self._curvature * l1 * l1 + tolerance <= VERIFY_TOLERANCE
+        return 0.5 * self.curvature_bound * l1 * l1 + tolerance <= VERIFY_TOLERANCE
 
     def _adapt_trust(self, alpha: float, dq: np.ndarray) -> None:
         # The linearisation error grows with the square of the step: after a shortened step

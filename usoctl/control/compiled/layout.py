@@ -170,9 +170,9 @@ class KernelLayout:
                 n = fixture.rows
                 self.rows[r : r + n, KIND] = ORIENTATION
                 self.rows[r : r + n, MODE] = NO_MODE
-                self.rows[r : r + n, DOT] = fixture._index
-                self.sign[r : r + n] = fixture._sign
-                self.const[r : r + n] = fixture._const
+                self.rows[r : r + n, DOT] = fixture.row_dots
+                self.sign[r : r + n] = fixture.row_signs
+                self.const[r : r + n] = fixture.row_constants
                 r += n
 
     def _point_rows(self, fixture: PointFixture, r: int, mode: int) -> int:
@@ -208,7 +208,7 @@ class KernelLayout:
         out[S_INERT] = INERT_MARGIN
         out[S_ALLOWANCE] = LINEARISATION_ALLOWANCE
         out[S_FEASIBLE] = FEASIBLE_TOLERANCE
-        out[S_CLEARANCE] = self.keep_out._clearance if self.keep_out is not None else 0.0
+        out[S_CLEARANCE] = self.keep_out.clearance if self.keep_out is not None else 0.0
         out[S_MAX_STEP] = max_step
         out[S_MIN_TRUST] = min_trust
         out[S_TRUST] = max_step

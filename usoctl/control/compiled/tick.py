@@ -51,7 +51,7 @@ class CompiledTick:
         self.layout = KernelLayout(
             controller.fixtures,
             controller.posture,
-            controller._weights,
+            controller.task_weights,
             limits.lower,
             limits.upper,
             limits.v_max,
@@ -61,7 +61,7 @@ class CompiledTick:
         self.scalars = self.layout.scalars(
             controller.gains,
             controller.dt,
-            controller._curvature,
+            controller.curvature_bound,
             -1.0 if row_tolerance is None else row_tolerance,
             verify_tolerance,
             controller.max_step,

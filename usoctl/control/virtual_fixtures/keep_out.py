@@ -125,7 +125,7 @@ class BoneKeepOut(Fixture):
         )
         self._origin = self.above.plan_frame[:3, 3].copy()
         self._normal = self.above.plan_frame[:3, 2].copy()
-        self._clearance = float(clearance)
+        self.clearance = float(clearance)
         self.mode = self.ABOVE
         self._all = np.empty(self.rows)
 
@@ -145,7 +145,7 @@ class BoneKeepOut(Fixture):
         # Lowest blade vertex of the target pose above the clearance plane.
         n = self._normal
         lowest = float((self.above.points @ (target[:3, :3].T @ n)).min())
-        target_above = float(n @ (target[:3, 3] - self._origin)) + lowest - self._clearance
+        target_above = float(n @ (target[:3, 3] - self._origin)) + lowest - self.clearance
         preferred = self.ABOVE if target_above >= 0.0 else self.SLOT
         feasible = (above >= -FEASIBLE_TOLERANCE, slot >= -FEASIBLE_TOLERANCE)
         if feasible[preferred]:

@@ -43,12 +43,13 @@ class BladeOrientation(Fixture):
         self.sin_tol = float(np.sin(tolerance))
         self.cos_cone = float(np.cos(2.0 * tolerance))
         # Margins m = sign * dots[index] + const over dots = (x.yb, x.zb, z.yb, z.zb):
-        # yaw = x.yb, pitch = x.zb, roll = z.yb, cone = -z.zb - cos(2 tol).
+        # yaw = x.yb, pitch = x.zb, roll = z.yb, cone = -z.zb - cos(2 tol). Public: the
+        # compiled tick (usoctl.control.compiled) reads the same rows.
         self._plan_xz = np.vstack([self.x, self.z])
         self._neg_skews = np.stack([-skew(self.x), -skew(self.z)])
-        self._index = np.array([0, 0, 2, 2, 1, 1, 3])
-        self._sign = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
-        self._const = np.array([self.sin_tol] * 6 + [-self.cos_cone])
+        self.row_dots = np.array([0, 0, 2, 2, 1, 1, 3])
+        self.row_signs = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+        self.row_constants = np.array([self.sin_tol] * 6 + [-self.cos_cone])
 
     def _dots(self, state: BladeState) -> np.ndarray:
         # (x, z)^T (y_b, z_b): [[x.yb, x.zb], [z.yb, z.zb]]
@@ -56,15 +57,15 @@ class BladeOrientation(Fixture):
 
     def margins(self, state: BladeState) -> np.ndarray:
         out = np.empty(self.rows)
-        np.multiply(self._sign, self._dots(state).ravel()[self._index], out=out)
-        out += self._const
+        np.multiply(self.row_signs, self._dots(state).ravel()[self.row_dots], out=out)
+        out += self.row_constants
         return out
 
     def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
-        np.multiply(self._sign, self._dots(state).ravel()[self._index], out=margins)
-        margins += self._const
+        np.multiply(self.row_signs, self._dots(state).ravel()[self.row_dots], out=margins)
+        margins += self.row_constants
         # d(u^T a)/dq = (a x u)^T J_w and a x u = -[u]_x a, for a in (y_b, z_b), u in (x, z):
         # rows of crosses: [y_b x x, z_b x x, y_b x z, z_b x z] (same order as _dots().ravel()).
         crosses = (self._neg_skews @ state.rotation[:, 1:]).transpose(0, 2, 1).reshape(4, 3)
         d = crosses @ state.jacobian[3:]
-        np.multiply(self._sign[:, None], d[self._index], out=gradient)
+        np.multiply(self.row_signs[:, None], d[self.row_dots], out=gradient)
