@@ -52,12 +52,18 @@ def run(tmp_path, plan, sim_options=(), **kw):
     return result, summary, driver, stats
 
 
-def assert_held(result, summary, match, min_ticks=1):
-    """The run ended in the safe state with a driver fault saying ``match`` (a regex)."""
+def assert_held(result, summary, match, min_ticks=1, faults=(Fault.DRIVER,)):
+    """The run ended in the safe state with a fault of ``faults`` saying ``match`` (a regex)."""
     assert not result.completed
-    assert result.fault == Fault.DRIVER
+    assert result.fault in faults, result.fault
     assert result.ticks >= min_ticks
     assert re.search(match, summary["fault_message"]), summary["fault_message"]
+
+
+#: How a run ends whose client stops answering in time: the controller's quality POOR, the
+#: session ended (a driver fault), or messages lost (after a FAIR quality started a retract).
+LINK_HOLDS = (Fault.DRIVER, Fault.QUALITY_POOR, Fault.MESSAGES_LOST)
+LINK_WORDS = r"quality (FAIR|POOR)|left COMMANDING_ACTIVE|messages lost or unanswered"
 
 
 @pytest.mark.parametrize("loss", [0.01, 0.05])
@@ -123,7 +129,7 @@ def test_garbage_and_wrong_identifier_from_another_sender(tmp_path, plan):
 
 def test_safety_stop_mid_cut_holds(tmp_path, plan):
     result, summary, _, stats = run(tmp_path, plan, ["--safety-stop-at", 1.5])
-    assert_held(result, summary, "safety state STOP1: holding")
+    assert_held(result, summary, "safety state STOP1 .*: holding", faults=(Fault.SAFETY_STOP,))
     assert stats["final_safety"] == "STOP1"
     assert any("safety STOP1" in text for _, text in stats["transitions"])
 
@@ -140,9 +146,11 @@ def test_late_client_drops_the_quality_and_holds(tmp_path, plan):
             time.sleep(0.008)  # the client misses every 5 ms deadline from now on
 
     result, summary, driver, stats = run(tmp_path, plan, hook=hook, clock="wall")
-    assert_held(result, summary, r"quality (FAIR|POOR) < GOOD|left COMMANDING_ACTIVE")
+    # FAIR starts a retract; the client stays late: POOR, or the controller ends the session.
+    assert_held(result, summary, LINK_WORDS, faults=LINK_HOLDS)
     assert driver.timing()["late"] > 0
-    assert any("quality" in text for _, text in stats["transitions"])
+    # Seen by the controller (its quality) or first by the client (messages it left unanswered).
+    assert driver.timing()["missed"] > 0 or any("quality" in t for _, t in stats["transitions"])
 
 
 def test_a_client_slower_than_the_period_completes_on_the_virtual_clock(tmp_path, plan):
@@ -169,7 +177,7 @@ def test_a_client_that_stops_answering_times_out_on_the_virtual_clock(tmp_path, 
     result, summary, _, stats = run(
         tmp_path, plan, ["--virtual-timeout-s", 0.05], hook=hook, receive_timeout_ms=5000.0
     )
-    assert_held(result, summary, r"quality (FAIR|POOR) < GOOD|left COMMANDING_ACTIVE")
+    assert_held(result, summary, LINK_WORDS, faults=LINK_HOLDS)
     assert stats["virtual_timeouts"] > 0
     assert any("quality" in text for _, text in stats["transitions"])
 

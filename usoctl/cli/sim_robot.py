@@ -162,6 +162,36 @@ def register(subparsers) -> None:
         metavar="NAME=0|1",
         help="a boolean input Group.Name reported with a fixed value (repeat for several)",
     )
+    p.add_argument(
+        "--session-off-output",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a --digital-output the controller switches off itself when the session stops "
+        "commanding (as a cell configures its ultrasonic generator's output; repeatable)",
+    )
+    p.add_argument(
+        "--degrade-at",
+        type=non_negative_float,
+        metavar="S",
+        help="from S seconds after start report at most the --degrade-quality",
+    )
+    p.add_argument("--degrade-quality", choices=("FAIR", "POOR"), default=d.degrade_quality)
+    p.add_argument(
+        "--degrade-s",
+        type=non_negative_float,
+        default=d.degrade_s,
+        metavar="S",
+        help="for S seconds (default: to the end)",
+    )
+    p.add_argument(
+        "--quality-grace",
+        type=_non_negative_int,
+        default=d.quality_grace,
+        metavar="N",
+        help="messages below GOOD in COMMANDING_ACTIVE before the session ends "
+        f"(default {d.quality_grace})",
+    )
     p.add_argument("--cell", help="cell file (default: the shipped robots/cell.toml)")
     p.add_argument(
         "--duration",
@@ -222,6 +252,11 @@ def cmd_sim_robot(args) -> int:
         ipo_motion=args.ipo_motion,
         digital_outputs=tuple(args.digital_output),
         digital_inputs=tuple(args.digital_input),
+        session_off_outputs=tuple(args.session_off_output),
+        degrade_at_s=args.degrade_at,
+        degrade_quality=args.degrade_quality,
+        degrade_s=args.degrade_s,
+        quality_grace=args.quality_grace,
     )
     return SimController(options).run()
 

@@ -31,6 +31,32 @@ class ReplyTiming:
     notes: tuple[str, ...] = ()
 
 
+class LinkStatus:
+    """What a networked robot's controller reported with its newest message: the driver
+    updates it in place on every measurement, the supervisor reads it before the next command.
+
+    The scale is FRI's (:mod:`usoctl.drivers.fri.messages`): ``quality`` 0 POOR, 1 FAIR, 2 GOOD,
+    3 EXCELLENT; ``safety_state`` 0 NORMAL, 1 STOP0, 2 STOP1, 3 STOP2.
+
+    Attributes:
+        quality: Connection quality the controller reported.
+        safety_state: Safety state the controller reported.
+        lost: Controller messages that never arrived (gaps in its sequence counter) since the
+            driver started.
+        missed: Messages received but not answered (superseded by a newer one) since then.
+        commanding: Whether the session takes commands (FRI: COMMANDING_ACTIVE).
+    """
+
+    __slots__ = ("commanding", "lost", "missed", "quality", "safety_state")
+
+    def __init__(self) -> None:
+        self.quality = 0
+        self.safety_state = 0
+        self.lost = 0
+        self.missed = 0
+        self.commanding = False
+
+
 class RobotDriver(abc.ABC):
     """A robot that takes joint position commands and reports measured joint positions.
 
@@ -47,6 +73,8 @@ class RobotDriver(abc.ABC):
     #: ``time.perf_counter_ns()`` when the last measurement arrived, if the driver stamps it
     #: (FRI: the datagram's receipt, before decoding); 0 when it does not.
     last_receive_ns: int = 0
+    #: The controller's view of the session (networked robots; ``None``: a plant, no link).
+    link: LinkStatus | None = None
 
     @abc.abstractmethod
     def start(self, q0: np.ndarray) -> np.ndarray:

@@ -4,6 +4,12 @@ The loop (:mod:`usoctl.runtime.loop`) switches it on during the insertion and th
 pass while the procedure runs, and off before any retract, on a pause, an abort, any fault and
 when the run ends (also on an exception). :class:`SimulatedGenerator` records what it was told;
 a cell drives a real one through an output of the robot controller (FRI digital IO).
+
+Safe state when the robot's session is lost (FRI: the controller left COMMANDING_ACTIVE or went
+silent) with the generator on: no write reaches the controller any more (it takes outputs only
+while commanding), so the cell's controller is configured to switch the output off itself when
+the session ends (``usoctl sim-robot --session-off-output`` does the same);
+:meth:`Generator.session_lost` records the generator as ``"off (session lost)"``.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ class Generator(abc.ABC):
     Attributes:
         name: Short name for logs.
         switchings: ``(t [s], on)`` of every change.
+        notes: ``(t [s], text)`` of changes not made by this side (``"off (session lost)"``).
     """
 
     name = "generator"
@@ -28,6 +35,7 @@ class Generator(abc.ABC):
     def __init__(self) -> None:
         self._on = False
         self.switchings: list[tuple[float, bool]] = []
+        self.notes: list[tuple[float, str]] = []
 
     @property
     def is_on(self) -> bool:
@@ -48,6 +56,16 @@ class Generator(abc.ABC):
         """Switch off (safe to call when already off)."""
         if self._on:
             self.switch(False, t)
+
+    def session_lost(self, t: float) -> None:
+        """The robot's session ended with the generator on: the controller switches its
+        output off itself (the cell's configuration); record it off, ``"off (session
+        lost)"``, without writing (no write would arrive). Safe to call when already off."""
+        if self._on:
+            self._on = False
+            t = round(t, 9)
+            self.switchings.append((t, False))
+            self.notes.append((t, "off (session lost)"))
 
 
 class SimulatedGenerator(Generator):

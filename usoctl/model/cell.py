@@ -47,6 +47,13 @@ class GuardSpec:
         target_ticks: ... for at most this many consecutive ticks.
         stall_ticks: Consecutive controller holds before the run is stopped.
         late_ticks: Consecutive late replies before the run is stopped (real time only).
+        lost_messages: More controller messages than this lost or left unanswered (FRI) ...
+        lost_window: ... within this long is a fault (``messages_lost``, hold) [s].
+        blade_force: Largest blade force estimated from the external joint torques the
+            driver reports (FRI ``externalTorque``), :math:`|f|` with
+            :math:`J^T f = \tau_{ext}` [N] ...
+        blade_force_ticks: ... for at most this many consecutive ticks (``force_limit``,
+            retract).
     """
 
     tracking_error: float = float(np.deg2rad(1.0))
@@ -57,6 +64,10 @@ class GuardSpec:
     target_ticks: int = 50
     stall_ticks: int = 200
     late_ticks: int = 10
+    lost_messages: int = 10
+    lost_window: float = 0.1
+    blade_force: float = 20.0
+    blade_force_ticks: int = 3
 
 
 @dataclass(frozen=True)
@@ -186,6 +197,10 @@ def _guards(table: Table) -> GuardSpec:
         target_ticks=_count(table, "target_distance_ticks", d.target_ticks, 10000),
         stall_ticks=_count(table, "stall_ticks", d.stall_ticks, 100000),
         late_ticks=_count(table, "late_ticks", d.late_ticks, 1000),
+        lost_messages=_count(table, "lost_messages", d.lost_messages, 100000),
+        lost_window=table.number("lost_window_ms", d.lost_window * 1e3, gt=0.0, le=60000.0) * 1e-3,
+        blade_force=table.number("blade_force_n", d.blade_force, gt=0.0, le=500.0),
+        blade_force_ticks=_count(table, "blade_force_ticks", d.blade_force_ticks, 10000),
     )
     table.finish()
     return guards

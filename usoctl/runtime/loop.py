@@ -14,8 +14,10 @@ One tick ``k`` (program time :math:`t = (k + 1) dt`):
    awaited: the log row of the previous tick is completed and this tick's is begun, the
    per-fixture minimum margins are updated, progress is reported;
 5. the measured joints are read (for FRI: the next monitoring message, blocking) and the
-   supervisor checks the measurement, the measured blade against every armed fixture, stalls
-   and the reply latency.
+   supervisor checks the measurement, the robot controller's view of the session (networked
+   robots: quality, safety state, lost messages), the blade force estimated from the external
+   joint torques (when the driver reports them), the measured blade against every armed
+   fixture, stalls and the reply latency. These come before the next command leaves.
 
 The reply latency of a tick is the time from the measurement (5 of the previous tick) to the
 command leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Every
@@ -85,6 +87,10 @@ class RunResult:
         fault_tick, fault_time, fault_phase: Tick, tick time [s] and phase of the fault.
         transitions: ``(tick time [s], state, reason)`` of the procedure's state changes.
         generator_switchings: ``(tick time [s], on)`` of the generator (a simulated one).
+        generator_notes: ``(tick time [s], text)`` of the generator beyond its switchings
+            (``"off (session lost)"``: the controller switched its output off itself).
+        max_blade_force: Largest blade force estimated from the external joint torques [N]
+            (0 when the driver reports none).
     """
 
     completed: bool = False
@@ -108,6 +114,8 @@ class RunResult:
     fault_phase: Phase | None = None
     transitions: list[tuple[float, str, str]] = field(default_factory=list)
     generator_switchings: list[tuple[float, bool]] = field(default_factory=list)
+    generator_notes: list[tuple[float, str]] = field(default_factory=list)
+    max_blade_force: float = 0.0
 
 
 class ControlLoop:
@@ -184,11 +192,14 @@ class ControlLoop:
             q_meas = drv.start(np.asarray(q_start, dtype=float))
         except Exception as e:  # connection or protocol failure: nothing was commanded
             return self._refuse_start(result, FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}"))
+        link = drv.link
         refusal = sup.check_start(q_meas, prog.segments[0].start, ctrl.start_fixtures)
+        refusal = refusal or sup.check_link(link)
         if refusal is not None:
             return self._refuse_start(result, refusal)
         q_cmd = q_meas.copy()
         q_next = np.zeros_like(q_cmd)
+        tau_ext = np.zeros_like(q_cmd)
         state = self.robot.state(q_cmd)
         state_next = self.robot.new_state()
         target = np.eye(4)
@@ -329,9 +340,13 @@ class ControlLoop:
                 t_arrival = drv.last_receive_ns or t_recv
                 receive_ns = t_recv - t_arrival
                 cpu_recv = cpu_clock()
-                fault = sup.check_measurement(q_meas, q_cmd)
+                fault = sup.check_measurement(q_meas, q_cmd) or react(sup.check_link(link))
                 if fault is not None:
                     break
+                if drv.external_torque(tau_ext):
+                    fault = react(sup.check_force(state, tau_ext))
+                    if fault is not None:
+                        break
                 if self.compensator is not None:
                     self.compensator.update(state, q_meas, drv, ctrl.deflection)
                 fault = (
@@ -357,6 +372,8 @@ class ControlLoop:
                     break
         finally:
             try:
+                if link is not None and not link.commanding:
+                    generator.session_lost((k + 1) * dt)  # the controller switched it off
                 generator.off((k + 1) * dt)  # on any end: fault, abort, exception
             except Exception as e:  # keep the run's own outcome; say that the off failed
                 off_error = f"; switching the generator off failed: {type(e).__name__}: {e}"
@@ -379,6 +396,8 @@ class ControlLoop:
             result.fault_phase = fault_phase
         result.transitions = list(proc.transitions)
         result.generator_switchings = list(generator.switchings)
+        result.generator_notes = list(generator.notes)
+        result.max_blade_force = sup.max_blade_force
         result.tick_ns = result.tick_ns[: result.ticks]
         result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
         result.tick_stages_ns = result.tick_stages_ns[: result.ticks]

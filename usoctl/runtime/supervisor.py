@@ -19,6 +19,10 @@ of one tick, in the loop's order:
    cannot touch the bone, inside the keep-out.
 6. :meth:`Supervisor.check_stall`: the fixtures have not held the blade for too long.
 7. :meth:`Supervisor.check_latency`: the tick answered within its period (realtime only).
+8. :meth:`Supervisor.check_link` (a networked robot, after every measurement, before the next
+   command): the controller's connection quality, its safety state, messages lost or left
+   unanswered; :meth:`Supervisor.check_force` (when the driver reports external joint torques):
+   the blade force estimated from them.
 
 Messages are formatted only when a check fails; the passing path computes numbers only.
 """
@@ -39,6 +43,8 @@ from ..control.virtual_fixtures import (
     FixtureSet,
     LineCorridor,
 )
+from ..drivers.base import LinkStatus
+from ..drivers.fri.messages import Quality, SafetyState
 from ..model.blade import BladeState
 from ..model.cell import CellSpec, GuardSpec
 from ..model.joint_limits import JointLimits
@@ -55,6 +61,9 @@ BLOCKING_JOINT_MARGIN = 1e-3
 #: A commanded blade may pass a fixture by at most this much [m or sin]: twice the
 #: controller's verification tolerance (the rest is float round-off of an independent FK).
 COMMAND_VIOLATION_TOLERANCE = 1e-9
+#: [m] :math:`\lambda` of the damped pseudo-inverse of the blade force estimate (regularises
+#: :math:`J J^T` near a singularity; the deflection compensator's value).
+BLADE_FORCE_DAMPING = 1e-4
 
 
 class Fault(enum.Enum):
@@ -76,6 +85,16 @@ class Fault(enum.Enum):
     OPERATOR_ABORT = "operator_abort"
     #: Refused before the first command: the PC cannot answer the robot in time.
     TIMING_PREFLIGHT = "timing_preflight"
+    #: The robot controller reports the connection quality FAIR: it still takes commands.
+    QUALITY_FAIR = "quality_fair"
+    #: The robot controller reports the connection quality POOR: it will not take commands.
+    QUALITY_POOR = "quality_poor"
+    #: The robot controller reports a safety stop (safety state not NORMAL).
+    SAFETY_STOP = "safety_stop"
+    #: Too many controller messages lost or left unanswered within the cell's window.
+    MESSAGES_LOST = "messages_lost"
+    #: The blade force estimated from the external joint torques is above the cell's limit.
+    FORCE_LIMIT = "force_limit"
 
 
 class Reaction(enum.Enum):
@@ -103,6 +122,11 @@ REACTIONS: dict[Fault, Reaction] = {
     Fault.OPERATOR_ABORT: Reaction.RETRACT,
     Fault.TIMING_PREFLIGHT: Reaction.HOLD,
     Fault.PLAN_REFUSED: Reaction.HOLD,
+    Fault.QUALITY_FAIR: Reaction.RETRACT,  # commanding still possible: out before it is not
+    Fault.QUALITY_POOR: Reaction.HOLD,  # the controller takes no more commands
+    Fault.SAFETY_STOP: Reaction.HOLD,  # the controller brakes; nothing may move
+    Fault.MESSAGES_LOST: Reaction.HOLD,  # the robot is not reliably reached
+    Fault.FORCE_LIMIT: Reaction.RETRACT,  # the blade pushes too hard: out along the normal
 }
 
 
@@ -131,6 +155,10 @@ class SupervisorLimits:
         late_ticks: Consecutive deadline misses before the run is stopped (realtime only).
         joint_contact: A command within this much of a margined joint limit is a fault [rad]
             (``None``: only past the limit; the preflight sets it).
+        lost_messages: More controller messages than this lost or unanswered ...
+        lost_window: ... within this long is a fault [s].
+        blade_force: Largest estimated blade force [N] ...
+        blade_force_ticks: ... for at most this many consecutive ticks.
     """
 
     # The defaults are the cell file's (GuardSpec), in one place.
@@ -143,6 +171,10 @@ class SupervisorLimits:
     stall_ticks: int = GuardSpec.stall_ticks
     late_ticks: int = GuardSpec.late_ticks
     joint_contact: float | None = None
+    lost_messages: int = GuardSpec.lost_messages
+    lost_window: float = GuardSpec.lost_window
+    blade_force: float = GuardSpec.blade_force
+    blade_force_ticks: int = GuardSpec.blade_force_ticks
 
     @classmethod
     def from_cell(cls, cell: CellSpec | GuardSpec) -> SupervisorLimits:
@@ -157,6 +189,10 @@ class SupervisorLimits:
             target_ticks=g.target_ticks,
             stall_ticks=g.stall_ticks,
             late_ticks=g.late_ticks,
+            lost_messages=g.lost_messages,
+            lost_window=g.lost_window,
+            blade_force=g.blade_force,
+            blade_force_ticks=g.blade_force_ticks,
         )
 
 
@@ -185,6 +221,9 @@ class Supervisor:
         measured_blade: Blade state at the measured joints (position only; shifted by the
             deflection estimate) after :meth:`check_blade`.
         floor_margin_measured: Floor margin of :attr:`measured_blade` [m] (inf without floor).
+        blade_force: Latest blade force estimate :math:`|f|` [N] (:meth:`check_force`; 0 while
+            the driver reports no external torques).
+        max_blade_force: Its largest value over the run [N].
     """
 
     def __init__(
@@ -225,6 +264,16 @@ class Supervisor:
         self._set = FixtureSet(self.fixtures, robot.nq)
         self._minima = np.zeros(len(self.fixtures))
         self._measured_limit = [self._measured_limit_of(f) for f in self.fixtures]
+        self.blade_force = 0.0
+        self.max_blade_force = 0.0
+        self._force_high = 0  # consecutive ticks above the limit
+        self._force_reported = False  # until the force is below the limit again
+        self._fair_reported = False  # until the quality is GOOD again
+        self._JJt = np.zeros((3, 3))
+        self._Jtau = np.zeros(3)
+        # (lost + unanswered) messages at each of the last ticks of the window (a ring)
+        self._lost_ring = [-1] * max(1, int(np.ceil(self.limits.lost_window / self.dt)))
+        self._lost_at = 0
 
     def _measured_limit_of(self, fixture: Fixture) -> float:
         """The measured blade's allowed violation of ``fixture`` [m, or rad for orientation]."""
@@ -508,6 +557,103 @@ class Supervisor:
             )
         return None
 
+    def check_link(self, link: LinkStatus | None) -> FaultReport | None:
+        """The robot controller's view of the session, after a measurement (before the next
+        command leaves): safety state NORMAL, quality GOOD or better, at most
+        ``lost_messages`` messages lost or unanswered within ``lost_window``.
+
+        A safety stop, a POOR quality and lost messages come before a FAIR quality (their
+        reactions hold; FAIR's retracts). FAIR is reported once until the quality is GOOD
+        again, so that the retract it started is not held by its own cause.
+
+        Args:
+            link: The driver's :attr:`~usoctl.drivers.base.RobotDriver.link` (``None``: a
+                plant, nothing to check).
+        """
+        if link is None:
+            return None
+        if link.safety_state != SafetyState.NORMAL:
+            return FaultReport(
+                Fault.SAFETY_STOP,
+                f"the robot controller reports safety state {_name(SafetyState, link.safety_state)}"
+                " (allowed: NORMAL): holding",
+            )
+        if link.quality < Quality.FAIR:
+            return FaultReport(
+                Fault.QUALITY_POOR,
+                f"the robot controller reports connection quality {_name(Quality, link.quality)}"
+                " (allowed: GOOD or EXCELLENT; it takes no commands below FAIR): holding",
+            )
+        ring, at = self._lost_ring, self._lost_at
+        lost = link.lost + link.missed
+        if ring[at] < 0:  # the first tick: the window starts here
+            ring[:] = [lost] * len(ring)
+        in_window = lost - ring[at]
+        ring[at] = lost
+        self._lost_at = (at + 1) % len(ring)
+        if in_window > self.limits.lost_messages:
+            return FaultReport(
+                Fault.MESSAGES_LOST,
+                f"{in_window} controller messages lost or unanswered within "
+                f"{self.limits.lost_window * 1e3:g} ms (allowed {self.limits.lost_messages}; "
+                f"{link.lost} lost, {link.missed} unanswered in all): holding",
+            )
+        if link.quality < Quality.GOOD:
+            if not self._fair_reported:
+                self._fair_reported = True
+                return FaultReport(
+                    Fault.QUALITY_FAIR,
+                    f"the robot controller reports connection quality "
+                    f"{_name(Quality, link.quality)} (allowed: GOOD or EXCELLENT): retracting "
+                    "while it still takes commands",
+                )
+        else:
+            self._fair_reported = False
+        return None
+
+    def check_force(self, state: BladeState, tau_ext: np.ndarray) -> FaultReport | None:
+        r"""The blade force estimated from the external joint torques is within the limit.
+
+        :math:`	au_{ext} = J^T f` for a force :math:`f` at the blade tip (the linear rows of
+        the tip Jacobian, :math:`J` (3, n)); its damped least-squares solution
+        :math:`f = (J J^T + \lambda^2 I)^{-1} J 	au_{ext}`. More than ``blade_force`` for
+        more than ``blade_force_ticks`` consecutive ticks is a fault, reported once until the
+        force is below the limit again (the retract it starts pulls the blade out through the
+        same bone).
+
+        Args:
+            state: Blade state whose Jacobian maps the torques (the command just sent: the
+                measured joints are within the tracking limit of it).
+            tau_ext: (n,) external joint torques [Nm].
+        """
+        J = state.jacobian[:3]
+        A, b = self._JJt, self._Jtau
+        np.matmul(J, J.T, out=A)
+        A.flat[::4] += BLADE_FORCE_DAMPING**2
+        np.matmul(J, tau_ext, out=b)
+        f = np.linalg.solve(A, b)
+        force = float(np.sqrt(f @ f))
+        if not np.isfinite(force):
+            return FaultReport(Fault.BAD_MEASUREMENT, f"external joint torques {tau_ext}")
+        self.blade_force = force
+        if force > self.max_blade_force:
+            self.max_blade_force = force
+        limit = self.limits.blade_force
+        if force <= limit:
+            self._force_high = 0
+            self._force_reported = False
+            return None
+        self._force_high += 1
+        if self._force_high > self.limits.blade_force_ticks and not self._force_reported:
+            self._force_reported = True
+            return FaultReport(
+                Fault.FORCE_LIMIT,
+                f"the estimated blade force is {force:.2f} N for {self._force_high} ticks "
+                f"(allowed {limit:g} N for {self.limits.blade_force_ticks} ticks; from the "
+                "external joint torques through the tip Jacobian): retracting",
+            )
+        return None
+
     def check_latency(self, latency_ns: int) -> FaultReport | None:
         """Count a reply later than the period; in realtime mode, too many in a row is a fault."""
         late = latency_ns > self._period_ns
@@ -526,3 +672,11 @@ def violation_words(fixture: Fixture, value: float, angle: bool = False) -> str:
         deg = np.rad2deg(value if angle else np.arcsin(min(1.0, max(-1.0, value))))
         return f"{deg:.4f} deg"
     return f"{value * 1e3:.4f} mm"
+
+
+def _name(kind: type[enum.IntEnum], value: int) -> str:
+    """The name of an FRI enum value, or the number when the controller sent an unknown one."""
+    try:
+        return kind(value).name
+    except ValueError:
+        return str(value)

@@ -58,7 +58,15 @@ Digital IO: the boolean outputs and inputs configured (``digital_outputs``,
 ``writeIORequest`` in an on-time reply while commanding (COMMANDING_WAIT or _ACTIVE, also
 during a safety stop) sets an output, reported from the next message on. Writes to an unknown
 IO, an input or with a wrong type are ignored and counted. Outputs keep their value when the
-session ends, as on a real controller.
+session ends, as on a real controller, except the ``session_off_outputs``: those the controller
+switches off itself when the session leaves COMMANDING_WAIT / COMMANDING_ACTIVE (ends, falls
+back, a safety stop or a quality drop ends it), as a cell configures the output of its
+ultrasonic generator; the stats record it (``io_changes``, reason ``"session ended"``).
+
+Injected quality (``degrade_at_s``, ``degrade_quality``, ``degrade_s``): from that time on, for
+that long, the reported quality is at most the given one (a degraded network the heuristic
+would judge the same way); ``quality_grace`` messages at a quality below GOOD in
+COMMANDING_ACTIVE end the session (3 by default: ours, KUKA's is not public).
 """
 
 from __future__ import annotations
@@ -152,6 +160,14 @@ class SimRobotOptions:
             (:func:`~usoctl.sim.ipo_motion.parse_ipo_motion`; None: a position hold).
         digital_outputs: Boolean outputs ``"Group.Name"`` the client may set (start: false).
         digital_inputs: Boolean inputs ``("Group.Name", value)`` reported with a fixed value.
+        session_off_outputs: Outputs (among ``digital_outputs``) the controller switches off
+            when the session stops commanding.
+        degrade_at_s: Report at most ``degrade_quality`` from this time on [s] (None: never)
+            ...
+        degrade_quality: ... "POOR" or "FAIR" ...
+        degrade_s: ... for this long [s].
+        quality_grace: Messages at a quality below GOOD in COMMANDING_ACTIVE before the
+            session ends (>= 1).
     """
 
     client: tuple[str, int] = ("127.0.0.1", 30200)
@@ -181,8 +197,27 @@ class SimRobotOptions:
     ipo_motion: str | None = None
     digital_outputs: tuple[str, ...] = ()
     digital_inputs: tuple[tuple[str, bool], ...] = ()
+    session_off_outputs: tuple[str, ...] = ()
+    degrade_at_s: float | None = None
+    degrade_quality: str = "FAIR"
+    degrade_s: float = float("inf")
+    quality_grace: int = QUALITY_GRACE
 
     def __post_init__(self) -> None:
+        unknown = sorted(set(self.session_off_outputs) - set(self.digital_outputs))
+        if unknown:
+            raise ConfigError(
+                f"--session-off-output {', '.join(unknown)}: not a --digital-output; allowed: "
+                f"{', '.join(self.digital_outputs) or 'none configured'}"
+            )
+        if self.degrade_quality not in ("POOR", "FAIR"):
+            raise ConfigError(
+                f"degraded quality {self.degrade_quality!r} not allowed; allowed: POOR, FAIR"
+            )
+        if not (isinstance(self.quality_grace, int) and self.quality_grace >= 1):
+            raise ConfigError(
+                f"quality grace {self.quality_grace!r} messages not allowed; allowed: 1 or more"
+            )
         if self.send_period_ms not in SEND_PERIODS_MS:
             raise ConfigError(
                 f"send period {self.send_period_ms!r} ms not allowed; allowed: {SEND_PERIODS_MS}"
@@ -420,6 +455,11 @@ class SimController:
             # The overlay ends: the robot stops where it is commanded; the program holds there.
             self.q_ipo[:] = self.q_cmd
             self.overlay[:] = 0.0
+            for name in self.options.session_off_outputs:  # the cell's configuration
+                io = self.io[name]
+                if io.digital:
+                    io.digital = 0
+                    self.stats["io_changes"].append([round(elapsed, 4), name, 0, "session ended"])
         if state == S.COMMANDING_ACTIVE:
             self.ipo_start[:] = self.q_ipo
             self.t_motion = 0.0
@@ -547,6 +587,11 @@ class SimController:
             self.quality = Quality.FAIR
         else:
             self.quality = Quality.POOR
+        o = self.options
+        if o.degrade_at_s is not None:
+            since = now - (0.0 if self.virtual else self.t0) - o.degrade_at_s
+            if 0.0 <= since < o.degrade_s:
+                self.quality = min(self.quality, Quality[o.degrade_quality])
 
     def _reset_quality(self) -> None:
         self.window.clear()
@@ -706,7 +751,7 @@ class SimController:
                 self.low_quality_cycles = 0
             else:
                 self.low_quality_cycles += 1
-                if self.low_quality_cycles > QUALITY_GRACE:
+                if self.low_quality_cycles > o.quality_grace:
                     self.session_ended = True
                     self._set_state(S.MONITORING_READY, elapsed, f"quality {self.quality.name}")
 

@@ -27,7 +27,7 @@ import numpy as np
 from ...errors import ConfigError, DriverFault
 from ...model.joint_limits import JointLimits
 from ...realtime import RealtimeGrant, request_realtime
-from ..base import ReplyTiming, RobotDriver
+from ..base import LinkStatus, ReplyTiming, RobotDriver
 from .messages import (
     MAX_IO_VALUES,
     CommandEncoder,
@@ -75,6 +75,7 @@ class FriDriver(RobotDriver):
 
     name = "fri"
     networked = True
+    link: LinkStatus
 
     def __init__(
         self,
@@ -127,6 +128,8 @@ class FriDriver(RobotDriver):
         self._has_ext_torque = False
         self._commanding = False
         self._closed = False
+        #: The controller's view of the session, updated with every measurement.
+        self.link = LinkStatus()
         self._period_s = 0.0  # sendPeriod x receiveMultiplier [s]
         self._multiplier = 1
         self._latency_ns = np.zeros(_LATENCY_CAPACITY, dtype=np.int64)
@@ -235,6 +238,7 @@ class FriDriver(RobotDriver):
                 self._ipo_start[:] = self._q_hold
                 self._q_meas[:] = self._measured_position(msg)
                 self._commanding = True
+                self._note_link(True)
                 self._pending = True
                 return self._q_hold.copy()
             self._answer_by_state()
@@ -323,7 +327,8 @@ class FriDriver(RobotDriver):
         """Send ``q_cmd`` (n,) [rad] as the reply to the last monitoring message.
 
         Raises:
-            DriverFault: No message to answer, or the target is refused (NaN, beyond the joint
+            DriverFault: No message to answer, or the target is refused (a safety state other
+                than NORMAL or a POOR quality in the message answered, NaN, beyond the joint
                 limits minus margin, a step above v_max times the FRI cycle, or ``dt`` not the
                 FRI cycle); the hold position is sent instead.
         """
@@ -344,13 +349,16 @@ class FriDriver(RobotDriver):
         Raises:
             DriverFault: No message for ``receive_timeout_ms``; the session left
                 COMMANDING_ACTIVE; a message without ``measuredJointPosition``, an
-                interpolator that moved from its hold (``ipoData.jointPosition``), quality
-                below GOOD or safety state not NORMAL (the hold position is sent first).
+                interpolator that moved from its hold (``ipoData.jointPosition``) (the hold
+                position is sent first). A quality below GOOD or a safety state other than
+                NORMAL is not raised here: :attr:`link` reports it to the supervisor, which
+                reacts before the next command (:meth:`command` refuses a POOR quality or a
+                safety stop).
         """
         timeout = self.receive_timeout_ms * 1e-3
         while True:
             if not self._receive(timeout, drain=True):
-                self._commanding = False
+                self._commanding = self.link.commanding = False
                 self._event(f"no message for {self.receive_timeout_ms:g} ms")
                 raise DriverFault(f"no message for {self.receive_timeout_ms:g} ms from the robot")
             msg = self._msg
@@ -364,6 +372,7 @@ class FriDriver(RobotDriver):
             text = "monitoring message without monitorData.measuredJointPosition: holding"
             self._event(text)
             raise DriverFault(text)
+        self._note_link(state == SessionState.COMMANDING_ACTIVE)
         self._q_meas[:] = msg.measured_joint_position
         self._has_ext_torque = msg.has_external_torque
         if msg.has_external_torque:
@@ -388,18 +397,8 @@ class FriDriver(RobotDriver):
                 )
                 self._event(text)
                 raise DriverFault(text)
-        if msg.safety_state != SafetyState.NORMAL:
-            self._send_joint(self._q_hold)
-            text = f"safety state {SafetyState(msg.safety_state).name}: holding the last position"
-            self._event(text)
-            raise DriverFault(text)
-        if msg.quality < Quality.GOOD:
-            self._send_joint(self._q_hold)
-            text = (
-                f"connection quality {Quality(msg.quality).name} < GOOD: holding the last position"
-            )
-            self._event(text)
-            raise DriverFault(text)
+        # Quality and safety state are the supervisor's to react to (a FAIR quality still
+        # takes a retract); :meth:`command` refuses what the controller would not take.
         return out
 
     def external_torque(self, out: np.ndarray) -> bool:
@@ -501,6 +500,16 @@ class FriDriver(RobotDriver):
                 out[io.name] = io.analog
         return out
 
+    def _note_link(self, commanding: bool) -> None:
+        """Copy the current message's quality, safety state and the packet counts to
+        :attr:`link` (no allocation: the supervisor reads it every tick)."""
+        link, msg, counts = self.link, self._msg, self.counts
+        link.quality = msg.quality
+        link.safety_state = msg.safety_state
+        link.lost = counts["lost"]
+        link.missed = counts["missed"]
+        link.commanding = commanding
+
     def _note_state(self, state: int | None) -> int:
         """The current message's session state, noted as an event when it changed."""
         msg = self._msg
@@ -545,10 +554,16 @@ class FriDriver(RobotDriver):
             self._closed = True
             self._pending = False
             self._commanding = False
+            self.link.commanding = False
             self._sock.close()
 
     def _refuse(self, q: np.ndarray, dt: float) -> str:
         """Why ``q`` must not be sent ("" if it may)."""
+        link = self.link
+        if link.safety_state != SafetyState.NORMAL:
+            return f"safety state {SafetyState(link.safety_state).name}"
+        if link.quality < Quality.FAIR:
+            return f"connection quality {Quality(link.quality).name} (at least FAIR to command)"
         q = np.asarray(q, dtype=float)
         if q.shape != (self.n_joints,):
             return f"target of shape {q.shape}, expected ({self.n_joints},)"
