@@ -10,7 +10,11 @@ tick log, on the kinematic plant (default), the MuJoCo plant or over FRI against
 - ``stall`` (the controller is forced to hold for ``stall_ticks + 1`` ticks: reaction retract);
 - ``offset`` (the measured joint A2 jumps 0.05 deg: the measured blade leaves the floor's
   allowance, reaction hold);
-- ``driver`` (the driver's measurement raises: reaction hold).
+- ``driver`` (the driver's measurement raises: reaction hold);
+- ``quality`` (the driver's link reports the connection quality FAIR from then on: reaction
+  retract), ``safety`` (a safety stop STOP1: hold), ``lost`` (``lost_messages + 1`` controller
+  messages lost at once: hold), ``force`` (a blade force of 1.5 x ``blade_force_n`` for 30
+  ticks, as external joint torques :math:`J^T f`: retract).
 
 For every cut it records the outcome, the fault and the final procedure state, and checks its
 log with an independent forward kinematics of the commanded (and the measured) joints: the
@@ -40,6 +44,8 @@ import numpy as np
 
 from usoctl.control.controller import StepStatus
 from usoctl.drivers import KinematicPlant
+from usoctl.drivers.base import LinkStatus
+from usoctl.drivers.fri import Quality, SafetyState
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
@@ -51,7 +57,20 @@ from usoctl.runtime.procedure import ProcedureState
 from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
 from usoctl.runtime.supervisor import SupervisorLimits
 
-EVENTS = ("none", "pause", "abort", "stall", "offset", "driver")
+EVENTS = (
+    "none",
+    "pause",
+    "abort",
+    "stall",
+    "offset",
+    "driver",
+    "quality",
+    "safety",
+    "lost",
+    "force",
+)
+#: Events injected through the kinematic plant (not over FRI or MuJoCo).
+PLANT_EVENTS = ("offset", "driver", "quality", "safety", "lost", "force")
 SHORT_EDITS = {
     "target_mm = 4.0": "target_mm = 1.0",
     "per_pass_mm = 4.0": "per_pass_mm = 1.0",
@@ -85,13 +104,23 @@ def random_plan(base: Plan, rng: np.random.Generator) -> Plan:
 
 
 class InjectingPlant(KinematicPlant):
-    """A kinematic plant whose measurement can be offset or raise from a given call on."""
+    """A kinematic plant whose measurement can be offset or raise from a given call on, with a
+    networked robot's link status (quality, safety state, lost messages) and external joint
+    torques of a blade force that can be injected from a given call on."""
 
-    def __init__(self, nq: int = 7):
-        super().__init__(nq)
+    def __init__(self, robot: RobotModel, limits: SupervisorLimits):
+        super().__init__(robot.nq)
+        self.robot = robot
+        self.limits = limits
         self.offset_from: int | None = None
         self.raise_from: int | None = None
+        self.link_event: tuple[int, str] | None = None
+        self.force_from: int | None = None
         self.calls = 0
+        self.link = LinkStatus()
+        self.link.quality = Quality.EXCELLENT
+        self.link.commanding = True
+        self._state = robot.new_state()
 
     def measured(self, out: np.ndarray) -> np.ndarray:
         i = self.calls
@@ -101,7 +130,25 @@ class InjectingPlant(KinematicPlant):
         super().measured(out)
         if self.offset_from is not None and i >= self.offset_from:
             out[1] += np.deg2rad(0.05)
+        if self.link_event is not None and i == self.link_event[0]:
+            kind = self.link_event[1]
+            if kind == "quality":
+                self.link.quality = Quality.FAIR
+            elif kind == "safety":
+                self.link.safety_state = SafetyState.STOP1
+            else:
+                self.link.lost += self.limits.lost_messages + 1
         return out
+
+    def external_torque(self, out: np.ndarray) -> bool:
+        i = self.calls - 1  # of the measurement just read
+        if self.force_from is None or not self.force_from <= i < self.force_from + 30:
+            out[:] = 0.0
+            return True
+        self.robot.update(self._q, self._state)
+        f = 1.5 * self.limits.blade_force * self._state.rotation[:, 2]  # along the blade
+        out[:] = self._state.jacobian[:3].T @ f
+        return True
 
 
 def first_tick(setup: CutSetup, phase: Phase) -> int:
@@ -141,6 +188,10 @@ def inject(loop: ControlLoop, setup: CutSetup, plant, event: str, rng: np.random
         plant.offset_from = at
     elif event == "driver" and isinstance(plant, InjectingPlant):
         plant.raise_from = at
+    elif event in ("quality", "safety", "lost") and isinstance(plant, InjectingPlant):
+        plant.link_event = (at, event)
+    elif event == "force" and isinstance(plant, InjectingPlant):
+        plant.force_from = at
     else:
         return -1
     return at
@@ -197,10 +248,10 @@ def one_cut(setup: CutSetup, robot_kind: str, event: str, rng, folder: Path) -> 
         plant = make_driver("fri", setup, port=port, host="127.0.0.1")
     elif robot_kind == "mujoco":
         plant = make_driver("mujoco", setup)
-    else:
-        plant = InjectingPlant(setup.robot.nq)
     limits = SupervisorLimits.from_cell(setup.cell)
     limits = dataclasses.replace(limits, stall_ticks=STALL_TICKS)
+    if robot_kind == "kinematic":
+        plant = InjectingPlant(setup.robot, limits)
     log = TickLogWriter(folder, tick_columns(setup.robot.nq, ctrl.fixture_names))
     loop = ControlLoop(setup.robot, ctrl, plant, setup.program, log, limits)
     at = inject(loop, setup, plant, event, rng)
@@ -213,11 +264,20 @@ def one_cut(setup: CutSetup, robot_kind: str, event: str, rng, folder: Path) -> 
             sim.close()
     wall = time.perf_counter() - t0
     figures = check_log(setup.plan, setup.robot, folder)
+    states = [s for _, s, _ in result.transitions]
+    reaction = "none" if result.fault is None else "hold"
+    if result.fault is not None and "retracting" in states:
+        # retracted, then held; or a second fault while aborting / retracting held at once
+        reaction = "retract" if states[-1] == "held" else "retract, then hold"
+    elif result.fault is not None and "aborting" in states:
+        reaction = "retract, then hold"
     return {
         "event": event if at >= 0 else "none",
         "at_tick": at,
         "completed": result.completed,
         "fault": result.fault.value if result.fault else None,
+        "reaction": reaction,
+        "generator_off_at_end": not loop.generator.is_on,
         "final_state": (
             result.transitions[-1][1]
             if result.transitions
@@ -254,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
                 refused += 1
                 continue
             event = str(rng.choice(EVENTS))
-            if args.robot != "kinematic" and event in ("offset", "driver"):
+            if args.robot != "kinematic" and event in PLANT_EVENTS:
                 event = "none"  # those are injected through the kinematic plant
             row = one_cut(setup, args.robot, event, rng, folder / f"cut{len(rows)}")
             rows.append(row)
@@ -265,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     by_event = Counter((r["event"], r["fault"] or "completed") for r in rows)
+    by_fault = Counter(r["fault"] for r in rows if r["fault"])
+    by_reaction = Counter(r["reaction"] for r in rows if r["fault"])
+    completed = sum(r["completed"] for r in rows)
+    generator_left_on = sum(not r["generator_off_at_end"] for r in rows)
     worst_floor_cmd = max((r["floor_cmd_mm"] for r in rows), default=0.0)
     worst_floor_meas = max((r["floor_meas_mm"] for r in rows), default=0.0)
     # The "offset" event moves the measured blade past the floor itself (the supervisor then
@@ -283,6 +347,10 @@ def main(argv: list[str] | None = None) -> int:
     print("event    outcome               cuts")
     for (event, outcome), n in sorted(by_event.items()):
         print(f"{event:8s} {outcome:20s} {n:4d}")
+    print(f"completed cuts {completed} / {len(rows)}")
+    print("faults by kind: " + ", ".join(f"{k} {n}" for k, n in sorted(by_fault.items())))
+    print("reactions: " + ", ".join(f"{k} {n}" for k, n in sorted(by_reaction.items())))
+    print(f"generator on at the end of a cut: {generator_left_on}")
     ok_floor = worst_floor_cmd <= 1e-6
     print(
         f"deepest commanded edge corner below its pass floor {worst_floor_cmd:+.3e} mm "
@@ -293,13 +361,23 @@ def main(argv: list[str] | None = None) -> int:
         f"{worst_lateral_cmd:+.3e} mm, measured {worst_lateral_meas:+.3e} mm"
     )
     print(f"lost log records {lost}; generator on outside insertion/cut: {generator_outside} ticks")
-    ok = ok_floor and lost == 0 and generator_outside == 0 and worst_lateral_cmd <= 1e-6
+    ok = (
+        ok_floor
+        and lost == 0
+        and generator_outside == 0
+        and generator_left_on == 0
+        and worst_lateral_cmd <= 1e-6
+    )
     if args.save:
         args.save.write_text(
             json.dumps(
                 {
                     "cuts": rows,
                     "refused": refused,
+                    "completed_cuts": completed,
+                    "faults_by_kind": dict(by_fault),
+                    "reactions": dict(by_reaction),
+                    "generator_on_at_end": generator_left_on,
                     "worst_floor_cmd_mm": worst_floor_cmd,
                     "worst_floor_meas_mm": worst_floor_meas,
                     "worst_floor_meas_without_offsets_mm": worst_floor_meas_clean,

@@ -39,7 +39,14 @@ from usoctl.runtime.loop import ControlLoop, RunResult
 from usoctl.runtime.procedure import ProcedureState
 from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
 from usoctl.runtime.summary import summarize
-from usoctl.runtime.supervisor import REACTIONS, Fault, Reaction, Supervisor, SupervisorLimits
+from usoctl.runtime.supervisor import (
+    REACTIONS,
+    Fault,
+    FaultReport,
+    Reaction,
+    Supervisor,
+    SupervisorLimits,
+)
 
 #: Control tick of every cut here [s].
 TICK_S = 5e-3
@@ -443,3 +450,35 @@ def test_a_safety_stop_over_fri_holds_and_the_generator_goes_off(tmp_path, plan)
     # The off went out with the hold replies (a controller takes outputs during a safety stop).
     assert stats["io_final"] == {"USGenerator.On": 0}
     assert stats["final_safety"] == "STOP1"
+
+
+def test_a_fault_found_after_the_command_left_still_logs_that_tick(tmp_path, plan):
+    # A retract (FAIR), then the tip is reported off its target while aborting (checked after
+    # the command left): the run holds, and the tick whose command was sent is in the log.
+    setup = short_setup(plan)
+    plant = LinkPlant(setup.robot)
+    ctrl = setup.controller
+    log = TickLogWriter(tmp_path, tick_columns(setup.robot.nq, ctrl.fixture_names))
+    loop = ControlLoop(setup.robot, ctrl, plant, setup.program, log)
+    at = injected_at(setup)
+    real_check = loop.supervisor.check_target
+    ticks_seen = [0]
+
+    def check_target(*args, **kw):
+        ticks_seen[0] += 1
+        if ticks_seen[0] == at + 10:
+            return FaultReport(Fault.TARGET_NOT_FOLLOWED, "injected")
+        return real_check(*args, **kw)
+
+    loop.supervisor.check_target = check_target  # type: ignore[method-assign]
+    loop.before_tick = lambda k: setattr(plant.link, "quality", Quality.FAIR) if k == at else None
+    try:
+        result = loop.run(setup.cell.home)
+    finally:
+        log.close()
+    assert result.fault == Fault.TARGET_NOT_FOLLOWED
+    assert [s for _, s, _ in result.transitions] == ["aborting"]
+    rows = read_log(tmp_path)
+    assert result.ticks == at + 10 == len(plant.commands)
+    assert rows["t_s"].size == result.ticks  # the last one too, with no measurement
+    assert np.isnan(rows["q_meas_1"][-1]) and not np.isnan(rows["q_cmd_1"][-1])

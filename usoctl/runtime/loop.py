@@ -302,9 +302,9 @@ class ControlLoop:
                 latency = t_sent - t_arrival
                 result.tick_ns[k] = latency
                 result.ticks = k + 1  # a tick counts once its command is sent
-                fault = react(sup.check_target(q_next, state_next, target, active, state.q))
-                if fault is not None:
-                    break
+                # A target fault ends the run only after this tick's row is begun: its command
+                # was sent, so it is logged.
+                target_fault = react(sup.check_target(q_next, state_next, target, active, state.q))
                 result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
                 stages = result.tick_stages_ns[k]
                 stages[0], stages[1], stages[2], stages[3] = (
@@ -327,6 +327,9 @@ class ControlLoop:
                     row_pending, measured = True, False
                 margins = ctrl.fixture_margins(record.margins)
                 np.fmin(min_margins, margins, out=min_margins)
+                if target_fault is not None:
+                    fault = target_fault
+                    break
                 if self.progress is not None and k % progress_every == 0:
                     self.progress(proc.tau, prog.duration, phase)
                 # -- the next measurement, and its supervision (on the reply path again).
