@@ -107,7 +107,10 @@ def run_case(case: Case) -> dict:
     robot, ctrl = setup.robot, setup.controller
     plant = ElasticPlant(bench, robot.tool, plan.plan_frame, seed=case.seed)
     # The supervisor guards the measured blade shifted by the compensator's deflection estimate.
-    loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=SupervisorLimits())
+    # Its blade force limit is off: the sweep measures tracking under the load (the stress
+    # cell's forces, up to ~52 N, are above the default limit, which would retract the blade).
+    limits = SupervisorLimits(blade_force=math.inf)
+    loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=limits)
     if case.compensation:
         loop.compensator = DeflectionCompensator(
             robot, bench.joints.stiffness, dt=period, filter_time=bench.compensation.filter_time

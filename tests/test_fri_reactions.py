@@ -26,6 +26,7 @@ from scenes import (
     write_short_constraint_set,
 )
 
+from usoctl.cli.replay import replay
 from usoctl.drivers import KinematicPlant
 from usoctl.drivers.base import LinkStatus
 from usoctl.drivers.fri import Quality, SafetyState
@@ -436,6 +437,9 @@ def test_a_session_lost_mid_cut_switches_the_generator_off_on_the_controller(tmp
     assert stats["io_changes"][-1][2:] == [0, "session ended"]
     ticks = read_log(tmp_path / "run")
     assert ticks["generator"][-1] == 1.0  # the last command went out with it on
+    _, report = replay(tmp_path / "run")
+    generator = [e["value"] for e in report["timeline"]["events"] if e["kind"] == "generator"]
+    assert generator == ["on", "off (session lost)"]
     check_log_independently(plan, tmp_path / "run", setup.controller.dt)
 
 

@@ -464,6 +464,12 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
             on = float(ticks["generator"][i]) == 1.0
             event = {"t_s": float(t[i]), "kind": "generator", "value": "on" if on else "off"}
             events.append((float(t[i]), 2, event))
+    # A switching the log cannot show: the session ended with the generator on, and the
+    # controller switched its output off ("off (session lost)", after the last row).
+    for note in (run.summary or {}).get("generator_notes") or []:
+        if isinstance(note, dict) and isinstance(note.get("t_s"), (int, float)):
+            event = {"t_s": float(note["t_s"]), "kind": "generator", "value": str(note["note"])}
+            events.append((float(note["t_s"]), 2, event))
     events.sort(key=lambda e: (e[0], e[1]))
     out = [e for _, _, e in events]
     end_t = run.last_t_s
