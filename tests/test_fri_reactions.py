@@ -486,3 +486,33 @@ def test_a_fault_found_after_the_command_left_still_logs_that_tick(tmp_path, pla
     assert result.ticks == at + 10 == len(plant.commands)
     assert rows["t_s"].size == result.ticks  # the last one too, with no measurement
     assert np.isnan(rows["q_meas_1"][-1]) and not np.isnan(rows["q_cmd_1"][-1])
+
+
+@pytest.mark.slow  # over loopback FRI: a subprocess controller, ~1.5 s
+def test_the_fri_driver_itself_refuses_to_command_in_a_safety_stop(tmp_path):
+    # Defence in depth behind the supervisor: a command answering a message that reported a
+    # safety stop is not sent (the hold position is).
+    from usoctl.drivers.fri import DriverFault, FriDriver
+    from usoctl.sim.fri_process import SimRobotProcess
+
+    setup = build_cut(load_plan(), tick_s=TICK_S)
+    driver = FriDriver(setup.controller.limits, host="127.0.0.1", port=0)
+    options = ["--send-period-ms", 5, "--clock", "virtual", "--safety-stop-at", 0.6]
+    sim = SimRobotProcess(driver.port, options, stats_path=tmp_path / "sim.json")
+    out = np.zeros(7)
+    try:
+        q = driver.start(setup.cell.home)
+        assert driver.link.commanding and driver.link.safety_state == SafetyState.NORMAL
+        for _ in range(400):
+            driver.command(q, TICK_S)
+            driver.measured(out)
+            if driver.link.safety_state != SafetyState.NORMAL:
+                break
+        assert driver.link.safety_state == SafetyState.STOP1
+        with pytest.raises(DriverFault, match="safety state STOP1"):
+            driver.command(q, TICK_S)
+        assert driver.timing()["refused"] == 1
+    finally:
+        driver.stop()
+        sim.close()
+    assert sim.stats()["violations"] == []
