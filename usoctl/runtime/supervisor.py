@@ -19,7 +19,7 @@ of one tick, in the loop's order:
    cannot touch the bone, inside the keep-out.
 6. :meth:`Supervisor.check_stall`: the fixtures have not held the blade for too long.
 7. :meth:`Supervisor.check_latency`: the tick answered within its period (realtime only).
-8. :meth:`Supervisor.check_link` (a networked robot, after every measurement, before the next
+8. :meth:`Supervisor.check_link` (a networked robot; in the loop right after 4, before the next
    command): the controller's connection quality, its safety state, messages lost or left
    unanswered; :meth:`Supervisor.check_force` (when the driver reports external joint torques):
    the blade force estimated from them.
