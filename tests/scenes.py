@@ -150,6 +150,7 @@ def cut_over_fri(
     tick_ms: float | None = None,
     version: str = "2.5",
     cell=None,
+    limits=None,
     **driver_kw,
 ):
     """Cut ``plan`` over loopback FRI against ``usoctl sim-robot`` in a subprocess.
@@ -167,6 +168,7 @@ def cut_over_fri(
         tick_ms: Control tick [ms] if not the send period.
         version: FRI version of both sides.
         cell: The cell (``None``: the shipped one).
+        limits: The supervisor's thresholds (``None``: the cell's).
         **driver_kw: For :class:`~usoctl.drivers.fri.FriDriver` (default: a patient
             ``receive_timeout_ms`` of 2 s).
 
@@ -198,6 +200,7 @@ def cut_over_fri(
             folder / "run",
             loop_hook=loop_hook,
             timing=timing if timing is not None else TimingSpec(preflight_s=0.0),
+            limits=limits,
         )
     finally:
         driver.stop()

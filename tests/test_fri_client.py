@@ -10,6 +10,7 @@ strict timing figures are ``bench/fri_timing.py``'s.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -24,11 +25,12 @@ from scenes import (
 from usoctl.cli import main
 from usoctl.drivers import KinematicPlant
 from usoctl.errors import PreflightRefused
-from usoctl.model.cell import TimingSpec
+from usoctl.model.cell import TimingSpec, load_cell
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
+from usoctl.runtime.supervisor import SupervisorLimits
 from usoctl.sim.fri_process import SimRobotProcess
 
 METRICS = ("rmse_mm", "max_lateral_mm", "depth_mm", "max_depth_mm", "length_mm", "time_s")
@@ -111,8 +113,11 @@ def test_short_cut_on_the_mujoco_plant(tmp_path, short_plan):
 def test_short_cut_on_the_wall_clock_with_a_relaxed_reply_window(tmp_path, shorter_plan):
     # The controller's real schedule (a message every 5 ms of the wall clock); replies count as
     # on time within 200 ms, so that a loaded machine's scheduling does not decide the test.
+    # The client's own count of unanswered messages is off alike (this machine's load stalls
+    # the client for up to 200 ms: 40 messages it answers only the newest of).
+    limits = dataclasses.replace(SupervisorLimits.from_cell(load_cell()), lost_messages=100000)
     setup, result, summary, _, stats = run_over_fri(
-        tmp_path, shorter_plan, 5, "2.5", ["--reply-window-ms", 200], clock="wall"
+        tmp_path, shorter_plan, 5, "2.5", ["--reply-window-ms", 200], clock="wall", limits=limits
     )
     assert result.completed, (summary["fault_message"], stats["transitions"])
     assert stats["clock"] == "wall"
