@@ -1,10 +1,16 @@
-"""Controller tick latency: DAQP called directly (default) vs the mink reference backend.
+"""Controller tick latency: the compiled tick (default) vs the reference tick vs mink.
 
-Both controllers run the default cut side by side, tick by tick, with all fixtures armed (from
-the insertion on): each tick times one controller step of each backend (target sampling,
-QP build, solve, nonlinear verification, next blade state: kinematics + Jacobian), in
-alternating order so that machine drift hits both alike. Prints median / p99 / max [us] and the
-ratio of the medians (mink over default); ``--save`` writes them as JSON.
+Three controllers run the default cut side by side, tick by tick, with all fixtures armed (from
+the insertion on): ``compiled`` (numba kernels + a persistent DAQP workspace), ``reference``
+(the same tick in Python/numpy, DAQP called per tick: backend ``daqp``) and ``mink`` (the
+MuJoCo reference). Each tick times one controller step of each (target sampling, QP build,
+solve, nonlinear verification, next blade state: kinematics + Jacobian), in rotating order so
+that machine drift hits all alike. In the same rotation the *maths floor*: one Pinocchio
+frame-Jacobian call plus one ``daqp.solve`` of the compiled tick's QP from prepared copies.
+After the rotation, the whole loop (``run_cut`` on the kinematic plant: supervision, tick log,
+the run log writer) runs the same cut, and its reply latency is compared with the compiled
+controller tick measured alone right before it. Prints median / p99 / max [us] and the ratios
+against the issue's targets; ``--save`` writes them as JSON.
 
 ``--peer DIR`` adds the default controller of another checkout (e.g. the last release:
 ``git worktree add /tmp/peer <commit>``), loaded in the same process under another package
@@ -33,9 +39,11 @@ import numpy as np
 
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
-from usoctl.runtime.cut import build_cut
+from usoctl.runtime.cut import build_cut, make_driver
 
-TARGET_MEDIAN_US, TARGET_P99_US, TARGET_RATIO = 40.0, 100.0, 3.0
+#: Targets (ratios measured in one run, so they hold on any machine).
+TARGET_OVER_MINK, TARGET_OVER_REFERENCE, TARGET_P99_OVER_MEDIAN = 8.0, 3.0, 2.5
+TARGET_OVER_FLOOR, TARGET_LOOP_OVER_TICK = 4.0, 1.5
 
 
 PEER_PACKAGE = "usoctl_peer"
@@ -96,6 +104,44 @@ class Runner:
             self.times.append(t1 - t0)
 
 
+class Floor:
+    """The maths floor: one frame Jacobian and one DAQP solve of the compiled tick's QP."""
+
+    def __init__(self, of: Runner):
+        import daqp
+        import pinocchio as pin
+
+        self.of, self.daqp, self.pin = of, daqp, pin
+        self.times: list[int] = []
+
+    def tick(self, k: int, record: bool) -> None:
+        qp, robot = self.of.ctrl.qp, self.of.robot
+        n, m = qp.c.size, qp.active_rows
+        H, c, G = qp.H.copy(), qp.c.copy(), qp.G[:m].copy()
+        upper, lower = qp.upper[: n + m].copy(), qp.lower[: n + m].copy()
+        sense = np.zeros(n + m, dtype=np.int32)
+        q = self.of.state.q.copy()
+        frame = self.pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        t0 = time.perf_counter_ns()
+        self.pin.computeFrameJacobian(robot.model, robot.data, q, robot.tip_id, frame)
+        self.daqp.solve(H, c, G, upper, lower, sense, primal_tol=1e-10)
+        t1 = time.perf_counter_ns()
+        if record:
+            self.times.append(t1 - t0)
+
+
+def loop_ticks(seconds: float) -> dict[str, float]:
+    """Reply latency of the whole loop (kinematic plant, log on) along the default cut."""
+    from usoctl.runtime.run import run_cut
+
+    with tempfile.TemporaryDirectory() as folder:
+        setup = build_cut(load_plan())
+        result, _ = run_cut(setup, make_driver("kinematic", setup), Path(folder) / "run")
+        tick_ns = np.asarray(result.tick_ns)
+    start = int(np.ceil(setup.program.segments[1].t0 / setup.controller.dt))
+    return stats(list(tick_ns[start : start + int(seconds / setup.controller.dt)]))
+
+
 def stats(ns: list[int]) -> dict[str, float]:
     us = np.asarray(ns, dtype=float) * 1e-3
     return {
@@ -124,8 +170,6 @@ def plot(runners: dict[str, Runner], results: dict[str, dict], path: Path) -> No
             alpha=0.6,
             label=f"{name}: median {s['median_us']:.0f} us, p99 {s['p99_us']:.0f} us",
         )
-    ax.axvline(TARGET_MEDIAN_US, color="k", ls=":", label=f"target median {TARGET_MEDIAN_US:g} us")
-    ax.axvline(TARGET_P99_US, color="r", ls=":", label=f"target p99 {TARGET_P99_US:g} us")
     ax.set_xlabel("controller tick, fixtures armed [us]")
     ax.set_ylabel("ticks")
     ax.set_title("Controller tick time along the default cut (1 kHz budget: 1000 us)")
@@ -155,11 +199,15 @@ def main(argv: list[str] | None = None) -> int:
         help="also time the default controller of this checkout, in the same rotation",
     )
     args = parser.parse_args(argv)
-    runners = {"daqp": Runner("daqp"), "mink": Runner("mink")}
+    runners: dict = {"compiled": Runner("compiled"), "reference": Runner("daqp")}
+    runners["mink"] = Runner("mink")
+    floor = Floor(runners["compiled"])
     scratch = tempfile.TemporaryDirectory() if args.peer else None
     if args.peer:
+        assert scratch is not None
         runners["peer"] = Runner("daqp", load_peer(args.peer.resolve(), Path(scratch.name)))
-    first = runners["daqp"]
+    first = runners["compiled"]
+    assert first.ctrl.tick_path == "compiled", first.ctrl.tick_note
     start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
     n = int(args.seconds / first.ctrl.dt)
     gc.collect()
@@ -169,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             for name in runners:
                 for k in range(start + args.warmup + n):
                     runners[name].tick(k, k >= start + args.warmup)
+                    if name == "compiled":
+                        floor.tick(k, k >= start + args.warmup)
         else:
             names = list(runners)
             for k in range(start + args.warmup + n):
@@ -176,31 +226,58 @@ def main(argv: list[str] | None = None) -> int:
                 shift = k % len(names)  # rotate the order: each goes first as often
                 for name in names[shift:] + names[:shift]:
                     runners[name].tick(k, record)
+                    if name == "compiled":
+                        floor.tick(k, record)
     finally:
         gc.enable()
     assert all(r.ctrl.armed for r in runners.values())
     results = {name: stats(r.times) for name, r in runners.items()}
-    ratio = results["mink"]["median_us"] / results["daqp"]["median_us"]
-    print(f"{'backend':8s} {'median':>9s} {'p99':>9s} {'max':>9s}  [us]   ticks (fixtures armed)")
-    for name, s in results.items():
+    results["floor"] = stats(floor.times)
+    # The whole loop, then the compiled tick alone again right before/after (same conditions).
+    alone_before = Runner("compiled")
+    for k in range(start + args.warmup + n):
+        alone_before.tick(k, k >= start + args.warmup)
+    results["loop"] = loop_ticks(args.seconds)
+    results["compiled_alone"] = stats(alone_before.times)
+    c, ref, mk = results["compiled"], results["reference"], results["mink"]
+    ratios = {
+        "mink_over_compiled": mk["median_us"] / c["median_us"],
+        "reference_over_compiled": ref["median_us"] / c["median_us"],
+        "compiled_p99_over_median": c["p99_us"] / c["median_us"],
+        "compiled_over_floor": c["median_us"] / results["floor"]["median_us"],
+        "loop_over_compiled_tick": results["loop"]["median_us"]
+        / results["compiled_alone"]["median_us"],
+    }
+    print(f"{'tick':16s} {'median':>9s} {'p99':>9s} {'max':>9s}  [us]   ticks (fixtures armed)")
+    for name, st in results.items():
         print(
-            f"{name:8s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['max_us']:9.1f}        "
-            f"{s['ticks']}"
+            f"{name:16s} {st['median_us']:9.1f} {st['p99_us']:9.1f} {st['max_us']:9.1f}        "
+            f"{st['ticks']}"
         )
-    print(f"ratio of medians mink / daqp: {ratio:.2f}x")
+    print(
+        "(floor: one Pinocchio frame Jacobian + one daqp.solve of the same QP; loop: the whole "
+        "loop's reply latency on the kinematic plant, log on; compiled_alone: the compiled "
+        "tick run alone just before the loop)"
+    )
     if "peer" in results:
         for key in ("median_us", "p99_us"):
-            peer = results["daqp"][key] / results["peer"][key]
-            print(f"this tree / peer ({args.peer}), {key[:-3]}: {peer:.3f}")
-    d = results["daqp"]
-    for label, ok in (
-        (f"median <= {TARGET_MEDIAN_US:g} us", d["median_us"] <= TARGET_MEDIAN_US),
-        (f"p99 <= {TARGET_P99_US:g} us", d["p99_us"] <= TARGET_P99_US),
-        (f"mink / daqp >= {TARGET_RATIO:g}x", ratio >= TARGET_RATIO),
-    ):
-        print(f"target {label}: {'met' if ok else 'NOT met'}")
+            peer = results["reference"][key] / results["peer"][key]
+            print(f"reference tick of this tree / peer ({args.peer}), {key[:-3]}: {peer:.3f}")
+    for label, value, ok in (
+        ("mink / compiled (median)", ratios["mink_over_compiled"], f">= {TARGET_OVER_MINK:g}x",),
+        ("reference / compiled", ratios["reference_over_compiled"],
+         f">= {TARGET_OVER_REFERENCE:g}x"),
+        ("compiled p99 / median", ratios["compiled_p99_over_median"],
+         f"<= {TARGET_P99_OVER_MEDIAN:g}x"),
+        ("compiled / floor", ratios["compiled_over_floor"], f"<= {TARGET_OVER_FLOOR:g}x"),
+        ("loop / compiled tick", ratios["loop_over_compiled_tick"],
+         f"<= {TARGET_LOOP_OVER_TICK:g}x"),
+    ):  # fmt: skip
+        target = float(ok.split()[1][:-1])
+        met = value >= target if ok.startswith(">=") else value <= target
+        print(f"{label:26s} {value:6.2f}x  target {ok}: {'met' if met else 'NOT met'}")
     if args.plot:
-        plot(runners, results, Path(args.plot))
+        plot({k: runners[k] for k in ("compiled", "reference", "mink")}, results, Path(args.plot))
         print(f"wrote {args.plot}")
     if args.save:
         out = {
@@ -210,14 +287,11 @@ def main(argv: list[str] | None = None) -> int:
             "python": platform.python_version(),
             "seconds": args.seconds,
             "mode": "sequential" if args.sequential else "alternated",
-            "backends": results,
-            "ratio_median_mink_over_default": ratio,
+            "ticks": results,
+            "ratios": ratios,
         }
         if "peer" in results:
             out["peer"] = str(args.peer)
-            out["ratio_this_over_peer"] = {
-                key: results["daqp"][key] / results["peer"][key] for key in ("median_us", "p99_us")
-            }
         Path(args.save).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save).write_text(json.dumps(out, indent=1))
         print(f"saved {args.save}")
