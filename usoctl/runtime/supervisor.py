@@ -36,12 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..control.compiled import fixture_minima
 from ..control.controller import StepStatus
 from ..control.virtual_fixtures import (
     BoneKeepOut,
     DepthFloor,
     Fixture,
-    FixtureSet,
     LineCorridor,
 )
 from ..drivers.base import LinkStatus
@@ -262,7 +262,8 @@ class Supervisor:
         self._late = 0
         self._far = 0
         self._period_ns = self.dt * 1e9
-        self._set = FixtureSet(self.fixtures, robot.nq)
+        # Compiled when every fixture is (the reference FixtureSet otherwise): same minima.
+        self._set = fixture_minima(self.fixtures, robot.nq)
         self._minima = np.zeros(len(self.fixtures))
         self._measured_limit = [self._measured_limit_of(f) for f in self.fixtures]
         self.blade_force = 0.0

@@ -3,11 +3,19 @@
 - :mod:`.layout`: the controller's fixtures as flat row tables (:class:`KernelLayout`).
 - :mod:`.kernels`: the compiled build / finish / check of one step, and the SE(3) log.
 - :mod:`.tick`: :class:`CompiledTick`, the buffers, the DAQP workspace and the calls.
+- :mod:`.minima`: each fixture's smallest margin, compiled (the supervisor's check).
 """
 
 from __future__ import annotations
 
 from .layout import KernelLayout, KernelUnsupported
+from .minima import CompiledMinima, fixture_minima
 from .tick import CompiledTick
 
-__all__ = ["CompiledTick", "KernelLayout", "KernelUnsupported"]
+__all__ = [
+    "CompiledMinima",
+    "CompiledTick",
+    "KernelLayout",
+    "KernelUnsupported",
+    "fixture_minima",
+]

@@ -625,3 +625,25 @@ def hold(q, dims, qpbuf, last, q_next, s):
     for r in range(m):
         last[r] = margins[r]
     s[S_TRUST] = max(0.0, s[S_MIN_TRUST])
+
+
+@njit(cache=True)
+def fixture_minima(pos, rot, deflection, mode, inert, dims, tf, ti, scratch, starts, out):
+    """Smallest nonlinear margin of each fixture at the pose ``pos``, ``rot`` into ``out``.
+
+    ``starts`` (F,) int64: each fixture's first row (rows in the layout's order). The
+    keep-out's rows of the mode not ``mode`` are ``inert``, as :meth:`BoneKeepOut.margins`
+    makes them; ``deflection`` (3,) shifts the blade [m].
+    """
+    m = dims[D_ROWS]
+    frame, sign, const, points, rows = tables(dims, tf, ti)[5:10]
+    _, offsets, coords, _, _, _, _, margins = scratch_views(dims, scratch)
+    _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+    _margins(m, mode, rows, sign, const, coords, rot, frame, inert, margins)
+    n_fixtures = starts.size
+    for f in range(n_fixtures):
+        end = starts[f + 1] if f + 1 < n_fixtures else m
+        lowest = np.inf
+        for r in range(starts[f], end):
+            lowest = min(lowest, margins[r])
+        out[f] = lowest
