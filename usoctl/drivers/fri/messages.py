@@ -410,8 +410,9 @@ def _repeated_doubles(buf, pos: int, end: int, n: int, what: str) -> tuple | lis
 
 
 def _check_range(vals, bound: float, what: str) -> None:
-    # NaN fails both comparisons, so non-finite values are rejected too.
-    if not (-bound <= min(vals) and max(vals) <= bound):
+    # NaN fails the chained comparison, so non-finite values are rejected too (min()/max()
+    # would not do: they skip a NaN that is not the first value).
+    if not all(-bound <= v <= bound for v in vals):
         raise FriDecodeError(f"{what} out of range (|value| <= {bound:g}): {list(vals)}")
 
 

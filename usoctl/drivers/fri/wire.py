@@ -48,7 +48,7 @@ def encode_varint(value: int) -> bytes:
     return bytes(out)
 
 
-def decode_varint(buf: bytes | memoryview, pos: int, end: int) -> tuple[int, int]:
+def decode_varint(buf: bytes | bytearray | memoryview, pos: int, end: int) -> tuple[int, int]:
     """Read a varint at ``pos``; return ``(value, new_pos)``.
 
     Raises:
