@@ -8,12 +8,15 @@ stream, so that layouts are learnt, used and re-learnt) and by the reference
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scenes import write_cell
 
+from usoctl.drivers.fri import FriDriver
 from usoctl.drivers.fri.fast_codec import FastCommandEncoder, FastMonitoringDecoder
 from usoctl.drivers.fri.messages import (
     CommandEncoder,
@@ -28,6 +31,11 @@ from usoctl.drivers.fri.messages import (
     encode_write_io,
 )
 from usoctl.drivers.fri.wire import FriDecodeError
+from usoctl.errors import ConfigError
+from usoctl.model.cell import load_cell
+from usoctl.model.kinematics import RobotModel
+from usoctl.runtime.cut import joint_limits
+from usoctl.sim.fri_process import SimRobotProcess
 
 _ARRAYS = (
     ("measured_joint_position", "has_measured_joint_position"),
@@ -255,3 +263,49 @@ def test_the_full_decoder_refuses_a_nan_joint_value_wherever_it_is(j):
     m.measured_joint_position[j] = math.nan
     with pytest.raises(FriDecodeError, match="measured_joint_position out of range"):
         decode_monitoring(encode_monitoring(m))
+
+
+def _cell_with(path, value: str) -> None:
+    """The shipped cell file with ``[timing] fri_fast_codec = value``."""
+    write_cell(path)
+    text = re.sub(r"^fri_fast_codec = .*\n", "", path.read_text(), flags=re.M)
+    path.write_text(text.replace("[timing]\n", f"[timing]\nfri_fast_codec = {value}\n", 1))
+
+
+def test_cell_timing_key_turns_the_fast_codec_off(tmp_path):
+    assert load_cell().timing.fri_fast_codec is True
+    path = tmp_path / "cell.toml"
+    _cell_with(path, "false")
+    assert load_cell(path).timing.fri_fast_codec is False
+    _cell_with(path, "1")
+    with pytest.raises(ConfigError, match=r"\[timing.fri_fast_codec\].*expected true or false"):
+        load_cell(path)
+
+
+def _sine_session(fast: bool, tmp_path, cycles: int = 300) -> tuple[np.ndarray, dict]:
+    """The client against ``sim-robot`` on its virtual clock: measured positions per cycle."""
+    cell = load_cell()
+    limits = joint_limits(RobotModel.load(cell), cell)
+    driver = FriDriver(limits, host="127.0.0.1", port=0, receive_timeout_ms=2000, fast_codec=fast)
+    sim = SimRobotProcess(driver.port, ["--clock", "virtual", "--send-period-ms", 1])
+    out = np.zeros((cycles, 7))
+    try:
+        q0 = driver.start(cell.home)
+        for k in range(cycles):
+            q = q0 + 0.01 * np.sin(0.05 * k) * np.array([1, 0.5, 1, 0.5, 1, 0.5, 1])
+            driver.command(q, 1e-3)
+            driver.measured(out[k])
+        timing = driver.timing()
+    finally:
+        driver.stop()
+        sim.close()
+    return out, timing
+
+
+def test_the_client_gives_the_same_measurements_with_either_codec(tmp_path):
+    fast, t_fast = _sine_session(True, tmp_path)
+    full, t_full = _sine_session(False, tmp_path)
+    np.testing.assert_array_equal(fast, full)
+    assert (t_fast["codec"], t_full["codec"]) == ("fast", "full")
+    counts = t_fast["codec_counts"]
+    assert counts["fast"] > 0.9 * counts["full"] + 250 and counts["unlearnable"] == 0

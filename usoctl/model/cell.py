@@ -24,12 +24,15 @@ class TimingSpec:
             this share of the send period, in (0, 1].
         rt_priority: SCHED_FIFO priority asked for the control thread (0: do not ask).
         cpus: CPUs to pin the control thread to (empty: do not pin).
+        fri_fast_codec: The FRI client decodes and encodes at the offsets learnt from the first
+            message (``usoctl.drivers.fri.fast_codec``); False: the full codec every cycle.
     """
 
     preflight_s: float = 2.0
     max_reply_p99_share: float = 0.5
     rt_priority: int = 0
     cpus: tuple[int, ...] = ()
+    fri_fast_codec: bool = True
 
 
 @dataclass(frozen=True)
@@ -220,5 +223,9 @@ def _timing(table: Table) -> TimingSpec:
         isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 4095 for c in cpus
     ):
         raise table.error("cpus", f"expected a list of CPU numbers in [0, 4095], got {shown(cpus)}")
+    fast = table.value("fri_fast_codec") if table.has("fri_fast_codec") else d.fri_fast_codec
+    table.allow("fri_fast_codec")
+    if not isinstance(fast, bool):
+        raise table.error("fri_fast_codec", f"expected true or false, got {shown(fast)}")
     table.finish()
-    return TimingSpec(preflight, share, int(priority), tuple(cpus))
+    return TimingSpec(preflight, share, int(priority), tuple(cpus), fast)

@@ -151,5 +151,11 @@ def make_driver(
     if kind == "fri":
         from ..drivers.fri import FriDriver
 
-        return FriDriver(setup.controller.limits, host=host, port=port, version=fri_version)
+        return FriDriver(
+            setup.controller.limits,
+            host=host,
+            port=port,
+            version=fri_version,
+            fast_codec=setup.cell.timing.fri_fast_codec,
+        )
     raise ConfigError(f"unknown robot {kind!r}; allowed: {', '.join(ROBOTS)}")

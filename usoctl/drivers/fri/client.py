@@ -19,6 +19,7 @@ outputs set with :meth:`FriDriver.set_digital_output` ride on every following jo
 from __future__ import annotations
 
 import socket
+import struct
 import time
 from collections.abc import Callable
 
@@ -28,6 +29,7 @@ from ...errors import ConfigError, DriverFault
 from ...model.joint_limits import JointLimits
 from ...realtime import RealtimeGrant, request_realtime
 from ..base import LinkStatus, ReplyTiming, RobotDriver
+from .fast_codec import FastCommandEncoder, FastMonitoringDecoder
 from .messages import (
     MAX_IO_VALUES,
     CommandEncoder,
@@ -47,6 +49,8 @@ from .messages import (
 from .wire import FriDecodeError
 
 _RECV_BYTES = 2048  # > 1500, so that an oversized datagram is seen as such
+_TIMEVAL = struct.Struct("@ll")  # struct timeval of SO_RCVTIMEO
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
 _LATENCY_CAPACITY = 1 << 18  # reply latencies kept (a ring) [cycles]
 #: How far ``ipoData.jointPosition`` may move from where the session went active [rad]: the
 #: targets are absolute, over a position hold of the robot program.
@@ -71,6 +75,14 @@ class FriDriver(RobotDriver):
         rt_priority: SCHED_FIFO priority asked for the calling thread from :meth:`start` to
             :meth:`stop` (0: do not ask). When the OS refuses, :attr:`events` says so and the
             driver runs at normal priority.
+        fast_codec: Decode the monitoring messages at the offsets learnt from the first one
+            and patch the command into a template (:mod:`.fast_codec`; the same values as the
+            full codec, which it falls back to); False: the full codec every cycle.
+
+    The receive-compute-send path is the calling thread's: :meth:`measured` blocks in the
+    kernel (the socket in blocking mode, ``SO_RCVTIMEO`` for the timeout: no poll before each
+    receive), the caller computes, :meth:`command` sends; whether a newer message already
+    waits is asked with ``MSG_DONTWAIT``.
     """
 
     name = "fri"
@@ -89,6 +101,7 @@ class FriDriver(RobotDriver):
         stop_hold_s: float = 0.5,
         n_joints: int = 7,
         rt_priority: int = 0,
+        fast_codec: bool = True,
     ):
         self.limits = limits
         self.version = check_version(version)
@@ -107,11 +120,17 @@ class FriDriver(RobotDriver):
             self._sock.close()
             raise DriverFault(f"cannot bind UDP {host}:{port}: {e}") from e
         self.host, self.port = self._sock.getsockname()[:2]
-        self._buf = bytearray(_RECV_BYTES)
+        self._sock.settimeout(None)  # blocking: the timeout is the kernel's (SO_RCVTIMEO)
+        self._rcvtimeo = -1.0  # SO_RCVTIMEO set [s] (-1: none yet)
+        self.fast_codec = bool(fast_codec)
+        self._decoder = FastMonitoringDecoder(n_joints, version) if fast_codec else None
+        self._buf = self._decoder.buffer if self._decoder is not None else bytearray(_RECV_BYTES)
         self._view = memoryview(self._buf)
         self._msg = MonitoringMessage(n_joints)
         self._scratch = MonitoringMessage(n_joints)
-        self._encoder = CommandEncoder(n_joints)
+        self._encoder: CommandEncoder | FastCommandEncoder = (
+            FastCommandEncoder(n_joints) if fast_codec else CommandEncoder(n_joints)
+        )
         self._peer: tuple[str, int] | None = None
         self._seq = 0  # our own sequence counter
         self._last_rx_seq: int | None = None
@@ -444,7 +463,8 @@ class FriDriver(RobotDriver):
             self._close()
 
     def timing(self) -> dict:
-        """Reply latency (receive to send) median / p99 / max [us] and packet counts."""
+        """Reply latency (receive to send) median / p99 / max [us], packet counts, the codec
+        (``"fast"`` or ``"full"``) and the fast decoder's counts (``codec_counts``)."""
         n = min(self._n_latency, _LATENCY_CAPACITY)
         lat = self._latency_ns[:n] * 1e-3
         period_us = self._period_s * 1e6
@@ -460,6 +480,9 @@ class FriDriver(RobotDriver):
             else None,
         }
         out.update(self.counts)
+        out["codec"] = "fast" if self._decoder is not None else "full"
+        if self._decoder is not None:
+            out["codec_counts"] = dict(self._decoder.counts)
         return out
 
     # -- internals ---------------------------------------------------------------------------
@@ -613,7 +636,7 @@ class FriDriver(RobotDriver):
     def _send_joint(self, q: np.ndarray) -> None:
         self._send(self._encoder.joint_position(self._seq, self._pending_seq, q, self._io_bytes))
 
-    def _send(self, data: bytes) -> None:
+    def _send(self, data: bytes | bytearray) -> None:
         if self._peer is None:  # only answers are sent: a message came from the peer first
             raise DriverFault("no controller to answer: no monitoring message received yet")
         try:
@@ -642,37 +665,54 @@ class FriDriver(RobotDriver):
         """
         sock = self._sock
         deadline = time.perf_counter() + timeout_s
+        wait = timeout_s
         got = False
         while True:
             if got:
                 # Something newer already queued? Then the current one is stale.
                 try:
-                    sock.settimeout(0.0)  # a timeout-mode socket would poll before MSG_DONTWAIT
-                    n, addr = sock.recvfrom_into(self._buf, _RECV_BYTES)
+                    n, addr = sock.recvfrom_into(self._buf, _RECV_BYTES, _DONTWAIT)
                 except (BlockingIOError, InterruptedError):
                     return True
                 except OSError:
                     return True
                 t_rx = time.perf_counter_ns()
             else:
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0:
+                if wait <= 0:
                     return False
                 try:
-                    sock.settimeout(remaining)
+                    if wait != self._rcvtimeo:
+                        self._set_receive_timeout(wait)
                     n, addr = sock.recvfrom_into(self._buf, _RECV_BYTES)
-                except TimeoutError:
-                    return False
+                except (BlockingIOError, TimeoutError):  # SO_RCVTIMEO passed: EAGAIN
+                    if time.perf_counter() >= deadline:
+                        return False
+                    wait = deadline - time.perf_counter()
+                    continue
+                except InterruptedError:
+                    wait = deadline - time.perf_counter()
+                    continue
                 except OSError as e:
                     if self._closed:
                         return False
                     self._event(f"receive error: {e}")
+                    wait = deadline - time.perf_counter()
                     continue
                 t_rx = time.perf_counter_ns()
             if self._accept(n, addr, t_rx, superseding=got):
                 got = True
                 if not drain:
                     return True
+            elif not got:  # garbage or a foreign message: wait for what is left
+                wait = deadline - time.perf_counter()
+
+    def _set_receive_timeout(self, wait_s: float) -> None:
+        """``SO_RCVTIMEO`` = ``wait_s`` [s] (at least 1 us: 0 would mean forever)."""
+        us = max(1, int(wait_s * 1e6))
+        self._sock.setsockopt(
+            socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(us // 1_000_000, us % 1_000_000)
+        )
+        self._rcvtimeo = wait_s
 
     def _accept(self, n: int, addr, t_rx: int, superseding: bool) -> bool:
         """Decode and classify one datagram; True if it is the new current message.
@@ -683,7 +723,10 @@ class FriDriver(RobotDriver):
         counts = self.counts
         msg = self._scratch
         try:
-            decode_monitoring(self._view[:n], msg, self.version)
+            if self._decoder is not None:
+                self._decoder.decode(n, msg)
+            else:
+                decode_monitoring(self._view[:n], msg, self.version)
         except FriIdentifierError as e:
             counts["wrong_identifier"] += 1
             self.last_decode_error = str(e)
