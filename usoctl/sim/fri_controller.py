@@ -118,6 +118,7 @@ WAIT_S = 0.1  # COMMANDING_WAIT -> COMMANDING_ACTIVE after this long [s]
 QUALITY_GRACE = 3  # messages in COMMANDING_ACTIVE reporting a low quality before the fallback
 STOP_CYCLES = 10  # messages with a safety stop before the session ends
 VIRTUAL_POLL_S = 0.05  # a virtual-clock wait checks for SIGTERM this often [s]
+REPLY_LATENCY_CAPACITY = 1 << 18  # send-to-reply latencies kept for the stats [replies]
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
 SEND_PERIODS_MS = (1, 2, 5, 10)
 CLOCKS = ("wall", "virtual")
@@ -360,7 +361,15 @@ class SimController:
             "tracking_min_active": None,
             "io_changes": [],
             "io_refused": [],
+            "judged": 0,
+            "judged_answered": 0,
+            "quality_below_good_active": 0,
         }
+        # Send-to-reply latency of the first reply to each message, wall clock [s] (a ring).
+        self._reply_latency = np.zeros(REPLY_LATENCY_CAPACITY)
+        self._n_reply_latency = 0
+        self._sent_wall = np.zeros(REPLY_LATENCY_CAPACITY)
+        self._sent_wall_seq = np.full(REPLY_LATENCY_CAPACITY, -1, dtype=np.int64)
         self._q_min = np.full(self.n, np.inf)
         self._q_max = np.full(self.n, -np.inf)
 
@@ -497,6 +506,10 @@ class SimController:
     def _deliver(self, seq: int, data: bytes, needs_reply: bool) -> None:
         """Send one monitoring message; note which reply the virtual clock must wait for."""
         self._sendto(data)
+        if not self.virtual:
+            i = seq % REPLY_LATENCY_CAPACITY
+            self._sent_wall[i] = time.perf_counter()
+            self._sent_wall_seq[i] = seq
         if seq > self.delivered_max:
             self.delivered_max = seq
             self.expect_reply = seq if needs_reply else None
@@ -546,6 +559,12 @@ class SimController:
             self.stats["replies_late"] += 1
             return
         self.replied.add(seq)
+        i = seq % REPLY_LATENCY_CAPACITY
+        if not self.virtual and self._sent_wall_seq[i] == seq:
+            self._reply_latency[self._n_reply_latency % REPLY_LATENCY_CAPACITY] = (
+                t - self._sent_wall[i]
+            )
+            self._n_reply_latency += 1
         # A reply to a newer message inside an older one's window answers that one too (the
         # client skipped it to answer the newest, as it should).
         for older, t_sent in self.to_judge:
@@ -570,6 +589,8 @@ class SimController:
             self.sent_at.pop(seq, None)
             ok = seq in self.replied
             self.replied.discard(seq)
+            self.stats["judged"] += 1
+            self.stats["judged_answered"] += ok
             if len(self.window) == self.window_n:
                 self.window_ok -= self.window[0]
             self.window.append(ok)
@@ -727,6 +748,7 @@ class SimController:
             q = int(self.quality)
             qmin = self.stats["quality_min_active"]
             self.stats["quality_min_active"] = q if qmin is None else min(qmin, q)
+            self.stats["quality_below_good_active"] += q < Quality.GOOD
         if self.state == S.IDLE:
             if k >= o.idle_preamble:
                 self._reset_quality()
@@ -793,6 +815,8 @@ class SimController:
         m.io_values[:] = self.io.values()
         data = encode_monitoring(m, self.version)
         self.stats["messages"] += 1
+        if not self.virtual:  # the reply window opens when the message leaves, not before
+            now = time.perf_counter()  # building and encoding it
         if self.state != SessionState.IDLE:
             self.sent_at[k] = now
             self.to_judge.append((k, now))
@@ -855,5 +879,13 @@ class SimController:
         st["q_ipo_final"] = self.q_ipo.tolist()
         st["q_meas_final"] = self.q_meas.tolist()
         st["io_final"] = {name: io.digital for name, io in self.io.items()}
+        n = min(self._n_reply_latency, REPLY_LATENCY_CAPACITY)
+        lat = self._reply_latency[:n] * 1e6
+        st["reply_latency_us"] = {
+            "n": n,
+            "median": float(np.median(lat)) if n else None,
+            "p99": float(np.percentile(lat, 99)) if n else None,
+            "max": float(lat.max()) if n else None,
+        }
         if self.options.stats:
             Path(self.options.stats).write_text(json.dumps(st, indent=1))
