@@ -363,13 +363,18 @@ class SimController:
             "io_refused": [],
             "judged": 0,
             "judged_answered": 0,
+            "judged_active": 0,
+            "judged_active_answered": 0,
             "quality_below_good_active": 0,
+            "send_lag_max_us": 0.0,
+            "sends_late": 0,
         }
         # Send-to-reply latency of the first reply to each message, wall clock [s] (a ring).
         self._reply_latency = np.zeros(REPLY_LATENCY_CAPACITY)
         self._n_reply_latency = 0
         self._sent_wall = np.zeros(REPLY_LATENCY_CAPACITY)
         self._sent_wall_seq = np.full(REPLY_LATENCY_CAPACITY, -1, dtype=np.int64)
+        self._sent_active = np.zeros(REPLY_LATENCY_CAPACITY, dtype=bool)  # by sequence
         self._q_min = np.full(self.n, np.inf)
         self._q_max = np.full(self.n, -np.inf)
 
@@ -554,17 +559,18 @@ class SimController:
         self.last_reply_wall = time.perf_counter()
         self.client_seq = cmd.sequence_counter
         seq = cmd.reflected_sequence_counter
+        i = seq % REPLY_LATENCY_CAPACITY
+        if not self.virtual and self._sent_wall_seq[i] == seq:  # its first reply, late or not
+            self._sent_wall_seq[i] = -1
+            self._reply_latency[self._n_reply_latency % REPLY_LATENCY_CAPACITY] = (
+                t - self._sent_wall[i]
+            )
+            self._n_reply_latency += 1
         sent = self.sent_at.get(seq)
         if sent is None or seq in self.replied or t - sent > self.window_s:
             self.stats["replies_late"] += 1
             return
         self.replied.add(seq)
-        i = seq % REPLY_LATENCY_CAPACITY
-        if not self.virtual and self._sent_wall_seq[i] == seq:
-            self._reply_latency[self._n_reply_latency % REPLY_LATENCY_CAPACITY] = (
-                t - self._sent_wall[i]
-            )
-            self._n_reply_latency += 1
         # A reply to a newer message inside an older one's window answers that one too (the
         # client skipped it to answer the newest, as it should).
         for older, t_sent in self.to_judge:
@@ -591,6 +597,9 @@ class SimController:
             self.replied.discard(seq)
             self.stats["judged"] += 1
             self.stats["judged_answered"] += ok
+            if self._sent_active[seq % REPLY_LATENCY_CAPACITY]:
+                self.stats["judged_active"] += 1
+                self.stats["judged_active_answered"] += ok
             if len(self.window) == self.window_n:
                 self.window_ok -= self.window[0]
             self.window.append(ok)
@@ -817,6 +826,12 @@ class SimController:
         self.stats["messages"] += 1
         if not self.virtual:  # the reply window opens when the message leaves, not before
             now = time.perf_counter()  # building and encoding it
+            # how late the message leaves its slot t0 + k period (the controller's own lag)
+            lag = now - self.t0 - k * self.period
+            st = self.stats
+            st["send_lag_max_us"] = max(st["send_lag_max_us"], lag * 1e6)
+            st["sends_late"] += lag > 0.5 * self.period
+        self._sent_active[k % REPLY_LATENCY_CAPACITY] = self.state == SessionState.COMMANDING_ACTIVE
         if self.state != SessionState.IDLE:
             self.sent_at[k] = now
             self.to_judge.append((k, now))

@@ -32,6 +32,8 @@ counts`).
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from ...errors import ConfigError
@@ -51,6 +53,7 @@ from .wire import FIXED64, LENGTH, VARINT, FriDecodeError, decode_varint
 
 _RECV_BYTES = 2048  # > MAX_MESSAGE_BYTES, so that an oversized datagram is seen as such
 _MAX_LAYOUTS = 8  # layouts kept (message lengths seen), oldest dropped first
+_U64 = struct.Struct("<Q")  # a varint of up to 5 bytes is read as the low bytes of one uint64
 
 # Scalar attributes copied from the learnt message into a message the fast path fills for
 # the first time in a layout (all but the per-cycle values, which are decoded every cycle).
@@ -127,7 +130,8 @@ class _Layout:
         bounds: (c,) range bound of each joint value [rad] / [Nm].
         arrays: (attribute, (n,) view of ``values``) of each joint array.
         tracking: (1,) view of ``values`` at trackingPerformance (None: absent).
-        counters: (attribute, offset, varint length) of each uint32 varint.
+        counters: (attribute, offset, byte mask, continuation-bit mask, continuation bits) of
+            each uint32 varint (:func:`_counter`).
         enums: (attribute, offset, largest value) of each one-byte enum.
         template: The learnt message, from which a message new to the layout is filled.
     """
@@ -155,7 +159,7 @@ class _Layout:
     all_in_range: bytes
     arrays: tuple[tuple[str, np.ndarray], ...]
     bounds: np.ndarray
-    counters: tuple[tuple[str, int, int], ...]
+    counters: tuple[tuple[str, int, int, int, int], ...]
     enums: tuple[tuple[str, int, int], ...]
     gather: np.ndarray
     gathered: np.ndarray
@@ -182,7 +186,7 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
     doubles: list[tuple[int, float]] = []  # (offset, bound)
     arrays: list[tuple[str, int, int]] = []
     tracking = -1
-    counters: list[tuple[str, int, int]] = []
+    counters: list[tuple[str, int, int, int, int]] = []
     enums: list[tuple[str, int, int]] = []
     seen: set = set()
 
@@ -219,7 +223,7 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
             elif where in _COUNTERS and wt == VARINT and sub == 1:
                 once(where)
                 off, size = varint_at(pos, end, where)
-                counters.append((_COUNTERS[where], off, size))
+                counters.append(_counter(_COUNTERS[where], off, size))
                 pos = off + size
             elif where in _ENUMS and wt == VARINT:
                 once(where)
@@ -244,7 +248,7 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
                     if ts in _COUNTERS and tag & 7 == VARINT:
                         once(ts)
                         off, size = varint_at(pos, stop, ts)
-                        counters.append((_COUNTERS[ts], off, size))
+                        counters.append(_counter(_COUNTERS[ts], off, size))
                         pos = off + size
                     else:
                         raise _Unlearnable(f"timestamp field {tag >> 3}")
@@ -282,7 +286,7 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
             raise _Unlearnable(f"wire type {wt}")
     if pos != n:
         raise _Unlearnable("a field runs past the message")
-    if not any(a == "sequence_counter" for a, _, _ in counters) or not any(
+    if not any(a == "sequence_counter" for a, *_ in counters) or not any(
         a == "session_state" for a, _, _ in enums
     ):
         raise _Unlearnable("no sequence counter or session state at a known place")
@@ -312,6 +316,21 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
     _copy_message(msg, tmpl)
     lay.template = tmpl
     return lay
+
+
+def _counter(attr: str, off: int, size: int) -> tuple[str, int, int, int, int]:
+    """How to read the uint32 varint of ``size`` bytes at ``off`` from one uint64 (its low
+    ``size`` bytes): the byte mask, the continuation-bit mask and the bits expected (set in
+    every byte but the last).
+
+    Raises:
+        _Unlearnable: A varint longer than 5 bytes (a uint32 needs at most 5).
+    """
+    if size > 5:
+        raise _Unlearnable(f"{attr} in {size} bytes")
+    keep = (1 << (8 * size)) - 1
+    want = sum(0x80 << (8 * i) for i in range(size - 1))
+    return attr, off, keep, 0x8080808080 & keep, want
 
 
 def _copy_message(src: MonitoringMessage, dst: MonitoringMessage) -> None:
@@ -399,11 +418,14 @@ class FastMonitoringDecoder:
                 self._filled.clear()
             self._filled[id(out)] = (out, lay.generation)
         buf = self.buffer
-        for attr, off, size in lay.counters:
-            v, end = decode_varint(buf, off, off + size)
-            if end != off + size:
+        unpack = _U64.unpack_from  # (off + 8 <= 1508 < the buffer's 2048 B)
+        for attr, off, keep, cont, want in lay.counters:
+            r = unpack(buf, off)[0] & keep
+            if r & cont != want:  # a varint of another length: another layout
                 return False
-            setattr(out, attr, v & 0xFFFFFFFF)
+            r &= 0x7F7F7F7F7F  # the 7-bit groups, byte i's at bit 8 i, moved to bit 7 i:
+            v = r & 0x7F | r >> 1 & 0x3F80 | r >> 2 & 0x1FC000 | r >> 3 & 0xFE00000
+            setattr(out, attr, (v | r >> 4 & 0x7F0000000) & 0xFFFFFFFF)
         for attr, off, top in lay.enums:
             v = buf[off]
             if v > top:  # also refuses a continuation byte (>= 0x80): another layout
