@@ -146,6 +146,8 @@ def one_run(period_ms: int, seconds: float, load: bool, rt: bool, fast: bool) ->
         "controller_final_state": stats.get("final_state"),
         "controller_sends_late": stats.get("sends_late"),
         "controller_send_lag_max_us": stats.get("send_lag_max_us"),
+        "controller_rebased": stats.get("rebased"),
+        "controller_rebased_s": stats.get("rebased_s"),
     }
 
 
@@ -268,7 +270,8 @@ def main(argv=None) -> int:
                     f"{r['controller_replies_late']}  quality min "
                     f"{r['controller_quality_min']} below GOOD {r['controller_below_good']}  "
                     f"ctrl sends > half a period late {r['controller_sends_late']} (max "
-                    f"{_fmt(r['controller_send_lag_max_us'], '.0f')} us)"
+                    f"{_fmt(r['controller_send_lag_max_us'], '.0f')} us), stalls > a period "
+                    f"{r['controller_rebased']} ({_fmt(r['controller_rebased_s'], '.3f')} s)"
                     + (f"  FAULT: {r['fault']}" if r["fault"] else ""),
                     flush=True,
                 )

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import math
 import re
+import socket
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -31,7 +34,7 @@ from usoctl.drivers.fri.messages import (
     encode_write_io,
 )
 from usoctl.drivers.fri.wire import FriDecodeError
-from usoctl.errors import ConfigError
+from usoctl.errors import ConfigError, DriverFault
 from usoctl.model.cell import load_cell
 from usoctl.model.kinematics import RobotModel
 from usoctl.runtime.cut import joint_limits
@@ -309,3 +312,31 @@ def test_the_client_gives_the_same_measurements_with_either_codec(tmp_path):
     assert (t_fast["codec"], t_full["codec"]) == ("fast", "full")
     counts = t_fast["codec_counts"]
     assert counts["fast"] > 0.9 * counts["full"] + 250 and counts["unlearnable"] == 0
+
+
+def test_blocking_receive_times_out_in_time_even_with_garbage_arriving():
+    # The socket blocks in the kernel (SO_RCVTIMEO, no poll); garbage datagrams that wake it
+    # must not extend the wait past its deadline.
+    cell = load_cell()
+    driver = FriDriver(joint_limits(RobotModel.load(cell), cell), host="127.0.0.1", port=0)
+    assert driver._sock.gettimeout() is None  # blocking mode
+    noise = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stop = threading.Event()
+
+    def spam():
+        while not stop.wait(0.01):
+            noise.sendto(b"\x0a\x02garbage", ("127.0.0.1", driver.port))
+
+    thread = threading.Thread(target=spam)
+    thread.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(DriverFault, match=r"no message with a sendPeriod within 0\.2 s"):
+            driver.wait_for_cycle(timeout_s=0.2)
+    finally:
+        stop.set()
+        thread.join()
+        noise.close()
+        driver.stop()
+    assert 0.2 <= time.perf_counter() - t0 < 1.0
+    assert driver.counts["garbage"] >= 5

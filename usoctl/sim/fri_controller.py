@@ -368,6 +368,8 @@ class SimController:
             "quality_below_good_active": 0,
             "send_lag_max_us": 0.0,
             "sends_late": 0,
+            "rebased": 0,
+            "rebased_s": 0.0,
         }
         # Send-to-reply latency of the first reply to each message, wall clock [s] (a ring).
         self._reply_latency = np.zeros(REPLY_LATENCY_CAPACITY)
@@ -411,6 +413,7 @@ class SimController:
                     if not self.running:
                         break
                     now = time.perf_counter()
+                    self._rebase(k, now)
                     elapsed = now - self.t0
                 if o.duration_s is not None and elapsed >= o.duration_s:
                     break
@@ -500,6 +503,17 @@ class SimController:
                     self._drain()
             else:
                 self._drain()
+
+    def _rebase(self, k: int, now: float) -> None:
+        """Wall clock: when this process was not running for more than a period (the OS did not
+        schedule it), move the schedule on instead of sending the missed slots' messages in a
+        burst -- a real-time controller never sends a backlog, and a burst would be judged as
+        unanswered messages the client never had the chance to answer."""
+        lag = now - (self.t0 + k * self.period)
+        if lag > self.period:
+            self.t0 += lag
+            self.stats["rebased"] += 1
+            self.stats["rebased_s"] += lag
 
     def _deliver_due(self, now: float) -> None:
         """Send the delayed messages due at ``now`` (wall or virtual time)."""
