@@ -340,3 +340,18 @@ def test_blocking_receive_times_out_in_time_even_with_garbage_arriving():
         driver.stop()
     assert 0.2 <= time.perf_counter() - t0 < 1.0
     assert driver.counts["garbage"] >= 5
+
+
+def test_sim_robot_moves_its_schedule_on_after_a_stall_instead_of_a_burst():
+    from usoctl.sim.fri_controller import SimController, SimRobotOptions
+
+    sim = SimController(SimRobotOptions(client=("127.0.0.1", 9), send_period_ms=1))
+    try:
+        sim.t0 = 100.0
+        sim._rebase(10, 100.0105)  # half a period late: on schedule
+        assert (sim.t0, sim.stats["rebased"]) == (100.0, 0)
+        sim._rebase(10, 100.0350)  # 25 ms late: slot 10 is now, no backlog of 25 messages
+        assert sim.t0 == pytest.approx(100.025) and sim.stats["rebased"] == 1
+        assert sim.stats["rebased_s"] == pytest.approx(0.025)
+    finally:
+        sim.sock.close()
