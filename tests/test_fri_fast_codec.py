@@ -355,3 +355,25 @@ def test_sim_robot_moves_its_schedule_on_after_a_stall_instead_of_a_burst():
         assert sim.stats["rebased_s"] == pytest.approx(0.025)
     finally:
         sim.sock.close()
+
+
+def test_a_layout_the_learner_does_not_take_is_decoded_fully_every_time():
+    # measured joint values packed (one length-delimited run): valid, but not learnt
+    m = cycle_message("2.5", 300, np.random.default_rng(6))
+    for _, flag in _ARRAYS[1:]:
+        setattr(m, flag, False)
+    m.has_timestamp = False
+    m.io_values.clear()
+    data = encode_monitoring(m, with_length=False)
+    values = m.measured_joint_position.astype("<f8")
+    canonical = b"\x1a\x41\x0a\x3f" + b"".join(b"\x09" + v.tobytes() for v in values)
+    packed = b"\x1a\x3c\x0a\x3a\x0a\x38" + values.tobytes()
+    assert data.count(canonical) == 1
+    data = data.replace(canonical, packed)
+    fast = FastMonitoringDecoder()
+    out = MonitoringMessage()
+    for _ in range(3):
+        assert decode_both(fast, data, out, "2.5") is None
+    np.testing.assert_array_equal(out.measured_joint_position, m.measured_joint_position)
+    assert fast.counts["fast"] == 0 and fast.counts["unlearnable"] == 3
+    assert "canonical" in fast.last_unlearnable

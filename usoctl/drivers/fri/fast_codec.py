@@ -42,7 +42,6 @@ from .messages import (
     MAX_JOINT_POSITION,
     MAX_MESSAGE_BYTES,
     MAX_TORQUE,
-    MONITORING_ID,
     N_JOINTS,
     CommandEncoder,
     MonitoringMessage,
@@ -195,7 +194,7 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
             raise _Unlearnable(f"{where} given twice")
         seen.add(where)
 
-    def varint_at(pos: int, end: int, what) -> tuple[int, int]:
+    def varint_at(pos: int, end: int) -> tuple[int, int]:
         start = pos
         _, pos = decode_varint(data, pos, end)
         variable[start:pos] = True
@@ -222,12 +221,12 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
                 pos += size
             elif where in _COUNTERS and wt == VARINT and sub == 1:
                 once(where)
-                off, size = varint_at(pos, end, where)
+                off, size = varint_at(pos, end)
                 counters.append(_counter(_COUNTERS[where], off, size))
                 pos = off + size
             elif where in _ENUMS and wt == VARINT:
                 once(where)
-                off, size = varint_at(pos, end, where)
+                off, size = varint_at(pos, end)
                 if size != 1:
                     raise _Unlearnable(f"{_ENUMS[where][0]} in {size} bytes")
                 attr, top = _ENUMS[where]
@@ -247,7 +246,7 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
                     ts = (15, tag >> 3)
                     if ts in _COUNTERS and tag & 7 == VARINT:
                         once(ts)
-                        off, size = varint_at(pos, stop, ts)
+                        off, size = varint_at(pos, stop)
                         counters.append(_counter(_COUNTERS[ts], off, size))
                         pos = off + size
                     else:
@@ -356,7 +355,8 @@ class FastMonitoringDecoder:
     Attributes:
         buffer: The receive buffer (bytearray of 2048 B).
         counts: ``fast`` (decoded at learnt offsets), ``full`` (fully decoded), ``learned``
-            (layouts learnt), ``unlearnable`` (valid messages of no fast layout).
+            (layouts learnt), ``unlearnable`` (valid messages of no fast layout; the last
+            one's reason in ``last_unlearnable``).
     """
 
     def __init__(self, n_joints: int = N_JOINTS, version: str = "2.5"):
@@ -369,6 +369,7 @@ class FastMonitoringDecoder:
         self._filled: dict[int, tuple[MonitoringMessage, int]] = {}  # id -> (msg, generation)
         self._generation = 0
         self.counts = {"fast": 0, "full": 0, "learned": 0, "unlearnable": 0}
+        self.last_unlearnable = ""  # why the last valid message was not learnt
 
     def decode_bytes(self, data, out: MonitoringMessage | None = None) -> MonitoringMessage:
         """Copy ``data`` into :attr:`buffer` and :meth:`decode` it (tests, benches).
@@ -442,17 +443,13 @@ class FastMonitoringDecoder:
         self._filled.pop(id(out), None)
         self._layouts.pop(n, None)  # a layout that did not fit is learnt anew
         decode_monitoring(self._view[:n], out, self.version)
-        if out.identifier != MONITORING_ID:  # pragma: no cover - the decoder refuses it
-            return out
         data = bytes(self._view[:n])
         self._generation += 1
         try:
             lay = _learn(data, out, self._generation)
-        except _Unlearnable:
+        except Exception as e:  # _Unlearnable; or a learner bug: it must not fail the message
             self.counts["unlearnable"] += 1
-            return out
-        except Exception:  # a learner bug must not fail a message the decoder accepted
-            self.counts["unlearnable"] += 1
+            self.last_unlearnable = f"{type(e).__name__}: {e}"
             return out
         if len(self._layouts) >= _MAX_LAYOUTS:
             self._layouts.pop(next(iter(self._layouts)))
