@@ -50,6 +50,15 @@ from ..model.blade import BladeState
 from ..model.cell import CellSpec, GuardSpec
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
+from .guard_kernels import (
+    NOT_FINITE,
+    joint_guard,
+    lowest_below,
+    measured_is_commanded,
+    tip_distance,
+    tracking_guard,
+)
+from .guard_kernels import OK as GUARD_OK
 
 #: Largest distance of the robot's tip from the program's planned start [m].
 START_POSE_TOLERANCE = 1e-3
@@ -368,15 +377,16 @@ class Supervisor:
             deflection: (3,) the controller's deflection estimate [m] (its fixtures act on the
                 shifted blade), or ``None``.
         """
-        if not np.all(np.isfinite(q_next)):
-            return FaultReport(Fault.SOLVER_FAILURE, f"non-finite command {q_next}")
-        margins = self.joint_limits.position_margins(q_next)
-        np.minimum(self.joint_headroom, margins, out=self.joint_headroom)
         contact = self.limits.joint_contact
-        if np.any(margins < (-JOINT_LIMIT_ROUNDOFF if contact is None else contact)):
-            j = int(np.argmin(margins))
+        lim = self.joint_limits
+        allowed = -JOINT_LIMIT_ROUNDOFF if contact is None else contact
+        code = joint_guard(q_next, lim.lower, lim.upper, self.joint_headroom, allowed)
+        if code == NOT_FINITE:
+            return FaultReport(Fault.SOLVER_FAILURE, f"non-finite command {q_next}")
+        if code != GUARD_OK:
+            margins = lim.position_margins(q_next)
+            j = code  # the joint with the smallest margin
             if contact is not None and margins[j] >= -JOINT_LIMIT_ROUNDOFF:
-                lim = self.joint_limits
                 near = (
                     lim.lower[j]
                     if q_next[j] - lim.lower[j] < lim.upper[j] - q_next[j]
@@ -404,8 +414,8 @@ class Supervisor:
             self.floor_margin_commanded = float(minima[self._floor_index])
             if active > self._floor_index and -minima[self._floor_index] > self.floor_violation:
                 self.floor_violation = float(-minima[self._floor_index])
-        if active and minima[:active].min() < -COMMAND_VIOLATION_TOLERANCE:
-            i = int(np.argmin(minima[:active]))
+        i = lowest_below(minima, active, COMMAND_VIOLATION_TOLERANCE)
+        if i != GUARD_OK:
             past = violation_words(self.fixtures[i], -minima[i])
             return FaultReport(
                 Fault.FIXTURE_VIOLATION,
@@ -434,7 +444,7 @@ class Supervisor:
             q_prev: (n,) the previous command [rad] (only for the words of a fault).
         """
         minima = self._minima
-        distance = float(np.linalg.norm(state_next.position - target[:3, 3]))
+        distance = tip_distance(state_next.position, target)
         if distance > self.limits.target_distance:
             self._far += 1
             if self._far > self.limits.target_ticks:
@@ -469,11 +479,12 @@ class Supervisor:
 
     def check_measurement(self, q_meas: np.ndarray, q_cmd: np.ndarray) -> FaultReport | None:
         """The measurement is finite and within the tracking limit of the command."""
-        if not np.all(np.isfinite(q_meas)):
+        code = tracking_guard(q_meas, q_cmd, self.limits.tracking_error)
+        if code == NOT_FINITE:
             return FaultReport(Fault.BAD_MEASUREMENT, f"measured joints {q_meas}")
-        err = np.abs(q_meas - q_cmd)
-        if np.any(err > self.limits.tracking_error):
-            j = int(np.argmax(err))
+        if code != GUARD_OK:
+            err = np.abs(q_meas - q_cmd)
+            j = code  # the joint farthest from its command
             return FaultReport(
                 Fault.TRACKING_ERROR,
                 f"joint A{j + 1} measured {np.rad2deg(err[j]):.3f} deg from its "
@@ -498,7 +509,7 @@ class Supervisor:
             active: Fixtures armed (the first ones).
         """
         meas = self.measured_blade
-        if np.array_equal(q_meas, state_cmd.q) and not deflection.any():
+        if measured_is_commanded(q_meas, state_cmd.q, deflection):
             # Ideal plant: the measured blade is the commanded one, checked before sending.
             meas.position[:] = state_cmd.position
             meas.rotation[:] = state_cmd.rotation

@@ -328,7 +328,7 @@ def scratch_views(dims, scratch):
     return small, offsets, coords, task6, jl6, je, dq, trial
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _coordinates(pos, rot, deflection, points, frame, offsets, coords):
     """Offsets :math:`r_k = R\\ell_k` and plan coordinates of every blade point (K, 3)."""
     for k in range(points.shape[0]):
@@ -343,7 +343,7 @@ def _coordinates(pos, rot, deflection, points, frame, offsets, coords):
             coords[k, a] = s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _row_margin(r, rows, sign, const, coords, rot, frame):
     if rows[r, KIND] == ORIENTATION:
         d = rows[r, DOT]
@@ -354,7 +354,7 @@ def _row_margin(r, rows, sign, const, coords, rot, frame):
     return sign[r] * coords[rows[r, POINT_INDEX], rows[r, AXIS]] + const[r]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _margins(m, mode, rows, sign, const, coords, rot, frame, inert, out):
     """Margins of the first ``m`` rows, the rows of the mode not chosen inert."""
     for r in range(m):
@@ -365,7 +365,7 @@ def _margins(m, mode, rows, sign, const, coords, rot, frame, inert, out):
             out[r] = _row_margin(r, rows, sign, const, coords, rot, frame)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _choose_mode(m, rows, sign, const, coords, rot, frame, target, points, target_points, s):
     """The keep-out's mode (:meth:`BoneKeepOut.prepare`), or -1 without a keep-out."""
     if target_points.size == 0:
@@ -538,7 +538,7 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch)
     return BOUNDS_CROSSED if crossed else mode
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _adapt_trust(alpha, dq, s):
     if alpha < 1.0:
         biggest = 0.0
