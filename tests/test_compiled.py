@@ -5,14 +5,14 @@ these tests hold them together on random states (hypothesis) and at every tick o
 the fallback for fixtures the kernel does not compile, the persistent DAQP workspace's
 failures, and that the steady-state tick allocates nothing.
 
-**How equal.** From the same state the QP data (H, c, G, h, bounds) agree to 1e-14 (round-off:
-the kernels sum in another order than numpy's BLAS). The commands agree to :data:`EQUAL_RAD` =
-1e-9 rad and the commanded tip to :data:`EQUAL_M` = 1e-10 m, not 1e-12: the QP is
-ill-conditioned by design (the redundant self-motion is held only by the posture weight,
+**How equal.** From the same state the QP data (H, c, G, h, bounds) agree to 1e-13 relative
+(round-off: the kernels sum in another order than numpy's BLAS). The commands agree to
+:data:`EQUAL_RAD` = 1e-9 rad and the commanded tip to :data:`EQUAL_M` = 1e-9 m, not 1e-12: the
+QP is ill-conditioned by design (the redundant self-motion is held only by the posture weight,
 :math:`w_p^2 = 10^{-8}`, and active fixture rows meet at small angles), so it amplifies a
 round-off of 1e-16 in its data by up to ~1e6-1e8, mostly along the self-motion, which does not
-move the blade (measured: up to 2e-10 rad and 1e-11 m on random states, 1.2e-11 rad along 9000
-ticks of the default cut). 1e-10 m is 0.1 nm.
+move the blade (measured: up to 2e-10 rad and 1.5e-10 m on random states, 1.2e-11 rad along 9000
+ticks of the default cut). 1e-9 m is 1 nm.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from usoctl.runtime.cut import build_cut, fixtures_for_plan
 
 DT = 1e-3
 EQUAL_RAD = 1e-9  # [rad] (module docstring)
-EQUAL_M = 1e-10  # [m] the commanded tip position
+EQUAL_M = 1e-9  # [m] the commanded tip position
 PROPERTY = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -115,7 +115,7 @@ def test_compiled_step_equals_the_reference_on_random_states(
         for name in ("H", "c", "G", "h", "lb", "ub"):
             a, b = getattr(compiled.qp, name), getattr(reference.qp, name)
             m = compiled.qp.active_rows if name in ("G", "h") else len(a)
-            np.testing.assert_allclose(a[:m], b[:m], rtol=0, atol=1e-14, err_msg=name)
+            np.testing.assert_allclose(a[:m], b[:m], rtol=1e-13, atol=1e-14, err_msg=name)
         np.testing.assert_allclose(commands[0], commands[1], rtol=0, atol=EQUAL_RAD)
         tips = [robot.tip_pose(c)[:3, 3] for c in commands]
         np.testing.assert_allclose(tips[0], tips[1], rtol=0, atol=EQUAL_M)

@@ -344,42 +344,51 @@ def _coordinates(pos, rot, deflection, points, frame, offsets, coords):
 
 
 @njit(cache=True, inline="always")
-def _row_margin(r, rows, sign, const, coords, rot, frame):
-    if rows[r, KIND] == ORIENTATION:
-        d = rows[r, DOT]
-        u = 0 if d < 2 else 2  # plan x or z
-        b = 1 if d % 2 == 0 else 2  # blade y or z
-        dot = frame[0, u] * rot[0, b] + frame[1, u] * rot[1, b] + frame[2, u] * rot[2, b]
-        return sign[r] * dot + const[r]
-    return sign[r] * coords[rows[r, POINT_INDEX], rows[r, AXIS]] + const[r]
+def _raw_margins(m, rows, sign, const, coords, rot, frame, out):
+    """Margins of the first ``m`` rows into ``out``, every keep-out mode's rows included.
+
+    The row's formula is written out here, not in a helper called per row: a compiled call
+    per row cost ~0.1 us each (its array arguments), 60 times a tick.
+    """
+    for r in range(m):
+        if rows[r, KIND] == ORIENTATION:
+            d = rows[r, DOT]
+            u = 0 if d < 2 else 2  # plan x or z
+            b = 1 if d % 2 == 0 else 2  # blade y or z
+            dot = frame[0, u] * rot[0, b] + frame[1, u] * rot[1, b] + frame[2, u] * rot[2, b]
+            out[r] = sign[r] * dot + const[r]
+        else:
+            out[r] = sign[r] * coords[rows[r, POINT_INDEX], rows[r, AXIS]] + const[r]
+
+
+@njit(cache=True, inline="always")
+def _apply_inert(m, mode, rows, inert, out):
+    """The rows of the keep-out mode not chosen get the inert margin."""
+    for r in range(m):
+        tag = rows[r, MODE]
+        if tag != NO_MODE and tag != mode:
+            out[r] = inert
 
 
 @njit(cache=True, inline="always")
 def _margins(m, mode, rows, sign, const, coords, rot, frame, inert, out):
     """Margins of the first ``m`` rows, the rows of the mode not chosen inert."""
-    for r in range(m):
-        tag = rows[r, MODE]
-        if tag != NO_MODE and tag != mode:
-            out[r] = inert
-        else:
-            out[r] = _row_margin(r, rows, sign, const, coords, rot, frame)
+    _raw_margins(m, rows, sign, const, coords, rot, frame, out)
+    _apply_inert(m, mode, rows, inert, out)
 
 
 @njit(cache=True, inline="always")
-def _choose_mode(m, rows, sign, const, coords, rot, frame, target, points, target_points, s):
-    """The keep-out's mode (:meth:`BoneKeepOut.prepare`), or -1 without a keep-out."""
+def _choose_mode(m, rows, raw, frame, target, points, target_points, s):
+    """The keep-out's mode (:meth:`BoneKeepOut.prepare`) from the raw margins, or -1."""
     if target_points.size == 0:
         return -1
     above, slot = 1e300, 1e300
     for r in range(m):
         tag = rows[r, MODE]
-        if tag == NO_MODE:
-            continue
-        v = _row_margin(r, rows, sign, const, coords, rot, frame)
         if tag == ABOVE:
-            above = min(above, v)
-        else:
-            slot = min(slot, v)
+            above = min(above, raw[r])
+        elif tag == SLOT:
+            slot = min(slot, raw[r])
     # Lowest whole-blade vertex of the target pose above the clearance plane.
     nt0 = target[0, 0] * frame[0, 2] + target[1, 0] * frame[1, 2] + target[2, 0] * frame[2, 2]
     nt1 = target[0, 1] * frame[0, 2] + target[1, 1] * frame[1, 2] + target[2, 1] * frame[2, 2]
@@ -433,11 +442,12 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch)
     H, c, lb, ub, G, h, margins, upper, lower = qp_views(dims, qpbuf)
     scratch3, offsets, coords, task6, jl6, je, _, _ = scratch_views(dims, scratch)
     _coordinates(pos, rot, deflection, points, frame, offsets, coords)
-    mode = _choose_mode(m, rows, sign, const, coords, rot, frame, target, points, target_points, s)
     # -- fixture rows: G = -grad m, h = m - min(eps, max(m, 0)) ------------------------------
+    _raw_margins(m, rows, sign, const, coords, rot, frame, margins)
+    mode = _choose_mode(m, rows, margins, frame, target, points, target_points, s)
     inert = s[S_INERT]
     allowance = s[S_ALLOWANCE]
-    _margins(m, mode, rows, sign, const, coords, rot, frame, inert, margins)
+    _apply_inert(m, mode, rows, inert, margins)
     for r in range(m):
         tag = rows[r, MODE]
         if tag != NO_MODE and tag != mode:
