@@ -58,3 +58,8 @@ def test_tip_distance_and_the_ideal_plant_test():
     assert g.measured_is_commanded(q, q.copy(), np.zeros(3))
     assert not g.measured_is_commanded(q, q + 1e-15, np.zeros(3))
     assert not g.measured_is_commanded(q, q.copy(), np.array([0.0, 1e-12, 0.0]))
+
+
+def test_any_nonzero():
+    assert not g.any_nonzero(np.zeros(3))
+    assert g.any_nonzero(np.array([0.0, -1e-300, 0.0]))

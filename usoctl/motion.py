@@ -102,16 +102,23 @@ class Segment:
     trajectory: Trajectory
     t0: float = 0.0
 
+    def __post_init__(self) -> None:
+        # Constants of the segment, read every tick (a norm per tick cost ~2 us).
+        self._duration = float(self.trajectory.duration)
+        self._angle = float(np.linalg.norm(self.rotation_axis_angle))
+
     @property
     def duration(self) -> float:
-        return float(self.trajectory.duration)
+        return self._duration
 
     def pose_at(self, t: float, out: np.ndarray) -> None:
         """Fill the 4x4 ``out`` with the target pose at segment time ``t`` [s]."""
-        pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self.duration))
+        pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self._duration))
         s = pos[0]
-        out[:3, 3] = self.start + s * self.direction
-        angle = float(np.linalg.norm(self.rotation_axis_angle))
+        position = out[:3, 3]
+        np.multiply(self.direction, s, out=position)
+        position += self.start
+        angle = self._angle
         if angle > 0.0:
             fraction = pos[1] / angle if len(pos) > 1 else s / max(self.length, 1e-12)
             out[:3, :3] = self.rotation_start @ rotation_exp(fraction * self.rotation_axis_angle)

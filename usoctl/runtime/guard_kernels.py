@@ -92,3 +92,12 @@ def measured_is_commanded(q_meas, q_cmd, deflection):
         if deflection[i] != 0.0:
             return False
     return True
+
+
+@njit(cache=True)
+def any_nonzero(vector):
+    """True when some entry of ``vector`` is not zero (e.g. a deflection estimate)."""
+    for i in range(vector.size):
+        if vector[i] != 0.0:
+            return True
+    return False

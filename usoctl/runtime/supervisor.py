@@ -52,6 +52,7 @@ from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
 from .guard_kernels import (
     NOT_FINITE,
+    any_nonzero,
     joint_guard,
     lowest_below,
     measured_is_commanded,
@@ -405,7 +406,7 @@ class Supervisor:
                 f"{np.rad2deg(-margins[j]):.4f} deg past its limit minus margin",
             )
         blade = state_next
-        if deflection is not None and deflection.any():
+        if deflection is not None and any_nonzero(deflection):
             blade = self._shifted
             blade.rotation[:] = state_next.rotation
             np.add(state_next.position, deflection, out=blade.position)
