@@ -40,6 +40,12 @@ def test_run_json_reports_the_cut(tmp_path, capsys):
     ):
         assert key in s, key
     assert set(s["tick_us"]) == {"median", "p99", "max"}
+    # The default controller tick is the compiled one, and the summary says so.
+    assert s["controller"] == {
+        "backend": "compiled",
+        "tick": "compiled",
+        "note": "all fixtures compiled",
+    }
     assert s["floor_violation_mm"] == 0.0
     assert s["rmse_mm"] <= 1e-3
     assert abs(s["depth_mm"] - 1.0) <= 0.01

@@ -105,6 +105,11 @@ def run_cut(
     summary["realtime"] = grant.notes
     summary["envelope"] = envelope
     summary["blade_turned"] = setup.program.blade_turned
+    summary["controller"] = {
+        "backend": ctrl.backend.name,
+        "tick": ctrl.tick_path,
+        "note": ctrl.tick_note,
+    }
     if preflight is not None:
         summary["preflight"] = preflight
     elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:
