@@ -6,6 +6,7 @@ against the intended direction::
 
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    slicer (markups, image registration) -> calibration, plan, analysis, model
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -36,6 +37,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.sim", "sim"),
     ("usoctl.analysis", "analysis"),
     ("usoctl.calibration", "calibration"),
+    ("usoctl.slicer", "slicer"),
     ("usoctl.model", "model"),
     ("usoctl", "base"),
 )
@@ -52,6 +54,7 @@ ALLOWED = {
         "sim",
         "analysis",
         "calibration",
+        "slicer",
         "model",
         "base",
     },
@@ -72,6 +75,7 @@ ALLOWED = {
     "sim": {"sim", "drivers", "model", "base"},
     "analysis": {"analysis", "base"},
     "calibration": {"calibration", "procedure", "model", "base"},
+    "slicer": {"slicer", "calibration", "procedure", "analysis", "model", "base"},
     "model": {"model", "base"},
     "base": {"base"},
 }
@@ -83,6 +87,7 @@ FIXTURES_MAY_IMPORT_FROM_MODEL = {"usoctl.model.blade"}
 FORBIDDEN_LIBRARIES = {
     "fixtures": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "analysis": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "slicer": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "drivers": {"mink", "daqp", "qpsolvers", "ruckig"},
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},

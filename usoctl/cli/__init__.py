@@ -6,6 +6,8 @@ package.
 - ``analyze`` (:mod:`.analyze`): the paper's metrics of tracked trials (or of run logs).
 - ``replay`` (:mod:`.replay`): the summary, state timeline and metrics of a past run.
 - ``calibrate``, ``register`` (:mod:`.calibrate`): cell calibration.
+- ``plan``, ``register-image``, ``export`` (:mod:`.plan`, :mod:`.register_image`,
+  :mod:`.export`): 3D Slicer plans, image-to-robot registration, review exports.
 - ``sim-robot`` (:mod:`.sim_robot`): the simulated KUKA controller.
 
 Exit codes (:mod:`.common`): 0 success, 1 the supervisor stopped the run, 2 bad input or a
@@ -27,7 +29,16 @@ __all__ = ["EXIT_FAULT", "EXIT_OK", "EXIT_USAGE", "SUBCOMMANDS", "build_parser",
 
 #: The modules of the subcommands, in help order (imported when the parser is built, so that
 #: ``python -m usoctl.cli.sim_robot`` loads only what the simulated controller needs).
-SUBCOMMANDS = ("run", "check", "analyze", "replay", "calibrate", "sim_robot")
+SUBCOMMANDS = (
+    "run",
+    "check",
+    "analyze",
+    "replay",
+    "calibrate",
+    "plan",
+    "register_image",
+    "sim_robot",
+)
 
 
 def build_parser(subcommands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:

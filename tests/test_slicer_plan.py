@@ -1,0 +1,174 @@
+"""``usoctl plan``: a Slicer Line markup (+ normal) becomes a constraint set that cuts."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scenes import write_short_constraint_set
+from slicer_scenes import (
+    known_transform,
+    ras_markup,
+    to_image,
+    write_markups,
+    write_registration,
+)
+
+from usoctl.cli import main
+from usoctl.plan import load_plan
+from usoctl.slicer.markups import markup_object, read_markups_json
+
+REPO = Path(__file__).resolve().parent.parent
+EXAMPLES = REPO / "examples" / "slicer"
+ENTRY, END = np.array([550.0, -50.0, 150.0]), np.array([550.0, -40.0, 150.0])
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@pytest.fixture
+def scene(tmp_path):
+    T = known_transform()
+    reg = write_registration(tmp_path / "reg.toml", T)
+    template = tmp_path / "short.toml"
+    write_short_constraint_set(template)
+    return tmp_path, T, reg, template
+
+
+def _plan(tmp_path, reg, template, *files, extra=()) -> tuple[int, Path]:
+    out = tmp_path / "my_cut.toml"
+    argv = ["plan", *map(str, files), "--registration", str(reg), "--depth", "1"]
+    code = main([*argv, "--template", str(template), "--out", str(out), *extra])
+    return code, out
+
+
+def test_ras_line_and_third_point_plan_a_cut_that_runs(scene, capsys):
+    tmp_path, T, reg, template = scene
+    line = ras_markup("Line", to_image(T, [ENTRY, END]), "cut")
+    above = markup_object("Fiducial", to_image(T, [ENTRY + np.array([0.0, 5.0, 25.0])]), name="up")
+    cut = write_markups(tmp_path / "cut.mrk.json", line, above)
+    code, out = _plan(tmp_path, reg, template, cut)
+    assert code == 0, capsys.readouterr().err
+    text = out.read_text()
+    assert text.startswith("# usoctl constraint set written by `usoctl plan`")
+    plan = load_plan(out)
+    np.testing.assert_allclose(plan.entry * 1e3, ENTRY, atol=1e-5)
+    np.testing.assert_allclose(plan.end * 1e3, END, atol=1e-5)
+    np.testing.assert_allclose(plan.normal, UP, atol=1e-8)
+    assert plan.target_depth == pytest.approx(1e-3)
+    capsys.readouterr()
+    code = main(["run", str(out), "--log", str(tmp_path / "log"), "--json"])
+    s = json.loads(capsys.readouterr().out)
+    assert code == 0 and s["completed"] and s["floor_violation_mm"] == 0.0
+    assert abs(s["depth_mm"] - 1.0) <= 0.01
+
+
+def test_lps_and_ras_files_give_the_same_plan(scene):
+    tmp_path, T, reg, template = scene
+    pts = to_image(T, [ENTRY, END])
+    lps = write_markups(tmp_path / "lps.mrk.json", markup_object("Line", pts, name="cut"))
+    ras = write_markups(tmp_path / "ras.mrk.json", ras_markup("Line", pts, "cut"))
+    plans = []
+    for f in (lps, ras):
+        code, out = _plan(tmp_path, reg, template, f, extra=("--normal", "0,0,1"))
+        assert code == 0
+        plans.append(load_plan(out))
+    np.testing.assert_allclose(plans[0].entry, plans[1].entry, atol=1e-12)
+    # Read as the other system, the points would be mirrored: the reading honours the field.
+    m = read_markups_json(ras)[0]
+    np.testing.assert_allclose(m.points, pts, atol=1e-9)
+
+
+def test_plane_markup_gives_the_normal_and_a_tilt_is_removed(scene, capsys):
+    tmp_path, T, reg, template = scene
+    tilted = np.array([0.0, np.sin(np.radians(5.0)), np.cos(np.radians(5.0))])  # 5 deg to +y
+    plane = markup_object("Plane", to_image(T, [ENTRY]), name="surface")
+    plane["normal"] = (T[:3, :3].T @ tilted).tolist()
+    line = markup_object("Line", to_image(T, [ENTRY, END]), name="cut")
+    files = (
+        write_markups(tmp_path / "a.mrk.json", line),
+        write_markups(tmp_path / "b.mrk.json", plane),
+    )
+    code, out = _plan(tmp_path, reg, template, *files, extra=("--json",))
+    assert code == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["normal_tilt_deg"] == pytest.approx(5.0, abs=1e-6)
+    np.testing.assert_allclose(load_plan(out).normal, UP, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        ("{not json", "not UTF-8 JSON"),
+        ('{"markups": []}', 'no non-empty "markups" list'),
+        (
+            '{"markups": [{"type": "Line", "coordinateSystem": "XYZ", "controlPoints": []}]}',
+            "coordinateSystem 'XYZ' not allowed",
+        ),
+        (
+            '{"markups": [{"type": "Angle", "controlPoints": []}]}',
+            "markup type 'Angle' not allowed",
+        ),
+        ('{"markups": [{"type": "Curve", "controlPoints": []}]}', "curved cuts are not supported"),
+        (
+            '{"markups": [{"type": "Line", "controlPoints": [{"position": [1, 2, 3]}]}]}',
+            "the Line has 1 defined control points",
+        ),
+        (
+            '{"markups": [{"type": "Line", "controlPoints": [{"position": [1, 2]}]}]}',
+            "position must be a list of 3 numbers",
+        ),
+        (
+            '{"markups": [{"type": "Fiducial", "controlPoints": [{"position": [1, 2, 3]}]}]}',
+            "0 Line markups",
+        ),
+    ],
+)
+def test_bad_markups_exit_2_with_the_reason(scene, capsys, content, reason):
+    tmp_path, _, reg, template = scene
+    bad = tmp_path / "bad.mrk.json"
+    bad.write_text(content)
+    code, out = _plan(tmp_path, reg, template, bad, extra=("--normal", "0,0,1"))
+    err = capsys.readouterr().err
+    assert code == 2 and reason in err and str(bad) in err, err
+    assert err.count("\n") == 1 and not out.exists()
+
+
+def test_a_normal_along_the_line_or_missing_is_refused(scene, capsys):
+    tmp_path, T, reg, template = scene
+    line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [ENTRY, END])))
+    code, _ = _plan(tmp_path, reg, template, line)
+    assert code == 2 and "needs exactly one source" in capsys.readouterr().err
+    code, _ = _plan(tmp_path, reg, template, line, extra=("--normal", "0,1,0.5"))
+    assert code == 2 and "off perpendicular to the line" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
+    """README's workflow on the shipped files, as a user types it (about 20 s)."""
+    for name in ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json"):
+        shutil.copy(EXAMPLES / name, tmp_path)
+
+    def usoctl(*args: str) -> str:
+        done = subprocess.run(
+            [sys.executable, "-m", "usoctl", *args], cwd=tmp_path, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    usoctl(
+        "register-image",
+        "fiducials.mrk.json",
+        "digitised.csv",
+        "--calibration",
+        "cell_calibration.toml",
+        "--out",
+        "reg.toml",
+    )
+    usoctl("plan", "cut.mrk.json", "--registration", "reg.toml", "--depth", "4", "--out", "c.toml")
+    s = json.loads(usoctl("run", "c.toml", "--json", "--log", "log", "--quiet"))
+    assert s["completed"] and s["floor_violation_mm"] == 0.0
+    assert abs(s["depth_mm"] - 4.0) <= 0.01 and abs(s["length_mm"] - (100.0 - 6.4)) <= 0.05

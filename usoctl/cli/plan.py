@@ -1,0 +1,87 @@
+"""``usoctl plan``: a cut planned in 3D Slicer (markups) -> a constraint set for ``usoctl run``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from .common import EXIT_OK, output_file, positive_float
+
+
+def _vector(text: str) -> np.ndarray:
+    parts = text.split(",")
+    try:
+        v = np.array([float(p) for p in parts], dtype=float)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not three numbers x,y,z") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or not np.any(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: three finite numbers x,y,z, not 0")
+    return v
+
+
+def register(subparsers) -> None:
+    """Add the ``plan`` subcommand."""
+    p = subparsers.add_parser(
+        "plan",
+        help="turn a 3D Slicer plan (markups) into a constraint set",
+        description="Read the planned line (a Line markup) and the surface normal (a Plane "
+        "markup, a one-point Fiducial markup outside the bone, or --normal) from Slicer "
+        "markups files, map them to the robot base with an image registration and write a "
+        "constraint set that usoctl run accepts.",
+    )
+    p.add_argument("markups", nargs="+", help="Slicer markups files (.mrk.json)")
+    p.add_argument(
+        "--registration", required=True, help="image registration (usoctl register-image)"
+    )
+    p.add_argument("--depth", type=positive_float, required=True, metavar="MM", help="depth [mm]")
+    p.add_argument("--pass-depth", type=positive_float, metavar="MM", help="depth per pass [mm]")
+    p.add_argument("--speed", type=positive_float, metavar="MM_S", help="cutting speed [mm/s]")
+    p.add_argument(
+        "--normal",
+        type=_vector,
+        metavar="X,Y,Z",
+        help="outward surface normal in the ROBOT BASE frame (instead of a markup)",
+    )
+    p.add_argument(
+        "--template",
+        metavar="TOML",
+        help="constraint set to take speeds and tolerances from (default: the shipped one)",
+    )
+    p.add_argument("--name", help="procedure name (default: from the markups file)")
+    p.add_argument("--out", required=True, help="constraint set to write (TOML)")
+    p.add_argument("--json", action="store_true", help="print the plan as JSON")
+    p.set_defaults(func=cmd_plan)
+
+
+def cmd_plan(args) -> int:
+    from ..plan import load_plan
+    from ..slicer.markups import read_markups_json
+    from ..slicer.planning import constraint_set_text, cut_from_markups, write_constraint_set
+    from ..slicer.registration import load_registration
+
+    out = output_file("--out", args.out)
+    registration = load_registration(args.registration)
+    markups = [m for path in args.markups for m in read_markups_json(path)]
+    template = load_plan(args.template)
+    cut = cut_from_markups(markups, registration, args.normal)
+    name = args.name or f"Slicer plan {', '.join(args.markups)}"
+    text = constraint_set_text(
+        cut, template, args.depth, args.pass_depth, args.speed, name, args.registration
+    )
+    plan = write_constraint_set(text, out, tool=template.tool)
+    summary = plan.summary_dict()
+    summary["normal_source"] = cut.normal_source
+    summary["normal_tilt_deg"] = cut.tilt_deg
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        sys.stdout.write(
+            f"wrote {out}: {summary['length_mm']:.2f} mm line from {summary['entry_mm']} mm, "
+            f"normal {np.round(plan.normal, 6).tolist()} ({cut.normal_source}"
+            + (f", turned {cut.tilt_deg:.2f} deg" if cut.tilt_deg > 0.005 else "")
+            + f"), {summary['target_depth_mm']:g} mm in {plan.passes} pass(es)\n"
+        )
+    return EXIT_OK
