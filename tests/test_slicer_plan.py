@@ -45,25 +45,26 @@ def _plan(tmp_path, reg, template, *files, extra=()) -> tuple[int, Path]:
     return code, out
 
 
-def test_ras_line_and_third_point_plan_a_cut_that_runs(scene, capsys):
-    tmp_path, T, reg, template = scene
+def plan_from_ras_line_and_third_point(tmp_path, T, reg, template) -> Path:
+    """``usoctl plan`` of a RAS Line and a third point above the bone; the written file."""
     line = ras_markup("Line", to_image(T, [ENTRY, END]), "cut")
     above = markup_object("Fiducial", to_image(T, [ENTRY + np.array([0.0, 5.0, 25.0])]), name="up")
     cut = write_markups(tmp_path / "cut.mrk.json", line, above)
     code, out = _plan(tmp_path, reg, template, cut)
-    assert code == 0, capsys.readouterr().err
-    text = out.read_text()
-    assert text.startswith("# usoctl constraint set written by `usoctl plan`")
+    assert code == 0
+    return out
+
+
+def test_ras_line_and_third_point_plan_the_line(scene):
+    # That the plan cuts: test_slicer_export runs it (one short run for both).
+    tmp_path, T, reg, template = scene
+    out = plan_from_ras_line_and_third_point(tmp_path, T, reg, template)
+    assert out.read_text().startswith("# usoctl constraint set written by `usoctl plan`")
     plan = load_plan(out)
     np.testing.assert_allclose(plan.entry * 1e3, ENTRY, atol=1e-5)
     np.testing.assert_allclose(plan.end * 1e3, END, atol=1e-5)
     np.testing.assert_allclose(plan.normal, UP, atol=1e-8)
     assert plan.target_depth == pytest.approx(1e-3)
-    capsys.readouterr()
-    code = main(["run", str(out), "--log", str(tmp_path / "log"), "--json"])
-    s = json.loads(capsys.readouterr().out)
-    assert code == 0 and s["completed"] and s["floor_violation_mm"] == 0.0
-    assert abs(s["depth_mm"] - 1.0) <= 0.01
 
 
 def test_lps_and_ras_files_give_the_same_plan(scene):

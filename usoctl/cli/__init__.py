@@ -37,6 +37,7 @@ SUBCOMMANDS = (
     "calibrate",
     "plan",
     "register_image",
+    "export",
     "sim_robot",
 )
 
