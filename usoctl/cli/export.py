@@ -63,7 +63,7 @@ def cmd_export(args) -> int:
             )
         plan = load_plan(args.constraints)
         track = read_track(args.source, tool=args.tool)
-    cal = (None, None)
+    cal: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
     if track.frame == "tracker":
         if not args.calibration:
             raise UsageError(f"{args.source}: a tracker-frame track needs --calibration")

@@ -138,8 +138,9 @@ def review_geometry(
         near_bins = full & (np.abs(centres - centres[j]) <= reach + 1e-9)
         if near_bins.any():
             kerf_depth[j] = float(np.max(depth[near_bins]))
-    boxes_v, boxes_f = [], []
-    for j in np.flatnonzero(np.isfinite(kerf_depth)):
+    boxes_v: list[np.ndarray] = []
+    boxes_f: list[np.ndarray] = []
+    for j in (int(i) for i in np.flatnonzero(np.isfinite(kerf_depth))):
         scale = np.array([edges[j + 1] - edges[j], kerf_width_mm, kerf_depth[j]])
         corners = _BOX * scale + [edges[j], 0.0, 0.0]
         boxes_f.append(np.array(_BOX_FACES) + 8 * len(boxes_v))
