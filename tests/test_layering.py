@@ -7,6 +7,7 @@ against the intended direction::
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
     slicer (markups, image registration) -> calibration, plan, analysis, model
+    live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -38,6 +39,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.analysis", "analysis"),
     ("usoctl.calibration", "calibration"),
     ("usoctl.slicer", "slicer"),
+    ("usoctl.live", "live"),
     ("usoctl.model", "model"),
     ("usoctl", "base"),
 )
@@ -55,6 +57,7 @@ ALLOWED = {
         "analysis",
         "calibration",
         "slicer",
+        "live",
         "model",
         "base",
     },
@@ -76,6 +79,7 @@ ALLOWED = {
     "analysis": {"analysis", "base"},
     "calibration": {"calibration", "procedure", "model", "base"},
     "slicer": {"slicer", "calibration", "procedure", "analysis", "model", "base"},
+    "live": {"live", "base"},
     "model": {"model", "base"},
     "base": {"base"},
 }
@@ -88,6 +92,7 @@ FORBIDDEN_LIBRARIES = {
     "fixtures": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "analysis": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "slicer": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "live": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "drivers": {"mink", "daqp", "qpsolvers", "ruckig"},
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},

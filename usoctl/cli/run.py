@@ -13,6 +13,7 @@ import numpy as np
 from ..errors import UsageError
 from ..motion import Phase
 from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
+from .live import add_live_arguments, open_stream
 
 #: Allowed control periods [ms].
 TICK_MS_RANGE = (0.1, 20.0)
@@ -46,6 +47,7 @@ def register(subparsers) -> None:
         help="write side/top view PNGs to DIR (default: the run folder)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_live_arguments(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -170,9 +172,21 @@ def cmd_run(args) -> int:
     )
     setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
     progress = None if (args.quiet or args.json) else progress_bar
-    result, summary = run_cut(
-        setup, driver, folder, realtime=args.realtime, progress=progress, operator=True
-    )
+    stream = open_stream(args, setup)
+    summary = None
+    try:
+        result, summary = run_cut(
+            setup,
+            driver,
+            folder,
+            realtime=args.realtime,
+            progress=progress,
+            operator=True,
+            tap=stream.tap if stream else None,
+        )
+    finally:
+        if stream is not None:
+            stream.close(summary)
     if progress is not None:
         sys.stderr.write("\n")
     if plot_dir is not None:

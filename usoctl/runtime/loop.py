@@ -159,6 +159,10 @@ class ControlLoop:
         self.generator: Generator = generator if generator is not None else SimulatedGenerator()
         #: Test hook: called at the start of every tick with the tick index (fault injection).
         self.before_tick: Callable[[int], None] | None = None
+        #: Optional reader of the tick rows (e.g. :class:`usoctl.live.handover.LatestRow`):
+        #: ``append(row)`` is called with every completed log row, right after the log's, so
+        #: it must copy into preallocated memory and never wait.
+        self.tap = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
         #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
         #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
@@ -429,6 +433,8 @@ class ControlLoop:
             record.set_floor_margin(np.nan)
         assert self.log is not None
         self.log.append(record.values)
+        if self.tap is not None:
+            self.tap.append(record.values)
 
     def _refuse_start(self, result: RunResult, report: FaultReport) -> RunResult:
         self._fault(result, report)

@@ -31,6 +31,7 @@ def run_cut(
     loop_hook: Callable[[int], None] | None = None,
     timing: TimingSpec | None = None,
     operator: bool = False,
+    tap=None,
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
@@ -40,6 +41,8 @@ def run_cut(
     cell's ``[timing]``, or ``timing``), run the timing preflight on a networked robot, run the
     loop, write ``summary.json``. A robot that cannot be reached during the timing preflight
     ends the run as a failed start does (fault ``driver_error``, nothing commanded).
+
+    ``tap`` (optional) receives every tick row after the log does (:attr:`ControlLoop.tap`).
 
     With ``operator`` the operator's signals (and keys, in a terminal) pause, resume and abort
     the run (:mod:`usoctl.runtime.operator`); an abort retracts out of the kerf, then holds.
@@ -88,6 +91,7 @@ def run_cut(
                     generator=make_generator(setup.cell, driver),
                 )
                 loop.before_tick = loop_hook
+                loop.tap = tap
                 if operator:
                     with OperatorControls(loop.procedure).installed():
                         result = loop.run(setup.cell.home)
