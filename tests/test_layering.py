@@ -8,6 +8,7 @@ against the intended direction::
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
     slicer (markups, image registration) -> calibration, plan, analysis, model
     live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
+    render (offscreen MuJoCo video of a run log) -> model
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -40,6 +41,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.calibration", "calibration"),
     ("usoctl.slicer", "slicer"),
     ("usoctl.live", "live"),
+    ("usoctl.render", "render"),
     ("usoctl.model", "model"),
     ("usoctl", "base"),
 )
@@ -58,6 +60,7 @@ ALLOWED = {
         "calibration",
         "slicer",
         "live",
+        "render",
         "model",
         "base",
     },
@@ -80,6 +83,7 @@ ALLOWED = {
     "calibration": {"calibration", "procedure", "model", "base"},
     "slicer": {"slicer", "calibration", "procedure", "analysis", "model", "base"},
     "live": {"live", "base"},
+    "render": {"render", "model", "base"},
     "model": {"model", "base"},
     "base": {"base"},
 }
@@ -93,6 +97,7 @@ FORBIDDEN_LIBRARIES = {
     "analysis": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "slicer": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "live": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "render": {"pinocchio", "mink", "daqp", "qpsolvers", "ruckig"},
     "drivers": {"mink", "daqp", "qpsolvers", "ruckig"},
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},

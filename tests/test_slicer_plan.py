@@ -149,7 +149,7 @@ def test_a_normal_along_the_line_or_missing_is_refused(scene, capsys):
 
 @pytest.mark.slow
 def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
-    """README's workflow on the shipped files, as a user types it (about 20 s)."""
+    """README's workflow on the shipped files, as a user types it (at 20 mm/s: about 10 s)."""
     for name in ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json"):
         shutil.copy(EXAMPLES / name, tmp_path)
 
@@ -169,7 +169,18 @@ def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
         "--out",
         "reg.toml",
     )
-    usoctl("plan", "cut.mrk.json", "--registration", "reg.toml", "--depth", "4", "--out", "c.toml")
+    usoctl(
+        "plan",
+        "cut.mrk.json",
+        "--registration",
+        "reg.toml",
+        "--depth",
+        "4",
+        "--speed",
+        "20",
+        "--out",
+        "c.toml",
+    )
     s = json.loads(usoctl("run", "c.toml", "--json", "--log", "log", "--quiet"))
     assert s["completed"] and s["floor_violation_mm"] == 0.0
     assert abs(s["depth_mm"] - 4.0) <= 0.01 and abs(s["length_mm"] - (100.0 - 6.4)) <= 0.05

@@ -42,6 +42,7 @@ from ..config import shown
 from ..errors import DataError
 from ..plan import LENGTH_MM, WORKSPACE_MM, Plan, Speeds, Tolerances
 from .common import EXIT_FAULT, EXIT_OK, output_folder
+from .video import add_video_arguments, check_video, write_video
 
 #: Columns replay needs in a tick log (``state`` and ``generator`` are used when present).
 REQUIRED_COLUMNS = ("t_s", "phase", "pass", "tip_meas_x_m", "tip_meas_y_m", "tip_meas_z_m")
@@ -115,6 +116,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--plot", metavar="DIR", help="write the side/top view PNGs of usoctl run --plot to DIR"
     )
+    p.add_argument("--cell", help="cell file of the run, for --video (default: the shipped one)")
+    add_video_arguments(p)
     p.set_defaults(func=cmd_replay)
 
 
@@ -647,9 +650,18 @@ def cmd_replay(args) -> int:
     from .run import _plot  # the plots of usoctl run --plot (it needs only the plan)
 
     plot_dir = output_folder("--plot", args.plot) if args.plot else None
+    video = check_video(args)
     run, report = replay(args.log)
     if plot_dir is not None:
         report["plots"] = [str(p) for p in _plot(run, run.folder, plot_dir)]
+    if video is not None:
+        from ..model.cell import load_cell
+        from ..model.tool import load_tool
+
+        cell = load_cell(args.cell)
+        tool = run.plan.tool if run.plan.tool is not None else load_tool(cell.tool)
+        write_video(video, run.plan, cell, tool, run.folder, args.video_fps, not args.json)
+        report["video"] = str(video)
     if args.json:
         print(json.dumps(report))
     else:

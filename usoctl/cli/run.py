@@ -14,6 +14,7 @@ from ..errors import UsageError
 from ..motion import Phase
 from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
 from .live import add_live_arguments, open_stream
+from .video import add_video_arguments, check_video, write_video
 
 #: Allowed control periods [ms].
 TICK_MS_RANGE = (0.1, 20.0)
@@ -48,6 +49,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     add_live_arguments(p)
+    add_video_arguments(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -162,6 +164,7 @@ def cmd_run(args) -> int:
     from ..runtime.runlog import new_run_folder
     from .fri_tick import tick_from_robot
 
+    video = check_video(args)
     setup = load_setup(args)
     folder = log_folder(args.log) if args.log else new_run_folder()
     plot_dir = None
@@ -191,6 +194,12 @@ def cmd_run(args) -> int:
         sys.stderr.write("\n")
     if plot_dir is not None:
         summary["plots"] = [str(p) for p in _plot(setup, folder, plot_dir)]
+    if video is not None:
+        tool = setup.robot.tool
+        write_video(
+            video, setup.plan, setup.cell, tool, folder, args.video_fps, progress is not None
+        )
+        summary["video"] = str(video)
     if args.json:
         print(json.dumps(summary))
     else:
