@@ -166,18 +166,18 @@ def cmd_run(args) -> int:
 
     video = check_video(args)
     setup = load_setup(args)
-    folder = log_folder(args.log) if args.log else new_run_folder()
-    plot_dir = None
-    if args.plot is not None:
-        plot_dir = output_folder("--plot", args.plot) if args.plot else folder
-    driver = make_driver(
-        args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
-    )
-    setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
-    progress = None if (args.quiet or args.json) else progress_bar
-    stream = open_stream(args, setup)
+    stream = open_stream(args, setup)  # before the robot: a client may be waited for
     summary = None
     try:
+        folder = log_folder(args.log) if args.log else new_run_folder()
+        plot_dir = None
+        if args.plot is not None:
+            plot_dir = output_folder("--plot", args.plot) if args.plot else folder
+        driver = make_driver(
+            args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
+        )
+        setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
+        progress = None if (args.quiet or args.json) else progress_bar
         result, summary = run_cut(
             setup,
             driver,

@@ -103,10 +103,13 @@ def read_markups_json(path: str | Path) -> list[Markup]:
         raise DataError(f"{name}: cannot read the markups file: {e.strerror or e}") from e
     try:
         doc = json.loads(raw.decode("utf-8-sig"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+    except (ValueError, RecursionError) as e:  # not UTF-8, not JSON, too deep or long numbers
+        reason = " ".join(str(e).split())[:120] or type(e).__name__
+        if isinstance(e, RecursionError):
+            reason = "arrays or objects nested too deeply"
         raise DataError(
-            f"{name}: not a Slicer markups file: not UTF-8 JSON ({e}); allowed: a .mrk.json "
-            "file saved by 3D Slicer"
+            f"{name}: not a Slicer markups file: not UTF-8 JSON ({reason}); allowed: a "
+            ".mrk.json file saved by 3D Slicer"
         ) from e
     items = doc.get("markups") if isinstance(doc, dict) else None
     if not isinstance(items, list) or not items:
