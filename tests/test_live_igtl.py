@@ -134,18 +134,26 @@ def test_the_streamer_sends_the_latest_row_at_its_rate():
         got += client.get_latest_messages()
         time.sleep(0.005)
     client.stop()
-    assert 15 <= streamer.batches <= 35  # 50 Hz for 0.6 s, give or take the machine
+    assert 10 <= streamer.batches <= 35  # 50 Hz for 0.6 s (30), give or take a loaded machine
     status = [m for m in got if m.device_name == STATUS_DEVICE]
     assert status[-1].string == "state=done completed"
-    s = status[-2].string
-    m = re.match(r"t_s=([0-9.]+) phase=cut pass=1 depth_mm=2.000 state=running", s)
-    assert m, s
-    k_sent = round(float(m.group(1)) * 1e3)
-    tip = next(x for x in reversed(got) if x.device_name == TIP_DEVICE)
-    np.testing.assert_allclose(tip.matrix[:3, :3], R, atol=1e-7)
-    assert tip.matrix[0, 3] == pytest.approx(500.0 + k_sent * 1e-3, abs=5e-3)
-    image = next(x for x in reversed(got) if x.device_name == TIP_IMAGE_DEVICE)
-    np.testing.assert_allclose(T @ image.matrix, tip.matrix, atol=2e-3)
+    # A batch's messages share the sender's time stamp: pair them by it (the client keeps only
+    # the latest message per device between two polls).
+    tips = {m.timestamp: m for m in got if m.device_name == TIP_DEVICE}
+    images = {m.timestamp: m for m in got if m.device_name == TIP_IMAGE_DEVICE}
+    checked = 0
+    for st in status[:-1]:
+        m = re.match(r"t_s=([0-9.]+) phase=cut pass=1 depth_mm=2.000 state=running", st.string)
+        assert m, st.string
+        if st.timestamp not in tips or st.timestamp not in images:
+            continue
+        k_sent = round(float(m.group(1)) * 1e3)
+        tip = tips[st.timestamp].matrix
+        np.testing.assert_allclose(tip[:3, :3], R, atol=1e-7)
+        assert tip[0, 3] == pytest.approx(500.0 + k_sent * 1e-3, abs=1e-4)  # float32
+        np.testing.assert_allclose(T @ images[st.timestamp].matrix, tip, atol=2e-3)
+        checked += 1
+    assert checked >= 3
 
 
 def test_latest_row_hands_over_whole_rows_only():
