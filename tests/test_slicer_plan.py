@@ -149,9 +149,11 @@ def test_a_normal_along_the_line_or_missing_is_refused(scene, capsys):
 
 @pytest.mark.slow
 def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
-    """README's workflow on the shipped files, as a user types it (at 20 mm/s: about 10 s)."""
+    """README's workflow on the shipped files, as a user types it; the speeds of the quick
+    test template (about 10 s)."""
     for name in ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json"):
         shutil.copy(EXAMPLES / name, tmp_path)
+    write_short_constraint_set(tmp_path / "quick.toml", depth_mm=4.0, cutting_mm_s=20.0)
 
     def usoctl(*args: str) -> str:
         done = subprocess.run(
@@ -176,8 +178,8 @@ def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
         "reg.toml",
         "--depth",
         "4",
-        "--speed",
-        "20",
+        "--template",
+        "quick.toml",
         "--out",
         "c.toml",
     )
