@@ -7,6 +7,9 @@ against the intended direction::
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
     api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
+    slicer (markups, image registration) -> calibration, plan, analysis, model
+    live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
+    render (offscreen MuJoCo video of a run log) -> model
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -42,6 +45,9 @@ LAYER_OF_PREFIX = (
     ("usoctl.sim", "sim"),
     ("usoctl.analysis", "analysis"),
     ("usoctl.calibration", "calibration"),
+    ("usoctl.slicer", "slicer"),
+    ("usoctl.live", "live"),
+    ("usoctl.render", "render"),
     ("usoctl.model", "model"),
     ("usoctl", "base"),
 )
@@ -71,6 +77,9 @@ ALLOWED = {
         "sim",
         "analysis",
         "calibration",
+        "slicer",
+        "live",
+        "render",
         "model",
         "base",
     },
@@ -91,6 +100,9 @@ ALLOWED = {
     "sim": {"sim", "drivers", "model", "base"},
     "analysis": {"analysis", "base"},
     "calibration": {"calibration", "procedure", "model", "base"},
+    "slicer": {"slicer", "calibration", "procedure", "analysis", "model", "base"},
+    "live": {"live", "base"},
+    "render": {"render", "model", "base"},
     "model": {"model", "base"},
     "base": {"base"},
 }
@@ -102,6 +114,9 @@ FIXTURES_MAY_IMPORT_FROM_MODEL = {"usoctl.model.blade"}
 FORBIDDEN_LIBRARIES = {
     "fixtures": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "analysis": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "slicer": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "live": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "render": {"pinocchio", "mink", "daqp", "qpsolvers", "ruckig"},
     "drivers": {"mink", "daqp", "qpsolvers", "ruckig"},
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},

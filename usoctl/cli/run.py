@@ -13,6 +13,8 @@ import numpy as np
 from ..errors import UsageError
 from ..motion import Phase
 from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
+from .live import add_live_arguments, open_stream
+from .video import add_video_arguments, check_video, write_video
 
 #: Allowed control periods [ms].
 TICK_MS_RANGE = (0.1, 20.0)
@@ -46,6 +48,8 @@ def register(subparsers) -> None:
         help="write side/top view PNGs to DIR (default: the run folder)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_live_arguments(p)
+    add_video_arguments(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -161,23 +165,42 @@ def cmd_run(args) -> int:
     from ..runtime.runlog import new_run_folder
     from .fri_tick import tick_from_robot
 
+    video = check_video(args)
     setup = load_setup(args)
-    folder = log_folder(args.log) if args.log else new_run_folder()
-    plot_dir = None
-    if args.plot is not None:
-        plot_dir = output_folder("--plot", args.plot) if args.plot else folder
-    driver = make_driver(
-        args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
-    )
-    setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
-    progress = None if (args.quiet or args.json) else progress_bar
-    result, summary = run_cut(
-        setup, driver, folder, realtime=args.realtime, progress=progress, operator=True
-    )
+    stream = open_stream(args, setup)  # before the robot: a client may be waited for
+    summary = None
+    try:
+        folder = log_folder(args.log) if args.log else new_run_folder()
+        plot_dir = None
+        if args.plot is not None:
+            plot_dir = output_folder("--plot", args.plot) if args.plot else folder
+        driver = make_driver(
+            args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
+        )
+        setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
+        progress = None if (args.quiet or args.json) else progress_bar
+        result, summary = run_cut(
+            setup,
+            driver,
+            folder,
+            realtime=args.realtime,
+            progress=progress,
+            operator=True,
+            tap=stream.tap if stream else None,
+        )
+    finally:
+        if stream is not None:
+            stream.close(summary)
     if progress is not None:
         sys.stderr.write("\n")
     if plot_dir is not None:
         summary["plots"] = [str(p) for p in _plot(setup, folder, plot_dir)]
+    if video is not None:
+        tool = setup.robot.tool
+        write_video(
+            video, setup.plan, setup.cell, tool, folder, args.video_fps, progress is not None
+        )
+        summary["video"] = str(video)
     if args.json:
         print(json.dumps(summary))
     else:

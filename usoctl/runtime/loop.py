@@ -172,6 +172,10 @@ class ControlLoop:
         #: Called with every sent tick's :class:`~.step.Step` (one object, filled in place),
         #: off the reply path; an exception in it ends the run as a driver fault (hold).
         self.on_tick: Callable[[Step], None] | None = None
+        #: Optional reader of the tick rows (e.g. :class:`usoctl.live.handover.LatestRow`):
+        #: ``append(row)`` is called with every completed log row, right after the log's, so
+        #: it must copy into preallocated memory and never wait.
+        self.tap = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
         #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
         #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
@@ -486,6 +490,8 @@ class ControlLoop:
             record.set_floor_margin(np.nan)
         assert self.log is not None
         self.log.append(record.values)
+        if self.tap is not None:
+            self.tap.append(record.values)
 
     def _refuse_start(self, result: RunResult, report: FaultReport) -> RunResult:
         self._fault(result, report)

@@ -33,6 +33,7 @@ def run_cut(
     timing: TimingSpec | None = None,
     operator: bool = False,
     on_tick: Callable[[Step], None] | None = None,
+    tap=None,
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
@@ -42,6 +43,8 @@ def run_cut(
     cell's ``[timing]``, or ``timing``), run the timing preflight on a networked robot, run the
     loop, write ``summary.json``. A robot that cannot be reached during the timing preflight
     ends the run as a failed start does (fault ``driver_error``, nothing commanded).
+
+    ``tap`` (optional) receives every tick row after the log does (:attr:`ControlLoop.tap`).
 
     With ``operator`` the operator's signals (and keys, in a terminal) pause, resume and abort
     the run (:mod:`usoctl.runtime.operator`); an abort retracts out of the kerf, then holds.
@@ -93,6 +96,7 @@ def run_cut(
                 )
                 loop.before_tick = loop_hook
                 loop.on_tick = on_tick
+                loop.tap = tap
                 if operator:
                     with OperatorControls(loop.procedure).installed():
                         result = loop.run(setup.cell.home)
