@@ -32,6 +32,7 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
 from .errors import PlanningError
+from .geometry.path import SurfacePath
 from .model.tool import ToolSpec
 from .plan import Plan
 from .transforms import rotation_exp, rotation_log
@@ -76,6 +77,20 @@ def cutting_orientation(plan_frame: np.ndarray, turned: bool = False) -> np.ndar
     return np.column_stack([x, yb, zb])
 
 
+def local_cutting_orientation(
+    tangent: np.ndarray, normal: np.ndarray, turned: bool = False
+) -> np.ndarray:
+    """Tip orientation for cutting along a path: tip x along the local tangent (against it when
+    ``turned``), tip z into the bone along the local normal (3, 3), orthonormalised (the
+    path's interpolated frame is unit to ~1e-6 only)."""
+    zb = -normal / float(np.linalg.norm(normal))
+    x = tangent - float(tangent @ zb) * zb
+    x = x / float(np.linalg.norm(x))
+    if turned:
+        x = -x
+    return np.column_stack([x, np.cross(zb, x), zb])
+
+
 @dataclass
 class Segment:
     """One rest-to-rest motion: a ruckig profile of the path parameter(s).
@@ -116,6 +131,36 @@ class Segment:
             out[:3, :3] = self.rotation_start @ rotation_exp(fraction * self.rotation_axis_angle)
         else:
             out[:3, :3] = self.rotation_start
+
+
+@dataclass
+class PathSegment(Segment):
+    """A rest-to-rest motion along a curved path at a fixed offset along the local normal.
+
+    The profile's position is the arc length travelled; the tip is at
+    :math:`c(s) + h\,n(s)` with :math:`s = s_0 \pm` it, in the local cutting orientation
+    (:func:`local_cutting_orientation`).
+
+    Attributes:
+        path: The cut path.
+        s_start: Arc length where the segment starts [m].
+        sign: +1 along the path, -1 back along it.
+        offset: Height :math:`h` above the local surface [m] (negative: a depth).
+        turned: The blade turned 180 deg about its axis.
+    """
+
+    path: SurfacePath | None = None
+    s_start: float = 0.0
+    sign: float = 1.0
+    offset: float = 0.0
+    turned: bool = False
+
+    def pose_at(self, t: float, out: np.ndarray) -> None:
+        pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self.duration))
+        assert self.path is not None
+        c, tangent, _, normal = self.path.frame_at(self.s_start + self.sign * pos[0])
+        out[:3, 3] = c + self.offset * normal
+        out[:3, :3] = local_cutting_orientation(tangent, normal, self.turned)
 
 
 def _profile(
@@ -181,6 +226,18 @@ class CutProgram:
         self.tip_end = plan.length - half_edge - EDGE_INSET
         cut_start = entry + self.tip_start * x_axis
         cut_end = entry + self.tip_end * x_axis
+        path = plan.path
+        normal_end, rot_end = normal, rot_cut
+        if path is not None:
+            # A curved path: insert along the local normal at the tip's start, retract along
+            # the one at its end, in the local cutting orientation there.
+            cut_start, t0, _, normal = path.frame_at(self.tip_start)
+            cut_end, t1, _, normal_end = path.frame_at(self.tip_end)
+            entry = cut_start
+            rot_cut = local_cutting_orientation(t0, normal, self.blade_turned)
+            rot_end = local_cutting_orientation(t1, normal_end, self.blade_turned)
+            normal = normal / float(np.linalg.norm(normal))
+            normal_end = normal_end / float(np.linalg.norm(normal_end))
         above_entry = cut_start + plan.approach_height * normal
         above_surface = cut_start + min(SURFACE_CLEARANCE, plan.approach_height) * normal
         radius = float(np.linalg.norm(tool.blade_vertices(), axis=1).max())
@@ -222,19 +279,43 @@ class CutProgram:
         )
         if self.safe_height > plan.approach_height:
             straight(Phase.APPROACH, -1, travel_end, above_entry, sp.approach)
+        def along(phase, pass_index, s_from, s_to, offset, speed):
+            assert path is not None
+            distance = abs(s_to - s_from)
+            traj = _profile([distance], [speed], a, j)
+            seg = PathSegment(
+                phase, pass_index, np.zeros(3), np.zeros(3), distance, rot_cut, np.zeros(3),
+                traj, path=path, s_start=s_from, sign=1.0 if s_to >= s_from else -1.0,
+                offset=offset, turned=self.blade_turned,
+            )  # fmt: skip
+            pose = np.eye(4)
+            seg.pose_at(0.0, pose)
+            seg.start, seg.rotation_start = pose[:3, 3].copy(), pose[:3, :3].copy()
+            self.segments.append(seg)
+
         depths = plan.pass_depths()
         for k, depth in enumerate(depths):
             bottom_start = cut_start - depth * normal
-            bottom_end = cut_end - depth * normal
+            bottom_end = cut_end - depth * normal_end
             # Down to just above the surface at the approach speed, then into the bone at the
             # insertion speed.
             straight(Phase.INSERT, k, above_entry, above_surface, sp.approach)
             straight(Phase.INSERT, k, above_surface, bottom_start, sp.insertion)
-            straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting)
-            above_end = cut_end + plan.approach_height * normal
-            straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction)
+            above_end = cut_end + plan.approach_height * normal_end
+            if path is None:
+                straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting)
+                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction)
+            else:
+                along(Phase.CUT, k, self.tip_start, self.tip_end, -depth, sp.cutting)
+                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction, rot_end)
             if k + 1 < len(depths):
-                straight(Phase.RETURN, k, above_end, above_entry, sp.approach)
+                if path is None:
+                    straight(Phase.RETURN, k, above_end, above_entry, sp.approach)
+                else:  # back along the path at the approach height (not a chord over bone)
+                    along(
+                        Phase.RETURN, k, self.tip_end, self.tip_start, plan.approach_height,
+                        sp.approach,
+                    )  # fmt: skip
         t = 0.0
         for seg in self.segments:
             seg.t0 = t
@@ -298,6 +379,10 @@ def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Segment | 
     """
     normal = plan.plan_frame[:3, 2]
     height = float(np.dot(pose[:3, 3] - plan.entry, normal))
+    if plan.path is not None:  # along the local normal at the tip's closest path point
+        query = plan.path.locate(pose[:3, 3][None])
+        height = float(query.coords[0, 2])
+        normal = query.normal[0] / float(np.linalg.norm(query.normal[0]))
     length = plan.approach_height - height
     if length <= 0.0:
         return None

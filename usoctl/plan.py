@@ -18,6 +18,14 @@ import numpy as np
 
 from .config import Table, load_toml
 from .errors import ConfigError
+from .geometry.path import (
+    PathGeometryError,
+    SurfacePath,
+    build_path,
+    check_followable,
+    polyline_length,
+)
+from .geometry.surface import HeightMapSurface, PlaneSurface, Surface
 from .model.tool import ToolSpec, load_tool
 from .resources import default_constraint_set
 from .transforms import frame_from_line
@@ -118,6 +126,9 @@ class Plan:
         speeds: Phase speeds and limits.
         tolerances: Fixture tolerances.
         tool: The tool the depth was checked against (``None`` if built in code).
+        path: The curved cut path of a ``[path]`` table (``None`` for a straight ``[line]``);
+            ``entry``/``end``/``normal`` are then its first point, last point and first normal.
+        surface: The bone surface the path lies on (``None`` for a ``[line]``).
     """
 
     name: str
@@ -131,16 +142,26 @@ class Plan:
     speeds: Speeds
     tolerances: Tolerances
     tool: ToolSpec | None = dataclasses.field(default=None, repr=False, compare=False)
+    path: SurfacePath | None = dataclasses.field(default=None, repr=False, compare=False)
+    surface: Surface | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def length(self) -> float:
-        """Length of the line perpendicular to the normal [m]."""
+        """Length of the line perpendicular to the normal [m] (of a path: its arc length)."""
+        if self.path is not None:
+            return self.path.length
         d = self.end - self.entry
         return float(np.linalg.norm(d - np.dot(d, self.normal) * self.normal))
 
     @property
     def plan_frame(self) -> np.ndarray:
-        """(4, 4) plan frame in the base frame: origin entry, x along the line, z the normal."""
+        """(4, 4) plan frame in the base frame: origin entry, x along the line, z the normal
+        (of a path: its local frame at the entry)."""
+        if self.path is not None:
+            frame = np.eye(4)
+            frame[:3, 0], frame[:3, 1], frame[:3, 2] = self.path.t[0], self.path.l[0], self.path.n[0]
+            frame[:3, 3] = self.path.c[0]
+            return frame
         return frame_from_line(self.entry, self.end, self.normal)
 
     @property
@@ -218,6 +239,14 @@ class Plan:
             return round(float(x) * MM_PER_M, 9)
 
         s, t = self.speeds, self.tolerances
+        extra: dict[str, Any] = {}
+        if self.path is not None:
+            extra["path"] = {
+                "stations": self.path.stations,
+                "arc_length_mm": mm(self.path.length),
+                "surface": self.surface.kind if self.surface is not None else None,
+                "min_radius_mm": _min_radius_mm(self.path),
+            }
         return {
             "name": self.name,
             "source": self.source,
@@ -248,6 +277,7 @@ class Plan:
                 "surface_clearance_mm": mm(t.surface_clearance),
                 "end_overrun_mm": mm(t.end_overrun),
             },
+            **extra,
         }
 
 
@@ -444,7 +474,20 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
     name = procedure.string("name")
     procedure.finish()
 
-    entry, end, normal = _read_line(root.table("line"))
+    has_line, has_path = root.has("line"), root.has("path")
+    if has_line and has_path:
+        raise root.error("path", "give either a [line] or a [path] table, not both")
+    path_table: Table | None = None
+    surface: Surface | None = None
+    if has_path:
+        path_table = root.table("path")
+        points_m, surface, interpolation = _read_path(path_table, Path(path))
+        entry, end = points_m[0], points_m[-1]
+        normal = surface.normal(points_m[:1])[0]
+        entry = surface.project(points_m[:1])[0]
+        end = surface.project(points_m[-1:])[0]
+    else:
+        entry, end, normal = _read_line(root.table("line"))
 
     depth = root.table("depth")
     target_mm = depth.number("target_mm", **TARGET_MM)
@@ -486,9 +529,17 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
     root.finish()
 
     _check_depth(target_mm, tolerances, tool, str(path), "depth.target_mm")
-    line_key = "line.end_mm" if "end_mm" in root.data["line"] else "line.length_mm"
-    length = float(np.linalg.norm((end - entry) - np.dot(end - entry, normal) * normal))
-    _check_line_fits_blade(length, tool, str(path), line_key, root.data["line"].get(line_key[5:]))
+    cut_path: SurfacePath | None = None
+    if path_table is not None and surface is not None:
+        cut_path = _build_checked_path(
+            path_table, points_m, surface, interpolation, tolerances, tool
+        )
+    else:
+        line_key = "line.end_mm" if "end_mm" in root.data["line"] else "line.length_mm"
+        length = float(np.linalg.norm((end - entry) - np.dot(end - entry, normal) * normal))
+        _check_line_fits_blade(
+            length, tool, str(path), line_key, root.data["line"].get(line_key[5:])
+        )
     return Plan(
         name=name,
         source=str(path),
@@ -501,4 +552,145 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
         speeds=speeds,
         tolerances=tolerances,
         tool=tool,
+        path=cut_path,
+        surface=surface if cut_path is not None else None,
     )
+
+
+#: [mm] Largest height-map grid (cells per side) and spacing bounds.
+HEIGHT_MAP_MAX_CELLS = 2000
+GRID_SPACING_MM = {"ge": 0.05, "le": 50.0}
+MAX_PATH_POINTS = 1000
+SURFACES = ("plane", "height_map")
+
+
+def _min_radius_mm(path: SurfacePath) -> float | None:
+    kg, _, _ = path.curvatures()
+    worst = float(np.abs(kg).max())
+    return round(1e3 / worst, 6) if worst > 1e-9 else None
+
+
+def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
+    """The ``height_map`` file (CSV or NPY, heights [mm], row j at y0 + j dy) and its grid."""
+    name = table.string("height_map")
+    file = (base.parent / name) if not Path(name).is_absolute() else Path(name)
+    try:
+        if file.suffix.lower() == ".npy":
+            heights = np.load(file, allow_pickle=False)
+        elif file.suffix.lower() == ".csv":
+            heights = np.loadtxt(file, delimiter=",", ndmin=2)
+        else:
+            raise table.error(
+                "height_map", f"value {name!r}: allowed a .csv or .npy file of heights [mm]"
+            )
+    except OSError as e:
+        raise table.error("height_map", f"cannot read {str(file)!r}: {e.strerror or e}") from e
+    except ValueError as e:
+        raise table.error("height_map", f"{str(file)!r} is no grid of numbers: {e}") from e
+    heights = np.asarray(heights, dtype=float)
+    if heights.ndim != 2 or min(heights.shape) < 4 or max(heights.shape) > HEIGHT_MAP_MAX_CELLS:
+        raise table.error(
+            "height_map",
+            f"{str(file)!r} has shape {heights.shape}; allowed: a 2-D grid of 4 to "
+            f"{HEIGHT_MAP_MAX_CELLS} rows and columns",
+        )
+    if not np.all(np.isfinite(heights)) or np.abs(heights).max() > WORKSPACE_MM:
+        raise table.error(
+            "height_map",
+            f"{str(file)!r} has non-finite heights or heights beyond +-{WORKSPACE_MM:g} mm",
+        )
+    origin = table.vector("grid_origin_mm", 2)
+    spacing = table.vector("grid_spacing_mm", 2)
+    for v, axis in zip(spacing, "xy", strict=True):
+        if not GRID_SPACING_MM["ge"] <= v <= GRID_SPACING_MM["le"]:
+            raise table.error(
+                "grid_spacing_mm",
+                f"{axis} spacing {v:g} mm not allowed; allowed: {GRID_SPACING_MM['ge']:g} to "
+                f"{GRID_SPACING_MM['le']:g} mm",
+            )
+    x = (origin[0] + spacing[0] * np.arange(heights.shape[1])) / MM_PER_M
+    y = (origin[1] + spacing[1] * np.arange(heights.shape[0])) / MM_PER_M
+    return HeightMapSurface(x, y, heights / MM_PER_M)
+
+
+def _read_path(table: Table, file: Path) -> tuple[np.ndarray, Surface, str]:
+    """Points [m], surface and interpolation of the ``[path]`` table (not yet checked)."""
+    raw = table.value("points_mm")
+    if not isinstance(raw, list) or not 2 <= len(raw) <= MAX_PATH_POINTS:
+        raise table.error(
+            "points_mm",
+            f"expected a list of 2 to {MAX_PATH_POINTS} points [x, y, z] in mm, got "
+            f"{type(raw).__name__} of length {len(raw) if isinstance(raw, list) else '-'}",
+        )
+    rows = []
+    for i, point in enumerate(raw):
+        sub = Table({"points_mm": point}, table.path, table.name)
+        try:
+            rows.append(sub.vector("points_mm", 3))
+        except ConfigError as e:
+            raise table.error("points_mm", f"point {i}: {e.args[0]}") from e
+    points = np.array(rows)
+    for i, point in enumerate(points):
+        j = int(np.argmax(np.abs(point)))
+        if abs(point[j]) > WORKSPACE_MM:
+            raise table.error(
+                "points_mm",
+                f"point {i} has {'xyz'[j]} = {point[j]:g} mm, outside the workspace; allowed: "
+                f"every coordinate within +-{WORKSPACE_MM:g} mm of the robot base",
+            )
+    if polyline_length(points) > 2 * LENGTH_MM["le"]:
+        raise table.error(
+            "points_mm",
+            f"the points span {polyline_length(points):g} mm; allowed: a path of at most "
+            f"{LENGTH_MM['le']:g} mm",
+        )
+    interpolation = table.string("interpolation", "spline", choices=("spline", "polyline"))
+    kind = table.string("surface", choices=SURFACES)
+    surface: Surface
+    if kind == "plane":
+        normal = _unit(table.vector("normal", 3))
+        if normal is None:
+            raise table.error("normal", f"value {table.data['normal']!r} must not be zero")
+        surface = PlaneSurface(points[0] / MM_PER_M, normal)
+    else:
+        surface = _read_height_map(table, file)
+    table.finish()
+    return points / MM_PER_M, surface, interpolation
+
+
+def _build_checked_path(
+    table: Table,
+    points: np.ndarray,
+    surface: Surface,
+    interpolation: str,
+    tolerances: Tolerances,
+    tool: ToolSpec,
+) -> SurfacePath:
+    """The path of a ``[path]`` table, refused (with where along it) when the blade cannot
+    follow it (:func:`usoctl.geometry.path.check_followable`)."""
+    try:
+        cut_path = build_path(points, surface, interpolation)
+        check_followable(
+            cut_path,
+            surface,
+            lateral=tolerances.lateral,
+            orientation=tolerances.orientation,
+            blade_width=tool.blade_width,
+            blade_thickness=tool.blade_thickness,
+        )
+    except PathGeometryError as e:
+        where = f" (at s = {e.arc_length * MM_PER_M:.2f} mm)" if e.arc_length is not None else ""
+        raise table.error("points_mm", f"path refused{where}: {e.args[0]}") from e
+    if not cut_path.length > tool.blade_width:
+        raise table.error(
+            "points_mm",
+            f"the path is {cut_path.length * MM_PER_M:g} mm long; it must be longer than the "
+            f"blade's edge, {tool.blade_width * MM_PER_M:g} mm (tool {tool.name!r})",
+        )
+    if cut_path.length > LENGTH_MM["le"] / MM_PER_M:
+        raise table.error(
+            "points_mm",
+            f"the path is {cut_path.length * MM_PER_M:g} mm long; allowed: at most "
+            f"{LENGTH_MM['le']:g} mm",
+        )
+    return cut_path

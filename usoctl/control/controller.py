@@ -132,7 +132,9 @@ class DiffIKController:
         #: fixtures act on the commanded blade shifted by it. Zero (off) by default.
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()
-        self._curvature = max(robot.reach, 1.0)
+        self._curvature = max(
+            [robot.reach, 1.0] + [f.second_derivative_bound(robot.reach) for f in self.fixtures]
+        )
         self.last_margins = np.full(self.rows, np.nan)
         self._trial_margins = np.zeros(self.rows)
         self.backend = backend if backend is not None else DaqpBackend()

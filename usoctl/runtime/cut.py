@@ -17,6 +17,10 @@ from ..control.virtual_fixtures import (
     DepthFloor,
     Fixture,
     LineCorridor,
+    LocalFloor,
+    PathKeepOut,
+    PathOrientation,
+    PathTube,
 )
 from ..drivers.base import RobotDriver
 from ..drivers.generator import Generator, OutputGenerator, SimulatedGenerator
@@ -62,6 +66,8 @@ def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
             f"shorter than the blade, {tool.blade_length * 1e3:g} mm (tool {tool.name!r})"
         )
     slot = tool.blade_vertices(immersed)
+    if plan.path is not None:
+        return path_fixtures(plan, tool, slot)
     return [
         BoneKeepOut(
             frame,
@@ -76,6 +82,27 @@ def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
         LineCorridor(frame, tol.lateral, tool.edge_ends()),
         DepthFloor(frame, float(plan.pass_floor_depths()[0]), tool.edge_corners()),
         BladeOrientation(frame, tol.orientation),
+    ]
+
+
+def path_fixtures(plan: Plan, tool: ToolSpec, slot: np.ndarray) -> list[Fixture]:
+    """The fixture set of a curved cut along ``plan.path``: the same four fixtures, in the
+    path's local frame (:mod:`usoctl.control.virtual_fixtures.path_points`)."""
+    path, tol = plan.path, plan.tolerances
+    assert path is not None
+    return [
+        PathKeepOut(
+            path,
+            tol.lateral + tool.blade_thickness / 2,
+            tol.end_overrun,
+            tol.surface_clearance,
+            blade_vertices=tool.blade_vertices(),
+            slot_vertices=slot,
+            upper_vertices=np.vstack([slot[4:], tool.blade_vertices()[4:]]),
+        ),
+        PathTube(path, tol.lateral, tool.edge_ends()),
+        LocalFloor(path, float(plan.pass_floor_depths()[0]), tool.edge_corners()),
+        PathOrientation(path, tol.orientation),
     ]
 
 

@@ -12,7 +12,12 @@ from .fixture_set import FixtureSet
 from .floor import DepthFloor
 from .keep_out import BoneKeepOut, ClearancePlane
 from .kerf import Kerf
+from .local_floor import LocalFloor
 from .orientation import BladeOrientation
+from .path_keep_out import PathClearance, PathKeepOut, PathKerf
+from .path_orientation import PathOrientation
+from .path_points import CompiledPathPoints, PathPointFixture
+from .path_tube import PathTube
 from .points import CompiledPointFixtures, PointFixture
 
 __all__ = [
@@ -20,6 +25,7 @@ __all__ = [
     "BladeOrientation",
     "BoneKeepOut",
     "ClearancePlane",
+    "CompiledPathPoints",
     "CompiledPointFixtures",
     "Constraint",
     "DepthFloor",
@@ -27,6 +33,13 @@ __all__ = [
     "FixtureSet",
     "Kerf",
     "LineCorridor",
+    "LocalFloor",
+    "PathClearance",
+    "PathKeepOut",
+    "PathKerf",
+    "PathOrientation",
+    "PathPointFixture",
+    "PathTube",
     "PointFixture",
     "tightened",
 ]

@@ -63,6 +63,18 @@ class Fixture(abc.ABC):
         makes it here; the rows and margins until the next call follow it.
         """
 
+    def second_derivative_bound(self, reach: float) -> float:
+        r"""Bound on :math:`|\partial^2 m_i / \partial q_j \partial q_k|` of every margin.
+
+        The controller proves a small step safe without the nonlinear check when
+        :math:`\tfrac12 B \|\Delta q\|_1^2` is below its tolerance, with :math:`B` the largest
+        bound of its fixtures. For a margin :math:`u^T p` of a blade point with a fixed
+        :math:`u` it is the point's distance to the joint axes, at most ``reach`` [m]
+        (:attr:`usoctl.model.kinematics.RobotModel.reach`); a fixture whose boundary curves
+        returns a larger one (``math.inf``: always the nonlinear check).
+        """
+        return reach
+
     def clearance_margin(self, state: BladeState) -> float:
         """Signed distance of ``state`` to the fixture's allowed set: its smallest margin."""
         return float(self.margins(state).min())
