@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
+from ..geometry.path import SurfacePath
 from ..transforms import frame_from_line
 
 #: Scalar metric keys of :meth:`CutMetrics.to_dict`, in report order.
@@ -331,8 +332,64 @@ def compute_metrics(
         DataError: Bad shapes, a non-rigid plan frame, L <= 0 or bin_mm <= 0.
     """
     valid = valid_rows(t_s, tip_mm)
-    t = np.asarray(t_s, dtype=float)[valid]
     P = to_plan_frame(np.asarray(tip_mm, dtype=float)[valid], plan_frame_mm)
+    return metrics_from_plan_points(
+        np.asarray(t_s, dtype=float)[valid],
+        P,
+        line_length_mm,
+        target_depth_mm,
+        bin_mm,
+        int(dropped_rows) + int(np.count_nonzero(~valid)),
+    )
+
+
+def compute_path_metrics(
+    t_s: np.ndarray,
+    tip_mm: np.ndarray,
+    path: SurfacePath,
+    target_depth_mm: float,
+    bin_mm: float = 1.0,
+    dropped_rows: int = 0,
+) -> CutMetrics:
+    """The metrics of a trial along a curved path (:class:`usoctl.geometry.path.SurfacePath`).
+
+    The definitions of the module docstring with the plan-frame coordinates (x, y, z)
+    replaced by the path coordinates of each tip sample: x the arc length of its closest
+    path point, y the lateral distance from the cut surface there, z the height above the
+    local surface (negative: depth below it); L the path's arc length; the depth bins run
+    along the arc length. On a straight path on a plane these are the plan-frame coordinates
+    and the metrics are those of :func:`compute_metrics`.
+
+    Args:
+        t_s: (N,) sample times [s].
+        tip_mm: (N, 3) tip positions in the robot base frame [mm].
+        path: The cut path (in metres).
+        target_depth_mm: Target depth D [mm] (positive).
+        bin_mm: Depth-profile bin width [mm].
+        dropped_rows: Rows already dropped by the reader.
+    """
+    valid = valid_rows(t_s, tip_mm)
+    P = path.coordinates(np.asarray(tip_mm, dtype=float)[valid] / 1e3) * 1e3
+    return metrics_from_plan_points(
+        np.asarray(t_s, dtype=float)[valid],
+        P,
+        path.length * 1e3,
+        target_depth_mm,
+        bin_mm,
+        int(dropped_rows) + int(np.count_nonzero(~valid)),
+    )
+
+
+def metrics_from_plan_points(
+    t: np.ndarray,
+    P: np.ndarray,
+    line_length_mm: float,
+    target_depth_mm: float,
+    bin_mm: float,
+    dropped_rows: int,
+) -> CutMetrics:
+    """The metrics of valid samples ``t`` (N,) [s] at plan (or path) coordinates ``P`` (N, 3)
+    [mm] (definitions in the module docstring)."""
     L = float(line_length_mm)
     edges, d = depth_profile(P, L, bin_mm)
     max_depth = _nan_stat(np.max, d)
@@ -349,7 +406,7 @@ def compute_metrics(
         total_time_s=float(np.max(t) - np.min(t)) if t.size else math.nan,
         samples=int(t.size),
         samples_in_bone=int(np.count_nonzero(in_bone_mask(P, L))),
-        dropped_rows=int(dropped_rows) + int(np.count_nonzero(~valid)),
+        dropped_rows=int(dropped_rows),
         empty_bins=int(np.count_nonzero(np.isnan(d))),
         bins=int(d.size),
         bin_mm=L / d.size,

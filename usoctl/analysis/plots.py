@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry.path import SurfacePath
 from .metrics import CutMetrics, in_bone_mask, to_plan_frame, valid_rows
 
 
@@ -180,8 +181,12 @@ def plot_trial(
     name: str = "trial",
     tolerance_mm: float | None = None,
     floor_mm: float | None = None,
+    path: SurfacePath | None = None,
 ) -> list[Path]:
     """Write ``<name>_side.png`` and ``<name>_top.png`` for one trial into ``out_dir``.
+
+    Along a curved ``path`` the views are in path coordinates (arc length, lateral offset,
+    height above the local surface: :func:`usoctl.analysis.metrics.compute_path_metrics`).
 
     Args:
         t_s: (N,) sample times [s] (NaN rows are left out like in :func:`compute_metrics`).
@@ -199,7 +204,10 @@ def plot_trial(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     valid = valid_rows(t_s, tip_mm)
-    P = to_plan_frame(np.asarray(tip_mm, dtype=float)[valid], plan_frame_mm)
+    if path is not None:
+        P = path.coordinates(np.asarray(tip_mm, dtype=float)[valid] / 1e3) * 1e3
+    else:
+        P = to_plan_frame(np.asarray(tip_mm, dtype=float)[valid], plan_frame_mm)
     return [
         plot_side_view(
             P, metrics, out / f"{name}_side.png", title=f"{name}: side view", floor_mm=floor_mm

@@ -35,6 +35,7 @@ from ..analysis import plots
 from ..analysis.track_files import Track, read_track
 from ..config import shown
 from ..errors import DataError, UsageError, UsoctlError
+from ..geometry.path import SurfacePath
 from ..plan import WORKSPACE_MM
 from .common import number_in, output_folder, positive_float, report_error
 
@@ -63,6 +64,7 @@ class PlanMM:
     tolerance_mm: float | None
     floor_mm: float | None
     source: str
+    path: SurfacePath | None = None
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,13 @@ def register(subparsers) -> None:
     plan = p.add_argument_group(
         "plan (either --constraints or --start/--end/--normal; default: a run folder's plan)"
     )
-    plan.add_argument("--constraints", metavar="FILE", help="constraint set (TOML) of the cut")
+    plan.add_argument(
+        "--constraints",
+        "--path",
+        metavar="FILE",
+        help="constraint set (TOML) of the cut, a [line] or a [path] (--path: the same flag; "
+        "a curved path's metrics are along its arc length, depth below the local surface)",
+    )
     plan.add_argument("--start", type=_point, metavar="X,Y,Z", help="line start, base [mm]")
     plan.add_argument("--end", type=_point, metavar="X,Y,Z", help="line end, base [mm]")
     plan.add_argument("--normal", type=_normal, metavar="NX,NY,NZ", help="outward normal")
@@ -172,7 +180,7 @@ def _plan_mm(plan, args, source: str) -> PlanMM:
     if tol is None:
         tol = plan.tolerances.lateral * MM_PER_M
     floor = depth + plan.tolerances.floor_margin * MM_PER_M
-    return PlanMM(frame, plan.length * MM_PER_M, depth, tol, floor, source)
+    return PlanMM(frame, plan.length * MM_PER_M, depth, tol, floor, source, plan.path)
 
 
 def _plan_from_args(args) -> PlanMM:
@@ -243,6 +251,16 @@ def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
     if track.frame == "tracker" and args.calibration is not None and cal[1] is None:
         raise UsageError(f"{args.calibration}: no tip_in_marker_mm, needed for {path}")
     tip = track.tip_in_base(*cal)
+    if plan.path is not None:
+        m = mt.compute_path_metrics(
+            track.t_s,
+            tip,
+            plan.path,
+            plan.target_depth_mm,
+            bin_mm=args.bin_mm,
+            dropped_rows=track.dropped_rows,
+        )
+        return Trial(Path(path).stem, track, tip, m)
     m = mt.compute_metrics(
         track.t_s,
         tip,
@@ -289,6 +307,7 @@ def _write_plots(trials: list[Trial], groups, plan: PlanMM, out_dir: str) -> lis
             tr.name,
             plan.tolerance_mm,
             plan.floor_mm,
+            path=plan.path,
         )
     if len(trials) > 1:
         paths.append(plots.plot_groups(groups, Path(out_dir) / "groups.png"))

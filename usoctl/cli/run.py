@@ -237,6 +237,7 @@ def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
         name="cut",
         tolerance_mm=setup.plan.tolerances.lateral * 1e3,
         floor_mm=setup.plan.floor_depth * 1e3,
+        path=setup.plan.path,
     )
 
 

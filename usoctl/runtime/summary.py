@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis.metrics import CutMetrics, compute_metrics
+from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram
 from ..plan import Plan
@@ -29,9 +29,12 @@ def trial_metrics(
     tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
     frame_mm = plan.plan_frame.copy()
     frame_mm[:3, 3] *= 1e3
-    metrics = compute_metrics(
-        ticks["t_s"], tip_mm, frame_mm, plan.length * 1e3, plan.target_depth * 1e3
-    )
+    if plan.path is not None:  # along the curved path (arc length, local depth)
+        metrics = compute_path_metrics(ticks["t_s"], tip_mm, plan.path, plan.target_depth * 1e3)
+    else:
+        metrics = compute_metrics(
+            ticks["t_s"], tip_mm, frame_mm, plan.length * 1e3, plan.target_depth * 1e3
+        )
     return ticks["t_s"], tip_mm, frame_mm, metrics
 
 
@@ -57,9 +60,14 @@ def blade_edge_metrics(plan: Plan, robot: RobotModel, log_folder: Path) -> dict[
     x_min, x_max, deepest = np.inf, -np.inf, 0.0
     for qk in q:
         pose = robot.tip_pose(qk)
-        if float((pose[:3, 3] - origin) @ axes[:, 2]) > reach:
+        if plan.path is not None:  # path coordinates: arc length, lateral, local height
+            if float(plan.path.locate(pose[:3, 3][None]).coords[0, 2]) > reach:
+                continue
+            coords = plan.path.locate(corners @ pose[:3, :3].T + pose[:3, 3]).coords
+        elif float((pose[:3, 3] - origin) @ axes[:, 2]) > reach:
             continue  # no edge corner can be below the surface
-        coords = (corners @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
+        else:
+            coords = (corners @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
         below = coords[:, 2] < 0.0
         if below.any():
             x_min = min(x_min, float(coords[below, 0].min()))
