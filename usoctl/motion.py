@@ -135,7 +135,7 @@ class Segment:
 
 @dataclass
 class PathSegment(Segment):
-    """A rest-to-rest motion along a curved path at a fixed offset along the local normal.
+    r"""A rest-to-rest motion along a curved path at a fixed offset along the local normal.
 
     The profile's position is the arc length travelled; the tip is at
     :math:`c(s) + h\,n(s)` with :math:`s = s_0 \pm` it, in the local cutting orientation

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import Table, load_toml
+from .config import Table, load_toml, shown
 from .errors import ConfigError
 from .geometry.path import (
     PathGeometryError,
@@ -613,6 +613,22 @@ def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
     return HeightMapSurface(x, y, heights / MM_PER_M)
 
 
+def _finite_triple(point: Any) -> bool:
+    """Whether ``point`` is a list of three finite numbers (no bool; an int beyond a float's
+    range is not finite)."""
+    if not isinstance(point, list) or len(point) != 3:
+        return False
+    for v in point:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return False
+        try:
+            if not math.isfinite(float(v)):
+                return False
+        except OverflowError:
+            return False
+    return True
+
+
 def _read_path(table: Table, file: Path) -> tuple[np.ndarray, Surface, str]:
     """Points [m], surface and interpolation of the ``[path]`` table (not yet checked)."""
     raw = table.value("points_mm")
@@ -624,11 +640,13 @@ def _read_path(table: Table, file: Path) -> tuple[np.ndarray, Surface, str]:
         )
     rows = []
     for i, point in enumerate(raw):
-        sub = Table({"points_mm": point}, table.path, table.name)
-        try:
-            rows.append(sub.vector("points_mm", 3))
-        except ConfigError as e:
-            raise table.error("points_mm", f"point {i}: {e.args[0]}") from e
+        if not _finite_triple(point):
+            raise table.error(
+                "points_mm",
+                f"point {i}: expected a list of 3 finite numbers [x, y, z] in mm, got "
+                f"{shown(point)}",
+            )
+        rows.append([float(v) for v in point])
     points = np.array(rows)
     for i, point in enumerate(points):
         j = int(np.argmax(np.abs(point)))

@@ -133,10 +133,15 @@ class SurfacePath:
         if not np.all(seg_len > 0.0):
             i = int(np.argmin(seg_len))
             raise PathGeometryError(f"stations {i} and {i + 1} coincide", None)
-        # Tangent: central differences (one-sided at the ends), in the tangent plane.
+        # Tangent: central differences (second-order one-sided at the ends), in the tangent
+        # plane.
         d = np.empty_like(c)
         d[1:-1] = c[2:] - c[:-2]
-        d[0], d[-1] = dc[0], dc[-1]
+        if len(c) >= 3:
+            d[0] = -3.0 * c[0] + 4.0 * c[1] - c[2]
+            d[-1] = 3.0 * c[-1] - 4.0 * c[-2] + c[-3]
+        else:
+            d[0] = d[-1] = dc[0]
         d -= np.einsum("kj,kj->k", d, n)[:, None] * n
         t = _unit_rows(d)
         self.s = np.concatenate([[0.0], np.cumsum(seg_len)])
@@ -347,8 +352,8 @@ def build_path(
         points: (P, 3) given path points [m], P >= 2, each within :data:`MAX_SURFACE_OFFSET`
             of the surface.
         surface: The bone surface.
-        interpolation: ``"spline"`` (a natural cubic spline through the points by chord
-            length; a straight line through two) or ``"polyline"`` (straight segments).
+        interpolation: ``"spline"`` (a cubic spline through the points by chord length,
+            not-a-knot ends; a straight line through two) or ``"polyline"`` (straight segments).
         spacing: Arc length between stations [m].
 
     Raises:
@@ -385,7 +390,7 @@ def build_path(
         )
     dense_param = np.linspace(0.0, chord[-1], max(2, math.ceil(chord[-1] / (spacing / 4)) + 1))
     if interpolation == "spline" and len(p) >= 3:
-        dense = CubicSpline(chord, p, bc_type="natural")(dense_param)
+        dense = CubicSpline(chord, p, bc_type="not-a-knot")(dense_param)
     elif interpolation in ("spline", "polyline"):
         dense = np.column_stack([np.interp(dense_param, chord, p[:, a]) for a in range(3)])
     else:
