@@ -54,6 +54,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from ..errors import UsoctlError
+from ..transforms import frame_from_line
 from ._locate import locate_kernel
 from .surface import Surface
 
@@ -144,18 +145,22 @@ class SurfacePath:
             d[0] = d[-1] = dc[0]
         d -= np.einsum("kj,kj->k", d, n)[:, None] * n
         t = _unit_rows(d)
-        self.s = np.concatenate([[0.0], np.cumsum(seg_len)])
-        self.c, self.t, self.n = c, t, n
-        self.l = np.cross(n, t)
-        self.dc = dc
-        self.dt, self.dl, self.dn = np.diff(t, axis=0), np.diff(self.l, axis=0), np.diff(n, axis=0)
-        self.seg_len = seg_len
-        self.stations = len(c)
+        l = np.cross(n, t)
         #: Whether the frame turns anywhere (a straight path on a plane: False).
         self.curved = bool(
-            max(np.abs(self.dt).max(), np.abs(self.dn).max(), np.abs(self.dl).max())
-            > STRAIGHT_TOLERANCE
+            max(np.abs(np.diff(a, axis=0)).max() for a in (t, l, n)) > STRAIGHT_TOLERANCE
         )
+        if not self.curved:
+            # Straight on a plane: one frame, the straight line's (frame_from_line), exactly
+            # (differences of rounded stations would turn it by ~1e-13).
+            frame = frame_from_line(c[0], c[-1], n[0])
+            t, l, n = (np.tile(frame[:3, a], (len(c), 1)) for a in range(3))
+        self.s = np.concatenate([[0.0], np.cumsum(seg_len)])
+        self.c, self.t, self.n, self.l = c, t, n, l
+        self.dc = dc
+        self.dt, self.dl, self.dn = np.diff(t, axis=0), np.diff(l, axis=0), np.diff(n, axis=0)
+        self.seg_len = seg_len
+        self.stations = len(c)
         self._coarse = np.unique(np.r_[np.arange(0, len(c), COARSE), len(c) - 1])
         self._coarse_c = c[self._coarse]
         self._window = np.arange(-COARSE, COARSE + 1)
