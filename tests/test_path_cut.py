@@ -1,0 +1,172 @@
+"""Cuts along a path: a straight [path] commands exactly what the [line] does, a curved cut on
+the curved patch completes with no floor violation and the edge within the tube at every tick,
+checked by an independent evaluation of the blade against the path."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from path_scenes import dense_curve, path_table, write_path_set
+from scenes import write_short_constraint_set
+from scipy.interpolate import RectBivariateSpline
+from scipy.spatial import cKDTree
+
+from usoctl.drivers.kinematic import KinematicPlant
+from usoctl.model.kinematics import RobotModel
+from usoctl.motion import Phase
+from usoctl.plan import load_plan
+from usoctl.runtime.arming import FixtureSchedule
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.run import run_cut
+from usoctl.runtime.runlog import read_log
+
+CONSTRAINTS = Path(__file__).resolve().parents[1] / "constraints"
+S_CURVE = CONSTRAINTS / "sacral_s_curve.toml"
+#: [m] Slack of the independent check (the dense curve is within ~1e-8 m of the stations).
+CHECK_TOL = 1e-6
+
+
+def commands(setup) -> np.ndarray:
+    """The commanded joints of every tick of ``setup``'s program (kinematic, no supervisor)."""
+    ctrl, program, robot = setup.controller, setup.program, setup.robot
+    schedule = FixtureSchedule(ctrl, setup.plan)
+    state = robot.state(setup.cell.home)
+    q_next, target, out = np.zeros(robot.nq), np.eye(4), []
+    for k in range(int(np.ceil(program.duration / ctrl.dt)) + 1):
+        phase, pass_index = program.sample((k + 1) * ctrl.dt, target)
+        assert schedule.update(phase, pass_index, state) is None
+        ctrl.update(state, target, q_next)
+        out.append(q_next.copy())
+        state = robot.state(q_next)
+    return np.array(out)
+
+
+def test_a_straight_path_commands_what_the_line_commands(tmp_path, robot):
+    line = tmp_path / "line.toml"
+    write_short_constraint_set(line, length_mm=12.0, depth_mm=1.0, cutting_mm_s=6.0)
+    straight = tmp_path / "path.toml"
+    write_path_set(
+        straight, line, path_table([[550.0, -50.0, 150.0], [550.0, -38.0, 150.0]]), 0.05
+    )
+    a = build_cut(load_plan(line), tick_s=2e-3, robot=robot)
+    b = build_cut(load_plan(straight), tick_s=2e-3, robot=robot)
+    assert b.plan.path is not None and not b.plan.path.curved
+    assert [s.phase for s in a.program.segments] == [s.phase for s in b.program.segments]
+    qa, qb = commands(a), commands(b)
+    assert len(qa) > 1000
+    assert np.abs(qa - qb).max() <= 1e-9
+
+
+def _short_s_set(tmp_path) -> Path:
+    """The S-curve example cut over its first quarter (26 mm: the bend tightening from a
+    straight start to its smallest radius), 1 mm deep, at the quick test speeds."""
+    text = S_CURVE.read_text()
+    points = re.search(r"points_mm = \[\n(.*?)\n\]", text, re.S)
+    assert points is not None
+    first = "\n".join(points.group(1).splitlines()[:6])
+    text = text.replace(points.group(0), f"points_mm = [\n{first}\n]")
+    text = text.replace('height_map = "sacrum_patch.csv"', f'height_map = "{CONSTRAINTS}/sacrum_patch.csv"')
+    for old, new in {
+        "target_mm = 4.0": "target_mm = 1.0",
+        "per_pass_mm = 4.0": "per_pass_mm = 1.0",
+        "approach_height_mm = 10.0": "approach_height_mm = 3.0",
+        "cutting_mm_s = 3.0": "cutting_mm_s = 6.0",
+        "insertion_mm_s = 1.0": "insertion_mm_s = 5.0",
+        "retraction_mm_s = 5.0": "retraction_mm_s = 20.0",
+        "approach_mm_s = 20.0": "approach_mm_s = 50.0",
+        "max_acceleration_mm_s2 = 50.0": "max_acceleration_mm_s2 = 200.0",
+        "max_jerk_mm_s3 = 500.0": "max_jerk_mm_s3 = 5000.0",
+    }.items():
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path / "short_s.toml"
+    path.write_text(text)
+    return path
+
+
+def _points_and_surface(set_path: Path):
+    """The given points [mm] and an own spline of the height map (not usoctl's)."""
+    text = Path(set_path).read_text()
+    block = re.search(r"points_mm = \[\n(.*?)\n\]", text, re.S)
+    assert block is not None
+    points = np.array(
+        [[float(v) for v in row.strip(" [],").split(",")] for row in block.group(1).splitlines()]
+    )
+    heights = np.loadtxt(CONSTRAINTS / "sacrum_patch.csv", delimiter=",")
+    x, y = 500.0 + np.arange(heights.shape[1]), -65.0 + np.arange(heights.shape[0])
+    spline = RectBivariateSpline(x, y, heights.T, kx=3, ky=3, s=0)
+    return points, spline
+
+
+def check_against_path(plan, set_path: Path, folder: Path) -> dict[str, float]:
+    """Every tick of the cut (its commanded joints, a robot model of its own): the edge ends
+    within the lateral tolerance of the path, the edge corners above the floor below the
+    local surface, both measured from a dense spline of the given points on the height map
+    (scipy, independent of usoctl.geometry). Returns the worst figures [m]."""
+    points_mm, spline = _points_and_surface(set_path)
+    curve = dense_curve(points_mm, lambda x, y: spline.ev(x, y))
+    tangent = np.gradient(curve, axis=0)
+    normal = np.column_stack(
+        [-spline.ev(curve[:, 0], curve[:, 1], dx=1), -spline.ev(curve[:, 0], curve[:, 1], dy=1)]
+        + [np.ones(len(curve))]
+    )
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    tangent -= (tangent * normal).sum(axis=1)[:, None] * normal
+    tangent /= np.linalg.norm(tangent, axis=1)[:, None]
+    lateral_axis = np.cross(normal, tangent)
+    tree = cKDTree(curve)
+    robot = RobotModel.load(None, plan.tool)
+    ticks = read_log(folder)
+    q = np.column_stack([ticks[f"q_cmd_{i + 1}"] for i in range(robot.nq)])
+    armed = ticks["phase"] >= Phase.INSERT
+    ends, corners = robot.tool.edge_ends(), robot.tool.edge_corners()
+    worst = {"lateral": 0.0, "below_floor": -np.inf}
+    floor_mm = plan.floor_depth * 1e3
+    for qk in q[armed]:
+        pose = robot.tip_pose(qk)
+        for local, kind in ((ends, "lateral"), (corners, "floor")):
+            p = (local @ pose[:3, :3].T + pose[:3, 3]) * 1e3
+            _, j = tree.query(p)
+            rel = p - curve[j]
+            if kind == "lateral":
+                lat = np.abs((rel * lateral_axis[j]).sum(axis=1)).max()
+                worst["lateral"] = max(worst["lateral"], float(lat) / 1e3)
+            else:
+                depth = -(rel * normal[j]).sum(axis=1).min()
+                worst["below_floor"] = max(worst["below_floor"], float(depth - floor_mm) / 1e3)
+    return worst
+
+
+def test_a_short_curved_cut_on_the_curved_patch(tmp_path, robot):
+    set_path = _short_s_set(tmp_path)
+    plan = load_plan(set_path)
+    assert plan.path.curved and 25e-3 < plan.length < 27e-3
+    setup = build_cut(plan, tick_s=2e-3, robot=robot)
+    result, summary = run_cut(setup, KinematicPlant(), tmp_path / "run")
+    assert result.completed, summary["fault_message"]
+    assert summary["floor_violation_mm"] == 0.0
+    assert summary["steps_held"] == 0
+    assert summary["rmse_mm"] <= 1e-3
+    assert abs(summary["depth_mm"] - 1.0) <= 0.01
+    worst = check_against_path(plan, set_path, tmp_path / "run")
+    assert worst["lateral"] <= plan.tolerances.lateral + CHECK_TOL, worst
+    assert worst["below_floor"] <= CHECK_TOL, worst
+
+
+@pytest.mark.slow
+def test_the_s_curve_example_cuts_with_no_floor_violation(tmp_path, robot):
+    plan = load_plan(S_CURVE)
+    setup = build_cut(plan, tick_s=4e-3, robot=robot)
+    result, summary = run_cut(setup, KinematicPlant(), tmp_path / "run")
+    assert result.completed, summary["fault_message"]
+    assert summary["floor_violation_mm"] == 0.0
+    assert summary["steps_held"] == 0
+    assert summary["rmse_mm"] <= 1e-3
+    assert abs(summary["depth_mm"] - 4.0) <= 0.01
+    assert summary["kerf_length_mm"] == pytest.approx(plan.length * 1e3, abs=0.01)
+    worst = check_against_path(plan, S_CURVE, tmp_path / "run")
+    assert worst["lateral"] <= plan.tolerances.lateral + CHECK_TOL, worst
+    assert worst["below_floor"] <= CHECK_TOL, worst
