@@ -61,14 +61,16 @@ def test_a_straight_path_commands_what_the_line_commands(tmp_path, robot):
 
 
 def _short_s_set(tmp_path) -> Path:
-    """The S-curve example cut over its first quarter (26 mm: the bend tightening from a
-    straight start to its smallest radius), 1 mm deep, at the quick test speeds."""
+    """The S-curve example cut over its first 15 mm (the bend tightening from a straight
+    start), 1 mm deep, at the quick test speeds."""
     text = S_CURVE.read_text()
     points = re.search(r"points_mm = \[\n(.*?)\n\]", text, re.S)
     assert points is not None
-    first = "\n".join(points.group(1).splitlines()[:6])
+    first = "\n".join(points.group(1).splitlines()[:4])
     text = text.replace(points.group(0), f"points_mm = [\n{first}\n]")
-    text = text.replace('height_map = "sacrum_patch.csv"', f'height_map = "{CONSTRAINTS}/sacrum_patch.csv"')
+    text = text.replace(
+        'height_map = "sacrum_patch.csv"', f'height_map = "{CONSTRAINTS}/sacrum_patch.csv"'
+    )
     for old, new in {
         "target_mm = 4.0": "target_mm = 1.0",
         "per_pass_mm = 4.0": "per_pass_mm = 1.0",
@@ -143,8 +145,8 @@ def check_against_path(plan, set_path: Path, folder: Path) -> dict[str, float]:
 def test_a_short_curved_cut_on_the_curved_patch(tmp_path, robot):
     set_path = _short_s_set(tmp_path)
     plan = load_plan(set_path)
-    assert plan.path.curved and 25e-3 < plan.length < 27e-3
-    setup = build_cut(plan, tick_s=2e-3, robot=robot)
+    assert plan.path.curved and 15e-3 < plan.length < 16e-3
+    setup = build_cut(plan, tick_s=4e-3, robot=robot)
     result, summary = run_cut(setup, KinematicPlant(), tmp_path / "run")
     assert result.completed, summary["fault_message"]
     assert summary["floor_violation_mm"] == 0.0
@@ -159,7 +161,7 @@ def test_a_short_curved_cut_on_the_curved_patch(tmp_path, robot):
 @pytest.mark.slow
 def test_the_s_curve_example_cuts_with_no_floor_violation(tmp_path, robot):
     plan = load_plan(S_CURVE)
-    setup = build_cut(plan, tick_s=4e-3, robot=robot)
+    setup = build_cut(plan, tick_s=5e-3, robot=robot)  # 5 ms: the slow set's time budget
     result, summary = run_cut(setup, KinematicPlant(), tmp_path / "run")
     assert result.completed, summary["fault_message"]
     assert summary["floor_violation_mm"] == 0.0

@@ -57,6 +57,8 @@ class PathOrientation(Fixture):
         v = [np.empty((1, 3)) for _ in range(6)]
         self._query = PathQuery(v[0], np.empty((1, 3, 3)), v[1], v[2], v[3], v[4], v[5])
         self._frame = np.empty((2, 3))
+        self._skew = np.zeros((3, 3))
+        self._crosses = np.empty((4, 3))
 
     def second_derivative_bound(self, reach: float) -> float:
         return math.inf if self.path.curved else 1.0
@@ -85,13 +87,21 @@ class PathOrientation(Fixture):
         np.multiply(self._sign, self._dots().ravel()[self._index], out=margins)
         margins += self._const
         jv, jw = state.jacobian[:3], state.jacobian[3:]
-        # Rows in the order of _dots().ravel(): (t, yb), (t, zb), (n, yb), (n, zb).
+        # Rows in the order of _dots().ravel(): (t, yb), (t, zb), (n, yb), (n, zb):
+        # d(u.a)/dq = (a x u)^T J_w + (a . du) (du*/dp)^T J_v, with a x u = [a]_x u.
         frame = self._frame
-        deltas = (q.d_tangent[0], q.d_normal[0])
         du_jv = q.du_dp[0] @ jv
-        d = np.empty((4, jv.shape[1]))
-        for i in range(2):
-            for j in range(2):
-                a = axes[:, j]
-                d[2 * i + j] = np.cross(a, frame[i]) @ jw + float(a @ deltas[i]) * du_jv
+        crosses, ax = self._crosses, self._skew
+        for j in range(2):
+            a = axes[:, j]
+            ax[0, 1], ax[0, 2], ax[1, 2] = -a[2], a[1], -a[0]
+            ax[1, 0], ax[2, 0], ax[2, 1] = a[2], -a[1], a[0]
+            crosses[j::2] = frame @ ax.T  # rows i: a_j x u_i = [a_j]_x u_i
+        d = crosses @ jw
+        dt_a = axes.T @ q.d_tangent[0]  # (a . dt) for a = yb, zb
+        dn_a = axes.T @ q.d_normal[0]
+        d[0] += dt_a[0] * du_jv
+        d[1] += dt_a[1] * du_jv
+        d[2] += dn_a[0] * du_jv
+        d[3] += dn_a[1] * du_jv
         np.multiply(self._sign[:, None], d[self._index], out=gradient)
