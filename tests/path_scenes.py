@@ -61,7 +61,9 @@ def path_plan_around_blade(
 
 def path_table(points_mm, surface: str = 'surface = "plane"\nnormal = [0.0, 0.0, 1.0]') -> str:
     """A ``[path]`` table through ``points_mm`` (P, 3)."""
-    rows = ",\n".join(f"    [{float(a)!r}, {float(b)!r}, {float(c)!r}]" for a, b, c in np.asarray(points_mm))
+    rows = ",\n".join(
+        f"    [{float(a)!r}, {float(b)!r}, {float(c)!r}]" for a, b, c in np.asarray(points_mm)
+    )
     return f"[path]\npoints_mm = [\n{rows},\n]\n{surface}\n"
 
 

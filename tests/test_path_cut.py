@@ -48,9 +48,7 @@ def test_a_straight_path_commands_what_the_line_commands(tmp_path, robot):
     line = tmp_path / "line.toml"
     write_short_constraint_set(line, length_mm=12.0, depth_mm=1.0, cutting_mm_s=6.0)
     straight = tmp_path / "path.toml"
-    write_path_set(
-        straight, line, path_table([[550.0, -50.0, 150.0], [550.0, -38.0, 150.0]]), 0.05
-    )
+    write_path_set(straight, line, path_table([[550.0, -50.0, 150.0], [550.0, -38.0, 150.0]]), 0.05)
     a = build_cut(load_plan(line), tick_s=2e-3, robot=robot)
     b = build_cut(load_plan(straight), tick_s=2e-3, robot=robot)
     assert b.plan.path is not None and not b.plan.path.curved
@@ -112,8 +110,11 @@ def check_against_path(plan, set_path: Path, folder: Path) -> dict[str, float]:
     curve = dense_curve(points_mm, lambda x, y: spline.ev(x, y))
     tangent = np.gradient(curve, axis=0)
     normal = np.column_stack(
-        [-spline.ev(curve[:, 0], curve[:, 1], dx=1), -spline.ev(curve[:, 0], curve[:, 1], dy=1)]
-        + [np.ones(len(curve))]
+        [
+            -spline.ev(curve[:, 0], curve[:, 1], dx=1),
+            -spline.ev(curve[:, 0], curve[:, 1], dy=1),
+            np.ones(len(curve)),
+        ]
     )
     normal /= np.linalg.norm(normal, axis=1)[:, None]
     tangent -= (tangent * normal).sum(axis=1)[:, None] * normal

@@ -49,8 +49,9 @@ def test_on_a_straight_path_the_curved_fixtures_are_the_straight_ones(robot, def
         rng = np.random.default_rng(seed)
         q = random_configuration(robot, rng)
         plan = plan_around_blade(default_plan, robot, q, rng)
-        straight, curved = fixtures_for_plan(plan, robot.tool), fixtures_for_plan(
-            straight_twin(plan), robot.tool
+        straight, curved = (
+            fixtures_for_plan(plan, robot.tool),
+            fixtures_for_plan(straight_twin(plan), robot.tool),
         )
         assert [type(f).__name__ for f in curved] == [
             "PathKeepOut",

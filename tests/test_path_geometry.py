@@ -170,7 +170,7 @@ def test_a_surface_turning_faster_than_the_orientation_tolerance_is_refused(tmp_
 
 def test_a_concave_surface_is_refused(tmp_path):
     x, y = np.arange(500.0, 601.0), np.arange(-65.0, 66.0)
-    X, Y = np.meshgrid(x, y)
+    X, _ = np.meshgrid(x, y)
     np.savetxt(tmp_path / "bowl.csv", 150.0 + (X - 550) ** 2 / 1000.0, delimiter=",")
     points = [[550.0, -40.0, 150.0], [550.0, 40.0, 150.0]]
     surface = (
@@ -198,7 +198,9 @@ def test_path_table_errors_name_the_key(tmp_path):
         '[path]\npoints_mm = [[550.0, -50, 150], [550.0, 50]]\nsurface = "plane"\n'
         "normal = [0.0, 0.0, 1.0]\n",
     )
-    with pytest.raises(ConfigError, match=r"point 1: expected a list of 3 finite numbers .* got \[550\.0, 50\]"):
+    with pytest.raises(
+        ConfigError, match=r"point 1: expected a list of 3 finite numbers .* got \[550\.0, 50\]"
+    ):
         load_plan(bad)
     missing = tmp_path / "missing.toml"
     write_path_set(
@@ -210,5 +212,5 @@ def test_path_table_errors_name_the_key(tmp_path):
             "grid_spacing_mm = [1.0, 1.0]",
         ),
     )
-    with pytest.raises(ConfigError, match="path.height_map.*cannot read"):
+    with pytest.raises(ConfigError, match=r"path\.height_map.*cannot read"):
         load_plan(missing)

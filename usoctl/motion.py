@@ -279,6 +279,7 @@ class CutProgram:
         )
         if self.safe_height > plan.approach_height:
             straight(Phase.APPROACH, -1, travel_end, above_entry, sp.approach)
+
         def along(phase, pass_index, s_from, s_to, offset, speed):
             assert path is not None
             distance = abs(s_to - s_from)

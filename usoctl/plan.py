@@ -159,7 +159,11 @@ class Plan:
         (of a path: its local frame at the entry)."""
         if self.path is not None:
             frame = np.eye(4)
-            frame[:3, 0], frame[:3, 1], frame[:3, 2] = self.path.t[0], self.path.l[0], self.path.n[0]
+            frame[:3, 0], frame[:3, 1], frame[:3, 2] = (
+                self.path.t[0],
+                self.path.l[0],
+                self.path.n[0],
+            )
             frame[:3, 3] = self.path.c[0]
             return frame
         return frame_from_line(self.entry, self.end, self.normal)

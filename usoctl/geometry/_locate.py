@@ -81,8 +81,8 @@ def locate_kernel(
         if end >= 0:
             r0, r1, r2 = px - c[end, 0], py - c[end, 1], pz - c[end, 2]
             for a in range(3):
-                coords[k, a] = frames[end, a, 0] * r0 + frames[end, a, 1] * r1 + (
-                    frames[end, a, 2] * r2
+                coords[k, a] = (
+                    frames[end, a, 0] * r0 + frames[end, a, 1] * r1 + (frames[end, a, 2] * r2)
                 )
                 for b in range(3):
                     grads[k, a, b] = frames[end, a, b]

@@ -145,20 +145,20 @@ class SurfacePath:
             d[0] = d[-1] = dc[0]
         d -= np.einsum("kj,kj->k", d, n)[:, None] * n
         t = _unit_rows(d)
-        l = np.cross(n, t)
+        lat = np.cross(n, t)
         #: Whether the frame turns anywhere (a straight path on a plane: False).
         self.curved = bool(
-            max(np.abs(np.diff(a, axis=0)).max() for a in (t, l, n)) > STRAIGHT_TOLERANCE
+            max(np.abs(np.diff(a, axis=0)).max() for a in (t, lat, n)) > STRAIGHT_TOLERANCE
         )
         if not self.curved:
             # Straight on a plane: one frame, the straight line's (frame_from_line), exactly
             # (differences of rounded stations would turn it by ~1e-13).
             frame = frame_from_line(c[0], c[-1], n[0])
-            t, l, n = (np.tile(frame[:3, a], (len(c), 1)) for a in range(3))
+            t, lat, n = (np.tile(frame[:3, a], (len(c), 1)) for a in range(3))
         self.s = np.concatenate([[0.0], np.cumsum(seg_len)])
-        self.c, self.t, self.n, self.l = c, t, n, l
+        self.c, self.t, self.n, self.l = c, t, n, lat
         self.dc = dc
-        self.dt, self.dl, self.dn = np.diff(t, axis=0), np.diff(l, axis=0), np.diff(n, axis=0)
+        self.dt, self.dl, self.dn = np.diff(t, axis=0), np.diff(lat, axis=0), np.diff(n, axis=0)
         self.seg_len = seg_len
         self.stations = len(c)
         self._coarse = np.unique(np.r_[np.arange(0, len(c), COARSE), len(c) - 1])
@@ -488,7 +488,7 @@ def check_followable(
             f"{math.degrees(orientation):.3g} deg",
             float(mid[j]),
         )
-    step = max(1, int(round(1e-3 / float(np.mean(path.seg_len)))))  # ~1 mm apart
+    step = max(1, round(1e-3 / float(np.mean(path.seg_len))))  # ~1 mm apart
     idx = np.arange(0, path.stations, step)
     sub, s_sub = path.c[idx], path.s[idx]
     far = np.abs(s_sub[:, None] - s_sub[None]) > math.pi * max(r_min, blade_width)
@@ -503,7 +503,7 @@ def check_followable(
             f"nearly); allowed: at least the blade's width, {blade_width * 1e3:g} mm, apart",
             float(s_sub[a]),
         )
-    offsets = np.linspace(-band, band, 2 * int(round(band / 1e-3)) + 1)
+    offsets = np.linspace(-band, band, 2 * round(band / 1e-3) + 1)
     near = (path.c[idx][:, None, :] + offsets[None, :, None] * path.l[idx][:, None, :]).reshape(
         -1, 3
     )
@@ -522,7 +522,7 @@ def check_followable(
             )
 
 
-def polyline_length(points: Sequence[Sequence[float]]) -> float:
+def polyline_length(points: np.ndarray | Sequence[Sequence[float]]) -> float:
     """Length of the polyline through ``points`` [same unit]."""
     p = np.asarray(points, dtype=float)
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())

@@ -35,7 +35,9 @@ class FixtureSchedule:
     def __init__(self, controller: DiffIKController, plan: Plan):
         self.controller = controller
         self.pass_floors = plan.pass_floor_depths()
-        self.floor = next((f for f in controller.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None)
+        self.floor = next(
+            (f for f in controller.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None
+        )
         self._pass = -1
         controller.armed = False
         self._set_pass(0)

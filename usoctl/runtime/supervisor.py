@@ -35,12 +35,12 @@ from ..control.controller import StepStatus
 from ..control.virtual_fixtures import (
     BoneKeepOut,
     DepthFloor,
-    LocalFloor,
-    PathKeepOut,
-    PathTube,
     Fixture,
     FixtureSet,
     LineCorridor,
+    LocalFloor,
+    PathKeepOut,
+    PathTube,
 )
 from ..model.blade import BladeState
 from ..model.cell import CellSpec, GuardSpec
@@ -202,8 +202,12 @@ class Supervisor:
         self.robot = robot
         self.joint_limits = joint_limits
         self.fixtures = list(fixtures)
-        self.floor = next((f for f in self.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None)
-        self.keep_out = next((f for f in self.fixtures if isinstance(f, (BoneKeepOut, PathKeepOut))), None)
+        self.floor = next(
+            (f for f in self.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None
+        )
+        self.keep_out = next(
+            (f for f in self.fixtures if isinstance(f, (BoneKeepOut, PathKeepOut))), None
+        )
         self._keep_out_index = self.fixtures.index(self.keep_out) if self.keep_out else -1
         self._floor_index = self.fixtures.index(self.floor) if self.floor is not None else -1
         self.dt = float(dt)
