@@ -21,6 +21,13 @@ cycle, ``tick_s`` = period); ``--period-ms 1`` runs the 1 ms variant (delay stil
     python bench/speed_sweep.py --quick                   # < 1 min: 1, 3 mm/s, 4 mm, default
     python bench/speed_sweep.py --save bench/results/speed_sweep.json --plot speed_sweep.png
     python bench/speed_sweep.py --cell stress --speeds 1,3 --depths 4 --trials 1
+    python bench/speed_sweep.py --constraints constraints/sacral_s_curve.toml --quick
+
+``--constraints SET.toml`` (repeatable) sweeps those constraint sets beside the straight default
+(the ``plan`` column): a curved ``[path]`` set is measured along its path
+(:func:`usoctl.analysis.metrics.compute_path_metrics`: lateral distance to the closest path
+point, depth below the local surface, bins along the arc length), its floor is the local one
+and the plant's cutting force acts by the depth below the local surface.
 """
 
 from __future__ import annotations
@@ -38,8 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from usoctl.analysis.metrics import compute_metrics
-from usoctl.control.virtual_fixtures import DepthFloor
+from usoctl.analysis.metrics import compute_metrics, compute_path_metrics
+from usoctl.control.virtual_fixtures import DepthFloor, LocalFloor
 from usoctl.plan import load_plan
 from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.runtime.cut import build_cut
@@ -88,6 +95,7 @@ class Case:
     compensation: bool
     period_ms: float | None
     line_mm: float | None
+    constraints: str | None = None
 
 
 def run_case(case: Case) -> dict:
@@ -96,16 +104,16 @@ def run_case(case: Case) -> dict:
     if case.period_ms is not None:
         f = bench.fri
         bench = bench.replace(fri=FriSpec(case.period_ms * 1e-3, f.delay_cycles, f.jitter))
-    plan = load_plan().with_overrides(
+    plan = load_plan(case.constraints).with_overrides(
         target_depth_mm=case.depth, cutting_speed_mm_s=case.speed, pass_depth_mm=4.0
     )
-    if case.line_mm is not None:
+    if case.line_mm is not None and plan.path is None:
         direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
         plan = dataclasses.replace(plan, end=plan.entry + direction * case.line_mm * 1e-3)
     period = bench.fri.period
     setup = build_cut(plan, bench.cell, tick_s=period)
     robot, ctrl = setup.robot, setup.controller
-    plant = ElasticPlant(bench, robot.tool, plan.plan_frame, seed=case.seed)
+    plant = ElasticPlant(bench, robot.tool, plan.plan_frame, path=plan.path, seed=case.seed)
     # The supervisor guards the measured blade shifted by the compensator's deflection estimate.
     loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=SupervisorLimits())
     if case.compensation:
@@ -119,11 +127,15 @@ def run_case(case: Case) -> dict:
     frame_mm = plan.plan_frame.copy()
     frame_mm[:3, 3] *= 1e3
     L, D = plan.length * 1e3, plan.target_depth * 1e3
-    true = compute_metrics(h["t"], h["tip"] * 1e3, frame_mm, L, D)
     tracker = Tracker(bench.tracker, bench.calibration, plan.entry, seed=case.seed)
     t_del, _, p_tr = tracker.track(h["t"], h["tip"], h["rot"])
-    tracked = compute_metrics(t_del, p_tr * 1e3, frame_mm, L, D)
-    floor = next(f for f in ctrl.fixtures if isinstance(f, DepthFloor))
+    if plan.path is not None:  # along the path: arc length, local depth
+        true = compute_path_metrics(h["t"], h["tip"] * 1e3, plan.path, D)
+        tracked = compute_path_metrics(t_del, p_tr * 1e3, plan.path, D)
+    else:
+        true = compute_metrics(h["t"], h["tip"] * 1e3, frame_mm, L, D)
+        tracked = compute_metrics(t_del, p_tr * 1e3, frame_mm, L, D)
+    floor = next(f for f in ctrl.fixtures if isinstance(f, (DepthFloor, LocalFloor)))
     st = robot.new_state()
     cmd_worst = 0.0
     for q in h["q_cmd"]:
@@ -172,10 +184,12 @@ def aggregate(results: list[dict]) -> list[dict]:
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         c = r["case"]
-        groups.setdefault((c["cell"], c["compensation"], c["depth"], c["speed"]), []).append(r)
+        key = (_plan_name(c.get("constraints")), c["cell"], c["compensation"], c["depth"])
+        groups.setdefault((*key, c["speed"]), []).append(r)
     rows = []
-    for (cell, comp, depth, speed), rs in sorted(groups.items()):
+    for (plan_name, cell, comp, depth, speed), rs in sorted(groups.items()):
         row = {
+            "plan": plan_name,
             "speed_mm_s": speed,
             "target_depth_mm": depth,
             "cell": cell,
@@ -195,6 +209,11 @@ def aggregate(results: list[dict]) -> list[dict]:
     return rows
 
 
+def _plan_name(constraints: str | None) -> str:
+    """The ``plan`` column: the set's file stem (the default: ``sacral_transverse``)."""
+    return Path(constraints).stem if constraints else "sacral_transverse"
+
+
 def _f(v, fmt="{:.3f}"):
     return "nan" if v is None or not math.isfinite(v) else fmt.format(v)
 
@@ -202,6 +221,8 @@ def _f(v, fmt="{:.3f}"):
 def target_check(row: dict) -> tuple[bool, str] | None:
     """Issue-6 target of a row (default cell, compensation on, <= 3 mm/s), else ``None``."""
     if row["cell"] != "default" or row["compensation"] != "on":
+        return None
+    if row.get("plan", "sacral_transverse") != "sacral_transverse":
         return None
     if row["speed_mm_s"] > TARGET_MAX_SPEED:
         return None
@@ -239,20 +260,20 @@ def markdown(rows: list[dict]) -> str:
         "",
     ]
     out.append(
-        "| cell | comp | target (mm) | speed (mm/s) | paper row | paper RMSE / depth | trials"
-        " | RMSE true (mm) | depth true (mm) | max depth true (mm) | RMSE tracked (mm)"
+        "| plan | cell | comp | target (mm) | speed (mm/s) | paper row | paper RMSE / depth"
+        " | trials | RMSE true (mm) | depth true (mm) | max depth true (mm) | RMSE tracked (mm)"
         " | depth tracked (mm) | floor viol. cmd (mm) | floor viol. true (mm) | length (mm)"
         " | time (s) | target met |"
     )
-    out.append("|" + "---|" * 17)
+    out.append("|" + "---|" * 18)
     for r in rows:
         key = (r["target_depth_mm"], r["speed_mm_s"])
-        paper = PAPER_ROW.get(key, "")
+        paper = PAPER_ROW.get(key, "") if r["plan"] == "sacral_transverse" else ""
         pv = f"{PAPER_TABLE_I[paper][2]} / {PAPER_TABLE_I[paper][5]}" if paper else ""
         chk = target_check(r)
         trials = f"{r['completed']}/{r['trials']}"
         out.append(
-            f"| {r['cell']} | {r['compensation']} | {r['target_depth_mm']:g} | "
+            f"| {r['plan']} | {r['cell']} | {r['compensation']} | {r['target_depth_mm']:g} | "
             f"{r['speed_mm_s']:g} | {paper} | {pv} | {trials} | "
             f"{_f(r['rmse_true_mm'], '{:.4f}')} | {_f(r['depth_true_mm'], '{:.4f}')} | "
             f"{_f(r['max_depth_true_mm'])} | {_f(r['rmse_tracked_mm'])} | "
@@ -272,12 +293,13 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        groups.setdefault((r["cell"], r["compensation"], r["target_depth_mm"]), []).append(r)
-    for (cell, comp, depth), rs in sorted(groups.items()):
+        key = (r["plan"], r["cell"], r["compensation"], r["target_depth_mm"])
+        groups.setdefault(key, []).append(r)
+    for (plan_name, cell, comp, depth), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["speed_mm_s"])
         v = [r["speed_mm_s"] for r in rs]
         style = "-o" if comp == "on" else "--s"
-        label = f"{cell}, comp {comp}, {depth:g} mm"
+        label = f"{plan_name}, {cell}, comp {comp}, {depth:g} mm"
         ax1.plot(v, [r["rmse_true_mm"] for r in rs], style, label=label)
         ax2.plot(v, [r["depth_true_mm"] - depth for r in rs], style, label=label)
     ax1.axhline(TARGET_RMSE_MM, color="k", lw=0.8, ls=":", label="target 0.02 mm")
@@ -335,6 +357,12 @@ def main(argv=None) -> int:
     ap.add_argument("--compensation", choices=("both", "on", "off"), default="both")
     ap.add_argument("--period-ms", type=float, help="override the FRI period (e.g. 1)")
     ap.add_argument("--line-mm", type=float, help="shorter line (default: the plan's 100 mm)")
+    ap.add_argument(
+        "--constraints",
+        action="append",
+        metavar="SET.toml",
+        help="also sweep this constraint set (repeatable; a curved [path] set: path metrics)",
+    )
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--quick", action="store_true", help="1 and 3 mm/s, 4 mm, default, 1 trial")
     ap.add_argument("--smoke", action="store_true", help="tiny test run: 3 mm/s, 10 mm line")
@@ -362,8 +390,13 @@ def main(argv=None) -> int:
     comps = {"both": (False, True), "on": (True,), "off": (False,)}[args.compensation]
     for c in cells:
         resolve_bench_cell(c)  # fail early on a bad cell
+    sets: list[str | None] = [None]
+    for name in args.constraints or []:
+        load_plan(name)  # fail early on a bad set
+        sets.append(str(Path(name).resolve()))
     cases = [
-        Case(c, s, d, args.seed + k, comp, args.period_ms, line)
+        Case(c, s, d, args.seed + k, comp, args.period_ms, line, constraints)
+        for constraints in sets
         for c in cells
         for d in depths
         for s in speeds

@@ -13,6 +13,11 @@ name and run in the same rotation, so that a change is timed against its base in
     python bench/tick_latency.py                       # 10 s of the cut (10,000 ticks)
     python bench/tick_latency.py --seconds 30 --save bench/results/tick_latency.json
     python bench/tick_latency.py --peer /tmp/peer      # this tree vs another checkout
+    python bench/tick_latency.py --constraints constraints/sacral_s_curve.toml   # + curved
+
+``--constraints SET.toml`` adds the default controller on that constraint set (``curved``: a
+``[path]`` set runs the path fixtures, every step checked nonlinearly) in the same rotation,
+timed from its own first insertion, next to the straight cut.
 """
 
 from __future__ import annotations
@@ -75,18 +80,22 @@ def load_peer(checkout: Path, into: Path):
 class Runner:
     """One backend following the cut on its own commanded state."""
 
-    def __init__(self, backend: str, api=None):
+    def __init__(self, backend: str, api=None, constraints: str | None = None):
         build, load, self.phase_type = api or (build_cut, load_plan, Phase)
-        setup = build(load(), backend=backend)
+        setup = build(load(constraints) if constraints else load(), backend=backend)
         self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
         self.state = self.robot.state(setup.cell.home)
         self.q_next = np.zeros(self.robot.nq)
         self.target = np.eye(4)
         self.times: list[int] = []
+        #: Tick of the first insertion: ticks are counted from it.
+        self.start = int(np.ceil(self.program.segments[1].t0 / self.ctrl.dt))
+        for k in range(-self.start, 0):  # the approach, untimed
+            self.tick(k, False)
 
     def tick(self, k: int, record: bool) -> None:
         t0 = time.perf_counter_ns()
-        phase, _ = self.program.sample((k + 1) * self.ctrl.dt, self.target)
+        phase, _ = self.program.sample((self.start + k + 1) * self.ctrl.dt, self.target)
         if phase >= self.phase_type.INSERT:
             self.ctrl.armed = True
         self.ctrl.update(self.state, self.target, self.q_next)
@@ -154,13 +163,20 @@ def main(argv: list[str] | None = None) -> int:
         metavar="DIR",
         help="also time the default controller of this checkout, in the same rotation",
     )
+    parser.add_argument(
+        "--constraints",
+        metavar="SET.toml",
+        help="also time the default controller on this constraint set (e.g. a curved path)",
+    )
     args = parser.parse_args(argv)
     runners = {"daqp": Runner("daqp"), "mink": Runner("mink")}
+    if args.constraints:
+        runners["curved"] = Runner("daqp", constraints=args.constraints)
     scratch = tempfile.TemporaryDirectory() if args.peer else None
     if args.peer:
         runners["peer"] = Runner("daqp", load_peer(args.peer.resolve(), Path(scratch.name)))
     first = runners["daqp"]
-    start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
+    start = 0  # each runner counts its ticks from its first insertion (Runner.start)
     n = int(args.seconds / first.ctrl.dt)
     gc.collect()
     gc.disable()
@@ -188,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{s['ticks']}"
         )
     print(f"ratio of medians mink / daqp: {ratio:.2f}x")
+    if "curved" in results:
+        for key in ("median_us", "p99_us"):
+            curved = results["curved"][key] / results["daqp"][key]
+            print(f"curved ({args.constraints}) / straight, {key[:-3]}: {curved:.2f}x")
     if "peer" in results:
         for key in ("median_us", "p99_us"):
             peer = results["daqp"][key] / results["peer"][key]
@@ -213,6 +233,12 @@ def main(argv: list[str] | None = None) -> int:
             "backends": results,
             "ratio_median_mink_over_default": ratio,
         }
+        if "curved" in results:
+            out["curved_constraints"] = args.constraints
+            out["ratio_curved_over_straight"] = {
+                key: results["curved"][key] / results["daqp"][key]
+                for key in ("median_us", "p99_us")
+            }
         if "peer" in results:
             out["peer"] = str(args.peer)
             out["ratio_this_over_peer"] = {

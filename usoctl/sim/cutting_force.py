@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from ..geometry.path import SurfacePath
 from .bench_cell import CuttingSpec
 
 #: Number of sinusoids of the band-limited noise.
@@ -40,8 +41,17 @@ class CuttingForce:
         seed: Seed of the noise, the patches and the spike phase.
     """
 
-    def __init__(self, spec: CuttingSpec, plan_frame: np.ndarray, seed: int = 0):
+    def __init__(
+        self,
+        spec: CuttingSpec,
+        plan_frame: np.ndarray,
+        seed: int = 0,
+        path: SurfacePath | None = None,
+    ):
         self.spec = spec
+        #: A curved cut's path: depth below the local surface and the local normal there
+        #: (``None``: the plan frame's plane).
+        self.path = path
         frame = np.asarray(plan_frame, dtype=float)
         self.origin = frame[:3, 3].copy()
         self.R = frame[:3, :3].copy()
@@ -90,7 +100,12 @@ class CuttingForce:
         out[:] = 0.0
         if not self.enabled:
             return out
-        rel = self.R.T @ (p - self.origin)
+        normal = self.normal
+        if self.path is not None:  # along the path: arc length, height above the surface
+            query = self.path.locate(p[None])
+            rel, normal = query.coords[0], query.normal[0]
+        else:
+            rel = self.R.T @ (p - self.origin)
         depth = -rel[2]
         if depth <= 0.0:
             return out
@@ -98,5 +113,5 @@ class CuttingForce:
         f = self.magnitude(t, depth, speed, float(rel[0]))
         if f == 0.0:
             return out
-        out[:] = (-f / speed) * v + (self.spec.normal_ratio * f) * self.normal
+        out[:] = (-f / speed) * v + (self.spec.normal_ratio * f) * normal
         return out

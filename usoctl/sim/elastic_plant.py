@@ -42,6 +42,7 @@ import scipy.linalg
 
 from ..drivers.base import RobotDriver
 from ..errors import DriverFault
+from ..geometry.path import SurfacePath
 from ..model.mjcf import TIP_SITE, build_model
 from ..model.tool import ToolSpec
 from .bench_cell import BenchCell
@@ -67,6 +68,8 @@ class ElasticPlant(RobotDriver):
         bench: The bench cell (FRI timing, servo, joints, tool mass, cutting force).
         tool: The osteotome (geometry; its mass is replaced by the bench cell's).
         plan_frame: (4, 4) plan frame [m] for the cutting force (``None``: no cutting force).
+        path: A curved cut's path: the cutting force acts by the depth below the local
+            surface (:class:`~usoctl.sim.cutting_force.CuttingForce`).
         seed: Seed of the true stiffness, the jitter and the cutting force.
         physics_dt: Physics step [s].
         record: Keep a per-tick history (:meth:`history`).
@@ -79,6 +82,7 @@ class ElasticPlant(RobotDriver):
         bench: BenchCell,
         tool: ToolSpec,
         plan_frame: np.ndarray | None = None,
+        path: SurfacePath | None = None,
         seed: int = 0,
         physics_dt: float = 2.5e-4,
         record: bool = True,
@@ -125,7 +129,9 @@ class ElasticPlant(RobotDriver):
         self.jitter = bench.fri.jitter
         self._rng = np.random.default_rng([self.seed, 0x717])
         self.force_model = (
-            CuttingForce(bench.cutting, plan_frame, seed) if plan_frame is not None else None
+            CuttingForce(bench.cutting, plan_frame, seed, path=path)
+            if plan_frame is not None
+            else None
         )
         #: Constant extra force on the blade tip (3,) [N], base frame (tests, calibration).
         self.extra_force = np.zeros(3)
