@@ -14,6 +14,8 @@ from scenes import write_short_constraint_set
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
+from usoctl.analysis.metrics import compute_path_metrics
+from usoctl.cli.replay import read_run_folder
 from usoctl.drivers.kinematic import KinematicPlant
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
@@ -157,6 +159,15 @@ def test_a_short_curved_cut_on_the_curved_patch(tmp_path, robot):
     worst = check_against_path(plan, set_path, tmp_path / "run")
     assert worst["lateral"] <= plan.tolerances.lateral + CHECK_TOL, worst
     assert worst["below_floor"] <= CHECK_TOL, worst
+    # The run log keeps the path: its plan read back measures along it, as the run did.
+    logged = read_run_folder(tmp_path / "run").plan
+    assert logged.path is not None
+    np.testing.assert_allclose(logged.path.c, plan.path.c, atol=1e-12)
+    ticks = read_log(tmp_path / "run")
+    tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
+    again = compute_path_metrics(ticks["t_s"], tip_mm, logged.path, 1.0)
+    assert again.depth_mm == pytest.approx(summary["depth_mm"], abs=1e-9)
+    assert again.rmse_mm == pytest.approx(summary["rmse_mm"], abs=1e-9)
 
 
 @pytest.mark.slow

@@ -250,6 +250,9 @@ class Plan:
                 "arc_length_mm": mm(self.path.length),
                 "surface": self.surface.kind if self.surface is not None else None,
                 "min_radius_mm": _min_radius_mm(self.path),
+                # The path itself, so that a run log's plan is the path (usoctl replay).
+                "stations_mm": [[round(float(v) * MM_PER_M, 9) for v in c] for c in self.path.c],
+                "normals": [[round(float(v), 12) for v in n] for n in self.path.n],
             }
         return {
             "name": self.name,

@@ -40,6 +40,7 @@ import numpy as np
 
 from ..config import shown
 from ..errors import DataError
+from ..geometry.path import SurfacePath
 from ..plan import LENGTH_MM, WORKSPACE_MM, Plan, Speeds, Tolerances
 from .common import EXIT_FAULT, EXIT_OK, output_folder
 
@@ -265,7 +266,9 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
             if f"{name}_mm" in tol
         },
     )
+    curved = _logged_path(meta, where)
     return Plan(
+        path=curved,
         name=str(meta.get("name", "")),
         source=str(meta.get("source", "")),
         entry=entry,
@@ -276,6 +279,34 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
         approach_height=_number(meta, "approach_height_mm", where, positive=True) / 1e3,
         speeds=speeds,
         tolerances=tolerances,
+    )
+
+
+def _logged_path(meta: dict[str, Any], where: str) -> SurfacePath | None:
+    """The curved path of a logged plan (``plan.path.stations_mm`` / ``normals``), if any."""
+    logged = meta.get("path")
+    if logged is None:
+        return None
+    try:
+        stations = np.array(logged["stations_mm"], dtype=float) / 1e3
+        normals = np.array(logged["normals"], dtype=float)
+        ok = (
+            stations.ndim == 2
+            and stations.shape[1:] == (3,)
+            and normals.shape == stations.shape
+            and 2 <= len(stations) <= 1_000_000
+            and np.all(np.isfinite(stations))
+            and np.all(np.isfinite(normals))
+            and np.all(np.abs(stations) <= WORKSPACE_MM / 1e3)
+            and np.all(np.linalg.norm(normals, axis=1) > 0.5)
+        )
+        if ok:
+            return SurfacePath(stations, normals)
+        problem = "not (N, 3) finite stations within the workspace with unit normals"
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        problem = f"{type(e).__name__}: {e}"
+    raise DataError(
+        f"{where}.path: {problem}; allowed: the stations_mm and normals usoctl run logs"
     )
 
 
