@@ -6,6 +6,7 @@ against the intended direction::
 
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    fixtures, plan, motion, analysis, sim -> geometry (curved paths) -> base
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -37,6 +38,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.analysis", "analysis"),
     ("usoctl.calibration", "calibration"),
     ("usoctl.model", "model"),
+    ("usoctl.geometry", "geometry"),
     ("usoctl", "base"),
 )
 
@@ -53,6 +55,7 @@ ALLOWED = {
         "analysis",
         "calibration",
         "model",
+        "geometry",
         "base",
     },
     "runtime": {
@@ -63,14 +66,16 @@ ALLOWED = {
         "drivers",
         "analysis",
         "model",
+        "geometry",
         "base",
     },
-    "control": {"control", "fixtures", "model", "base"},
-    "fixtures": {"fixtures", "model", "base"},
-    "procedure": {"procedure", "model", "base"},
+    "control": {"control", "fixtures", "model", "geometry", "base"},
+    "fixtures": {"fixtures", "model", "geometry", "base"},
+    "procedure": {"procedure", "model", "geometry", "base"},
     "drivers": {"drivers", "model", "base"},
-    "sim": {"sim", "drivers", "model", "base"},
-    "analysis": {"analysis", "base"},
+    "sim": {"sim", "drivers", "model", "geometry", "base"},
+    "analysis": {"analysis", "geometry", "base"},
+    "geometry": {"geometry", "base"},
     "calibration": {"calibration", "procedure", "model", "base"},
     "model": {"model", "base"},
     "base": {"base"},
@@ -87,6 +92,7 @@ FORBIDDEN_LIBRARIES = {
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},
     "base": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "geometry": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
 }
 
 #: The only modules directly in ``usoctl/``: shared basics and the procedure.
