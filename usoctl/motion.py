@@ -163,6 +163,42 @@ class PathSegment(Segment):
         out[:3, :3] = local_cutting_orientation(tangent, normal, self.turned)
 
 
+def edge_within_path(
+    path: SurfacePath, tool: ToolSpec, depth: float, turned: bool = False
+) -> tuple[float, float]:
+    """Arc lengths [m] where the tip starts and ends cutting along ``path`` so that the edge
+    stays :data:`EDGE_INSET` within the path's ends at every depth down to ``depth``.
+
+    On a straight path they are half the edge in from the ends. On a curved surface the
+    normals fan out below it (a convex one) or in (a concave one): the edge corners' closest
+    path points lie farther from the tip below the surface than on it, so the tip moves in
+    until the corners' arc lengths at the surface and at ``depth`` are within the ends
+    (a few fixed-point steps; the straight case takes none).
+    """
+    corners = tool.edge_corners()
+    inset = EDGE_INSET
+    ends = [tool.blade_width / 2 + inset, path.length - tool.blade_width / 2 - inset]
+    for which, sign in ((0, 1.0), (1, -1.0)) if path.curved else ():
+        for _ in range(8):
+            c, t, _, n = path.frame_at(ends[which])
+            rotation = local_cutting_orientation(t, n, turned)
+            offsets = corners @ rotation.T
+            arcs = np.concatenate(
+                [path.locate(c + h * n + offsets).coords[:, 0] for h in (0.0, -depth)]
+            )
+            # How far the corners are past the end (less the inset) along the path.
+            past = (inset - arcs.min()) if which == 0 else (arcs.max() - (path.length - inset))
+            if past <= 0.0:
+                break
+            ends[which] += sign * (past + 1e-9)
+    if not ends[0] < ends[1]:
+        raise PlanningError(
+            f"the path ({path.length * 1e3:.3g} mm) leaves the edge no room to cut between its "
+            "ends at the planned depth"
+        )
+    return ends[0], ends[1]
+
+
 def _profile(
     distances: list[float],
     v_max: list[float],
@@ -231,6 +267,9 @@ class CutProgram:
         if path is not None:
             # A curved path: insert along the local normal at the tip's start, retract along
             # the one at its end, in the local cutting orientation there.
+            self.tip_start, self.tip_end = edge_within_path(
+                path, tool, float(plan.pass_depths()[-1]), self.blade_turned
+            )
             cut_start, t0, _, normal = path.frame_at(self.tip_start)
             cut_end, t1, _, normal_end = path.frame_at(self.tip_end)
             entry = cut_start
