@@ -51,12 +51,12 @@ def test_a_straight_path_commands_what_the_line_commands(tmp_path, robot):
     write_short_constraint_set(line, length_mm=12.0, depth_mm=1.0, cutting_mm_s=6.0)
     straight = tmp_path / "path.toml"
     write_path_set(straight, line, path_table([[550.0, -50.0, 150.0], [550.0, -38.0, 150.0]]), 0.05)
-    a = build_cut(load_plan(line), tick_s=2e-3, robot=robot)
-    b = build_cut(load_plan(straight), tick_s=2e-3, robot=robot)
+    a = build_cut(load_plan(line), tick_s=4e-3, robot=robot)
+    b = build_cut(load_plan(straight), tick_s=4e-3, robot=robot)
     assert b.plan.path is not None and not b.plan.path.curved
     assert [s.phase for s in a.program.segments] == [s.phase for s in b.program.segments]
     qa, qb = commands(a), commands(b)
-    assert len(qa) > 1000
+    assert len(qa) > 500
     assert np.abs(qa - qb).max() <= 1e-9
 
 

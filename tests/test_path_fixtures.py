@@ -143,6 +143,7 @@ def test_all_curved_fixtures_together_hold_and_stay_feasible(robot, limits, defa
         assert ctrl.margins(state).min() >= -FIXTURE_TOL
 
 
+@pytest.mark.slow  # 2000 controller steps with the nonlinear check
 def test_a_target_below_the_local_floor_stops_on_it_never_past(robot, limits, default_plan):
     _, q, plan, fixtures = curved_scene(robot, default_plan, 0)
     floor = next(f for f in fixtures if isinstance(f, LocalFloor))

@@ -55,7 +55,6 @@ from scipy.interpolate import CubicSpline
 
 from ..errors import UsoctlError
 from ..transforms import frame_from_line
-from ._locate import locate_kernel
 from .surface import Surface
 
 #: [m] Arc length between stations.
@@ -175,6 +174,11 @@ class SurfacePath:
         self.dt_dc = (self.dt * dc).sum(axis=1)
         #: (N, 3, 3) rows t, l, n of every station.
         self._frames = np.stack([t, self.l, n], axis=1)
+        # The compiled query (imported here: numba costs ~0.5 s to import, straight cuts
+        # never need it).
+        from ._locate import locate_kernel
+
+        self._kernel = locate_kernel
 
     @property
     def length(self) -> float:
@@ -233,7 +237,7 @@ class SurfacePath:
 
     def locate_into(self, points: np.ndarray, out: PathQuery) -> PathQuery:
         """:meth:`locate` into preallocated arrays (the tick: nothing allocated)."""
-        locate_kernel(
+        self._kernel(
             points,
             self.c,
             self.s,

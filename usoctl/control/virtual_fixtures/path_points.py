@@ -32,7 +32,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from ...errors import ConfigError
 from ...geometry.path import PathQuery, SurfacePath
@@ -103,6 +102,9 @@ class CompiledPathPoints:
         self._offsets = np.empty((k, 3))
         v = [np.empty((k, 3)) for _ in range(6)]
         self._query = PathQuery(v[0], np.empty((k, 3, 3)), v[1], v[2], v[3], v[4], v[5])
+        from ._path_rows import rows_kernel  # numba: imported only for a curved cut
+
+        self._kernel = rows_kernel
 
     def refresh(self) -> None:
         """Re-read the rows of the fixtures (after a parameter changed, e.g. a pass floor)."""
@@ -138,7 +140,7 @@ class CompiledPathPoints:
     def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
         """Fill ``margins`` (rows,) and ``gradient`` (rows, n) at ``state``."""
         q = self.locate(state.position, state.rotation)
-        _rows_kernel(
+        self._kernel(
             q.coords,
             q.grads,
             self._offsets,
@@ -150,28 +152,3 @@ class CompiledPathPoints:
             margins,
             gradient,
         )
-
-
-@njit(cache=True)
-def _rows_kernel(
-    coords, grads, offsets, index, axis, sign, const, jacobian, margins, gradient
-):  # pragma: no cover - compiled
-    """margins_i = s_i xi_a(p_k) + c_i; gradient_i = s_i (g^T J_v + (r_k x g)^T J_w)."""
-    n = jacobian.shape[1]
-    for i in range(index.shape[0]):
-        k, a, s = index[i], axis[i], sign[i]
-        margins[i] = s * coords[k, a] + const[i]
-        g0, g1, g2 = grads[k, a, 0], grads[k, a, 1], grads[k, a, 2]
-        r0, r1, r2 = offsets[k, 0], offsets[k, 1], offsets[k, 2]
-        c0 = r1 * g2 - r2 * g1
-        c1 = r2 * g0 - r0 * g2
-        c2 = r0 * g1 - r1 * g0
-        for j in range(n):
-            gradient[i, j] = s * (
-                g0 * jacobian[0, j]
-                + g1 * jacobian[1, j]
-                + g2 * jacobian[2, j]
-                + c0 * jacobian[3, j]
-                + c1 * jacobian[4, j]
-                + c2 * jacobian[5, j]
-            )
