@@ -30,6 +30,7 @@ def plot_side_view(
     path: str | Path,
     title: str = "",
     floor_mm: float | None = None,
+    along_path: bool = False,
 ) -> Path:
     """Side view: x [mm] against z [mm] with the samples, the per-bin deepest profile -d_j,
     the bone surface (z = 0), the target depth -D (with the band down to the floor fixture
@@ -41,6 +42,7 @@ def plot_side_view(
         path: PNG file to write.
         title: Plot title.
         floor_mm: Depth of the floor fixture below the surface [mm] (D + margin), or None.
+        along_path: The samples are path coordinates (arc length, lateral, local height).
 
     Returns:
         The written path.
@@ -67,8 +69,12 @@ def plot_side_view(
         ax.hlines(-metrics.depth_mm, 0.0, L, colors="C2", linestyles=":", label="mean depth")
     ax.axvline(0.0, color="0.3", lw=0.5)
     ax.axvline(L, color="0.3", lw=0.5)
-    ax.set_xlabel("x along the planned line [mm]")
-    ax.set_ylabel("z (outward normal) [mm]")
+    if along_path:
+        ax.set_xlabel("s along the path [mm]")
+        ax.set_ylabel("height above the local surface [mm]")
+    else:
+        ax.set_xlabel("x along the planned line [mm]")
+        ax.set_ylabel("z (outward normal) [mm]")
     ax.set_title(title or "side view")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     fig.tight_layout()
@@ -83,6 +89,7 @@ def plot_top_view(
     path: str | Path,
     title: str = "",
     tolerance_mm: float | None = None,
+    along_path: bool = False,
 ) -> Path:
     """Top view: x [mm] against lateral y [mm]; samples in the bone highlighted, the planned
     line y = 0 and, if given, the tolerance band |y| <= tolerance_mm (the corridor).
@@ -93,6 +100,7 @@ def plot_top_view(
         path: PNG file to write.
         title: Plot title.
         tolerance_mm: Corridor half-width [mm]; no band if None.
+        along_path: The samples are path coordinates (arc length, lateral, local height).
 
     Returns:
         The written path.
@@ -128,9 +136,15 @@ def plot_top_view(
         color="C3",
         label=f"in the bone (RMSE {rm} mm)",
     )
-    ax.plot([0.0, L], [0.0, 0.0], "k-", lw=0.8, label="planned line")
-    ax.set_xlabel("x along the planned line [mm]")
-    ax.set_ylabel("y lateral [mm]")
+    ax.plot(
+        [0.0, L], [0.0, 0.0], "k-", lw=0.8, label="planned path" if along_path else "planned line"
+    )
+    if along_path:
+        ax.set_xlabel("s along the path [mm]")
+        ax.set_ylabel("lateral from the path [mm]")
+    else:
+        ax.set_xlabel("x along the planned line [mm]")
+        ax.set_ylabel("y lateral [mm]")
     ax.set_title(title or "top view")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     fig.tight_layout()
@@ -208,15 +222,62 @@ def plot_trial(
         P = path.coordinates(np.asarray(tip_mm, dtype=float)[valid] / 1e3) * 1e3
     else:
         P = to_plan_frame(np.asarray(tip_mm, dtype=float)[valid], plan_frame_mm)
-    return [
+    along = path is not None
+    written = [
         plot_side_view(
-            P, metrics, out / f"{name}_side.png", title=f"{name}: side view", floor_mm=floor_mm
+            P,
+            metrics,
+            out / f"{name}_side.png",
+            title=f"{name}: side view" + (" (along the path)" if along else ""),
+            floor_mm=floor_mm,
+            along_path=along,
         ),
         plot_top_view(
             P,
             metrics,
             out / f"{name}_top.png",
-            title=f"{name}: top view",
+            title=f"{name}: top view" + (" (along the path)" if along else ""),
             tolerance_mm=tolerance_mm,
+            along_path=along,
         ),
     ]
+    if path is not None:
+        written.append(
+            plot_path_plan_view(
+                np.asarray(tip_mm, dtype=float)[valid], P, path, out / f"{name}_path.png", name
+            )
+        )
+    return written
+
+
+def plot_path_plan_view(
+    tip_mm: np.ndarray, p_path_mm: np.ndarray, path: SurfacePath, out: str | Path, name: str
+) -> Path:
+    """The path and the tip seen from above in the base frame (x, y [mm]): the planned path,
+    the tip samples outside the bone and in it (below the local surface, between the ends).
+
+    Args:
+        tip_mm: (N, 3) valid tip samples, base frame [mm].
+        p_path_mm: (N, 3) their path coordinates [mm].
+        path: The cut path.
+        out: PNG file to write.
+        name: Trial name (title).
+    """
+    plt = _pyplot()
+    out = Path(out)
+    fig, ax = plt.subplots(figsize=(6, 7))
+    c = path.c * 1e3
+    ax.plot(c[:, 0], c[:, 1], "k-", lw=0.8, label="planned path")
+    bone = in_bone_mask(p_path_mm, path.length * 1e3)
+    ax.plot(tip_mm[~bone, 0], tip_mm[~bone, 1], ".", ms=1, color="0.7", label="outside the bone")
+    ax.plot(tip_mm[bone, 0], tip_mm[bone, 1], ".", ms=1.5, color="C3", label="in the bone")
+    ax.set_aspect("equal")
+    lo, hi = c.min(axis=0) - 10.0, c.max(axis=0) + 10.0
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), xlabel="x [mm]", ylabel="y [mm]")
+    ax.set_title(f"{name}: the path from above (base frame)")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
