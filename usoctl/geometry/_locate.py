@@ -99,34 +99,31 @@ def locate_kernel(
             u = 0.0
         elif u > 1.0:
             u = 1.0
-        # rows of f: t, dt, dc, l, dl, n, dn
-        r = np.empty(3)
-        tu = np.empty(3)
-        lu = np.empty(3)
-        nu = np.empty(3)
-        r[0] = d0 - u * f[2, 0]
-        r[1] = d1 - u * f[2, 1]
-        r[2] = d2_ - u * f[2, 2]
-        for b in range(3):
-            tu[b] = f[0, b] + u * f[1, b]
-            lu[b] = f[3, b] + u * f[4, b]
-            nu[b] = f[5, b] + u * f[6, b]
-        y = lu[0] * r[0] + lu[1] * r[1] + lu[2] * r[2]
-        z = nu[0] * r[0] + nu[1] * r[1] + nu[2] * r[2]
+        # rows of f: t, dt, dc, l, dl, n, dn (scalars: nothing allocated per point)
+        r0 = d0 - u * f[2, 0]
+        r1 = d1 - u * f[2, 1]
+        r2 = d2_ - u * f[2, 2]
+        tu0, tu1, tu2 = f[0, 0] + u * f[1, 0], f[0, 1] + u * f[1, 1], f[0, 2] + u * f[1, 2]
+        lu0, lu1, lu2 = f[3, 0] + u * f[4, 0], f[3, 1] + u * f[4, 1], f[3, 2] + u * f[4, 2]
+        nu0, nu1, nu2 = f[5, 0] + u * f[6, 0], f[5, 1] + u * f[6, 1], f[5, 2] + u * f[6, 2]
         coords[k, 0] = s[sg] + u * seg_len[sg]
-        coords[k, 1] = y
-        coords[k, 2] = z
-        ly = f[4, 0] * r[0] + f[4, 1] * r[1] + f[4, 2] * r[2]
-        ly -= lu[0] * f[2, 0] + lu[1] * f[2, 1] + lu[2] * f[2, 2]
-        nz = f[6, 0] * r[0] + f[6, 1] * r[1] + f[6, 2] * r[2]
-        nz -= nu[0] * f[2, 0] + nu[1] * f[2, 1] + nu[2] * f[2, 2]
+        coords[k, 1] = lu0 * r0 + lu1 * r1 + lu2 * r2
+        coords[k, 2] = nu0 * r0 + nu1 * r1 + nu2 * r2
+        ly = f[4, 0] * r0 + f[4, 1] * r1 + f[4, 2] * r2
+        ly -= lu0 * f[2, 0] + lu1 * f[2, 1] + lu2 * f[2, 2]
+        nz = f[6, 0] * r0 + f[6, 1] * r1 + f[6, 2] * r2
+        nz -= nu0 * f[2, 0] + nu1 * f[2, 1] + nu2 * f[2, 2]
+        scale = 0.0 if clamped else -1.0 / dg
         for b in range(3):
-            du = 0.0 if clamped else -tu[b] / dg
+            tb = tu0 if b == 0 else (tu1 if b == 1 else tu2)
+            lb = lu0 if b == 0 else (lu1 if b == 1 else lu2)
+            nb = nu0 if b == 0 else (nu1 if b == 1 else nu2)
+            du = scale * tb
             du_dp[k, b] = du
             grads[k, 0, b] = seg_len[sg] * du
-            grads[k, 1, b] = lu[b] + ly * du
-            grads[k, 2, b] = nu[b] + nz * du
-            tangent[k, b] = tu[b]
-            normal[k, b] = nu[b]
+            grads[k, 1, b] = lb + ly * du
+            grads[k, 2, b] = nb + nz * du
+            tangent[k, b] = tb
+            normal[k, b] = nb
             d_tangent[k, b] = f[1, b]
             d_normal[k, b] = f[6, b]
