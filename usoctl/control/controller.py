@@ -22,6 +22,13 @@ controller holds (:math:`\Delta q = 0`, feasible whenever the current state is);
 shortened step a trust region keeps the next QP's step at the accepted length, so that a blade
 pressed on a boundary slides along it. So a command never leaves the controller past a fixture,
 whatever the target.
+
+**Two implementations of the same tick.** With the ``compiled`` backend (the default) the
+whole step runs in compiled kernels (:mod:`usoctl.control.compiled`: build, a DAQP workspace
+set up once, Taylor proof, nonlinear check); the methods below (:meth:`build`,
+:meth:`DiffIKController.margins`, ...) are the *reference* tick in Python and numpy, which every
+other backend uses, which runs when a fixture is not compiled (:attr:`tick_path` says which
+runs), and against which the compiled one is tested (same commands to 1e-12 rad).
 """
 
 from __future__ import annotations
@@ -36,7 +43,9 @@ from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
-from .backends import DaqpBackend, QPBackend
+from .backends import CompiledBackend, QPBackend
+from .compiled import CompiledTick, KernelUnsupported
+from .compiled.kernels import S_TRUST
 from .qp import ControllerGains, QPProblem
 from .virtual_fixtures import Fixture, FixtureSet, tightened
 
@@ -56,6 +65,9 @@ class StepStatus(enum.IntEnum):
     HOLD = 2
 
 
+_STATUSES = (StepStatus.OK, StepStatus.SHORTENED, StepStatus.HOLD)
+
+
 class DiffIKController:
     """Tracks a tip pose target under joint limits and (when armed) virtual fixtures.
 
@@ -66,8 +78,8 @@ class DiffIKController:
         dt: Control period [s].
         posture: (n,) posture target :math:`q_0` [rad] (the home configuration).
         gains: Objective weights.
-        backend: The QP backend (:func:`usoctl.control.backends.make_backend`); ``None``: DAQP
-            called directly.
+        backend: The QP backend (:func:`usoctl.control.backends.make_backend`); ``None``: the
+            compiled tick.
 
     Raises:
         ConfigError: ``dt`` not positive, or a fixture without rows.
@@ -115,7 +127,8 @@ class DiffIKController:
             FixtureSet(self.fixtures[: self.start_fixtures], n, 0),
             FixtureSet(self.fixtures[self.start_fixtures :], n, self.start_rows),
         )
-        self._weights = np.r_[
+        #: (6,) weights W of the task rows (position, orientation).
+        self.task_weights = np.r_[
             np.full(3, self.gains.position_cost), np.full(3, self.gains.orientation_cost)
         ]
         self._target = pin.SE3.Identity()
@@ -132,13 +145,26 @@ class DiffIKController:
         #: fixtures act on the commanded blade shifted by it. Zero (off) by default.
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()
-        self._curvature = max(
+        #: Bound on the second derivatives of every margin [m or sin] (Taylor proof): the
+        #: largest of the fixtures' own (:meth:`Fixture.second_derivative_bound`; a curved
+        #: path's fixtures: inf, every step checked nonlinearly).
+        self.curvature_bound = max(
             [robot.reach, 1.0] + [f.second_derivative_bound(robot.reach) for f in self.fixtures]
         )
         self.last_margins = np.full(self.rows, np.nan)
         self._trial_margins = np.zeros(self.rows)
-        self.backend = backend if backend is not None else DaqpBackend()
+        self.backend = backend if backend is not None else CompiledBackend()
         self.backend.attach(robot, self.fixtures, self.gains, self.posture, self.dt)
+        #: Which tick runs: ``"compiled"`` or ``"reference"`` (:attr:`tick_note` says why).
+        self.tick_path = "reference"
+        self.tick_note = f"backend {self.backend.name!r}"
+        self._compiled: CompiledTick | None = None
+        if getattr(self.backend, "compiled", False):
+            try:
+                self._compiled = CompiledTick(self, VERIFY_TOLERANCE, MIN_TRUST)
+                self.tick_path, self.tick_note = "compiled", "all fixtures compiled"
+            except KernelUnsupported as e:
+                self.tick_note = f"reference tick: {e}"
 
     # -- QP assembly -------------------------------------------------------------------------
 
@@ -171,8 +197,8 @@ class DiffIKController:
         state = self._compensated(state)
         qp, g = self.qp, self.gains
         error, jac = self.task(state, target)
-        wj = self._weights[:, None] * jac
-        we = self._weights * error
+        wj = self.task_weights[:, None] * jac
+        we = self.task_weights * error
         posture_error = g.posture_gain * (state.q - self.posture)
         wp2 = g.posture_cost**2
         np.matmul(wj.T, wj, out=qp.H)
@@ -241,6 +267,14 @@ class DiffIKController:
     def solve(self, state: BladeState, target: np.ndarray) -> np.ndarray:
         """The raw QP step (no verification), for tests and the backend comparison."""
         dq = np.zeros(self.robot.nq)
+        if self._compiled is not None:
+            self._activate()
+            self._compiled.trust = self.trust
+            mode = self._compiled.build(state, target)
+            if mode >= 0 and self._compiled.layout.keep_out is not None:
+                self._compiled.layout.keep_out.mode = mode
+            dq[:] = self._compiled.solve()
+            return dq
         self._solve(state, target, dq)
         return dq
 
@@ -279,7 +313,7 @@ class DiffIKController:
         if tolerance is None:
             return False
         l1 = float(np.abs(dq).sum())
-        return 0.5 * self._curvature * l1 * l1 + tolerance <= VERIFY_TOLERANCE
+        return 0.5 * self.curvature_bound * l1 * l1 + tolerance <= VERIFY_TOLERANCE
 
     def _adapt_trust(self, alpha: float, dq: np.ndarray) -> None:
         # The linearisation error grows with the square of the step: after a shortened step
@@ -305,6 +339,13 @@ class DiffIKController:
         Raises:
             SolverError: the QP has no solution (carries the problem).
         """
+        compiled = self._compiled
+        if compiled is not None:
+            self._activate()
+            compiled.scalars[S_TRUST] = self.trust
+            code = compiled.update(state, target, q_next)
+            self.trust = float(compiled.scalars[S_TRUST])
+            return _STATUSES[code]
         dq = self._dq
         current = self._solve(state, target, dq)
         # The bounds are exact (linear in q); only clip the solver's own round-off.

@@ -14,8 +14,10 @@ One tick ``k`` (program time :math:`t = (k + 1) dt`):
    awaited: the log row of the previous tick is completed and this tick's is begun, the
    per-fixture minimum margins are updated, progress is reported;
 5. the measured joints are read (for FRI: the next monitoring message, blocking) and the
-   supervisor checks the measurement, the measured blade against every armed fixture, stalls
-   and the reply latency.
+   supervisor checks the measurement, the robot controller's view of the session (networked
+   robots: quality, safety state, lost messages), the blade force estimated from the external
+   joint torques (when the driver reports them), the measured blade against every armed
+   fixture, stalls and the reply latency. These come before the next command leaves.
 
 The reply latency of a tick is the time from the measurement (5 of the previous tick) to the
 command leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Every
@@ -34,6 +36,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +49,7 @@ from ..motion import CutProgram, Phase
 from .arming import FixtureSchedule
 from .procedure import Procedure, ProcedureState
 from .runlog import TickLogWriter, TickRecord
+from .step import Step, TickStatus
 from .supervisor import REACTIONS, Fault, FaultReport, Reaction, Supervisor, SupervisorLimits
 
 #: [m] A run whose commanded blade went deeper than this below a floor never completes.
@@ -85,6 +89,10 @@ class RunResult:
         fault_tick, fault_time, fault_phase: Tick, tick time [s] and phase of the fault.
         transitions: ``(tick time [s], state, reason)`` of the procedure's state changes.
         generator_switchings: ``(tick time [s], on)`` of the generator (a simulated one).
+        generator_notes: ``(tick time [s], text)`` of the generator beyond its switchings
+            (``"off (session lost)"``: the controller switched its output off itself).
+        max_blade_force: Largest blade force estimated from the external joint torques [N]
+            (0 when the driver reports none).
     """
 
     completed: bool = False
@@ -108,6 +116,8 @@ class RunResult:
     fault_phase: Phase | None = None
     transitions: list[tuple[float, str, str]] = field(default_factory=list)
     generator_switchings: list[tuple[float, bool]] = field(default_factory=list)
+    generator_notes: list[tuple[float, str]] = field(default_factory=list)
+    max_blade_force: float = 0.0
 
 
 class ControlLoop:
@@ -159,6 +169,9 @@ class ControlLoop:
         self.generator: Generator = generator if generator is not None else SimulatedGenerator()
         #: Test hook: called at the start of every tick with the tick index (fault injection).
         self.before_tick: Callable[[int], None] | None = None
+        #: Called with every sent tick's :class:`~.step.Step` (one object, filled in place),
+        #: off the reply path; an exception in it ends the run as a driver fault (hold).
+        self.on_tick: Callable[[Step], None] | None = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
         #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
         #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
@@ -184,17 +197,22 @@ class ControlLoop:
             q_meas = drv.start(np.asarray(q_start, dtype=float))
         except Exception as e:  # connection or protocol failure: nothing was commanded
             return self._refuse_start(result, FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}"))
+        link = drv.link
         refusal = sup.check_start(q_meas, prog.segments[0].start, ctrl.start_fixtures)
+        refusal = refusal or sup.check_link(link)
         if refusal is not None:
             return self._refuse_start(result, refusal)
         q_cmd = q_meas.copy()
         q_next = np.zeros_like(q_cmd)
+        tau_ext = np.zeros_like(q_cmd)
         state = self.robot.state(q_cmd)
         state_next = self.robot.new_state()
         target = np.eye(4)
         record = TickRecord(self.robot.nq, ctrl.fixture_names)
         min_margins = np.full(len(ctrl.fixtures), np.inf)
         progress_every = max(1, int(0.5 / dt))
+        on_tick = self.on_tick
+        tick_step = Step.empty(self.robot.nq, ctrl.fixture_names)
         gc_was_enabled = gc.isenabled()
         # The log writer thread needs the GIL for a moment every block: with the default 5 ms
         # switch interval it falls behind a loop that runs faster than real time.
@@ -218,7 +236,7 @@ class ControlLoop:
         # The fault whose reaction is a retract (the run ends with it once held), its tick and
         # phase.
         retract_fault: FaultReport | None = None
-        retract_at: list = []
+        retract_at: list[Any] = []
         off_error = ""
 
         def react(report: FaultReport | None) -> FaultReport | None:
@@ -291,9 +309,9 @@ class ControlLoop:
                 latency = t_sent - t_arrival
                 result.tick_ns[k] = latency
                 result.ticks = k + 1  # a tick counts once its command is sent
-                fault = react(sup.check_target(q_next, state_next, target, active, state.q))
-                if fault is not None:
-                    break
+                # A target fault ends the run only after this tick's row is begun: its command
+                # was sent, so it is logged.
+                target_fault = react(sup.check_target(q_next, state_next, target, active, state.q))
                 result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
                 stages = result.tick_stages_ns[k]
                 stages[0], stages[1], stages[2], stages[3] = (
@@ -316,8 +334,24 @@ class ControlLoop:
                     row_pending, measured = True, False
                 margins = ctrl.fixture_margins(record.margins)
                 np.fmin(min_margins, margins, out=min_margins)
+                if target_fault is not None:
+                    fault = target_fault
+                    break
                 if self.progress is not None and k % progress_every == 0:
                     self.progress(proc.tau, prog.duration, phase)
+                if on_tick is not None:
+                    self._fill_step(tick_step, k, t_next, status, phase, pass_index, q_next)
+                    tick_step.target[:] = target[:3, 3]
+                    tick_step.tip[:] = state.position
+                    tick_step.margins[:] = margins
+                    tick_step.generator_on = generator.is_on
+                    try:
+                        on_tick(tick_step)
+                    except Exception as e:  # the caller's code: end in the safe state too
+                        fault = FaultReport(
+                            Fault.DRIVER, f"on_tick callback: {type(e).__name__}: {e}"
+                        )
+                        break
                 # -- the next measurement, and its supervision (on the reply path again).
                 try:
                     drv.measured(q_meas)
@@ -329,9 +363,13 @@ class ControlLoop:
                 t_arrival = drv.last_receive_ns or t_recv
                 receive_ns = t_recv - t_arrival
                 cpu_recv = cpu_clock()
-                fault = sup.check_measurement(q_meas, q_cmd)
+                fault = sup.check_measurement(q_meas, q_cmd) or react(sup.check_link(link))
                 if fault is not None:
                     break
+                if drv.external_torque(tau_ext):
+                    fault = react(sup.check_force(state, tau_ext))
+                    if fault is not None:
+                        break
                 if self.compensator is not None:
                     self.compensator.update(state, q_meas, drv, ctrl.deflection)
                 fault = (
@@ -357,6 +395,8 @@ class ControlLoop:
                     break
         finally:
             try:
+                if link is not None and not link.commanding:
+                    generator.session_lost((k + 1) * dt)  # the controller switched it off
                 generator.off((k + 1) * dt)  # on any end: fault, abort, exception
             except Exception as e:  # keep the run's own outcome; say that the off failed
                 off_error = f"; switching the generator off failed: {type(e).__name__}: {e}"
@@ -379,6 +419,8 @@ class ControlLoop:
             result.fault_phase = fault_phase
         result.transitions = list(proc.transitions)
         result.generator_switchings = list(generator.switchings)
+        result.generator_notes = list(generator.notes)
+        result.max_blade_force = sup.max_blade_force
         result.tick_ns = result.tick_ns[: result.ticks]
         result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
         result.tick_stages_ns = result.tick_stages_ns[: result.ticks]
@@ -405,6 +447,21 @@ class ControlLoop:
                 ),
             )
         return result
+
+    def _fill_step(
+        self,
+        step: Step,
+        k: int,
+        t: float,
+        status: int,
+        phase: Phase,
+        pass_index: int,
+        q_next: np.ndarray,
+    ) -> None:
+        """The header and command of the :class:`~.step.Step` handed to :attr:`on_tick`."""
+        step.tick, step.t, step.status = k, t, TickStatus(int(status))
+        step.phase, step.pass_index, step.procedure = phase, pass_index, self.procedure.state
+        step.command[:] = q_next
 
     @staticmethod
     def _grow(result: RunResult) -> None:
