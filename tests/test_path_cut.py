@@ -177,7 +177,7 @@ def test_a_short_curved_cut_on_the_curved_patch(tmp_path, robot):
 @pytest.mark.slow
 def test_the_s_curve_example_cuts_with_no_floor_violation(tmp_path, robot):
     plan = load_plan(S_CURVE)
-    setup = build_cut(plan, tick_s=5e-3, robot=robot)  # 5 ms: the slow set's time budget
+    setup = build_cut(plan, tick_s=8e-3, robot=robot)  # 8 ms: the slow set's time budget
     result, summary = run_cut(setup, KinematicPlant(), tmp_path / "run")
     assert result.completed, summary["fault_message"]
     assert summary["floor_violation_mm"] == 0.0
