@@ -87,7 +87,19 @@ def _calibration_text() -> str:
     )
 
 
+def _path_set_doc() -> dict:
+    """The shipped S-curve set, its height map by absolute path (the fuzzed file lives
+    elsewhere)."""
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[1] / "constraints"
+    doc = config.load_toml(folder / "sacral_s_curve.toml")
+    doc["path"]["height_map"] = (folder / doc["path"]["height_map"]).as_posix()
+    return doc
+
+
 _CELL_TEXT = toml_dumps(_cell_doc())
+_PATH_SET = _path_set_doc()
 _CALIBRATION_TEXT = _calibration_text()
 
 #: name -> (valid document, its text, the parser, the command that reads the file).
@@ -95,6 +107,12 @@ TOML_PARSERS = {
     "constraint set": (
         config.load_toml(default_constraint_set()),
         default_constraint_set().read_text(),
+        lambda path: load_plan(path, tool=TOOL),
+        lambda path, tmp: ["check", path],
+    ),
+    "path constraint set": (
+        _PATH_SET,
+        toml_dumps(_PATH_SET),
         lambda path: load_plan(path, tool=TOOL),
         lambda path, tmp: ["check", path],
     ),
