@@ -188,3 +188,40 @@ def test_the_s_curve_example_cuts_with_no_floor_violation(tmp_path, robot):
     worst = check_against_path(plan, S_CURVE, tmp_path / "run")
     assert worst["lateral"] <= plan.tolerances.lateral + CHECK_TOL, worst
     assert worst["below_floor"] <= CHECK_TOL, worst
+
+
+def test_an_abort_mid_curve_retracts_along_the_local_normal(tmp_path, robot):
+    from usoctl.runtime.loop import ControlLoop
+    from usoctl.runtime.procedure import ProcedureState
+    from usoctl.runtime.runlog import TickLogWriter, tick_columns
+    from usoctl.runtime.supervisor import Fault
+
+    plan = load_plan(_short_s_set(tmp_path))
+    setup = build_cut(plan, tick_s=4e-3, robot=robot)
+    ctrl = setup.controller
+    cut = next(s for s in setup.program.segments if s.phase == Phase.CUT)
+    abort_at = round((cut.t0 + 0.6 * cut.duration) / ctrl.dt)
+    log = TickLogWriter(tmp_path / "log", tick_columns(robot.nq, ctrl.fixture_names))
+    loop = ControlLoop(robot, ctrl, KinematicPlant(), setup.program, log, None)
+
+    def operator(k: int) -> None:
+        if k == abort_at:
+            loop.procedure.request_abort("test abort")
+
+    loop.before_tick = operator
+    try:
+        result = loop.run(setup.cell.home)
+    finally:
+        log.close()
+    assert result.fault == Fault.OPERATOR_ABORT and not result.completed
+    ticks = read_log(tmp_path / "log")
+    tip = np.column_stack([ticks[f"tip_cmd_{a}_m"] for a in "xyz"])
+    coords = plan.path.coordinates(tip)
+    retract = ticks["state"] == ProcedureState.RETRACTING
+    assert retract.sum() > 20
+    # Straight out along the local normal where the tip was: the same arc length and lateral
+    # offset all the way up, ending at the approach height above the local surface.
+    assert np.ptp(coords[retract, 0]) < 1e-6 and np.ptp(coords[retract, 1]) < 1e-6
+    assert coords[-1, 2] == pytest.approx(plan.approach_height, abs=1e-6)
+    assert 0.3 * plan.length < coords[retract, 0].mean() < 0.9 * plan.length
+    assert result.floor_violation == 0.0
