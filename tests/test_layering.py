@@ -6,6 +6,7 @@ against the intended direction::
 
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    fixtures, plan, motion, analysis, sim -> geometry (curved paths) -> base
     api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
     slicer (markups, image registration) -> calibration, plan, analysis, model
     live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
@@ -49,6 +50,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.live", "live"),
     ("usoctl.render", "render"),
     ("usoctl.model", "model"),
+    ("usoctl.geometry", "geometry"),
     ("usoctl", "base"),
 )
 
@@ -81,6 +83,7 @@ ALLOWED = {
         "live",
         "render",
         "model",
+        "geometry",
         "base",
     },
     "runtime": {
@@ -91,14 +94,16 @@ ALLOWED = {
         "drivers",
         "analysis",
         "model",
+        "geometry",
         "base",
     },
-    "control": {"control", "fixtures", "model", "base"},
-    "fixtures": {"fixtures", "model", "base"},
-    "procedure": {"procedure", "model", "base"},
+    "control": {"control", "fixtures", "model", "geometry", "base"},
+    "fixtures": {"fixtures", "model", "geometry", "base"},
+    "procedure": {"procedure", "model", "geometry", "base"},
     "drivers": {"drivers", "model", "base"},
-    "sim": {"sim", "drivers", "model", "base"},
-    "analysis": {"analysis", "base"},
+    "sim": {"sim", "drivers", "model", "geometry", "base"},
+    "analysis": {"analysis", "geometry", "base"},
+    "geometry": {"geometry", "base"},
     "calibration": {"calibration", "procedure", "model", "base"},
     "slicer": {"slicer", "calibration", "procedure", "analysis", "model", "base"},
     "live": {"live", "base"},
@@ -121,6 +126,7 @@ FORBIDDEN_LIBRARIES = {
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},
     "base": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "geometry": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "api": {"mink", "daqp", "qpsolvers", "ruckig", "pinocchio", "mujoco"},
 }
 

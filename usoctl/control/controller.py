@@ -145,8 +145,12 @@ class DiffIKController:
         #: fixtures act on the commanded blade shifted by it. Zero (off) by default.
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()
-        #: Bound on the second derivatives of every margin [m or sin] (Taylor proof).
-        self.curvature_bound = max(robot.reach, 1.0)
+        #: Bound on the second derivatives of every margin [m or sin] (Taylor proof): the
+        #: largest of the fixtures' own (:meth:`Fixture.second_derivative_bound`; a curved
+        #: path's fixtures: inf, every step checked nonlinearly).
+        self.curvature_bound = max(
+            [robot.reach, 1.0] + [f.second_derivative_bound(robot.reach) for f in self.fixtures]
+        )
         self.last_margins = np.full(self.rows, np.nan)
         self._trial_margins = np.zeros(self.rows)
         self.backend = backend if backend is not None else CompiledBackend()
