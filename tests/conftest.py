@@ -47,6 +47,15 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     )
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the tick's kernels once here, so that the test workers and the runs started in
+    subprocesses load them from numba's cache instead of each compiling them."""
+    if not hasattr(session.config, "workerinput"):  # the main process, not an xdist worker
+        from usoctl.runtime.warmup import compile_kernels
+
+        compile_kernels(ticks=400)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # Only the controlling process starts the load (not every xdist worker).
     if config.getoption("--busy-core") and not hasattr(config, "workerinput"):
