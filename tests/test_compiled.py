@@ -286,3 +286,37 @@ def test_the_steady_state_tick_allocates_nothing(robot, limits):
         gc.enable()
     assert retained(first, second) <= 4096
     assert retained(second, third) <= 4096
+
+
+@PROPERTY
+@given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from([0, 1]))
+def test_the_supervisors_compiled_minima_equal_the_reference_set(robot, default_plan, seed, mode):
+    # The supervisor checks each command with its own evaluation of every fixture: compiled
+    # (CompiledMinima, its own tables) when it can, the reference FixtureSet otherwise.
+    from usoctl.control.compiled import CompiledMinima, fixture_minima
+    from usoctl.control.virtual_fixtures import BoneKeepOut, FixtureSet
+
+    rng = np.random.default_rng(seed)
+    q = random_configuration(robot, rng)
+    plan = plan_around_blade(default_plan, robot, q, rng)
+    fixtures = fixtures_for_plan(plan, robot.tool)
+    compiled, reference = fixture_minima(fixtures, robot.nq), FixtureSet(fixtures, robot.nq)
+    assert isinstance(compiled, CompiledMinima)
+    keep_out = next(f for f in fixtures if isinstance(f, BoneKeepOut))
+    keep_out.mode = mode
+    for _ in range(10):
+        state = robot.state(q + rng.normal(size=7) * 0.01)
+        out_c, out_r = np.zeros(len(fixtures)), np.zeros(len(fixtures))
+        compiled.minima(state, out_c)
+        reference.minima(state, out_r)
+        np.testing.assert_allclose(out_c, out_r, rtol=0, atol=1e-14)
+
+
+def test_the_supervisor_checks_a_curved_plan_with_the_reference_set(robot, limits):
+    from usoctl.control.virtual_fixtures import FixtureSet
+    from usoctl.runtime.supervisor import Supervisor
+
+    state = robot.state(robot.cell.home)
+    sphere = Sphere(state.position, 0.01)
+    supervisor = Supervisor(robot, limits, [sphere], DT)
+    assert isinstance(supervisor._set, FixtureSet)
