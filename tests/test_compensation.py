@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from usoctl.errors import ConfigError
 from usoctl.model.kinematics import RobotModel
 from usoctl.model.tool import load_tool
 from usoctl.runtime.compensation import DeflectionCompensator
@@ -57,7 +58,11 @@ def test_compensated_true_tip_error_below_10_percent(setup, cell, bound):
     q0 = bench.cell.home
     target = robot.state(q0).position
     F = np.array([1.0, -0.8, 0.5]) * (4.0 if cell == "stress" else 1.0)
-    comp = DeflectionCompensator(robot, bench.joints.stiffness, dt=bench.fri.period)
+    # The estimate's accuracy in free air: the hard limit below the floor (the cell's
+    # max_compensation_mm, the default clamp) is not what is tested here.
+    comp = DeflectionCompensator(
+        robot, bench.joints.stiffness, dt=bench.fri.period, max_deflection=2e-3
+    )
     errors = {}
     for compensate in (False, True):
         plant = ElasticPlant(bench, robot.tool, None, seed=11)
@@ -79,3 +84,18 @@ def test_compensated_true_tip_error_below_10_percent(setup, cell, bound):
         errors[compensate] = np.linalg.norm(plant.true_tip()[:3, 3] - target)
     assert errors[False] > 5e-5
     assert errors[True] < bound * errors[False], errors
+
+
+def test_the_estimate_is_clamped_to_the_cells_limit_and_counted(setup):
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    comp = DeflectionCompensator(robot, bench.joints.stiffness, damping=0.0)
+    assert comp.max_deflection == pytest.approx(2.5e-4)  # the cell's max_compensation_mm
+    small = comp.estimate(state, -J.T @ np.array([0.0, 0.0, 0.1])).copy()
+    assert np.linalg.norm(small) < 2.5e-4 and comp.clamped_ticks == 0
+    big = comp.estimate(state, -J.T @ np.array([0.0, 0.0, 200.0]))
+    assert np.linalg.norm(big) == pytest.approx(2.5e-4, rel=1e-12)
+    assert comp.clamped_ticks == 1
+    with pytest.raises(ConfigError, match="max_deflection"):
+        DeflectionCompensator(robot, bench.joints.stiffness, max_deflection=-1.0)

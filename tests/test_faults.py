@@ -22,6 +22,7 @@ import pytest
 from usoctl.control.backends import DaqpBackend
 from usoctl.control.controller import VERIFY_TOLERANCE, StepStatus
 from usoctl.control.qp import QPProblem
+from usoctl.control.virtual_fixtures import DepthFloor
 from usoctl.drivers import KinematicPlant
 from usoctl.errors import PreflightRefused, SolverError
 from usoctl.model.cell import load_cell
@@ -696,3 +697,44 @@ def test_the_tick_profile_splits_every_latency_into_its_stages(tmp_path: Path):
     assert top["latency_us"] == pytest.approx(
         sum(top[f"{s}_us"] for s in profile["stages"]), abs=1e-6
     )
+
+
+def _deflected_run(tmp_path: Path, push_mm: float):
+    """The short cut with the deflection estimate set to ``push_mm`` up along the normal from
+    the first cutting tick on (what compensation does under a cutting force)."""
+    setup = short_setup(tmp_path)
+    dt = setup.controller.dt
+    cut = next(s for s in setup.program.segments if s.phase == Phase.CUT)
+    first = int(np.ceil(cut.t0 / dt)) + 5
+    normal = setup.plan.plan_frame[:3, 2]
+
+    def push(k: int) -> None:
+        if k == first:
+            setup.controller.deflection[:] = push_mm * 1e-3 * normal
+
+    plant = RecordingPlant()
+    return setup, run(setup, plant, tmp_path, loop_hook=push), plant
+
+
+def test_compensation_commands_below_the_floor_within_its_limit(tmp_path: Path):
+    # A blade pushed up by 0.2 mm is commanded 0.2 mm deeper: the commanded blade goes below
+    # the floor (by 0.2 mm minus the floor margin), within the cell's 0.25 mm limit.
+    push = 0.2
+    setup, (result, summary, _), _ = _deflected_run(tmp_path, push)
+    assert result.completed, result.fault_message
+    margin = setup.plan.tolerances.floor_margin
+    assert summary["command_below_floor_mm"] == pytest.approx(push - margin * 1e3, abs=0.02)
+    assert summary["command_below_floor_mm"] <= 0.25
+
+
+def test_compensation_past_its_limit_is_a_fixture_fault_never_a_deeper_command(tmp_path: Path):
+    # 0.5 mm of push asks for a command 0.45 mm below the floor: more than the cell's
+    # max_compensation_mm (0.25). The supervisor stops it before it leaves: hold.
+    setup, (result, summary, _), plant = _deflected_run(tmp_path, 0.5)
+    assert not result.completed and result.fault == Fault.FIXTURE_VIOLATION
+    assert "max_compensation_mm" in result.fault_message
+    assert summary["fault"] == "fixture_violation"
+    # Every command sent kept the commanded blade within the limit (independent check).
+    floor = next(f for f in setup.controller.fixtures if isinstance(f, DepthFloor))
+    deepest = max(-floor.margins(setup.robot.state(q)).min() for q in plant.commands)
+    assert deepest <= 0.25e-3 + 1e-9

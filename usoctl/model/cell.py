@@ -54,6 +54,10 @@ class GuardSpec:
             :math:`J^T f = \tau_{ext}` [N] ...
         blade_force_ticks: ... for at most this many consecutive ticks (``force_limit``,
             retract).
+        max_compensation: The commanded blade's own hard limit below the depth floor [m]: to
+            put a blade that the cutting force pushes up by d at the floor, deflection
+            compensation commands d deeper; never more than this (the estimate is clamped to
+            it, counted, and a command deeper than the floor by more is a fault).
     """
 
     tracking_error: float = float(np.deg2rad(1.0))
@@ -68,6 +72,7 @@ class GuardSpec:
     lost_window: float = 0.1
     blade_force: float = 20.0
     blade_force_ticks: int = 3
+    max_compensation: float = 2.5e-4
 
 
 @dataclass(frozen=True)
@@ -201,6 +206,10 @@ def _guards(table: Table) -> GuardSpec:
         lost_window=table.number("lost_window_ms", d.lost_window * 1e3, gt=0.0, le=60000.0) * 1e-3,
         blade_force=table.number("blade_force_n", d.blade_force, gt=0.0, le=500.0),
         blade_force_ticks=_count(table, "blade_force_ticks", d.blade_force_ticks, 10000),
+        max_compensation=table.number(
+            "max_compensation_mm", d.max_compensation * 1e3, ge=0.0, le=2.0
+        )
+        * 1e-3,
     )
     table.finish()
     return guards

@@ -29,6 +29,7 @@ import numpy as np
 from ..drivers.base import RobotDriver
 from ..errors import ConfigError
 from ..model.blade import BladeState
+from ..model.cell import GuardSpec
 
 
 class DeflectionCompensator:
@@ -42,7 +43,9 @@ class DeflectionCompensator:
         damping: :math:`\lambda` of the damped pseudo-inverse [m] (regularises J J^T near
             singular poses; 1e-4 m is far below the LBR's ~1 m lever arms).
         max_deflection: Clamp of :math:`|\Delta x|` [m] (a bad torque reading cannot move the
-            blade by more than this).
+            blade by more than this): the cell's ``max_compensation_mm``, the commanded
+            blade's hard limit below the floor. The ticks it clamps are counted
+            (:attr:`clamped_ticks`), never silent.
     """
 
     def __init__(
@@ -52,7 +55,7 @@ class DeflectionCompensator:
         dt: float = 1e-3,
         filter_time: float = 0.0,
         damping: float = 1e-4,
-        max_deflection: float = 2e-3,
+        max_deflection: float = GuardSpec.max_compensation,
     ):
         n = int(robot_model.nq)
         k = np.asarray(nominal_stiffness, dtype=float)
@@ -63,7 +66,11 @@ class DeflectionCompensator:
         self.inv_k = 1.0 / k
         self.alpha = 1.0 if filter_time == 0.0 else dt / (filter_time + dt)
         self.damping2 = float(damping) ** 2
+        if not max_deflection >= 0.0:
+            raise ConfigError(f"max_deflection {max_deflection!r} m must be >= 0")
         self.max_deflection = float(max_deflection)
+        #: Ticks whose estimate was clamped to :attr:`max_deflection`.
+        self.clamped_ticks = 0
         self.tau = np.zeros(n)
         #: Latest blade force estimate (3,) [N], base frame.
         self.force = np.zeros(3)
@@ -90,7 +97,8 @@ class DeflectionCompensator:
         np.matmul(J, self.dq, out=self.raw)
         norm = float(np.sqrt(self.raw @ self.raw))
         if norm > self.max_deflection:
-            self.raw *= self.max_deflection / norm
+            self.raw *= self.max_deflection / norm if norm > 0.0 else 0.0
+            self.clamped_ticks += 1
         return self.raw
 
     def update(

@@ -84,6 +84,9 @@ class RunResult:
             [m] (0 when never; a run with more than :data:`FLOOR_VIOLATION_LIMIT` never
             completes).
         measured_floor_violation: The same for the measured (estimated true) blade [m].
+        command_below_floor: With deflection compensation, the deepest the commanded (not
+            shifted) blade went below the floor [m]: at most the cell's
+            ``max_compensation_mm`` (0 without compensation).
         joint_headroom: (n,) smallest distance of each commanded joint to its margined limit
             [rad].
         fault_tick, fault_time, fault_phase: Tick, tick time [s] and phase of the fault.
@@ -108,6 +111,7 @@ class RunResult:
     min_margins: dict[str, float] = field(default_factory=dict)
     floor_violation: float = 0.0
     measured_floor_violation: float = 0.0
+    command_below_floor: float = 0.0
     joint_headroom: np.ndarray = field(default_factory=lambda: np.zeros(0))
     first_shortened: int = -1
     first_hold: int = -1
@@ -433,6 +437,7 @@ class ControlLoop:
         result.first_shortened, result.first_hold = sup.first_shortened, sup.first_hold
         result.floor_violation = sup.floor_violation
         result.measured_floor_violation = sup.measured_floor_violation
+        result.command_below_floor = sup.command_below_floor
         result.joint_headroom = sup.joint_headroom.copy()
         result.min_margins = {
             name: float(v)

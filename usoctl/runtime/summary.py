@@ -148,6 +148,7 @@ def summarize(
         **edge,
         "floor_violation_mm": result.floor_violation * 1e3,
         "measured_floor_violation_mm": result.measured_floor_violation * 1e3,
+        "command_below_floor_mm": result.command_below_floor * 1e3,
         "max_blade_force_n": result.max_blade_force,
         "joint_headroom_deg": [float(v) for v in np.rad2deg(result.joint_headroom)],
         "passes": program.passes,

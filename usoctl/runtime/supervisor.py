@@ -173,6 +173,8 @@ class SupervisorLimits:
         lost_window: ... within this long is a fault [s].
         blade_force: Largest estimated blade force [N] ...
         blade_force_ticks: ... for at most this many consecutive ticks.
+        max_compensation: The commanded (not shifted) blade may be at most this far below the
+            depth floor [m] (deflection compensation's hard limit).
     """
 
     # The defaults are the cell file's (GuardSpec), in one place.
@@ -189,6 +191,7 @@ class SupervisorLimits:
     lost_window: float = GuardSpec.lost_window
     blade_force: float = GuardSpec.blade_force
     blade_force_ticks: int = GuardSpec.blade_force_ticks
+    max_compensation: float = GuardSpec.max_compensation
 
     @classmethod
     def from_cell(cls, cell: CellSpec | GuardSpec) -> SupervisorLimits:
@@ -207,6 +210,7 @@ class SupervisorLimits:
             lost_window=g.lost_window,
             blade_force=g.blade_force,
             blade_force_ticks=g.blade_force_ticks,
+            max_compensation=g.max_compensation,
         )
 
 
@@ -282,6 +286,10 @@ class Supervisor:
         # Compiled when every fixture is (the reference FixtureSet otherwise): same minima.
         self._set = fixture_minima(self.fixtures, robot.nq)
         self._minima = np.zeros(len(self.fixtures))
+        self._minima_commanded = np.zeros(len(self.fixtures))
+        #: Deepest the commanded (not shifted) blade went below the floor with deflection
+        #: compensation on [m] (0 without it: then the commanded blade is the guarded one).
+        self.command_below_floor = 0.0
         self._measured_limit = [self._measured_limit_of(f) for f in self.fixtures]
         self.blade_force = 0.0
         self.max_blade_force = 0.0
@@ -417,6 +425,9 @@ class Supervisor:
             blade = self._shifted
             blade.rotation[:] = state_next.rotation
             np.add(state_next.position, deflection, out=blade.position)
+            fault = self._check_commanded_floor(state_next, active)
+            if fault is not None:
+                return fault
         minima = self._set.minima(blade, self._minima)
         if self._floor_index >= 0:
             self.floor_margin_commanded = float(minima[self._floor_index])
@@ -428,6 +439,23 @@ class Supervisor:
             return FaultReport(
                 Fault.FIXTURE_VIOLATION,
                 f"the commanded blade would be {past} past the {self.fixtures[i].name} fixture",
+            )
+        return None
+
+    def _check_commanded_floor(self, state_next: BladeState, active: int) -> FaultReport | None:
+        """With deflection compensation, the fixtures guard the shifted (estimated true) blade;
+        the commanded blade itself may be below the floor by at most ``max_compensation``."""
+        if self._floor_index < 0 or active <= self._floor_index:
+            return None
+        minima = self._set.minima(state_next, self._minima_commanded)
+        below = float(-minima[self._floor_index])
+        self.command_below_floor = max(self.command_below_floor, below)
+        if below > self.limits.max_compensation + COMMAND_VIOLATION_TOLERANCE:
+            return FaultReport(
+                Fault.FIXTURE_VIOLATION,
+                f"the commanded blade would be {below * 1e3:.3f} mm below the depth floor "
+                f"(deflection compensation may command at most "
+                f"{self.limits.max_compensation * 1e3:g} mm below it: max_compensation_mm)",
             )
         return None
 
