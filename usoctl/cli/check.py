@@ -51,6 +51,8 @@ def format_envelope(report: dict) -> str:
     headroom = report.get("joint_headroom_deg")
     if headroom:
         rows.append(("joint headroom A1..A7", " ".join(f"{v:.1f}" for v in headroom) + " deg"))
+    if report.get("controller_tick"):
+        rows.append(("controller tick", report["controller_tick"]))
     ratio = report.get("cost_ratio")
     rows.append(
         (

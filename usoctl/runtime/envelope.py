@@ -127,6 +127,9 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
         report["holds"] = result.holds
         report["shortened"] = result.shortened
         report["ticks"] = result.ticks
+        report["controller_tick"] = (
+            f"{rehearsal.controller.tick_path} ({rehearsal.controller.tick_note})"
+        )
     report["program_duration_s"] = program.duration
     elapsed = time.perf_counter() - t0
     report["preflight_s"] = elapsed
