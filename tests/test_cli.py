@@ -197,6 +197,7 @@ def test_check_validates_the_plan_without_running_it(tmp_path, capsys, monkeypat
     text = capsys.readouterr().out
     assert "valid" in text and "kinematic robot: no timing to check" in text
     assert re.search(r"envelope preflight +passed", text) and "min margin depth_floor" in text
+    assert re.search(r"controller tick +compiled \(all fixtures compiled\)", text)
     assert "joint headroom A1..A7" in text
     assert main(["check", str(plan), "--json", "--tick-ms", "5"]) == 0
     out = json.loads(capsys.readouterr().out)
