@@ -18,6 +18,7 @@ name and run in the same rotation, so that a change is timed against its base in
 
     python bench/tick_latency.py                       # 10 s of the cut (10,000 ticks)
     python bench/tick_latency.py --seconds 30 --save bench/results/tick_latency.json
+    python bench/tick_latency.py --constraints constraints/sacral_s_curve.toml  # + a curved cut
     python bench/tick_latency.py --peer /tmp/peer      # this tree vs another checkout
 """
 
@@ -83,9 +84,12 @@ def load_peer(checkout: Path, into: Path):
 class Runner:
     """One backend following the cut on its own commanded state."""
 
-    def __init__(self, backend: str, api=None):
+    def __init__(self, backend: str, api=None, constraints: str | None = None):
         build, load, self.phase_type = api or (build_cut, load_plan, Phase)
-        setup = build(load(), backend=backend)
+        setup = build(load(constraints) if constraints else load(), backend=backend)
+        #: Ticks this runner's program is ahead of the first runner's (another constraint
+        #: set's approach lasts longer or shorter: each is timed from its own insertion).
+        self.offset = 0
         self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
         self.state = self.robot.state(setup.cell.home)
         self.q_next = np.zeros(self.robot.nq)
@@ -94,7 +98,7 @@ class Runner:
 
     def tick(self, k: int, record: bool) -> None:
         t0 = time.perf_counter_ns()
-        phase, _ = self.program.sample((k + 1) * self.ctrl.dt, self.target)
+        phase, _ = self.program.sample((k + self.offset + 1) * self.ctrl.dt, self.target)
         if phase >= self.phase_type.INSERT:
             self.ctrl.armed = True
         self.ctrl.update(self.state, self.target, self.q_next)
@@ -198,6 +202,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="DIR",
         help="also time the default controller of this checkout, in the same rotation",
     )
+    parser.add_argument(
+        "--constraints",
+        metavar="SET.toml",
+        help="also time the default controller on this constraint set (e.g. a curved path: "
+        "its fixtures run the reference tick), timed from its own first insertion",
+    )
     args = parser.parse_args(argv)
     runners: dict = {"compiled": Runner("compiled"), "reference": Runner("daqp")}
     runners["mink"] = Runner("mink")
@@ -209,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     first = runners["compiled"]
     assert first.ctrl.tick_path == "compiled", first.ctrl.tick_note
     start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
+    if args.constraints:
+        curved = runners["curved"] = Runner("compiled", constraints=args.constraints)
+        insert = next(s for s in curved.program.segments if s.phase == Phase.INSERT)
+        curved.offset = int(np.ceil(insert.t0 / curved.ctrl.dt)) - start
     n = int(args.seconds / first.ctrl.dt)
     gc.collect()
     gc.disable()
@@ -248,6 +262,14 @@ def main(argv: list[str] | None = None) -> int:
         "loop_over_compiled_tick": results["loop"]["median_us"]
         / results["compiled_alone"]["median_us"],
     }
+    if "curved" in results:  # the curved cut's tick (reference path) beside the straight ones
+        for key in ("median_us", "p99_us"):
+            ratios[f"curved_over_reference_{key[:-3]}"] = (
+                results["curved"][key] / results["reference"][key]
+            )
+            ratios[f"curved_over_compiled_{key[:-3]}"] = (
+                results["curved"][key] / results["compiled"][key]
+            )
     print(f"{'tick':16s} {'median':>9s} {'p99':>9s} {'max':>9s}  [us]   ticks (fixtures armed)")
     for name, st in results.items():
         print(
@@ -263,6 +285,13 @@ def main(argv: list[str] | None = None) -> int:
         for key in ("median_us", "p99_us"):
             peer = results["reference"][key] / results["peer"][key]
             print(f"reference tick of this tree / peer ({args.peer}), {key[:-3]}: {peer:.3f}")
+    if "curved" in results:
+        print(
+            f"curved ({args.constraints}; {runners['curved'].ctrl.tick_note}) / straight "
+            f"reference tick, median {ratios['curved_over_reference_median']:.2f}x, p99 "
+            f"{ratios['curved_over_reference_p99']:.2f}x; / compiled, median "
+            f"{ratios['curved_over_compiled_median']:.2f}x"
+        )
     for label, value, ok in (
         ("mink / compiled (median)", ratios["mink_over_compiled"], f">= {TARGET_OVER_MINK:g}x",),
         ("reference / compiled", ratios["reference_over_compiled"],
@@ -292,6 +321,9 @@ def main(argv: list[str] | None = None) -> int:
         }
         if "peer" in results:
             out["peer"] = str(args.peer)
+        if "curved" in results:
+            out["curved_constraints"] = args.constraints
+            out["curved_tick_path"] = runners["curved"].ctrl.tick_note
         Path(args.save).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save).write_text(json.dumps(out, indent=1))
         print(f"saved {args.save}")

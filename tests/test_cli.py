@@ -40,6 +40,12 @@ def test_run_json_reports_the_cut(tmp_path, capsys):
     ):
         assert key in s, key
     assert set(s["tick_us"]) == {"median", "p99", "max"}
+    # The default controller tick is the compiled one, and the summary says so.
+    assert s["controller"] == {
+        "backend": "compiled",
+        "tick": "compiled",
+        "note": "all fixtures compiled",
+    }
     assert s["floor_violation_mm"] == 0.0
     assert s["rmse_mm"] <= 1e-3
     assert abs(s["depth_mm"] - 1.0) <= 0.01
@@ -191,6 +197,7 @@ def test_check_validates_the_plan_without_running_it(tmp_path, capsys, monkeypat
     text = capsys.readouterr().out
     assert "valid" in text and "kinematic robot: no timing to check" in text
     assert re.search(r"envelope preflight +passed", text) and "min margin depth_floor" in text
+    assert re.search(r"controller tick +compiled \(all fixtures compiled\)", text)
     assert "joint headroom A1..A7" in text
     assert main(["check", str(plan), "--json", "--tick-ms", "5"]) == 0
     out = json.loads(capsys.readouterr().out)

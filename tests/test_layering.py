@@ -6,7 +6,11 @@ against the intended direction::
 
     cli -> runtime -> control -> virtual fixtures / model -> base
     runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    fixtures, plan, motion, analysis, sim -> geometry (curved paths) -> base
     api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
+    slicer (markups, image registration) -> calibration, plan, analysis, model
+    live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
+    render (offscreen MuJoCo video of a run log) -> model
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -42,7 +46,11 @@ LAYER_OF_PREFIX = (
     ("usoctl.sim", "sim"),
     ("usoctl.analysis", "analysis"),
     ("usoctl.calibration", "calibration"),
+    ("usoctl.slicer", "slicer"),
+    ("usoctl.live", "live"),
+    ("usoctl.render", "render"),
     ("usoctl.model", "model"),
+    ("usoctl.geometry", "geometry"),
     ("usoctl", "base"),
 )
 
@@ -71,7 +79,11 @@ ALLOWED = {
         "sim",
         "analysis",
         "calibration",
+        "slicer",
+        "live",
+        "render",
         "model",
+        "geometry",
         "base",
     },
     "runtime": {
@@ -82,15 +94,20 @@ ALLOWED = {
         "drivers",
         "analysis",
         "model",
+        "geometry",
         "base",
     },
-    "control": {"control", "fixtures", "model", "base"},
-    "fixtures": {"fixtures", "model", "base"},
-    "procedure": {"procedure", "model", "base"},
+    "control": {"control", "fixtures", "model", "geometry", "base"},
+    "fixtures": {"fixtures", "model", "geometry", "base"},
+    "procedure": {"procedure", "model", "geometry", "base"},
     "drivers": {"drivers", "model", "base"},
-    "sim": {"sim", "drivers", "model", "base"},
-    "analysis": {"analysis", "base"},
+    "sim": {"sim", "drivers", "model", "geometry", "base"},
+    "analysis": {"analysis", "geometry", "base"},
+    "geometry": {"geometry", "base"},
     "calibration": {"calibration", "procedure", "model", "base"},
+    "slicer": {"slicer", "calibration", "procedure", "analysis", "model", "base"},
+    "live": {"live", "base"},
+    "render": {"render", "model", "base"},
     "model": {"model", "base"},
     "base": {"base"},
 }
@@ -102,10 +119,14 @@ FIXTURES_MAY_IMPORT_FROM_MODEL = {"usoctl.model.blade"}
 FORBIDDEN_LIBRARIES = {
     "fixtures": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "analysis": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "slicer": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "live": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "render": {"pinocchio", "mink", "daqp", "qpsolvers", "ruckig"},
     "drivers": {"mink", "daqp", "qpsolvers", "ruckig"},
     "sim": {"mink", "daqp", "qpsolvers", "ruckig"},
     "model": {"mink", "daqp", "qpsolvers", "ruckig"},
     "base": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
+    "geometry": {"pinocchio", "mujoco", "mink", "daqp", "qpsolvers", "ruckig"},
     "api": {"mink", "daqp", "qpsolvers", "ruckig", "pinocchio", "mujoco"},
 }
 

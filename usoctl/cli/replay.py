@@ -40,8 +40,10 @@ import numpy as np
 
 from ..config import shown
 from ..errors import DataError
+from ..geometry.path import SurfacePath
 from ..plan import LENGTH_MM, WORKSPACE_MM, Plan, Speeds, Tolerances
 from .common import EXIT_FAULT, EXIT_OK, output_folder
+from .video import add_video_arguments, check_video, write_video
 
 #: Columns replay needs in a tick log (``state`` and ``generator`` are used when present).
 REQUIRED_COLUMNS = ("t_s", "phase", "pass", "tip_meas_x_m", "tip_meas_y_m", "tip_meas_z_m")
@@ -115,6 +117,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--plot", metavar="DIR", help="write the side/top view PNGs of usoctl run --plot to DIR"
     )
+    p.add_argument("--cell", help="cell file of the run, for --video (default: the shipped one)")
+    add_video_arguments(p)
     p.set_defaults(func=cmd_replay)
 
 
@@ -265,7 +269,9 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
             if f"{name}_mm" in tol
         },
     )
+    curved = _logged_path(meta, where)
     return Plan(
+        path=curved,
         name=str(meta.get("name", "")),
         source=str(meta.get("source", "")),
         entry=entry,
@@ -276,6 +282,34 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
         approach_height=_number(meta, "approach_height_mm", where, positive=True) / 1e3,
         speeds=speeds,
         tolerances=tolerances,
+    )
+
+
+def _logged_path(meta: dict[str, Any], where: str) -> SurfacePath | None:
+    """The curved path of a logged plan (``plan.path.stations_mm`` / ``normals``), if any."""
+    logged = meta.get("path")
+    if logged is None:
+        return None
+    try:
+        stations = np.array(logged["stations_mm"], dtype=float) / 1e3
+        normals = np.array(logged["normals"], dtype=float)
+        ok = (
+            stations.ndim == 2
+            and stations.shape[1:] == (3,)
+            and normals.shape == stations.shape
+            and 2 <= len(stations) <= 1_000_000
+            and np.all(np.isfinite(stations))
+            and np.all(np.isfinite(normals))
+            and np.all(np.abs(stations) <= WORKSPACE_MM / 1e3)
+            and np.all(np.linalg.norm(normals, axis=1) > 0.5)
+        )
+        if ok:
+            return SurfacePath(stations, normals)
+        problem = "not (N, 3) finite stations within the workspace with unit normals"
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        problem = f"{type(e).__name__}: {e}"
+    raise DataError(
+        f"{where}.path: {problem}; allowed: the stations_mm and normals usoctl run logs"
     )
 
 
@@ -653,9 +687,18 @@ def cmd_replay(args) -> int:
     from .run import _plot  # the plots of usoctl run --plot (it needs only the plan)
 
     plot_dir = output_folder("--plot", args.plot) if args.plot else None
+    video = check_video(args)
     run, report = replay(args.log)
     if plot_dir is not None:
         report["plots"] = [str(p) for p in _plot(run, run.folder, plot_dir)]
+    if video is not None:
+        from ..model.cell import load_cell
+        from ..model.tool import load_tool
+
+        cell = load_cell(args.cell)
+        tool = run.plan.tool if run.plan.tool is not None else load_tool(cell.tool)
+        write_video(video, run.plan, cell, tool, run.folder, args.video_fps, not args.json)
+        report["video"] = str(video)
     if args.json:
         print(json.dumps(report))
     else:

@@ -84,6 +84,9 @@ class RunResult:
             [m] (0 when never; a run with more than :data:`FLOOR_VIOLATION_LIMIT` never
             completes).
         measured_floor_violation: The same for the measured (estimated true) blade [m].
+        command_below_floor: With deflection compensation, the deepest the commanded (not
+            shifted) blade went below the floor [m]: at most the cell's
+            ``max_compensation_mm`` (0 without compensation).
         joint_headroom: (n,) smallest distance of each commanded joint to its margined limit
             [rad].
         fault_tick, fault_time, fault_phase: Tick, tick time [s] and phase of the fault.
@@ -108,6 +111,7 @@ class RunResult:
     min_margins: dict[str, float] = field(default_factory=dict)
     floor_violation: float = 0.0
     measured_floor_violation: float = 0.0
+    command_below_floor: float = 0.0
     joint_headroom: np.ndarray = field(default_factory=lambda: np.zeros(0))
     first_shortened: int = -1
     first_hold: int = -1
@@ -172,6 +176,10 @@ class ControlLoop:
         #: Called with every sent tick's :class:`~.step.Step` (one object, filled in place),
         #: off the reply path; an exception in it ends the run as a driver fault (hold).
         self.on_tick: Callable[[Step], None] | None = None
+        #: Optional reader of the tick rows (e.g. :class:`usoctl.live.handover.LatestRow`):
+        #: ``append(row)`` is called with every completed log row, right after the log's, so
+        #: it must copy into preallocated memory and never wait.
+        self.tap = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
         #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
         #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
@@ -429,6 +437,7 @@ class ControlLoop:
         result.first_shortened, result.first_hold = sup.first_shortened, sup.first_hold
         result.floor_violation = sup.floor_violation
         result.measured_floor_violation = sup.measured_floor_violation
+        result.command_below_floor = sup.command_below_floor
         result.joint_headroom = sup.joint_headroom.copy()
         result.min_margins = {
             name: float(v)
@@ -486,6 +495,8 @@ class ControlLoop:
             record.set_floor_margin(np.nan)
         assert self.log is not None
         self.log.append(record.values)
+        if self.tap is not None:
+            self.tap.append(record.values)
 
     def _refuse_start(self, result: RunResult, report: FaultReport) -> RunResult:
         self._fault(result, report)

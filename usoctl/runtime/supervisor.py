@@ -43,6 +43,9 @@ from ..control.virtual_fixtures import (
     DepthFloor,
     Fixture,
     LineCorridor,
+    LocalFloor,
+    PathKeepOut,
+    PathTube,
 )
 from ..drivers.base import LinkStatus
 from ..drivers.fri.messages import Quality, SafetyState
@@ -50,6 +53,16 @@ from ..model.blade import BladeState
 from ..model.cell import CellSpec, GuardSpec
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
+from .guard_kernels import (
+    NOT_FINITE,
+    any_nonzero,
+    joint_guard,
+    lowest_below,
+    measured_is_commanded,
+    tip_distance,
+    tracking_guard,
+)
+from .guard_kernels import OK as GUARD_OK
 
 #: Largest distance of the robot's tip from the program's planned start [m].
 START_POSE_TOLERANCE = 1e-3
@@ -160,6 +173,8 @@ class SupervisorLimits:
         lost_window: ... within this long is a fault [s].
         blade_force: Largest estimated blade force [N] ...
         blade_force_ticks: ... for at most this many consecutive ticks.
+        max_compensation: The commanded (not shifted) blade may be at most this far below the
+            depth floor [m] (deflection compensation's hard limit).
     """
 
     # The defaults are the cell file's (GuardSpec), in one place.
@@ -176,6 +191,7 @@ class SupervisorLimits:
     lost_window: float = GuardSpec.lost_window
     blade_force: float = GuardSpec.blade_force
     blade_force_ticks: int = GuardSpec.blade_force_ticks
+    max_compensation: float = GuardSpec.max_compensation
 
     @classmethod
     def from_cell(cls, cell: CellSpec | GuardSpec) -> SupervisorLimits:
@@ -194,6 +210,7 @@ class SupervisorLimits:
             lost_window=g.lost_window,
             blade_force=g.blade_force,
             blade_force_ticks=g.blade_force_ticks,
+            max_compensation=g.max_compensation,
         )
 
 
@@ -239,8 +256,12 @@ class Supervisor:
         self.robot = robot
         self.joint_limits = joint_limits
         self.fixtures = list(fixtures)
-        self.floor = next((f for f in self.fixtures if isinstance(f, DepthFloor)), None)
-        self.keep_out = next((f for f in self.fixtures if isinstance(f, BoneKeepOut)), None)
+        self.floor = next(
+            (f for f in self.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None
+        )
+        self.keep_out = next(
+            (f for f in self.fixtures if isinstance(f, (BoneKeepOut, PathKeepOut))), None
+        )
         self._keep_out_index = self.fixtures.index(self.keep_out) if self.keep_out else -1
         self._floor_index = self.fixtures.index(self.floor) if self.floor is not None else -1
         self.dt = float(dt)
@@ -265,6 +286,10 @@ class Supervisor:
         # Compiled when every fixture is (the reference FixtureSet otherwise): same minima.
         self._set = fixture_minima(self.fixtures, robot.nq)
         self._minima = np.zeros(len(self.fixtures))
+        self._minima_commanded = np.zeros(len(self.fixtures))
+        #: Deepest the commanded (not shifted) blade went below the floor with deflection
+        #: compensation on [m] (0 without it: then the commanded blade is the guarded one).
+        self.command_below_floor = 0.0
         self._measured_limit = [self._measured_limit_of(f) for f in self.fixtures]
         self.blade_force = 0.0
         self.max_blade_force = 0.0
@@ -281,7 +306,7 @@ class Supervisor:
         """The measured blade's allowed violation of ``fixture`` [m, or rad for orientation]."""
         if fixture.unit == "sin":
             return self.limits.measured_tilt
-        if isinstance(fixture, LineCorridor):
+        if isinstance(fixture, (LineCorridor, PathTube)):
             return self.limits.measured_corridor
         return self.limits.measured_fixture_violation
 
@@ -324,7 +349,7 @@ class Supervisor:
             if margin < 0.0:
                 where = (
                     " (below the plan's surface plane plus its clearance, outside the kerf)"
-                    if isinstance(fixture, BoneKeepOut)
+                    if isinstance(fixture, (BoneKeepOut, PathKeepOut))
                     else ""
                 )
                 return FaultReport(
@@ -368,15 +393,16 @@ class Supervisor:
             deflection: (3,) the controller's deflection estimate [m] (its fixtures act on the
                 shifted blade), or ``None``.
         """
-        if not np.all(np.isfinite(q_next)):
-            return FaultReport(Fault.SOLVER_FAILURE, f"non-finite command {q_next}")
-        margins = self.joint_limits.position_margins(q_next)
-        np.minimum(self.joint_headroom, margins, out=self.joint_headroom)
         contact = self.limits.joint_contact
-        if np.any(margins < (-JOINT_LIMIT_ROUNDOFF if contact is None else contact)):
-            j = int(np.argmin(margins))
+        lim = self.joint_limits
+        allowed = -JOINT_LIMIT_ROUNDOFF if contact is None else contact
+        code = joint_guard(q_next, lim.lower, lim.upper, self.joint_headroom, allowed)
+        if code == NOT_FINITE:
+            return FaultReport(Fault.SOLVER_FAILURE, f"non-finite command {q_next}")
+        if code != GUARD_OK:
+            margins = lim.position_margins(q_next)
+            j = code  # the joint with the smallest margin
             if contact is not None and margins[j] >= -JOINT_LIMIT_ROUNDOFF:
-                lim = self.joint_limits
                 near = (
                     lim.lower[j]
                     if q_next[j] - lim.lower[j] < lim.upper[j] - q_next[j]
@@ -395,21 +421,41 @@ class Supervisor:
                 f"{np.rad2deg(-margins[j]):.4f} deg past its limit minus margin",
             )
         blade = state_next
-        if deflection is not None and deflection.any():
+        if deflection is not None and any_nonzero(deflection):
             blade = self._shifted
             blade.rotation[:] = state_next.rotation
             np.add(state_next.position, deflection, out=blade.position)
+            fault = self._check_commanded_floor(state_next, active)
+            if fault is not None:
+                return fault
         minima = self._set.minima(blade, self._minima)
         if self._floor_index >= 0:
             self.floor_margin_commanded = float(minima[self._floor_index])
             if active > self._floor_index and -minima[self._floor_index] > self.floor_violation:
                 self.floor_violation = float(-minima[self._floor_index])
-        if active and minima[:active].min() < -COMMAND_VIOLATION_TOLERANCE:
-            i = int(np.argmin(minima[:active]))
+        i = lowest_below(minima, active, COMMAND_VIOLATION_TOLERANCE)
+        if i != GUARD_OK:
             past = violation_words(self.fixtures[i], -minima[i])
             return FaultReport(
                 Fault.FIXTURE_VIOLATION,
                 f"the commanded blade would be {past} past the {self.fixtures[i].name} fixture",
+            )
+        return None
+
+    def _check_commanded_floor(self, state_next: BladeState, active: int) -> FaultReport | None:
+        """With deflection compensation, the fixtures guard the shifted (estimated true) blade;
+        the commanded blade itself may be below the floor by at most ``max_compensation``."""
+        if self._floor_index < 0 or active <= self._floor_index:
+            return None
+        minima = self._set.minima(state_next, self._minima_commanded)
+        below = float(-minima[self._floor_index])
+        self.command_below_floor = max(self.command_below_floor, below)
+        if below > self.limits.max_compensation + COMMAND_VIOLATION_TOLERANCE:
+            return FaultReport(
+                Fault.FIXTURE_VIOLATION,
+                f"the commanded blade would be {below * 1e3:.3f} mm below the depth floor "
+                f"(deflection compensation may command at most "
+                f"{self.limits.max_compensation * 1e3:g} mm below it: max_compensation_mm)",
             )
         return None
 
@@ -434,7 +480,7 @@ class Supervisor:
             q_prev: (n,) the previous command [rad] (only for the words of a fault).
         """
         minima = self._minima
-        distance = float(np.linalg.norm(state_next.position - target[:3, 3]))
+        distance = tip_distance(state_next.position, target)
         if distance > self.limits.target_distance:
             self._far += 1
             if self._far > self.limits.target_ticks:
@@ -469,11 +515,12 @@ class Supervisor:
 
     def check_measurement(self, q_meas: np.ndarray, q_cmd: np.ndarray) -> FaultReport | None:
         """The measurement is finite and within the tracking limit of the command."""
-        if not np.all(np.isfinite(q_meas)):
+        code = tracking_guard(q_meas, q_cmd, self.limits.tracking_error)
+        if code == NOT_FINITE:
             return FaultReport(Fault.BAD_MEASUREMENT, f"measured joints {q_meas}")
-        err = np.abs(q_meas - q_cmd)
-        if np.any(err > self.limits.tracking_error):
-            j = int(np.argmax(err))
+        if code != GUARD_OK:
+            err = np.abs(q_meas - q_cmd)
+            j = code  # the joint farthest from its command
             return FaultReport(
                 Fault.TRACKING_ERROR,
                 f"joint A{j + 1} measured {np.rad2deg(err[j]):.3f} deg from its "
@@ -498,7 +545,7 @@ class Supervisor:
             active: Fixtures armed (the first ones).
         """
         meas = self.measured_blade
-        if np.array_equal(q_meas, state_cmd.q) and not deflection.any():
+        if measured_is_commanded(q_meas, state_cmd.q, deflection):
             # Ideal plant: the measured blade is the commanded one, checked before sending.
             meas.position[:] = state_cmd.position
             meas.rotation[:] = state_cmd.rotation
