@@ -45,6 +45,7 @@ from ..errors import DriverFault
 from ..geometry.path import SurfacePath
 from ..model.mjcf import TIP_SITE, build_model
 from ..model.tool import ToolSpec
+from . import plant_kernel
 from .bench_cell import BenchCell
 from .cutting_force import CuttingForce
 
@@ -73,6 +74,9 @@ class ElasticPlant(RobotDriver):
         seed: Seed of the true stiffness, the jitter and the cutting force.
         physics_dt: Physics step [s].
         record: Keep a per-tick history (:meth:`history`).
+        compiled: Run each cycle's physics steps in one compiled call
+            (:mod:`usoctl.sim.plant_kernel`: the same steps, about 5x faster) when it can (no
+            curved path); ``False``: the Python loop.
     """
 
     name = "elastic"
@@ -86,6 +90,7 @@ class ElasticPlant(RobotDriver):
         seed: int = 0,
         physics_dt: float = 2.5e-4,
         record: bool = True,
+        compiled: bool = True,
     ):
         self.bench = bench
         hp_mass = max(bench.tool_mass - _BLADE_MASS, 1e-3)
@@ -149,6 +154,9 @@ class ElasticPlant(RobotDriver):
         self._v = np.zeros(3)
         self._hist: dict[str, list] = {}
         self._M = np.zeros((n, n))
+        self._compiled = (
+            _CompiledSteps(self) if compiled and plant_kernel.AVAILABLE and path is None else None
+        )
 
     # -- RobotDriver -------------------------------------------------------------------------
 
@@ -184,12 +192,35 @@ class ElasticPlant(RobotDriver):
         steps = max(1, round(dt / h))
         # Gravity sag compensation of the robot controller (updated once per cycle).
         self._offset[:] = d.qfrc_bias / self.k
+        x = self._x
+        if self._compiled is not None:
+            self._substeps_compiled(steps)
+        else:
+            self._substeps_python(steps)
+        f = self._ftot
+        self._force[:] = f
+        mujoco.mj_kinematics(m, d)
+        spring = self.k * (x[:n] - d.qpos)
+        over = np.abs(spring) > self.torque_limit
+        if np.any(over):
+            j = int(np.argmax(over))
+            raise DriverFault(
+                f"joint A{j + 1} torque {spring[j]:.1f} Nm beyond its limit "
+                f"{self.torque_limit[j]:.0f} Nm"
+            )
+        if self.record:
+            self._record(q_cmd)
+
+    def _substeps_python(self, steps: int) -> None:
+        """``steps`` physics steps driven from Python (the reference loop; curved paths)."""
+        m, d, n, h = self.model, self.data, self.n, self.h
         x, u, q_spring = self._x, self._u, m.qpos_spring
         site_pos = d.site_xpos[self.site]
         fm = self.force_model
         alpha = h / (VELOCITY_FILTER_S + h)
         extra = self.extra_force.any()
         gu = self.Gam @ np.add(self._active, self._offset, out=u)
+        f = self._ftot
         for _ in range(steps):
             if self._queue and self._queue[0][0] <= self.t + 1e-9:
                 while self._queue and self._queue[0][0] <= self.t + 1e-9:
@@ -204,7 +235,6 @@ class ElasticPlant(RobotDriver):
             p = site_pos
             self._v += alpha * ((p - self._p_prev) / h - self._v)
             self._p_prev[:] = p
-            f = self._ftot
             if fm is not None:
                 fm.force(self.t, p, self._v, f)
             else:
@@ -215,18 +245,56 @@ class ElasticPlant(RobotDriver):
                 mujoco.mj_applyFT(m, d, f, self._zero3, p, self.body, d.qfrc_applied)
             mujoco.mj_step(m, d)
             self.t += h
-        self._force[:] = f
-        mujoco.mj_kinematics(m, d)
-        spring = self.k * (x[:n] - d.qpos)
-        over = np.abs(spring) > self.torque_limit
-        if np.any(over):
-            j = int(np.argmax(over))
-            raise DriverFault(
-                f"joint A{j + 1} torque {spring[j]:.1f} Nm beyond its limit "
-                f"{self.torque_limit[j]:.0f} Nm"
+
+    def _substeps_compiled(self, steps: int) -> None:
+        """The same steps in :func:`usoctl.sim.plant_kernel.substeps` (one call per command
+        switch: once per cycle at a whole-cycle delay without jitter)."""
+        m, d, h = self.model, self.data, self.h
+        c = self._compiled
+        u = self._u
+        if self.force_model is not None:
+            c.params[plant_kernel.P_ENABLED] = 1.0 if self.force_model.enabled else 0.0
+        gu = self.Gam @ np.add(self._active, self._offset, out=u)
+        alpha = h / (VELOCITY_FILTER_S + h)
+        while steps > 0:
+            if self._queue and self._queue[0][0] <= self.t + 1e-9:
+                while self._queue and self._queue[0][0] <= self.t + 1e-9:
+                    self._active[:] = self._queue.popleft()[1]
+                gu = self.Gam @ np.add(self._active, self._offset, out=u)
+            t_act = self._queue[0][0] if self._queue else math.inf
+            done, self.t = plant_kernel.substeps(
+                c.m_addr,
+                c.d_addr,
+                steps,
+                self.t,
+                h,
+                t_act,
+                self._x,
+                self.Phi,
+                gu,
+                self.d,
+                m.qpos_spring,
+                d.qfrc_applied,
+                d.site_xpos,
+                self.site,
+                self.body,
+                self._p_prev,
+                self._v,
+                alpha,
+                c.has_force,
+                c.origin,
+                c.R,
+                c.params,
+                c.freq,
+                c.phase,
+                c.density,
+                self.extra_force,
+                self._ftot,
+                c.tmp2n,
+                self._zero3,
+                c.p,
             )
-        if self.record:
-            self._record(q_cmd)
+            steps -= done
 
     def measured(self, out: np.ndarray) -> np.ndarray:
         np.subtract(self._x[: self.n], self._offset, out=out)
@@ -269,3 +337,25 @@ class ElasticPlant(RobotDriver):
         """Per-tick history: ``t`` (N,) [s], ``tip`` (N, 3) [m], ``rot`` (N, 3, 3),
         ``q_cmd`` (N, 7) [rad] (the command sent at that tick), ``force`` (N, 3) [N]."""
         return {k: np.asarray(v) for k, v in self._hist.items() if k != "tau_ext"}
+
+
+class _CompiledSteps:
+    """What :func:`usoctl.sim.plant_kernel.substeps` needs beyond the plant's own state: the
+    MuJoCo struct addresses, the cutting force's parameters and scratch buffers."""
+
+    def __init__(self, plant: ElasticPlant):
+        self.m_addr = int(plant.model._address)
+        self.d_addr = int(plant.data._address)
+        fm = plant.force_model
+        self.has_force = fm is not None
+        if fm is not None:
+            self.origin, self.R = fm.origin, fm.R
+            self.params = plant_kernel.force_params(fm)
+            self.freq, self.phase, self.density = fm._freq, fm._phase, fm._density
+        else:
+            self.origin, self.R = np.zeros(3), np.eye(3)
+            self.params = np.zeros(plant_kernel.N_PARAMS)
+            self.freq = self.phase = np.zeros(plant_kernel.NOISE_COMPONENTS)
+            self.density = np.ones(plant_kernel.PATCHES)
+        self.tmp2n = np.zeros(2 * plant.n)
+        self.p = np.zeros(3)
