@@ -322,6 +322,9 @@ def foreign_private_reads(root: Path = PACKAGE_DIR) -> list[str]:
     library's. Anything else reaches into another module's internals.
     """
     found = []
+    # MuJoCo's struct pointer (``MjModel._address``, ``MjData._address``): the bindings' only
+    # handle on the C structs, which the plant's compiled substeps pass to MuJoCo's C API.
+    library_private = {"_address"}
     for path in sorted(root.rglob("*.py")):
         tree = ast.parse(path.read_text(), str(path))
         own: set[str] = set()
@@ -343,7 +346,7 @@ def foreign_private_reads(root: Path = PACKAGE_DIR) -> list[str]:
             base = node.value
             if isinstance(base, ast.Name) and base.id in ("self", "cls", *libraries):
                 continue
-            if node.attr not in own:
+            if node.attr not in own and node.attr not in library_private:
                 found.append(f"{path.relative_to(root.parent)}:{node.lineno}: {ast.unparse(node)}")
     return found
 

@@ -86,3 +86,54 @@ def test_command_delay_in_cycles(bench, robot):
     np.testing.assert_allclose(plant.measured(np.zeros(7)), q0, atol=1e-12)
     plant.command(q1, bench.fri.period)
     assert plant.measured(np.zeros(7))[0] > q0[0] + 1e-6
+
+
+def _cut_through_phantom(bench, robot, compiled: bool):
+    """200 FRI cycles (1 s) of a tip moving 4 mm along x, 2-3 mm deep in the phantom (cutting
+    force with noise, and in the stress cell density patches, spikes and jitter), plus a
+    constant extra force: the plant's history, its reports and its MuJoCo state."""
+    q0 = bench.cell.home
+    frame = robot.tip_pose(q0).copy()
+    frame[:3, 3] += 2e-3 * frame[:3, 2]  # the surface 2 mm above the tip: 2 mm deep
+    plant = ElasticPlant(bench, robot.tool, frame, seed=7, compiled=compiled)
+    assert (plant._compiled is not None) == compiled
+    plant.start(q0)
+    plant.extra_force[:] = (0.0, 0.5, 0.0)
+    state = robot.state(q0)
+    J = state.jacobian
+    step = np.linalg.lstsq(J, np.r_[4e-3 * frame[:3, 0] - 1e-3 * frame[:3, 2], 0, 0, 0])[0]
+    measured, tau = [], []
+    for i in range(200):
+        plant.command(q0 + step * min(1.0, i / 150), bench.fri.period)
+        measured.append(plant.measured(np.zeros(7)))
+        t = np.zeros(7)
+        plant.external_torque(t)
+        tau.append(t)
+    return plant.history(), np.array(measured), np.array(tau), plant.data.qvel.copy()
+
+
+@pytest.mark.parametrize("cell", ["default", "stress"])
+def test_the_compiled_substeps_reproduce_the_python_loop(cell, robot):
+    """The compiled loop runs the same steps: tip, force, reports within 1e-9 of the Python
+    loop's (measured: about 1e-14 m; only the order of floating-point sums differs)."""
+    bench = resolve_bench_cell(cell)
+    ref = _cut_through_phantom(bench, robot, compiled=False)
+    new = _cut_through_phantom(bench, robot, compiled=True)
+    assert np.linalg.norm(ref[0]["force"], axis=1).max() > 0.5  # the phantom pushes back
+    span = np.ptp(ref[0]["tip"], axis=0).max()
+    assert span > 3e-3  # the tip moved millimetres
+    np.testing.assert_array_equal(new[0]["t"], ref[0]["t"])
+    np.testing.assert_allclose(new[0]["tip"], ref[0]["tip"], rtol=0, atol=1e-9)  # [m]
+    np.testing.assert_allclose(new[0]["rot"], ref[0]["rot"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(new[0]["force"], ref[0]["force"], rtol=0, atol=1e-6)  # [N]
+    np.testing.assert_allclose(new[1], ref[1], rtol=0, atol=1e-9)  # [rad]
+    np.testing.assert_allclose(new[2], ref[2], rtol=0, atol=1e-4)  # [Nm]
+    np.testing.assert_allclose(new[3], ref[3], rtol=0, atol=1e-7)  # [rad/s]
+
+
+def test_a_curved_path_keeps_the_python_loop(bench, robot):
+    from usoctl.plan import load_plan
+
+    plan = load_plan("constraints/sacral_s_curve.toml")
+    plant = ElasticPlant(bench, robot.tool, plan.plan_frame, path=plan.path, seed=1)
+    assert plant._compiled is None

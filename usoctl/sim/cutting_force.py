@@ -64,6 +64,22 @@ class CuttingForce:
         self._spike_phase = float(rng.uniform(0.0, 1.0))
         self.enabled = True
 
+    @property
+    def noise_terms(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The noise's sinusoids: angular frequencies (K,) [rad/s], phases (K,) [rad] and the
+        scale of their sum, :math:`n(t) = \\text{scale} \\sum_k \\cos(\\omega_k t + \\phi_k)`."""
+        return self._freq, self._phase, self._noise_scale
+
+    @property
+    def density_factors(self) -> np.ndarray:
+        """Density factor :math:`\\rho` of each patch (PATCHES,)."""
+        return self._density
+
+    @property
+    def spike_phase(self) -> float:
+        """Phase of the spike train, a fraction of its period in [0, 1)."""
+        return self._spike_phase
+
     def noise(self, t: float) -> float:
         """Band-limited noise n(t), unit RMS (deterministic in t for a seed)."""
         return self._noise_scale * float(np.cos(self._freq * t + self._phase).sum())

@@ -28,6 +28,11 @@ spring-damper (harmonic drive), modelled explicitly, not as a lag:
 
 Stability: the stiffest mode (A7 with the tool, about 4000 rad/s at 5e3 Nm/rad) stays below
 the semi-implicit Euler limit 2/h at the default step h = 0.25 ms.
+
+Speed: the physics steps of a cycle run in one compiled call
+(:func:`usoctl.sim.plant_kernel.substeps`: the same steps and arithmetic, no coarser step; the
+Python loop, kept for curved paths and as the reference, is about 4x slower per cycle), so
+that a bench run is dominated by the controller, not by the plant (issue 14).
 """
 
 from __future__ import annotations
@@ -194,7 +199,7 @@ class ElasticPlant(RobotDriver):
         self._offset[:] = d.qfrc_bias / self.k
         x = self._x
         if self._compiled is not None:
-            self._substeps_compiled(steps)
+            self._substeps_compiled(self._compiled, steps)
         else:
             self._substeps_python(steps)
         f = self._ftot
@@ -246,11 +251,10 @@ class ElasticPlant(RobotDriver):
             mujoco.mj_step(m, d)
             self.t += h
 
-    def _substeps_compiled(self, steps: int) -> None:
+    def _substeps_compiled(self, c: _CompiledSteps, steps: int) -> None:
         """The same steps in :func:`usoctl.sim.plant_kernel.substeps` (one call per command
         switch: once per cycle at a whole-cycle delay without jitter)."""
         m, d, h = self.model, self.data, self.h
-        c = self._compiled
         u = self._u
         if self.force_model is not None:
             c.params[plant_kernel.P_ENABLED] = 1.0 if self.force_model.enabled else 0.0
@@ -351,7 +355,8 @@ class _CompiledSteps:
         if fm is not None:
             self.origin, self.R = fm.origin, fm.R
             self.params = plant_kernel.force_params(fm)
-            self.freq, self.phase, self.density = fm._freq, fm._phase, fm._density
+            self.freq, self.phase, _ = fm.noise_terms
+            self.density = fm.density_factors
         else:
             self.origin, self.R = np.zeros(3), np.eye(3)
             self.params = np.zeros(plant_kernel.N_PARAMS)

@@ -94,10 +94,10 @@ def force_params(force_model) -> np.ndarray:
     p = np.zeros(N_PARAMS)
     p[P_GAIN], p[P_REF_DEPTH], p[P_REF_SPEED] = s.gain, s.ref_depth, s.ref_speed
     p[P_EXPONENT], p[P_NORMAL_RATIO] = s.speed_exponent, s.normal_ratio
-    p[P_NOISE], p[P_NOISE_SCALE] = s.noise, force_model._noise_scale
+    p[P_NOISE], p[P_NOISE_SCALE] = s.noise, force_model.noise_terms[2]
     p[P_DENSITY_AMP], p[P_PATCH] = s.density_amplitude, s.density_patch
     p[P_SPIKE_RATE], p[P_SPIKE_DURATION] = s.spike_rate, s.spike_duration
-    p[P_SPIKE_GAIN], p[P_SPIKE_PHASE] = s.spike_gain, force_model._spike_phase
+    p[P_SPIKE_GAIN], p[P_SPIKE_PHASE] = s.spike_gain, force_model.spike_phase
     p[P_ENABLED] = 1.0 if force_model.enabled else 0.0
     return p
 
