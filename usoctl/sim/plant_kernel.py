@@ -14,8 +14,9 @@ in the same order and with the same arithmetic, in one call:
   :math:`F = g\,\frac{d}{d_0}(\frac{s}{s_0})^a\,\rho(x)\,k(t)\,(1 + \sigma n(t))`, clipped at
   0, :math:`\mathbf f = -F\,v/|v| + rF\hat z`, on the low-passed tip velocity
   :math:`v \leftarrow v + \alpha((p - p_{prev})/h - v)`;
-- ``mj_step`` through MuJoCo's C library (``ctypes``), on the very ``mjModel``/``mjData`` of
-  the Python bindings (their ``_address``); the numpy arrays passed in are views of those
+- ``mj_step`` through MuJoCo's C library (loaded into the process with llvmlite, its functions
+  called by name), on the very ``mjModel``/``mjData`` of the Python bindings (their
+  ``_address``); the numpy arrays passed in are views of those
   structs' buffers, so Python sees every step's result.
 
 The loop stops early, before the step at which the next queued command becomes active
@@ -24,21 +25,21 @@ command and calls again. A curved path's force (its closest-point query) is not 
 plant keeps its Python loop for it. ``tests/test_sim_elastic.py`` holds the compiled and the
 Python loop to the same trajectory.
 
-All compiled functions of the plant live in this one module (numba's cache of a function is
-invalidated only by a change of its own file); they are not cached on disk at all, as they
-call ``ctypes`` functions whose addresses differ per process (compile: about 1 s per process).
+All compiled functions of the plant live in this one module (numba's on-disk cache of a
+function is invalidated only by a change of its own file); MuJoCo's functions are external
+symbols, not ``ctypes`` addresses, so that the cache holds (compiling takes about 1.3 s).
 """
 
 from __future__ import annotations
 
-import ctypes
 import glob
 import math
 import os
 
+import llvmlite.binding as llvm
 import mujoco
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 #: Constants of :class:`~usoctl.sim.cutting_force.CuttingForce` (kept in step with it; the
 #: test compares the two).
@@ -52,40 +53,42 @@ P_SPIKE_RATE, P_SPIKE_DURATION, P_SPIKE_GAIN, P_SPIKE_PHASE, P_ENABLED = 9, 10, 
 N_PARAMS = 14
 
 
-def _load_mujoco_c():
-    """MuJoCo's shared library of the installed bindings, or ``None`` (then no compiled loop)."""
+def _load_mujoco_c() -> bool:
+    """Load MuJoCo's shared library of the installed bindings into the process for good, so that
+    compiled code can call its functions by name; ``False``: not found (no compiled loop)."""
     folder = os.path.dirname(mujoco.__file__)
     names = sorted(glob.glob(os.path.join(folder, "libmujoco*.so*"))) + sorted(
         glob.glob(os.path.join(folder, "libmujoco*.dylib"))
     )
     for name in names:
         try:
-            return ctypes.CDLL(name)
-        except OSError:
+            llvm.load_library_permanently(name)
+        except RuntimeError:
             continue
-    return None
+        return True
+    return False
 
 
-_LIB = _load_mujoco_c()
-if _LIB is not None:
-    # Pointers passed as 64-bit integers (the same ABI on the 64-bit platforms numba runs on).
-    _mj_step = _LIB.mj_step
-    _mj_step.argtypes = (ctypes.c_uint64, ctypes.c_uint64)
-    _mj_step.restype = None
-    _mj_apply_ft = _LIB.mj_applyFT
-    _mj_apply_ft.argtypes = (
-        ctypes.c_uint64,
-        ctypes.c_uint64,
-        ctypes.c_uint64,
-        ctypes.c_uint64,
-        ctypes.c_uint64,
-        ctypes.c_int,
-        ctypes.c_uint64,
-    )
-    _mj_apply_ft.restype = None
-    AVAILABLE = True
-else:  # pragma: no cover - a MuJoCo build without its shared library next to the bindings
-    AVAILABLE = False
+AVAILABLE = _load_mujoco_c()
+# MuJoCo's C functions by symbol name (resolved when the compiled code is linked, so that the
+# compiled loop can be cached on disk), pointers passed as 64-bit integers (the same ABI on the
+# 64-bit platforms numba runs on):
+# void mj_step(const mjModel* m, mjData* d);
+_mj_step = types.ExternalFunction("mj_step", types.void(types.uint64, types.uint64))
+# void mj_applyFT(const mjModel* m, mjData* d, const mjtNum force[3], const mjtNum torque[3],
+#                 const mjtNum point[3], int body, mjtNum* qfrc_target);
+_mj_apply_ft = types.ExternalFunction(
+    "mj_applyFT",
+    types.void(
+        types.uint64,
+        types.uint64,
+        types.uint64,
+        types.uint64,
+        types.uint64,
+        types.int32,
+        types.uint64,
+    ),
+)
 
 
 def force_params(force_model) -> np.ndarray:
@@ -104,7 +107,7 @@ def force_params(force_model) -> np.ndarray:
 
 if AVAILABLE:
 
-    @njit(cache=False, nogil=True)
+    @njit(cache=True, nogil=True)
     def _cutting_force(t, p, v, origin, R, params, freq, phase, density, out):  # pragma: no cover
         """:meth:`CuttingForce.force` on the plan frame's plane, into out (3,) [N]."""
         out[:] = 0.0
@@ -152,7 +155,7 @@ if AVAILABLE:
         for i in range(3):
             out[i] = a * v[i] + b * R[i, 2]
 
-    @njit(cache=False, nogil=True)
+    @njit(cache=True, nogil=True)
     def substeps(  # pragma: no cover - compiled
         m_addr,
         d_addr,
