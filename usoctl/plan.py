@@ -18,6 +18,7 @@ import numpy as np
 
 from .config import Table, load_toml, shown
 from .errors import ConfigError
+from .geometry.mesh import MeshFileError, MeshSurface, read_mesh
 from .geometry.path import (
     PathGeometryError,
     SurfacePath,
@@ -568,7 +569,7 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
 HEIGHT_MAP_MAX_CELLS = 2000
 GRID_SPACING_MM = {"ge": 0.05, "le": 50.0}
 MAX_PATH_POINTS = 1000
-SURFACES = ("plane", "height_map")
+SURFACES = ("plane", "height_map", "mesh")
 
 
 def _min_radius_mm(path: SurfacePath) -> float | None:
@@ -618,6 +619,33 @@ def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
     x = (origin[0] + spacing[0] * np.arange(heights.shape[1])) / MM_PER_M
     y = (origin[1] + spacing[1] * np.arange(heights.shape[0])) / MM_PER_M
     return HeightMapSurface(x, y, heights / MM_PER_M)
+
+
+def _read_mesh(table: Table, base: Path, points_mm: np.ndarray) -> MeshSurface:
+    """The ``mesh`` file (STL, OBJ or PLY, base frame [mm]) as a height-field surface; refused
+    when none of the path's points (P, 3) [mm] lies over it (a mesh in m, or in a CT frame)."""
+    name = table.string("mesh")
+    file = (base.parent / name) if not Path(name).is_absolute() else Path(name)
+    try:
+        vertices, faces = read_mesh(file)
+    except MeshFileError as e:
+        raise table.error("mesh", str(e)) from e
+    if np.abs(vertices).max() * MM_PER_M > WORKSPACE_MM:
+        raise table.error(
+            "mesh",
+            f"{str(file)!r} has vertices beyond +-{WORKSPACE_MM:g} mm of the robot base; "
+            "allowed: a mesh in the base frame in mm (not m, not a CT frame)",
+        )
+    lo, hi = vertices.min(axis=0) * MM_PER_M, vertices.max(axis=0) * MM_PER_M
+    over = np.all((points_mm[:, :2] >= lo[:2]) & (points_mm[:, :2] <= hi[:2]), axis=1)
+    if not over.any():
+        span = ", ".join(f"{a} {lo[i]:.4g} to {hi[i]:.4g}" for i, a in enumerate("xyz"))
+        raise table.error(
+            "mesh",
+            f"{str(file)!r} spans {span} mm, under none of the path's points; allowed: a mesh "
+            "in mm in the robot base frame under the path (not in m, not in a CT frame)",
+        )
+    return MeshSurface(vertices, faces)
 
 
 def _finite_triple(point: Any) -> bool:
@@ -677,6 +705,8 @@ def _read_path(table: Table, file: Path) -> tuple[np.ndarray, Surface, str]:
         if normal is None:
             raise table.error("normal", f"value {table.data['normal']!r} must not be zero")
         surface = PlaneSurface(points[0] / MM_PER_M, normal)
+    elif kind == "mesh":
+        surface = _read_mesh(table, file, points)
     else:
         surface = _read_height_map(table, file)
     table.finish()

@@ -1,4 +1,5 @@
-r"""Bone surfaces a cut path lies on: a plane, or a height map on a grid.
+r"""Bone surfaces a cut path lies on: a plane, or a height map on a grid (a triangle mesh:
+:mod:`.mesh`).
 
 A surface answers three questions, all in the robot base frame [m]:
 
@@ -22,6 +23,8 @@ class Surface(abc.ABC):
 
     #: Short name for messages ("plane", "height map").
     kind: str = "surface"
+    #: What the surface is defined over, for messages ("grid": a height map's).
+    footprint: str = "grid"
 
     @abc.abstractmethod
     def project(self, points: np.ndarray) -> np.ndarray:
