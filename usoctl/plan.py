@@ -18,7 +18,7 @@ import numpy as np
 
 from .config import Table, load_toml, shown
 from .errors import ConfigError
-from .geometry.mesh import MeshFileError, MeshSurface, read_mesh
+from .geometry.mesh import MeshFileError, MeshGeometryError, MeshSurface, read_mesh
 from .geometry.path import (
     PathGeometryError,
     SurfacePath,
@@ -491,9 +491,12 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
         path_table = root.table("path")
         points_m, surface, interpolation = _read_path(path_table, Path(path))
         entry, end = points_m[0], points_m[-1]
-        normal = surface.normal(points_m[:1])[0]
-        entry = surface.project(points_m[:1])[0]
-        end = surface.project(points_m[-1:])[0]
+        try:
+            normal = surface.normal(points_m[:1])[0]
+            entry = surface.project(points_m[:1])[0]
+            end = surface.project(points_m[-1:])[0]
+        except MeshGeometryError as e:  # a fold or bad triangle under an end of the path
+            raise path_table.error("mesh", f"path refused: {e.args[0]}") from e
     else:
         entry, end, normal = _read_line(root.table("line"))
 
@@ -735,7 +738,8 @@ def _build_checked_path(
         )
     except PathGeometryError as e:
         where = f" (at s = {e.arc_length * MM_PER_M:.2f} mm)" if e.arc_length is not None else ""
-        raise table.error("points_mm", f"path refused{where}: {e.args[0]}") from e
+        key = "mesh" if isinstance(e, MeshGeometryError) else "points_mm"
+        raise table.error(key, f"path refused{where}: {e.args[0]}") from e
     if not cut_path.length > tool.blade_width:
         raise table.error(
             "points_mm",

@@ -384,7 +384,7 @@ def build_path(
         j = int(np.argmin(inside))
         raise PathGeometryError(
             f"point {j} ({np.round(p[j] * 1e3, 3).tolist()} mm) is outside the "
-            f"{surface.kind}'s {surface.footprint}",
+            f"{surface.kind}'s {surface.footprint}; allowed: points over it",
             chord[j],
         )
     off = surface.offset(p)
@@ -411,7 +411,11 @@ def build_path(
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
     if outside.any():
         j = int(np.argmax(outside))
-        raise PathGeometryError(f"the path leaves the {surface.kind}'s {surface.footprint}", arc[j])
+        raise PathGeometryError(
+            f"the path leaves the {surface.kind}'s {surface.footprint}; allowed: a path over it "
+            "all along (no hole, no edge under it)",
+            arc[j],
+        )
     count = max(2, math.ceil(arc[-1] / spacing) + 1)
     s = np.linspace(0.0, arc[-1], count)
     stations = np.column_stack([np.interp(s, arc, dense[:, a]) for a in range(3)])
