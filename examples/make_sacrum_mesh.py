@@ -34,7 +34,7 @@ def grid_mesh(heights: np.ndarray, x: np.ndarray, y: np.ndarray) -> trimesh.Trim
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "out", nargs="?", type=Path, default=ROOT / "constraints" / "sacrum_patch.stl"
@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> None:
     mesh = grid_mesh(heights[:, keep], x[keep], y)
     mesh.export(args.out, file_type="stl")
     print(f"{args.out}: {len(mesh.faces)} triangles, {args.out.stat().st_size} bytes")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

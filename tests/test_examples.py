@@ -20,7 +20,7 @@ def run_example(name: str, monkeypatch, capsys, *args: str) -> tuple[int, str]:
 
 def test_every_example_has_a_test():
     tested = {"own_loop.py", "fake_robot.py", "stream_ticks.py", "evaluate_trial.py"}
-    tested |= {"ros2_node.py"}
+    tested |= {"ros2_node.py", "make_sacrum_mesh.py"}
     assert {p.name for p in EXAMPLES.glob("*.py")} == tested
 
 
@@ -73,3 +73,16 @@ def test_ros2_node_skips_cleanly_without_rclpy(monkeypatch, capsys):
         assert code == 0 and "rclpy is not installed" in out
     else:  # pragma: no cover - a machine with ROS 2
         pytest.skip("rclpy is installed: the node would spin; run it by hand against a robot")
+
+
+def test_make_sacrum_mesh_makes_the_shipped_mesh(monkeypatch, capsys, tmp_path):
+    from usoctl.geometry.mesh import read_mesh
+
+    code, out = run_example("make_sacrum_mesh.py", monkeypatch, capsys, str(tmp_path / "m.stl"))
+    assert code == 0, out
+    assert "15600 triangles" in out
+    again, shipped = (
+        read_mesh(tmp_path / "m.stl"),
+        read_mesh(EXAMPLES.parent / "constraints/sacrum_patch.stl"),
+    )
+    assert (again[0] == shipped[0]).all() and (again[1] == shipped[1]).all()

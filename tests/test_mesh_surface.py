@@ -13,7 +13,6 @@ of the spline's (checked against 2e-3 deg); the facets' own slopes are only with
 
 from __future__ import annotations
 
-import importlib.util
 import re
 from pathlib import Path
 
@@ -96,19 +95,6 @@ def test_the_mesh_agrees_with_the_height_map_it_was_made_from(plans):
     vertices = mesh.vertices[::97]
     np.testing.assert_allclose(mesh.height(vertices), vertices[:, 2], atol=1e-12)
     np.testing.assert_allclose(height_map.height(vertices), vertices[:, 2], atol=FLOAT32)
-
-
-def test_the_shipped_mesh_is_the_generators_output(tmp_path):
-    spec = importlib.util.spec_from_file_location(
-        "make_mesh", ROOT / "examples/make_sacrum_mesh.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    module.main([str(tmp_path / "again.stl")])
-    again, shipped = read_mesh(tmp_path / "again.stl"), read_mesh(STL)
-    np.testing.assert_array_equal(again[0], shipped[0])
-    np.testing.assert_array_equal(again[1], shipped[1])
 
 
 @pytest.mark.parametrize("file_type", ["stl_ascii", "obj", "ply"])
