@@ -227,6 +227,12 @@ def _vertical():
     return _extra(v, f, [[549.5, -0.5, 150.0], [550.5, 0.5, 150.0], [550.0, 0.0, 160.0]])
 
 
+def _stacked():
+    v, f = _patch()
+    big = [[515.0, -70.0, 100.0], [590.0, -70.0, 100.0], [550.0, 75.0, 100.0]]
+    return _extra(v, f, np.array(big * 4000) - np.repeat(np.arange(4000.0), 3)[:, None] * 0.01)
+
+
 def _in_metres():
     v, f = _patch()
     return v / 1e3, f
@@ -239,6 +245,7 @@ MESH_REFUSALS = {
     "a degenerate triangle": (_degenerate, "is degenerate (zero-area)"),
     "a vertical facet": (_vertical, "is vertical"),
     "a mesh in metres": (_in_metres, "under none of the path's points"),
+    "thousands of stacked triangles": (_stacked, "mm bucket grid (huge or overlapping"),
 }
 
 

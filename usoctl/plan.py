@@ -648,7 +648,10 @@ def _read_mesh(table: Table, base: Path, points_mm: np.ndarray) -> MeshSurface:
             f"{str(file)!r} spans {span} mm, under none of the path's points; allowed: a mesh "
             "in mm in the robot base frame under the path (not in m, not in a CT frame)",
         )
-    return MeshSurface(vertices, faces)
+    try:
+        return MeshSurface(vertices, faces)
+    except MeshFileError as e:
+        raise table.error("mesh", f"{str(file)!r}: {e}") from e
 
 
 def _finite_triple(point: Any) -> bool:

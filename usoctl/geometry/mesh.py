@@ -11,7 +11,7 @@ so that it turns continuously along the path (the facets' own normals jump at ev
 the orientation check would read as a bend of radius zero).
 
 Every query is vectorised over a bucket grid built once at load time: the triangles are sorted
-into square xy cells (side about the mean edge) by their xy bounding box, so a query tests only
+into square xy cells (side about the median edge) by their xy bounding box, so a query tests only
 the few triangles of its cell. The queries run at load time only (the path's stations, normals
 and the plan's checks); the control tick never touches the mesh.
 
@@ -42,6 +42,10 @@ MIN_TRIANGLE_AREA = 1e-12
 #: Smallest |n_z| of a facet's unit normal: steeper facets (within ~0.6 deg of vertical) are
 #: refused, a height field cannot stand on them.
 MIN_NORMAL_Z = 0.01
+#: Most (cell, triangle) entries of the bucket grid (a memory bound: ~160 MB at most).
+MAX_BUCKET_ENTRIES = 20_000_000
+#: Query points x candidate triangles evaluated at once.
+_MAX_CANDIDATES = 2_000_000
 #: Barycentric slack of "inside a triangle" (points on a shared edge are in both).
 _BARY_EPS = 1e-9
 
@@ -220,18 +224,24 @@ class MeshSurface(Surface):
         self._v0 = tri[:, 0, :2]
         self._lo, self._hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
         self._z = tri[:, :, 2]
-        # Bucket grid over the xy footprint, cells about the mean edge long.
+        # Bucket grid over the xy footprint, cells about the median edge long.
         lo, hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
-        edge = float(np.mean(np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1)))
+        edge = float(np.median(np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1)))
         self.origin = lo.min(axis=0)
         extent = hi.max(axis=0) - self.origin
-        cell = max(edge, float(extent.max()) / 2000.0, 1e-9)
+        cell = max(edge, float(extent.max()) / 1000.0, 1e-9)
         self.cell = cell
         self.shape = (np.floor(extent / cell).astype(int) + 1).tolist()
         c_lo = np.floor((lo - self.origin) / cell).astype(int)
         c_hi = np.floor((hi - self.origin) / cell).astype(int)
         span = c_hi - c_lo + 1
         counts = span[:, 0] * span[:, 1]
+        if int(counts.sum()) > MAX_BUCKET_ENTRIES:
+            raise MeshFileError(
+                f"the mesh's triangles cover {int(counts.sum())} cells of its {cell * 1e3:.3g} "
+                "mm bucket grid (huge or overlapping triangles: no height field); allowed: at "
+                f"most {MAX_BUCKET_ENTRIES}"
+            )
         owner = np.repeat(np.arange(len(tri)), counts)
         offs = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
         cx = c_lo[owner, 0] + offs % span[owner, 0]
@@ -242,12 +252,29 @@ class MeshSurface(Surface):
         n_cells = self.shape[0] * self.shape[1]
         start = np.searchsorted(key, np.arange(n_cells + 1))
         width = int(np.diff(start).max())
+        if n_cells * width > MAX_BUCKET_ENTRIES:
+            busiest = int(np.argmax(np.diff(start)))
+            at = (self.origin + cell * np.array(divmod(busiest, self.shape[1]))) * 1e3
+            raise MeshFileError(
+                f"{width} triangles over one {cell * 1e3:.3g} mm cell at ({at[0]:.1f}, "
+                f"{at[1]:.1f}) mm (a mesh folded onto itself, or far finer there than its median "
+                f"edge); allowed: at most {MAX_BUCKET_ENTRIES // n_cells} per cell"
+            )
         #: (cells, width) triangle ids of each cell, -1 padded.
         self._buckets = np.full((n_cells, width), -1, dtype=np.int64)
         slot = np.arange(len(key)) - start[key]
         self._buckets[key, slot] = owner
 
     def _locate(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_locate_chunk` over chunks of ``p`` (the work arrays stay below ~2e6
+        candidates)."""
+        step = max(1, _MAX_CANDIDATES // self._buckets.shape[1])
+        if len(p) <= step:
+            return self._locate_chunk(p)
+        parts = [self._locate_chunk(p[i : i + step]) for i in range(0, len(p), step)]
+        return tuple(np.concatenate(a) for a in zip(*parts, strict=True))  # type: ignore[return-value]
+
+    def _locate_chunk(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The triangle under each point (-1: none), its barycentric coordinates (k, 3) and the
         height there (k,) [m]; refuses a fold, a vertical or a degenerate triangle there."""
         k = len(p)
