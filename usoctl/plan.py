@@ -595,20 +595,25 @@ def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
                 "height_map", f"value {name!r}: allowed a .csv or .npy file of heights [mm]"
             )
     except OSError as e:
-        raise table.error("height_map", f"cannot read {str(file)!r}: {e.strerror or e}") from e
+        raise table.error(
+            "height_map", f"cannot read {shown(str(file), 120)}: {e.strerror or e}"
+        ) from e
     except ValueError as e:
-        raise table.error("height_map", f"{str(file)!r} is no grid of numbers: {e}") from e
+        raise table.error(
+            "height_map", f"{shown(str(file), 120)} is no grid of numbers: {e}"
+        ) from e
     heights = np.asarray(heights, dtype=float)
     if heights.ndim != 2 or min(heights.shape) < 4 or max(heights.shape) > HEIGHT_MAP_MAX_CELLS:
         raise table.error(
             "height_map",
-            f"{str(file)!r} has shape {heights.shape}; allowed: a 2-D grid of 4 to "
+            f"{shown(str(file), 120)} has shape {heights.shape}; allowed: a 2-D grid of 4 to "
             f"{HEIGHT_MAP_MAX_CELLS} rows and columns",
         )
     if not np.all(np.isfinite(heights)) or np.abs(heights).max() > WORKSPACE_MM:
         raise table.error(
             "height_map",
-            f"{str(file)!r} has non-finite heights or heights beyond +-{WORKSPACE_MM:g} mm",
+            f"{shown(str(file), 120)} has non-finite heights or heights beyond "
+            f"+-{WORKSPACE_MM:g} mm",
         )
     origin = table.vector("grid_origin_mm", 2)
     spacing = table.vector("grid_spacing_mm", 2)
@@ -636,7 +641,7 @@ def _read_mesh(table: Table, base: Path, points_mm: np.ndarray) -> MeshSurface:
     if np.abs(vertices).max() * MM_PER_M > WORKSPACE_MM:
         raise table.error(
             "mesh",
-            f"{str(file)!r} has vertices beyond +-{WORKSPACE_MM:g} mm of the robot base; "
+            f"{shown(str(file), 120)} has vertices beyond +-{WORKSPACE_MM:g} mm of the robot base; "
             "allowed: a mesh in the base frame in mm (not m, not a CT frame)",
         )
     lo, hi = vertices.min(axis=0) * MM_PER_M, vertices.max(axis=0) * MM_PER_M
@@ -645,13 +650,14 @@ def _read_mesh(table: Table, base: Path, points_mm: np.ndarray) -> MeshSurface:
         span = ", ".join(f"{a} {lo[i]:.4g} to {hi[i]:.4g}" for i, a in enumerate("xyz"))
         raise table.error(
             "mesh",
-            f"{str(file)!r} spans {span} mm, under none of the path's points; allowed: a mesh "
-            "in mm in the robot base frame under the path (not in m, not in a CT frame)",
+            f"{shown(str(file), 120)} spans {span} mm, under none of the path's points; "
+            "allowed: a mesh in mm in the robot base frame under the path (not in m, not in a "
+            "CT frame)",
         )
     try:
         return MeshSurface(vertices, faces)
     except MeshFileError as e:
-        raise table.error("mesh", f"{str(file)!r}: {e}") from e
+        raise table.error("mesh", f"{shown(str(file), 120)}: {e}") from e
 
 
 def _finite_triple(point: Any) -> bool:

@@ -76,59 +76,65 @@ def read_mesh(file: Path) -> tuple[np.ndarray, np.ndarray]:
     suffix = file.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise MeshFileError(
-            f"{str(file)!r}: suffix {suffix or '(none)'!r} not allowed; allowed: "
+            f"{_name(file)}: suffix {suffix or '(none)'!r} not allowed; allowed: "
             f"{', '.join(MESH_SUFFIXES)} (a triangle mesh in mm)"
         )
     try:
         data = file.read_bytes()
     except OSError as e:
-        raise MeshFileError(f"cannot read {str(file)!r}: {e.strerror or e}") from e
+        raise MeshFileError(f"cannot read {_name(file)}: {e.strerror or e}") from e
     if not data.strip():
-        raise MeshFileError(f"{str(file)!r} is empty; allowed: a triangle mesh [mm]")
+        raise MeshFileError(f"{_name(file)} is empty; allowed: a triangle mesh [mm]")
     if suffix == ".stl":
         _check_stl_layout(file, data)
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], force="mesh", process=False)
     except Exception as e:  # trimesh raises anything from a garbled file: all are "unreadable"
-        reason = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+        reason = " ".join(str(e).split())[:200] or type(e).__name__
         raise MeshFileError(
-            f"{str(file)!r} is no readable {suffix[1:].upper()} mesh: {reason}"
+            f"{_name(file)} is no readable {suffix[1:].upper()} mesh: {reason}"
         ) from e
     faces = getattr(loaded, "faces", None)
     vertices = getattr(loaded, "vertices", None)
     if faces is None or vertices is None:
-        raise MeshFileError(f"{str(file)!r} is not a triangle mesh (no faces)")
+        raise MeshFileError(f"{_name(file)} is not a triangle mesh (no faces)")
     faces = np.asarray(faces)
     vertices = np.asarray(vertices, dtype=float)
     if vertices.size == 0:
         other = _what_else(data, suffix)
         if other:
             raise MeshFileError(
-                f"{str(file)!r} is not a triangle mesh but {other}; allowed: a triangle mesh [mm]"
+                f"{_name(file)} is not a triangle mesh but {other}; allowed: a triangle mesh [mm]"
             )
-        raise MeshFileError(f"{str(file)!r} is empty (no vertices); allowed: a triangle mesh [mm]")
+        raise MeshFileError(f"{_name(file)} is empty (no vertices); allowed: a triangle mesh [mm]")
     if faces.size == 0:
         raise MeshFileError(
-            f"{str(file)!r} is not a triangle mesh: {len(vertices)} vertices and no triangles "
+            f"{_name(file)} is not a triangle mesh: {len(vertices)} vertices and no triangles "
             "(a point cloud or lines); allowed: a triangle mesh [mm]"
         )
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise MeshFileError(
-            f"{str(file)!r} is not a triangle mesh (faces of shape {faces.shape}); allowed: "
+            f"{_name(file)} is not a triangle mesh (faces of shape {faces.shape}); allowed: "
             "triangles only"
         )
     if len(faces) > MAX_TRIANGLES:
         raise MeshFileError(
-            f"{str(file)!r} has {len(faces)} triangles; allowed: at most {MAX_TRIANGLES}"
+            f"{_name(file)} has {len(faces)} triangles; allowed: at most {MAX_TRIANGLES}"
         )
     if faces.min() < 0 or faces.max() >= len(vertices):
-        raise MeshFileError(f"{str(file)!r} has triangles indexing missing vertices")
+        raise MeshFileError(f"{_name(file)} has triangles indexing missing vertices")
     if not np.all(np.isfinite(vertices)):
-        raise MeshFileError(f"{str(file)!r} has non-finite vertex coordinates")
+        raise MeshFileError(f"{_name(file)} has non-finite vertex coordinates")
     # An STL is a soup of triangles: weld equal corners (exactly equal, as a writer repeats
     # them) so that neighbours share vertices and their normals.
     vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
     return vertices / 1000.0, inverse.reshape(-1)[faces].astype(np.int64)
+
+
+def _name(file: Path) -> str:
+    """The file's name for a message (quoted; shortened past 120 characters)."""
+    text = repr(str(file))
+    return text if len(text) <= 120 else f"{text[:100]}...{text[-12:]} ({len(text)} characters)"
 
 
 def _what_else(data: bytes, suffix: str) -> str | None:
@@ -159,13 +165,13 @@ def _check_stl_layout(file: Path, data: bytes) -> None:
             data.decode("ascii")
         except UnicodeDecodeError as e:
             raise MeshFileError(
-                f"{str(file)!r} is no readable STL: an ASCII STL with a non-ASCII byte at "
+                f"{_name(file)} is no readable STL: an ASCII STL with a non-ASCII byte at "
                 f"offset {e.start}"
             ) from e
         return
     count_text = f"{int.from_bytes(data[80:84], 'little')}" if len(data) >= 84 else "-"
     raise MeshFileError(
-        f"{str(file)!r} is no readable STL: {len(data)} bytes, not 84 + 50 n for a binary STL "
+        f"{_name(file)} is no readable STL: {len(data)} bytes, not 84 + 50 n for a binary STL "
         f"of n = {count_text} triangles, and no ASCII 'solid' text; allowed: a binary or "
         "ASCII STL [mm]"
     )
