@@ -18,6 +18,7 @@ import numpy as np
 
 from .config import Table, load_toml, shown
 from .errors import ConfigError
+from .geometry.mesh import MeshFileError, MeshGeometryError, MeshSurface, read_mesh
 from .geometry.path import (
     PathGeometryError,
     SurfacePath,
@@ -490,9 +491,12 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
         path_table = root.table("path")
         points_m, surface, interpolation = _read_path(path_table, Path(path))
         entry, end = points_m[0], points_m[-1]
-        normal = surface.normal(points_m[:1])[0]
-        entry = surface.project(points_m[:1])[0]
-        end = surface.project(points_m[-1:])[0]
+        try:
+            normal = surface.normal(points_m[:1])[0]
+            entry = surface.project(points_m[:1])[0]
+            end = surface.project(points_m[-1:])[0]
+        except MeshGeometryError as e:  # a fold or bad triangle under an end of the path
+            raise path_table.error("mesh", f"path refused: {e.args[0]}") from e
     else:
         entry, end, normal = _read_line(root.table("line"))
 
@@ -568,7 +572,7 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
 HEIGHT_MAP_MAX_CELLS = 2000
 GRID_SPACING_MM = {"ge": 0.05, "le": 50.0}
 MAX_PATH_POINTS = 1000
-SURFACES = ("plane", "height_map")
+SURFACES = ("plane", "height_map", "mesh")
 
 
 def _min_radius_mm(path: SurfacePath) -> float | None:
@@ -591,20 +595,25 @@ def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
                 "height_map", f"value {name!r}: allowed a .csv or .npy file of heights [mm]"
             )
     except OSError as e:
-        raise table.error("height_map", f"cannot read {str(file)!r}: {e.strerror or e}") from e
+        raise table.error(
+            "height_map", f"cannot read {shown(str(file), 120)}: {e.strerror or e}"
+        ) from e
     except ValueError as e:
-        raise table.error("height_map", f"{str(file)!r} is no grid of numbers: {e}") from e
+        raise table.error(
+            "height_map", f"{shown(str(file), 120)} is no grid of numbers: {e}"
+        ) from e
     heights = np.asarray(heights, dtype=float)
     if heights.ndim != 2 or min(heights.shape) < 4 or max(heights.shape) > HEIGHT_MAP_MAX_CELLS:
         raise table.error(
             "height_map",
-            f"{str(file)!r} has shape {heights.shape}; allowed: a 2-D grid of 4 to "
+            f"{shown(str(file), 120)} has shape {heights.shape}; allowed: a 2-D grid of 4 to "
             f"{HEIGHT_MAP_MAX_CELLS} rows and columns",
         )
     if not np.all(np.isfinite(heights)) or np.abs(heights).max() > WORKSPACE_MM:
         raise table.error(
             "height_map",
-            f"{str(file)!r} has non-finite heights or heights beyond +-{WORKSPACE_MM:g} mm",
+            f"{shown(str(file), 120)} has non-finite heights or heights beyond "
+            f"+-{WORKSPACE_MM:g} mm",
         )
     origin = table.vector("grid_origin_mm", 2)
     spacing = table.vector("grid_spacing_mm", 2)
@@ -618,6 +627,37 @@ def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
     x = (origin[0] + spacing[0] * np.arange(heights.shape[1])) / MM_PER_M
     y = (origin[1] + spacing[1] * np.arange(heights.shape[0])) / MM_PER_M
     return HeightMapSurface(x, y, heights / MM_PER_M)
+
+
+def _read_mesh(table: Table, base: Path, points_mm: np.ndarray) -> MeshSurface:
+    """The ``mesh`` file (STL, OBJ or PLY, base frame [mm]) as a height-field surface; refused
+    when none of the path's points (P, 3) [mm] lies over it (a mesh in m, or in a CT frame)."""
+    name = table.string("mesh")
+    file = (base.parent / name) if not Path(name).is_absolute() else Path(name)
+    try:
+        vertices, faces = read_mesh(file)
+    except MeshFileError as e:
+        raise table.error("mesh", str(e)) from e
+    if np.abs(vertices).max() * MM_PER_M > WORKSPACE_MM:
+        raise table.error(
+            "mesh",
+            f"{shown(str(file), 120)} has vertices beyond +-{WORKSPACE_MM:g} mm of the robot base; "
+            "allowed: a mesh in the base frame in mm (not m, not a CT frame)",
+        )
+    lo, hi = vertices.min(axis=0) * MM_PER_M, vertices.max(axis=0) * MM_PER_M
+    over = np.all((points_mm[:, :2] >= lo[:2]) & (points_mm[:, :2] <= hi[:2]), axis=1)
+    if not over.any():
+        span = ", ".join(f"{a} {lo[i]:.4g} to {hi[i]:.4g}" for i, a in enumerate("xyz"))
+        raise table.error(
+            "mesh",
+            f"{shown(str(file), 120)} spans {span} mm, under none of the path's points; "
+            "allowed: a mesh in mm in the robot base frame under the path (not in m, not in a "
+            "CT frame)",
+        )
+    try:
+        return MeshSurface(vertices, faces)
+    except MeshFileError as e:
+        raise table.error("mesh", f"{shown(str(file), 120)}: {e}") from e
 
 
 def _finite_triple(point: Any) -> bool:
@@ -677,6 +717,8 @@ def _read_path(table: Table, file: Path) -> tuple[np.ndarray, Surface, str]:
         if normal is None:
             raise table.error("normal", f"value {table.data['normal']!r} must not be zero")
         surface = PlaneSurface(points[0] / MM_PER_M, normal)
+    elif kind == "mesh":
+        surface = _read_mesh(table, file, points)
     else:
         surface = _read_height_map(table, file)
     table.finish()
@@ -705,7 +747,8 @@ def _build_checked_path(
         )
     except PathGeometryError as e:
         where = f" (at s = {e.arc_length * MM_PER_M:.2f} mm)" if e.arc_length is not None else ""
-        raise table.error("points_mm", f"path refused{where}: {e.args[0]}") from e
+        key = "mesh" if isinstance(e, MeshGeometryError) else "points_mm"
+        raise table.error(key, f"path refused{where}: {e.args[0]}") from e
     if not cut_path.length > tool.blade_width:
         raise table.error(
             "points_mm",
