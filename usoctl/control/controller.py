@@ -270,9 +270,7 @@ class DiffIKController:
         if self._compiled is not None:
             self._activate()
             self._compiled.trust = self.trust
-            mode = self._compiled.build(state, target)
-            if mode >= 0 and self._compiled.layout.keep_out is not None:
-                self._compiled.layout.keep_out.mode = mode
+            self._compiled.build(state, target)
             dq[:] = self._compiled.solve()
             return dq
         self._solve(state, target, dq)

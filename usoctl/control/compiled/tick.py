@@ -70,7 +70,6 @@ class CompiledTick:
         self.dims = self.layout.dims
         self.scratch = np.zeros(kernels.scratch_size(n, self.rows, len(self.layout.points)))
         self.trial = controller.robot.new_state()
-        self.step = np.zeros(n)
         self._qp = controller.qp
         self.model = daqp.Model()
         exitflag, _ = self.model.setup(
@@ -92,7 +91,8 @@ class CompiledTick:
         self.scalars[S_TRUST] = value
 
     def build(self, state: BladeState, target: np.ndarray) -> int:
-        """Fill the controller's QP for this tick; return the keep-out mode (-1: none).
+        """Fill the controller's QP for this tick; return the keep-out mode (-1: none), which
+        is also set on the keep-out (its reference methods then follow the same mode).
 
         Raises:
             SolverError: the joint step bounds cross (infeasible QP, as DAQP reports it).
@@ -114,6 +114,8 @@ class CompiledTick:
                 f"of joint A{j + 1} cross (lower {qp.lb[j]:.6g} rad > upper {qp.ub[j]:.6g} rad)",
                 problem,
             )
+        if mode >= 0 and lay.keep_out is not None:
+            lay.keep_out.mode = mode
         return mode
 
     def solve(self) -> np.ndarray:
@@ -135,12 +137,7 @@ class CompiledTick:
         """One verified step into ``q_next``; returns OK / SHORTENED / HOLD (0 / 1 / 2)."""
         c, lay, s, dims = self.controller, self.layout, self.scalars, self.dims
         mode = self.build(state, target)
-        if mode >= 0 and lay.keep_out is not None:
-            lay.keep_out.mode = mode
-        # The solver's fresh array is copied into one made once: a compiled call given a new
-        # array object each tick kept a few hundred bytes per call alive (measured).
-        self.step[:] = self.solve()
-        x = self.step
+        x = self.solve()
         buf, scratch, last = self._qp.buffer, self.scratch, c.last_margins
         if kernels.finish(state.q, x, dims, buf, scratch, last, q_next, s) == kernels.PROVEN:
             return OK
