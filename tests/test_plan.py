@@ -278,3 +278,19 @@ def test_pass_depths_property_via_overrides(target_mm, step_mm):
     _check_pass_depths(
         default_plan().with_overrides(target_depth_mm=target_mm, pass_depth_mm=step_mm)
     )
+
+
+def test_a_huge_coordinate_is_refused_in_a_short_message(tmp_path):
+    # Found by the fuzz test: a 300-digit entry coordinate was echoed whole (596 characters).
+    text = (
+        default_constraint_set()
+        .read_text()
+        .replace(
+            "entry_mm = [550.0, -50.0, 150.0]", "entry_mm = [1" + "0" * 308 + ", -50.0, 150.0]"
+        )
+    )
+    path = tmp_path / "huge.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=r"\[line\.entry_mm\].*outside the workspace") as e:
+        load_plan(path)
+    assert len(str(e.value)) <= 400

@@ -357,8 +357,8 @@ def _check_in_workspace(line: Table, key: str, point_mm: np.ndarray, what: str) 
     if not abs(point_mm[i]) <= WORKSPACE_MM:
         raise line.error(
             key,
-            f"value {line.data[key]!r}: {what} has {'xyz'[i]} = {point_mm[i]:g} mm, outside the "
-            f"workspace; allowed: every coordinate within -{WORKSPACE_MM:g} to "
+            f"value {shown(line.data[key])}: {what} has {'xyz'[i]} = {point_mm[i]:g} mm, outside "
+            f"the workspace; allowed: every coordinate within -{WORKSPACE_MM:g} to "
             f"{WORKSPACE_MM:g} mm of the robot base (farther is out of the arm's reach)",
         )
 
@@ -386,7 +386,7 @@ def _read_line(line: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         line_key = "direction"
         direction = _unit(line.vector("direction", 3))
         if direction is None:
-            raise line.error("direction", f"value {line.data['direction']!r} must not be zero")
+            raise line.error("direction", f"value {shown(line.data['direction'])} must not be zero")
         length = line.number("length_mm", **LENGTH_MM)
         end = entry + length * direction
         _check_in_workspace(line, "length_mm", end, "the line's end (entry_mm + length_mm)")
@@ -397,17 +397,18 @@ def _read_line(line: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         length = float(np.linalg.norm(end - entry))
         if length == 0.0:
             raise line.error(
-                "end_mm", f"value {line.data['end_mm']!r} equals entry_mm: the line has no length"
+                "end_mm",
+                f"value {shown(line.data['end_mm'])} equals entry_mm: the line has no length",
             )
         if length > LENGTH_MM["le"]:
             raise line.error(
                 "end_mm",
-                f"value {line.data['end_mm']!r} is {length:g} mm from entry_mm; "
+                f"value {shown(line.data['end_mm'])} is {length:g} mm from entry_mm; "
                 f"the line must be at most {LENGTH_MM['le']:g} mm long",
             )
     normal = _unit(line.vector("normal", 3))
     if normal is None:
-        raise line.error("normal", f"value {line.data['normal']!r} must not be zero")
+        raise line.error("normal", f"value {shown(line.data['normal'])} must not be zero")
     _check_in_plane(line, line_key, entry, end, normal)
     line.finish()
     return entry / MM_PER_M, end / MM_PER_M, normal
@@ -436,8 +437,8 @@ def _check_in_plane(
     if 90.0 - out_of_plane_deg < PARALLEL_NORMAL_DEG:
         raise line.error(
             "normal",
-            f"value {line.data['normal']!r} is (nearly) parallel to the line (from entry_mm, "
-            f"{line_key} = {line.data[line_key]!r}): the angle between them is "
+            f"value {shown(line.data['normal'])} is (nearly) parallel to the line (from entry_mm, "
+            f"{line_key} = {shown(line.data[line_key])}): the angle between them is "
             f"{90.0 - out_of_plane_deg:.1f} deg, so the line's end is {abs(offset):.3g} mm off "
             f"{plane}; the line must run along the surface, the normal point out of it; "
             f"{allowed}",
@@ -446,15 +447,15 @@ def _check_in_plane(
     if line_key == "end_mm":
         raise line.error(
             "end_mm",
-            f"value {line.data['end_mm']!r} is {abs(offset):.3g} mm {side} {plane}, normal "
-            f"{line.data['normal']!r}; {allowed} (the line is not projected onto the surface: "
+            f"value {shown(line.data['end_mm'])} is {abs(offset):.3g} mm {side} {plane}, normal "
+            f"{shown(line.data['normal'])}; {allowed} (the line is not projected onto the surface: "
             "move end_mm into the plane or correct the normal)",
         )
     allowed_deg = math.degrees(math.asin(min(1.0, MAX_PLANE_OFFSET_MM / length)))
     raise line.error(
         "direction",
-        f"value {line.data['direction']!r} is {out_of_plane_deg:.3g} deg out of {plane}, "
-        f"normal {line.data['normal']!r}: over length_mm = {length:g} its end would be "
+        f"value {shown(line.data['direction'])} is {out_of_plane_deg:.3g} deg out of {plane}, "
+        f"normal {shown(line.data['normal'])}: over length_mm = {length:g} its end would be "
         f"{abs(offset):.3g} mm {side} the plane; allowed: at most {allowed_deg:.3g} deg "
         f"({MAX_PLANE_OFFSET_MM:g} mm over the length)",
     )
