@@ -35,6 +35,8 @@ one above the entry and above the end of the line.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ...errors import ConfigError
@@ -77,7 +79,69 @@ class ClearancePlane(PointFixture):
         return k, np.full(k.size, AXIS_Z), np.ones(k.size), np.full(k.size, -self.clearance)
 
 
-class BoneKeepOut(Fixture):
+class TwoModeKeepOut(Fixture):
+    """The mode mechanics shared by the bone keep-outs (planar, :class:`BoneKeepOut`; along a
+    path, :class:`~.path_keep_out.PathKeepOut`): the *above* rows then the *slot* rows, the mode
+    chosen each tick (:meth:`choose_mode`), the rows of the other mode inert.
+
+    Subclasses set :attr:`rows`, ``_rows`` (every row's margins), ``_mode_rows`` (the two row
+    slices), ``_mode_sets`` (each mode's rows on their own), ``_inert`` (the rows inert in each
+    mode), ``_all`` (a buffer of every row) and :attr:`mode`, and implement :meth:`prepare`
+    with the target's height above the clearance.
+    """
+
+    #: Armed from the first tick to the last (the approach and the return included).
+    armed_from_start = True
+    ABOVE, SLOT = 0, 1
+    mode: int
+    # Set by the subclasses (compiled planar or path rows: both have margins / evaluate).
+    _rows: Any
+    _mode_sets: tuple[Any, Any]
+    _mode_rows: tuple[slice, slice]
+    _inert: tuple[slice, slice]
+    _all: np.ndarray
+
+    def mode_margins(self, state: BladeState) -> tuple[float, float]:
+        """Smallest margin of the *above* and of the *slot* mode at ``state`` [m]."""
+        m = self._rows.margins(state, self._all)
+        above, slot = self._mode_rows
+        return float(m[above].min()), float(m[slot].min())
+
+    def clearance_margin(self, state: BladeState) -> float:
+        """Signed distance to the allowed set: the better mode's smallest margin [m]."""
+        return max(self.mode_margins(state))
+
+    def choose_mode(self, state: BladeState, target_above: float) -> None:
+        """Set this tick's mode (module docstring): *slot* preferred when the target puts a
+        blade vertex below the clearance (``target_above`` < 0 [m]), *above* otherwise; the
+        preferred mode when the current state satisfies it, else the other feasible one, else
+        the one with the larger smallest margin."""
+        above, slot = self.mode_margins(state)
+        preferred = self.ABOVE if target_above >= 0.0 else self.SLOT
+        feasible = (above >= -FEASIBLE_TOLERANCE, slot >= -FEASIBLE_TOLERANCE)
+        if feasible[preferred]:
+            self.mode = preferred
+        elif feasible[1 - preferred]:
+            self.mode = 1 - preferred
+        else:
+            self.mode = self.ABOVE if above >= slot else self.SLOT
+
+    def margins(self, state: BladeState) -> np.ndarray:
+        out = np.empty(self.rows)
+        rows = self._mode_rows[self.mode]
+        self._mode_sets[self.mode].margins(state, out[rows])
+        out[self._inert[self.mode]] = INERT_MARGIN
+        return out
+
+    def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
+        rows = self._mode_rows[self.mode]
+        self._mode_sets[self.mode].evaluate(state, margins[rows], gradient[rows])
+        inert = self._inert[self.mode]
+        margins[inert] = INERT_MARGIN
+        gradient[inert] = 0.0
+
+
+class BoneKeepOut(TwoModeKeepOut):
     """The blade touches the bone only through the kerf slot (module docstring).
 
     Rows: first the *above* mode's (one per vertex of ``blade_vertices``), then the *slot*
@@ -95,9 +159,6 @@ class BoneKeepOut(Fixture):
     """
 
     name = "bone_keep_out"
-    #: Armed from the first tick to the last (the approach and the return included).
-    armed_from_start = True
-    ABOVE, SLOT = 0, 1
 
     def __init__(
         self,
@@ -129,42 +190,10 @@ class BoneKeepOut(Fixture):
         self.mode = self.ABOVE
         self._all = np.empty(self.rows)
 
-    def mode_margins(self, state: BladeState) -> tuple[float, float]:
-        """Smallest margin of the *above* and of the *slot* mode at ``state`` [m]."""
-        m = self._rows.margins(state, self._all)
-        above, slot = self._mode_rows
-        return float(m[above].min()), float(m[slot].min())
-
-    def clearance_margin(self, state: BladeState) -> float:
-        """Signed distance to the allowed set: the better mode's smallest margin [m]."""
-        return max(self.mode_margins(state))
-
     def prepare(self, state: BladeState, target: np.ndarray) -> None:
         """Choose this tick's mode from the current state and the 4x4 target tip pose."""
-        above, slot = self.mode_margins(state)
         # Lowest blade vertex of the target pose above the clearance plane.
         n = self._normal
         lowest = float((self.above.points @ (target[:3, :3].T @ n)).min())
         target_above = float(n @ (target[:3, 3] - self._origin)) + lowest - self.clearance
-        preferred = self.ABOVE if target_above >= 0.0 else self.SLOT
-        feasible = (above >= -FEASIBLE_TOLERANCE, slot >= -FEASIBLE_TOLERANCE)
-        if feasible[preferred]:
-            self.mode = preferred
-        elif feasible[1 - preferred]:
-            self.mode = 1 - preferred
-        else:
-            self.mode = self.ABOVE if above >= slot else self.SLOT
-
-    def margins(self, state: BladeState) -> np.ndarray:
-        out = np.empty(self.rows)
-        rows = self._mode_rows[self.mode]
-        self._mode_sets[self.mode].margins(state, out[rows])
-        out[self._inert[self.mode]] = INERT_MARGIN
-        return out
-
-    def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
-        rows = self._mode_rows[self.mode]
-        self._mode_sets[self.mode].evaluate(state, margins[rows], gradient[rows])
-        inert = self._inert[self.mode]
-        margins[inert] = INERT_MARGIN
-        gradient[inert] = 0.0
+        self.choose_mode(state, target_above)

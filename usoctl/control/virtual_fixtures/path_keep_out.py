@@ -29,8 +29,7 @@ import numpy as np
 from ...errors import ConfigError
 from ...geometry.path import SurfacePath
 from ...model.blade import BladeState
-from .base import Fixture
-from .keep_out import FEASIBLE_TOLERANCE, INERT_MARGIN
+from .keep_out import TwoModeKeepOut
 from .path_points import COORD_S, COORD_Y, COORD_Z, CompiledPathPoints, PathPointFixture
 
 
@@ -104,7 +103,7 @@ class PathKerf(PathPointFixture):
         )
 
 
-class PathKeepOut(Fixture):
+class PathKeepOut(TwoModeKeepOut):
     """The bone keep-out along a path, two modes (module docstring).
 
     Args:
@@ -118,8 +117,6 @@ class PathKeepOut(Fixture):
     """
 
     name = "path_keep_out"
-    armed_from_start = True
-    ABOVE, SLOT = 0, 1
 
     def __init__(
         self,
@@ -152,39 +149,7 @@ class PathKeepOut(Fixture):
     def second_derivative_bound(self, reach: float) -> float:
         return self.above.second_derivative_bound(reach)
 
-    def mode_margins(self, state: BladeState) -> tuple[float, float]:
-        """Smallest margin of the *above* and of the *slot* mode at ``state`` [m]."""
-        m = self._rows.margins(state, self._all)
-        above, slot = self._mode_rows
-        return float(m[above].min()), float(m[slot].min())
-
-    def clearance_margin(self, state: BladeState) -> float:
-        return max(self.mode_margins(state))
-
     def prepare(self, state: BladeState, target: np.ndarray) -> None:
         """Choose this tick's mode from the current state and the 4x4 target tip pose."""
-        above, slot = self.mode_margins(state)
         q = self._target_set.locate(target[:3, 3], target[:3, :3])
-        target_above = float(q.coords[:, 2].min()) - self.above.clearance
-        preferred = self.ABOVE if target_above >= 0.0 else self.SLOT
-        feasible = (above >= -FEASIBLE_TOLERANCE, slot >= -FEASIBLE_TOLERANCE)
-        if feasible[preferred]:
-            self.mode = preferred
-        elif feasible[1 - preferred]:
-            self.mode = 1 - preferred
-        else:
-            self.mode = self.ABOVE if above >= slot else self.SLOT
-
-    def margins(self, state: BladeState) -> np.ndarray:
-        out = np.empty(self.rows)
-        rows = self._mode_rows[self.mode]
-        self._mode_sets[self.mode].margins(state, out[rows])
-        out[self._inert[self.mode]] = INERT_MARGIN
-        return out
-
-    def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
-        rows = self._mode_rows[self.mode]
-        self._mode_sets[self.mode].evaluate(state, margins[rows], gradient[rows])
-        inert = self._inert[self.mode]
-        margins[inert] = INERT_MARGIN
-        gradient[inert] = 0.0
+        self.choose_mode(state, float(q.coords[:, 2].min()) - self.above.clearance)
