@@ -1,11 +1,17 @@
 """Tracking error vs cutting speed in the realistic simulated cell (issue 6).
 
-Cutting speeds x target depths x seeded trials x deflection compensation off / on, per bench
-cell (``robots/bench_cell_default.toml``, ``robots/bench_cell_stress.toml`` or a file), each
-run through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut` +
+Cutting speeds x target depths x seeded trials x deflection compensation, per bench cell
+(``robots/bench_cell_default.toml``, ``robots/bench_cell_stress.toml`` or a file), each run
+through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut` +
 :class:`usoctl.runtime.loop.ControlLoop`) on the elastic-joint MuJoCo plant
-(:class:`usoctl.sim.elastic_plant.ElasticPlant`), with
-:class:`usoctl.runtime.compensation.DeflectionCompensator` as ``loop.compensator`` when on.
+(:class:`usoctl.sim.elastic_plant.ElasticPlant`). Compensation (``comp`` column):
+
+- ``off``: none (the commanded blade is the guarded one);
+- ``torque``: :class:`usoctl.runtime.compensation.DeflectionCompensator` (joint torques and
+  the nominal stiffness) as ``loop.compensator``;
+- ``tracker``: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection` (torques and the
+  optical tracker in the loop: :class:`usoctl.sim.tracker.OnlineTracker`, the cell's tracker
+  model with its own seed).
 
 Metrics (:func:`usoctl.analysis.metrics.compute_metrics`, the paper's definitions):
 - ``*_true_*``: on the plant's link-side (true) blade tip, every FRI cycle: the controller's
@@ -52,15 +58,24 @@ from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.loop import ControlLoop
 from usoctl.runtime.supervisor import SupervisorLimits
-from usoctl.sim import Tracker, resolve_bench_cell
+from usoctl.runtime.tracker_fusion import TrackedDeflection
+from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
 from usoctl.sim.bench_cell import FriSpec
 from usoctl.sim.elastic_plant import ElasticPlant
 
 SPEEDS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0)
 DEPTHS = (4.0, 8.0)
 QUICK_SPEEDS = (1.0, 3.0)
-#: Targets (issue 6), default cell, compensation on, speeds <= 3 mm/s [mm].
-TARGET_RMSE_MM, TARGET_DEPTH_MM, TARGET_TRUE_FLOOR_MM, TARGET_MAX_SPEED = 0.02, 0.02, 0.02, 3.0
+#: Compensation modes (module docstring).
+MODES = ("off", "torque", "tracker")
+#: Seed offset of the online tracker (in the loop) from the after-the-fact one (the metrics).
+ONLINE_TRACKER_SEED = 1000
+#: Targets: (cell, compensation) -> bound on the true-tip RMSE and on |depth - target| [mm]
+#: (issue 6: default cell, torque compensation; issue 14: tracker in the loop, both cells), at
+#: speeds <= TARGET_MAX_SPEED; every row also: the true blade at most TARGET_TRUE_FLOOR_MM below
+#: the floor, the commanded blade never below its own limit, every run completed.
+TARGETS = {("default", "torque"): 0.02, ("default", "tracker"): 0.02, ("stress", "tracker"): 0.03}
+TARGET_TRUE_FLOOR_MM, TARGET_MAX_SPEED = 0.02, 3.0
 
 #: The paper's Table I (mean +- std): name -> (target depth, speed, rmse, length, time, depth).
 PAPER_TABLE_I = {
@@ -92,7 +107,7 @@ class Case:
     speed: float
     depth: float
     seed: int
-    compensation: bool
+    compensation: str
     period_ms: float | None
     line_mm: float | None
     constraints: str | None = None
@@ -114,15 +129,38 @@ def run_case(case: Case) -> dict:
     setup = build_cut(plan, bench.cell, tick_s=period)
     robot, ctrl = setup.robot, setup.controller
     plant = ElasticPlant(bench, robot.tool, plan.plan_frame, path=plan.path, seed=case.seed)
-    # The supervisor guards the measured blade shifted by the compensator's deflection estimate.
-    # Its blade force limit is off: the sweep measures tracking under the load (the stress
-    # cell's forces, up to ~52 N, are above the default limit, which would retract the blade).
-    limits = SupervisorLimits(blade_force=math.inf)
+    # The supervisor guards the measured blade shifted by the compensator's deflection estimate,
+    # with the cell's thresholds. Its blade force limit is off: the sweep measures tracking
+    # under the load (the stress cell's forces, up to ~64 N, are above the default limit, which
+    # would retract the blade).
+    limits = dataclasses.replace(SupervisorLimits.from_cell(bench.cell), blade_force=math.inf)
+    max_comp = limits.max_compensation
     loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=limits)
-    if case.compensation:
-        loop.compensator = DeflectionCompensator(
-            robot, bench.joints.stiffness, dt=period, filter_time=bench.compensation.filter_time
+    comp = None
+    if case.compensation == "torque":
+        comp = DeflectionCompensator(
+            robot,
+            bench.joints.stiffness,
+            dt=period,
+            filter_time=bench.compensation.filter_time,
+            max_deflection=max_comp,
         )
+    elif case.compensation == "tracker":
+        online = Tracker(
+            bench.tracker, bench.calibration, plan.entry, seed=case.seed + ONLINE_TRACKER_SEED
+        )
+        source = OnlineTracker(online, lambda: plant.t, plant.true_tip)
+        comp = TrackedDeflection(
+            robot,
+            bench.joints.stiffness,
+            source,
+            plan.plan_frame[:3, 2],
+            dt=period,
+            max_compensation=max_comp,
+        )
+    elif case.compensation != "off":
+        raise ValueError(f"compensation {case.compensation!r} not in {MODES}")
+    loop.compensator = comp
     t0 = time.perf_counter()
     result = loop.run(bench.cell.home)
     wall = time.perf_counter() - t0
@@ -169,6 +207,25 @@ def run_case(case: Case) -> dict:
         "ticks": result.ticks,
         "wall_s": wall,
         "true_stiffness_nm_rad": plant.k.tolist(),
+        "max_compensation_mm": max_comp * 1e3,
+        "cmd_within_limit": bool(cmd_worst <= max_comp + 1e-9) if comp else cmd_worst <= 1e-9,
+        "tracker": _tracker_stats(comp),
+    }
+
+
+def _tracker_stats(comp) -> dict | None:
+    """The tracker-in-the-loop filter's counters and what it identified."""
+    if not isinstance(comp, TrackedDeflection):
+        return None
+    return {
+        "accepted": comp.accepted,
+        "rejected": comp.rejected,
+        "dropouts": comp.dropouts,
+        "too_old": comp.too_old,
+        "degraded_ticks": comp.degraded_ticks,
+        "clamped_ticks": comp.clamped_ticks,
+        "compliance_scale": comp.compliance_scale.tolist(),
+        "tracker_offset_mm": (comp.tracker_offset * 1e3).tolist(),
     }
 
 
@@ -196,7 +253,7 @@ def aggregate(results: list[dict]) -> list[dict]:
             "speed_mm_s": speed,
             "target_depth_mm": depth,
             "cell": cell,
-            "compensation": "on" if comp else "off",
+            "compensation": comp,
             "trials": len(rs),
             "completed": sum(r["completed"] for r in rs),
             "faults": sorted({r["fault_message"] for r in rs if r["fault"]}),
@@ -208,6 +265,7 @@ def aggregate(results: list[dict]) -> list[dict]:
         row["floor_violation_cmd_mm"] = max(r["floor_violation_cmd_mm"] for r in rs)
         row["floor_violation_true_mm"] = max(r["floor_violation_true_mm"] for r in rs)
         row["max_force_n"] = max(r["max_force_n"] for r in rs)
+        row["cmd_within_limit"] = all(r["cmd_within_limit"] for r in rs)
         rows.append(row)
     return rows
 
@@ -222,16 +280,17 @@ def _f(v, fmt="{:.3f}"):
 
 
 def target_check(row: dict) -> tuple[bool, str] | None:
-    """Issue-6 target of a row (default cell, compensation on, <= 3 mm/s), else ``None``."""
-    if row["cell"] != "default" or row["compensation"] != "on":
+    """The target of a row (:data:`TARGETS`, <= 3 mm/s, the straight plan), else ``None``."""
+    bound = TARGETS.get((row["cell"], row["compensation"]))
+    if bound is None:
         return None
     if row.get("plan", "sacral_transverse") != "sacral_transverse":
         return None
     if row["speed_mm_s"] > TARGET_MAX_SPEED:
         return None
-    ok_r = row["rmse_true_mm"] <= TARGET_RMSE_MM
-    ok_d = abs(row["depth_true_mm"] - row["target_depth_mm"]) <= TARGET_DEPTH_MM
-    ok_c = row["floor_violation_cmd_mm"] <= 0.0
+    ok_r = row["rmse_true_mm"] <= bound
+    ok_d = abs(row["depth_true_mm"] - row["target_depth_mm"]) <= bound
+    ok_c = row["cmd_within_limit"]
     ok_t = row["floor_violation_true_mm"] <= TARGET_TRUE_FLOOR_MM
     ok_run = row["completed"] == row["trials"]
     fails = [
@@ -239,7 +298,7 @@ def target_check(row: dict) -> tuple[bool, str] | None:
         for n, ok in (
             ("rmse", ok_r),
             ("depth", ok_d),
-            ("cmd floor", ok_c),
+            ("cmd limit", ok_c),
             ("true floor", ok_t),
             ("completed", ok_run),
         )
@@ -301,14 +360,16 @@ def plot(rows: list[dict], path: Path) -> None:
     for (plan_name, cell, comp, depth), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["speed_mm_s"])
         v = [r["speed_mm_s"] for r in rs]
-        style = "-o" if comp == "on" else "--s"
+        style = {"off": "--s", "torque": "-o"}.get(comp, "-^")
         label = f"{plan_name}, {cell}, comp {comp}, {depth:g} mm"
         ax1.plot(v, [r["rmse_true_mm"] for r in rs], style, label=label)
         ax2.plot(v, [r["depth_true_mm"] - depth for r in rs], style, label=label)
-    ax1.axhline(TARGET_RMSE_MM, color="k", lw=0.8, ls=":", label="target 0.02 mm")
+    for bound in sorted(set(TARGETS.values())):
+        ax1.axhline(bound, color="k", lw=0.8, ls=":", label=f"target {bound} mm")
     ax1.axhline(0.11, color="r", lw=0.8, ls=":", label="paper 0.11 mm (tracked)")
-    ax2.axhline(TARGET_DEPTH_MM, color="k", lw=0.8, ls=":")
-    ax2.axhline(-TARGET_DEPTH_MM, color="k", lw=0.8, ls=":")
+    for bound in sorted(set(TARGETS.values())):
+        ax2.axhline(bound, color="k", lw=0.8, ls=":")
+        ax2.axhline(-bound, color="k", lw=0.8, ls=":")
     ax1.set(xlabel="cutting speed (mm/s)", ylabel="true-tip RMSE (mm)", yscale="log")
     ax2.set(xlabel="cutting speed (mm/s)", ylabel="true depth - target (mm)")
     ax1.legend(fontsize=7)
@@ -335,7 +396,7 @@ class Progress:
             c = last["case"]
             what = (
                 f" {c['cell']} {c['speed']:g} mm/s {c['depth']:g} mm comp "
-                f"{'on' if c['compensation'] else 'off'}: {last['rmse_true_mm']:.4f} mm"
+                f"{c['compensation']}: {last['rmse_true_mm']:.4f} mm"
             )
         sys.stderr.write(
             f"\r[{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} "
@@ -357,7 +418,11 @@ def main(argv=None) -> int:
     ap.add_argument("--depths", help="comma-separated target depths [mm]")
     ap.add_argument("--trials", type=int, help="seeded trials per case")
     ap.add_argument("--seed", type=int, default=0, help="first seed")
-    ap.add_argument("--compensation", choices=("both", "on", "off"), default="both")
+    ap.add_argument(
+        "--compensation",
+        default="all",
+        help=f"comma-separated modes of {', '.join(MODES)} (default: all)",
+    )
     ap.add_argument("--period-ms", type=float, help="override the FRI period (e.g. 1)")
     ap.add_argument("--line-mm", type=float, help="shorter line (default: the plan's 100 mm)")
     ap.add_argument(
@@ -390,7 +455,10 @@ def main(argv=None) -> int:
         cells = args.cell
     if args.line_mm:
         line = args.line_mm
-    comps = {"both": (False, True), "on": (True,), "off": (False,)}[args.compensation]
+    comps = MODES if args.compensation == "all" else tuple(args.compensation.split(","))
+    bad_modes = [m for m in comps if m not in MODES]
+    if bad_modes:
+        ap.error(f"--compensation {args.compensation!r}: {bad_modes} not in {', '.join(MODES)}")
     for c in cells:
         resolve_bench_cell(c)  # fail early on a bad cell
     sets: list[str | None] = [None]
@@ -440,9 +508,10 @@ def main(argv=None) -> int:
     if checked:
         met = all(ok for ok, _ in checked)
         print(
-            f"Targets (default cell, compensation on, <= {TARGET_MAX_SPEED:g} mm/s: true RMSE <= "
-            f"{TARGET_RMSE_MM} mm, |depth - target| <= {TARGET_DEPTH_MM} mm, commanded blade "
-            f"never below the floor, true blade <= {TARGET_TRUE_FLOOR_MM} mm below it): "
+            f"Targets (<= {TARGET_MAX_SPEED:g} mm/s; true RMSE and |depth - target| <= "
+            + ", ".join(f"{b} mm ({c}, {m})" for (c, m), b in TARGETS.items())
+            + f"; commanded blade never below its limit, true blade <= {TARGET_TRUE_FLOOR_MM} mm"
+            " below the floor, every run completed): "
             f"{'MET' if met else 'NOT MET'} ({sum(ok for ok, _ in checked)}/{len(checked)} rows)"
         )
     periods = {c.period_ms for c in cases}

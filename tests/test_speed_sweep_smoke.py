@@ -37,7 +37,7 @@ def test_smoke_writes_json(tmp_path, capsys):
     out = tmp_path / "sweep.json"
     assert module.main(["--smoke", "--jobs", "1", "--save", str(out)]) == 0
     doc = json.loads(out.read_text())
-    assert {r["compensation"] for r in doc["rows"]} == {"off", "on"}
+    assert {r["compensation"] for r in doc["rows"]} == {"off", "torque", "tracker"}
     for row in doc["rows"]:
         assert KEYS <= set(row)
         assert row["cell"] == "default" and row["trials"] == 1

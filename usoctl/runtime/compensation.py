@@ -101,6 +101,13 @@ class DeflectionCompensator:
             self.clamped_ticks += 1
         return self.raw
 
+    #: The supervisor's measured blade is shifted by the controller's deflection itself.
+    blade_offset = None
+
+    def fault(self) -> None:
+        """The torques alone raise no fault of their own (the supervisor guards the force)."""
+        return None
+
     def update(
         self, state_cmd: BladeState, q_meas: np.ndarray, driver: RobotDriver, deflection
     ) -> None:

@@ -182,7 +182,12 @@ class ControlLoop:
         self.tap = None
         #: Optional deflection compensator: ``update(state_cmd, q_meas, driver, deflection)``
         #: is called after every measurement and fills the controller's ``deflection`` (3,) [m]
-        #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`).
+        #: in place (see :attr:`usoctl.control.controller.DiffIKController.deflection`); then
+        #: ``fault()`` (a :class:`FaultReport` or ``None``) gets the supervisor's reaction, and
+        #: the measured blade is guarded shifted by ``blade_offset`` (``None``: by the
+        #: controller's ``deflection``)
+        #: (:class:`usoctl.runtime.compensation.DeflectionCompensator`,
+        #: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection`).
         self.compensator = None
 
     def run(self, q_start: np.ndarray) -> RunResult:
@@ -378,10 +383,16 @@ class ControlLoop:
                     fault = react(sup.check_force(state, tau_ext))
                     if fault is not None:
                         break
+                blade_offset = ctrl.deflection
                 if self.compensator is not None:
                     self.compensator.update(state, q_meas, drv, ctrl.deflection)
+                    fault = react(self.compensator.fault())
+                    if fault is not None:
+                        break
+                    if self.compensator.blade_offset is not None:
+                        blade_offset = self.compensator.blade_offset
                 fault = (
-                    sup.check_blade(state, q_meas, ctrl.deflection, active)
+                    sup.check_blade(state, q_meas, blade_offset, active)
                     or react(sup.check_stall())
                     or sup.check_latency(latency)
                 )

@@ -109,6 +109,11 @@ class Fault(enum.Enum):
     MESSAGES_LOST = "messages_lost"
     #: The blade force estimated from the external joint torques is above the cell's limit.
     FORCE_LIMIT = "force_limit"
+    #: Tracker in the loop: no tracker sample accepted for the fusion's ``lost_after``.
+    TRACKER_LOST = "tracker_lost"
+    #: Tracker in the loop: the tracker and the deflection estimate disagree (samples in a row
+    #: beyond the gate); the compensation is withdrawn.
+    TRACKER_DISAGREEMENT = "tracker_disagreement"
 
 
 class Reaction(enum.Enum):
@@ -141,6 +146,8 @@ REACTIONS: dict[Fault, Reaction] = {
     Fault.SAFETY_STOP: Reaction.HOLD,  # the controller brakes; nothing may move
     Fault.MESSAGES_LOST: Reaction.HOLD,  # the robot is not reliably reached
     Fault.FORCE_LIMIT: Reaction.RETRACT,  # the blade pushes too hard: out along the normal
+    Fault.TRACKER_LOST: Reaction.RETRACT,  # the torque estimate still holds: out while it does
+    Fault.TRACKER_DISAGREEMENT: Reaction.RETRACT,  # compensation withdrawn; out of the bone
 }
 
 

@@ -13,6 +13,13 @@
 
 from .bench_cell import BenchCell, load_bench_cell, resolve_bench_cell
 from .cutting_force import CuttingForce
-from .tracker import Tracker
+from .tracker import OnlineTracker, Tracker
 
-__all__ = ["BenchCell", "CuttingForce", "Tracker", "load_bench_cell", "resolve_bench_cell"]
+__all__ = [
+    "BenchCell",
+    "CuttingForce",
+    "OnlineTracker",
+    "Tracker",
+    "load_bench_cell",
+    "resolve_bench_cell",
+]

@@ -173,7 +173,11 @@ class BenchCell:
                 "base_mm": k.base_translation * 1e3,
                 "base_deg": float(np.rad2deg(k.base_rotation)),
             },
-            "compensation": {"enabled": m.enabled, "filter_ms": m.filter_time * 1e3},
+            "compensation": {
+                "enabled": m.enabled,
+                "filter_ms": m.filter_time * 1e3,
+                "max_compensation_mm": self.cell.guards.max_compensation * 1e3,
+            },
         }
 
 
@@ -276,6 +280,13 @@ def load_bench_cell(path: str | Path) -> BenchCell:
         enabled=_bool(m, "enabled", False),
         filter_time=m.number("filter_ms", ge=0.0, le=10000.0) * 1e-3,
     )
+    if m.has("max_compensation_mm"):
+        # This cell's own limit of the commanded blade below the floor (its compliance and
+        # forces): replaces the base cell's [supervisor] max_compensation_mm.
+        limit = m.number("max_compensation_mm", ge=0.0, le=2.0) * 1e-3
+        cell = dataclasses.replace(
+            cell, guards=dataclasses.replace(cell.guards, max_compensation=limit)
+        )
     m.finish()
     root.finish()
     return BenchCell(

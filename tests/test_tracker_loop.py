@@ -1,0 +1,140 @@
+"""Tracker in the loop, closed: the control loop on the elastic-joint plant with
+:class:`~usoctl.runtime.tracker_fusion.TrackedDeflection` reading the bench tracker online, and
+tracker faults injected mid-cut (the source goes silent, the tracker jumps)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from usoctl.control.virtual_fixtures import DepthFloor
+from usoctl.motion import Phase
+from usoctl.plan import load_plan
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.loop import ControlLoop
+from usoctl.runtime.supervisor import REACTIONS, Fault, Reaction, SupervisorLimits
+from usoctl.runtime.tracker_fusion import TrackedDeflection
+from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
+from usoctl.sim.elastic_plant import ElasticPlant
+
+LINE_M = 0.015
+
+
+def _cut(cell="default", seed=3, speed=3.0):
+    bench = resolve_bench_cell(cell)
+    plan = load_plan(None).with_overrides(
+        target_depth_mm=4.0, cutting_speed_mm_s=speed, pass_depth_mm=4.0
+    )
+    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
+    plan = dataclasses.replace(plan, end=plan.entry + direction * LINE_M)
+    setup = build_cut(plan, bench.cell, tick_s=bench.fri.period)
+    plant = ElasticPlant(bench, setup.robot.tool, plan.plan_frame, seed=seed)
+    limits = dataclasses.replace(SupervisorLimits.from_cell(bench.cell), blade_force=math.inf)
+    loop = ControlLoop(setup.robot, setup.controller, plant, setup.program, None, limits)
+    source = OnlineTracker(
+        Tracker(bench.tracker, bench.calibration, plan.entry, seed=seed + 1000),
+        lambda: plant.t,
+        plant.true_tip,
+    )
+    fusion = TrackedDeflection(
+        setup.robot,
+        bench.joints.stiffness,
+        source,
+        plan.plan_frame[:3, 2],
+        dt=bench.fri.period,
+        max_compensation=limits.max_compensation,
+        cut_direction=plan.plan_frame[:3, 0],
+    )
+    loop.compensator = fusion
+    return bench, plan, setup, plant, loop, source, fusion
+
+
+def _cut_start(setup) -> float:
+    return next(s for s in setup.program.segments if s.phase == Phase.CUT).t0
+
+
+def _true_blade_below_floor(setup, plant) -> float:
+    floor = next(f for f in setup.controller.fixtures if isinstance(f, DepthFloor))
+    st = setup.robot.new_state()
+    h = plant.history()
+    worst = 0.0
+    for p, R in zip(h["tip"], h["rot"], strict=True):
+        st.position[:] = p
+        st.rotation[:] = R
+        worst = max(worst, -float(floor.margins(st).min()))
+    return worst
+
+
+def _assert_retracted(result, fault: Fault) -> None:
+    assert REACTIONS[fault] is Reaction.RETRACT
+    assert not result.completed and result.fault is fault, result.fault_message
+    assert [s for _, s, _ in result.transitions] == ["aborting", "retracting", "held"]
+    assert result.fault_phase == Phase.CUT
+    assert result.generator_switchings[-1][1] is False  # the generator off
+
+
+def test_a_cut_with_the_tracker_in_the_loop_completes_within_the_limits():
+    """Default bench cell (true stiffness +-20 % off, the tracker biased, late, noisy): the
+    run completes, the tracker's samples are used, the true blade stays within 0.02 mm of the
+    floor and the commanded blade within its own limit."""
+    bench, plan, setup, plant, loop, source, fusion = _cut()
+    result = loop.run(setup.cell.home)
+    assert result.completed, result.fault_message
+    assert fusion.accepted > 0.9 * source.samples - 5 and fusion.rejected <= 2
+    assert _true_blade_below_floor(setup, plant) <= 0.02e-3
+    assert result.command_below_floor <= bench.cell.guards.max_compensation + 1e-9
+
+
+def test_a_silent_tracker_mid_cut_retracts():
+    bench, plan, setup, plant, loop, source, fusion = _cut()
+    silent_at = _cut_start(setup) + 0.3
+    poll = source.poll
+
+    def silent(out):
+        age = poll(out)
+        return math.nan if plant.t > silent_at else age
+
+    source.poll = silent
+    result = loop.run(setup.cell.home)
+    _assert_retracted(result, Fault.TRACKER_LOST)
+    lost_after = fusion.spec.lost_after
+    assert result.fault_time == pytest.approx(silent_at + lost_after, abs=0.2)
+    assert fusion.degraded_ticks > 0  # first degraded, then the fault
+    assert result.command_below_floor <= bench.cell.guards.max_compensation + 1e-9
+
+
+def test_a_tracker_jump_mid_cut_withdraws_the_compensation_and_retracts():
+    bench, plan, setup, plant, loop, source, fusion = _cut()
+    jump_at = _cut_start(setup) + 0.3
+    poll = source.poll
+
+    def jumping(out):
+        age = poll(out)
+        if age == age and plant.t > jump_at:
+            out += (0.0, 0.0, 1e-3)  # 1 mm: a marker re-registered
+        return age
+
+    source.poll = jumping
+    shifts = []
+    update = fusion.update
+
+    def recording(state_cmd, q_meas, driver, deflection):
+        update(state_cmd, q_meas, driver, deflection)
+        shifts.append(np.linalg.norm(deflection))
+
+    fusion.update = recording
+    result = loop.run(setup.cell.home)
+    _assert_retracted(result, Fault.TRACKER_DISAGREEMENT)
+    assert fusion.withdrawn and fusion.rejected >= fusion.spec.max_rejected
+    assert "compensation withdrawn" in result.fault_message
+    k = result.fault_tick
+    assert shifts[k] > 0.0 and shifts[-1] == 0.0  # ramped out while retracting
+    steps = np.abs(np.diff(shifts[k:]))
+    assert (
+        steps.max()
+        <= max(fusion.spec.withdraw_rate, fusion.spec.max_rate) * bench.fri.period * 1.01
+    )
+    assert result.command_below_floor <= bench.cell.guards.max_compensation + 1e-9

@@ -1,0 +1,521 @@
+r"""Tracker in the loop: the true blade's deflection from joint torques and the optical tracker.
+
+The joint-torque estimate of :mod:`.compensation` maps the external torques to a tip deflection
+through the *nominal* joint stiffness; a real cell's stiffness is never known to better than a
+few tens of percent, so that estimate is biased by as much. The optical tracker sees the true
+tip, but late (tens of ms), noisy (0.05-0.15 mm per axis), slowly (20-60 Hz) and through a
+registration that is itself off by a few tenths of a millimetre. :class:`TrackedDeflection`
+fuses the two with a Kalman filter whose state is what is wrong with each, not the deflection
+itself.
+
+**Model.** With the joint compliance :math:`c_j = 1/k_j`, a tip force :math:`f` deflects the
+joints by :math:`\Delta q_j = c_j g_j`, :math:`g = J^T \hat f` (the torques a tip force causes,
+from the measured external torques as in :mod:`.compensation`), and the tip by
+
+.. math::  \Delta x = J \Delta q = \sum_j J_{:,j}\, g_j\, c_j^0 (1 + s_j) = d_0 + A s,
+
+where :math:`c^0` is the nominal compliance, :math:`d_0` the nominal (torque-only) estimate,
+:math:`A_{:,j} = J_{:,j} g_j c_j^0` and :math:`s` (7,) the relative compliance error. A tracker
+sample taken at :math:`t_s` measures
+
+.. math::  z = p(t_s) + \Delta x(t_s) + b + \omega \times (p(t_s) - p_0) + v,
+           \qquad v \sim N(0, \sigma^2 I),
+
+with :math:`p` the tip of the measured (motor-side) joints, :math:`b` (3,) the tracker's offset
+(bias, tip calibration, registration translation) and :math:`\omega` (3,) its small registration
+rotation about :math:`p_0` (the tip at the start). With :math:`y = z - p(t_s) - d_0(t_s)` the
+measurement is linear in the state :math:`x = (s, b, \omega)` (13,):
+:math:`y = H x + v`, :math:`H = [A(t_s), I_3, -[p(t_s) - p_0]_\times]`. The filter:
+
+- **prior** :math:`s \sim N(0, \sigma_s^2)` (the cell's stiffness uncertainty),
+  :math:`b \sim N(0, \sigma_b^2)`, :math:`\omega \sim N(0, \sigma_\omega^2)`; a random walk on
+  each (slow drift) every tick;
+- **latency**: every tick's :math:`p`, :math:`d_0` and :math:`A` go into a ring buffer; a
+  sample of age :math:`a` is compared with the buffer interpolated :math:`a` seconds back, so the
+  tracker's delay does not bias the estimate however the force changes;
+- **gating**: a sample whose innovation :math:`\nu = y - H\hat x` has a Mahalanobis distance
+  :math:`\nu^T S^{-1} \nu > \gamma` (:math:`S = H P H^T + \sigma^2 I`; :math:`\gamma` the
+  chi-square(3) quantile) is rejected (a jump); ``max_rejected`` rejected in a row is a
+  disagreement between the tracker and the estimate;
+- **estimate now**: :math:`\hat{\Delta x} = d_0 + A\hat s` with the current torques (the
+  torque term follows the force at the tick rate; the tracker corrects its gain), and its
+  covariance :math:`\Sigma = A P_{ss} A^T`.
+
+Why this is unbiased whatever the stiffness error: the tracker's offset and registration are
+states of their own, identified while the blade is in free air (:math:`A = 0`: every sample
+measures :math:`b + \omega\times r` alone), so a tracker bias is not mistaken for a deflection;
+the compliance error is identified from how the tracked deflection scales with the torques.
+What a tip load does not excite stays at its prior, and its uncertainty is in :math:`\Sigma`.
+
+**What the supervisor guards**: the measured blade shifted by the estimate
+(:attr:`TrackedDeflection.blade_offset`).
+
+**What the controller gets** (written into its ``deflection``: the task and the fixtures act on
+the commanded blade shifted by it), shaped for what the arm can follow:
+
+1. the estimate, shifted :math:`k\sigma_n` along the floor's normal :math:`n` toward the bone
+   (:math:`\sigma_n^2 = n^T \Sigma n`, ``margin_sigmas`` = k): the fixtures guard the estimated
+   true blade plus its uncertainty;
+2. scaled by the commanded over the measured tip speed (at most 1): the command slows a servo
+   lag before the blade, and the cutting force goes with the blade's speed, so the command
+   rises before the force that pushed the blade up vanishes (at the end of an insertion or a
+   cut), instead of leaving the blade below its target when it does;
+3. without its component along the cut (``cut_direction``): the drag along the line does not
+   move the kerf, and a command that leads the blade by it lets the blade spring past the
+   line's end when the force goes;
+4. its normal component at most the cell's maximum compensation (the commanded blade's own
+   limit below the floor) and its in-plane part at most ``max_lateral`` (the ticks limited are
+   counted);
+5. rate-limited (``max_rate``) when it would take the command deeper or sideways: the arm
+   cannot follow a force spike, and a command that chases one moves the blade only after the
+   spike ended. A shallower command is never delayed.
+
+**Degraded and faulted.** No sample accepted for ``stale_after``: the estimate goes on from the
+torques with the compliance identified so far, its uncertainty growing with the random walk
+(:attr:`TrackedDeflection.degraded`); for ``lost_after``: a ``tracker_lost`` fault. A
+disagreement: a ``tracker_disagreement`` fault, and the compensation is **withdrawn** (ramped to
+zero at ``withdraw_rate``: without it the commanded blade is the guarded one, above the floor,
+and a cutting force only pushes the true blade further up). Both faults retract (the loop's
+reaction) and are reported once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..drivers.base import RobotDriver
+from ..drivers.tracker import TrackerSource
+from ..errors import ConfigError
+from ..model.blade import BladeState
+from ..model.cell import GuardSpec
+from .compensation import DeflectionCompensator
+from .supervisor import Fault, FaultReport
+
+#: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
+_NS = 7
+_N = _NS + 6
+
+
+@dataclass(frozen=True)
+class FusionSpec:
+    """Settings of :class:`TrackedDeflection` (SI units).
+
+    Attributes:
+        torque_filter: First-order low-pass of the torque terms [s] (0: none): of the nominal
+            estimate and of the regressor alike, so that the shift is smooth and the
+            compliance is identified from the force changes the arm follows.
+        compliance_prior: Std of the relative compliance error :math:`s` (the stiffness
+            uncertainty of the cell: 0.5 covers a stiffness of nominal x (1 +- 0.4), i.e. a
+            compliance of 0.71 to 1.67 times the nominal one, at 1.3 sigma).
+        offset_prior: Std of the tracker's offset per axis [m].
+        rotation_prior: Std of the registration rotation per axis [rad].
+        compliance_drift: Random walk of :math:`s` [1/sqrt(s)].
+        offset_drift: Random walk of the offset [m/sqrt(s)].
+        rotation_drift: Random walk of the rotation [rad/sqrt(s)].
+        gate: Mahalanobis gate of a sample (chi-square(3) quantile; 16.27: 99.9 %).
+        max_rejected: Rejected samples in a row that are a disagreement.
+        stale_after: No accepted sample for this long: degraded (torques only) [s].
+        lost_after: No accepted sample for this long: the ``tracker_lost`` fault [s].
+        max_age: Oldest sample used [s] (older ones are counted and dropped).
+        margin_sigmas: The floor guards the estimate this many sigmas deeper.
+        withdraw_rate: Speed at which a withdrawn compensation ramps to zero [m/s].
+        max_rate: Fastest change of the controller's shift [m/s] (the servo's reach: a
+            force spike is not chased); a shallower command is not limited.
+        speed_scaling: Scale the shift by the commanded over the measured tip speed.
+        speed_filter: Low-pass of the commanded and measured tip speeds [s].
+        min_speed: Measured tip speed below which the speed scale uses this one [m/s].
+    """
+
+    torque_filter: float = 0.1
+    compliance_prior: float = 0.5
+    offset_prior: float = 1e-3
+    rotation_prior: float = math.radians(0.5)
+    compliance_drift: float = 0.002
+    offset_drift: float = 2e-6
+    rotation_drift: float = math.radians(0.001)
+    gate: float = 16.27
+    max_rejected: int = 10
+    stale_after: float = 0.25
+    lost_after: float = 1.0
+    max_age: float = 0.5
+    margin_sigmas: float = 2.0
+    withdraw_rate: float = 1e-3
+    max_rate: float = 2e-3
+    speed_scaling: bool = True
+    speed_filter: float = 0.03
+    min_speed: float = 1e-4
+
+    def __post_init__(self) -> None:
+        positive = ("compliance_prior", "offset_prior", "rotation_prior", "gate", "max_age")
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ConfigError(f"tracker fusion {name} = {v!r}: must be finite and > 0")
+        drifts = ("compliance_drift", "offset_drift", "rotation_drift")
+        for name in (*drifts, "margin_sigmas", "torque_filter", "speed_filter", "min_speed"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"tracker fusion {name} = {v!r}: must be finite and >= 0")
+        if not 0.0 < self.stale_after <= self.lost_after:
+            raise ConfigError(
+                f"tracker fusion stale_after {self.stale_after!r} s and lost_after "
+                f"{self.lost_after!r} s: need 0 < stale_after <= lost_after"
+            )
+        if self.max_rejected < 1:
+            raise ConfigError(f"tracker fusion max_rejected = {self.max_rejected!r}: need >= 1")
+        if not (math.isfinite(self.max_rate) and self.max_rate > 0.0):
+            raise ConfigError(f"tracker fusion max_rate = {self.max_rate!r}: need > 0 [m/s]")
+        if not self.withdraw_rate > 0.0:
+            raise ConfigError(f"tracker fusion withdraw_rate = {self.withdraw_rate!r}: need > 0")
+
+
+class TrackedDeflection:
+    """Deflection estimate from the joint torques and the tracker (module docstring).
+
+    Installed as ``loop.compensator`` like :class:`~.compensation.DeflectionCompensator`.
+
+    Args:
+        robot_model: Kinematics (``nq``, ``new_state``, ``update_pose``).
+        nominal_stiffness: (n,) the cell's joint stiffness [Nm/rad] (identified or nominal).
+        tracker: The tracker source.
+        floor_normal: (3,) unit normal of the depth floor, out of the bone (base frame).
+        dt: Control period [s].
+        spec: Filter settings.
+        max_compensation: Largest normal component of the shift [m] (the commanded blade's
+            limit below the floor, the cell's ``max_compensation_mm``).
+        max_lateral: Largest in-plane component of the shift [m] (a bad reading cannot move
+            the blade sideways by more).
+        cut_direction: (3,) the straight cut's direction (base frame): the shift has no
+            component along it (``None``: all three). The drag along the line does not move
+            the kerf; compensated, it makes the command lead the blade, which springs past the
+            line's end when the force goes at the end of the cut.
+    """
+
+    def __init__(
+        self,
+        robot_model,
+        nominal_stiffness: np.ndarray,
+        tracker: TrackerSource,
+        floor_normal: np.ndarray,
+        dt: float,
+        spec: FusionSpec | None = None,
+        max_compensation: float = GuardSpec.max_compensation,
+        max_lateral: float = 1e-3,
+        cut_direction: np.ndarray | None = None,
+    ):
+        self.spec = spec = spec or FusionSpec()
+        self.torque = DeflectionCompensator(
+            robot_model, nominal_stiffness, dt=dt, max_deflection=math.inf
+        )
+        n = np.asarray(floor_normal, dtype=float)
+        if n.shape != (3,) or not np.isfinite(n).all() or not np.linalg.norm(n) > 0.0:
+            raise ConfigError(f"floor normal must be a finite non-zero (3,) vector, got {n!r}")
+        if not (math.isfinite(tracker.noise) and tracker.noise > 0.0):
+            raise ConfigError(f"tracker noise {tracker.noise!r} m: must be finite and > 0")
+        if not (max_compensation >= 0.0 and max_lateral >= 0.0):
+            raise ConfigError(
+                f"max_compensation {max_compensation!r} m and max_lateral {max_lateral!r} m "
+                "must be >= 0"
+            )
+        self.robot = robot_model
+        self.tracker = tracker
+        self.normal = n / np.linalg.norm(n)
+        self.along = None
+        if cut_direction is not None:
+            a = np.asarray(cut_direction, dtype=float)
+            a = a - (a @ self.normal) * self.normal
+            if a.shape != (3,) or not np.isfinite(a).all() or not np.linalg.norm(a) > 1e-9:
+                raise ConfigError(
+                    f"cut direction must be a finite (3,) vector not along the floor normal, "
+                    f"got {cut_direction!r}"
+                )
+            self.along = a / np.linalg.norm(a)
+        self.dt = float(dt)
+        self.max_compensation = float(max_compensation)
+        self.max_lateral = float(max_lateral)
+        ft = spec.torque_filter
+        self.alpha = 1.0 if ft == 0.0 else dt / (ft + dt)
+        self._max_step = spec.max_rate * dt
+        self._beta = dt / (spec.speed_filter + dt)
+        self._p_cmd_prev = np.zeros(3)
+        self._p_meas_prev = np.zeros(3)
+        self.c0 = 1.0 / np.asarray(nominal_stiffness, dtype=float)
+        self._meas = robot_model.new_state()
+        size = math.ceil(spec.max_age / dt) + 3
+        self._ring_p = np.zeros((size, 3))
+        self._ring_d0 = np.zeros((size, 3))
+        self._ring_A = np.zeros((size, 3, _NS))
+        self._R = tracker.noise**2 * np.eye(3)
+        q = np.zeros(_N)
+        q[:_NS] = spec.compliance_drift**2
+        q[_NS : _NS + 3] = spec.offset_drift**2
+        q[_NS + 3 :] = spec.rotation_drift**2
+        self._Q_dt = q * dt
+        self._P0 = np.diag(
+            np.r_[
+                np.full(_NS, spec.compliance_prior**2),
+                np.full(3, spec.offset_prior**2),
+                np.full(3, spec.rotation_prior**2),
+            ]
+        )
+        # Per-tick buffers.
+        self._A = np.zeros((3, _NS))
+        self._A_raw = np.zeros((3, _NS))
+        self._d0 = np.zeros(3)
+        self._AP = np.zeros((3, _NS))
+        self._cov = np.zeros((3, 3))
+        self._est = np.zeros(3)
+        self._out = np.zeros(3)
+        self._z = np.zeros(3)
+        self._H = np.zeros((3, _N))
+        self.x = np.zeros(_N)
+        self.P = self._P0.copy()
+        self.reset()
+
+    # -- state --------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Back to the prior (a new run)."""
+        self.x[:] = 0.0
+        self.P[:] = self._P0
+        self._k = 0  # ticks seen
+        self._p0 = None
+        self._t_accepted = 0.0
+        self._rejected_run = 0
+        self._fault: FaultReport | None = None
+        self._reported = False
+        self._withdraw = 1.0  # scale of the compensation (1: on; ramps to 0 when withdrawn)
+        #: Samples used, rejected by the gate, dropped (NaN), too old.
+        self.accepted = self.rejected = self.dropouts = self.too_old = 0
+        #: Ticks whose output was limited (normal > max_compensation or lateral > max_lateral).
+        self.clamped_ticks = 0
+        #: No sample accepted for ``stale_after`` (the torques alone, with the compliance so far).
+        self.degraded = False
+        #: Ticks spent degraded.
+        self.degraded_ticks = 0
+        #: The compensation was withdrawn (a disagreement).
+        self.withdrawn = False
+        #: Std of the estimate along the floor normal [m], this tick.
+        self.sigma_normal = 0.0
+        #: Latest estimate of the true-minus-commanded tip (3,) [m] (before margin and limits):
+        #: the supervisor's measured blade is shifted by it (:attr:`blade_offset`).
+        self.estimate = self._est
+        self.available = True
+        self._v_cmd = self._v_meas = 0.0
+        #: Commanded over measured tip speed (at most 1) scaling the shift this tick.
+        self.speed_scale = 1.0
+
+    @property
+    def blade_offset(self) -> np.ndarray:
+        """Estimated true-minus-measured blade tip (3,) [m] for the supervisor's measured-blade
+        checks: the estimate itself, not the controller's shift (which carries the margin, the
+        limits and the rate limit of the command)."""
+        return self._est
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Covariance (3, 3) [m^2] of :attr:`estimate` (from the compliance's, this tick)."""
+        return self._cov
+
+    @property
+    def compliance_scale(self) -> np.ndarray:
+        """Estimated true / nominal compliance per joint (7,)."""
+        return 1.0 + self.x[:_NS]
+
+    @property
+    def tracker_offset(self) -> np.ndarray:
+        """Estimated tracker offset (3,) [m]."""
+        return self.x[_NS : _NS + 3]
+
+    def fault(self) -> FaultReport | None:
+        """A tracker fault detected since the last call (each reported once)."""
+        if self._fault is not None and not self._reported:
+            self._reported = True
+            return self._fault
+        return None
+
+    # -- the loop hook ------------------------------------------------------------------------
+
+    def update(
+        self, state_cmd: BladeState, q_meas: np.ndarray, driver: RobotDriver, deflection
+    ) -> None:
+        """Loop hook (after every measurement): fill ``deflection`` (3,) [m] in place."""
+        spec = self.spec
+        torque = self.torque
+        self._k += 1
+        t = self._k * self.dt
+        if not driver.external_torque(torque.tau):
+            self.available = False
+            return
+        raw = torque.estimate(state_cmd, torque.tau)  # nominal estimate; torque.dq = c0 * g
+        np.multiply(state_cmd.jacobian[:3], torque.dq, out=self._A_raw)
+        # Low-pass on the torque terms, the regressors and the output alike: the arm's springs
+        # and servo do not follow force changes faster than this, and a regressor the tracked
+        # deflection cannot follow would bias the compliance low (errors in variables).
+        d0, A, alpha = self._d0, self._A, self.alpha
+        if self._k == 1:
+            d0[:] = raw
+            A[:] = self._A_raw
+        else:
+            d0 += alpha * (raw - d0)
+            A += alpha * (self._A_raw - A)
+        meas = self.robot.update_pose(q_meas, self._meas)
+        if self._p0 is None:
+            self._p0 = meas.position.copy()
+        slot = self._k % self._ring_p.shape[0]
+        self._ring_p[slot] = meas.position
+        self._ring_d0[slot] = d0
+        self._ring_A[slot] = A
+        self.P.flat[:: _N + 1] += self._Q_dt
+        self._read_tracker(t)
+        # The estimate now, and its uncertainty along the floor normal.
+        est = self._est
+        np.matmul(A, self.x[:_NS], out=est)
+        est += d0
+        np.matmul(A, self.P[:_NS, :_NS], out=self._AP)
+        np.matmul(self._AP, A.T, out=self._cov)
+        n = self.normal
+        self.sigma_normal = math.sqrt(max(float(n @ self._cov @ n), 0.0))
+        out = self._out
+        np.multiply(n, -spec.margin_sigmas * self.sigma_normal, out=out)
+        out += est
+        self._check_staleness(t)
+        if self.withdrawn:
+            norm = float(np.sqrt(out @ out))
+            if norm > 0.0:
+                self._withdraw = max(0.0, self._withdraw - spec.withdraw_rate * self.dt / norm)
+            out *= self._withdraw
+        if spec.speed_scaling:
+            out *= self._speed_scale(state_cmd.position, meas.position)
+        if self.along is not None:
+            out -= float(out @ self.along) * self.along
+        self._limit(out)
+        # Rate limit of a deeper command and of a sideways one: the arm cannot follow a force
+        # spike, and a command that chases one moves the blade only after the spike ended. A
+        # shallower command is never delayed.
+        delta = np.subtract(out, deflection, out=out)
+        step_n = float(delta @ n)
+        delta -= step_n * n
+        lateral = float(np.sqrt(delta @ delta))
+        if lateral > self._max_step:
+            delta *= self._max_step / lateral
+        delta += min(step_n, self._max_step) * n
+        deflection += delta
+
+    # -- parts --------------------------------------------------------------------------------
+
+    def _read_tracker(self, t: float) -> None:
+        spec = self.spec
+        z = self._z
+        size = self._ring_p.shape[0]
+        while True:
+            age = self.tracker.poll(z)
+            if not age == age:  # NaN: nothing new
+                return
+            if not np.isfinite(z).all():
+                self.dropouts += 1
+                continue
+            back = age / self.dt
+            if not 0.0 <= back <= min(self._k - 1, size - 3):
+                self.too_old += 1
+                continue
+            # Interpolate the ring between the ticks around the sample's instant.
+            i = int(back)
+            w = back - i
+            a, b = (self._k - i) % size, (self._k - i - 1) % size
+            p = (1.0 - w) * self._ring_p[a] + w * self._ring_p[b]
+            d0 = (1.0 - w) * self._ring_d0[a] + w * self._ring_d0[b]
+            H = self._H
+            H[:, :_NS] = (1.0 - w) * self._ring_A[a] + w * self._ring_A[b]
+            H[:, _NS : _NS + 3] = np.eye(3)
+            r = p - self._p0
+            # -[r]x omega = omega x r
+            H[:, _NS + 3 :] = (
+                (0.0, r[2], -r[1]),
+                (-r[2], 0.0, r[0]),
+                (r[1], -r[0], 0.0),
+            )
+            y = z - p - d0
+            nu = y - H @ self.x
+            PHt = self.P @ H.T
+            S = H @ PHt + self._R
+            S_inv = np.linalg.inv(S)
+            d2 = float(nu @ S_inv @ nu)
+            if not d2 <= spec.gate:
+                self.rejected += 1
+                self._rejected_run += 1
+                if self._rejected_run >= spec.max_rejected and self._fault is None:
+                    self.withdrawn = True
+                    self._fault = FaultReport(
+                        Fault.TRACKER_DISAGREEMENT,
+                        f"the tracker and the deflection estimate disagree: "
+                        f"{self._rejected_run} samples in a row beyond the gate (last: "
+                        f"{np.linalg.norm(nu) * 1e3:.3f} mm off, Mahalanobis distance^2 "
+                        f"{d2:.1f} > {spec.gate:g}); compensation withdrawn",
+                    )
+                continue
+            K = PHt @ S_inv
+            self.x += K @ nu
+            self.P -= K @ PHt.T
+            self.P += self.P.T
+            self.P *= 0.5
+            self.accepted += 1
+            self._rejected_run = 0
+            self._t_accepted = t
+
+    def _speed_scale(self, p_cmd: np.ndarray, p_meas: np.ndarray) -> float:
+        r"""Commanded over measured tip speed, at most 1 (low-passed, ``speed_filter``).
+
+        A cutting force grows with the blade's speed and vanishes when it stops; the command
+        slows down (at the end of a cut, of an insertion) a servo lag before the blade does,
+        so the deflection it compensates is scaled down as the command slows, and the blade is
+        not left below its target when the force goes. The linear ratio is an upper bound of
+        the force's own decrease for any force law :math:`F \propto v^e`, :math:`e \le 1`.
+        """
+        if self._k == 1:
+            self._p_cmd_prev[:] = p_cmd
+            self._p_meas_prev[:] = p_meas
+            return 1.0
+        beta = self._beta
+        v_cmd = float(np.linalg.norm(p_cmd - self._p_cmd_prev)) / self.dt
+        v_meas = float(np.linalg.norm(p_meas - self._p_meas_prev)) / self.dt
+        self._p_cmd_prev[:] = p_cmd
+        self._p_meas_prev[:] = p_meas
+        self._v_cmd += beta * (v_cmd - self._v_cmd)
+        self._v_meas += beta * (v_meas - self._v_meas)
+        self.speed_scale = min(1.0, self._v_cmd / max(self._v_meas, self.spec.min_speed))
+        return self.speed_scale
+
+    def _check_staleness(self, t: float) -> None:
+        quiet = t - self._t_accepted
+        self.degraded = quiet >= self.spec.stale_after
+        if self.degraded:
+            self.degraded_ticks += 1
+        if quiet >= self.spec.lost_after and self._fault is None:
+            self._fault = FaultReport(
+                Fault.TRACKER_LOST,
+                f"no tracker sample accepted for {quiet:.3f} s (allowed "
+                f"{self.spec.lost_after:g} s; {self.dropouts} dropouts, {self.rejected} "
+                f"rejected, {self.too_old} too old)",
+            )
+
+    def _limit(self, out: np.ndarray) -> None:
+        """Normal component <= max_compensation, in-plane norm <= max_lateral (counted)."""
+        n = self.normal
+        normal = float(out @ n)
+        lateral = out - normal * n
+        lat = float(np.sqrt(lateral @ lateral))
+        clamped = False
+        if normal > self.max_compensation:
+            normal = self.max_compensation
+            clamped = True
+        if lat > self.max_lateral:
+            lateral *= self.max_lateral / lat
+            clamped = True
+        if clamped:
+            self.clamped_ticks += 1
+            np.multiply(n, normal, out=out)
+            out += lateral
