@@ -65,6 +65,11 @@ class DataError(UsoctlError, ValueError):
     """Input data (tracked trajectories, calibration records, run logs) is malformed."""
 
 
+class IdentificationError(UsoctlError, ValueError):
+    """Identification data (samples of a compliance fit, a rig's measurements) is unusable:
+    wrong shapes, non-finite values, too few samples or a load too small to excite the joints."""
+
+
 class RunLogError(UsoctlError, OSError):
     """A run folder or tick log cannot be created or written."""
 

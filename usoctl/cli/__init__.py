@@ -6,6 +6,8 @@ package.
 - ``analyze`` (:mod:`.analyze`): the paper's metrics of tracked trials (or of run logs).
 - ``replay`` (:mod:`.replay`): the summary, state timeline and metrics of a past run.
 - ``calibrate``, ``register`` (:mod:`.calibrate`): cell calibration.
+- ``identify`` (:mod:`.identify`): the joint compliance of the (simulated) cell, into a bench
+  cell file for the deflection compensator.
 - ``plan``, ``register-image``, ``export`` (:mod:`.plan`, :mod:`.register_image`,
   :mod:`.export`): 3D Slicer plans, image-to-robot registration, review exports.
 - ``sim-robot`` (:mod:`.sim_robot`): the simulated KUKA controller.
@@ -35,6 +37,7 @@ SUBCOMMANDS = (
     "analyze",
     "replay",
     "calibrate",
+    "identify",
     "plan",
     "register_image",
     "export",

@@ -10,6 +10,8 @@ carries its source or is labelled an assumption. Files are read strictly with
 from __future__ import annotations
 
 import dataclasses
+import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,10 +96,13 @@ class CalibrationSpec:
 
 @dataclass(frozen=True)
 class CompensationSpec:
-    """Deflection compensation switch and low-pass time constant [s] (0: no filter)."""
+    """Deflection compensation switch, low-pass time constant [s] (0: no filter) and the
+    compensator's joint stiffness (7,) [Nm/rad] (``[compensation] stiffness_nm_rad``, e.g.
+    identified by ``usoctl identify``; ``None``: the nominal ``[joints]`` stiffness)."""
 
     enabled: bool
     filter_time: float
+    stiffness: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,13 @@ class BenchCell:
     calibration: CalibrationSpec
     compensation: CompensationSpec
     source: str = ""
+
+    @property
+    def compensation_stiffness(self) -> np.ndarray:
+        """(7,) joint stiffness the compensator uses [Nm/rad]: the identified one of
+        ``[compensation] stiffness_nm_rad`` when the file has it, else the nominal one."""
+        k = self.compensation.stiffness
+        return (self.joints.stiffness if k is None else k).copy()
 
     def replace(self, **changes) -> BenchCell:
         """A copy with some top-level fields changed (e.g. ``fri=...``)."""
@@ -173,7 +185,11 @@ class BenchCell:
                 "base_mm": k.base_translation * 1e3,
                 "base_deg": float(np.rad2deg(k.base_rotation)),
             },
-            "compensation": {"enabled": m.enabled, "filter_ms": m.filter_time * 1e3},
+            "compensation": {
+                "enabled": m.enabled,
+                "filter_ms": m.filter_time * 1e3,
+                **({} if m.stiffness is None else {"stiffness_nm_rad": m.stiffness.tolist()}),
+            },
         }
 
 
@@ -275,7 +291,11 @@ def load_bench_cell(path: str | Path) -> BenchCell:
     compensation = CompensationSpec(
         enabled=_bool(m, "enabled", False),
         filter_time=m.number("filter_ms", ge=0.0, le=10000.0) * 1e-3,
+        stiffness=(
+            _positive_vector(m, "stiffness_nm_rad", 1e8) if m.has("stiffness_nm_rad") else None
+        ),
     )
+    m.allow("stiffness_nm_rad")  # optional; known, so that a wrong unit is named as such
     m.finish()
     root.finish()
     return BenchCell(
@@ -304,3 +324,89 @@ def resolve_bench_cell(name_or_path: str | Path) -> BenchCell:
             f"bench cell {key!r} is neither one of {sorted(SHIPPED)} nor an existing file"
         )
     return load_bench_cell(path)
+
+
+_HEADER = re.compile(r"^\s*\[\s*([A-Za-z0-9_.\-\"' ]+?)\s*\]\s*(#.*)?$")
+_STIFFNESS_LINE = re.compile(r"^\s*stiffness_nm_rad\s*=")
+_BASE_CELL_LINE = re.compile(r"^\s*base_cell\s*=")
+#: First line of the comment :func:`with_compensation_stiffness` writes (and replaces).
+IDENTIFIED_MARK = "# Identified by usoctl identify"
+
+
+def _blocks(lines: list[str]) -> dict[str, tuple[int, int]]:
+    """Table name -> (header line, end line) (end exclusive) of a TOML text's top tables."""
+    heads = [(i, m.group(1)) for i, line in enumerate(lines) if (m := _HEADER.match(line))]
+    return {
+        name: (i, heads[k + 1][0] if k + 1 < len(heads) else len(lines))
+        for k, (i, name) in enumerate(heads)
+    }
+
+
+def _toml_string(text: str) -> str:
+    return f"'{text}'" if "'" not in text and "\n" not in text else json.dumps(text)
+
+
+def with_compensation_stiffness(
+    bench: BenchCell, stiffness: np.ndarray, comment: list[str], out_dir: str | Path
+) -> str:
+    """The text of ``bench``'s file with ``[compensation] stiffness_nm_rad`` set.
+
+    The file's text is kept (comments included); an earlier ``stiffness_nm_rad`` (and the
+    comment a previous :func:`with_compensation_stiffness` wrote above it) is replaced; the
+    ``[cell] base_cell`` is made absolute when the new file goes to another folder, so that
+    it names the same cell file.
+
+    Args:
+        bench: A bench cell read from a file (:attr:`BenchCell.source`).
+        stiffness: (7,) the compensator's stiffness [Nm/rad], > 0.
+        comment: Comment lines (without ``#``) written above the key.
+        out_dir: Folder of the new file.
+
+    Raises:
+        ConfigError: the source file cannot be read, or has no ``[compensation]`` table.
+    """
+    source = Path(bench.source)
+    try:
+        lines = source.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read the bench cell file: {e}", path=str(source)) from e
+    k = np.asarray(stiffness, dtype=float)
+    if k.shape != (7,) or not np.all(np.isfinite(k) & (k > 0.0)):
+        raise ConfigError(f"stiffness {k.tolist()} not allowed; need 7 values > 0 Nm/rad")
+    blocks = _blocks(lines)
+    if "compensation" not in blocks:
+        raise ConfigError("no [compensation] table", path=str(source))
+    start, end = blocks["compensation"]
+    kept: list[str] = []
+    i = start + 1
+    while i < end:
+        line = lines[i]
+        if line.startswith(IDENTIFIED_MARK):
+            while i < end and lines[i].startswith("#"):  # the comment written last time
+                i += 1
+            continue
+        if _STIFFNESS_LINE.match(line):
+            # A value over several lines ends at the line that closes the array.
+            while i < end and "]" not in lines[i].split("#")[0]:
+                i += 1
+            i += 1
+            continue
+        kept.append(line)
+        i += 1
+    while kept and not kept[-1].strip():
+        kept.pop()
+    values = ", ".join(repr(round(float(v), 1)) for v in k)
+    new = [*kept, *(f"# {c}".rstrip() for c in comment), f"stiffness_nm_rad = [{values}]", ""]
+    lines = lines[: start + 1] + new + lines[end:]
+    out_dir = Path(out_dir).resolve()
+    if source.parent.resolve() != out_dir and "cell" in (blocks := _blocks(lines)):
+        base = bench.cell.source or str(source.parent / "cell.toml")
+        entry = f"base_cell = {_toml_string(str(Path(base).resolve()))}"
+        start, end = blocks["cell"]
+        for j in range(start + 1, end):
+            if _BASE_CELL_LINE.match(lines[j]):
+                lines[j] = entry
+                break
+        else:
+            lines.insert(start + 1, entry)
+    return "\n".join(lines).rstrip("\n") + "\n"

@@ -1,0 +1,300 @@
+"""Compliance identification: the MAP fit, the simulated routine and ``usoctl identify``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from usoctl.calibration.compliance import (
+    MIN_SAMPLES,
+    cartesian_compliance,
+    fit_compliance,
+)
+from usoctl.calibration.compliance_routine import (
+    DEFAULT_OFFSETS_DEG,
+    identification_poses,
+    identify_compliance,
+    pair_loads,
+)
+from usoctl.cli import main
+from usoctl.errors import ConfigError, IdentificationError
+from usoctl.sim.bench_cell import (
+    load_bench_cell,
+    resolve_bench_cell,
+    with_compensation_stiffness,
+)
+from usoctl.sim.elastic_plant import true_stiffness
+from usoctl.sim.identification_rig import SimulatedRig
+
+K0 = np.array([1.0e4, 1.0e4, 1.0e4, 1.0e4, 5.0e3, 5.0e3, 5.0e3])
+
+
+def synthetic(rng, c, n_samples=12, noise=0.0, unexcited=()):
+    """Random lever arms (J ~ 0.5 m), random tip forces (~10 N), exact d = -J diag(tau) c."""
+    J = rng.normal(scale=0.5, size=(n_samples, 3, 7))
+    J[:, :, list(unexcited)] = 0.0
+    f = rng.normal(scale=10.0, size=(n_samples, 3))
+    tau = -np.einsum("nai,na->ni", J, f)
+    d = -np.einsum("nai,ni->na", J, tau * c)
+    return J, tau, d + rng.normal(scale=noise, size=d.shape) if noise else d
+
+
+# -- the fit ----------------------------------------------------------------------------------
+
+
+def test_exact_samples_recover_the_compliance():
+    rng = np.random.default_rng(1)
+    c_true = (1.0 / K0) * rng.uniform(0.6, 1.6, 7)
+    J, tau, d = synthetic(rng, c_true)
+    fit = fit_compliance(J, tau, d, 1e-9, K0, 0.4)
+    np.testing.assert_allclose(fit.compliance, c_true, rtol=1e-6)
+    np.testing.assert_allclose(fit.stiffness, 1.0 / c_true, rtol=1e-6)
+    assert fit.well_identified.all() and not fit.at_bound.any()
+    assert fit.residual_rms < 1e-9 and fit.samples == 12
+    Jc = J[0]
+    np.testing.assert_allclose(fit.cartesian_compliance(Jc), (Jc * c_true) @ Jc.T, rtol=1e-6)
+
+
+def test_an_unexcited_joint_stays_at_the_prior():
+    rng = np.random.default_rng(2)
+    c_true = (1.0 / K0) * rng.uniform(0.6, 1.6, 7)
+    J, tau, d = synthetic(rng, c_true, unexcited=(6,))
+    fit = fit_compliance(J, tau, d, 1e-6, K0, 0.4)
+    assert fit.stiffness[6] == pytest.approx(K0[6], rel=1e-9)
+    assert fit.compliance_std[6] == pytest.approx(0.4 / K0[6], rel=1e-6)
+    assert not fit.well_identified[6] and fit.well_identified[:6].all()
+    np.testing.assert_allclose(fit.compliance[:6], c_true[:6], rtol=1e-3)
+
+
+def test_the_posterior_std_is_honest_over_seeded_draws():
+    # Truth drawn from the prior, tracker-like noise: the errors over their posterior std must
+    # look standard normal (RMS ~1, nothing beyond ~4.5 in 7 x 200 draws).
+    rng = np.random.default_rng(3)
+    frac, noise = 0.3, 5e-5
+    z = []
+    for _ in range(200):
+        c_true = (1.0 / K0) * np.maximum(1.0 + frac * rng.normal(size=7), 0.05)
+        J, tau, d = synthetic(rng, c_true, n_samples=4, noise=noise)
+        fit = fit_compliance(J, tau, d, noise, K0, frac)
+        if fit.at_bound.any():
+            continue
+        z.append((fit.compliance - c_true) / fit.compliance_std)
+    z = np.array(z)
+    assert len(z) > 190
+    rms = float(np.sqrt(np.mean(z**2)))
+    assert 0.85 < rms < 1.15, rms
+    assert np.mean(np.abs(z) < 3.0) > 0.99
+    assert np.max(np.abs(z)) < 4.5
+
+
+def test_a_residual_above_the_stated_noise_widens_the_std():
+    rng = np.random.default_rng(4)
+    c_true = 1.0 / K0
+    J, tau, d = synthetic(rng, c_true, noise=1e-4)
+    honest = fit_compliance(J, tau, d, 1e-4, K0, 0.4)
+    claimed = fit_compliance(J, tau, d, 1e-5, K0, 0.4)  # claims 10x less noise than there is
+    assert claimed.chi2_per_dof > 20.0
+    assert np.all(claimed.compliance_std > 0.5 * honest.compliance_std)
+
+
+def _good():
+    rng = np.random.default_rng(5)
+    return synthetic(rng, 1.0 / K0, n_samples=4)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda a: a.update(J=a["J"][:, :2]), "jacobians has shape"),
+        (lambda a: a.update(tau=a["tau"][:, :6]), "torques has shape"),
+        (lambda a: a.update(d=a["d"][:3]), "displacements has shape"),
+        (lambda a: a["d"].__setitem__((1, 2), np.nan), r"displacements\[1, 2\] is nan"),
+        (lambda a: a["tau"].__setitem__((0, 0), np.inf), r"torques\[0, 0\] is inf"),
+        (
+            lambda a: a.update(J=a["J"][:2], tau=a["tau"][:2], d=a["d"][:2]),
+            f"2 samples; need at least {MIN_SAMPLES}",
+        ),
+        (lambda a: a.update(tau=np.zeros_like(a["tau"])), "every torque is zero"),
+        (lambda a: a.update(noise=0.0), "noise of sample 0 axis 0 is 0.0 m"),
+        (lambda a: a.update(noise=np.ones(7)), r"noise has shape \(7,\)"),
+        (lambda a: a.update(k0=-K0), r"nominal_stiffness\[0\] = -10000"),
+        (lambda a: a.update(frac=0.0), r"prior_fraction 0.0; allowed: \(0, 10\]"),
+        (lambda a: a.update(J="abc"), "jacobians must be numbers"),
+    ],
+)
+def test_bad_input_is_refused_naming_the_value(change, message):
+    J, tau, d = _good()
+    a = {"J": J, "tau": tau, "d": d, "noise": 1e-5, "k0": K0.copy(), "frac": 0.4}
+    change(a)
+    with pytest.raises(IdentificationError, match=message):
+        fit_compliance(a["J"], a["tau"], a["d"], a["noise"], a["k0"], a["frac"])
+
+
+# -- the routine on the simulated cell --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stress():
+    return resolve_bench_cell("stress")
+
+
+def _cut_targets(plan):
+    return [
+        plan.entry - plan.target_depth * plan.normal,
+        plan.end - plan.target_depth * plan.normal,
+    ]
+
+
+def test_poses_put_the_blade_at_the_cut_with_the_home_orientation(robot, cell, default_plan):
+    poses = identification_poses(robot, cell.home, _cut_targets(default_plan), ((1, 4.0),))
+    assert poses.shape == (4, 7)
+    home_R = robot.state(cell.home).rotation
+    for q, p in (
+        (poses[0], _cut_targets(default_plan)[0]),
+        (poses[2], _cut_targets(default_plan)[1]),
+    ):
+        st = robot.state(q)
+        np.testing.assert_allclose(st.position, p, atol=1e-7)
+        np.testing.assert_allclose(st.rotation, home_R, atol=1e-7)
+    np.testing.assert_allclose(poses[1] - poses[0], np.deg2rad([0, 4, 0, 0, 0, 0, 0]), atol=1e-12)
+    loads = pair_loads(10.0)
+    np.testing.assert_array_equal(loads[0] + loads[1], 0.0)
+    assert np.all(np.abs(loads).sum(axis=1) == 10.0)
+
+
+def _relative_error(C, C_true):
+    return float(np.linalg.norm(C - C_true) / np.linalg.norm(C_true))
+
+
+def test_the_quick_routine_identifies_the_cut_pose_compliance_of_the_stress_cell(
+    robot, default_plan, stress
+):
+    # Physics of the bound: a load pair (+-10 N) moves the tip by 20 N x ~0.1 mm/N = 2 mm; the
+    # tracker's noise over a 1 s window at 20 Hz is 0.15 mm / sqrt(20) per window, 0.047 mm
+    # per pair (2.4 %); 3 pairs per pose at 2 poses: ~2-3 % per entry of J C J^T (the
+    # posterior says the same). Systematic errors are far smaller: registration rotation
+    # 0.15 deg (0.3 %), Jacobian at the commanded, not the deflected pose (|dq| ~ 1e-3 rad).
+    # 10 % is > 3 sigma; the nominal stiffness is 16 % off for this seed.
+    seed = 0
+    poses = identification_poses(robot, stress.cell.home, _cut_targets(default_plan), ())
+    rig = SimulatedRig(stress, seed, robot)
+    np.testing.assert_array_equal(rig.true_stiffness, true_stiffness(stress, seed))
+    run = identify_compliance(rig, robot, poses, stress.joints.stiffness, 0.4, window=1.0)
+    J = robot.state(poses[0]).jacobian[:3]
+    C_true = cartesian_compliance(J, 1.0 / rig.true_stiffness)
+    C_id = run.fit.cartesian_compliance(J)
+    C_nom = cartesian_compliance(J, 1.0 / stress.joints.stiffness)
+    assert _relative_error(C_id, C_true) < 0.10
+    assert _relative_error(C_nom, C_true) > 0.10  # the nominal one would fail the same bound
+    # Honest: every entry within 4 of its posterior std.
+    assert np.all(np.abs(C_id - C_true) < 4.0 * run.fit.cartesian_compliance_std(J))
+    assert 0.3 < run.fit.chi2_per_dof < 3.0
+    assert run.fit.samples == 6 and run.torques.shape == (6, 7)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_full_routine_on_the_stress_cell_within_its_posterior(
+    robot, default_plan, stress, seed
+):
+    # 10 poses, 30 load pairs: ~0.8 % per entry (posterior); 3 % is > 3 sigma.
+    poses = identification_poses(
+        robot, stress.cell.home, _cut_targets(default_plan), DEFAULT_OFFSETS_DEG
+    )
+    rig = SimulatedRig(stress, seed, robot)
+    run = identify_compliance(rig, robot, poses, stress.joints.stiffness, 0.4)
+    fit = run.fit
+    J = robot.state(poses[0]).jacobian[:3]
+    C_true = cartesian_compliance(J, 1.0 / rig.true_stiffness)
+    assert _relative_error(fit.cartesian_compliance(J), C_true) < 0.03
+    z = (fit.compliance - 1.0 / rig.true_stiffness) / fit.compliance_std
+    assert np.all(np.abs(z) < 4.0), z
+    assert fit.well_identified[[1, 3, 5]].all()  # A2, A4, A6: the tip load's main lever arms
+
+
+# -- the bench cell file and the command line ------------------------------------------------
+
+
+def test_the_compensation_stiffness_is_read_strictly(tmp_path):
+    bench = resolve_bench_cell("default")
+    np.testing.assert_array_equal(bench.compensation_stiffness, bench.joints.stiffness)
+    assert "stiffness_nm_rad" not in bench.to_dict()["compensation"]
+    k = bench.joints.stiffness * 1.1
+    text = with_compensation_stiffness(bench, k, ["Identified by usoctl identify (test)"], tmp_path)
+    # Twice: the earlier key and its comment are replaced, not repeated.
+    path = tmp_path / "a.toml"
+    path.write_text(text)
+    again = with_compensation_stiffness(
+        load_bench_cell(path), k * 1.1, ["Identified by usoctl identify (2)"], tmp_path
+    )
+    assert again.count("stiffness_nm_rad = ") == 2  # [joints] and [compensation]
+    assert "(test)" not in again
+    path.write_text(again)
+    read = load_bench_cell(path)
+    np.testing.assert_allclose(read.compensation_stiffness, k * 1.1, rtol=1e-5)
+    np.testing.assert_array_equal(read.joints.stiffness, bench.joints.stiffness)
+    assert (
+        read.to_dict()["compensation"]["stiffness_nm_rad"] == read.compensation.stiffness.tolist()
+    )
+    for bad, message in (
+        ("stiffness_nm_rad = [1.0, 2.0]", "expected a list of 7 numbers"),
+        ("stiffness_nm_rad = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -7.0]", "each must be in"),
+        ("stiffness_nm_deg = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]", "wrong unit"),
+    ):
+        path.write_text(text.replace(text.splitlines()[-1], bad))
+        with pytest.raises(ConfigError, match=message):
+            load_bench_cell(path)
+
+
+def test_identify_writes_a_cell_file_with_the_identified_stiffness(tmp_path, capsys):
+    out = tmp_path / "identified.toml"
+    code = main(
+        [
+            "identify",
+            "--bench-cell",
+            "stress",
+            "--seed",
+            "1",
+            "--quick",
+            "--window",
+            "0.5",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr()
+    assert "60/60" not in printed.err and "12/12 measurements" in printed.err
+    bench = load_bench_cell(out)
+    k = bench.compensation_stiffness
+    assert bench.compensation.stiffness is not None
+    stress = resolve_bench_cell("stress")
+    np.testing.assert_array_equal(bench.joints.stiffness, stress.joints.stiffness)
+    # The printed table: per joint nominal, identified (the file's values), std, true.
+    rows = [line.split() for line in printed.out.splitlines() if line.startswith("A")]
+    assert [r[0] for r in rows] == [f"A{j}" for j in range(1, 8)]
+    np.testing.assert_allclose([float(r[2]) for r in rows], k, atol=0.51)
+    np.testing.assert_allclose([float(r[5]) for r in rows], true_stiffness(stress, 1), atol=0.51)
+    assert "Cartesian compliance J C J^T at the cut pose" in printed.out
+    assert "# Identified by usoctl identify" in out.read_text()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--seed", "-1"], "--seed: '-1': allowed: 0 to"),
+        (["--load", "100"], "--load: '100': allowed: 0.5 to 40 N"),
+        (["--bench-cell", "nosuch"], "bench cell 'nosuch' is neither one of"),
+        (["--out", "/nonexistent/dir/x.toml"], "the folder '/nonexistent/dir' does not exist"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(argv, message, tmp_path, capsys):
+    args = ["identify", "--out", str(tmp_path / "x.toml"), *argv]
+    try:
+        code = main(args)
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "x.toml").exists()

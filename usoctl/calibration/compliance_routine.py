@@ -1,0 +1,245 @@
+r"""The compliance identification routine: poses near the cut, test loads, the fit.
+
+The routine talks to the cell through :class:`IdentificationRig`, which a real cell can
+implement as well as the simulation (:class:`usoctl.sim.identification_rig.SimulatedRig`):
+move to a joint pose and settle, apply a known tip load (or wait for it) and settle, measure
+the averaged external joint torques and tracked tip over a window. The robot holds a joint
+position command throughout; the joints give way under the load by their compliance.
+
+Procedure (:func:`identify_compliance`), at every pose of :func:`identification_poses` (the
+blade at the plan's line start and end at the target depth, and small joint offsets around
+them, all with the home orientation; free air, no bone):
+
+1. move there smoothly and settle;
+2. for each axis a of the base frame: load :math:`+F e_a`, measure; load :math:`-F e_a`,
+   measure (each load ramped and settled by the rig);
+3. remove the load.
+
+A sample is the difference of an opposite pair at one commanded pose: torque change
+:math:`\tau_+ - \tau_-`, tracked tip change :math:`p_+ - p_-` (twice the signal of a
+loaded-minus-unloaded difference; the tracker's bias and registration, gravity and any torque
+offset cancel; the samples share no measurement, so their errors are independent), with
+per-axis noise :math:`\sqrt{s_+^2 + s_-^2}` from the standard errors of the two averaged
+windows. The fit is :func:`usoctl.calibration.compliance.fit_compliance` (Jacobian at the
+measured pose).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import IdentificationError
+from ..model.kinematics import RobotModel
+from .compliance import IdentifiedCompliance, fit_compliance
+
+#: Test load per axis [N] (each applied + and -).
+DEFAULT_LOAD_N = 10.0
+#: Joint offsets around each cut pose [deg]: (joint index, offset).
+DEFAULT_OFFSETS_DEG: tuple[tuple[int, float], ...] = ((1, 4.0), (3, -4.0), (0, 4.0), (5, -4.0))
+#: Averaging window per load [s].
+DEFAULT_WINDOW_S = 1.0
+#: Floor of a measured tip standard error [m] (a noise-free tracker still has a resolution).
+MIN_TIP_SEM = 1e-7
+
+
+class RigMeasurement(Protocol):
+    """One averaged window of a rig (attributes, read only).
+
+    Attributes:
+        q: (n,) measured joint angles [rad] (motor side, mean over the window).
+        tau_ext: (n,) mean external joint torques [Nm].
+        tip: (3,) mean tracked tip position [m] (tracker frame registered to the base).
+        tip_sem: (3,) standard error of that mean per axis [m].
+        tracker_samples: Tracker samples averaged (dropouts excluded).
+    """
+
+    @property
+    def q(self) -> np.ndarray: ...
+
+    @property
+    def tau_ext(self) -> np.ndarray: ...
+
+    @property
+    def tip(self) -> np.ndarray: ...
+
+    @property
+    def tip_sem(self) -> np.ndarray: ...
+
+    @property
+    def tracker_samples(self) -> int: ...
+
+
+class IdentificationRig(Protocol):
+    """What the routine needs of a cell (simulated or real)."""
+
+    def move_to(self, q: np.ndarray) -> None:
+        """Move smoothly to joint pose ``q`` (n,) [rad] and settle."""
+        ...
+
+    def apply_load(self, force: np.ndarray) -> None:
+        """Bring the tip load to ``force`` (3,) [N] (base frame; zeros: no load) and settle."""
+        ...
+
+    def measure(self, window: float) -> RigMeasurement:
+        """Average the torques and the tracked tip over ``window`` [s]."""
+        ...
+
+
+@dataclass(frozen=True)
+class IdentificationRun:
+    """Result of :func:`identify_compliance`.
+
+    Attributes:
+        fit: The identified compliance.
+        poses: (P, n) commanded poses [rad].
+        jacobians: (N, 3, n), torques: (N, n) [Nm], displacements: (N, 3) [m], noise:
+            (N, 3) [m]: the samples the fit used.
+        load: Test load per axis [N].
+        window: Averaging window [s].
+    """
+
+    fit: IdentifiedCompliance
+    poses: np.ndarray
+    jacobians: np.ndarray
+    torques: np.ndarray
+    displacements: np.ndarray
+    noise: np.ndarray
+    load: float
+    window: float
+
+
+def pose_for_tip(
+    robot: RobotModel,
+    q0: np.ndarray,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    iterations: int = 100,
+    tolerance: float = 1e-7,
+) -> np.ndarray:
+    """Joint pose (n,) [rad] whose tip is at ``position`` (3,) [m] with ``rotation`` (3, 3),
+    by damped least squares from ``q0`` (the closest solution to it).
+
+    Raises:
+        IdentificationError: not reached within ``tolerance`` [m, rad] (out of reach).
+    """
+    q = np.array(q0, dtype=float)
+    target = pin.SE3(np.asarray(rotation, dtype=float), np.asarray(position, dtype=float))
+    st = robot.new_state()
+    err = np.inf
+    for _ in range(iterations):
+        robot.update(q, st)
+        current = pin.SE3(st.rotation.copy(), st.position.copy())
+        # Error in the world-aligned tip frame: position difference, rotation log.
+        e = np.concatenate(
+            [
+                target.translation - current.translation,
+                pin.log3(target.rotation @ current.rotation.T),
+            ]
+        )
+        err = float(np.linalg.norm(e))
+        if err < tolerance:
+            return q
+        Jt = st.jacobian
+        q += Jt.T @ np.linalg.solve(Jt @ Jt.T + 1e-8 * np.eye(6), e)
+    raise IdentificationError(
+        f"no joint pose puts the tip at {np.round(np.asarray(position) * 1e3, 2).tolist()} mm "
+        f"(residual {err:.2e} after {iterations} steps)"
+    )
+
+
+def identification_poses(
+    robot: RobotModel,
+    home: np.ndarray,
+    targets: Sequence[np.ndarray],
+    offsets_deg: Sequence[tuple[int, float]] = DEFAULT_OFFSETS_DEG,
+) -> np.ndarray:
+    """Poses (P, n) [rad]: per target tip position (3,) [m] the pose with the home pose's tip
+    orientation (:func:`pose_for_tip` from ``home``), then that pose plus each single-joint
+    offset (joint index, [deg]): small moves around the cut that vary the lever arms."""
+    R = robot.state(np.asarray(home, dtype=float)).rotation.copy()
+    poses = []
+    for p in targets:
+        q = pose_for_tip(robot, home, p, R)
+        poses.append(q)
+        for j, off in offsets_deg:
+            dq = np.zeros_like(q)
+            dq[j] = np.deg2rad(off)
+            poses.append(q + dq)
+    return np.array(poses)
+
+
+def pair_loads(load: float) -> np.ndarray:
+    """(6, 3) [N]: +-``load`` along base x, y, z, in pairs (+x, -x, +y, -y, +z, -z)."""
+    return np.repeat(np.eye(3), 2, axis=0) * np.tile([load, -load], 3)[:, None]
+
+
+def identify_compliance(
+    rig: IdentificationRig,
+    robot: RobotModel,
+    poses: np.ndarray,
+    nominal_stiffness: np.ndarray,
+    prior_fraction: float,
+    load: float = DEFAULT_LOAD_N,
+    window: float = DEFAULT_WINDOW_S,
+    progress: Callable[[int, int], None] | None = None,
+) -> IdentificationRun:
+    """Run the routine (module docstring) on ``rig`` and fit the compliance.
+
+    Args:
+        rig: The cell.
+        robot: Kinematics (the tip Jacobian at each measured pose).
+        poses: (P, n) joint poses [rad] (:func:`identification_poses`).
+        nominal_stiffness: (n,) [Nm/rad], the prior's centre.
+        prior_fraction: Prior std as a fraction of the nominal compliance.
+        load: Test load per axis [N], > 0.
+        window: Averaging window per load [s], > 0.
+        progress: Called with (measurements done, total) after each measurement.
+
+    Raises:
+        IdentificationError: bad poses, load or window, or the fit's refusals.
+    """
+    poses = np.asarray(poses, dtype=float)
+    if poses.ndim != 2 or poses.shape[1] != robot.nq or poses.shape[0] < 1:
+        raise IdentificationError(f"poses have shape {poses.shape}; allowed: (P >= 1, {robot.nq})")
+    if not np.all(np.isfinite(poses)):
+        raise IdentificationError("poses have non-finite entries; allowed: finite [rad]")
+    if not (np.isfinite(load) and load > 0.0):
+        raise IdentificationError(f"load {load!r} N; allowed: > 0 N")
+    if not (np.isfinite(window) and window > 0.0):
+        raise IdentificationError(f"window {window!r} s; allowed: > 0 s")
+    loads = pair_loads(load)
+    total = len(poses) * len(loads)
+    done = 0
+    st = robot.new_state()
+    Js, taus, ds, sig = [], [], [], []
+    for q in poses:
+        rig.move_to(q)
+        pair: list[RigMeasurement] = []
+        for f in loads:
+            rig.apply_load(f)
+            pair.append(rig.measure(window))
+            done += 1
+            if progress is not None:
+                progress(done, total)
+            if len(pair) < 2:
+                continue
+            plus, minus = pair
+            pair = []
+            robot.update(0.5 * (plus.q + minus.q), st)
+            Js.append(st.jacobian[:3].copy())
+            taus.append(plus.tau_ext - minus.tau_ext)
+            ds.append(plus.tip - minus.tip)
+            sig.append(
+                np.hypot(
+                    np.maximum(plus.tip_sem, MIN_TIP_SEM), np.maximum(minus.tip_sem, MIN_TIP_SEM)
+                )
+            )
+        rig.apply_load(np.zeros(3))
+    J, tau, d, s = np.array(Js), np.array(taus), np.array(ds), np.array(sig)
+    fit = fit_compliance(J, tau, d, s, nominal_stiffness, prior_fraction)
+    return IdentificationRun(fit, poses, J, tau, d, s, float(load), float(window))
