@@ -18,6 +18,7 @@ from usoctl.calibration.compliance_routine import (
 )
 from usoctl.cli import main
 from usoctl.errors import ConfigError, IdentificationError
+from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.sim.bench_cell import (
     load_bench_cell,
     resolve_bench_cell,
@@ -166,8 +167,17 @@ def _relative_error(C, C_true):
     return float(np.linalg.norm(C - C_true) / np.linalg.norm(C_true))
 
 
+@pytest.fixture(scope="module")
+def quick_stress(robot, default_plan, stress):
+    """The quick routine (the 2 cut poses, 1 s windows) on the stress cell, seed 0."""
+    poses = identification_poses(robot, stress.cell.home, _cut_targets(default_plan), ())
+    rig = SimulatedRig(stress, 0, robot)
+    run = identify_compliance(rig, robot, poses, stress.joints.stiffness, 0.4, window=1.0)
+    return rig, run
+
+
 def test_the_quick_routine_identifies_the_cut_pose_compliance_of_the_stress_cell(
-    robot, default_plan, stress
+    robot, stress, quick_stress
 ):
     # Physics of the bound: a load pair (+-10 N) moves the tip by 20 N x ~0.1 mm/N = 2 mm; the
     # tracker's noise over a 1 s window at 20 Hz is 0.15 mm / sqrt(20) per window, 0.047 mm
@@ -175,12 +185,9 @@ def test_the_quick_routine_identifies_the_cut_pose_compliance_of_the_stress_cell
     # posterior says the same). Systematic errors are far smaller: registration rotation
     # 0.15 deg (0.3 %), Jacobian at the commanded, not the deflected pose (|dq| ~ 1e-3 rad).
     # 10 % is > 3 sigma; the nominal stiffness is 16 % off for this seed.
-    seed = 0
-    poses = identification_poses(robot, stress.cell.home, _cut_targets(default_plan), ())
-    rig = SimulatedRig(stress, seed, robot)
-    np.testing.assert_array_equal(rig.true_stiffness, true_stiffness(stress, seed))
-    run = identify_compliance(rig, robot, poses, stress.joints.stiffness, 0.4, window=1.0)
-    J = robot.state(poses[0]).jacobian[:3]
+    rig, run = quick_stress
+    np.testing.assert_array_equal(rig.true_stiffness, true_stiffness(stress, 0))
+    J = robot.state(run.poses[0]).jacobian[:3]
     C_true = cartesian_compliance(J, 1.0 / rig.true_stiffness)
     C_id = run.fit.cartesian_compliance(J)
     C_nom = cartesian_compliance(J, 1.0 / stress.joints.stiffness)
@@ -190,6 +197,40 @@ def test_the_quick_routine_identifies_the_cut_pose_compliance_of_the_stress_cell
     assert np.all(np.abs(C_id - C_true) < 4.0 * run.fit.cartesian_compliance_std(J))
     assert 0.3 < run.fit.chi2_per_dof < 3.0
     assert run.fit.samples == 6 and run.torques.shape == (6, 7)
+
+
+def test_the_compensator_with_the_identified_stiffness_predicts_the_true_deflection(
+    robot, stress, quick_stress
+):
+    # The end use: DeflectionCompensator's estimate from the plant's torques under a cutting-
+    # like blade force (along the line against the feed, pushed out along the normal: the
+    # stress cell's ~8 N), against the true deflection at the cut pose. Its error is the
+    # Cartesian compliance's times the force: < 10 % as above (measured 0.4 %), the nominal
+    # one's 19 %.
+    rig, run = quick_stress
+    q = run.poses[0]
+    rig.move_to(q)
+    rig.apply_load(np.zeros(3))
+    rig.hold(3.0)  # the stress cell's joints ring for seconds (damping ratio 0.02)
+    unloaded = rig.plant.true_tip()[:3, 3].copy()
+    rig.apply_load(np.array([0.0, -8.0, 4.0]))
+    rig.hold(3.0)
+    deflection = rig.plant.true_tip()[:3, 3] - unloaded
+    tau = np.zeros(7)
+    rig.plant.external_torque(tau)
+    state = robot.state(q)
+
+    def estimate(k):
+        comp = DeflectionCompensator(robot, k, max_deflection=1.0)
+        return comp.estimate(state, tau).copy()
+
+    err_id = np.linalg.norm(estimate(run.fit.stiffness) - deflection)
+    err_nom = np.linalg.norm(estimate(stress.joints.stiffness) - deflection)
+    size = np.linalg.norm(deflection)
+    assert size > 0.5e-3  # ~1 mm: a real load
+    assert err_id < 0.10 * size
+    assert err_nom > 0.10 * size
+    assert err_id < 0.5 * err_nom
 
 
 @pytest.mark.slow
@@ -227,7 +268,8 @@ def test_the_compensation_stiffness_is_read_strictly(tmp_path):
     again = with_compensation_stiffness(
         load_bench_cell(path), k * 1.1, ["Identified by usoctl identify (2)"], tmp_path
     )
-    assert again.count("stiffness_nm_rad = ") == 2  # [joints] and [compensation]
+    keys = [line for line in again.splitlines() if line.startswith("stiffness_nm_rad")]
+    assert len(keys) == 2  # [joints] and [compensation]
     assert "(test)" not in again
     path.write_text(again)
     read = load_bench_cell(path)

@@ -7,6 +7,8 @@ Submodules:
     pivot: pivot calibration (Yaniv 2015 algebraic one-step + sphere-fit cross-check).
     tip: tip-in-flange calibration with an optical digitizer.
     register: digitised entry point -> constraint set in the robot base frame.
+    compliance: joint compliance from tip loads (MAP fit with a prior at the nominal one).
+    compliance_routine: the identification routine behind the ``IdentificationRig`` protocol.
     (the ``usoctl calibrate`` and ``usoctl register`` commands are in :mod:`usoctl.cli.calibrate`)
 """
 

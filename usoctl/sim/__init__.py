@@ -9,6 +9,8 @@
   joints (motor-side servo + joint spring), command delay/jitter and the cutting force;
 - :mod:`.cutting_force`: the force of the phantom on the blade;
 - :mod:`.tracker`: the optical tracker (rate, latency, noise, bias, dropouts, calibration).
+- :mod:`.identification_rig`: the elastic plant + tracker as the compliance identification
+  rig (``usoctl identify``).
 """
 
 from .bench_cell import BenchCell, load_bench_cell, resolve_bench_cell

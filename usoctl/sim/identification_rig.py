@@ -100,7 +100,8 @@ class SimulatedRig:
     def _cycle(self) -> None:
         self.plant.command(self.q_cmd, self.period)
 
-    def _hold(self, duration: float) -> None:
+    def hold(self, duration: float) -> None:
+        """Hold the command and the load for ``duration`` [s]."""
         for _ in range(max(0, round(duration / self.period))):
             self._cycle()
 
@@ -119,7 +120,7 @@ class SimulatedRig:
             self.q_cmd = start + _quintic(i / n) * step
             self._cycle()
         self.q_cmd = q.copy()
-        self._hold(self.settle)
+        self.hold(self.settle)
 
     def apply_load(self, force: np.ndarray) -> None:
         """Ramp the tip load (quintic, :attr:`ramp`) to ``force`` (3,) [N], base frame, then
@@ -132,7 +133,7 @@ class SimulatedRig:
             self._cycle()
         self.force = target.copy()
         self.plant.extra_force[:] = target
-        self._hold(self.settle)
+        self.hold(self.settle)
 
     def measure(self, window: float) -> WindowMeasurement:
         """Average over ``window`` [s]: torques and joint angles every FRI cycle, the tip at
