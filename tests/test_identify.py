@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fuzzing import NUMBERS, TEXT, cli, fuzz_settings, stop_after_checks
+from hypothesis import given
+from hypothesis import strategies as st
 
 from usoctl.calibration.compliance import (
     MIN_SAMPLES,
@@ -340,3 +343,25 @@ def test_bad_input_exits_2_with_one_line(argv, message, tmp_path, capsys):
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and message in err, err
     assert not (tmp_path / "x.toml").exists()
+
+
+#: Words a numeric option meets: random text, odd numerals, numbers (also negative).
+WORDS = st.one_of(
+    TEXT,
+    NUMBERS.filter(lambda v: not isinstance(v, str)).map(repr),
+    st.sampled_from(["-1", "0", "1e400", "nan", "inf", "0.05", "5", "41", "2**32", " 5", "--"]),
+)
+FLAGS = ["--seed", "--load", "--window", "--prior-spread"]
+
+
+@fuzz_settings(30)
+@given(
+    argv=st.lists(st.tuples(st.sampled_from(FLAGS), WORDS), min_size=1, max_size=3).map(
+        lambda pairs: [f"{flag}={value}" for flag, value in pairs]
+    )
+)
+def test_identify_numeric_options_are_checked_before_any_motion(tmp_path_factory, capsys, argv):
+    out = tmp_path_factory.mktemp("fuzz") / "x.toml"
+    with stop_after_checks("usoctl.calibration.compliance_routine:identification_poses"):
+        code, _, err = cli(capsys, ["identify", "--out", out, *argv])
+    assert code in (2, "accepted"), err
