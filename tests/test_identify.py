@@ -365,3 +365,13 @@ def test_identify_numeric_options_are_checked_before_any_motion(tmp_path_factory
     with stop_after_checks("usoctl.calibration.compliance_routine:identification_poses"):
         code, _, err = cli(capsys, ["identify", "--out", out, *argv])
     assert code in (2, "accepted"), err
+
+
+def test_poses_outside_the_joint_limits_are_refused(robot, cell, default_plan):
+    # A4 at the home pose is -85 deg; an offset of -40 deg puts it past -120 + 2 deg.
+    with pytest.raises(IdentificationError, match=r"A4 at -1\d\d\.\d deg, outside its limits"):
+        identification_poses(robot, cell.home, _cut_targets(default_plan), ((3, -40.0),))
+    with pytest.raises(IdentificationError, match="joint index 7"):
+        identification_poses(robot, cell.home, _cut_targets(default_plan), ((7, 1.0),))
+    with pytest.raises(IdentificationError, match="no joint pose puts the tip at"):
+        identification_poses(robot, cell.home, [np.array([3.0, 0.0, 0.0])], ())

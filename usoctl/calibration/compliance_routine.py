@@ -122,7 +122,7 @@ def pose_for_tip(
     tolerance: float = 1e-7,
 ) -> np.ndarray:
     """Joint pose (n,) [rad] whose tip is at ``position`` (3,) [m] with ``rotation`` (3, 3),
-    by damped least squares from ``q0`` (the closest solution to it).
+    by damped least squares from ``q0`` (a solution near it).
 
     Raises:
         IdentificationError: not reached within ``tolerance`` [m, rad] (out of reach).
@@ -160,17 +160,34 @@ def identification_poses(
 ) -> np.ndarray:
     """Poses (P, n) [rad]: per target tip position (3,) [m] the pose with the home pose's tip
     orientation (:func:`pose_for_tip` from ``home``), then that pose plus each single-joint
-    offset (joint index, [deg]): small moves around the cut that vary the lever arms."""
+    offset (joint index, [deg]): small moves around the cut that vary the lever arms.
+
+    Raises:
+        IdentificationError: a target out of reach, a joint index out of range, or a pose
+            outside the joint limits minus the cell's margin.
+    """
     R = robot.state(np.asarray(home, dtype=float)).rotation.copy()
     poses = []
     for p in targets:
         q = pose_for_tip(robot, home, p, R)
         poses.append(q)
         for j, off in offsets_deg:
+            if not 0 <= j < robot.nq:
+                raise IdentificationError(f"joint index {j}; allowed: 0 to {robot.nq - 1}")
             dq = np.zeros_like(q)
             dq[j] = np.deg2rad(off)
             poses.append(q + dq)
-    return np.array(poses)
+    out = np.array(poses)
+    margin = robot.cell.joint_limit_margin if robot.cell is not None else 0.0
+    lo, hi = robot.q_lower + margin, robot.q_upper - margin
+    bad = (out < lo) | (out > hi)
+    if np.any(bad):
+        i, j = np.argwhere(bad)[0]
+        raise IdentificationError(
+            f"identification pose {i}: A{j + 1} at {np.rad2deg(out[i, j]):.1f} deg, outside its "
+            f"limits {np.rad2deg(lo[j]):.1f} to {np.rad2deg(hi[j]):.1f} deg (with the margin)"
+        )
+    return out
 
 
 def pair_loads(load: float) -> np.ndarray:
