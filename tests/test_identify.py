@@ -375,3 +375,25 @@ def test_poses_outside_the_joint_limits_are_refused(robot, cell, default_plan):
         identification_poses(robot, cell.home, _cut_targets(default_plan), ((7, 1.0),))
     with pytest.raises(IdentificationError, match="no joint pose puts the tip at"):
         identification_poses(robot, cell.home, [np.array([3.0, 0.0, 0.0])], ())
+
+
+def test_the_command_defaults_are_the_routines_and_load_nothing_heavy():
+    import subprocess
+    import sys
+
+    from usoctl.calibration.compliance_routine import DEFAULT_LOAD_N, DEFAULT_WINDOW_S
+    from usoctl.cli import build_parser
+
+    args = build_parser(("identify",)).parse_args(["identify", "--out", "x.toml"])
+    assert (args.load, args.window, args.seed, args.bench_cell) == (
+        DEFAULT_LOAD_N,
+        DEFAULT_WINDOW_S,
+        0,
+        "default",
+    )
+    code = (
+        "import sys; from usoctl.cli import build_parser; build_parser(('identify',)); "
+        "print('pinocchio' in sys.modules, 'mujoco' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]

@@ -35,6 +35,7 @@ import pinocchio as pin
 
 from ..errors import IdentificationError
 from ..model.kinematics import RobotModel
+from ..plan import Plan
 from .compliance import IdentifiedCompliance, fit_compliance
 
 #: Test load per axis [N] (each applied + and -).
@@ -150,6 +151,12 @@ def pose_for_tip(
         f"no joint pose puts the tip at {np.round(np.asarray(position) * 1e3, 2).tolist()} mm "
         f"(residual {err:.2e} after {iterations} steps)"
     )
+
+
+def cut_targets(plan: Plan) -> list[np.ndarray]:
+    """The blade tip at the plan's line start and end at the target depth (2 x (3,)) [m]."""
+    down = plan.target_depth * plan.normal
+    return [plan.entry - down, plan.end - down]
 
 
 def identification_poses(

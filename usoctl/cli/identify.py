@@ -13,10 +13,20 @@ from __future__ import annotations
 
 import datetime as _dt
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import UsageError
+
+if TYPE_CHECKING:  # the heavy modules (Pinocchio, MuJoCo) load when the command runs
+    from ..calibration.compliance_routine import IdentificationRun
+    from ..model.kinematics import RobotModel
+    from ..plan import Plan
+    from ..sim.bench_cell import BenchCell
+    from ..sim.identification_rig import SimulatedRig
 from .common import EXIT_OK, number_in, output_file
 
 #: Prior spread used when the bench cell claims an exact stiffness (spread 0).
@@ -87,18 +97,85 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_identify)
 
 
+def prior_spread(bench: BenchCell, given: float | None = None) -> float:
+    """The prior std of each compliance as a fraction of the nominal one: ``given``, else the
+    cell's stiffness spread (:data:`FALLBACK_PRIOR_SPREAD` when that is 0)."""
+    if given is not None:
+        return float(given)
+    spread = bench.joints.stiffness_spread
+    return spread if spread > 0.0 else FALLBACK_PRIOR_SPREAD
+
+
+@dataclass(frozen=True)
+class SimulatedIdentification:
+    """What :func:`identify_simulated` ran: the routine's result, the rig (its plant holds
+    the true stiffness) and the kinematics."""
+
+    run: IdentificationRun
+    rig: SimulatedRig
+    robot: RobotModel
+
+
+def identify_simulated(
+    bench: BenchCell,
+    seed: int,
+    plan: Plan | None = None,
+    *,
+    quick: bool = False,
+    load: float | None = None,
+    window: float | None = None,
+    prior: float | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> SimulatedIdentification:
+    """The identification routine on the simulated cell of ``seed`` (the plant that the
+    speed sweep's trial ``seed`` cuts with); ``run.fit.stiffness`` is the compensator's.
+
+    Args:
+        bench: The bench cell.
+        seed: Seed of the plant's true stiffness and of the tracker.
+        plan: The cut (poses at its line start and end); ``None``: the shipped plan.
+        quick: Only the two cut poses (no joint offsets).
+        load: Test load per axis [N] (``None``: the routine's default, 10 N).
+        window: Averaging window per load [s] (``None``: the routine's default, 1 s).
+        prior: Prior spread (:func:`prior_spread` when ``None``).
+        progress: Called with (measurements done, total, simulated time [s]).
+    """
+    from ..calibration.compliance_routine import (
+        DEFAULT_LOAD_N,
+        DEFAULT_OFFSETS_DEG,
+        DEFAULT_WINDOW_S,
+        cut_targets,
+        identification_poses,
+        identify_compliance,
+    )
+    from ..model.kinematics import RobotModel
+    from ..plan import load_plan
+    from ..sim.identification_rig import SimulatedRig
+
+    plan = plan if plan is not None else load_plan(None)
+    robot = RobotModel.load(bench.cell)
+    offsets = () if quick else DEFAULT_OFFSETS_DEG
+    poses = identification_poses(robot, bench.cell.home, cut_targets(plan), offsets)
+    rig = SimulatedRig(bench, seed, robot)
+    run = identify_compliance(
+        rig,
+        robot,
+        poses,
+        bench.joints.stiffness,
+        prior_spread(bench, prior),
+        load=DEFAULT_LOAD_N if load is None else load,
+        window=DEFAULT_WINDOW_S if window is None else window,
+        progress=None if progress is None else (lambda d, t: progress(d, t, rig.time)),
+    )
+    return SimulatedIdentification(run, rig, robot)
+
+
 def _matrix_rows(*mats: np.ndarray) -> list[str]:
     return ["   ".join(" ".join(f"{v * 1e3:8.4f}" for v in m[r]) for m in mats) for r in range(3)]
 
 
 def cmd_identify(args) -> int:
     from ..calibration.compliance import cartesian_compliance
-    from ..calibration.compliance_routine import (
-        DEFAULT_OFFSETS_DEG,
-        identification_poses,
-        identify_compliance,
-    )
-    from ..model.kinematics import RobotModel
     from ..plan import load_plan
     from ..sim.bench_cell import (
         IDENTIFIED_MARK,
@@ -106,45 +183,41 @@ def cmd_identify(args) -> int:
         resolve_bench_cell,
         with_compensation_stiffness,
     )
-    from ..sim.identification_rig import SimulatedRig
 
     out = output_file("--out", args.out)
     bench = resolve_bench_cell(args.bench_cell)
     plan = load_plan(args.constraints)
-    robot = RobotModel.load(bench.cell)
-    spread = bench.joints.stiffness_spread
-    prior = args.prior_spread or (spread if spread > 0.0 else FALLBACK_PRIOR_SPREAD)
-    targets = [
-        plan.entry - plan.target_depth * plan.normal,
-        plan.end - plan.target_depth * plan.normal,
-    ]
-    offsets = () if args.quick else DEFAULT_OFFSETS_DEG
-    poses = identification_poses(robot, bench.cell.home, targets, offsets)
-    rig = SimulatedRig(bench, args.seed, robot)
-    print(
-        f"identify: {bench.name} cell, seed {args.seed}: {len(poses)} poses x 6 loads of "
-        f"{args.load:g} N, {args.window:g} s windows, prior spread {prior:g}",
-        flush=True,
-    )
+    started = False
 
-    def progress(done: int, total: int) -> None:
+    def progress(done: int, total: int, simulated: float) -> None:
+        nonlocal started
+        if not started:
+            started = True
+            print(
+                f"identify: {bench.name} cell, seed {args.seed}: {total // 6} poses x 6 loads of "
+                f"{args.load:g} N, {args.window:g} s windows, prior spread {prior:g}",
+                flush=True,
+            )
         fill = 30 * done // total
         sys.stderr.write(
             f"\r[{'#' * fill}{'.' * (30 - fill)}] {done}/{total} measurements, "
-            f"{rig.time:5.1f} s simulated\033[K" + ("\n" if done == total else "")
+            f"{simulated:5.1f} s simulated\033[K" + ("\n" if done == total else "")
         )
         sys.stderr.flush()
 
-    run = identify_compliance(
-        rig,
-        robot,
-        poses,
-        bench.joints.stiffness,
-        prior,
+    prior = prior_spread(bench, args.prior_spread)
+    result = identify_simulated(
+        bench,
+        args.seed,
+        plan,
+        quick=args.quick,
         load=args.load,
         window=args.window,
+        prior=prior,
         progress=progress,
     )
+    run, rig, robot = result.run, result.rig, result.robot
+    poses = run.poses
     fit = run.fit
     k_true = rig.true_stiffness
     ratio = fit.compliance_std / (prior / bench.joints.stiffness)
