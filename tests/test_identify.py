@@ -15,9 +15,13 @@ from usoctl.calibration.compliance import (
 )
 from usoctl.calibration.compliance_routine import (
     DEFAULT_OFFSETS_DEG,
+    Surface,
+    approach_targets,
+    cut_targets,
     identification_poses,
     identify_compliance,
     pair_loads,
+    pose_for_tip,
 )
 from usoctl.cli import main
 from usoctl.errors import ConfigError, IdentificationError
@@ -142,28 +146,62 @@ def stress():
     return resolve_bench_cell("stress")
 
 
-def _cut_targets(plan):
-    return [
-        plan.entry - plan.target_depth * plan.normal,
-        plan.end - plan.target_depth * plan.normal,
-    ]
+def _cut_pose(robot, cell, plan):
+    """The blade tip at the line start at the target depth, the home orientation."""
+    return pose_for_tip(robot, cell.home, cut_targets(plan)[0], robot.state(cell.home).rotation)
 
 
-def test_poses_put_the_blade_at_the_cut_with_the_home_orientation(robot, cell, default_plan):
-    poses = identification_poses(robot, cell.home, _cut_targets(default_plan), ((1, 4.0),))
-    assert poses.shape == (4, 7)
+def _poses(robot, cell, plan, offsets):
+    return identification_poses(
+        robot, cell.home, approach_targets(plan), offsets, Surface.of_plan(plan)
+    )
+
+
+def test_poses_above_the_line_with_the_home_orientation_and_clear_of_the_bone(
+    robot, cell, default_plan
+):
+    surface = Surface.of_plan(default_plan)
+    poses = _poses(robot, cell, default_plan, DEFAULT_OFFSETS_DEG)
+    assert poses.shape == (10, 7)
     home_R = robot.state(cell.home).rotation
     for q, p in (
-        (poses[0], _cut_targets(default_plan)[0]),
-        (poses[2], _cut_targets(default_plan)[1]),
+        (poses[0], approach_targets(default_plan)[0]),
+        (poses[5], approach_targets(default_plan)[1]),
     ):
         st = robot.state(q)
         np.testing.assert_allclose(st.position, p, atol=1e-7)
         np.testing.assert_allclose(st.rotation, home_R, atol=1e-7)
-    np.testing.assert_allclose(poses[1] - poses[0], np.deg2rad([0, 4, 0, 0, 0, 0, 0]), atol=1e-12)
+        assert surface.height(st.position) == pytest.approx(default_plan.approach_height)
+    # Each offset is one joint by 4 deg, the way that keeps the tip above half the approach
+    # height (A2 forward would take it 40 mm down into the bone: it goes back instead).
+    for k, (j, off) in enumerate(DEFAULT_OFFSETS_DEG, start=1):
+        step = np.rad2deg(poses[k] - poses[0])
+        assert abs(step[j]) == pytest.approx(abs(off)) and np.count_nonzero(step) == 1
+        assert surface.height(robot.state(poses[k]).position) >= surface.min_height
+    forward = poses[0].copy()
+    forward[1] += np.deg2rad(4.0)
+    assert surface.height(robot.state(forward).position) < 0.0
     loads = pair_loads(10.0)
     np.testing.assert_array_equal(loads[0] + loads[1], 0.0)
     assert np.all(np.abs(loads).sum(axis=1) == 10.0)
+
+
+def test_poses_into_the_bone_are_refused_before_motion(robot, cell, default_plan):
+    surface = Surface.of_plan(default_plan)
+    with pytest.raises(
+        IdentificationError, match=r"is -4\.0 mm above the surface; allowed: >= 5\.0 mm"
+    ):
+        identification_poses(robot, cell.home, cut_targets(default_plan), (), surface)
+    # Both ends 10 mm above, 500 mm apart: the joint-space path between them sags to 9.81 mm.
+    strict = Surface(surface.point, surface.normal, 9.9e-3)
+    ends = [np.array([0.55, -0.25, 0.16]), np.array([0.55, 0.25, 0.16])]
+    with pytest.raises(
+        IdentificationError,
+        match=r"move to identification pose 1 passes 9\.81 mm above the surface; allowed: >= 9\.90",
+    ):
+        identification_poses(robot, cell.home, ends, (), strict)
+    lenient = Surface(surface.point, surface.normal, 9.7e-3)
+    assert identification_poses(robot, cell.home, ends, (), lenient).shape == (2, 7)
 
 
 def _relative_error(C, C_true):
@@ -172,11 +210,12 @@ def _relative_error(C, C_true):
 
 @pytest.fixture(scope="module")
 def quick_stress(robot, default_plan, stress):
-    """The quick routine (the 2 cut poses, 1 s windows) on the stress cell, seed 0."""
-    poses = identification_poses(robot, stress.cell.home, _cut_targets(default_plan), ())
+    """The quick routine (the 2 poses above the line, 1 s windows) on the stress cell, seed 0,
+    and the cut pose."""
+    poses = _poses(robot, stress.cell, default_plan, ())
     rig = SimulatedRig(stress, 0, robot)
     run = identify_compliance(rig, robot, poses, stress.joints.stiffness, 0.4, window=1.0)
-    return rig, run
+    return rig, run, _cut_pose(robot, stress.cell, default_plan)
 
 
 def test_the_quick_routine_identifies_the_cut_pose_compliance_of_the_stress_cell(
@@ -187,10 +226,11 @@ def test_the_quick_routine_identifies_the_cut_pose_compliance_of_the_stress_cell
     # per pair (2.4 %); 3 pairs per pose at 2 poses: ~2-3 % per entry of J C J^T (the
     # posterior says the same). Systematic errors are far smaller: registration rotation
     # 0.15 deg (0.3 %), Jacobian at the commanded, not the deflected pose (|dq| ~ 1e-3 rad).
+    # The cut pose is 14 mm below the poses: its compliance differs from theirs by ~0.1 %.
     # 10 % is > 3 sigma; the nominal stiffness is 16 % off for this seed.
-    rig, run = quick_stress
+    rig, run, cut_pose = quick_stress
     np.testing.assert_array_equal(rig.true_stiffness, true_stiffness(stress, 0))
-    J = robot.state(run.poses[0]).jacobian[:3]
+    J = robot.state(cut_pose).jacobian[:3]
     C_true = cartesian_compliance(J, 1.0 / rig.true_stiffness)
     C_id = run.fit.cartesian_compliance(J)
     C_nom = cartesian_compliance(J, 1.0 / stress.joints.stiffness)
@@ -210,8 +250,7 @@ def test_the_compensator_with_the_identified_stiffness_predicts_the_true_deflect
     # stress cell's ~8 N), against the true deflection at the cut pose. Its error is the
     # Cartesian compliance's times the force: < 10 % as above (measured 0.4 %), the nominal
     # one's 19 %.
-    rig, run = quick_stress
-    q = run.poses[0]
+    rig, run, q = quick_stress
     rig.move_to(q)
     rig.apply_load(np.zeros(3))
     rig.hold(3.0)  # the stress cell's joints ring for seconds (damping ratio 0.02)
@@ -242,13 +281,11 @@ def test_the_full_routine_on_the_stress_cell_within_its_posterior(
     robot, default_plan, stress, seed
 ):
     # 10 poses, 30 load pairs: ~0.8 % per entry (posterior); 3 % is > 3 sigma.
-    poses = identification_poses(
-        robot, stress.cell.home, _cut_targets(default_plan), DEFAULT_OFFSETS_DEG
-    )
+    poses = _poses(robot, stress.cell, default_plan, DEFAULT_OFFSETS_DEG)
     rig = SimulatedRig(stress, seed, robot)
     run = identify_compliance(rig, robot, poses, stress.joints.stiffness, 0.4)
     fit = run.fit
-    J = robot.state(poses[0]).jacobian[:3]
+    J = robot.state(_cut_pose(robot, stress.cell, default_plan)).jacobian[:3]
     C_true = cartesian_compliance(J, 1.0 / rig.true_stiffness)
     assert _relative_error(fit.cartesian_compliance(J), C_true) < 0.03
     z = (fit.compliance - 1.0 / rig.true_stiffness) / fit.compliance_std
@@ -370,9 +407,9 @@ def test_identify_numeric_options_are_checked_before_any_motion(tmp_path_factory
 def test_poses_outside_the_joint_limits_are_refused(robot, cell, default_plan):
     # A4 at the home pose is -85 deg; an offset of -40 deg puts it past -120 + 2 deg.
     with pytest.raises(IdentificationError, match=r"A4 at -1\d\d\.\d deg, outside its limits"):
-        identification_poses(robot, cell.home, _cut_targets(default_plan), ((3, -40.0),))
+        identification_poses(robot, cell.home, cut_targets(default_plan), ((3, -40.0),))
     with pytest.raises(IdentificationError, match="joint index 7"):
-        identification_poses(robot, cell.home, _cut_targets(default_plan), ((7, 1.0),))
+        identification_poses(robot, cell.home, cut_targets(default_plan), ((7, 1.0),))
     with pytest.raises(IdentificationError, match="no joint pose puts the tip at"):
         identification_poses(robot, cell.home, [np.array([3.0, 0.0, 0.0])], ())
 

@@ -6,9 +6,14 @@ move to a joint pose and settle, apply a known tip load (or wait for it) and set
 the averaged external joint torques and tracked tip over a window. The robot holds a joint
 position command throughout; the joints give way under the load by their compliance.
 
-Procedure (:func:`identify_compliance`), at every pose of :func:`identification_poses` (the
-blade at the plan's line start and end at the target depth, and small joint offsets around
-them, all with the home orientation; free air, no bone):
+Procedure (:func:`identify_compliance`), at every pose of :func:`identification_poses`: the
+blade tip above the plan's line start and end at the approach height (where the insertion
+starts: out of the bone, which may be in place) with the home orientation, and small
+single-joint offsets around them (each offset's sign chosen so that the tip stays at least
+:data:`MIN_CLEARANCE_FRACTION` x the approach height above the surface plane, and the whole
+joint-space path from the home pose through every pose is checked likewise before any
+motion). The joint compliance identified there gives the Cartesian compliance at the cut pose
+(a few millimetres below: :math:`J\,\mathrm{diag}(c)\,J^T` with the cut pose's Jacobian):
 
 1. move there smoothly and settle;
 2. for each axis a of the base frame: load :math:`+F e_a`, measure; load :math:`-F e_a`,
@@ -46,6 +51,10 @@ DEFAULT_OFFSETS_DEG: tuple[tuple[int, float], ...] = ((1, 4.0), (3, -4.0), (0, 4
 DEFAULT_WINDOW_S = 1.0
 #: Floor of a measured tip standard error [m] (a noise-free tracker still has a resolution).
 MIN_TIP_SEM = 1e-7
+#: Least tip height above the surface plane, as a fraction of the plan's approach height.
+MIN_CLEARANCE_FRACTION = 0.5
+#: Joint-space step of the path check [rad].
+PATH_CHECK_STEP = np.deg2rad(0.25)
 
 
 class RigMeasurement(Protocol):
@@ -159,31 +168,85 @@ def cut_targets(plan: Plan) -> list[np.ndarray]:
     return [plan.entry - down, plan.end - down]
 
 
+def approach_targets(plan: Plan) -> list[np.ndarray]:
+    """The blade tip above the plan's line start and end at the approach height (2 x (3,))
+    [m]: where the insertion starts, out of the bone."""
+    up = plan.approach_height * plan.normal
+    return [plan.entry + up, plan.end + up]
+
+
+@dataclass(frozen=True)
+class Surface:
+    """The bone surface plane the routine keeps the blade tip above: a point (3,) [m], the
+    outward unit normal (3,) and the least height [m]."""
+
+    point: np.ndarray
+    normal: np.ndarray
+    min_height: float
+
+    @classmethod
+    def of_plan(cls, plan: Plan) -> Surface:
+        """The plane through the line start (normal: the plan's; a ``[path]`` plan: its first
+        normal), least height :data:`MIN_CLEARANCE_FRACTION` x the approach height."""
+        return cls(plan.entry, plan.normal, MIN_CLEARANCE_FRACTION * plan.approach_height)
+
+    def height(self, p: np.ndarray) -> float:
+        """Height of ``p`` (3,) [m] above the plane [m]."""
+        return float(np.dot(np.asarray(p) - self.point, self.normal))
+
+
 def identification_poses(
     robot: RobotModel,
     home: np.ndarray,
     targets: Sequence[np.ndarray],
     offsets_deg: Sequence[tuple[int, float]] = DEFAULT_OFFSETS_DEG,
+    surface: Surface | None = None,
 ) -> np.ndarray:
     """Poses (P, n) [rad]: per target tip position (3,) [m] the pose with the home pose's tip
     orientation (:func:`pose_for_tip` from ``home``), then that pose plus each single-joint
-    offset (joint index, [deg]): small moves around the cut that vary the lever arms.
+    offset (joint index, [deg]): small moves that vary the lever arms.
+
+    With a ``surface``, an offset that would take the tip below its least height is taken the
+    other way, and the joint-space path home -> pose 1 -> ... -> pose P (the routine's moves
+    follow it; a quintic changes the timing, not the path) is checked at every
+    :data:`PATH_CHECK_STEP`.
 
     Raises:
-        IdentificationError: a target out of reach, a joint index out of range, or a pose
-            outside the joint limits minus the cell's margin.
+        IdentificationError: a target out of reach, a joint index out of range, a pose
+            outside the joint limits minus the cell's margin, or (with ``surface``) a target,
+            an offset both ways or a path point below the least height.
     """
-    R = robot.state(np.asarray(home, dtype=float)).rotation.copy()
+    home = np.asarray(home, dtype=float)
+    R = robot.state(home).rotation.copy()
+    st = robot.new_state()
+
+    def height(q: np.ndarray) -> float:
+        return np.inf if surface is None else surface.height(robot.update_pose(q, st).position)
+
+    least = -np.inf if surface is None else surface.min_height
     poses = []
     for p in targets:
         q = pose_for_tip(robot, home, p, R)
+        if height(q) < least:
+            raise IdentificationError(
+                f"target {np.round(np.asarray(p) * 1e3, 2).tolist()} mm is "
+                f"{height(q) * 1e3:.1f} mm above the surface; allowed: >= {least * 1e3:.1f} mm"
+            )
         poses.append(q)
         for j, off in offsets_deg:
             if not 0 <= j < robot.nq:
                 raise IdentificationError(f"joint index {j}; allowed: 0 to {robot.nq - 1}")
-            dq = np.zeros_like(q)
-            dq[j] = np.deg2rad(off)
-            poses.append(q + dq)
+            for sign in (1.0, -1.0):
+                qo = q.copy()
+                qo[j] += sign * np.deg2rad(off)
+                if height(qo) >= least:
+                    poses.append(qo)
+                    break
+            else:
+                raise IdentificationError(
+                    f"an offset of A{j + 1} by +-{abs(off):g} deg takes the tip below "
+                    f"{least * 1e3:.1f} mm above the surface either way"
+                )
     out = np.array(poses)
     margin = robot.cell.joint_limit_margin if robot.cell is not None else 0.0
     lo, hi = robot.q_lower + margin, robot.q_upper - margin
@@ -194,6 +257,17 @@ def identification_poses(
             f"identification pose {i}: A{j + 1} at {np.rad2deg(out[i, j]):.1f} deg, outside its "
             f"limits {np.rad2deg(lo[j]):.1f} to {np.rad2deg(hi[j]):.1f} deg (with the margin)"
         )
+    if surface is not None:
+        previous = home
+        for i, q in enumerate(out):
+            steps = max(1, int(np.ceil(np.max(np.abs(q - previous)) / PATH_CHECK_STEP)))
+            h = min(height(previous + s * (q - previous)) for s in np.linspace(0, 1, steps + 1))
+            if h < least:
+                raise IdentificationError(
+                    f"the move to identification pose {i} passes {h * 1e3:.2f} mm above the "
+                    f"surface; allowed: >= {least * 1e3:.2f} mm"
+                )
+            previous = q
     return out
 
 

@@ -50,8 +50,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "identify",
         help="identify the cell's joint compliance (simulated cell) into a bench cell file",
-        description="Move the simulated cell to poses near the cut (the blade at the line "
-        "start and end at the target depth, and small joint offsets), load the blade tip with "
+        description="Move the simulated cell to poses near the cut (the blade above the line "
+        "start and end at the approach height, out of the bone, and small joint offsets that "
+        "keep it above the surface), load the blade tip with "
         "+-LOAD N along the base axes, measure the external joint torques and the tracked tip "
         "(the bench cell's tracker model), fit the joint compliance (MAP, prior at the "
         "nominal one) and write the bench cell file with [compensation] stiffness_nm_rad = "
@@ -92,7 +93,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="only the two cut poses, no joint offsets (a faster, less complete routine)",
+        help="only the two poses above the line start and end, no joint offsets (faster; "
+        "fewer joints identified)",
     )
     p.set_defaults(func=cmd_identify)
 
@@ -114,6 +116,9 @@ class SimulatedIdentification:
     run: IdentificationRun
     rig: SimulatedRig
     robot: RobotModel
+    #: (7,) the cut pose [rad]: the blade tip at the line start at the target depth, the home
+    #: orientation (where the printed Cartesian compliance is evaluated).
+    cut_pose: np.ndarray
 
 
 def identify_simulated(
@@ -144,9 +149,12 @@ def identify_simulated(
         DEFAULT_LOAD_N,
         DEFAULT_OFFSETS_DEG,
         DEFAULT_WINDOW_S,
+        Surface,
+        approach_targets,
         cut_targets,
         identification_poses,
         identify_compliance,
+        pose_for_tip,
     )
     from ..model.kinematics import RobotModel
     from ..plan import load_plan
@@ -155,7 +163,11 @@ def identify_simulated(
     plan = plan if plan is not None else load_plan(None)
     robot = RobotModel.load(bench.cell)
     offsets = () if quick else DEFAULT_OFFSETS_DEG
-    poses = identification_poses(robot, bench.cell.home, cut_targets(plan), offsets)
+    home = np.asarray(bench.cell.home, dtype=float)
+    poses = identification_poses(
+        robot, home, approach_targets(plan), offsets, Surface.of_plan(plan)
+    )
+    cut_pose = pose_for_tip(robot, home, cut_targets(plan)[0], robot.state(home).rotation)
     rig = SimulatedRig(bench, seed, robot)
     run = identify_compliance(
         rig,
@@ -167,7 +179,7 @@ def identify_simulated(
         window=DEFAULT_WINDOW_S if window is None else window,
         progress=None if progress is None else (lambda d, t: progress(d, t, rig.time)),
     )
-    return SimulatedIdentification(run, rig, robot)
+    return SimulatedIdentification(run, rig, robot, cut_pose)
 
 
 def _matrix_rows(*mats: np.ndarray) -> list[str]:
@@ -230,7 +242,7 @@ def cmd_identify(args) -> int:
             for j in range(len(k_true))
         ),
     ]
-    J = robot.state(poses[0]).jacobian[:3]
+    J = robot.state(result.cut_pose).jacobian[:3]
     C_id = fit.cartesian_compliance(J)
     C_true = cartesian_compliance(J, 1.0 / k_true)
     C_nom = cartesian_compliance(J, 1.0 / bench.joints.stiffness)
