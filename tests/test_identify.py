@@ -275,6 +275,12 @@ def test_the_compensator_with_the_identified_stiffness_predicts_the_true_deflect
     assert err_id < 0.5 * err_nom
 
 
+def test_a_window_with_too_few_tracker_samples_is_refused(stress, quick_stress):
+    rig, _, _ = quick_stress
+    with pytest.raises(IdentificationError, match=r"tracker samples in a 0.05 s window at 20 Hz"):
+        rig.measure(0.05)  # at most one sample of the 20 Hz tracker
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_full_routine_on_the_stress_cell_within_its_posterior(
