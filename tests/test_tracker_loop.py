@@ -80,7 +80,7 @@ def test_a_cut_with_the_tracker_in_the_loop_completes_within_the_limits():
     """Default bench cell (true stiffness +-20 % off, the tracker biased, late, noisy): the
     run completes, the tracker's samples are used, the true blade stays within 0.02 mm of the
     floor and the commanded blade within its own limit."""
-    bench, plan, setup, plant, loop, source, fusion = _cut()
+    bench, _plan, setup, plant, loop, source, fusion = _cut()
     result = loop.run(setup.cell.home)
     assert result.completed, result.fault_message
     assert fusion.accepted > 0.9 * source.samples - 5 and fusion.rejected <= 2
@@ -89,7 +89,7 @@ def test_a_cut_with_the_tracker_in_the_loop_completes_within_the_limits():
 
 
 def test_a_silent_tracker_mid_cut_retracts():
-    bench, plan, setup, plant, loop, source, fusion = _cut()
+    bench, _plan, setup, plant, loop, source, fusion = _cut()
     silent_at = _cut_start(setup) + 0.3
     poll = source.poll
 
@@ -107,7 +107,7 @@ def test_a_silent_tracker_mid_cut_retracts():
 
 
 def test_a_tracker_jump_mid_cut_withdraws_the_compensation_and_retracts():
-    bench, plan, setup, plant, loop, source, fusion = _cut()
+    bench, _plan, setup, plant, loop, source, fusion = _cut()
     jump_at = _cut_start(setup) + 0.3
     poll = source.poll
 
