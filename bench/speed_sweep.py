@@ -11,7 +11,14 @@ through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut
   the nominal stiffness) as ``loop.compensator``;
 - ``tracker``: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection` (torques and the
   optical tracker in the loop: :class:`usoctl.sim.tracker.OnlineTracker`, the cell's tracker
-  model with its own seed).
+  model with its own seed);
+- ``identified``: ``torque`` with the stiffness that ``usoctl identify --quick`` identifies on
+  the same seed's plant first (:func:`usoctl.cli.identify.identify_simulated`).
+
+``torque`` and ``tracker`` start from the bench cell's compensation stiffness (``[compensation]
+stiffness_nm_rad`` when the file has one, else the nominal ``[joints]`` one). The full sweep runs
+every mode and speed in the default cell, and the issue-14 speeds (0.5-3 mm/s) in the stress
+cell.
 
 Metrics (:func:`usoctl.analysis.metrics.compute_metrics`, the paper's definitions):
 - ``*_true_*``: on the plant's link-side (true) blade tip, every FRI cycle: the controller's
@@ -52,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from usoctl.analysis.metrics import compute_metrics, compute_path_metrics
+from usoctl.cli.identify import identify_simulated
 from usoctl.control.virtual_fixtures import DepthFloor, LocalFloor
 from usoctl.plan import load_plan
 from usoctl.runtime.compensation import DeflectionCompensator
@@ -67,7 +75,12 @@ SPEEDS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0)
 DEPTHS = (4.0, 8.0)
 QUICK_SPEEDS = (1.0, 3.0)
 #: Compensation modes (module docstring).
-MODES = ("off", "torque", "tracker")
+MODES = ("off", "torque", "tracker", "identified")
+#: The full sweep: cell -> (speeds, modes).
+FULL = {
+    "default": (SPEEDS, ("off", "torque", "tracker")),
+    "stress": ((0.5, 1.0, 2.0, 3.0), MODES),
+}
 #: Seed offset of the online tracker (in the loop) from the after-the-fact one (the metrics).
 ONLINE_TRACKER_SEED = 1000
 #: Targets: (cell, compensation) -> bound on the true-tip RMSE and on |depth - target| [mm]
@@ -137,10 +150,14 @@ def run_case(case: Case) -> dict:
     max_comp = limits.max_compensation
     loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=limits)
     comp = None
-    if case.compensation == "torque":
+    stiffness = bench.compensation_stiffness
+    if case.compensation == "identified":
+        identified = identify_simulated(bench, case.seed, plan, quick=True)
+        stiffness = identified.run.fit.stiffness
+    if case.compensation in ("torque", "identified"):
         comp = DeflectionCompensator(
             robot,
-            bench.joints.stiffness,
+            stiffness,
             dt=period,
             filter_time=bench.compensation.filter_time,
             max_deflection=max_comp,
@@ -152,11 +169,12 @@ def run_case(case: Case) -> dict:
         source = OnlineTracker(online, lambda: plant.t, plant.true_tip)
         comp = TrackedDeflection(
             robot,
-            bench.joints.stiffness,
+            stiffness,
             source,
             plan.plan_frame[:3, 2],
             dt=period,
             max_compensation=max_comp,
+            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
         )
     elif case.compensation != "off":
         raise ValueError(f"compensation {case.compensation!r} not in {MODES}")
@@ -207,6 +225,7 @@ def run_case(case: Case) -> dict:
         "ticks": result.ticks,
         "wall_s": wall,
         "true_stiffness_nm_rad": plant.k.tolist(),
+        "compensation_stiffness_nm_rad": stiffness.tolist(),
         "max_compensation_mm": max_comp * 1e3,
         "cmd_within_limit": bool(cmd_worst <= max_comp + 1e-9) if comp else cmd_worst <= 1e-9,
         "tracker": _tracker_stats(comp),
@@ -439,14 +458,13 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", type=Path, help="write the markdown table here")
     args = ap.parse_args(argv)
 
+    full = not (args.smoke or args.quick)
     if args.smoke:
         speeds, depths, trials, cells, line = (3.0,), (4.0,), 1, ["default"], 10.0
     elif args.quick:
         speeds, depths, trials, cells, line = QUICK_SPEEDS, (4.0,), 1, ["default"], None
     else:
         speeds, depths, trials, cells, line = SPEEDS, DEPTHS, 2, ["default", "stress"], None
-    if args.speeds:
-        speeds = tuple(float(s) for s in args.speeds.split(","))
     if args.depths:
         depths = tuple(float(s) for s in args.depths.split(","))
     if args.trials:
@@ -455,12 +473,20 @@ def main(argv=None) -> int:
         cells = args.cell
     if args.line_mm:
         line = args.line_mm
-    comps = MODES if args.compensation == "all" else tuple(args.compensation.split(","))
-    bad_modes = [m for m in comps if m not in MODES]
+    comps = None if args.compensation == "all" else tuple(args.compensation.split(","))
+    bad_modes = [m for m in comps or () if m not in MODES]
     if bad_modes:
         ap.error(f"--compensation {args.compensation!r}: {bad_modes} not in {', '.join(MODES)}")
     for c in cells:
         resolve_bench_cell(c)  # fail early on a bad cell
+
+    def grid(cell: str) -> tuple[tuple[float, ...], tuple[str, ...]]:
+        """The speeds and modes of a cell: the full sweep's per cell, else the run's."""
+        cell_speeds, cell_modes = FULL.get(cell, (SPEEDS, MODES)) if full else (speeds, MODES[:3])
+        if args.speeds:
+            cell_speeds = tuple(float(s) for s in args.speeds.split(","))
+        return cell_speeds, comps or cell_modes
+
     sets: list[str | None] = [None]
     for name in args.constraints or []:
         load_plan(name)  # fail early on a bad set
@@ -470,15 +496,18 @@ def main(argv=None) -> int:
         for constraints in sets
         for c in cells
         for d in depths
-        for s in speeds
-        for comp in comps
+        for s in grid(c)[0]
+        for comp in grid(c)[1]
         for k in range(trials)
     ]
     # Longest runs first so that the pool ends together.
     cases.sort(key=lambda c: -(c.depth / c.speed))
+    shape = "; ".join(
+        f"{c}: {len(depths)} depths x {len(grid(c)[0])} speeds x {len(grid(c)[1])} modes"
+        for c in cells
+    )
     print(
-        f"speed sweep: {len(cases)} runs ({len(cells)} cells x {len(depths)} depths x "
-        f"{len(speeds)} speeds x {len(comps)} compensation x {trials} trials), {args.jobs} jobs"
+        f"speed sweep: {len(cases)} runs ({shape}; x {trials} trials), {args.jobs} jobs"
         + (f", SHORT line of {line:g} mm (time budget)" if line else ""),
         flush=True,
     )
