@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from usoctl.errors import ConfigError
 from usoctl.model.kinematics import RobotModel
@@ -380,3 +382,89 @@ def test_the_shift_follows_the_commanded_over_the_measured_speed(cell):
         scales.append(fusion.speed_scale)
     assert scales[50] == pytest.approx(1.0)
     assert scales[150] == pytest.approx(0.5)
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    forces=st.lists(
+        st.tuples(*[st.floats(-60.0, 60.0) for _ in range(3)]), min_size=20, max_size=120
+    ),
+    junk=st.lists(st.sampled_from(["ok", "nan", "jump", "late"]), min_size=20, max_size=120),
+    max_comp=st.floats(0.0, 1e-3),
+)
+def test_the_shift_keeps_its_limits_on_every_tick(cell, forces, junk, max_comp):
+    """Any force sequence (up to 60 N per axis, changing every tick) and any tracker data
+    (dropouts, 5 mm jumps, samples older than the buffer): on every tick the shift's normal
+    component is at most the cell's maximum compensation, its in-plane part at most
+    max_lateral, a deeper or sideways change at most max_rate x dt, and every value finite."""
+    bench, robot = cell
+    arm = SyntheticArm(robot, bench.cell.home, bench.joints.stiffness * 0.7, 0)
+    poll = arm.poll
+    kinds = iter(junk * 10)
+
+    def messy(out):
+        age = poll(out)
+        if age == age:
+            kind = next(kinds, "ok")
+            if kind == "nan":
+                out[:] = np.nan
+            elif kind == "jump":
+                out += 5e-3
+            elif kind == "late":
+                age += 10.0
+        return age
+
+    arm.poll = messy
+    spec = FusionSpec(max_rate=2e-3, speed_scaling=False, max_rejected=3)
+    fusion = TrackedDeflection(
+        robot,
+        bench.joints.stiffness,
+        arm,
+        floor_normal=np.array([0.0, 0.0, 1.0]),
+        dt=DT,
+        spec=spec,
+        max_compensation=max_comp,
+        max_lateral=0.5e-3,
+    )
+    deflection = np.zeros(3)
+    for f in forces * 3:
+        arm.step(np.array(f))
+        before = deflection.copy()
+        fusion.update(arm.state, arm.q, arm, deflection)
+        assert np.isfinite(deflection).all() and np.isfinite(fusion.estimate).all()
+        assert deflection[2] <= max_comp + 1e-12
+        assert np.linalg.norm(deflection[:2]) <= 0.5e-3 + 1e-12
+        change = deflection - before
+        assert max(change[2], 0.0) <= spec.max_rate * DT + 1e-12
+        assert np.linalg.norm(change[:2]) <= spec.max_rate * DT + 1e-12
+
+
+def test_a_force_drop_is_followed_fast_a_rise_slowly(cell):
+    """The normal shift is the lower of the slow and the fast low-pass: after a step down of
+    the push-out it has gone most of the way within 5 ticks (release_filter 10 ms), after a
+    step up only a fraction of it (torque_filter 100 ms)."""
+    bench, robot = cell
+    arm = SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 14)
+    arm.silent_after = -1.0  # the torque terms alone (the tracker's faults are not at issue)
+    fusion = _fusion(robot, bench, arm, torque_filter=0.1, release_filter=0.01, max_rate=1.0)
+    deflection = np.zeros(3)
+    push = np.array([0.0, 0.0, 6.0])
+    for f in (push, np.zeros(3), push):
+        for _ in range(200):  # settle
+            arm.step(f)
+            fusion.update(arm.state, arm.q, arm, deflection)
+    high = deflection[2]
+    for _ in range(5):
+        arm.step(np.zeros(3))
+        fusion.update(arm.state, arm.q, arm, deflection)
+    assert high > 20e-6 and deflection[2] < 0.25 * high  # dropped fast
+    for _ in range(200):
+        arm.step(np.zeros(3))
+        fusion.update(arm.state, arm.q, arm, deflection)
+    low = deflection[2]
+    for _ in range(5):
+        arm.step(push)
+        fusion.update(arm.state, arm.q, arm, deflection)
+    assert deflection[2] - low < 0.3 * (high - low)  # rises slowly

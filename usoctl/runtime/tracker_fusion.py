@@ -56,17 +56,20 @@ the commanded blade shifted by it), shaped for what the arm can follow:
 1. the estimate, shifted :math:`k\sigma_n` along the floor's normal :math:`n` toward the bone
    (:math:`\sigma_n^2 = n^T \Sigma n`, ``margin_sigmas`` = k): the fixtures guard the estimated
    true blade plus its uncertainty;
-2. scaled by the commanded over the measured tip speed (at most 1): the command slows a servo
+2. its normal component the lower of this and the same built on a faster low-pass of the
+   torque terms (``release_filter``): a force drop lets the blade sink at once, a spike does
+   not push the command down faster than the slow filter;
+3. scaled by the commanded over the measured tip speed (at most 1): the command slows a servo
    lag before the blade, and the cutting force goes with the blade's speed, so the command
    rises before the force that pushed the blade up vanishes (at the end of an insertion or a
    cut), instead of leaving the blade below its target when it does;
-3. without its component along the cut (``cut_direction``): the drag along the line does not
+4. without its component along the cut (``cut_direction``): the drag along the line does not
    move the kerf, and a command that leads the blade by it lets the blade spring past the
    line's end when the force goes;
-4. its normal component at most the cell's maximum compensation (the commanded blade's own
+5. its normal component at most the cell's maximum compensation (the commanded blade's own
    limit below the floor) and its in-plane part at most ``max_lateral`` (the ticks limited are
    counted);
-5. rate-limited (``max_rate``) when it would take the command deeper or sideways: the arm
+6. rate-limited (``max_rate``) when it would take the command deeper or sideways: the arm
    cannot follow a force spike, and a command that chases one moves the blade only after the
    spike ended. A shallower command is never delayed.
 
@@ -107,6 +110,9 @@ class FusionSpec:
         torque_filter: First-order low-pass of the torque terms [s] (0: none): of the nominal
             estimate and of the regressor alike, so that the shift is smooth and the
             compliance is identified from the force changes the arm follows.
+        release_filter: A faster low-pass of the torque terms [s] (at most ``torque_filter``):
+            the output's normal component is the lower of the two estimates', so a falling
+            push-out (a force drop) is followed at this speed and a spike at the slow one.
         compliance_prior: Std of the relative compliance error :math:`s` (the stiffness
             uncertainty of the cell: 0.5 covers a stiffness of nominal x (1 +- 0.4), i.e. a
             compliance of 0.71 to 1.67 times the nominal one, at 1.3 sigma).
@@ -130,6 +136,7 @@ class FusionSpec:
     """
 
     torque_filter: float = 0.1
+    release_filter: float = 0.03
     compliance_prior: float = 0.5
     offset_prior: float = 1e-3
     rotation_prior: float = math.radians(0.5)
@@ -155,7 +162,8 @@ class FusionSpec:
             if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError(f"tracker fusion {name} = {v!r}: must be finite and > 0")
         drifts = ("compliance_drift", "offset_drift", "rotation_drift")
-        for name in (*drifts, "margin_sigmas", "torque_filter", "speed_filter", "min_speed"):
+        filters = ("torque_filter", "release_filter", "speed_filter")
+        for name in (*drifts, *filters, "margin_sigmas", "min_speed"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"tracker fusion {name} = {v!r}: must be finite and >= 0")
@@ -238,6 +246,8 @@ class TrackedDeflection:
         self.max_lateral = float(max_lateral)
         ft = spec.torque_filter
         self.alpha = 1.0 if ft == 0.0 else dt / (ft + dt)
+        rt = min(spec.release_filter, ft)
+        self.alpha_release = 1.0 if rt == 0.0 else dt / (rt + dt)
         self._max_step = spec.max_rate * dt
         self._beta = dt / (spec.speed_filter + dt)
         self._p_cmd_prev = np.zeros(3)
@@ -265,6 +275,8 @@ class TrackedDeflection:
         self._A = np.zeros((3, _NS))
         self._A_raw = np.zeros((3, _NS))
         self._d0 = np.zeros(3)
+        self._A_fast = np.zeros((3, _NS))
+        self._d0_fast = np.zeros(3)
         self._AP = np.zeros((3, _NS))
         self._cov = np.zeros((3, 3))
         self._est = np.zeros(3)
@@ -370,6 +382,12 @@ class TrackedDeflection:
         self._ring_d0[slot] = d0
         self._ring_A[slot] = A
         self.P.flat[:: _N + 1] += self._Q_dt
+        # A faster low-pass of the same terms: where it puts the push-out lower, the output's
+        # normal component follows it (a force drop: the command rises before the blade sinks).
+        d0_fast, A_fast = self._d0_fast, self._A_fast
+        beta = 1.0 if self._k == 1 else self.alpha_release
+        d0_fast += beta * (raw - d0_fast)
+        A_fast += beta * (self._A_raw - A_fast)
         self._read_tracker(t)
         # The estimate now, and its uncertainty along the floor normal.
         est = self._est
@@ -380,8 +398,11 @@ class TrackedDeflection:
         n = self.normal
         self.sigma_normal = math.sqrt(max(float(n @ self._cov @ n), 0.0))
         out = self._out
-        np.multiply(n, -spec.margin_sigmas * self.sigma_normal, out=out)
-        out += est
+        np.matmul(A_fast, self.x[:_NS], out=out)
+        out += d0_fast
+        fast_normal = float(out @ n)
+        out[:] = est
+        out += (min(fast_normal - float(est @ n), 0.0) - spec.margin_sigmas * self.sigma_normal) * n
         self._check_staleness(t)
         if self.withdrawn:
             norm = float(np.sqrt(out @ out))
