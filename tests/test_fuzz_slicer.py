@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from fuzzing import (
     fuzz_settings,
     json_files,
@@ -17,6 +18,7 @@ from hypothesis import given
 from slicer_scenes import known_transform, to_image
 
 from usoctl.config import load_toml
+from usoctl.errors import DataError
 from usoctl.slicer.markups import markup_object, markups_document, read_markups_json
 from usoctl.slicer.planning import cut_from_markups
 from usoctl.slicer.registration import ImageRegistration, load_registration, registration_text
@@ -69,3 +71,14 @@ def test_the_base_documents_are_accepted(tmp_path):
     reg.write_text(REGISTRATION)
     np.testing.assert_allclose(load_registration(reg).image_in_base, T, atol=1e-12)
     assert load_toml(reg)["registration"]["image_coordinate_system"] == "LPS"
+
+
+def test_a_long_markup_type_is_echoed_shortened(tmp_path):
+    """Found by the fuzz test: a 600-character markup type was echoed whole (607 characters)."""
+    doc = json.loads(json.dumps(MARKUPS))
+    doc["markups"][0]["type"] = "X" * 600
+    path = tmp_path / "cut.mrk.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(DataError) as e:
+        cut_from_markups(read_markups_json(path), ImageRegistration(T))
+    assert "602 characters" in str(e.value) and len(str(e.value)) < 400

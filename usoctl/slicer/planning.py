@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import shown
 from ..errors import DataError, UsoctlError
 from ..model.tool import ToolSpec
 from ..plan import MM_PER_M, Plan, load_plan
@@ -95,12 +96,14 @@ def cut_from_markups(
     if unknown:
         m = by_type[unknown[0]][0]
         raise DataError(
-            f"{m.source}: markup type {m.type!r} not allowed; allowed: {list(SUPPORTED)} (a Line "
-            "for the cut, a Plane or a one-point Fiducial for the normal)"
+            f"{m.source}: markup type {shown(m.type)} not allowed; allowed: {list(SUPPORTED)} "
+            "(a Line for the cut, a Plane or a one-point Fiducial for the normal)"
         )
     lines = by_type.get("Line", [])
     if len(lines) != 1:
-        found = ", ".join(f"{m.source} ({m.type})" for m in markups)
+        found = ", ".join(f"{m.source} ({shown(m.type, 40)})" for m in markups[:5])
+        if len(markups) > 5:
+            found += f", ... ({len(markups)} markups)"
         raise DataError(
             f"{sources}: {len(lines)} Line markups; allowed: exactly one Line (the planned cut); "
             f"found: {found}"
