@@ -260,6 +260,9 @@ def _nanstd(values):
 
 
 def aggregate(results: list[dict]) -> list[dict]:
+    """Rows per (plan, cell, compensation, depth, speed): the metrics' mean and std over the
+    completed runs (over every run when none completed: how far they got); the floor
+    violations, the force and the commanded blade's limit over every run."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         c = r["case"]
@@ -277,8 +280,9 @@ def aggregate(results: list[dict]) -> list[dict]:
             "completed": sum(r["completed"] for r in rs),
             "faults": sorted({r["fault_message"] for r in rs if r["fault"]}),
         }
+        done = [r for r in rs if r["completed"]] or rs
         for k in ROW_KEYS:
-            vals = [r[k] for r in rs]
+            vals = [r[k] for r in done]
             row[k] = _nanmean(vals)
             row[k + "_std"] = _nanstd(vals)
         row["floor_violation_cmd_mm"] = max(r["floor_violation_cmd_mm"] for r in rs)
@@ -336,8 +340,9 @@ def markdown(rows: list[dict]) -> str:
         out.append(f"| {name} | {d} | {s} | {r} | {ln} | {t} | {dep} |")
     out += [
         "",
-        "This bench (mean over trials; *true* = link-side blade tip, *tracked* = tracker"
-        " model; floor violations are the worst over trials):",
+        "This bench (mean over the completed trials, over every trial when none completed;"
+        " *true* = link-side blade tip, *tracked* = tracker model; floor violations are the"
+        " worst over every trial):",
         "",
     ]
     out.append(
