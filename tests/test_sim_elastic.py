@@ -137,3 +137,32 @@ def test_a_curved_path_keeps_the_python_loop(bench, robot):
     plan = load_plan("constraints/sacral_s_curve.toml")
     plant = ElasticPlant(bench, robot.tool, plan.plan_frame, path=plan.path, seed=1)
     assert plant._compiled is None
+
+
+def test_the_springs_torque_gives_the_deflection_as_it_is_the_external_torque_as_it_will_be(
+    robot,
+):
+    """A tip force step on the stress cell's lightly damped joints: while the links ring, the
+    deflection from the springs' torque (``deflecting_torque``) is the true one within 2 %, the
+    one from the external torque (the static deflection the force will cause) is off by tens
+    of percent while the ring lasts (2 % damping: seconds)."""
+    bench = resolve_bench_cell("stress")
+    plant = ElasticPlant(bench, robot.tool, None, seed=5)
+    q0 = bench.cell.home
+    plant.start(q0)
+    state = robot.state(q0)
+    J = state.jacobian[:3]
+    plant.extra_force[:] = (6.0, -3.0, 8.0)
+    tau_d, tau_ext, q_meas = np.zeros(7), np.zeros(7), np.zeros(7)
+    dynamic, static = [], []
+    for _ in range(400):  # 2 s
+        plant.command(q0, bench.fri.period)
+        plant.measured(q_meas)
+        true = plant.true_tip()[:3, 3] - robot.tip_pose(q_meas)[:3, 3]
+        assert plant.deflecting_torque(tau_d) and plant.external_torque(tau_ext)
+        scale = np.linalg.norm(true)
+        dynamic.append(np.linalg.norm(J @ (-tau_d / plant.k) - true) / scale)
+        static.append(np.linalg.norm(J @ (-tau_ext / plant.k) - true) / scale)
+    assert max(dynamic[2:]) < 0.02
+    assert max(static[2:40]) > 0.2  # the first 0.2 s: the links still ring
+    assert np.mean(static[-100:]) < 0.5 * np.mean(static[2:40])  # the ring decays

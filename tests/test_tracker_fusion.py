@@ -99,6 +99,10 @@ class SyntheticArm:
         out[:] = -self.J.T @ self.force
         return True
 
+    def deflecting_torque(self, out):
+        """The springs' torque: not reported (the external torques are the static ones)."""
+        return False
+
     def poll(self, out):
         if not self.pending:
             return math.nan

@@ -115,6 +115,15 @@ class RobotDriver(abc.ABC):
         them (FRI does); return False when it does not."""
         return False
 
+    def deflecting_torque(self, out: np.ndarray) -> bool:
+        """Fill ``out`` (n,) with the torque that deflects the elastic joints beyond the
+        gravity sag the robot compensates [Nm]: the joint torque sensors' reading minus the
+        robot's own gravity model (joint deflection = -this / stiffness, with the signs of
+        :meth:`external_torque`); return False when the robot does not report it. Unlike the
+        external torque (the tip force through the rigid model), it includes the inertial
+        torques, so the deflection it gives is the one the springs have now."""
+        return False
+
     def timing(self) -> dict[str, Any] | None:
         """Reply timing and packet counts of a networked robot (``None`` for a plant)."""
         return None

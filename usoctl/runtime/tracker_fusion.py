@@ -47,6 +47,17 @@ measures :math:`b + \omega\times r` alone), so a tracker bias is not mistaken fo
 the compliance error is identified from how the tracked deflection scales with the torques.
 What a tip load does not excite stays at its prior, and its uncertainty is in :math:`\Sigma`.
 
+**Which torques.** When the robot reports the springs' own torque
+(:meth:`~usoctl.drivers.base.RobotDriver.deflecting_torque`: the joint torque sensors minus the
+robot's gravity model), :math:`g = -\tau_d` and the torque term is the deflection the joints
+have *now*, inertia included: the regressor is used as it is and the supervisor's estimate is
+unfiltered (:attr:`TrackedDeflection.dynamic`). Otherwise the external torques give the static
+deflection the tip force *will* cause: while a lightly damped arm rings, or a stick-slip
+force swings within milliseconds, that is tens of percent off, so it is low-passed
+(``torque_filter``) for the regressor and the supervisor alike. Measured in the stress cell
+(1 mm/s, seed 1): the supervisor's estimate within 5 um of the true blade with the springs'
+torque, up to 0.18 mm off with the external one during a stick-slip burst.
+
 **What the supervisor guards**: the measured blade shifted by the estimate
 (:attr:`TrackedDeflection.blade_offset`).
 
@@ -280,6 +291,7 @@ class TrackedDeflection:
         self._AP = np.zeros((3, _NS))
         self._cov = np.zeros((3, 3))
         self._est = np.zeros(3)
+        self._est_now = np.zeros(3)
         self._out = np.zeros(3)
         self._z = np.zeros(3)
         self._H = np.zeros((3, _N))
@@ -316,6 +328,9 @@ class TrackedDeflection:
         #: the supervisor's measured blade is shifted by it (:attr:`blade_offset`).
         self.estimate = self._est
         self.available = True
+        #: The torques this tick were the springs' own (``deflecting_torque``), not the
+        #: external ones.
+        self.dynamic = False
         self._v_cmd = self._v_meas = 0.0
         #: Commanded over measured tip speed (at most 1) scaling the shift this tick.
         self.speed_scale = 1.0
@@ -324,8 +339,9 @@ class TrackedDeflection:
     def blade_offset(self) -> np.ndarray:
         """Estimated true-minus-measured blade tip (3,) [m] for the supervisor's measured-blade
         checks: the estimate itself, not the controller's shift (which carries the margin, the
-        limits and the rate limit of the command)."""
-        return self._est
+        limits and the rate limit of the command); unfiltered when the robot reports the
+        springs' torque (:attr:`dynamic`)."""
+        return self._est_now
 
     @property
     def covariance(self) -> np.ndarray:
@@ -359,11 +375,20 @@ class TrackedDeflection:
         torque = self.torque
         self._k += 1
         t = self._k * self.dt
-        if not driver.external_torque(torque.tau):
+        J = state_cmd.jacobian[:3]
+        if driver.deflecting_torque(torque.tau):
+            # The springs' own torque: the deflection they have now (inertia included).
+            self.dynamic = True
+            np.multiply(torque.tau, -torque.inv_k, out=torque.dq)
+            raw = np.matmul(J, torque.dq, out=torque.raw)
+        elif driver.external_torque(torque.tau):
+            # The tip force through the rigid model: the static deflection it would cause.
+            self.dynamic = False
+            raw = torque.estimate(state_cmd, torque.tau)  # torque.dq = c0 * J^T f
+        else:
             self.available = False
             return
-        raw = torque.estimate(state_cmd, torque.tau)  # nominal estimate; torque.dq = c0 * g
-        np.multiply(state_cmd.jacobian[:3], torque.dq, out=self._A_raw)
+        np.multiply(J, torque.dq, out=self._A_raw)
         # Low-pass on the torque terms, the regressors and the output alike: the arm's springs
         # and servo do not follow force changes faster than this, and a regressor the tracked
         # deflection cannot follow would bias the compliance low (errors in variables).
@@ -379,8 +404,10 @@ class TrackedDeflection:
             self._p0 = meas.position.copy()
         slot = self._k % self._ring_p.shape[0]
         self._ring_p[slot] = meas.position
-        self._ring_d0[slot] = d0
-        self._ring_A[slot] = A
+        # The regressor the tracked deflection follows: the springs' torque as it is, a static
+        # estimate from the tip force low-passed.
+        self._ring_d0[slot] = raw if self.dynamic else d0
+        self._ring_A[slot] = self._A_raw if self.dynamic else A
         self.P.flat[:: _N + 1] += self._Q_dt
         # A faster low-pass of the same terms: where it puts the push-out lower, the output's
         # normal component follows it (a force drop: the command rises before the blade sinks).
@@ -393,6 +420,12 @@ class TrackedDeflection:
         est = self._est
         np.matmul(A, self.x[:_NS], out=est)
         est += d0
+        now = self._est_now  # the supervisor's: unfiltered from the springs' torque
+        if self.dynamic:
+            np.matmul(self._A_raw, self.x[:_NS], out=now)
+            now += raw
+        else:
+            now[:] = est
         np.matmul(A, self.P[:_NS, :_NS], out=self._AP)
         np.matmul(self._AP, A.T, out=self._cov)
         n = self.normal

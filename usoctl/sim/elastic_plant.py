@@ -314,6 +314,16 @@ class ElasticPlant(RobotDriver):
         out -= d.qfrc_bias
         return True
 
+    def deflecting_torque(self, out: np.ndarray) -> bool:
+        # The joint torque sensors read the spring torque k (theta - q); the controller's sag
+        # compensation takes k x offset of it (the reported position is theta - offset), so the
+        # link is off the reported position by -(k (theta - q) - k offset) / k.
+        n = self.n
+        np.subtract(self._x[:n], self.data.qpos, out=out)
+        out -= self._offset
+        out *= self.k
+        return True
+
     # -- bench access ------------------------------------------------------------------------
 
     def true_tip(self, out: np.ndarray | None = None) -> np.ndarray:
