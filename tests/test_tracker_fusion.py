@@ -472,3 +472,32 @@ def test_a_force_drop_is_followed_fast_a_rise_slowly(cell):
         arm.step(push)
         fusion.update(arm.state, arm.q, arm, deflection)
     assert deflection[2] - low < 0.3 * (high - low)  # rises slowly
+
+
+def test_the_shift_ramps_out_while_the_command_leaves_the_bone(cell):
+    """The command rising along the floor normal (a retract) faster than leave_speed: the
+    shift ramps to zero at max_rate; going down again it ramps back."""
+    bench, robot = cell
+    arm = SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 15)
+    arm.silent_after = -1.0
+    spec = FusionSpec(speed_filter=0.0, leave_speed=0.5e-3, max_rate=2e-3)
+    fusion = TrackedDeflection(
+        robot, bench.joints.stiffness, arm, np.array([0.0, 0.0, 1.0]), DT, spec=spec
+    )
+    deflection = np.zeros(3)
+    f = np.array([-4.0, 0.5, 3.0])
+    cmd, meas = robot.state(arm.q), robot.state(arm.q)
+    norms = []
+    for k in range(600):
+        arm.step(f)
+        v = np.array([1e-3, 0.0, 0.0]) if k < 200 or k >= 400 else np.array([0.0, 0.0, 2e-3])
+        cmd.position += v * DT
+        meas.position += v * DT
+        fusion.update(cmd, arm.q, arm, deflection)
+        norms.append(np.linalg.norm(deflection))
+    along = norms[199]
+    assert along > 0.05e-3
+    assert norms[399] == 0.0  # out, while rising
+    steps = np.abs(np.diff(norms[200:400]))
+    assert steps.max() <= 2e-3 * DT * 1.01  # ramped, not dropped
+    assert norms[-1] == pytest.approx(along, rel=0.05)  # back in when cutting again

@@ -74,6 +74,11 @@ the commanded blade shifted by it), shaped for what the arm can follow:
    lag before the blade, and the cutting force goes with the blade's speed, so the command
    rises before the force that pushed the blade up vanishes (at the end of an insertion or a
    cut), instead of leaving the blade below its target when it does;
+   While the command leaves the bone along the normal faster than ``leave_speed`` (a
+   retract), the shift ramps out at ``max_rate``: the force flips (it pulls the blade back),
+   and a shift built for the cut moved the command sideways as it did, swinging the lightly
+   damped arm out of the kerf (stress cell: the true blade 0.097 mm past the keep-out with it,
+   0.07 mm without compensation);
 4. without its component along the cut (``cut_direction``): the drag along the line does not
    move the kerf, and a command that leads the blade by it lets the blade spring past the
    line's end when the force goes;
@@ -143,6 +148,8 @@ class FusionSpec:
             force spike is not chased); a shallower command is not limited.
         speed_scaling: Scale the shift by the commanded over the measured tip speed.
         speed_filter: Low-pass of the commanded and measured tip speeds [s].
+        leave_speed: Commanded tip speed out of the bone along the normal above which the
+            shift ramps out [m/s] (a retract; 0: never). Needs ``speed_scaling``.
         min_speed: Measured tip speed below which the speed scale uses this one [m/s].
     """
 
@@ -164,6 +171,7 @@ class FusionSpec:
     max_rate: float = 2e-3
     speed_scaling: bool = True
     speed_filter: float = 0.03
+    leave_speed: float = 0.5e-3
     min_speed: float = 1e-4
 
     def __post_init__(self) -> None:
@@ -331,7 +339,8 @@ class TrackedDeflection:
         #: The torques this tick were the springs' own (``deflecting_torque``), not the
         #: external ones.
         self.dynamic = False
-        self._v_cmd = self._v_meas = 0.0
+        self._v_cmd = self._v_meas = self._v_up = 0.0
+        self._leave = 1.0
         #: Commanded over measured tip speed (at most 1) scaling the shift this tick.
         self.speed_scale = 1.0
 
@@ -444,6 +453,15 @@ class TrackedDeflection:
             out *= self._withdraw
         if spec.speed_scaling:
             out *= self._speed_scale(state_cmd.position, meas.position)
+        if spec.leave_speed > 0.0:
+            # Leaving the bone along the normal: the force flips (it now pulls the blade back)
+            # and a shift built for the cut would move the command sideways as it does; the
+            # shift ramps out at max_rate (and back in when the blade goes down again).
+            leaving = self._v_up > spec.leave_speed
+            norm = float(np.sqrt(out @ out))
+            step = spec.max_rate * self.dt / norm if norm > 0.0 else 1.0
+            self._leave = max(0.0, self._leave - step) if leaving else min(1.0, self._leave + step)
+            out *= self._leave
         if self.along is not None:
             out -= float(out @ self.along) * self.along
         self._limit(out)
@@ -536,6 +554,8 @@ class TrackedDeflection:
         beta = self._beta
         v_cmd = float(np.linalg.norm(p_cmd - self._p_cmd_prev)) / self.dt
         v_meas = float(np.linalg.norm(p_meas - self._p_meas_prev)) / self.dt
+        v_up = float((p_cmd - self._p_cmd_prev) @ self.normal) / self.dt
+        self._v_up += beta * (v_up - self._v_up)
         self._p_cmd_prev[:] = p_cmd
         self._p_meas_prev[:] = p_meas
         self._v_cmd += beta * (v_cmd - self._v_cmd)
