@@ -371,35 +371,54 @@ def markdown(rows: list[dict]) -> str:
 
 
 def plot(rows: list[dict], path: Path) -> None:
+    """RMSE and depth error of the true tip vs speed, a line per (plan, cell, compensation,
+    depth); rows whose every run stopped are left out (said in the legend), points where only
+    some completed are hollow."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5))
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         key = (r["plan"], r["cell"], r["compensation"], r["target_depth_mm"])
         groups.setdefault(key, []).append(r)
+    colors = plt.get_cmap("tab10")
+    pairs = sorted({(k[1], k[2]) for k in groups})
+    stopped = []
     for (plan_name, cell, comp, depth), rs in sorted(groups.items()):
-        rs = sorted(rs, key=lambda r: r["speed_mm_s"])
+        rs = sorted((r for r in rs if r["completed"] > 0), key=lambda r: r["speed_mm_s"])
+        if not rs:
+            stopped.append(f"{cell} {comp} {depth:g} mm")
+            continue
+        color = colors(pairs.index((cell, comp)) % 10)
+        style = "-" if depth == 4.0 else "--"
+        marker = {"off": "s", "torque": "o", "tracker": "^", "identified": "D"}.get(comp, "x")
+        plan_tag = "" if plan_name == "sacral_transverse" else f"{plan_name}, "
+        label = f"{plan_tag}{cell}, {comp}, {depth:g} mm"
         v = [r["speed_mm_s"] for r in rs]
-        style = {"off": "--s", "torque": "-o"}.get(comp, "-^")
-        label = f"{plan_name}, {cell}, comp {comp}, {depth:g} mm"
-        ax1.plot(v, [r["rmse_true_mm"] for r in rs], style, label=label)
-        ax2.plot(v, [r["depth_true_mm"] - depth for r in rs], style, label=label)
+        face = [color if r["completed"] == r["trials"] else "none" for r in rs]
+        for ax, y in (
+            (ax1, [r["rmse_true_mm"] for r in rs]),
+            (ax2, [r["depth_true_mm"] - depth for r in rs]),
+        ):
+            ax.plot(v, y, style, color=color, label=label)
+            ax.scatter(v, y, marker=marker, facecolors=face, edgecolors=color, zorder=3)
     for bound in sorted(set(TARGETS.values())):
-        ax1.axhline(bound, color="k", lw=0.8, ls=":", label=f"target {bound} mm")
-    ax1.axhline(0.11, color="r", lw=0.8, ls=":", label="paper 0.11 mm (tracked)")
-    for bound in sorted(set(TARGETS.values())):
+        ax1.axhline(bound, color="k", lw=0.8, ls=":")
         ax2.axhline(bound, color="k", lw=0.8, ls=":")
         ax2.axhline(-bound, color="k", lw=0.8, ls=":")
+    ax1.axhline(0.11, color="r", lw=0.8, ls=":", label="paper 0.11 mm (tracked)")
     ax1.set(xlabel="cutting speed (mm/s)", ylabel="true-tip RMSE (mm)", yscale="log")
     ax2.set(xlabel="cutting speed (mm/s)", ylabel="true depth - target (mm)")
+    title = "targets dotted; hollow: some runs stopped"
+    if stopped:
+        title += "; every run stopped: " + ", ".join(stopped)
     ax1.legend(fontsize=7)
     ax1.grid(alpha=0.3)
     ax2.grid(alpha=0.3)
-    fig.suptitle("Elastic-joint cell: error and depth vs cutting speed")
+    fig.suptitle("Elastic-joint cell: error and depth vs cutting speed\n" + title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
