@@ -234,18 +234,7 @@ def run_case(case: Case) -> dict:
 
 def _tracker_stats(comp) -> dict | None:
     """The tracker-in-the-loop filter's counters and what it identified."""
-    if not isinstance(comp, TrackedDeflection):
-        return None
-    return {
-        "accepted": comp.accepted,
-        "rejected": comp.rejected,
-        "dropouts": comp.dropouts,
-        "too_old": comp.too_old,
-        "degraded_ticks": comp.degraded_ticks,
-        "clamped_ticks": comp.clamped_ticks,
-        "compliance_scale": comp.compliance_scale.tolist(),
-        "tracker_offset_mm": (comp.tracker_offset * 1e3).tolist(),
-    }
+    return comp.report() if isinstance(comp, TrackedDeflection) else None
 
 
 def _nanmean(values):

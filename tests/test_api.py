@@ -273,3 +273,34 @@ def test_import_usoctl_loads_no_robot_model() -> None:
     code = "import sys, usoctl; print('pinocchio' in sys.modules, 'mujoco' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_a_cut_with_the_tracker_in_the_loop_through_the_public_api(tmp_path: Path) -> None:
+    """``Cut.tracked_deflection`` + ``Cut.run(compensator=...)`` on the bench's elastic plant
+    with its tracker model as the lab's tracker: the cut completes, the tracker's samples are
+    used, and the summary says what the filter did."""
+    import dataclasses
+
+    from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
+    from usoctl.sim.elastic_plant import ElasticPlant
+
+    bench = resolve_bench_cell("default")
+    plan = usoctl.load_plan(None).with_overrides(cutting_speed_mm_s=3.0)
+    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
+    plan = dataclasses.replace(plan, end=plan.entry + direction * 0.012)
+    cut = Cut(plan, bench.cell, tick_s=bench.fri.period)
+    assert plan.tool is not None
+    plant = ElasticPlant(bench, plan.tool, plan.plan_frame, seed=2)
+    tracker = OnlineTracker(
+        Tracker(bench.tracker, bench.calibration, plan.entry, seed=7),
+        lambda: plant.t,
+        plant.true_tip,
+    )
+    fusion = cut.tracked_deflection(tracker, bench.joints.stiffness)
+    assert isinstance(fusion, usoctl.TrackedDeflection)
+    outcome = cut.run(plant, log=tmp_path / "run", compensator=fusion)
+    assert outcome.completed, outcome.result.fault_message
+    report = outcome.summary["compensation"]
+    assert report["kind"] == "tracker" and report["dynamic"] is True
+    assert report["accepted"] > 0.9 * tracker.samples - 5
+    assert outcome.result.command_below_floor <= bench.cell.guards.max_compensation + 1e-9

@@ -11,6 +11,7 @@ from .analysis.metrics import CutMetrics, compute_metrics, plan_frame_from_point
 from .analysis.track_files import Track, read_track
 from .drivers.base import RobotDriver
 from .drivers.kinematic import KinematicPlant
+from .drivers.tracker import TrackerSource
 from .errors import ConfigError, DataError, DriverFault, PreflightRefused, UsoctlError
 from .model.cell import CellSpec, load_cell
 from .motion import Phase
@@ -22,6 +23,7 @@ from .runtime.runlog import read_log
 from .runtime.step import Step, TickStatus
 from .runtime.stepper import CutController
 from .runtime.supervisor import Fault, SupervisorLimits
+from .runtime.tracker_fusion import FusionSpec, TrackedDeflection
 
 __all__ = [
     "CellSpec",
@@ -32,6 +34,7 @@ __all__ = [
     "DataError",
     "DriverFault",
     "Fault",
+    "FusionSpec",
     "KinematicPlant",
     "Phase",
     "Plan",
@@ -44,6 +47,8 @@ __all__ = [
     "SupervisorLimits",
     "TickStatus",
     "Track",
+    "TrackedDeflection",
+    "TrackerSource",
     "UsoctlError",
     "compute_metrics",
     "load_cell",

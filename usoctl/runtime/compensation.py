@@ -82,9 +82,12 @@ class DeflectionCompensator:
         self.available = True
 
     def reset(self) -> None:
+        """A new run: no estimate, no counts."""
         self.force[:] = 0.0
         self.dq[:] = 0.0
         self.raw[:] = 0.0
+        self.clamped_ticks = 0
+        self.available = True
 
     def estimate(self, state: BladeState, tau_ext: np.ndarray) -> np.ndarray:
         """Unfiltered tip deflection (3,) [m] for external torques ``tau_ext`` at ``state``."""
@@ -103,6 +106,10 @@ class DeflectionCompensator:
 
     #: The supervisor's measured blade is shifted by the controller's deflection itself.
     blade_offset = None
+
+    def report(self) -> dict:
+        """For the run summary: what the compensator did."""
+        return {"kind": "torque", "available": self.available, "clamped_ticks": self.clamped_ticks}
 
     def fault(self) -> None:
         """The torques alone raise no fault of their own (the supervisor guards the force)."""

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..drivers.base import RobotDriver
+from ..drivers.tracker import TrackerSource
 from ..errors import ConfigError, PreflightRefused
 from ..model.cell import CellSpec, load_cell
 from ..model.kinematics import RobotModel
@@ -30,6 +31,7 @@ from .run import run_cut
 from .step import Step
 from .stepper import CutController
 from .supervisor import Fault, SupervisorLimits
+from .tracker_fusion import FusionSpec, TrackedDeflection
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,6 +255,7 @@ class Cut:
         on_tick: Callable[[Step], None] | None = None,
         realtime: bool = False,
         operator: bool = False,
+        compensator: TrackedDeflection | None = None,
     ) -> RunOutcome:
         """Run the cut on a robot with the built-in loop (what ``usoctl run`` does).
 
@@ -272,12 +275,46 @@ class Cut:
                 ``driver_error``).
             realtime: Pace the ticks to the wall clock (late ticks are then faults).
             operator: Let the operator's signals and keys pause, resume and abort.
+            compensator: The true blade's deflection estimate (:meth:`tracked_deflection`: the
+                tracker in the loop); its fixtures then guard the estimated true blade, the
+                commanded one its own limit below the floor. ``None``: the commanded blade.
         """
         robot = self.driver(driver) if isinstance(driver, str) else driver
         if log is not None:
-            return self._run(robot, Path(log), on_tick, realtime, operator, keep=True)
+            return self._run(robot, Path(log), on_tick, realtime, operator, True, compensator)
         with tempfile.TemporaryDirectory(prefix="usoctl-run-") as folder:
-            return self._run(robot, Path(folder), on_tick, realtime, operator, keep=False)
+            return self._run(robot, Path(folder), on_tick, realtime, operator, False, compensator)
+
+    def tracked_deflection(
+        self,
+        tracker: TrackerSource,
+        stiffness: np.ndarray,
+        spec: FusionSpec | None = None,
+    ) -> TrackedDeflection:
+        """The tracker in the loop for this cut (:mod:`usoctl.runtime.tracker_fusion`), for
+        :meth:`run`'s ``compensator``.
+
+        Args:
+            tracker: Your tracker (``poll(out)`` -> the sample's age [s] or NaN; ``noise``).
+            stiffness: (n,) the joint stiffness [Nm/rad] (``usoctl identify`` measures it).
+            spec: Filter settings (``None``: the defaults).
+
+        The floor's normal, the cut's direction (a straight cut), the tick and the commanded
+        blade's limit below the floor (``max_compensation_mm`` of the cell, or of
+        :attr:`limits`) come from this cut.
+        """
+        limits = self._limits or SupervisorLimits.from_cell(self._cell)
+        plan = self._plan
+        return TrackedDeflection(
+            self._robot,
+            stiffness,
+            tracker,
+            floor_normal=plan.normal,
+            dt=self._tick_s,
+            spec=spec,
+            max_compensation=limits.max_compensation,
+            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
+        )
 
     def _run(
         self,
@@ -287,6 +324,7 @@ class Cut:
         realtime: bool,
         operator: bool,
         keep: bool,
+        compensator: TrackedDeflection | None = None,
     ) -> RunOutcome:
         summary: dict[str, Any]
         try:
@@ -298,6 +336,7 @@ class Cut:
                 limits=self._limits,
                 operator=operator,
                 on_tick=on_tick,
+                compensator=compensator,
             )
         except PreflightRefused as e:
             summary = json.loads((folder / "summary.json").read_text())

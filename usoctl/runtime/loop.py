@@ -215,6 +215,8 @@ class ControlLoop:
         refusal = refusal or sup.check_link(link)
         if refusal is not None:
             return self._refuse_start(result, refusal)
+        if self.compensator is not None:
+            self.compensator.reset()  # a run starts from its prior, not the last run's state
         q_cmd = q_meas.copy()
         q_next = np.zeros_like(q_cmd)
         tau_ext = np.zeros_like(q_cmd)

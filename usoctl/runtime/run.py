@@ -34,6 +34,7 @@ def run_cut(
     operator: bool = False,
     on_tick: Callable[[Step], None] | None = None,
     tap=None,
+    compensator=None,
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
@@ -49,7 +50,10 @@ def run_cut(
     With ``operator`` the operator's signals (and keys, in a terminal) pause, resume and abort
     the run (:mod:`usoctl.runtime.operator`); an abort retracts out of the kerf, then holds.
     ``on_tick`` is called with every sent tick's :class:`~usoctl.runtime.step.Step`
-    (:attr:`~usoctl.runtime.loop.ControlLoop.on_tick`).
+    (:attr:`~usoctl.runtime.loop.ControlLoop.on_tick`). ``compensator`` (optional) estimates
+    the true blade's deflection (:attr:`~usoctl.runtime.loop.ControlLoop.compensator`, e.g.
+    :class:`~usoctl.runtime.tracker_fusion.TrackedDeflection`); its ``report()`` goes into the
+    summary's ``"compensation"``.
 
     Raises:
         PreflightRefused: the rehearsal found a tick that would fail (``"fault":
@@ -97,6 +101,7 @@ def run_cut(
                 loop.before_tick = loop_hook
                 loop.on_tick = on_tick
                 loop.tap = tap
+                loop.compensator = compensator
                 if operator:
                     with OperatorControls(loop.procedure).installed():
                         result = loop.run(setup.cell.home)
@@ -114,6 +119,7 @@ def run_cut(
         "tick": ctrl.tick_path,
         "note": ctrl.tick_note,
     }
+    summary["compensation"] = compensator.report() if compensator is not None else None
     if preflight is not None:
         summary["preflight"] = preflight
     elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:

@@ -110,6 +110,7 @@ from ..drivers.tracker import TrackerSource
 from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
+from ..model.kinematics import RobotModel
 from .compensation import DeflectionCompensator
 from .supervisor import Fault, FaultReport
 
@@ -223,7 +224,7 @@ class TrackedDeflection:
 
     def __init__(
         self,
-        robot_model,
+        robot_model: RobotModel,
         nominal_stiffness: np.ndarray,
         tracker: TrackerSource,
         floor_normal: np.ndarray,
@@ -366,6 +367,23 @@ class TrackedDeflection:
     def tracker_offset(self) -> np.ndarray:
         """Estimated tracker offset (3,) [m]."""
         return self.x[_NS : _NS + 3]
+
+    def report(self) -> dict:
+        """For the run summary: the filter's counters and what it identified."""
+        return {
+            "kind": "tracker",
+            "available": self.available,
+            "dynamic": self.dynamic,
+            "accepted": self.accepted,
+            "rejected": self.rejected,
+            "dropouts": self.dropouts,
+            "too_old": self.too_old,
+            "degraded_ticks": self.degraded_ticks,
+            "clamped_ticks": self.clamped_ticks,
+            "withdrawn": self.withdrawn,
+            "compliance_scale": self.compliance_scale.tolist(),
+            "tracker_offset_mm": (self.tracker_offset * 1e3).tolist(),
+        }
 
     def fault(self) -> FaultReport | None:
         """A tracker fault detected since the last call (each reported once)."""
