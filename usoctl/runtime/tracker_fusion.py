@@ -304,6 +304,7 @@ class TrackedDeflection:
         self._out = np.zeros(3)
         self._z = np.zeros(3)
         self._H = np.zeros((3, _N))
+        self._H[:, _NS : _NS + 3] = np.eye(3)  # the offset's block is constant
         self.x = np.zeros(_N)
         self.P = self._P0.copy()
         self.reset()
@@ -520,7 +521,6 @@ class TrackedDeflection:
             d0 = (1.0 - w) * self._ring_d0[a] + w * self._ring_d0[b]
             H = self._H
             H[:, :_NS] = (1.0 - w) * self._ring_A[a] + w * self._ring_A[b]
-            H[:, _NS : _NS + 3] = np.eye(3)
             r = p - self._p0
             # -[r]x omega = omega x r
             H[:, _NS + 3 :] = (
