@@ -419,7 +419,7 @@ class TrackedDeflection:
         np.multiply(J, torque.dq, out=self._A_raw)
         # Low-pass on the torque terms, the regressors and the output alike: the arm's springs
         # and servo do not follow force changes faster than this, and a regressor the tracked
-        # deflection cannot follow would bias the compliance low (errors in variables).
+        # deflection cannot follow would bias the identified compliance (errors in variables).
         d0, A, alpha = self._d0, self._A, self.alpha
         if self._k == 1:
             d0[:] = raw
