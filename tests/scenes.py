@@ -9,12 +9,14 @@ workspace.
 from __future__ import annotations
 
 import dataclasses
+import math
+from pathlib import Path
 
 import numpy as np
 
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import cutting_orientation
-from usoctl.plan import Plan
+from usoctl.plan import Plan, load_plan
 from usoctl.runtime.runlog import read_log
 from usoctl.transforms import rotation_exp
 
@@ -273,3 +275,55 @@ def check_log_independently(plan: Plan, folder, tick_s: float) -> dict[str, floa
     assert worst["floor"] <= LOG_CHECK_TOL, worst
     assert worst["line_ends"] <= LOG_CHECK_TOL, worst
     return worst
+
+
+def short_base(tmp_path: Path) -> Plan:
+    path = tmp_path / "short.toml"
+    write_short_constraint_set(path)
+    return load_plan(path)
+
+
+def random_plan(base: Plan, rng: np.random.Generator) -> Plan:
+    """A valid plan anywhere around the default cell: entry, direction, normal tilt, depth,
+    passes, speeds and tolerances drawn inside their documented ranges."""
+    tilt_axis = rng.normal(size=3)
+    tilt_axis[2] = 0.0
+    tilt_axis /= np.linalg.norm(tilt_axis)
+    normal = rotation_exp(tilt_axis * math.radians(rng.uniform(0.0, 30.0))) @ np.array(
+        [0.0, 0.0, 1.0]
+    )
+    seed_direction = rotation_exp(normal * rng.uniform(0.0, 2 * math.pi)) @ np.cross(
+        normal, tilt_axis
+    )
+    direction = seed_direction - (seed_direction @ normal) * normal
+    direction /= np.linalg.norm(direction)
+    length = rng.uniform(7.0, 20.0) * 1e-3
+    entry = np.array([rng.uniform(0.40, 0.70), rng.uniform(-0.25, 0.25), rng.uniform(0.06, 0.16)])
+    depth = rng.uniform(0.3, 3.0) * 1e-3
+    pass_depth = depth / rng.integers(1, 4) * (1 + 1e-9)
+    speeds = dataclasses.replace(
+        base.speeds,
+        approach=rng.uniform(10.0, 80.0) * 1e-3,
+        insertion=rng.uniform(0.5, 5.0) * 1e-3,
+        cutting=rng.uniform(0.5, 10.0) * 1e-3,
+        retraction=rng.uniform(1.0, 20.0) * 1e-3,
+    )
+    tolerances = dataclasses.replace(
+        base.tolerances,
+        lateral=rng.uniform(0.02, 0.5) * 1e-3,
+        floor_margin=rng.uniform(0.0, 0.2) * 1e-3,
+        orientation=math.radians(rng.uniform(0.5, 5.0)),
+        surface_clearance=rng.uniform(0.0, 1.5) * 1e-3,
+        end_overrun=rng.choice([0.0, rng.uniform(0.0, 1.0) * 1e-3]),
+    )
+    return dataclasses.replace(
+        base,
+        entry=entry,
+        end=entry + length * direction,
+        normal=normal,
+        target_depth=depth,
+        pass_depth=max(pass_depth, 1e-4),
+        approach_height=rng.uniform(2.0, 10.0) * 1e-3,
+        speeds=speeds,
+        tolerances=tolerances,
+    )

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 
@@ -21,7 +20,9 @@ from scenes import (
     check_log_independently,
     plan_around_blade,
     random_configuration,
+    random_plan,
     random_target,
+    short_base,
 )
 
 from usoctl.cli import main
@@ -30,7 +31,7 @@ from usoctl.control.virtual_fixtures import BoneKeepOut, LineCorridor
 from usoctl.drivers import KinematicPlant
 from usoctl.errors import PreflightRefused
 from usoctl.motion import Phase
-from usoctl.plan import Plan, load_plan
+from usoctl.plan import load_plan
 from usoctl.runtime.arming import FixtureSchedule
 from usoctl.runtime.cut import CutSetup, build_cut, fixtures_for_plan
 from usoctl.runtime.envelope import envelope_preflight
@@ -38,7 +39,6 @@ from usoctl.runtime.loop import ControlLoop
 from usoctl.runtime.run import run_cut
 from usoctl.runtime.runlog import read_log
 from usoctl.runtime.supervisor import Fault, SupervisorLimits
-from usoctl.transforms import rotation_exp
 
 #: Random plans per run of the closed-loop property (``USOCTL_ENVELOPE_EXAMPLES`` for more;
 #: the slow set runs :data:`SLOW_EXAMPLES` more).
@@ -58,61 +58,7 @@ class CountingPlant(KinematicPlant):
         super().command(q_cmd, dt)
 
 
-def short_base(tmp_path: Path) -> Plan:
-    from scenes import write_short_constraint_set
-
-    path = tmp_path / "short.toml"
-    write_short_constraint_set(path)
-    return load_plan(path)
-
-
 # -- closed loop over random valid plans -------------------------------------------------------
-
-
-def random_plan(base: Plan, rng: np.random.Generator) -> Plan:
-    """A valid plan anywhere around the default cell: entry, direction, normal tilt, depth,
-    passes, speeds and tolerances drawn inside their documented ranges."""
-    tilt_axis = rng.normal(size=3)
-    tilt_axis[2] = 0.0
-    tilt_axis /= np.linalg.norm(tilt_axis)
-    normal = rotation_exp(tilt_axis * math.radians(rng.uniform(0.0, 30.0))) @ np.array(
-        [0.0, 0.0, 1.0]
-    )
-    seed_direction = rotation_exp(normal * rng.uniform(0.0, 2 * math.pi)) @ np.cross(
-        normal, tilt_axis
-    )
-    direction = seed_direction - (seed_direction @ normal) * normal
-    direction /= np.linalg.norm(direction)
-    length = rng.uniform(7.0, 20.0) * 1e-3
-    entry = np.array([rng.uniform(0.40, 0.70), rng.uniform(-0.25, 0.25), rng.uniform(0.06, 0.16)])
-    depth = rng.uniform(0.3, 3.0) * 1e-3
-    pass_depth = depth / rng.integers(1, 4) * (1 + 1e-9)
-    speeds = dataclasses.replace(
-        base.speeds,
-        approach=rng.uniform(10.0, 80.0) * 1e-3,
-        insertion=rng.uniform(0.5, 5.0) * 1e-3,
-        cutting=rng.uniform(0.5, 10.0) * 1e-3,
-        retraction=rng.uniform(1.0, 20.0) * 1e-3,
-    )
-    tolerances = dataclasses.replace(
-        base.tolerances,
-        lateral=rng.uniform(0.02, 0.5) * 1e-3,
-        floor_margin=rng.uniform(0.0, 0.2) * 1e-3,
-        orientation=math.radians(rng.uniform(0.5, 5.0)),
-        surface_clearance=rng.uniform(0.0, 1.5) * 1e-3,
-        end_overrun=rng.choice([0.0, rng.uniform(0.0, 1.0) * 1e-3]),
-    )
-    return dataclasses.replace(
-        base,
-        entry=entry,
-        end=entry + length * direction,
-        normal=normal,
-        target_depth=depth,
-        pass_depth=max(pass_depth, 1e-4),
-        approach_height=rng.uniform(2.0, 10.0) * 1e-3,
-        speeds=speeds,
-        tolerances=tolerances,
-    )
 
 
 def refused_or_clean(tmp_path: Path, seed: int) -> None:

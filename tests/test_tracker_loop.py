@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
 
 from usoctl.control.virtual_fixtures import DepthFloor
 from usoctl.motion import Phase
@@ -138,3 +140,67 @@ def test_a_tracker_jump_mid_cut_withdraws_the_compensation_and_retracts():
         <= max(fusion.spec.withdraw_rate, fusion.spec.max_rate) * bench.fri.period * 1.01
     )
     assert result.command_below_floor <= bench.cell.guards.max_compensation + 1e-9
+
+
+@pytest.mark.slow  # a few cuts on the elastic plant, about 2-4 s each
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_random_plans_with_the_tracker_in_the_loop_are_clean_on_every_tick(tmp_path_factory, seed):
+    """Random valid plans (entry, direction, tilt, depth, passes, speeds, tolerances: the
+    envelope test's) on the default bench cell's elastic plant, tracker in the loop: refused
+    before motion, or run with every tick checked, approach and return included, on the
+    plant's own record: no command past the commanded blade's limit below any pass floor, and a
+    run that reports completed never had its true blade past the floor or in the bone outside
+    the kerf by more than the supervisor's allowance (``measured_violation_mm``)."""
+    from scenes import random_plan, short_base
+
+    from usoctl.control.virtual_fixtures import BoneKeepOut
+    from usoctl.errors import PreflightRefused
+    from usoctl.runtime.run import run_cut
+
+    tmp = tmp_path_factory.mktemp("plan")
+    bench = resolve_bench_cell("default")
+    plan = random_plan(short_base(tmp), np.random.default_rng(seed))
+    setup = build_cut(plan, bench.cell, tick_s=bench.fri.period)
+    plant = ElasticPlant(bench, setup.robot.tool, plan.plan_frame, seed=seed % 1000)
+    source = OnlineTracker(
+        Tracker(bench.tracker, bench.calibration, plan.entry, seed=seed % 1000 + 1000),
+        lambda: plant.t,
+        plant.true_tip,
+    )
+    limits = dataclasses.replace(SupervisorLimits.from_cell(bench.cell), blade_force=math.inf)
+    fusion = TrackedDeflection(
+        setup.robot,
+        bench.joints.stiffness,
+        source,
+        plan.normal,
+        dt=bench.fri.period,
+        max_compensation=limits.max_compensation,
+        cut_direction=plan.plan_frame[:3, 0],
+    )
+    try:
+        result, summary = run_cut(setup, plant, tmp / "log", limits=limits, compensator=fusion)
+    except PreflightRefused:
+        event("refused before motion")
+        return  # nothing commanded (the envelope test's own checks)
+    floor = next(f for f in setup.controller.fixtures if isinstance(f, DepthFloor))
+    keep_out = next(f for f in setup.controller.fixtures if isinstance(f, BoneKeepOut))
+    h = plant.history()
+    st = setup.robot.new_state()
+    deepest_command = 0.0
+    for q in h["q_cmd"]:
+        setup.robot.update_pose(q, st)
+        deepest_command = max(deepest_command, -float(floor.margins(st).min()))
+    assert deepest_command <= limits.max_compensation + 1e-9
+    assert summary["compensation"]["kind"] == "tracker"
+    if not result.completed:
+        assert result.fault is not None  # a defined end, never a silent one
+        event(f"stopped: {result.fault.value}")
+        return
+    event("completed")
+    allowed = limits.measured_fixture_violation
+    for p, R in zip(h["tip"], h["rot"], strict=True):
+        st.position[:] = p
+        st.rotation[:] = R
+        assert -float(floor.margins(st).min()) <= allowed
+        assert -max(keep_out.mode_margins(st)) <= allowed
