@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 from usoctl.control.virtual_fixtures import DepthFloor
@@ -23,6 +23,12 @@ from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
 from usoctl.sim.elastic_plant import ElasticPlant
 
 LINE_M = 0.015
+#: The supervisor's estimate of the true blade (measured joints plus the compensator's
+#: ``blade_offset``) is within this many of its own stated std (the root of the trace of
+#: ``blade_offset_covariance``) of the plant's true blade; measured at most 2.0 on random plans.
+ESTIMATE_SIGMAS = 4.0
+#: Plus this much [m] (the plant's integration, the kinematics' rounding).
+ESTIMATE_FLOOR = 1e-6
 
 
 def _cut(cell="default", seed=3, speed=3.0):
@@ -145,13 +151,20 @@ def test_a_tracker_jump_mid_cut_withdraws_the_compensation_and_retracts():
 @pytest.mark.slow  # a few cuts on the elastic plant, about 2-4 s each
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1))
+@example(seed=1506)  # the true blade 0.0010 mm past the allowance, its estimate within it
 def test_random_plans_with_the_tracker_in_the_loop_are_clean_on_every_tick(tmp_path_factory, seed):
     """Random valid plans (entry, direction, tilt, depth, passes, speeds, tolerances: the
     envelope test's) on the default bench cell's elastic plant, tracker in the loop: refused
     before motion, or run with every tick checked, approach and return included, on the
     plant's own record: no command past the commanded blade's limit below any pass floor, and a
     run that reports completed never had its true blade past the floor or in the bone outside
-    the kerf by more than the supervisor's allowance (``measured_violation_mm``)."""
+    the kerf by more than the supervisor's allowance (``measured_violation_mm``) plus the
+    estimate's error, and the estimate was within its stated uncertainty of the true blade on
+    every tick.
+
+    The supervisor guards its estimate of the true blade, not the true blade: seed 1506 ends a
+    retract with the estimate at 0.0996 mm past the keep-out (allowed 0.100, so no stop) and the
+    true blade at 0.1010 mm, the estimate 3 um off (1 std)."""
     from scenes import random_plan, short_base
 
     from usoctl.control.virtual_fixtures import BoneKeepOut
@@ -178,6 +191,17 @@ def test_random_plans_with_the_tracker_in_the_loop_are_clean_on_every_tick(tmp_p
         max_compensation=limits.max_compensation,
         cut_direction=plan.plan_frame[:3, 0],
     )
+    # What the supervisor guarded: the measured joints and the estimate, each tick.
+    measured_q, blade_offsets, sigmas = [], [], []
+    update = fusion.update
+
+    def recording(state_cmd, q_meas, driver, deflection):
+        update(state_cmd, q_meas, driver, deflection)
+        measured_q.append(q_meas.copy())
+        blade_offsets.append(fusion.blade_offset.copy())
+        sigmas.append(math.sqrt(np.trace(fusion.blade_offset_covariance)))
+
+    fusion.update = recording
     try:
         result, summary = run_cut(setup, plant, tmp / "log", limits=limits, compensator=fusion)
     except PreflightRefused:
@@ -193,14 +217,28 @@ def test_random_plans_with_the_tracker_in_the_loop_are_clean_on_every_tick(tmp_p
         deepest_command = max(deepest_command, -float(floor.margins(st).min()))
     assert deepest_command <= limits.max_compensation + 1e-9
     assert summary["compensation"]["kind"] == "tracker"
-    if not result.completed:
+    completed = result.completed
+    if completed:
+        event("completed")
+    else:
         assert result.fault is not None  # a defined end, never a silent one
         event(f"stopped: {result.fault.value}")
-        return
-    event("completed")
     allowed = limits.measured_fixture_violation
-    for p, R in zip(h["tip"], h["rot"], strict=True):
+    estimated = setup.robot.new_state()
+    # The plant's record starts before the first tick: record k + 1 is tick k's measurement
+    # (a stopped run's last commands, the hold's, may have none).
+    n = len(measured_q)
+    assert len(h["tip"]) == n + 1 if completed else len(h["tip"]) >= n + 1
+    for q, offset, sigma, p, R in zip(
+        measured_q, blade_offsets, sigmas, h["tip"][1 : n + 1], h["rot"][1 : n + 1], strict=True
+    ):
+        setup.robot.update_pose(q, estimated)
+        estimated.position += offset
+        error_bound = ESTIMATE_SIGMAS * sigma + ESTIMATE_FLOOR
+        assert np.linalg.norm(estimated.position - p) <= error_bound
+        if not completed:
+            continue
         st.position[:] = p
         st.rotation[:] = R
-        assert -float(floor.margins(st).min()) <= allowed
-        assert -max(keep_out.mode_margins(st)) <= allowed
+        assert -float(floor.margins(st).min()) <= allowed + error_bound
+        assert -max(keep_out.mode_margins(st)) <= allowed + error_bound

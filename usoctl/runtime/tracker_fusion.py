@@ -355,6 +355,14 @@ class TrackedDeflection:
         return self._est_now
 
     @property
+    def blade_offset_covariance(self) -> np.ndarray:
+        """Covariance (3, 3) [m^2] of :attr:`blade_offset`, from the compliance's this tick
+        (through the springs' torque itself when :attr:`dynamic`); computed when read, never
+        by the tick."""
+        A = self._A_raw if self.dynamic else self._A
+        return A @ self.P[:_NS, :_NS] @ A.T
+
+    @property
     def covariance(self) -> np.ndarray:
         """Covariance (3, 3) [m^2] of :attr:`estimate` (from the compliance's, this tick)."""
         return self._cov
