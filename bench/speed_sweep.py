@@ -6,7 +6,9 @@ through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut
 :class:`usoctl.runtime.loop.ControlLoop`) on the elastic-joint MuJoCo plant
 (:class:`usoctl.sim.elastic_plant.ElasticPlant`). Compensation (``comp`` column):
 
-- ``off``: none (the commanded blade is the guarded one);
+- ``off``: no compensation; the supervisor guards the measured blade shifted by the deflection
+  the springs' torque shows (:class:`usoctl.runtime.deflection_monitor.DeflectionMonitor`,
+  the command unshifted);
 - ``torque``: :class:`usoctl.runtime.compensation.DeflectionCompensator` (joint torques and
   the nominal stiffness) as ``loop.compensator``;
 - ``tracker``: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection` (torques and the
@@ -64,6 +66,7 @@ from usoctl.control.virtual_fixtures import DepthFloor, LocalFloor
 from usoctl.plan import load_plan
 from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.runtime.cut import build_cut
+from usoctl.runtime.deflection_monitor import DeflectionMonitor
 from usoctl.runtime.loop import ControlLoop
 from usoctl.runtime.supervisor import SupervisorLimits
 from usoctl.runtime.tracker_fusion import TrackedDeflection
@@ -176,7 +179,10 @@ def run_case(case: Case) -> dict:
             max_compensation=max_comp,
             cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
         )
-    elif case.compensation != "off":
+    elif case.compensation == "off":
+        # No compensation, but the supervisor still guards the true blade the torques show.
+        comp = DeflectionMonitor(robot, stiffness, dt=period)
+    else:
         raise ValueError(f"compensation {case.compensation!r} not in {MODES}")
     loop.compensator = comp
     t0 = time.perf_counter()
@@ -227,7 +233,9 @@ def run_case(case: Case) -> dict:
         "true_stiffness_nm_rad": plant.k.tolist(),
         "compensation_stiffness_nm_rad": stiffness.tolist(),
         "max_compensation_mm": max_comp * 1e3,
-        "cmd_within_limit": bool(cmd_worst <= max_comp + 1e-9) if comp else cmd_worst <= 1e-9,
+        "cmd_within_limit": bool(
+            cmd_worst <= (1e-9 if case.compensation == "off" else max_comp + 1e-9)
+        ),
         "tracker": _tracker_stats(comp),
     }
 

@@ -304,3 +304,31 @@ def test_a_cut_with_the_tracker_in_the_loop_through_the_public_api(tmp_path: Pat
     assert report["kind"] == "tracker" and report["dynamic"] is True
     assert report["accepted"] > 0.9 * tracker.samples - 5
     assert outcome.result.command_below_floor <= bench.cell.guards.max_compensation + 1e-9
+
+
+def test_the_deflection_monitor_guards_the_true_blade_without_shifting_the_command(
+    tmp_path: Path,
+) -> None:
+    """``Cut.deflection_monitor``: the cut completes on the bench's elastic plant, the summary
+    reports what the monitor saw (the blade pushed off by the cutting force), and the commanded
+    blade never goes below the floor (nothing is compensated)."""
+    import dataclasses
+
+    from usoctl.sim import resolve_bench_cell
+    from usoctl.sim.elastic_plant import ElasticPlant
+
+    bench = resolve_bench_cell("default")
+    plan = usoctl.load_plan(None).with_overrides(cutting_speed_mm_s=3.0)
+    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
+    plan = dataclasses.replace(plan, end=plan.entry + direction * 0.012)
+    cut = Cut(plan, bench.cell, tick_s=bench.fri.period)
+    assert plan.tool is not None
+    plant = ElasticPlant(bench, plan.tool, plan.plan_frame, seed=2)
+    monitor = cut.deflection_monitor(bench.joints.stiffness)
+    assert isinstance(monitor, usoctl.DeflectionMonitor)
+    outcome = cut.run(plant, log=tmp_path / "run", compensator=monitor)
+    assert outcome.completed, outcome.result.fault_message
+    report = outcome.summary["compensation"]
+    assert report["kind"] == "monitor" and report["torque"] == "springs"
+    assert report["max_offset_mm"] > 0.03 and report["unavailable_ticks"] == 0
+    assert outcome.result.command_below_floor == 0.0

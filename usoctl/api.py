@@ -16,6 +16,7 @@ from .errors import ConfigError, DataError, DriverFault, PreflightRefused, Usoct
 from .model.cell import CellSpec, load_cell
 from .motion import Phase
 from .plan import Plan, load_plan
+from .runtime.deflection_monitor import DeflectionMonitor
 from .runtime.facade import Cut, RunOutcome
 from .runtime.loop import RunResult
 from .runtime.procedure import ProcedureState
@@ -32,6 +33,7 @@ __all__ = [
     "CutController",
     "CutMetrics",
     "DataError",
+    "DeflectionMonitor",
     "DriverFault",
     "Fault",
     "FusionSpec",

@@ -25,6 +25,7 @@ from ..model.kinematics import RobotModel
 from ..motion import CutProgram
 from ..plan import Plan, load_plan
 from .cut import ROBOTS, CutSetup, build_cut, make_driver
+from .deflection_monitor import DeflectionMonitor
 from .envelope import plan_envelope
 from .loop import RunResult
 from .run import run_cut
@@ -255,7 +256,7 @@ class Cut:
         on_tick: Callable[[Step], None] | None = None,
         realtime: bool = False,
         operator: bool = False,
-        compensator: TrackedDeflection | None = None,
+        compensator: TrackedDeflection | DeflectionMonitor | None = None,
     ) -> RunOutcome:
         """Run the cut on a robot with the built-in loop (what ``usoctl run`` does).
 
@@ -277,7 +278,9 @@ class Cut:
             operator: Let the operator's signals and keys pause, resume and abort.
             compensator: The true blade's deflection estimate (:meth:`tracked_deflection`: the
                 tracker in the loop); its fixtures then guard the estimated true blade, the
-                commanded one its own limit below the floor. ``None``: the commanded blade.
+                commanded one its own limit below the floor. :meth:`deflection_monitor`: the
+                supervisor guards the true blade the joint torques show, the command is not
+                shifted. ``None``: the measured blade as the robot reports it.
         """
         robot = self.driver(driver) if isinstance(driver, str) else driver
         if log is not None:
@@ -316,6 +319,21 @@ class Cut:
             cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
         )
 
+    def deflection_monitor(
+        self, stiffness: np.ndarray, filter_time: float = 0.0
+    ) -> DeflectionMonitor:
+        """The true blade guarded without compensation
+        (:mod:`usoctl.runtime.deflection_monitor`), for :meth:`run`'s ``compensator``: the
+        measured blade shifted by the deflection the joint torques show, the command not
+        shifted.
+
+        Args:
+            stiffness: (n,) the joint stiffness [Nm/rad] (``usoctl identify`` measures it).
+            filter_time: Low-pass [s] of an estimate from external torques (a robot that does
+                not report the springs' own torque, as over FRI).
+        """
+        return DeflectionMonitor(self._robot, stiffness, dt=self._tick_s, filter_time=filter_time)
+
     def _run(
         self,
         robot: RobotDriver,
@@ -324,7 +342,7 @@ class Cut:
         realtime: bool,
         operator: bool,
         keep: bool,
-        compensator: TrackedDeflection | None = None,
+        compensator: TrackedDeflection | DeflectionMonitor | None = None,
     ) -> RunOutcome:
         summary: dict[str, Any]
         try:

@@ -187,7 +187,9 @@ class ControlLoop:
         #: the measured blade is guarded shifted by ``blade_offset`` (``None``: by the
         #: controller's ``deflection``)
         #: (:class:`usoctl.runtime.compensation.DeflectionCompensator`,
-        #: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection`).
+        #: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection`; or
+        #: :class:`usoctl.runtime.deflection_monitor.DeflectionMonitor`, which leaves
+        #: ``deflection`` at zero and only shifts the measured blade).
         self.compensator = None
 
     def run(self, q_start: np.ndarray) -> RunResult:
