@@ -81,6 +81,7 @@ def write_short_constraint_set(
     depth_mm: float = 1.0,
     per_pass_mm: float | None = None,
     cutting_mm_s: float = 5.0,
+    fast: bool = True,
 ) -> None:
     """Write a quick variant of the default constraint set (for tests: seconds, not minutes).
 
@@ -90,6 +91,9 @@ def write_short_constraint_set(
         depth_mm: Target depth [mm].
         per_pass_mm: Depth per pass [mm] (default: ``depth_mm``, one pass).
         cutting_mm_s: Cutting speed [mm/s].
+        fast: Faster insertion, retraction, approach and limits than the default's (``False``:
+            the default's, which the bench's elastic arm follows within the supervisor's
+            thresholds).
     """
     from pathlib import Path
 
@@ -101,6 +105,8 @@ def write_short_constraint_set(
         "target_mm = 4.0": f"target_mm = {depth_mm}",
         "per_pass_mm = 4.0": f"per_pass_mm = {per_pass_mm or depth_mm}",
         "cutting_mm_s = 3.0": f"cutting_mm_s = {cutting_mm_s}",
+    }
+    fast_motion = {
         "insertion_mm_s = 1.0": "insertion_mm_s = 5.0",
         "retraction_mm_s = 5.0": "retraction_mm_s = 20.0",
         "approach_height_mm = 10.0": "approach_height_mm = 3.0",
@@ -108,6 +114,8 @@ def write_short_constraint_set(
         "max_acceleration_mm_s2 = 50.0": "max_acceleration_mm_s2 = 200.0",
         "max_jerk_mm_s3 = 500.0": "max_jerk_mm_s3 = 5000.0",
     }
+    if fast:
+        replacements.update(fast_motion)
     for old, new in replacements.items():
         if old not in text:
             raise ValueError(f"the default constraint set no longer contains {old!r}")

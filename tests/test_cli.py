@@ -215,3 +215,49 @@ def test_check_validates_the_plan_without_running_it(tmp_path, capsys, monkeypat
     # Nothing ran, so nothing was logged (a run logs to ./runs by default):
     assert not (tmp_path / "runs").exists()
     assert main(["run", str(plan), "--json"]) == 0 and (tmp_path / "runs").is_dir()
+
+
+@pytest.mark.parametrize("compensation", ["off", "torque", "tracker"])
+def test_the_bench_cells_elastic_robot_runs_with_each_compensation(tmp_path, capsys, compensation):
+    """``--robot elastic``: the bench cell's cell, its FRI period as the tick, the estimate of
+    the true blade the option names, and the plant's own figures in the printed summary and in
+    the run folder's."""
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan, depth_mm=2.0, cutting_mm_s=3.0, fast=False)
+    log = tmp_path / "log"
+    code, s = run_json(
+        capsys,
+        str(plan),
+        *("--robot", "elastic", "--compensation", compensation, "--seed", "3"),
+        *("--log", str(log)),
+    )
+    assert code == 0 and s["completed"], s["fault_message"]
+    assert s["tick_ms"] == pytest.approx(5.0) and s["bench_cell"] == {"name": "default", "seed": 3}
+    kind = {"off": "monitor", "torque": "torque", "tracker": "tracker"}[compensation]
+    assert s["compensation"]["kind"] == kind
+    true = s["true_blade"]
+    assert 1.9 < true["depth_mm"] < 2.1 and true["rmse_mm"] < 0.05
+    if compensation == "off":
+        assert true["command_below_floor_mm"] == 0.0  # the command as planned
+    assert json.loads((log / "summary.json").read_text())["true_blade"] == true
+
+
+def test_the_elastic_robot_refuses_a_cell_file_and_another_tick(capsys):
+    for args, words in (
+        (["--cell", "robots/cell.toml"], "--bench-cell alone"),
+        (["--tick-ms", "1"], "allowed: 5 ms"),
+        (["--bench-cell", "nowhere.toml"], "neither one of"),
+    ):
+        assert main(["run", "--robot", "elastic", *args]) != 0
+        assert words in capsys.readouterr().err
+
+
+def test_the_elastic_robots_table_names_the_bench_cell_and_the_true_blade(tmp_path, capsys):
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan, cutting_mm_s=3.0, fast=False)
+    code = main(["run", str(plan), "--robot", "elastic", "--log", str(tmp_path / "log"), "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert re.search(r"bench cell\s+default, seed 0", out)
+    assert re.search(r"true blade \(the plant's\)\s+RMSE \d\.\d{4} mm", out)
+    assert re.search(r"compensation\s+off \(command as planned\)", out)

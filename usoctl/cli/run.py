@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..drivers.base import RobotDriver
 from ..errors import UsageError
 from ..motion import Phase
 from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
@@ -31,7 +32,7 @@ def register(subparsers) -> None:
         description="Run the whole cut (approach, insert/cut/retract passes) on a simulated "
         "LBR Med 14 and print a summary with the paper's metrics.",
     )
-    add_cut_arguments(p)
+    add_cut_arguments(p, elastic=True)
     p.add_argument("--realtime", action="store_true", help="pace ticks to the wall clock")
     p.add_argument(
         "--log",
@@ -53,10 +54,14 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_run)
 
 
-def add_cut_arguments(p: argparse.ArgumentParser) -> None:
-    """What defines a cut and its robot (``run`` and ``check``)."""
+def add_cut_arguments(p: argparse.ArgumentParser, elastic: bool = False) -> None:
+    """What defines a cut and its robot (``run`` and ``check``; ``elastic``: also the bench's
+    elastic robot, ``--robot elastic``, and its options)."""
     from ..control.backends import BACKENDS
     from ..runtime.cut import ROBOTS
+    from .bench_robot import COMPENSATIONS
+
+    robots = (*ROBOTS, "elastic") if elastic else ROBOTS
 
     p.add_argument("constraints", nargs="?", help="constraint set (TOML); default: the shipped one")
     p.add_argument("--depth", type=float, metavar="MM", help="override the target depth [mm]")
@@ -66,11 +71,38 @@ def add_cut_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--robot",
-        choices=ROBOTS,
+        choices=robots,
         default="kinematic",
         help="kinematic plant (default), MuJoCo servo dynamics, or a KUKA controller over FRI "
-        "(a real one or `usoctl sim-robot`; the tick defaults to its FRI cycle)",
+        "(a real one or `usoctl sim-robot`; the tick defaults to its FRI cycle)"
+        + (
+            "; elastic: the bench cell's elastic-joint arm with its cutting force and tracker "
+            "(--bench-cell, --compensation, --seed; the tick is the bench cell's FRI period)"
+            if elastic
+            else ""
+        ),
     )
+    if elastic:
+        p.add_argument(
+            "--bench-cell",
+            default="default",
+            metavar="CELL",
+            help="--robot elastic: default|stress|FILE (its [cell] base_cell is the cell file)",
+        )
+        p.add_argument(
+            "--compensation",
+            choices=COMPENSATIONS,
+            default="off",
+            help="--robot elastic: off (the command as planned, the true blade the torques "
+            "show guarded; default), torque (joint torques and the stiffness) or tracker "
+            "(torques and the bench cell's tracker in the loop)",
+        )
+        p.add_argument(
+            "--seed",
+            type=int,
+            default=0,
+            help="--robot elastic: seed of the arm's true stiffness and its tracker (default 0)",
+        )
     p.add_argument(
         "--port", type=port_number, default=30200, help="FRI: local UDP port (default 30200)"
     )
@@ -127,8 +159,9 @@ def progress_bar(t: float, duration: float, phase: Phase) -> None:
     sys.stderr.flush()
 
 
-def load_setup(args):
-    """The plan (with the command line's overrides) and the cut built from it."""
+def load_setup(args, cell=None):
+    """The plan (with the command line's overrides) and the cut built from it, on ``cell``
+    (``None``: the ``--cell`` file)."""
     from ..model.cell import load_cell
     from ..plan import load_plan
     from ..runtime.cut import build_cut
@@ -146,7 +179,7 @@ def load_setup(args):
             pass_depth_mm=args.pass_depth,
             tool=plan.tool,
         )
-    cell = load_cell(args.cell)
+    cell = load_cell(args.cell) if cell is None else cell
     if args.rt_priority is not None or args.cpu:
         if args.rt_priority is not None and not 0 <= args.rt_priority <= 99:
             raise UsageError(f"--rt-priority {args.rt_priority} not allowed; allowed: 0 to 99")
@@ -166,7 +199,8 @@ def cmd_run(args) -> int:
     from .fri_tick import tick_from_robot
 
     video = check_video(args)
-    setup = load_setup(args)
+    bench = elastic_bench(args)
+    setup = load_setup(args, cell=bench.cell if bench is not None else None)
     stream = open_stream(args, setup)  # before the robot: a client may be waited for
     summary = None
     try:
@@ -174,10 +208,23 @@ def cmd_run(args) -> int:
         plot_dir = None
         if args.plot is not None:
             plot_dir = output_folder("--plot", args.plot) if args.plot else folder
-        driver = make_driver(
-            args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
-        )
-        setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
+        compensator = None
+        plant = None
+        driver: RobotDriver
+        if bench is not None:
+            from ..runtime.supervisor import SupervisorLimits
+            from .bench_robot import bench_compensator, elastic_plant
+
+            driver = plant = elastic_plant(bench, setup, args.seed)
+            limits = SupervisorLimits.from_cell(setup.cell)
+            compensator = bench_compensator(
+                args.compensation, bench, setup, plant, limits, args.seed
+            )
+        else:
+            driver = make_driver(
+                args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
+            )
+            setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
         progress = None if (args.quiet or args.json) else progress_bar
         result, summary = run_cut(
             setup,
@@ -187,7 +234,16 @@ def cmd_run(args) -> int:
             progress=progress,
             operator=True,
             tap=stream.tap if stream else None,
+            compensator=compensator,
         )
+        if bench is not None and plant is not None:
+            from .bench_robot import true_blade_summary
+
+            # The plant's own figures, beside the log's (the measured blade): in the run
+            # folder's summary too.
+            summary["bench_cell"] = {"name": bench.name, "seed": args.seed}
+            summary["true_blade"] = true_blade_summary(setup, plant)
+            (folder / "summary.json").write_text(json.dumps(summary, indent=1))
     finally:
         if stream is not None:
             stream.close(summary)
@@ -206,6 +262,35 @@ def cmd_run(args) -> int:
     else:
         print(format_summary(summary))
     return EXIT_OK if result.completed else EXIT_FAULT
+
+
+def elastic_bench(args):
+    """``--robot elastic``: the bench cell (its cell and FRI period replace ``--cell`` and the
+    tick); ``None`` for another robot.
+
+    Raises:
+        UsageError: ``--cell`` or a ``--tick-ms`` other than the bench cell's FRI period with
+            ``--robot elastic``.
+        ConfigError: the bench cell file is missing or invalid.
+    """
+    if args.robot != "elastic":
+        return None
+    from ..sim.bench_cell import resolve_bench_cell
+
+    bench = resolve_bench_cell(args.bench_cell)
+    if args.cell is not None:
+        raise UsageError(
+            f"--cell {args.cell!r} with --robot elastic: the bench cell names its own cell "
+            f"file ({bench.cell.source}); allowed: --bench-cell alone"
+        )
+    period_ms = bench.fri.period * 1e3
+    if args.tick_ms is not None and abs(args.tick_ms - period_ms) > 1e-9:
+        raise UsageError(
+            f"--tick-ms {args.tick_ms:g} with --robot elastic: the bench cell {bench.name!r} "
+            f"commands once per FRI cycle; allowed: {period_ms:g} ms (or no --tick-ms)"
+        )
+    args.tick_ms = period_ms
+    return bench
 
 
 def log_folder(path: str) -> Path:
@@ -265,6 +350,44 @@ def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
     )
 
 
+def _compensation_rows(
+    bench: dict | None, true: dict | None, report: dict | None
+) -> list[tuple[str, str]]:
+    """The bench cell, its true blade and what the estimate of it did (``--robot elastic``)."""
+    rows = []
+    if bench:
+        rows.append(("bench cell", f"{bench['name']}, seed {bench['seed']}"))
+    if true:
+        rows.append(
+            (
+                "true blade (the plant's)",
+                f"RMSE {true['rmse_mm']:.4f} mm, depth {true['depth_mm']:.4f} mm, "
+                f"{true['below_floor_mm']:.4f} mm below the floor (command "
+                f"{true['command_below_floor_mm']:.4f} mm)",
+            )
+        )
+    if not report:
+        return rows
+    kind = report["kind"]
+    if kind == "monitor":
+        text = (
+            f"off (command as planned); the true blade guarded from the {report['torque']} "
+            f"torque, largest deflection {report['max_offset_mm']:.4f} mm"
+        )
+        if report["unavailable_ticks"]:
+            text += f", {report['unavailable_ticks']} ticks without torques"
+    elif kind == "torque":
+        text = f"torque; {report['clamped_ticks']} ticks clamped to max_compensation_mm"
+    else:
+        text = (
+            f"tracker; samples {report['accepted']} accepted, {report['rejected']} rejected, "
+            f"{report['dropouts']} dropped; {report['degraded_ticks']} ticks degraded, "
+            f"{report['clamped_ticks']} clamped" + ("; WITHDRAWN" if report["withdrawn"] else "")
+        )
+    rows.append(("compensation", text))
+    return rows
+
+
 def _preflight_rows(report: dict | None) -> list[tuple[str, str]]:
     if not report:
         return []
@@ -304,6 +427,7 @@ def format_summary(s: dict) -> str:
             " / ".join(f(s["tick_us"][k], "{:.0f}") for k in ("median", "p99", "max")) + " us",
         ),
         ("deadline misses", str(s["deadline_misses"])),
+        *_compensation_rows(s.get("bench_cell"), s.get("true_blade"), s.get("compensation")),
         *_preflight_rows(s.get("preflight")),
         *(("real-time", note) for note in s.get("realtime", [])),
         ("steps shortened / held", f"{s['steps_shortened']} / {s['steps_held']}"),

@@ -1,0 +1,138 @@
+"""The bench's elastic robot: a bench cell's elastic-joint plant and the true blade's estimate
+that runs with it, assembled once for ``usoctl run --robot elastic`` and
+``bench/speed_sweep.py``.
+
+Compensation (``--compensation``):
+
+- ``off``: the command as planned; the supervisor guards the true blade the springs' torque
+  shows (:class:`~usoctl.runtime.deflection_monitor.DeflectionMonitor`);
+- ``torque``: the joint torques and the stiffness
+  (:class:`~usoctl.runtime.compensation.DeflectionCompensator`);
+- ``tracker``: the torques and the bench cell's optical tracker read online
+  (:class:`~usoctl.runtime.tracker_fusion.TrackedDeflection`,
+  :class:`~usoctl.sim.tracker.OnlineTracker`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
+from ..control.virtual_fixtures import DepthFloor, LocalFloor
+from ..errors import UsageError
+from ..runtime.compensation import DeflectionCompensator
+from ..runtime.cut import CutSetup
+from ..runtime.deflection_monitor import DeflectionMonitor
+from ..runtime.supervisor import SupervisorLimits
+from ..runtime.tracker_fusion import TrackedDeflection
+from ..sim.bench_cell import BenchCell
+from ..sim.elastic_plant import ElasticPlant
+from ..sim.tracker import OnlineTracker, Tracker
+
+#: What ``--compensation`` allows.
+COMPENSATIONS = ("off", "torque", "tracker")
+#: Seed offset of the tracker in the loop from the plant's (the sweep's after-the-fact tracker,
+#: its metrics, uses the plant's own seed).
+ONLINE_TRACKER_SEED = 1000
+
+
+def elastic_plant(bench: BenchCell, setup: CutSetup, seed: int) -> ElasticPlant:
+    """The bench cell's elastic-joint plant for this cut (true stiffness seeded by ``seed``)."""
+    plan = setup.plan
+    return ElasticPlant(bench, setup.robot.tool, plan.plan_frame, path=plan.path, seed=seed)
+
+
+def bench_compensator(
+    kind: str,
+    bench: BenchCell,
+    setup: CutSetup,
+    plant: ElasticPlant,
+    limits: SupervisorLimits,
+    seed: int,
+    stiffness: np.ndarray | None = None,
+) -> DeflectionMonitor | DeflectionCompensator | TrackedDeflection:
+    """The true blade's estimate for a run on ``plant`` (the loop's ``compensator``).
+
+    Args:
+        kind: One of :data:`COMPENSATIONS`.
+        bench: The bench cell.
+        setup: The cut (its robot, plan and tick).
+        plant: The bench cell's plant (the tracker reads its true blade).
+        limits: The supervisor's (``max_compensation``: the commanded blade's limit).
+        seed: The run's seed (the tracker's is ``seed + ONLINE_TRACKER_SEED``).
+        stiffness: (7,) joint stiffness [Nm/rad]; ``None``: the bench cell's compensation
+            stiffness (identified when its file has one, else the nominal one).
+
+    Raises:
+        UsageError: ``kind`` not in :data:`COMPENSATIONS`.
+    """
+    robot, plan, dt = setup.robot, setup.plan, setup.controller.dt
+    k = bench.compensation_stiffness if stiffness is None else stiffness
+    if kind == "off":
+        return DeflectionMonitor(robot, k, dt=dt)
+    if kind == "torque":
+        return DeflectionCompensator(
+            robot,
+            k,
+            dt=dt,
+            filter_time=bench.compensation.filter_time,
+            max_deflection=limits.max_compensation,
+        )
+    if kind == "tracker":
+        tracker = Tracker(
+            bench.tracker, bench.calibration, plan.entry, seed=seed + ONLINE_TRACKER_SEED
+        )
+        return TrackedDeflection(
+            robot,
+            k,
+            OnlineTracker(tracker, lambda: plant.t, plant.true_tip),
+            plan.plan_frame[:3, 2],
+            dt=dt,
+            max_compensation=limits.max_compensation,
+            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
+        )
+    raise UsageError(f"--compensation {kind!r} not allowed; allowed: {', '.join(COMPENSATIONS)}")
+
+
+def true_blade_metrics(setup: CutSetup, plant: ElasticPlant) -> CutMetrics:
+    """The paper's metrics of the plant's true (link-side) blade tip, every FRI cycle (along
+    the path and below the local surface for a curved plan)."""
+    plan, h = setup.plan, plant.history()
+    depth_mm = plan.target_depth * 1e3
+    if plan.path is not None:
+        return compute_path_metrics(h["t"], h["tip"] * 1e3, plan.path, depth_mm)
+    frame_mm = plan.plan_frame.copy()
+    frame_mm[:3, 3] *= 1e3
+    return compute_metrics(h["t"], h["tip"] * 1e3, frame_mm, plan.length * 1e3, depth_mm)
+
+
+def below_floor(setup: CutSetup, plant: ElasticPlant) -> tuple[float, float]:
+    """The deepest any blade corner went below the depth floor [m] over the run: of the
+    commanded configurations, of the plant's true blade."""
+    floor = next(f for f in setup.controller.fixtures if isinstance(f, (DepthFloor, LocalFloor)))
+    robot, h = setup.robot, plant.history()
+    st = robot.new_state()
+    commanded = 0.0
+    for q in h["q_cmd"]:
+        robot.update_pose(q, st)
+        commanded = max(commanded, -float(floor.margins(st).min()))
+    true = 0.0
+    for p, R in zip(h["tip"], h["rot"], strict=True):
+        st.position[:] = p
+        st.rotation[:] = R
+        true = max(true, -float(floor.margins(st).min()))
+    return commanded, true
+
+
+def true_blade_summary(setup: CutSetup, plant: ElasticPlant) -> dict:
+    """For the run summary (``"true_blade"``): the true blade's metrics and floor figures."""
+    m = true_blade_metrics(setup, plant)
+    commanded, true = below_floor(setup, plant)
+    return {
+        "rmse_mm": m.rmse_mm,
+        "max_lateral_mm": m.max_lateral_mm,
+        "depth_mm": m.depth_mm,
+        "max_depth_mm": m.max_depth_mm,
+        "below_floor_mm": true * 1e3,
+        "command_below_floor_mm": commanded * 1e3,
+    }
