@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from usoctl.sim import Tracker, resolve_bench_cell
+from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
 
 
 def _line(T=20.0):
@@ -54,7 +54,41 @@ def test_calibration_error_and_online_latency():
     err = np.linalg.norm(out - truth, axis=1)
     # Tip offset 0.1 mm + registration 0.1 mm / 0.05 deg over <= 60 mm: at most ~0.25 mm.
     assert 0.0 < err.min() and err.max() < 0.1e-3 + 0.1e-3 + np.deg2rad(0.05) * 0.07
-    # Online: the newest sample is at least the latency old.
-    got = tr.latest(10.0, t, p)
-    assert got is not None
-    assert 10.0 - spec.latency - 1.0 / spec.rate <= got[0] <= 10.0 - spec.latency
+
+
+def test_online_samples_are_the_latency_old_at_the_tracker_rate_with_its_errors():
+    """:class:`OnlineTracker` polled every 5 ms tick: each sample delivered once, oldest first,
+    at least the latency old (at most a sample period and a tick more), at the tracker's rate,
+    its position the true tip at its instant plus the same errors as the after-the-fact
+    tracker's (noise and dropouts off here: exactly them)."""
+    cell = resolve_bench_cell("default")
+    spec = dataclasses.replace(cell.tracker, noise=0.0, dropout=0.0)
+    tick = 5e-3
+    clock = [0.0]
+
+    def true_tip(out):
+        out[:] = np.eye(4)
+        out[:3, 3] = (0.5 + 0.003 * clock[0], 0.0, 0.15)
+        return out
+
+    center = np.array([0.5, 0.0, 0.15])
+    online = OnlineTracker(
+        Tracker(spec, cell.calibration, center, seed=2), lambda: clock[0], true_tip
+    )
+    reference = Tracker(spec, cell.calibration, center, seed=2)
+    out = np.zeros(3)
+    instants = []
+    for k in range(2000):
+        clock[0] = k * tick
+        age = online.poll(out)
+        if np.isnan(age):
+            continue
+        assert spec.latency - 1e-9 <= age <= spec.latency + 1.0 / spec.rate + tick + 1e-9
+        ts = clock[0] - age
+        instants.append(ts)
+        truth = np.array([[0.5 + 0.003 * ts, 0.0, 0.15]])
+        expected = reference.measure(truth, np.eye(3)[None])[0]
+        np.testing.assert_allclose(out, expected, atol=1e-12)
+    assert len(instants) > 0.9 * 2000 * tick * spec.rate
+    np.testing.assert_allclose(np.diff(instants), 1.0 / spec.rate, atol=1e-9)
+    assert online.samples >= len(instants) and online.dropouts == 0

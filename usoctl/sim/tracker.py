@@ -113,21 +113,6 @@ class Tracker:
             out[self.rng.uniform(size=out.shape[0]) < self.spec.dropout] = np.nan
         return out
 
-    def latest(
-        self, t_now: float, t: np.ndarray, position: np.ndarray
-    ) -> tuple[float, np.ndarray] | None:
-        """The newest sample delivered by ``t_now`` (online use): ``(t_sampled, p)`` or
-        ``None``. Noise-free positions plus bias and registration error (no RNG use, so it
-        can be called at any rate)."""
-        t_sample = t_now - self.spec.latency
-        k = np.floor((t_sample - self.phase) * self.spec.rate)
-        ts = self.phase + k / self.spec.rate
-        if ts < t[0]:
-            return None
-        p = np.array([np.interp(ts, t, position[:, i]) for i in range(3)])
-        p = (p - self.center) @ self.reg_rotation.T + self.center + self.reg_translation
-        return float(ts), p + self.bias
-
 
 class OnlineTracker:
     """The tracker model read online: a :class:`~usoctl.drivers.tracker.TrackerSource`.
