@@ -36,6 +36,9 @@ def test_filter_and_no_torques(setup):
     bench, robot = setup
 
     class NoTorque:
+        def deflecting_torque(self, out):
+            return False
+
         def external_torque(self, out):
             return False
 
@@ -99,3 +102,56 @@ def test_the_estimate_is_clamped_to_the_cells_limit_and_counted(setup):
     assert comp.clamped_ticks == 1
     with pytest.raises(ConfigError, match="max_deflection"):
         DeflectionCompensator(robot, bench.joints.stiffness, max_deflection=-1.0)
+
+
+class _Torques:
+    """A robot reporting given external torques and, optionally, the springs' own torque."""
+
+    def __init__(self, external, springs=None):
+        self.external, self.springs = external, springs
+
+    def deflecting_torque(self, out):
+        if self.springs is None:
+            return False
+        out[:] = self.springs
+        return True
+
+    def external_torque(self, out):
+        out[:] = self.external
+        return True
+
+
+def test_the_supervisor_gets_the_estimate_unclamped(setup):
+    """A force whose deflection is beyond the commanded blade's limit: the command's shift is
+    clamped to it, the supervisor's blade offset is not (it must see how far the blade is)."""
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    k = bench.joints.stiffness
+    force = np.array([0.0, 0.0, 200.0])
+    comp = DeflectionCompensator(robot, k, damping=0.0)
+    deflection = np.zeros(3)
+    comp.update(state, state.q, _Torques(-J.T @ force), deflection)
+    assert np.linalg.norm(deflection) == pytest.approx(comp.max_deflection, rel=1e-12)
+    np.testing.assert_allclose(comp.blade_offset, J @ ((J.T @ force) / k), rtol=1e-9)
+    assert np.linalg.norm(comp.blade_offset) > 10 * comp.max_deflection
+    assert comp.report()["supervised_with"] == "external"
+
+
+def test_with_the_springs_torque_the_supervisor_gets_the_deflection_as_it_is(setup):
+    """The springs' own torque (an arm ringing: not the external torques' static picture): the
+    supervisor's offset is -J K^-1 tau_springs, the command's shift still the external one."""
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    k = bench.joints.stiffness
+    external = -J.T @ np.array([1.0, 0.0, 2.0])
+    springs = np.linspace(-3.0, 3.0, 7)
+    comp = DeflectionCompensator(robot, k, damping=0.0)
+    deflection = np.zeros(3)
+    comp.update(state, state.q, _Torques(external, springs), deflection)
+    np.testing.assert_allclose(comp.blade_offset, -J @ (springs / k), rtol=1e-12)
+    np.testing.assert_allclose(deflection, comp.estimate(state, external), rtol=1e-12)
+    assert comp.dynamic and comp.report()["supervised_with"] == "springs"
+    comp.reset()
+    assert not comp.blade_offset.any() and not comp.dynamic

@@ -17,7 +17,10 @@ force :math:`f` on the blade). From them, every tick:
 :class:`DeflectionCompensator` writes :math:`\Delta x` into the controller's
 :attr:`~usoctl.control.controller.DiffIKController.deflection`, so the task and the fixtures
 act on the commanded blade shifted by it: the controller moves the command so that the
-estimated true blade stays on the line and above the floor. Install it as
+estimated true blade stays on the line and above the floor. The supervisor's measured blade is
+shifted by :attr:`DeflectionCompensator.blade_offset`: the same estimate unclamped, or, when the
+driver reports the springs' own torque, the deflection as it is,
+:math:`-J K^{-1} \tau_{springs}`. Install it as
 ``loop.compensator`` (off unless installed; the bench cell's ``[compensation] enabled``
 switches it in the bench).
 """
@@ -76,16 +79,28 @@ class DeflectionCompensator:
         self.force = np.zeros(3)
         #: Latest joint deflection estimate (n,) [rad].
         self.dq = np.zeros(n)
-        #: Latest unfiltered tip deflection (3,) [m].
+        #: Latest unfiltered tip deflection (3,) [m] (clamped to :attr:`max_deflection`).
         self.raw = np.zeros(3)
+        #: The same before the clamp (3,) [m].
+        self.unclamped = np.zeros(3)
         self._A = np.zeros((3, 3))
         self.available = True
+        # The supervisor's estimate: the springs' own torque when the driver reports it, else
+        # the external-torque estimate filtered as the command's, never clamped.
+        self._offset = np.zeros(3)
+        self._tau_springs = np.zeros(n)
+        self._dq_springs = np.zeros(n)
+        #: The supervisor's estimate came from the springs' own torque this tick.
+        self.dynamic = False
 
     def reset(self) -> None:
         """A new run: no estimate, no counts."""
         self.force[:] = 0.0
         self.dq[:] = 0.0
         self.raw[:] = 0.0
+        self.unclamped[:] = 0.0
+        self._offset[:] = 0.0
+        self.dynamic = False
         self.clamped_ticks = 0
         self.available = True
 
@@ -97,19 +112,31 @@ class DeflectionCompensator:
         A.flat[::4] += self.damping2
         np.negative(np.linalg.solve(A, J @ tau_ext), out=self.force)
         np.multiply(self.inv_k, self.force @ J, out=self.dq)
-        np.matmul(J, self.dq, out=self.raw)
+        np.matmul(J, self.dq, out=self.unclamped)
+        self.raw[:] = self.unclamped
         norm = float(np.sqrt(self.raw @ self.raw))
         if norm > self.max_deflection:
             self.raw *= self.max_deflection / norm if norm > 0.0 else 0.0
             self.clamped_ticks += 1
         return self.raw
 
-    #: The supervisor's measured blade is shifted by the controller's deflection itself.
-    blade_offset = None
+    @property
+    def blade_offset(self) -> np.ndarray:
+        """Estimated true-minus-measured blade tip (3,) [m] for the supervisor's measured-blade
+        checks: from the springs' own torque when the driver reports it
+        (:meth:`~usoctl.drivers.base.RobotDriver.deflecting_torque`: the deflection as it is,
+        inertia included), else the external-torque estimate filtered as the command's shift;
+        never clamped (a clamp would hide from the supervisor the deflection it cut off)."""
+        return self._offset
 
     def report(self) -> dict:
         """For the run summary: what the compensator did."""
-        return {"kind": "torque", "available": self.available, "clamped_ticks": self.clamped_ticks}
+        return {
+            "kind": "torque",
+            "available": self.available,
+            "clamped_ticks": self.clamped_ticks,
+            "supervised_with": "springs" if self.dynamic else "external",
+        }
 
     def fault(self) -> None:
         """The torques alone raise no fault of their own (the supervisor guards the force)."""
@@ -118,9 +145,16 @@ class DeflectionCompensator:
     def update(
         self, state_cmd: BladeState, q_meas: np.ndarray, driver: RobotDriver, deflection
     ) -> None:
-        """Loop hook: fill ``deflection`` (3,) in place (kept when no torques are reported)."""
+        """Loop hook: fill ``deflection`` (3,) in place (kept when no torques are reported),
+        and the supervisor's :attr:`blade_offset`."""
+        self.dynamic = driver.deflecting_torque(self._tau_springs)
+        if self.dynamic:
+            np.multiply(self._tau_springs, -self.inv_k, out=self._dq_springs)
+            np.matmul(state_cmd.jacobian[:3], self._dq_springs, out=self._offset)
         if not driver.external_torque(self.tau):
             self.available = False
             return
         raw = self.estimate(state_cmd, self.tau)
         deflection += self.alpha * (raw - deflection)
+        if not self.dynamic:
+            self._offset += self.alpha * (self.unclamped - self._offset)
