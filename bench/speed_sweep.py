@@ -61,18 +61,20 @@ from pathlib import Path
 import numpy as np
 
 from usoctl.analysis.metrics import compute_metrics, compute_path_metrics
+from usoctl.cli.bench_robot import (
+    below_floor,
+    bench_compensator,
+    elastic_plant,
+    true_blade_metrics,
+)
 from usoctl.cli.identify import identify_simulated
-from usoctl.control.virtual_fixtures import DepthFloor, LocalFloor
 from usoctl.plan import load_plan
-from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.runtime.cut import build_cut
-from usoctl.runtime.deflection_monitor import DeflectionMonitor
 from usoctl.runtime.loop import ControlLoop
 from usoctl.runtime.supervisor import SupervisorLimits
 from usoctl.runtime.tracker_fusion import TrackedDeflection
-from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
+from usoctl.sim import Tracker, resolve_bench_cell
 from usoctl.sim.bench_cell import FriSpec
-from usoctl.sim.elastic_plant import ElasticPlant
 
 SPEEDS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0)
 DEPTHS = (4.0, 8.0)
@@ -84,8 +86,6 @@ FULL = {
     "default": (SPEEDS, ("off", "torque", "tracker")),
     "stress": ((0.5, 1.0, 2.0, 3.0), MODES),
 }
-#: Seed offset of the online tracker (in the loop) from the after-the-fact one (the metrics).
-ONLINE_TRACKER_SEED = 1000
 #: Targets: (cell, compensation) -> bound on the true-tip RMSE and on |depth - target| [mm]
 #: (issue 6: default cell, torque compensation; issue 14: tracker in the loop, both cells), at
 #: speeds <= TARGET_MAX_SPEED; every row also: the true blade at most TARGET_TRUE_FLOOR_MM below
@@ -144,73 +144,38 @@ def run_case(case: Case) -> dict:
     period = bench.fri.period
     setup = build_cut(plan, bench.cell, tick_s=period)
     robot, ctrl = setup.robot, setup.controller
-    plant = ElasticPlant(bench, robot.tool, plan.plan_frame, path=plan.path, seed=case.seed)
-    # The supervisor guards the measured blade shifted by the compensator's deflection estimate,
-    # with the cell's thresholds. Its blade force limit is off: the sweep measures tracking
-    # under the load (the stress cell's forces, up to ~64 N, are above the default limit, which
+    plant = elastic_plant(bench, setup, case.seed)
+    # The supervisor guards the measured blade shifted by the estimate of the deflection, with
+    # the cell's thresholds. Its blade force limit is off: the sweep measures tracking under
+    # the load (the stress cell's forces, up to ~64 N, are above the default limit, which
     # would retract the blade).
     limits = dataclasses.replace(SupervisorLimits.from_cell(bench.cell), blade_force=math.inf)
     max_comp = limits.max_compensation
     loop = ControlLoop(robot, ctrl, plant, setup.program, log=None, limits=limits)
-    comp = None
     stiffness = bench.compensation_stiffness
     if case.compensation == "identified":
         identified = identify_simulated(bench, case.seed, plan, quick=True)
         stiffness = identified.run.fit.stiffness
-    if case.compensation in ("torque", "identified"):
-        comp = DeflectionCompensator(
-            robot,
-            stiffness,
-            dt=period,
-            filter_time=bench.compensation.filter_time,
-            max_deflection=max_comp,
-        )
-    elif case.compensation == "tracker":
-        online = Tracker(
-            bench.tracker, bench.calibration, plan.entry, seed=case.seed + ONLINE_TRACKER_SEED
-        )
-        source = OnlineTracker(online, lambda: plant.t, plant.true_tip)
-        comp = TrackedDeflection(
-            robot,
-            stiffness,
-            source,
-            plan.plan_frame[:3, 2],
-            dt=period,
-            max_compensation=max_comp,
-            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
-        )
-    elif case.compensation == "off":
-        # No compensation, but the supervisor still guards the true blade the torques show.
-        comp = DeflectionMonitor(robot, stiffness, dt=period)
-    else:
+    if case.compensation not in MODES:
         raise ValueError(f"compensation {case.compensation!r} not in {MODES}")
+    kind = "torque" if case.compensation == "identified" else case.compensation
+    comp = bench_compensator(kind, bench, setup, plant, limits, case.seed, stiffness)
     loop.compensator = comp
     t0 = time.perf_counter()
     result = loop.run(bench.cell.home)
     wall = time.perf_counter() - t0
     h = plant.history()
-    frame_mm = plan.plan_frame.copy()
-    frame_mm[:3, 3] *= 1e3
-    L, D = plan.length * 1e3, plan.target_depth * 1e3
+    true = true_blade_metrics(setup, plant)
     tracker = Tracker(bench.tracker, bench.calibration, plan.entry, seed=case.seed)
     t_del, _, p_tr = tracker.track(h["t"], h["tip"], h["rot"])
+    D = plan.target_depth * 1e3
     if plan.path is not None:  # along the path: arc length, local depth
-        true = compute_path_metrics(h["t"], h["tip"] * 1e3, plan.path, D)
         tracked = compute_path_metrics(t_del, p_tr * 1e3, plan.path, D)
     else:
-        true = compute_metrics(h["t"], h["tip"] * 1e3, frame_mm, L, D)
-        tracked = compute_metrics(t_del, p_tr * 1e3, frame_mm, L, D)
-    floor = next(f for f in ctrl.fixtures if isinstance(f, (DepthFloor, LocalFloor)))
-    st = robot.new_state()
-    cmd_worst = 0.0
-    for q in h["q_cmd"]:
-        robot.update_pose(q, st)
-        cmd_worst = max(cmd_worst, -float(floor.margins(st).min()))
-    true_worst = 0.0
-    for p, R in zip(h["tip"], h["rot"], strict=True):
-        st.position[:] = p
-        st.rotation[:] = R
-        true_worst = max(true_worst, -float(floor.margins(st).min()))
+        frame_mm = plan.plan_frame.copy()
+        frame_mm[:3, 3] *= 1e3
+        tracked = compute_metrics(t_del, p_tr * 1e3, frame_mm, plan.length * 1e3, D)
+    cmd_worst, true_worst = below_floor(setup, plant)
     force = np.linalg.norm(h["force"], axis=1)
     return {
         "case": dataclasses.asdict(case),
