@@ -37,6 +37,7 @@ cycle, ``tick_s`` = period); ``--period-ms 1`` runs the 1 ms variant (delay stil
     python bench/speed_sweep.py --save bench/results/speed_sweep.json --plot speed_sweep.png
     python bench/speed_sweep.py --cell stress --speeds 1,3 --depths 4 --trials 1
     python bench/speed_sweep.py --constraints constraints/sacral_s_curve.toml --quick
+    python bench/speed_sweep.py --tables-from bench/results/speed_sweep.json   # the README's
 
 ``--constraints SET.toml`` (repeatable) sweeps those constraint sets beside the straight default
 (the ``plan`` column): a curved ``[path]`` set is measured along its path
@@ -182,6 +183,7 @@ def run_case(case: Case) -> dict:
         "completed": bool(result.completed),
         "fault": result.fault.value if result.fault else None,
         "fault_message": result.fault_message,
+        "fault_phase": result.fault_phase.name.lower() if result.fault_phase else None,
         "rmse_true_mm": true.rmse_mm,
         "depth_true_mm": true.depth_mm,
         "max_depth_true_mm": true.max_depth_mm,
@@ -332,6 +334,121 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+#: The README's order of (cell, compensation) under each paper row.
+README_ORDER = (
+    ("default", "off"),
+    ("default", "torque"),
+    ("default", "tracker"),
+    ("stress", "off"),
+    ("stress", "torque"),
+    ("stress", "identified"),
+    ("stress", "tracker"),
+)
+#: The words for a phase a run stopped in.
+PHASE_WORDS = {"approach": "the approach", "insert": "the insertion", "cut": "the cut"}
+
+
+def _stopped(runs: list[dict], cell: str, comp: str, depth: float, speed: float) -> str:
+    """Where and why the runs of a row stopped (each distinct message once)."""
+    texts: list[str] = []
+    for r in runs:
+        c = r["case"]
+        if r["completed"] or (c["cell"], c["compensation"], c["depth"], c["speed"]) != (
+            cell,
+            comp,
+            depth,
+            speed,
+        ):
+            continue
+        phase = r.get("fault_phase")
+        if phase is None:  # a file from before the phase was saved: by the length cut
+            phase = "cut" if r["length_mm"] > 0.5 else "insert"
+        where = PHASE_WORDS.get(phase, f"the {phase}")
+        message = r["fault_message"].removeprefix("the ").replace(" is ", " ", 1)
+        text = f"stopped in {where}: {message}"
+        if text not in texts:
+            texts.append(text)
+    return "; ".join(texts)
+
+
+def beside_table_i(rows: list[dict], runs: list[dict]) -> str:
+    """The README's table: the paper's rows R1-R4 beside this sweep's for each cell and mode
+    (the straight plan)."""
+    by_key = {
+        (r["cell"], r["compensation"], r["target_depth_mm"], r["speed_mm_s"]): r
+        for r in rows
+        if r["plan"] == "sacral_transverse"
+    }
+    out = [
+        "| row | target (mm) | speed (mm/s) | paper: RMSE (mm) | paper: length (mm) | paper: time"
+        " (s) | paper: depth (mm) | cell, comp | runs completed | RMSE tracked (mm) | depth"
+        " tracked (mm) | RMSE true (mm) | depth true (mm) | true below floor (mm) | cmd below"
+        " floor (mm) | length (mm) | time (s) |",
+        "|" + "---|" * 17,
+    ]
+    for name, (depth, speed, rmse, length, time_s, paper_depth) in PAPER_TABLE_I.items():
+        if not name.startswith("R"):
+            continue
+        first = True
+        for cell, comp in README_ORDER:
+            r = by_key.get((cell, comp, float(depth), float(speed)))
+            if r is None:
+                continue
+            head = (
+                f"| {name} | {depth:g} | {speed} | {rmse} | {length} | {time_s} | {paper_depth} |"
+                if first
+                else "| | | | | | | |"
+            )
+            first = False
+            label = f" {cell}, {comp} | {r['completed']}/{r['trials']} |"
+            floors = f" {r['floor_violation_true_mm']:.4f} | {r['floor_violation_cmd_mm']:.4f} |"
+            if r["completed"]:
+                out.append(
+                    head
+                    + label
+                    + f" {r['rmse_tracked_mm']:.3f} +- {r['rmse_tracked_mm_std']:.3f} |"
+                    f" {r['depth_tracked_mm']:.3f} +- {r['depth_tracked_mm_std']:.3f} |"
+                    f" {r['rmse_true_mm']:.4f} | {r['depth_true_mm']:.3f} |"
+                    + floors
+                    + f" {r['length_mm']:.1f} | {r['time_s']:.1f} |"
+                )
+            else:
+                stopped = _stopped(runs, cell, comp, float(depth), float(speed))
+                out.append(head + label + f" ({stopped}) | | | |" + floors + " | |")
+    return "\n".join(out)
+
+
+def speed_curve(rows: list[dict]) -> str:
+    """The README's curve: true RMSE / mean depth at every speed, per cell, mode and depth."""
+    rows = [r for r in rows if r["plan"] == "sacral_transverse"]
+    by_key = {
+        (r["cell"], r["compensation"], r["target_depth_mm"], r["speed_mm_s"]): r for r in rows
+    }
+    speeds = sorted({r["speed_mm_s"] for r in rows})
+    depths = sorted({r["target_depth_mm"] for r in rows})
+    out = [
+        "| cell, comp, target | " + " | ".join(f"{s:g} mm/s" for s in speeds) + " |",
+        "|---|" + "---|" * len(speeds),
+    ]
+    for cell, comp in README_ORDER:
+        for depth in depths:
+            cells = []
+            for s in speeds:
+                r = by_key.get((cell, comp, depth, s))
+                if r is None:
+                    cells.append("")
+                elif not r["completed"]:
+                    cells.append("stopped")
+                else:
+                    text = f"{r['rmse_true_mm']:.4f} / {r['depth_true_mm']:.3f}"
+                    if r["completed"] < r["trials"]:
+                        text += f" ({r['completed']}/{r['trials']} completed)"
+                    cells.append(text)
+            if any(cells):
+                out.append(f"| {cell}, {comp}, {depth:g} mm | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def plot(rows: list[dict], path: Path) -> None:
     """RMSE and depth error of the true tip vs speed, a line per (plan, cell, compensation,
     depth); rows whose every run stopped are left out (said in the legend), points where only
@@ -441,8 +558,18 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="tiny test run: 3 mm/s, 10 mm line")
     ap.add_argument("--save", type=Path, help="write the JSON here")
     ap.add_argument("--plot", type=Path, help="write the PNG here")
-    ap.add_argument("--markdown", type=Path, help="write the markdown table here")
+    ap.add_argument("--markdown", type=Path, help="write the markdown tables here")
+    ap.add_argument(
+        "--tables-from",
+        type=Path,
+        metavar="JSON",
+        help="print the README's tables of a saved sweep (--save) and exit",
+    )
     args = ap.parse_args(argv)
+    if args.tables_from:
+        saved = json.loads(args.tables_from.read_text())
+        print(readme_tables(saved["rows"], saved["runs"]))
+        return 0
 
     full = not (args.smoke or args.quick)
     if args.smoke:
@@ -558,8 +685,13 @@ def main(argv=None) -> int:
         plot(rows, args.plot)
         print(f"wrote {args.plot}")
     if args.markdown:
-        args.markdown.write_text(table + "\n")
+        args.markdown.write_text(readme_tables(rows, results) + "\n\n" + table + "\n")
     return 0
+
+
+def readme_tables(rows: list[dict], runs: list[dict]) -> str:
+    """The README's two tables of a sweep: beside the paper's Table I, and the speed curve."""
+    return beside_table_i(rows, runs) + "\n\n" + speed_curve(rows)
 
 
 def _clean(o):

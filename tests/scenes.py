@@ -75,6 +75,16 @@ def random_target(
     return target
 
 
+def short_default_plan(line_m: float, **overrides) -> Plan:
+    """The default plan on a shorter line (the default's start and direction), with the
+    :meth:`~usoctl.plan.Plan.with_overrides` given (e.g. ``cutting_speed_mm_s=3.0``)."""
+    plan = load_plan(None)
+    if overrides:
+        plan = plan.with_overrides(**overrides)
+    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
+    return dataclasses.replace(plan, end=plan.entry + direction * line_m)
+
+
 def write_short_constraint_set(
     path,
     length_mm: float = 10.0,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scenes import short_default_plan
 
 import usoctl
 from usoctl import Cut, Fault, Phase, ProcedureState, TickStatus
@@ -279,15 +280,12 @@ def test_a_cut_with_the_tracker_in_the_loop_through_the_public_api(tmp_path: Pat
     """``Cut.tracked_deflection`` + ``Cut.run(compensator=...)`` on the bench's elastic plant
     with its tracker model as the lab's tracker: the cut completes, the tracker's samples are
     used, and the summary says what the filter did."""
-    import dataclasses
 
     from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
     from usoctl.sim.elastic_plant import ElasticPlant
 
     bench = resolve_bench_cell("default")
-    plan = usoctl.load_plan(None).with_overrides(cutting_speed_mm_s=3.0)
-    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
-    plan = dataclasses.replace(plan, end=plan.entry + direction * 0.012)
+    plan = short_default_plan(0.012, cutting_speed_mm_s=3.0)
     cut = Cut(plan, bench.cell, tick_s=bench.fri.period)
     assert plan.tool is not None
     plant = ElasticPlant(bench, plan.tool, plan.plan_frame, seed=2)
@@ -312,15 +310,12 @@ def test_the_deflection_monitor_guards_the_true_blade_without_shifting_the_comma
     """``Cut.deflection_monitor``: the cut completes on the bench's elastic plant, the summary
     reports what the monitor saw (the blade pushed off by the cutting force), and the commanded
     blade never goes below the floor (nothing is compensated)."""
-    import dataclasses
 
     from usoctl.sim import resolve_bench_cell
     from usoctl.sim.elastic_plant import ElasticPlant
 
     bench = resolve_bench_cell("default")
-    plan = usoctl.load_plan(None).with_overrides(cutting_speed_mm_s=3.0)
-    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
-    plan = dataclasses.replace(plan, end=plan.entry + direction * 0.012)
+    plan = short_default_plan(0.012, cutting_speed_mm_s=3.0)
     cut = Cut(plan, bench.cell, tick_s=bench.fri.period)
     assert plan.tool is not None
     plant = ElasticPlant(bench, plan.tool, plan.plan_frame, seed=2)

@@ -8,12 +8,12 @@ import math
 
 import numpy as np
 import pytest
+from scenes import short_default_plan
 
 from usoctl.control.virtual_fixtures import BoneKeepOut, DepthFloor
 from usoctl.drivers.kinematic import KinematicPlant
 from usoctl.errors import ConfigError
 from usoctl.motion import Phase
-from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.deflection_monitor import DeflectionMonitor
 from usoctl.runtime.loop import ControlLoop
@@ -29,11 +29,9 @@ PUSH_N = 15.0
 
 def _cut(seed=3):
     bench = resolve_bench_cell("default")
-    plan = load_plan(None).with_overrides(
-        target_depth_mm=4.0, cutting_speed_mm_s=3.0, pass_depth_mm=4.0
+    plan = short_default_plan(
+        LINE_M, target_depth_mm=4.0, cutting_speed_mm_s=3.0, pass_depth_mm=4.0
     )
-    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
-    plan = dataclasses.replace(plan, end=plan.entry + direction * LINE_M)
     setup = build_cut(plan, bench.cell, tick_s=bench.fri.period)
     plant = ElasticPlant(bench, setup.robot.tool, plan.plan_frame, seed=seed)
     limits = dataclasses.replace(SupervisorLimits.from_cell(bench.cell), blade_force=math.inf)

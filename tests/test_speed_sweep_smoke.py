@@ -34,8 +34,8 @@ def test_smoke_writes_json(tmp_path, capsys):
     module = importlib.util.module_from_spec(spec)
     sys.modules["speed_sweep"] = module  # dataclasses need the module registered
     spec.loader.exec_module(module)
-    out = tmp_path / "sweep.json"
-    assert module.main(["--smoke", "--jobs", "1", "--save", str(out)]) == 0
+    out, md = tmp_path / "sweep.json", tmp_path / "sweep.md"
+    assert module.main(["--smoke", "--jobs", "1", "--save", str(out), "--markdown", str(md)]) == 0
     doc = json.loads(out.read_text())
     assert {r["compensation"] for r in doc["rows"]} == {"off", "torque", "tracker"}
     for row in doc["rows"]:
@@ -44,3 +44,12 @@ def test_smoke_writes_json(tmp_path, capsys):
         assert abs(row["depth_true_mm"] - 4.0) < 0.1
     assert doc["cells"]["default"]["fri"]["period_ms"] == 5.0
     assert "R3" in capsys.readouterr().out  # the paper's rows beside ours
+    # The README's tables, in the markdown file and again from the saved JSON.
+    tables = md.read_text()
+    assert (
+        "| R3 | 4 | 3 | 0.10 +- 0.01 |" in tables
+        and "| | | | | | | | default, torque | 1/1 |" in tables
+    )
+    assert "| default, tracker, 4 mm |" in tables and "| 3 mm/s |" in tables
+    assert module.main(["--tables-from", str(out)]) == 0
+    assert capsys.readouterr().out.strip() in tables

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
+from scenes import short_default_plan
 
 from usoctl.control.virtual_fixtures import DepthFloor
 from usoctl.motion import Phase
-from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.loop import ControlLoop
 from usoctl.runtime.supervisor import REACTIONS, Fault, Reaction, SupervisorLimits
@@ -33,11 +33,9 @@ ESTIMATE_FLOOR = 1e-6
 
 def _cut(cell="default", seed=3, speed=3.0):
     bench = resolve_bench_cell(cell)
-    plan = load_plan(None).with_overrides(
-        target_depth_mm=4.0, cutting_speed_mm_s=speed, pass_depth_mm=4.0
+    plan = short_default_plan(
+        LINE_M, target_depth_mm=4.0, cutting_speed_mm_s=speed, pass_depth_mm=4.0
     )
-    direction = (plan.end - plan.entry) / np.linalg.norm(plan.end - plan.entry)
-    plan = dataclasses.replace(plan, end=plan.entry + direction * LINE_M)
     setup = build_cut(plan, bench.cell, tick_s=bench.fri.period)
     plant = ElasticPlant(bench, setup.robot.tool, plan.plan_frame, seed=seed)
     limits = dataclasses.replace(SupervisorLimits.from_cell(bench.cell), blade_force=math.inf)
