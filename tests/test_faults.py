@@ -312,6 +312,35 @@ def test_bad_measurement_nan(tmp_path: Path):
     assert "nan" in result.fault_message.lower()
 
 
+class TorquePlant(RecordingPlant):
+    """Reports zero external joint torques on every tick except the ``missing`` ones."""
+
+    def __init__(self, missing: range):
+        super().__init__()
+        self.missing = missing
+
+    def external_torque(self, out: np.ndarray) -> bool:
+        out[:] = 0.0
+        return self.measurements - 1 not in self.missing  # this tick's measurement index
+
+
+def test_torques_that_stop_coming_are_a_bad_measurement(tmp_path: Path):
+    """A robot that reported external torques and then leaves them out: after
+    ``torque_missing_ticks`` ticks without them the run holds (the blade force and a deflection
+    estimate would be unsupervised); a shorter gap is ridden through."""
+    setup = short_setup(tmp_path)
+    allowed = SupervisorLimits().torque_missing_ticks
+    k = 60
+    plant = TorquePlant(range(k, 10**9))
+    result, summary, ticks = run(setup, plant, tmp_path)
+    assert_safe_stop(result, summary, ticks, plant, Fault.BAD_MEASUREMENT, k + allowed, True, 1e-3)
+    assert "stopped reporting external joint torques" in result.fault_message
+
+    gap = TorquePlant(range(k, k + allowed))
+    result, _summary, _ticks = run(setup, gap, tmp_path / "gap")
+    assert result.completed, result.fault_message
+
+
 @pytest.mark.parametrize("where", ["command", "measured"])
 def test_driver_exception(tmp_path: Path, where: str):
     setup = short_setup(tmp_path)

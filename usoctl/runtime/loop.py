@@ -385,8 +385,10 @@ class ControlLoop:
                     break
                 if drv.external_torque(tau_ext):
                     fault = react(sup.check_force(state, tau_ext))
-                    if fault is not None:
-                        break
+                else:
+                    fault = sup.check_torques_missing()
+                if fault is not None:
+                    break
                 blade_offset = ctrl.deflection
                 if self.compensator is not None:
                     self.compensator.update(state, q_meas, drv, ctrl.deflection)

@@ -182,6 +182,9 @@ class SupervisorLimits:
         blade_force_ticks: ... for at most this many consecutive ticks.
         max_compensation: The commanded (not shifted) blade may be at most this far below the
             depth floor [m] (deflection compensation's hard limit).
+        torque_missing_ticks: Consecutive ticks a driver that has reported external joint
+            torques may leave them out before the run stops (the blade force and a deflection
+            estimate would go unsupervised).
     """
 
     # The defaults are the cell file's (GuardSpec), in one place.
@@ -199,6 +202,7 @@ class SupervisorLimits:
     blade_force: float = GuardSpec.blade_force
     blade_force_ticks: int = GuardSpec.blade_force_ticks
     max_compensation: float = GuardSpec.max_compensation
+    torque_missing_ticks: int = 10
 
     @classmethod
     def from_cell(cls, cell: CellSpec | GuardSpec) -> SupervisorLimits:
@@ -302,6 +306,9 @@ class Supervisor:
         self.max_blade_force = 0.0
         self._force_high = 0  # consecutive ticks above the limit
         self._force_reported = False  # until the force is below the limit again
+        #: Ticks with external joint torques to check the force from.
+        self.torque_ticks = 0
+        self._torque_missing = 0  # consecutive ticks without them since they were seen
         self._fair_reported = False  # until the quality is GOOD again
         self._JJt = np.zeros((3, 3))
         self._Jtau = np.zeros(3)
@@ -667,6 +674,22 @@ class Supervisor:
             self._fair_reported = False
         return None
 
+    def check_torques_missing(self) -> FaultReport | None:
+        """The driver reported no external joint torques this tick: a fault once it had
+        reported them and has left them out for more than ``torque_missing_ticks``
+        consecutive ticks (a driver that never reports them is not supervised by force)."""
+        if self.torque_ticks == 0:
+            return None
+        self._torque_missing += 1
+        if self._torque_missing <= self.limits.torque_missing_ticks:
+            return None
+        return FaultReport(
+            Fault.BAD_MEASUREMENT,
+            f"the robot stopped reporting external joint torques ({self._torque_missing} "
+            f"ticks without them, allowed {self.limits.torque_missing_ticks}): the blade force "
+            "and the deflection estimate would go unsupervised",
+        )
+
     def check_force(self, state: BladeState, tau_ext: np.ndarray) -> FaultReport | None:
         r"""The blade force estimated from the external joint torques is within the limit.
 
@@ -699,6 +722,8 @@ class Supervisor:
         force = math.sqrt(fx * fx + fy * fy + fz * fz) / det
         if not math.isfinite(force):
             return FaultReport(Fault.BAD_MEASUREMENT, f"external joint torques {tau_ext}")
+        self.torque_ticks += 1
+        self._torque_missing = 0
         self.blade_force = force
         if force > self.max_blade_force:
             self.max_blade_force = force
