@@ -693,9 +693,9 @@ class Supervisor:
     def check_force(self, state: BladeState, tau_ext: np.ndarray) -> FaultReport | None:
         r"""The blade force estimated from the external joint torques is within the limit.
 
-        :math:`	au_{ext} = J^T f` for a force :math:`f` at the blade tip (the linear rows of
+        :math:`\tau_{ext} = J^T f` for a force :math:`f` at the blade tip (the linear rows of
         the tip Jacobian, :math:`J` (3, n)); its damped least-squares solution
-        :math:`f = (J J^T + \lambda^2 I)^{-1} J 	au_{ext}`. More than ``blade_force`` for
+        :math:`f = (J J^T + \lambda^2 I)^{-1} J \tau_{ext}`. More than ``blade_force`` for
         more than ``blade_force_ticks`` consecutive ticks is a fault, reported once until the
         force is below the limit again (the retract it starts pulls the blade out through the
         same bone).
