@@ -155,3 +155,62 @@ def test_with_the_springs_torque_the_supervisor_gets_the_deflection_as_it_is(set
     assert comp.dynamic and comp.report()["supervised_with"] == "springs"
     comp.reset()
     assert not comp.blade_offset.any() and not comp.dynamic
+
+
+def test_no_shift_along_the_cut_and_a_retract_ramps_the_shift_out(setup):
+    """With the cut's direction and the floor's normal: the shift has no component along the
+    cut; while the commanded tip rises faster than ``leave_speed`` the shift ramps out at
+    ``max_rate`` per tick, and back in once the command goes down again."""
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    dt, max_rate = 5e-3, 2e-3
+    comp = DeflectionCompensator(
+        robot,
+        bench.joints.stiffness,
+        dt=dt,
+        damping=0.0,
+        floor_normal=normal,
+        cut_direction=along,
+        max_rate=max_rate,
+        speed_filter=0.0,
+    )
+    driver = _Torques(-J.T @ np.array([3.0, 1.0, 2.0]))  # drag, sideways, push-out
+    deflection = np.zeros(3)
+    full = comp.estimate(state, driver.external).copy()
+    full -= (full @ along) * along
+    p0 = state.position.copy()
+    for _ in range(5):  # cutting: the command at the same height
+        comp.update(state, state.q, driver, deflection)
+    assert abs(deflection @ along) < 1e-15
+    np.testing.assert_allclose(deflection, full, rtol=1e-12)
+    norms = []
+    for k in range(1, 200):  # retracting at 5 mm/s
+        state.position[:] = p0 + normal * 5e-3 * dt * k
+        comp.update(state, state.q, driver, deflection)
+        norms.append(float(np.linalg.norm(deflection)))
+    steps = -np.diff([np.linalg.norm(full), *norms])
+    assert norms[-1] == 0.0 and comp.leave == 0.0
+    assert steps.max() <= max_rate * dt * 1.0001  # ramped, never a jump
+    top = state.position.copy()
+    for k in range(1, 400):  # down again: back in
+        state.position[:] = top - normal * 1e-3 * dt * k
+        comp.update(state, state.q, driver, deflection)
+    np.testing.assert_allclose(deflection, full, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"floor_normal": np.array([0.0, 0.0, 2.0])},
+        {"floor_normal": np.zeros(2)},
+        {"cut_direction": np.array([1.0, 1.0, 0.0])},
+        {"floor_normal": np.array([0.0, 0.0, 1.0]), "leave_speed": 0.0},
+        {"floor_normal": np.array([0.0, 0.0, 1.0]), "max_rate": -1.0},
+    ],
+)
+def test_bad_retract_settings_are_refused(setup, kwargs):
+    bench, robot = setup
+    with pytest.raises(ConfigError):
+        DeflectionCompensator(robot, bench.joints.stiffness, **kwargs)

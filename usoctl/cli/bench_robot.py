@@ -77,6 +77,8 @@ def bench_compensator(
             dt=dt,
             filter_time=bench.compensation.filter_time,
             max_deflection=limits.max_compensation,
+            floor_normal=plan.plan_frame[:3, 2],
+            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
         )
     if kind == "tracker":
         tracker = Tracker(

@@ -49,6 +49,22 @@ class DeflectionCompensator:
             blade by more than this): the cell's ``max_compensation_mm``, the commanded
             blade's hard limit below the floor. The ticks it clamps are counted
             (:attr:`clamped_ticks`), never silent.
+        floor_normal: (3,) unit normal of the depth floor, out of the bone (``None``: no
+            retract ramp). With it, while the commanded tip leaves the bone along it faster
+            than ``leave_speed`` (a retract; low-passed over ``speed_filter``), the shift ramps
+            out at ``max_rate`` [m/s], and back in when the command goes down again: leaving
+            the bone the force flips and pulls the blade back, and a shift built for the cut
+            moves the command sideways as it does, swinging the elastic arm out of the kerf
+            (default bench cell, 8 mm at 3 mm/s: the true blade 0.101 mm past the keep-out in
+            the retract without the ramp).
+        cut_direction: (3,) unit direction of a straight cut (``None``: keep every
+            component): the shift's component along it is removed. The drag along the line
+            does not move the kerf; compensated, the command leads the blade, and the blade
+            springs past the line's end when the force goes (default bench cell, 8 mm at
+            3 mm/s: 0.101 mm past the keep-out at the start of the last retract).
+        leave_speed: [m/s], see ``floor_normal``.
+        max_rate: [m/s], see ``floor_normal``.
+        speed_filter: [s], see ``floor_normal``.
     """
 
     def __init__(
@@ -59,6 +75,11 @@ class DeflectionCompensator:
         filter_time: float = 0.0,
         damping: float = 1e-4,
         max_deflection: float = GuardSpec.max_compensation,
+        floor_normal: np.ndarray | None = None,
+        leave_speed: float = 0.5e-3,
+        max_rate: float = 2e-3,
+        speed_filter: float = 0.03,
+        cut_direction: np.ndarray | None = None,
     ):
         n = int(robot_model.nq)
         k = np.asarray(nominal_stiffness, dtype=float)
@@ -72,6 +93,33 @@ class DeflectionCompensator:
         if not max_deflection >= 0.0:
             raise ConfigError(f"max_deflection {max_deflection!r} m must be >= 0")
         self.max_deflection = float(max_deflection)
+        self.normal: np.ndarray | None = None
+        if floor_normal is not None:
+            normal = np.asarray(floor_normal, dtype=float)
+            if normal.shape != (3,) or not abs(float(np.linalg.norm(normal)) - 1.0) < 1e-6:
+                raise ConfigError(f"floor_normal must be a (3,) unit vector, got {normal!r}")
+            if not (leave_speed > 0.0 and max_rate > 0.0 and speed_filter >= 0.0):
+                raise ConfigError(
+                    f"need leave_speed > 0, max_rate > 0 [m/s] and speed_filter >= 0 [s], got "
+                    f"{leave_speed!r}, {max_rate!r}, {speed_filter!r}"
+                )
+            self.normal = normal.copy()
+        self.along: np.ndarray | None = None
+        if cut_direction is not None:
+            along = np.asarray(cut_direction, dtype=float)
+            if along.shape != (3,) or not abs(float(np.linalg.norm(along)) - 1.0) < 1e-6:
+                raise ConfigError(f"cut_direction must be a (3,) unit vector, got {along!r}")
+            self.along = along.copy()
+        self.leave_speed, self.max_rate = float(leave_speed), float(max_rate)
+        self._beta = 1.0 if speed_filter == 0.0 else dt / (speed_filter + dt)
+        self.dt = float(dt)
+        #: The shift's retract ramp: 1 in the bone, 0 once ramped out.
+        self.leave = 1.0
+        self._filtered = np.zeros(3)
+        self._p_prev = np.zeros(3)
+        self._step_cmd = np.zeros(3)
+        self._v_up = 0.0
+        self._ticks = 0
         #: Ticks whose estimate was clamped to :attr:`max_deflection`.
         self.clamped_ticks = 0
         self.tau = np.zeros(n)
@@ -101,6 +149,10 @@ class DeflectionCompensator:
         self.unclamped[:] = 0.0
         self._offset[:] = 0.0
         self.dynamic = False
+        self.leave = 1.0
+        self._filtered[:] = 0.0
+        self._v_up = 0.0
+        self._ticks = 0
         self.clamped_ticks = 0
         self.available = True
 
@@ -155,6 +207,32 @@ class DeflectionCompensator:
             self.available = False
             return
         raw = self.estimate(state_cmd, self.tau)
-        deflection += self.alpha * (raw - deflection)
+        if self._ticks == 0:
+            self._filtered[:] = deflection  # a run may start from a given shift
+        self._ticks += 1
+        filtered = self._filtered
+        filtered += self.alpha * (raw - filtered)
         if not self.dynamic:
             self._offset += self.alpha * (self.unclamped - self._offset)
+        deflection[:] = filtered
+        if self.along is not None:
+            deflection -= float(deflection @ self.along) * self.along
+        if self.normal is not None:
+            deflection *= self._retract_ramp(state_cmd.position, deflection)
+
+    def _retract_ramp(self, p_cmd: np.ndarray, shift: np.ndarray) -> float:
+        """The factor (0 to 1) of the shift this tick: ramped out at ``max_rate`` while the
+        commanded tip leaves the bone along the floor normal faster than ``leave_speed``."""
+        assert self.normal is not None
+        if self._ticks > 1:
+            step_cmd = np.subtract(p_cmd, self._p_prev, out=self._step_cmd)
+            v_up = float(step_cmd @ self.normal) / self.dt
+            self._v_up += self._beta * (v_up - self._v_up)
+        self._p_prev[:] = p_cmd
+        norm = float(np.sqrt(shift @ shift))
+        step = self.max_rate * self.dt / norm if norm > 0.0 else 1.0
+        if self._v_up > self.leave_speed:
+            self.leave = max(0.0, self.leave - step)
+        else:
+            self.leave = min(1.0, self.leave + step)
+        return self.leave
