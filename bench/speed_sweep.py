@@ -37,7 +37,7 @@ cycle, ``tick_s`` = period); ``--period-ms 1`` runs the 1 ms variant (delay stil
     python bench/speed_sweep.py --save bench/results/speed_sweep.json --plot speed_sweep.png
     python bench/speed_sweep.py --cell stress --speeds 1,3 --depths 4 --trials 1
     python bench/speed_sweep.py --constraints constraints/sacral_s_curve.toml --quick
-    python bench/speed_sweep.py --tables-from bench/results/speed_sweep.json   # the README's
+    python bench/speed_sweep.py --tables-from docs/speed_sweep.json   # the README's tables
 
 ``--constraints SET.toml`` (repeatable) sweeps those constraint sets beside the straight default
 (the ``plan`` column): a curved ``[path]`` set is measured along its path
