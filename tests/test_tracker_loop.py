@@ -150,6 +150,7 @@ def test_a_tracker_jump_mid_cut_withdraws_the_compensation_and_retracts():
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1))
 @example(seed=1506)  # the true blade 0.0010 mm past the allowance, its estimate within it
+@example(seed=1321)  # the tool turns: a tip calibration error lumped with the base offset
 def test_random_plans_with_the_tracker_in_the_loop_are_clean_on_every_tick(tmp_path_factory, seed):
     """Random valid plans (entry, direction, tilt, depth, passes, speeds, tolerances: the
     envelope test's) on the default bench cell's elastic plant, tracker in the loop: refused

@@ -18,18 +18,23 @@ where :math:`c^0` is the nominal compliance, :math:`d_0` the nominal (torque-onl
 :math:`A_{:,j} = J_{:,j} g_j c_j^0` and :math:`s` (7,) the relative compliance error. A tracker
 sample taken at :math:`t_s` measures
 
-.. math::  z = p(t_s) + \Delta x(t_s) + b + \omega \times (p(t_s) - p_0) + v,
+.. math::  z = p(t_s) + \Delta x(t_s) + b + \omega \times (p(t_s) - p_0) + R(t_s)\, c + v,
            \qquad v \sim N(0, \sigma^2 I),
 
-with :math:`p` the tip of the measured (motor-side) joints, :math:`b` (3,) the tracker's offset
-(bias, tip calibration, registration translation) and :math:`\omega` (3,) its small registration
-rotation about :math:`p_0` (the tip at the start). With :math:`y = z - p(t_s) - d_0(t_s)` the
-measurement is linear in the state :math:`x = (s, b, \omega)` (13,):
-:math:`y = H x + v`, :math:`H = [A(t_s), I_3, -[p(t_s) - p_0]_\times]`. The filter:
+with :math:`p` and :math:`R` the tip and tool orientation of the measured (motor-side) joints,
+:math:`b` (3,) the tracker's offset in the base frame (bias, registration translation),
+:math:`\omega` (3,) its small registration rotation about :math:`p_0` (the tip at the start) and
+:math:`c` (3,) its tip calibration error in the tool frame (it turns with the tool: lumped into
+:math:`b`, a tool that tilts or turns during the approach made the filter explain the change
+with the compliance, which then went wrong by more than its own 4 sigma; seed 1321 of the
+random-plan test). With :math:`y = z - p(t_s) - d_0(t_s)` the measurement is linear in the
+state :math:`x = (s, b, \omega, c)` (16,): :math:`y = H x + v`,
+:math:`H = [A(t_s), I_3, -[p(t_s) - p_0]_\times, R(t_s)]`. The filter:
 
 - **prior** :math:`s \sim N(0, \sigma_s^2)` (the cell's stiffness uncertainty),
-  :math:`b \sim N(0, \sigma_b^2)`, :math:`\omega \sim N(0, \sigma_\omega^2)`; a random walk on
-  each (slow drift) every tick;
+  :math:`b \sim N(0, \sigma_b^2)`, :math:`\omega \sim N(0, \sigma_\omega^2)`,
+  :math:`c \sim N(0, \sigma_c^2)`; a random walk on each but :math:`c` (a calibration does
+  not drift) every tick;
 - **latency**: every tick's :math:`p`, :math:`d_0` and :math:`A` go into a ring buffer; a
   sample of age :math:`a` is compared with the buffer interpolated :math:`a` seconds back, so the
   tracker's delay does not bias the estimate however the force changes;
@@ -116,7 +121,12 @@ from .supervisor import Fault, FaultReport
 
 #: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
 _NS = 7
-_N = _NS + 6
+#: Slices of the state: compliance errors, tracker offset (base frame), registration rotation,
+#: tip calibration offset (tool frame).
+_OFF = slice(_NS, _NS + 3)
+_ROT = slice(_NS + 3, _NS + 6)
+_TIP = slice(_NS + 6, _NS + 9)
+_N = _NS + 9
 
 
 @dataclass(frozen=True)
@@ -135,6 +145,9 @@ class FusionSpec:
             compliance of 0.71 to 1.67 times the nominal one, at 1.3 sigma).
         offset_prior: Std of the tracker's offset per axis [m].
         rotation_prior: Std of the registration rotation per axis [rad].
+        tip_prior: Std of the tracker's tip calibration offset per axis [m], in the tool
+            frame (it turns with the tool, unlike the base-frame offset; it does not
+            drift).
         compliance_drift: Random walk of :math:`s` [1/sqrt(s)].
         offset_drift: Random walk of the offset [m/sqrt(s)].
         rotation_drift: Random walk of the rotation [rad/sqrt(s)].
@@ -159,6 +172,7 @@ class FusionSpec:
     compliance_prior: float = 0.5
     offset_prior: float = 1e-3
     rotation_prior: float = math.radians(0.5)
+    tip_prior: float = 0.3e-3
     compliance_drift: float = 0.002
     offset_drift: float = 2e-6
     rotation_drift: float = math.radians(0.001)
@@ -176,7 +190,14 @@ class FusionSpec:
     min_speed: float = 1e-4
 
     def __post_init__(self) -> None:
-        positive = ("compliance_prior", "offset_prior", "rotation_prior", "gate", "max_age")
+        positive = (
+            "compliance_prior",
+            "offset_prior",
+            "rotation_prior",
+            "tip_prior",
+            "gate",
+            "max_age",
+        )
         for name in positive:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
@@ -278,17 +299,20 @@ class TrackedDeflection:
         self._ring_p = np.zeros((size, 3))
         self._ring_d0 = np.zeros((size, 3))
         self._ring_A = np.zeros((size, 3, _NS))
+        self._ring_R = np.zeros((size, 3, 3))
         self._R = tracker.noise**2 * np.eye(3)
         q = np.zeros(_N)
         q[:_NS] = spec.compliance_drift**2
-        q[_NS : _NS + 3] = spec.offset_drift**2
-        q[_NS + 3 :] = spec.rotation_drift**2
+        q[_OFF] = spec.offset_drift**2
+        q[_ROT] = spec.rotation_drift**2
+        # q[_TIP] = 0: a tip calibration is fixed (a drift is the base offset's).
         self._Q_dt = q * dt
         self._P0 = np.diag(
             np.r_[
                 np.full(_NS, spec.compliance_prior**2),
                 np.full(3, spec.offset_prior**2),
                 np.full(3, spec.rotation_prior**2),
+                np.full(3, spec.tip_prior**2),
             ]
         )
         # Per-tick buffers.
@@ -304,7 +328,7 @@ class TrackedDeflection:
         self._out = np.zeros(3)
         self._z = np.zeros(3)
         self._H = np.zeros((3, _N))
-        self._H[:, _NS : _NS + 3] = np.eye(3)  # the offset's block is constant
+        self._H[:, _OFF] = np.eye(3)  # the offset's block is constant
         self.x = np.zeros(_N)
         self.P = self._P0.copy()
         self.reset()
@@ -375,7 +399,12 @@ class TrackedDeflection:
     @property
     def tracker_offset(self) -> np.ndarray:
         """Estimated tracker offset (3,) [m]."""
-        return self.x[_NS : _NS + 3]
+        return self.x[_OFF]
+
+    @property
+    def tip_offset(self) -> np.ndarray:
+        """Estimated tip calibration offset of the tracker (3,) [m], in the tool frame."""
+        return self.x[_TIP]
 
     def report(self) -> dict:
         """For the run summary: the filter's counters and what it identified."""
@@ -392,6 +421,7 @@ class TrackedDeflection:
             "withdrawn": self.withdrawn,
             "compliance_scale": self.compliance_scale.tolist(),
             "tracker_offset_mm": (self.tracker_offset * 1e3).tolist(),
+            "tip_offset_mm": (self.tip_offset * 1e3).tolist(),
         }
 
     def fault(self) -> FaultReport | None:
@@ -440,6 +470,7 @@ class TrackedDeflection:
             self._p0 = meas.position.copy()
         slot = self._k % self._ring_p.shape[0]
         self._ring_p[slot] = meas.position
+        self._ring_R[slot] = meas.rotation
         # The regressor the tracked deflection follows: the springs' torque as it is, a static
         # estimate from the tip force low-passed.
         self._ring_d0[slot] = raw if self.dynamic else d0
@@ -531,11 +562,13 @@ class TrackedDeflection:
             H[:, :_NS] = (1.0 - w) * self._ring_A[a] + w * self._ring_A[b]
             r = p - self._p0
             # -[r]x omega = omega x r
-            H[:, _NS + 3 :] = (
+            H[:, _ROT] = (
                 (0.0, r[2], -r[1]),
                 (-r[2], 0.0, r[0]),
                 (r[1], -r[0], 0.0),
             )
+            # The tip calibration error turns with the tool (the nearer tick's orientation).
+            H[:, _TIP] = self._ring_R[a] if w < 0.5 else self._ring_R[b]
             y = z - p - d0
             nu = y - H @ self.x
             PHt = self.P @ H.T
