@@ -501,3 +501,58 @@ def test_the_shift_ramps_out_while_the_command_leaves_the_bone(cell):
     steps = np.abs(np.diff(norms[200:400]))
     assert steps.max() <= 2e-3 * DT * 1.01  # ramped, not dropped
     assert norms[-1] == pytest.approx(along, rel=0.05)  # back in when cutting again
+
+
+class TurningArm(SyntheticArm):
+    """The synthetic arm whose tool turns during the approach (A7 by 90 deg, A6 by 10 deg, in
+    free air), with a tracker tip calibration error ``tip`` (3,) [m] in the tool frame: the
+    sample is the true tip plus ``R_tool @ tip`` plus the registration error, bias and noise."""
+
+    def __init__(self, *args, tip, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.q0 = self.q.copy()
+        self.tip = np.asarray(tip, dtype=float)
+
+    def step(self, f):
+        turn = min(self.t / (APPROACH_S - 0.5), 1.0)  # turned before the blade touches
+        self.q[:] = self.q0
+        self.q[6] += math.radians(90.0) * turn
+        self.q[5] += math.radians(10.0) * turn
+        self.robot.update_pose(self.q, self.state)
+        self.J = self.state.jacobian[:3].copy()
+        self.t += DT
+        self.force[:] = f
+        tracked = self.state.position + self.deflection(f) + self.state.rotation @ self.tip
+        self.history.append((self.t, tracked))
+        while self.next_sample <= self.t - self.latency + 1e-12:
+            ts = self.next_sample
+            self.next_sample += 1.0 / self.rate
+            times = np.array([h[0] for h in self.history])
+            i = int(np.clip(np.searchsorted(times, ts), 0, len(times) - 1))
+            z = (self.history[i][1] - self.center) @ self.R_reg.T + self.center + self.bias
+            self.pending.append((self.history[i][0], z + self.rng.normal(scale=self.noise, size=3)))
+
+
+def test_a_tip_calibration_error_turns_with_the_tool_and_is_not_taken_for_compliance(cell):
+    """The tool turns in free air with a 0.3 mm tip calibration error (the stress cell's) in
+    the tool frame: the filter identifies it as such (within 3 sigma), and the compliance and the
+    estimate of the true deflection stay within 3 sigma (lumped into the base-frame offset, a
+    random plan's turning tool made the compliance go negative on three joints, seed 1321)."""
+    bench, robot = cell
+    spec = resolve_bench_cell("default").tracker
+    k_true = _true_stiffness(bench, 3)
+    tip = np.array([0.2e-3, -0.15e-3, 0.15e-3])
+    arm = TurningArm(
+        robot, bench.cell.home, k_true, 3, spec.noise, spec.rate, spec.latency, tip=tip
+    )
+    fusion = _fusion(robot, bench, arm, torque_filter=0.0)
+    errors, sigmas, _ = _run(arm, fusion, APPROACH_S + 8.0)
+    tip_sigma = np.sqrt(np.diag(fusion.P)[-3:])
+    assert np.all(np.abs(fusion.tip_offset - tip) <= 3 * tip_sigma)
+    s_true = bench.joints.stiffness / k_true - 1.0
+    s_sigma = np.sqrt(np.diag(fusion.P)[:7])
+    assert np.all(np.abs(fusion.compliance_scale - 1.0 - s_true) <= 3 * s_sigma)
+    assert np.all(fusion.compliance_scale > 0.0)
+    late, late_sigma = errors[-400:], sigmas[-400:]
+    assert np.all(np.abs(late) <= 3 * late_sigma + 1e-7)
+    assert fusion.accepted > 200 and fusion.rejected <= 3
