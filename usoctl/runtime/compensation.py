@@ -35,6 +35,36 @@ from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 
 
+def springs_deflection(
+    driver: RobotDriver,
+    jacobian: np.ndarray,
+    inv_k: np.ndarray,
+    tau: np.ndarray,
+    dq: np.ndarray,
+    out: np.ndarray,
+) -> bool:
+    r"""The deflection the joints have now, from the springs' own torque, when the driver
+    reports it (:meth:`~usoctl.drivers.base.RobotDriver.deflecting_torque`):
+    :math:`\Delta q = -K^{-1} \tau_s`, :math:`\Delta x = J \Delta q`.
+
+    Args:
+        driver: The robot.
+        jacobian: (3, n) tip position Jacobian at the commanded configuration.
+        inv_k: (n,) joint compliance :math:`K^{-1}` [rad/Nm].
+        tau: (n,) buffer, filled with :math:`\tau_s` [Nm].
+        dq: (n,) buffer, filled with :math:`\Delta q` [rad].
+        out: (3,) filled with :math:`\Delta x` [m] (true minus measured tip).
+
+    Returns:
+        False (nothing written but ``tau``) when the driver does not report the springs' torque.
+    """
+    if not driver.deflecting_torque(tau):
+        return False
+    np.multiply(tau, -inv_k, out=dq)
+    np.matmul(jacobian, dq, out=out)
+    return True
+
+
 class DeflectionCompensator:
     r"""Estimates the true-blade deflection from the external joint torques.
 
@@ -199,10 +229,14 @@ class DeflectionCompensator:
     ) -> None:
         """Loop hook: fill ``deflection`` (3,) in place (kept when no torques are reported),
         and the supervisor's :attr:`blade_offset`."""
-        self.dynamic = driver.deflecting_torque(self._tau_springs)
-        if self.dynamic:
-            np.multiply(self._tau_springs, -self.inv_k, out=self._dq_springs)
-            np.matmul(state_cmd.jacobian[:3], self._dq_springs, out=self._offset)
+        self.dynamic = springs_deflection(
+            driver,
+            state_cmd.jacobian[:3],
+            self.inv_k,
+            self._tau_springs,
+            self._dq_springs,
+            self._offset,
+        )
         if not driver.external_torque(self.tau):
             self.available = False
             return

@@ -37,7 +37,7 @@ import numpy as np
 from ..drivers.base import RobotDriver
 from ..model.blade import BladeState
 from ..model.kinematics import RobotModel
-from .compensation import DeflectionCompensator
+from .compensation import DeflectionCompensator, springs_deflection
 
 
 class DeflectionMonitor:
@@ -111,10 +111,9 @@ class DeflectionMonitor:
         """Loop hook (after every measurement). ``deflection``, the command's shift, is left
         as it is (zero: this is a monitor, not a compensator)."""
         offset = self._offset
-        if driver.deflecting_torque(self._tau):
+        J, inv_k = state_cmd.jacobian[:3], self._static.inv_k
+        if springs_deflection(driver, J, inv_k, self._tau, self._dq, offset):
             self.dynamic = True
-            np.multiply(self._tau, -self._static.inv_k, out=self._dq)
-            np.matmul(state_cmd.jacobian[:3], self._dq, out=offset)
         elif driver.external_torque(self._tau):
             self.dynamic = False
             raw = self._static.estimate(state_cmd, self._tau)

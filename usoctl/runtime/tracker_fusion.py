@@ -116,7 +116,7 @@ from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
-from .compensation import DeflectionCompensator
+from .compensation import DeflectionCompensator, springs_deflection
 from .supervisor import Fault, FaultReport
 
 #: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
@@ -442,11 +442,10 @@ class TrackedDeflection:
         self._k += 1
         t = self._k * self.dt
         J = state_cmd.jacobian[:3]
-        if driver.deflecting_torque(torque.tau):
+        if springs_deflection(driver, J, torque.inv_k, torque.tau, torque.dq, torque.raw):
             # The springs' own torque: the deflection they have now (inertia included).
             self.dynamic = True
-            np.multiply(torque.tau, -torque.inv_k, out=torque.dq)
-            raw = np.matmul(J, torque.dq, out=torque.raw)
+            raw = torque.raw
         elif driver.external_torque(torque.tau):
             # The tip force through the rigid model: the static deflection it would cause.
             self.dynamic = False
