@@ -61,11 +61,11 @@ from pathlib import Path
 
 import numpy as np
 
-from usoctl.analysis.metrics import compute_metrics, compute_path_metrics
 from usoctl.cli.bench_robot import (
     below_floor,
     bench_compensator,
     elastic_plant,
+    plan_metrics,
     true_blade_metrics,
 )
 from usoctl.cli.identify import identify_simulated
@@ -169,13 +169,7 @@ def run_case(case: Case) -> dict:
     true = true_blade_metrics(setup, plant)
     tracker = Tracker(bench.tracker, bench.calibration, plan.entry, seed=case.seed)
     t_del, _, p_tr = tracker.track(h["t"], h["tip"], h["rot"])
-    D = plan.target_depth * 1e3
-    if plan.path is not None:  # along the path: arc length, local depth
-        tracked = compute_path_metrics(t_del, p_tr * 1e3, plan.path, D)
-    else:
-        frame_mm = plan.plan_frame.copy()
-        frame_mm[:3, 3] *= 1e3
-        tracked = compute_metrics(t_del, p_tr * 1e3, frame_mm, plan.length * 1e3, D)
+    tracked = plan_metrics(plan, t_del, p_tr)  # a curved plan: along its path
     cmd_worst, true_worst = below_floor(setup, plant)
     force = np.linalg.norm(h["force"], axis=1)
     return {

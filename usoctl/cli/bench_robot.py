@@ -20,6 +20,7 @@ import numpy as np
 from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
 from ..control.virtual_fixtures import DepthFloor, LocalFloor
 from ..errors import UsageError
+from ..plan import Plan
 from ..runtime.compensation import DeflectionCompensator
 from ..runtime.cut import CutSetup
 from ..runtime.deflection_monitor import DeflectionMonitor
@@ -96,16 +97,21 @@ def bench_compensator(
     raise UsageError(f"--compensation {kind!r} not allowed; allowed: {', '.join(COMPENSATIONS)}")
 
 
-def true_blade_metrics(setup: CutSetup, plant: ElasticPlant) -> CutMetrics:
-    """The paper's metrics of the plant's true (link-side) blade tip, every FRI cycle (along
-    the path and below the local surface for a curved plan)."""
-    plan, h = setup.plan, plant.history()
+def plan_metrics(plan: Plan, t_s: np.ndarray, tip_m: np.ndarray) -> CutMetrics:
+    """The paper's metrics of tip samples (N,) [s], (N, 3) [m] against ``plan`` (along the
+    path and below the local surface for a curved plan)."""
     depth_mm = plan.target_depth * 1e3
     if plan.path is not None:
-        return compute_path_metrics(h["t"], h["tip"] * 1e3, plan.path, depth_mm)
+        return compute_path_metrics(t_s, tip_m * 1e3, plan.path, depth_mm)
     frame_mm = plan.plan_frame.copy()
     frame_mm[:3, 3] *= 1e3
-    return compute_metrics(h["t"], h["tip"] * 1e3, frame_mm, plan.length * 1e3, depth_mm)
+    return compute_metrics(t_s, tip_m * 1e3, frame_mm, plan.length * 1e3, depth_mm)
+
+
+def true_blade_metrics(setup: CutSetup, plant: ElasticPlant) -> CutMetrics:
+    """The paper's metrics of the plant's true (link-side) blade tip, every FRI cycle."""
+    h = plant.history()
+    return plan_metrics(setup.plan, h["t"], h["tip"])
 
 
 def below_floor(setup: CutSetup, plant: ElasticPlant) -> tuple[float, float]:
