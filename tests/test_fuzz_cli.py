@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 from fuzzing import NUMBERS, ODD_CELLS, TEXT, cli, fuzz_settings, stop_after_checks
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from usoctl.cli.common import OneLineParser, is_negative_numbers, join_negative_values
@@ -120,6 +120,7 @@ def test_calibrate_numeric_options(tmp_path, capsys, data, command):
 
 @fuzz_settings(20)
 @given(log=WORDS, plot=st.one_of(st.none(), WORDS))
+@example(log="--", plot="-" + "1" * 440)  # "--plot=<a 480-character path>" taken as the folder
 def test_replay_arguments(tmp_path, capsys, log, plot):
     argv = ["replay", log, *([] if plot is None else [f"--plot={tmp_path / plot}"])]
     code, _, err = cli(capsys, argv)

@@ -326,12 +326,14 @@ def read_run_folder(path: str | Path) -> RunFolder:
     try:
         if not folder.is_dir():
             what = "does not exist" if not folder.exists() else "is a file, not a folder"
-            raise DataError(f"{path}: {what}; allowed: {_LOG_HELP}")
+            raise DataError(f"{shown(path, 120)}: {what}; allowed: {_LOG_HELP}")
         for name in ("ticks.json", "ticks.bin"):
             if not (folder / name).is_file():
-                raise DataError(f"{path}: not a run folder: no {name}; allowed: {_LOG_HELP}")
+                raise DataError(
+                    f"{shown(path, 120)}: not a run folder: no {name}; allowed: {_LOG_HELP}"
+                )
     except OSError as e:  # a name too long for the file system
-        raise DataError(f"{path}: {e.strerror}; allowed: {_LOG_HELP}") from e
+        raise DataError(f"{shown(path, 120)}: {e.strerror}; allowed: {_LOG_HELP}") from e
     header = read_json_object(folder / "ticks.json", "a tick log header written by usoctl run")
     ticks, dropped = read_log_checked(folder)
     missing = [c for c in REQUIRED_COLUMNS if c not in ticks]
