@@ -17,6 +17,7 @@ import datetime as dt
 import json
 import math
 import os
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -317,19 +318,35 @@ class Accepted(Exception):
 @contextlib.contextmanager
 def stop_after_checks(target: str) -> Iterator[None]:
     """Replace the function at ``target`` (``"module:name"``) by one raising
-    :class:`Accepted`: a command whose input passed its checks stops there."""
+    :class:`Accepted`: a command whose input passed its checks stops there.
+
+    A module first imported while the replacement is in place (``from .cut import build_cut``
+    in ``usoctl.runtime.envelope``) binds it for good; on exit every such binding is put back,
+    so no later test in the same process finds ``Accepted`` in its way.
+    """
     import importlib
 
     import pytest
 
     module, name = target.split(":")
+    owner = importlib.import_module(module)
+    original = getattr(owner, name)
 
     def accepted(*args, **kwargs):
         raise Accepted
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(importlib.import_module(module), name, accepted)
-        yield
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(owner, name, accepted)
+            yield
+    finally:
+        for loaded in list(sys.modules.values()):
+            namespace = getattr(loaded, "__dict__", None)
+            if namespace is None:
+                continue
+            for key, value in list(namespace.items()):
+                if value is accepted:
+                    setattr(loaded, key, original)
 
 
 def cli(capsys, argv: list[Any]) -> tuple[int | str, str, str]:
