@@ -138,6 +138,35 @@ def test_bad_markups_exit_2_with_the_reason(scene, capsys, content, reason):
     assert err.count("\n") == 1 and not out.exists()
 
 
+@pytest.mark.parametrize("status", ["missing", "undefined", "preview", "placed", 3, None])
+def test_a_point_not_defined_is_refused_naming_it(scene, capsys, status):
+    # Slicer writes "missing" (PositionMissing: placement should not be attempted) with the
+    # position at the image origin: planned as a point, it made a 170 mm line to the origin.
+    tmp_path, T, reg, template = scene
+    line = markup_object("Line", to_image(T, [ENTRY, END]), labels=["entry", "end"], name="cut")
+    line["controlPoints"][1]["positionStatus"] = status
+    line["controlPoints"][1]["position"] = [0.0, 0.0, 0.0]
+    cut = write_markups(tmp_path / "cut.mrk.json", line)
+    code, out = _plan(tmp_path, reg, template, cut, extra=("--normal", "0,0,1"))
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists(), err
+    assert f"{cut}: markups[0] ('cut').controlPoints[1] (label 'end')" in err, err
+    assert f"positionStatus {status!r}" in err and 'allowed: "defined"' in err, err
+    assert err.count("\n") == 1
+
+
+def test_defined_and_absent_status_are_placed_points(scene):
+    # A file that predates positionStatus (no field) plans as one with "defined".
+    tmp_path, T, reg, template = scene
+    line = markup_object("Line", to_image(T, [ENTRY, END]), name="cut")
+    del line["controlPoints"][0]["positionStatus"]
+    cut = write_markups(tmp_path / "cut.mrk.json", line)
+    (markup,) = read_markups_json(cut)
+    np.testing.assert_allclose(markup.points, to_image(T, [ENTRY, END]))
+    code, out = _plan(tmp_path, reg, template, cut, extra=("--normal", "0,0,1"))
+    assert code == 0 and out.exists()
+
+
 def test_a_normal_along_the_line_or_missing_is_refused(scene, capsys):
     tmp_path, T, reg, template = scene
     line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [ENTRY, END])))

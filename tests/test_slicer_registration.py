@@ -119,3 +119,25 @@ def test_cli_reads_the_files_pairs_by_label_and_writes_a_registration(tmp_path, 
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "F-99" in err and "d.csv" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("status", ["missing", "undefined", "preview"])
+def test_a_fiducial_not_defined_is_refused_by_register_image(tmp_path, capsys, status):
+    T = known_transform()
+    P = to_image(T, FIDUCIALS_BASE)
+    labels = [f"F-{i + 1}" for i in range(len(P))]
+    fiducials = markup_object("Fiducial", P, labels=labels, name="fids")
+    fiducials["controlPoints"][2]["positionStatus"] = status
+    write_markups(tmp_path / "f.mrk.json", fiducials)
+    rows = [
+        "label,x,y,z",
+        *(f"{lab},{p[0]},{p[1]},{p[2]}" for lab, p in zip(labels, P, strict=True)),
+    ]
+    (tmp_path / "d.csv").write_text("\n".join(rows) + "\n")
+    save_cell_calibration(CellCalibration(np.eye(4), None, None), tmp_path / "cell.toml")
+    argv = ["register-image", str(tmp_path / "f.mrk.json"), str(tmp_path / "d.csv")]
+    argv += ["--calibration", str(tmp_path / "cell.toml")]
+    assert main([*argv, "--out", str(tmp_path / "reg.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "controlPoints[2] (label 'F-3')" in err and f"positionStatus {status!r}" in err, err
+    assert "('fids')" in err and err.count("\n") == 1 and not (tmp_path / "reg.toml").exists()

@@ -32,8 +32,11 @@ SCHEMA = (
 COORDINATE_SYSTEMS = ("LPS", "RAS")
 #: RAS -> LPS (and back): x and y change sign.
 RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0])
-#: Control point states that carry no position (skipped points of a template).
-UNDEFINED_STATES = ("undefined", "preview")
+#: The only control point state whose ``position`` is a placed point. Slicer also writes
+#: ``"undefined"`` and ``"preview"`` (no position yet) and ``"missing"`` (``PositionMissing``:
+#: "placement should not be attempted"; its ``position`` is then typically ``[0, 0, 0]``, the
+#: image origin). A point in any state but this one is refused, never skipped or used.
+DEFINED_STATE = "defined"
 MAX_COORDINATE_MM = 1e5
 """[mm] Largest coordinate of a control point (100 m): a farther one is a unit error."""
 
@@ -119,6 +122,21 @@ def read_markups_json(path: str | Path) -> list[Markup]:
     return [_markup(item, f"{name}: markups[{i}]") for i, item in enumerate(items)]
 
 
+def _require_defined(cp: dict[str, Any], at: str, label: str) -> None:
+    """Refuse a control point whose ``positionStatus`` is not ``"defined"``.
+
+    A file that predates the field (no ``positionStatus``) counts as defined. ``at`` names the
+    file, the markup (its index and name) and the point's index.
+    """
+    status = cp.get("positionStatus", DEFINED_STATE)
+    if status != DEFINED_STATE:
+        raise DataError(
+            f"{at} (label {shown(label)}): positionStatus {shown(status)} is not a placed "
+            f'point; allowed: "{DEFINED_STATE}" (place every point in Slicer, or delete it, '
+            "and save the file again)"
+        )
+
+
 def _markup(item: Any, where: str) -> Markup:
     if not isinstance(item, dict):
         raise DataError(f"{where}: must be a JSON object, got {shown(item)}")
@@ -138,16 +156,18 @@ def _markup(item: Any, where: str) -> Markup:
     raw_points = item.get("controlPoints", [])
     if not isinstance(raw_points, list):
         raise DataError(f"{where}: controlPoints must be a list, got {shown(raw_points)}")
+    name = item.get("name", "")
+    name = name if isinstance(name, str) else str(name)
     points, labels = [], []
     for j, cp in enumerate(raw_points):
-        at = f"{where}.controlPoints[{j}]"
+        at = f"{where} ({shown(name)}).controlPoints[{j}]"
         if not isinstance(cp, dict):
             raise DataError(f"{at}: must be a JSON object, got {shown(cp)}")
-        if cp.get("positionStatus", "defined") in UNDEFINED_STATES:
-            continue
-        points.append(to_lps @ _vector(cp.get("position"), at, "position"))
         label = cp.get("label", "")
-        labels.append(label if isinstance(label, str) else str(label))
+        label = label if isinstance(label, str) else str(label)
+        _require_defined(cp, at, label)
+        points.append(to_lps @ _vector(cp.get("position"), at, "position"))
+        labels.append(label)
     normal = None
     if kind == "Plane" and "normal" in item:
         n = to_lps @ _vector(item["normal"], where, "normal")
@@ -155,10 +175,9 @@ def _markup(item: Any, where: str) -> Markup:
         if size == 0.0:
             raise DataError(f"{where}: the plane's normal is zero")
         normal = n / size
-    name = item.get("name", "")
     return Markup(
         type=kind,
-        name=name if isinstance(name, str) else str(name),
+        name=name,
         points=np.array(points, dtype=float).reshape(-1, 3),
         labels=tuple(labels),
         normal=normal,
