@@ -17,7 +17,10 @@ print("envelope:", "accepted" if report["passed"] else report["refusal"])
 
 q, t = cut.home, 0.0  # the robot's measured joints [rad] and the time [s]
 while True:
-    step = controller.update(q, t)  # checks the measurement, returns the next command
+    # Everything the robot reports goes in: here the joints and the time; a real robot adds
+    # tau_ext (external joint torques [N m]), link ("ok", "lost" or FRI's quality) and, with a
+    # tracker, tracked_tip / tracked_t. Every check of `usoctl run` applies to them.
+    step = controller.update(usoctl.Measurement(q, t))
     q = step.command.copy()  # send step.command to the robot, read its joints back
     t += controller.dt
     if step.ended:  # done, a fault (hold step.command) or refused before motion

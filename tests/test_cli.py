@@ -231,7 +231,11 @@ def test_the_bench_cells_elastic_robot_runs_with_each_compensation(tmp_path, cap
         *("--robot", "elastic", "--compensation", compensation, "--seed", "3"),
         *("--log", str(log)),
     )
-    assert code == 0 and s["completed"], s["fault_message"]
+    assert s["completed"], s["fault_message"]
+    # The default cell's arm swings the true blade out of the 0.05 mm corridor as it leaves
+    # the bone (0.12 mm, every mode; issue 30): completed out of tolerance, exit 3.
+    assert code == (3 if s["tolerance_breaches"] else 0)
+    assert s["outcome"] == ("completed_out_of_tolerance" if code == 3 else "completed")
     assert s["tick_ms"] == pytest.approx(5.0) and s["bench_cell"] == {"name": "default", "seed": 3}
     kind = {"off": "monitor", "torque": "torque", "tracker": "tracker"}[compensation]
     assert s["compensation"]["kind"] == kind
@@ -257,7 +261,8 @@ def test_the_elastic_robots_table_names_the_bench_cell_and_the_true_blade(tmp_pa
     write_short_constraint_set(plan, cutting_mm_s=3.0, fast=False)
     code = main(["run", str(plan), "--robot", "elastic", "--log", str(tmp_path / "log"), "--quiet"])
     out = capsys.readouterr().out
-    assert code == 0
+    assert code in (0, 3)  # completed, within every tolerance or with the breaches listed
+    assert ("OUT OF TOLERANCE" in out) == (code == 3) and ("breach:" in out) == (code == 3)
     assert re.search(r"bench cell\s+default, seed 0", out)
     assert re.search(r"true blade \(the plant's\)\s+RMSE \d\.\d{4} mm", out)
     assert re.search(r"compensation\s+off \(command as planned\)", out)

@@ -203,8 +203,10 @@ def test_controller_tick_not_the_fri_cycle_is_refused(tmp_path, plan):
 
 def test_wrong_fri_version_never_commands(tmp_path, plan):
     setup = build_cut(plan, tick_s=5e-3)
+    # The driver names the version it heard when the session does not start in time: the
+    # timeout must cover the sim-robot process starting (seconds on a loaded 2-core machine).
     driver = FriDriver(
-        setup.controller.limits, host="127.0.0.1", port=0, version="2.5", start_timeout_s=2.0
+        setup.controller.limits, host="127.0.0.1", port=0, version="2.5", start_timeout_s=6.0
     )
     sim = SimRobotProcess(
         driver.port, ["--fri-version", "1.15", "--clock", "wall"], stats_path=tmp_path / "s.json"

@@ -9,16 +9,18 @@ from __future__ import annotations
 
 from .analysis.metrics import CutMetrics, compute_metrics, plan_frame_from_points
 from .analysis.track_files import Track, read_track
-from .drivers.base import RobotDriver
+from .drivers.base import LinkStatus, RobotDriver
 from .drivers.kinematic import KinematicPlant
 from .drivers.tracker import TrackerSource
 from .errors import ConfigError, DataError, DriverFault, PreflightRefused, UsoctlError
 from .model.cell import CellSpec, load_cell
 from .motion import Phase
 from .plan import Plan, load_plan
+from .runtime.compensation import DeflectionCompensator
 from .runtime.deflection_monitor import DeflectionMonitor
 from .runtime.facade import Cut, RunOutcome
 from .runtime.loop import RunResult
+from .runtime.measurement import Measurement
 from .runtime.procedure import ProcedureState
 from .runtime.runlog import read_log
 from .runtime.step import Step, TickStatus
@@ -33,11 +35,14 @@ __all__ = [
     "CutController",
     "CutMetrics",
     "DataError",
+    "DeflectionCompensator",
     "DeflectionMonitor",
     "DriverFault",
     "Fault",
     "FusionSpec",
     "KinematicPlant",
+    "LinkStatus",
+    "Measurement",
     "Phase",
     "Plan",
     "PreflightRefused",

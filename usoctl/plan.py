@@ -176,7 +176,8 @@ class Plan:
 
     def pass_floor_depths(self) -> np.ndarray:
         """Floor of each pass, (passes,) [m]: its own depth plus the floor margin."""
-        return self.pass_depths() + self.tolerances.floor_margin
+        floors: np.ndarray = self.pass_depths() + self.tolerances.floor_margin
+        return floors
 
     @property
     def passes(self) -> int:
@@ -348,7 +349,8 @@ def _unit(v: np.ndarray) -> np.ndarray | None:
     if scale == 0.0:
         return None
     u = v / scale
-    return u / float(np.linalg.norm(u))
+    unit: np.ndarray = u / float(np.linalg.norm(u))
+    return unit
 
 
 def _check_in_workspace(line: Table, key: str, point_mm: np.ndarray, what: str) -> None:

@@ -2,7 +2,10 @@
 
 Every bad input (a file, a value in it, a command-line argument) ends the command with
 :data:`EXIT_USAGE` and ONE line on stderr naming the file or flag, the value and what is
-allowed; :data:`EXIT_FAULT` is only for a run the supervisor stopped.
+allowed; :data:`EXIT_FAULT` is only for a run the supervisor stopped;
+:data:`EXIT_OUT_OF_TOLERANCE` for a run that completed its program while a blade (measured,
+estimated true, or the bench's true one) left a tolerance of the plan (the summary's
+``tolerance_breaches``).
 """
 
 from __future__ import annotations
@@ -18,6 +21,9 @@ from ..errors import UsageError
 
 #: Exit codes: success; the supervisor stopped the run; bad input (nothing was commanded).
 EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
+#: Exit code of a run that completed its program out of a tolerance (not a fault: no limit of
+#: the supervisor was crossed; not a plain success either).
+EXIT_OUT_OF_TOLERANCE = 3
 
 #: Highest CPU number ``--cpu`` accepts.
 MAX_CPU = 4095

@@ -13,7 +13,14 @@ import numpy as np
 from ..drivers.base import RobotDriver
 from ..errors import UsageError
 from ..motion import Phase
-from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
+from .common import (
+    EXIT_FAULT,
+    EXIT_OK,
+    EXIT_OUT_OF_TOLERANCE,
+    cpu_number,
+    output_folder,
+    port_number,
+)
 from .live import add_live_arguments, open_stream
 from .video import add_video_arguments, check_video, write_video
 
@@ -226,7 +233,7 @@ def cmd_run(args) -> int:
             )
             setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
         progress = None if (args.quiet or args.json) else progress_bar
-        result, summary = run_cut(
+        _, summary = run_cut(
             setup,
             driver,
             folder,
@@ -237,12 +244,14 @@ def cmd_run(args) -> int:
             compensator=compensator,
         )
         if bench is not None and plant is not None:
+            from ..runtime.summary import add_breaches, true_blade_breaches
             from .bench_robot import true_blade_summary
 
             # The plant's own figures, beside the log's (the measured blade): in the run
             # folder's summary too.
             summary["bench_cell"] = {"name": bench.name, "seed": args.seed}
             summary["true_blade"] = true_blade_summary(setup, plant)
+            add_breaches(summary, true_blade_breaches(setup.plan, summary["true_blade"]))
             (folder / "summary.json").write_text(json.dumps(summary, indent=1))
     finally:
         if stream is not None:
@@ -261,7 +270,16 @@ def cmd_run(args) -> int:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
-    return EXIT_OK if result.completed else EXIT_FAULT
+    return run_exit_code(summary)
+
+
+def run_exit_code(summary: dict) -> int:
+    """:data:`EXIT_OK` for a completed run within every tolerance, :data:`EXIT_OUT_OF_TOLERANCE`
+    for one completed out of a tolerance, :data:`EXIT_FAULT` for one the supervisor stopped."""
+    outcome = summary.get("outcome", "completed" if summary["completed"] else "fault")
+    if outcome == "completed":
+        return EXIT_OK
+    return EXIT_OUT_OF_TOLERANCE if outcome == "completed_out_of_tolerance" else EXIT_FAULT
 
 
 def elastic_bench(args):
@@ -388,6 +406,23 @@ def _compensation_rows(
     return rows
 
 
+def _breach_rows(breaches: list[dict]) -> list[tuple[str, str]]:
+    """One row per tolerance breach: what, worst against the limit, which blade, where."""
+    rows = []
+    for b in breaches:
+        where = ""
+        if b.get("along_mm") is not None:
+            where = f", {b['along_mm']:.1f} mm along the path ({b['phase']}, t = {b['t_s']:.3f} s)"
+        rows.append(
+            (
+                f"breach: {b['concern']}",
+                f"{b['what']} {b['worst']:.4f} {b['unit']} (allowed {b['limit']:.4f} "
+                f"{b['unit']}), the {b['blade']} blade{where}",
+            )
+        )
+    return rows
+
+
 def _preflight_rows(report: dict | None) -> list[tuple[str, str]]:
     if not report:
         return []
@@ -409,9 +444,13 @@ def format_summary(s: dict) -> str:
         return "n/a" if v is None else fmt.format(v)
 
     status = "completed" if s["completed"] else f"STOPPED: {s['fault']}: {s['fault_message']}"
+    breaches = s.get("tolerance_breaches") or []
+    if s["completed"] and breaches:
+        status = f"completed OUT OF TOLERANCE ({len(breaches)} breach(es), below)"
     plan = s["plan"]
     rows = [
         ("status", status),
+        *_breach_rows(breaches),
         ("plan", f"{plan.get('name', '')}"),
         ("passes", str(s["passes"])),
         ("trajectory RMSE", f(s["rmse_mm"]) + " mm"),

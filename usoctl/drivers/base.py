@@ -68,8 +68,8 @@ class RobotDriver(abc.ABC):
 
     The loop calls, from one thread:
 
-    1. :meth:`start` once, with the cell's home; it returns the measured start (the run is
-       refused, nothing commanded, unless the robot is there);
+    1. :meth:`warm` (optional), then :meth:`start` once, with the cell's home; it returns the
+       measured start (the run is refused, nothing commanded, unless the robot is there);
     2. every tick: :meth:`command` with the next verified command, then :meth:`measured`
        (which may block until the robot's next cycle: that wait paces the loop);
     3. :meth:`stop` at every end: completed, faulted, refused, or after an exception.
@@ -104,6 +104,11 @@ class RobotDriver(abc.ABC):
     @abc.abstractmethod
     def measured(self, out: np.ndarray) -> np.ndarray:
         """Fill ``out`` (n,) with the latest measured joint positions [rad]."""
+
+    def warm(self) -> None:  # noqa: B027 - optional hook
+        """Load or compile whatever the driver runs lazily (a simulated plant's compiled step),
+        before the run's first command, so that no tick pays for it; nothing moves. Called
+        once before :meth:`start`."""
 
     def monitor(self, cycles: int, work: Callable[[], None]) -> ReplyTiming | None:
         """Answer ``cycles`` controller messages without moving the robot, calling ``work()``

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ..drivers.base import RobotDriver
 from ..drivers.tracker import TrackerSource
@@ -24,10 +25,12 @@ from ..model.cell import CellSpec, load_cell
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram
 from ..plan import Plan, load_plan
+from .compensation import DeflectionCompensator
 from .cut import ROBOTS, CutSetup, build_cut, make_driver
 from .deflection_monitor import DeflectionMonitor
 from .envelope import plan_envelope
 from .loop import RunResult
+from .measurement import DEFAULT_TRACKER_NOISE, MeasuredTracker
 from .run import run_cut
 from .step import Step
 from .stepper import CutController
@@ -71,9 +74,20 @@ class Cut:
         plan: The validated plan.
         cell: The cell.
         tick_s: Control period [s].
-        backend: The QP backend name (``"daqp"``, ``"mink"`` or ``"qpsolvers"``).
+        backend: The QP backend name (``"compiled"``, the command line's default: the
+            compiled tick; ``"daqp"``: the reference tick in Python; ``"mink"`` or
+            ``"qpsolvers"``).
         solver: The qpsolvers solver for ``backend="qpsolvers"``.
         limits: Supervisor thresholds (``None``: the cell's ``[supervisor]``).
+        compensation: The true blade's deflection estimate every run and controller of the
+            cut gets (:data:`COMPENSATIONS`): ``"off"`` (none: the measured blade as the robot
+            reports it), ``"monitor"`` (the measured blade shifted by the deflection the joint
+            torques show; the command not shifted), ``"torque"`` (the command shifted by it),
+            ``"tracker"`` (torques and the optical tracker fused: a tracker passed to
+            :meth:`run`, or the tracked samples of each
+            :class:`~usoctl.runtime.measurement.Measurement` of a stepped run).
+        stiffness: (n,) joint stiffness [N m/rad] (``usoctl identify`` measures it): required
+            unless ``compensation`` is ``"off"``.
     """
 
     def __init__(
@@ -81,9 +95,11 @@ class Cut:
         plan: Plan,
         cell: CellSpec,
         tick_s: float = 1e-3,
-        backend: str = "daqp",
+        backend: str = "compiled",
         solver: str | None = None,
         limits: SupervisorLimits | None = None,
+        compensation: str = "off",
+        stiffness: npt.ArrayLike | None = None,
     ):
         self._plan = plan
         self._cell = cell
@@ -91,6 +107,8 @@ class Cut:
         self._backend = backend
         self._solver = solver
         self._limits = limits
+        self.compensation = compensation
+        self._stiffness = _stiffness(compensation, stiffness, cell.home.size)
         self._robot = RobotModel.load(cell, plan.tool)
         self._controller: CutController | None = None
         self._report: dict[str, Any] | None = None
@@ -126,9 +144,11 @@ class Cut:
         cell: CellSpec | str | Path | None = None,
         *,
         tick_s: float = 1e-3,
-        backend: str = "daqp",
+        backend: str = "compiled",
         solver: str | None = None,
         limits: SupervisorLimits | None = None,
+        compensation: str = "off",
+        stiffness: npt.ArrayLike | None = None,
     ) -> Cut:
         """Build a cut from a plan (or a constraint-set file) and a cell (or a cell file).
 
@@ -138,9 +158,12 @@ class Cut:
             cell: A :class:`~usoctl.model.cell.CellSpec`, a cell TOML path, or ``None`` (the
                 shipped ``robots/cell.toml``).
             tick_s: Control period [s] (the robot's cycle).
-            backend: The QP backend name.
+            backend: The QP backend name (``"compiled"``: the command line's tick).
             solver: The qpsolvers solver for ``backend="qpsolvers"``.
             limits: Supervisor thresholds (``None``: the cell's).
+            compensation: ``"off"``, ``"monitor"``, ``"torque"`` or ``"tracker"`` (the
+                class's description).
+            stiffness: (n,) joint stiffness [N m/rad], for any compensation but ``"off"``.
 
         Raises:
             UsoctlError: a bad file, value or plan (a subclass naming what and where).
@@ -149,7 +172,16 @@ class Cut:
             cell = load_cell(cell)
         if not isinstance(plan, Plan):
             plan = load_plan(plan)
-        return cls(plan, cell, tick_s=tick_s, backend=backend, solver=solver, limits=limits)
+        return cls(
+            plan,
+            cell,
+            tick_s=tick_s,
+            backend=backend,
+            solver=solver,
+            limits=limits,
+            compensation=compensation,
+            stiffness=stiffness,
+        )
 
     def _setup(self) -> CutSetup:
         return build_cut(
@@ -211,7 +243,8 @@ class Cut:
     def controller(self) -> CutController:
         """The cut's controller for the caller's own loop (built on first use).
 
-        ``step = cut.controller.update(measured_q, t)`` returns the command, a status and the
+        ``step = cut.controller.update(measurement)`` (or ``update(measured_q, t)``) returns the
+        command, a status and the
         fixture margins (:class:`~usoctl.runtime.step.Step`); call
         ``cut.controller.preflight()`` first to rehearse the program before connecting.
         :meth:`new_controller` starts another run.
@@ -220,16 +253,36 @@ class Cut:
             self._controller = self.new_controller()
         return self._controller
 
-    def new_controller(self, realtime: bool = True) -> CutController:
+    def new_controller(self, realtime: bool = True, compensator: Any = None) -> CutController:
         """A fresh controller for another stepped run (it becomes :attr:`controller`).
 
         Args:
             realtime: Whether late ticks are faults (else only counted).
+            compensator: The run's deflection estimate (``None``: the cut's
+                ``compensation``; with ``"tracker"`` it reads the tracked samples of each
+                :class:`~usoctl.runtime.measurement.Measurement`).
         """
+        if compensator is None:
+            compensator = self._compensator(None)
         self._controller = CutController(
-            self._setup(), self._limits, realtime=realtime, envelope=self._envelope
+            self._setup(),
+            self._limits,
+            realtime=realtime,
+            envelope=self._envelope,
+            compensator=compensator,
         )
         return self._controller
+
+    def _compensator(self, tracker: TrackerSource | None) -> Any:
+        """The estimate of the cut's ``compensation`` (``None`` for ``"off"``)."""
+        kind, k = self.compensation, self._stiffness
+        if kind == "off" or k is None:
+            return None
+        if kind == "monitor":
+            return self.deflection_monitor(k)
+        if kind == "torque":
+            return self.torque_compensation(k)
+        return self.tracked_deflection(tracker, k)
 
     def driver(
         self,
@@ -256,7 +309,8 @@ class Cut:
         on_tick: Callable[[Step], None] | None = None,
         realtime: bool = False,
         operator: bool = False,
-        compensator: TrackedDeflection | DeflectionMonitor | None = None,
+        compensator: Any = None,
+        tracker: TrackerSource | None = None,
     ) -> RunOutcome:
         """Run the cut on a robot with the built-in loop (what ``usoctl run`` does).
 
@@ -280,8 +334,21 @@ class Cut:
                 tracker in the loop); its fixtures then guard the estimated true blade, the
                 commanded one its own limit below the floor. :meth:`deflection_monitor`: the
                 supervisor guards the true blade the joint torques show, the command is not
-                shifted. ``None``: the measured blade as the robot reports it.
+                shifted. :meth:`torque_compensation`: the command shifted by the torques'
+                estimate. ``None``: the cut's ``compensation`` (none for ``"off"``: the
+                measured blade as the robot reports it).
+            tracker: The optical tracker of a ``"tracker"`` compensation (required for it).
+
+        Raises:
+            ConfigError: a ``"tracker"`` compensation without a ``tracker``.
         """
+        if compensator is None and self.compensation != "off":
+            if self.compensation == "tracker" and tracker is None:
+                raise ConfigError(
+                    "Cut.run: compensation 'tracker' needs the tracker (tracker=...: a "
+                    "TrackerSource); allowed without one: 'off', 'monitor', 'torque'"
+                )
+            compensator = self._compensator(tracker)
         robot = self.driver(driver) if isinstance(driver, str) else driver
         if log is not None:
             return self._run(robot, Path(log), on_tick, realtime, operator, True, compensator)
@@ -290,17 +357,22 @@ class Cut:
 
     def tracked_deflection(
         self,
-        tracker: TrackerSource,
+        tracker: TrackerSource | None,
         stiffness: np.ndarray,
         spec: FusionSpec | None = None,
+        tracker_noise: float = DEFAULT_TRACKER_NOISE,
     ) -> TrackedDeflection:
         """The tracker in the loop for this cut (:mod:`usoctl.runtime.tracker_fusion`), for
-        :meth:`run`'s ``compensator``.
+        :meth:`run`'s or :meth:`new_controller`'s ``compensator``.
 
         Args:
-            tracker: Your tracker (``poll(out)`` -> the sample's age [s] or NaN; ``noise``).
+            tracker: Your tracker (``poll(out)`` -> the sample's age [s] or NaN; ``noise``);
+                ``None``: the tracked samples of each
+                :class:`~usoctl.runtime.measurement.Measurement` of a stepped run.
             stiffness: (n,) the joint stiffness [Nm/rad] (``usoctl identify`` measures it).
             spec: Filter settings (``None``: the defaults).
+            tracker_noise: Per-axis noise of the measurements' samples, RMS [m] (without
+                ``tracker``).
 
         The floor's normal, the cut's direction (a straight cut), the tick and the commanded
         blade's limit below the floor (``max_compensation_mm`` of the cell, or of
@@ -311,11 +383,35 @@ class Cut:
         return TrackedDeflection(
             self._robot,
             stiffness,
-            tracker,
+            tracker if tracker is not None else MeasuredTracker(tracker_noise),
             floor_normal=plan.normal,
             dt=self._tick_s,
             spec=spec,
             max_compensation=limits.max_compensation,
+            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
+        )
+
+    def torque_compensation(
+        self, stiffness: np.ndarray, filter_time: float = 0.0
+    ) -> DeflectionCompensator:
+        """The command shifted by the deflection the joint torques show
+        (:mod:`usoctl.runtime.compensation`), for :meth:`run`'s or :meth:`new_controller`'s
+        ``compensator``; the commanded blade is held to the cell's ``max_compensation_mm``
+        below the floor.
+
+        Args:
+            stiffness: (n,) the joint stiffness [Nm/rad] (``usoctl identify`` measures it).
+            filter_time: Low-pass of the estimate [s].
+        """
+        limits = self._limits or SupervisorLimits.from_cell(self._cell)
+        plan = self._plan
+        return DeflectionCompensator(
+            self._robot,
+            stiffness,
+            dt=self._tick_s,
+            filter_time=filter_time,
+            max_deflection=limits.max_compensation,
+            floor_normal=plan.plan_frame[:3, 2],
             cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
         )
 
@@ -342,7 +438,7 @@ class Cut:
         realtime: bool,
         operator: bool,
         keep: bool,
-        compensator: TrackedDeflection | DeflectionMonitor | None = None,
+        compensator: Any = None,
     ) -> RunOutcome:
         summary: dict[str, Any]
         try:
@@ -361,3 +457,30 @@ class Cut:
             fault = Fault(summary["fault"])
             result = RunResult(fault=fault, fault_message=str(e))
         return RunOutcome(result, summary, folder if keep else None)
+
+
+#: What :class:`Cut`'s ``compensation`` allows.
+COMPENSATIONS = ("off", "monitor", "torque", "tracker")
+
+
+def _stiffness(compensation: str, stiffness: npt.ArrayLike | None, nq: int) -> np.ndarray | None:
+    """The joint stiffness a compensation needs, checked (``None`` for ``"off"``).
+
+    Raises:
+        ConfigError: an unknown compensation, or stiffness missing or not ``nq`` values > 0.
+    """
+    if compensation not in COMPENSATIONS:
+        raise ConfigError(
+            f"compensation {compensation!r} not allowed; allowed: {', '.join(COMPENSATIONS)}"
+        )
+    if stiffness is None:
+        if compensation != "off":
+            raise ConfigError(
+                f"compensation {compensation!r} needs the joint stiffness (stiffness=...: "
+                f"{nq} values [N m/rad], e.g. from usoctl identify)"
+            )
+        return None
+    k = np.asarray(stiffness, dtype=float)
+    if k.shape != (nq,) or not np.all(np.isfinite(k)) or not np.all(k > 0):
+        raise ConfigError(f"stiffness {k.tolist()!r}: allowed {nq} finite values > 0 [N m/rad]")
+    return k

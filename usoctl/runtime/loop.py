@@ -1,6 +1,9 @@
-"""The control loop: one short tick sequence around the supervisor's checks.
+"""The built-in loop: the robot's I/O, the clock, the log and the generator around the one
+tick (:class:`~.engine.TickEngine`, which the public stepped controller runs too).
 
-One tick ``k`` (program time :math:`t = (k + 1) dt`):
+One tick ``k`` (program time :math:`t = (k + 1) dt`); 1 to 3 are the engine's
+:meth:`~.engine.TickEngine.command` and the send, 4 begins with its
+:meth:`~.engine.TickEngine.commit`, 5 is its :meth:`~.engine.TickEngine.supervise`:
 
 1. sample the target (:mod:`.procedure`: the cut program, paused, resumed or aborted on
    request); the fixture schedule (:mod:`.arming`) arms the procedure's fixtures at the first
@@ -43,17 +46,14 @@ import numpy as np
 from ..control.controller import DiffIKController
 from ..drivers.base import RobotDriver
 from ..drivers.generator import Generator, SimulatedGenerator
-from ..errors import SolverError
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
-from .arming import FixtureSchedule
-from .procedure import Procedure, ProcedureState
+from .engine import FLOOR_VIOLATION_LIMIT, TickEngine
 from .runlog import TickLogWriter, TickRecord
-from .step import Step, TickStatus
-from .supervisor import REACTIONS, Fault, FaultReport, Reaction, Supervisor, SupervisorLimits
+from .step import Step
+from .supervisor import Fault, FaultReport, SupervisorLimits
 
-#: [m] A run whose commanded blade went deeper than this below a floor never completes.
-FLOOR_VIOLATION_LIMIT = 1e-9
+__all__ = ["FLOOR_VIOLATION_LIMIT", "TICK_STAGES", "ControlLoop", "RunResult"]
 #: Stages of a tick's reply latency, in :attr:`RunResult.tick_stages_ns` column order.
 TICK_STAGES = ("receive", "measurement", "controller", "command")
 
@@ -96,6 +96,9 @@ class RunResult:
             (``"off (session lost)"``: the controller switched its output off itself).
         max_blade_force: Largest blade force estimated from the external joint torques [N]
             (0 when the driver reports none).
+        tolerance_breaches: The fixtures the measured (or estimated true) blade went past
+            within the supervisor's thresholds (:func:`~.engine.tolerance_breaches`): a run
+            with any never reports a plain "completed" (:attr:`outcome`).
     """
 
     completed: bool = False
@@ -122,6 +125,18 @@ class RunResult:
     generator_switchings: list[tuple[float, bool]] = field(default_factory=list)
     generator_notes: list[tuple[float, str]] = field(default_factory=list)
     max_blade_force: float = 0.0
+    tolerance_breaches: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def outcome(self) -> str:
+        """``"completed"``, ``"completed_out_of_tolerance"`` (the program ended; a blade left
+        a tolerance: :attr:`tolerance_breaches`), ``"refused"`` (nothing commanded) or
+        ``"fault"``."""
+        if self.completed:
+            return "completed_out_of_tolerance" if self.tolerance_breaches else "completed"
+        if self.fault in (Fault.PLAN_REFUSED, Fault.TIMING_PREFLIGHT) or self.ticks == 0:
+            return "refused"
+        return "fault"
 
 
 class ControlLoop:
@@ -161,13 +176,16 @@ class ControlLoop:
         self.log = log
         self.realtime = realtime
         self.progress = progress
-        self.supervisor = Supervisor(
-            robot, controller.limits, controller.fixtures, controller.dt, limits, realtime=realtime
-        )
-        self.schedule = FixtureSchedule(controller, program.plan)
-        #: The procedure's states (pause / resume / abort requests go here, see
+        #: The one tick (:mod:`.engine`): its supervisor, fixture schedule and procedure are
+        #: this loop's (pause / resume / abort requests go to :attr:`procedure`, see
         #: :mod:`.procedure`; safe to call from a signal handler or another thread).
-        self.procedure = Procedure(program, controller.dt)
+        self.engine = TickEngine(robot, controller, program, limits, realtime)
+        self.supervisor = self.engine.supervisor
+        self.schedule = self.engine.schedule
+        self.procedure = self.engine.procedure
+        self._record: TickRecord | None = None
+        self._row_pending = False
+        self._measured = True
         #: The ultrasonic generator, on only during the insertion and the cut while the
         #: procedure runs (:mod:`usoctl.drivers.generator`).
         self.generator: Generator = generator if generator is not None else SimulatedGenerator()
@@ -194,16 +212,14 @@ class ControlLoop:
 
     def run(self, q_start: np.ndarray) -> RunResult:
         """Run the program from the robot's start; always ends with ``driver.stop()``."""
-        ctrl, drv, prog, sup = self.controller, self.driver, self.program, self.supervisor
-        proc, generator = self.procedure, self.generator
-        dt = ctrl.dt
+        drv, prog, engine = self.driver, self.program, self.engine
+        dt = self.controller.dt
         n_ticks = int(np.ceil(prog.duration / dt)) + 1  # grows if the procedure pauses
         result = RunResult(
             tick_ns=np.zeros(n_ticks, dtype=np.int64),
             tick_cpu_ns=np.zeros(n_ticks, dtype=np.int64),
             tick_stages_ns=np.zeros((n_ticks, len(TICK_STAGES)), dtype=np.int64),
         )
-        schedule = self.schedule
         # Collect and freeze before the robot connects: a collection during the first cycles
         # takes 8-14 ms and would miss 1 ms replies.
         gc.collect()
@@ -212,30 +228,52 @@ class ControlLoop:
             q_meas = drv.start(np.asarray(q_start, dtype=float))
         except Exception as e:  # connection or protocol failure: nothing was commanded
             return self._refuse_start(result, FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}"))
-        link = drv.link
-        refusal = sup.check_start(q_meas, prog.segments[0].start, ctrl.start_fixtures)
-        refusal = refusal or sup.check_link(link)
+        refusal = engine.start(q_meas, drv.link, self.compensator)
         if refusal is not None:
             return self._refuse_start(result, refusal)
-        if self.compensator is not None:
-            self.compensator.reset()  # a run starts from its prior, not the last run's state
-        q_cmd = q_meas.copy()
-        q_next = np.zeros_like(q_cmd)
-        tau_ext = np.zeros_like(q_cmd)
-        state = self.robot.state(q_cmd)
-        state_next = self.robot.new_state()
-        target = np.eye(4)
-        record = TickRecord(self.robot.nq, ctrl.fixture_names)
-        min_margins = np.full(len(ctrl.fixtures), np.inf)
-        progress_every = max(1, int(0.5 / dt))
-        on_tick = self.on_tick
-        tick_step = Step.empty(self.robot.nq, ctrl.fixture_names)
         gc_was_enabled = gc.isenabled()
         # The log writer thread needs the GIL for a moment every block: with the default 5 ms
         # switch interval it falls behind a loop that runs faster than real time.
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(2e-4)
         gc.disable()
+        fault: FaultReport | None = None
+        off_error = ""
+        try:
+            fault = self._ticks(result, q_meas)
+        finally:
+            k = engine.tick
+            try:
+                link = drv.link
+                if link is not None and not link.commanding:
+                    self.generator.session_lost((k + 1) * dt)  # the controller switched it off
+                self.generator.off((k + 1) * dt)  # on any end: fault, abort, exception
+            except Exception as e:  # keep the run's own outcome; say that the off failed
+                off_error = f"; switching the generator off failed: {type(e).__name__}: {e}"
+            sys.setswitchinterval(switch_interval)
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
+            if self._row_pending and self._record is not None:
+                self._finish_row(self._record, q_meas, self._measured)
+            drv.stop()
+        if off_error:
+            fault = fault or FaultReport(Fault.DRIVER, off_error[2:])
+            if fault.message != off_error[2:]:
+                fault = FaultReport(fault.fault, fault.message + off_error)
+        return self._result(result, fault)
+
+    def _ticks(self, result: RunResult, q_meas: np.ndarray) -> FaultReport | None:
+        """The ticks until the run ends: the engine's halves around the robot's I/O, the
+        timing, the log and the callbacks; returns the fault that ended it (``None``:
+        completed)."""
+        drv, engine, generator, prog = self.driver, self.engine, self.generator, self.program
+        proc, link = engine.procedure, drv.link
+        dt = self.controller.dt
+        record = self._record = TickRecord(self.robot.nq, self.controller.fixture_names)
+        step = engine.step
+        progress_every = max(1, int(0.5 / dt))
+        on_tick = self.on_tick
         clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
         t_wall0 = clock()
         # t_arrival: when the last measurement arrived (the driver's stamp, else t_recv: when
@@ -247,247 +285,119 @@ class ControlLoop:
         # The record holds a sent tick's command half whose measurement half is still in the
         # buffers (q_meas, the supervisor's measured blade): completed and logged after the
         # next command left, or when the run ends.
-        row_pending = False
-        measured = True  # whether q_meas holds the measurement of the pending row's command
-        fault: FaultReport | None = None
-        # The fault whose reaction is a retract (the run ends with it once held), its tick and
-        # phase.
-        retract_fault: FaultReport | None = None
-        retract_at: list[Any] = []
-        off_error = ""
-
-        def react(report: FaultReport | None) -> FaultReport | None:
-            """A fault whose reaction is a retract starts one (the run goes on); else it stops
-            the run (returned). A second one while retracting holds."""
-            nonlocal retract_fault
-            if report is None:
-                return None
-            retracting = proc.state in (ProcedureState.ABORTING, ProcedureState.RETRACTING)
-            if REACTIONS[report.fault] is Reaction.RETRACT and not retracting:
-                if retract_fault is None:
-                    retract_fault = report
-                    retract_at[:] = [k, phase]
-                proc.request_abort(report.fault.value)
-                sup.reset_progress_counters()
-                return None
-            return report
-
-        last_phase, last_pass = -1, -2
-        phase = Phase.APPROACH
+        self._row_pending = False
+        self._measured = True  # whether q_meas holds the measurement of the pending row
         k = -1
-        try:
-            while True:
-                k += 1
-                if k == result.tick_ns.size:  # a pause or a retract: more ticks than planned
-                    self._grow(result)
-                if self.before_tick is not None:
-                    self.before_tick(k)
-                t_next = (k + 1) * dt
-                phase, pass_index = proc.sample(target)
-                if proc.state == ProcedureState.HELD:  # retracted, or an emergency hold
-                    fault = retract_fault or FaultReport(
-                        Fault.OPERATOR_ABORT,
-                        f"aborted by the operator ({proc.abort_reason or 'hold'}): "
-                        + ", then ".join(f"{s} ({why})" for _, s, why in proc.transitions[-2:]),
+        while True:
+            k += 1
+            if k == result.tick_ns.size:  # a pause or a retract: more ticks than planned
+                self._grow(result)
+            if self.before_tick is not None:
+                self.before_tick(k)
+            t_next = (k + 1) * dt
+            fault = engine.command()
+            if fault is not None:
+                return fault
+            t_solved = clock()
+            cutting = engine.cutting
+            if cutting != generator.is_on:
+                try:
+                    generator.switch(cutting, t_next)
+                except Exception as e:  # the generator's output is lost: stop here
+                    return FaultReport(
+                        Fault.DRIVER, f"generator {generator.name}: {type(e).__name__}: {e}"
                     )
-                    break
-                if phase != last_phase or pass_index != last_pass:
-                    last_phase, last_pass = phase, pass_index
-                    fault = schedule.update(phase, pass_index, state)
-                    if fault is not None:
-                        break
-                try:
-                    status = ctrl.update(state, target, q_next)
-                except SolverError as e:
-                    fault = FaultReport(Fault.SOLVER_FAILURE, str(e))
-                    break
-                sup.count_step(status)
-                self.robot.update(q_next, state_next)
-                t_solved = clock()
-                active = ctrl.qp.active_fixtures
-                fault = sup.check_command(q_next, state_next, active, ctrl.deflection)
-                if fault is not None:
-                    break
-                cutting = proc.moving_on and (phase == Phase.INSERT or phase == Phase.CUT)
-                if cutting != generator.is_on:
-                    try:
-                        generator.switch(cutting, t_next)
-                    except Exception as e:  # the generator's output is lost: stop here
-                        fault = FaultReport(
-                            Fault.DRIVER, f"generator {generator.name}: {type(e).__name__}: {e}"
-                        )
-                        break
-                try:
-                    drv.command(q_next, dt)
-                except Exception as e:  # a driver fault must end in the safe state too
-                    fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
-                    break
-                t_sent = clock()
-                latency = t_sent - t_arrival
-                result.tick_ns[k] = latency
-                result.ticks = k + 1  # a tick counts once its command is sent
-                # A target fault ends the run only after this tick's row is begun: its command
-                # was sent, so it is logged.
-                target_fault = react(sup.check_target(q_next, state_next, target, active, state.q))
-                result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
-                stages = result.tick_stages_ns[k]
-                stages[0], stages[1], stages[2], stages[3] = (
-                    receive_ns,
-                    measurement_ns,
-                    t_solved - t_free,
-                    t_sent - t_solved,
-                )
-                # -- off the reply path: the robot moves, the next measurement is not due yet.
-                state, state_next = state_next, state
-                q_cmd[:] = q_next
-                if self.log is not None:
-                    if row_pending:
-                        self._finish_row(record, q_meas, measured)
-                    record.set_header(t_next, phase, pass_index, status, latency * 1e-3)
-                    record.set_procedure(proc.state, generator.is_on)
-                    record.q_cmd[:] = q_next
-                    record.target[:] = target[:3, 3]
-                    record.tip_cmd[:] = state.position
-                    row_pending, measured = True, False
-                margins = ctrl.fixture_margins(record.margins)
-                np.fmin(min_margins, margins, out=min_margins)
-                if target_fault is not None:
-                    fault = target_fault
-                    break
-                if self.progress is not None and k % progress_every == 0:
-                    self.progress(proc.tau, prog.duration, phase)
-                if on_tick is not None:
-                    self._fill_step(tick_step, k, t_next, status, phase, pass_index, q_next)
-                    tick_step.target[:] = target[:3, 3]
-                    tick_step.tip[:] = state.position
-                    tick_step.margins[:] = margins
-                    tick_step.generator_on = generator.is_on
-                    try:
-                        on_tick(tick_step)
-                    except Exception as e:  # the caller's code: end in the safe state too
-                        fault = FaultReport(
-                            Fault.DRIVER, f"on_tick callback: {type(e).__name__}: {e}"
-                        )
-                        break
-                # -- the next measurement, and its supervision (on the reply path again).
-                try:
-                    drv.measured(q_meas)
-                except Exception as e:
-                    fault = FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
-                    break
-                measured = True
-                t_recv = clock()
-                t_arrival = drv.last_receive_ns or t_recv
-                receive_ns = t_recv - t_arrival
-                cpu_recv = cpu_clock()
-                fault = sup.check_measurement(q_meas, q_cmd) or react(sup.check_link(link))
-                if fault is not None:
-                    break
-                if drv.external_torque(tau_ext):
-                    fault = react(sup.check_force(state, tau_ext))
-                else:
-                    fault = sup.check_torques_missing()
-                if fault is not None:
-                    break
-                blade_offset = ctrl.deflection
-                if self.compensator is not None:
-                    self.compensator.update(state, q_meas, drv, ctrl.deflection)
-                    fault = react(self.compensator.fault())
-                    if fault is not None:
-                        break
-                    if self.compensator.blade_offset is not None:
-                        blade_offset = self.compensator.blade_offset
-                fault = (
-                    sup.check_blade(state, q_meas, blade_offset, active)
-                    or react(sup.check_stall())
-                    or sup.check_latency(latency)
-                )
-                if fault is not None:
-                    break
-                t_free = clock()
-                measurement_ns = t_free - t_recv
-                if self.realtime:
-                    deadline = t_wall0 + int((k + 1) * dt * 1e9)
-                    cpu_wait = cpu_clock()
-                    while clock() < deadline:
-                        pass
-                    waited = clock() - t_free
-                    t_arrival += waited  # waiting is not latency
-                    t_free += waited
-                    cpu_recv += cpu_clock() - cpu_wait
-                if proc.state == ProcedureState.DONE:
-                    result.completed = True
-                    break
-        finally:
             try:
-                if link is not None and not link.commanding:
-                    generator.session_lost((k + 1) * dt)  # the controller switched it off
-                generator.off((k + 1) * dt)  # on any end: fault, abort, exception
-            except Exception as e:  # keep the run's own outcome; say that the off failed
-                off_error = f"; switching the generator off failed: {type(e).__name__}: {e}"
-            sys.setswitchinterval(switch_interval)
-            if gc_was_enabled:
-                gc.enable()
-            gc.unfreeze()
-            if row_pending:
-                self._finish_row(record, q_meas, measured)
-            drv.stop()
-        if off_error:
-            fault = fault or FaultReport(Fault.DRIVER, off_error[2:])
-            if fault.message != off_error[2:]:
-                fault = FaultReport(fault.fault, fault.message + off_error)
+                drv.command(engine.q_next, dt)
+            except Exception as e:  # a driver fault must end in the safe state too
+                return FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
+            t_sent = clock()
+            latency = t_sent - t_arrival
+            result.tick_ns[k] = latency
+            result.ticks = k + 1  # a tick counts once its command is sent
+            result.tick_cpu_ns[k] = cpu_clock() - cpu_recv
+            stages = result.tick_stages_ns[k]
+            stages[0], stages[1], stages[2], stages[3] = (
+                receive_ns,
+                measurement_ns,
+                t_solved - t_free,
+                t_sent - t_solved,
+            )
+            # -- off the reply path: the robot moves, the next measurement is not due yet.
+            # A target fault ends the run only after this tick's row is begun: its command
+            # was sent, so it is logged.
+            target_fault = engine.commit()
+            step.generator_on = generator.is_on
+            if self.log is not None:
+                if self._row_pending:
+                    self._finish_row(record, q_meas, self._measured)
+                record.set_header(
+                    t_next, step.phase, step.pass_index, engine.status, latency * 1e-3
+                )
+                record.set_procedure(proc.state, generator.is_on)
+                record.q_cmd[:] = step.command
+                record.target[:] = step.target
+                record.tip_cmd[:] = step.tip
+                record.margins[:] = step.margins
+                self._row_pending, self._measured = True, False
+            if target_fault is not None:
+                return target_fault
+            if self.progress is not None and k % progress_every == 0:
+                self.progress(proc.tau, prog.duration, step.phase)
+            if on_tick is not None:
+                try:
+                    on_tick(step)
+                except Exception as e:  # the caller's code: end in the safe state too
+                    return FaultReport(Fault.DRIVER, f"on_tick callback: {type(e).__name__}: {e}")
+            # -- the next measurement, and its supervision (on the reply path again).
+            try:
+                drv.measured(q_meas)
+            except Exception as e:
+                return FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
+            self._measured = True
+            t_recv = clock()
+            t_arrival = drv.last_receive_ns or t_recv
+            receive_ns = t_recv - t_arrival
+            cpu_recv = cpu_clock()
+            fault = engine.supervise(q_meas, link, drv, latency)
+            if fault is not None:
+                return fault
+            t_free = clock()
+            measurement_ns = t_free - t_recv
+            if self.realtime:
+                deadline = t_wall0 + int((k + 1) * dt * 1e9)
+                cpu_wait = cpu_clock()
+                while clock() < deadline:
+                    pass
+                waited = clock() - t_free
+                t_arrival += waited  # waiting is not latency
+                t_free += waited
+                cpu_recv += cpu_clock() - cpu_wait
+            if engine.done:
+                return None
+
+    def _result(self, result: RunResult, fault: FaultReport | None) -> RunResult:
+        """The run's outcome: the fault and where it was, the counters, trimmed buffers."""
+        engine, generator = self.engine, self.generator
+        dt = self.controller.dt
+        result.completed = fault is None
         if fault is not None:
             self._fault(result, fault)
-            tick, fault_phase = retract_at if fault is retract_fault and retract_at else (k, phase)
+            tick, fault_phase = engine.fault_place(fault)
             result.fault_tick = tick
             result.fault_time = (tick + 1) * dt
             result.fault_phase = fault_phase
-        result.transitions = list(proc.transitions)
+        engine.fill_result(result)
         result.generator_switchings = list(generator.switchings)
         result.generator_notes = list(generator.notes)
-        result.max_blade_force = sup.max_blade_force
         result.tick_ns = result.tick_ns[: result.ticks]
         result.tick_cpu_ns = result.tick_cpu_ns[: result.ticks]
         result.tick_stages_ns = result.tick_stages_ns[: result.ticks]
-        result.deadline_misses = sup.deadline_misses
-        result.shortened, result.holds = sup.shortened, sup.holds
-        result.first_shortened, result.first_hold = sup.first_shortened, sup.first_hold
-        result.floor_violation = sup.floor_violation
-        result.measured_floor_violation = sup.measured_floor_violation
-        result.command_below_floor = sup.command_below_floor
-        result.joint_headroom = sup.joint_headroom.copy()
-        result.min_margins = {
-            name: float(v)
-            for name, v in zip(ctrl.fixture_names, min_margins, strict=True)
-            if np.isfinite(v)
-        }
-        if result.completed and result.floor_violation > FLOOR_VIOLATION_LIMIT:
-            # Unreachable by construction (the supervisor stops a commanded crossing first);
-            # kept so that no code path can report such a run as completed.
-            self._fault(
-                result,
-                FaultReport(
-                    Fault.FIXTURE_VIOLATION,
-                    f"the commanded blade went {result.floor_violation * 1e3:.6f} mm below "
-                    "the floor",
-                ),
-            )
+        if result.completed:
+            late = engine.completion_fault()
+            if late is not None:
+                self._fault(result, late)
         return result
-
-    def _fill_step(
-        self,
-        step: Step,
-        k: int,
-        t: float,
-        status: int,
-        phase: Phase,
-        pass_index: int,
-        q_next: np.ndarray,
-    ) -> None:
-        """The header and command of the :class:`~.step.Step` handed to :attr:`on_tick`."""
-        step.tick, step.t, step.status = k, t, TickStatus(int(status))
-        step.phase, step.pass_index, step.procedure = phase, pass_index, self.procedure.state
-        step.command[:] = q_next
 
     @staticmethod
     def _grow(result: RunResult) -> None:

@@ -78,6 +78,7 @@ def run_cut(
             result = RunResult(fault=Fault.PLAN_REFUSED, fault_message=str(refused))
         else:
             try:
+                driver.warm()  # nothing compiles inside the run (tick 0 is an ordinary tick)
                 preflight = timing_preflight(setup, driver, timing)
             except PreflightRefused as e:
                 refused = e

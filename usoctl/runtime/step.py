@@ -70,6 +70,8 @@ class Step:
         tip: (3,) commanded tip position, robot base frame [m].
         fault: The fault that stopped the run (``None`` if none).
         message: What happened, in words (``""`` while running).
+        deflection: (3,) the deflection compensation's shift of this command's tip target,
+            robot base frame [m] (zero without compensation).
     """
 
     tick: int
@@ -86,6 +88,7 @@ class Step:
     tip: np.ndarray = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
     fault: Fault | None = None
     message: str = ""
+    deflection: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     @classmethod
     def empty(cls, nq: int, fixture_names: tuple[str, ...] | list[str]) -> Step:
@@ -104,6 +107,11 @@ class Step:
     def ended(self) -> bool:
         """Whether the run is over (:attr:`TickStatus.ended`)."""
         return self.status.ended
+
+    @property
+    def compensation_active(self) -> bool:
+        """Whether the deflection compensation shifted this command (:attr:`deflection`)."""
+        return bool(np.any(self.deflection != 0.0))
 
     def margin(self, name: str) -> float:
         """The margin of the fixture ``name`` [m or sin].
@@ -126,4 +134,5 @@ class Step:
             margins=self.margins.copy(),
             target=self.target.copy(),
             tip=self.tip.copy(),
+            deflection=self.deflection.copy(),
         )

@@ -1,17 +1,24 @@
 """The cut controller for a caller's own loop: one :meth:`CutController.update` per tick.
 
-The caller owns the robot interface and the clock; every tick it passes the measured joints
-and the tick's time and sends the returned :attr:`~usoctl.runtime.step.Step.command`. The
-tick sequence and the checks are those of the built-in loop (:mod:`.loop`), in its order:
+The caller owns the robot interface and the clock; every tick it passes the measurement (a
+:class:`~usoctl.runtime.measurement.Measurement`: the joints and the time, and what else the
+robot and the tracker report: external joint torques, the link's quality, tracked tip samples;
+``update(q, t)`` is the short form of joints and time alone) and sends the returned
+:attr:`~usoctl.runtime.step.Step.command`. The tick is the built-in loop's
+(:class:`~usoctl.runtime.engine.TickEngine`: the same code, the same checks, in its order):
 
 1. before the first command: the envelope rehearsal of the whole program
    (:func:`~usoctl.runtime.envelope.plan_envelope`; :meth:`CutController.preflight` runs it
    ahead of time, else the first :meth:`~CutController.update` does), then the start checks
    (:meth:`~usoctl.runtime.supervisor.Supervisor.check_start`); a refusal is
    :attr:`~usoctl.runtime.step.TickStatus.REFUSED`, nothing commanded;
-2. from the second tick on, the measurement of the previous command: finite and tracking
-   (``check_measurement``), the measured blade inside every armed fixture (``check_blade``),
-   stalls, and the tick's time (below);
+2. from the second tick on, the measurement of the previous command
+   (:meth:`~usoctl.runtime.engine.TickEngine.supervise`): finite and tracking, the link (a
+   lost link or a POOR quality holds, FAIR retracts), the blade force from the external
+   torques (above the cell's limit: a retract) or torques that stopped coming, the deflection
+   estimate of the compensation (``Cut.from_plan(..., compensation=...)``) and its faults,
+   the measured (estimated true) blade inside every armed fixture, stalls, and the tick's time
+   (below);
 3. the target (the procedure: pause, resume, abort), the fixture schedule, the controller's
    verified step, the command checks (``check_command``, then ``check_target``).
 
@@ -39,15 +46,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from ..errors import SolverError
-from ..motion import Phase
-from .arming import FixtureSchedule
 from .cut import CutSetup
+from .engine import TickEngine
 from .envelope import plan_envelope
-from .loop import FLOOR_VIOLATION_LIMIT, RunResult
-from .procedure import Procedure, ProcedureState
+from .loop import RunResult
+from .measurement import Measurement, MeasurementInputs
+from .procedure import Procedure
 from .step import Step, TickStatus
-from .supervisor import REACTIONS, Fault, FaultReport, Reaction, Supervisor, SupervisorLimits
+from .supervisor import Fault, FaultReport, SupervisorLimits
 
 
 class CutController:
@@ -60,11 +66,18 @@ class CutController:
         realtime: Whether late ticks are faults (else only counted).
         envelope: The envelope rehearsal of ``setup`` (``None``:
             :func:`~usoctl.runtime.envelope.plan_envelope` with ``limits``).
+        compensator: The deflection estimate of the run (``None``: none): what
+            :meth:`usoctl.Cut.from_plan`'s ``compensation`` builds, or one of
+            :meth:`usoctl.Cut.tracked_deflection`, :meth:`usoctl.Cut.torque_compensation`,
+            :meth:`usoctl.Cut.deflection_monitor`. A tracker compensation built without a
+            tracker reads the tracked samples of each :class:`Measurement`.
 
     Attributes:
         dt: Control period [s].
         fixture_names: Names of the fixtures, in the order of :attr:`Step.margins`.
         home: (n,) the configuration the program starts from (the cell's home) [rad].
+        compensation: What the compensator is (``"off"``, ``"monitor"``, ``"torque"``,
+            ``"tracker"``).
     """
 
     def __init__(
@@ -73,33 +86,25 @@ class CutController:
         limits: SupervisorLimits | None = None,
         realtime: bool = True,
         envelope: Callable[[CutSetup], dict[str, Any]] | None = None,
+        compensator: Any = None,
     ):
         self._setup = setup
         self._envelope = envelope
         self._limits = limits if limits is not None else SupervisorLimits.from_cell(setup.cell)
         self._realtime = realtime
+        self._compensator = compensator
+        self.compensation: str = compensation_kind(compensator)
         ctrl = setup.controller
         self.dt = ctrl.dt
         self.fixture_names: tuple[str, ...] = tuple(ctrl.fixture_names)
         self.home = setup.cell.home.copy()
         self._report: dict[str, Any] | None = None
-        self._procedure: Procedure | None = None
-        self._supervisor: Supervisor | None = None
-        self._schedule: FixtureSchedule | None = None
+        self._engine: TickEngine | None = None
         nq = setup.robot.nq
+        self._inputs = MeasurementInputs(nq, getattr(compensator, "tracker", None))
         self._step = Step.empty(nq, self.fixture_names)
-        self._q_cmd = np.zeros(nq)
-        self._q_next = np.zeros(nq)
-        self._state = setup.robot.new_state()
-        self._state_next = setup.robot.new_state()
-        self._target = np.eye(4)
-        self._min_margins = np.full(len(self.fixture_names), np.inf)
-        self._k = -1
         self._tick_index = 0
         self._t0 = 0.0
-        self._last_phase, self._last_pass = -1, -2
-        self._retract_fault: FaultReport | None = None
-        self._retract_at: tuple[int, Phase] | None = None
         self._result = RunResult()
 
     # -- before the first command ------------------------------------------------------------
@@ -126,9 +131,9 @@ class CutController:
         Raises:
             RuntimeError: before the first :meth:`update` (nothing to pause yet).
         """
-        if self._procedure is None:
+        if self._engine is None:
             raise RuntimeError("the procedure starts with the first update()")
-        return self._procedure
+        return self._engine.procedure
 
     @property
     def step(self) -> Step:
@@ -137,13 +142,14 @@ class CutController:
 
     # -- every tick --------------------------------------------------------------------------
 
-    def update(self, measured_q: npt.ArrayLike, t: float) -> Step:
+    def update(self, measurement: Measurement | npt.ArrayLike, t: float | None = None) -> Step:
         """One tick: check the measurement, compute and check the next command.
 
         Args:
-            measured_q: (n,) measured joint positions [rad] (first call: the robot's start,
-                which must be the cell's home, :attr:`home`).
-            t: The measurement's time on the caller's clock [s].
+            measurement: The robot's :class:`Measurement`, or (short form) its (n,) measured
+                joint positions [rad] with ``t`` (first call: the robot's start, which must be
+                the cell's home, :attr:`home`).
+            t: With joint positions: the measurement's time on the caller's clock [s].
 
         Returns:
             The tick's :class:`~usoctl.runtime.step.Step` (the same object every tick, filled
@@ -152,75 +158,57 @@ class CutController:
         step = self._step
         if step.status.ended:
             return step
-        q_meas = np.asarray(measured_q, dtype=float)
-        if self._supervisor is None:
-            return self._start(q_meas, float(t))
-        fault = self._check_measurement(q_meas, float(t))
+        inputs = self._inputs
+        refusal = inputs.load(measurement, t)
+        engine = self._engine
+        if engine is None:
+            return self._start(refusal)
+        fault = refusal or self._check_measurement(engine)
         if fault is not None:
             return self._end(TickStatus.FAULT, fault)
-        proc = self.procedure
-        if proc.state == ProcedureState.DONE:
-            return self._done()
-        return self._command()
+        if engine.done:
+            return self._end_program(engine)
+        return self._command(engine)
 
-    def _start(self, q_meas: np.ndarray, t: float) -> Step:
-        setup = self._setup
+    def _start(self, refusal: FaultReport | None) -> Step:
+        setup, inputs = self._setup, self._inputs
         report = self.preflight()
+        q_meas = inputs.q
         if not report["passed"]:
-            self._q_cmd[:] = q_meas if q_meas.shape == self._q_cmd.shape else np.nan
+            self._step.command[:] = q_meas if q_meas.shape == self._step.command.shape else np.nan
             return self._end(
                 TickStatus.REFUSED,
                 FaultReport(Fault.PLAN_REFUSED, f"plan refused before motion: {report['refusal']}"),
             )
         ctrl = setup.controller
-        self._supervisor = Supervisor(
-            setup.robot, ctrl.limits, ctrl.fixtures, ctrl.dt, self._limits, self._realtime
+        engine = self._engine = TickEngine(
+            setup.robot, ctrl, setup.program, self._limits, self._realtime
         )
-        self._schedule = FixtureSchedule(ctrl, setup.plan)
-        self._procedure = Procedure(setup.program, ctrl.dt)
-        if q_meas.shape != self._q_cmd.shape or not np.all(np.isfinite(q_meas)):
-            self._q_cmd[:] = np.nan
-            return self._end(
-                TickStatus.REFUSED,
-                FaultReport(
-                    Fault.BAD_MEASUREMENT,
-                    f"measured start joints {q_meas}: expected {self._q_cmd.size} finite values",
-                ),
+        if refusal is None and not math.isfinite(inputs.t):
+            refusal = FaultReport(
+                Fault.BAD_MEASUREMENT, f"tick time t = {inputs.t!r} s is not finite"
             )
-        if not math.isfinite(t):
-            return self._end(
-                TickStatus.REFUSED,
-                FaultReport(Fault.BAD_MEASUREMENT, f"tick time t = {t!r} s is not finite"),
-            )
-        self._q_cmd[:] = q_meas
-        refusal = self._supervisor.check_start(
-            q_meas, setup.program.segments[0].start, ctrl.start_fixtures
-        )
+        refusal = refusal or engine.start(q_meas, inputs.link, self._compensator)
         if refusal is not None:
+            ok = q_meas.shape == engine.q_cmd.shape and np.all(np.isfinite(q_meas))
+            self._step.command[:] = q_meas if ok else np.nan
             return self._end(TickStatus.REFUSED, refusal)
-        self._t0 = t
+        self._t0 = inputs.t
         self._tick_index = 0
-        setup.robot.update(q_meas, self._state)
-        return self._command()
+        return self._command(engine)
 
-    def _check_measurement(self, q_meas: np.ndarray, t: float) -> FaultReport | None:
+    def _check_measurement(self, engine: TickEngine) -> FaultReport | None:
         """The measurement of the last command, and the tick's time (step 2)."""
-        sup, ctrl = self._supervisor, self._setup.controller
-        assert sup is not None
-        if q_meas.shape != self._q_cmd.shape:
+        inputs = self._inputs
+        if inputs.q.shape != engine.q_cmd.shape:
             return FaultReport(
                 Fault.BAD_MEASUREMENT,
-                f"measured joints of shape {q_meas.shape}; expected ({self._q_cmd.size},)",
+                f"measured joints of shape {inputs.q.shape}; expected ({engine.q_cmd.size},)",
             )
-        fault = sup.check_measurement(q_meas, self._q_cmd)
+        fault = engine.supervise(inputs.q, inputs.link, inputs, None)
         if fault is not None:
             return fault
-        active = ctrl.qp.active_fixtures
-        fault = sup.check_blade(self._state, q_meas, ctrl.deflection, active) or self._react(
-            sup.check_stall()
-        )
-        if fault is not None:
-            return fault
+        t = inputs.t
         index = (t - self._t0) / self.dt if math.isfinite(t) else math.nan
         if not index > self._tick_index + 0.5:  # NaN too
             return FaultReport(
@@ -231,118 +219,55 @@ class CutController:
         ticks = round(index)
         late = index - self._tick_index > 1.5
         self._tick_index = max(ticks, self._tick_index + 1)
-        return sup.check_latency(int(2 * sup.dt * 1e9) if late else 0)
+        return engine.supervisor.check_latency(int(2 * engine.dt * 1e9) if late else 0)
 
-    def _react(self, report: FaultReport | None) -> FaultReport | None:
-        """A fault whose reaction is a retract starts one (the run goes on); else it ends the
-        run (returned). A second one while retracting ends it (as the loop's)."""
-        if report is None:
-            return None
-        proc, sup = self.procedure, self._supervisor
-        assert sup is not None
-        retracting = proc.state in (ProcedureState.ABORTING, ProcedureState.RETRACTING)
-        if REACTIONS[report.fault] is Reaction.RETRACT and not retracting:
-            if self._retract_fault is None:
-                self._retract_fault = report
-                self._retract_at = (self._k, self._step.phase)
-            proc.request_abort(report.fault.value)
-            sup.reset_progress_counters()
-            return None
-        return report
-
-    def _command(self) -> Step:
+    def _command(self, engine: TickEngine) -> Step:
         """Step 3: the target, the fixture schedule, the verified step and its checks."""
-        setup, proc, sup, schedule = (
-            self._setup,
-            self.procedure,
-            self._supervisor,
-            self._schedule,
-        )
-        assert sup is not None and schedule is not None
-        ctrl, step = setup.controller, self._step
-        self._k += 1
-        k = self._k
-        target, q_next, state, state_next = (
-            self._target,
-            self._q_next,
-            self._state,
-            self._state_next,
-        )
-        phase, pass_index = proc.sample(target)
-        step.phase, step.pass_index, step.procedure = phase, pass_index, proc.state
-        if proc.state == ProcedureState.HELD:  # retracted, or an emergency hold
-            return self._end(
-                TickStatus.FAULT,
-                self._retract_fault
-                or FaultReport(
-                    Fault.OPERATOR_ABORT,
-                    f"aborted by the operator ({proc.abort_reason or 'hold'}): "
-                    + ", then ".join(f"{s} ({why})" for _, s, why in proc.transitions[-2:]),
-                ),
-            )
-        if phase != self._last_phase or pass_index != self._last_pass:
-            self._last_phase, self._last_pass = phase, pass_index
-            fault = schedule.update(phase, pass_index, state)
-            if fault is not None:
-                return self._end(TickStatus.FAULT, fault)
-        try:
-            status = ctrl.update(state, target, q_next)
-        except SolverError as e:
-            return self._end(TickStatus.FAULT, FaultReport(Fault.SOLVER_FAILURE, str(e)))
-        sup.count_step(status)
-        setup.robot.update(q_next, state_next)
-        active = ctrl.qp.active_fixtures
-        fault = sup.check_command(q_next, state_next, active, ctrl.deflection)
+        fault = engine.command()
         if fault is not None:
             return self._end(TickStatus.FAULT, fault)
         # The command is verified: from here on it is the one to send (also on a fault below,
         # which the loop meets after sending it).
-        self._state, self._state_next = state_next, state
-        self._q_cmd[:] = q_next
-        step.tick, step.t = k, (k + 1) * self.dt
-        step.command[:] = q_next
-        step.target[:] = target[:3, 3]
-        step.tip[:] = state_next.position
-        step.generator_on = proc.moving_on and (phase == Phase.INSERT or phase == Phase.CUT)
-        ctrl.fixture_margins(step.margins)
-        np.fmin(self._min_margins, step.margins, out=self._min_margins)
-        step.status = TickStatus(int(status))
-        self._result.ticks = k + 1
-        fault = self._react(sup.check_target(q_next, state_next, target, active, state.q))
+        fault = engine.commit()
+        self._step_from(engine.step)
+        self._result.ticks = engine.tick + 1
         if fault is not None:
             return self._end(TickStatus.FAULT, fault)
-        return step
+        return self._step
 
-    def _done(self) -> Step:
-        sup = self._supervisor
-        assert sup is not None
-        if sup.floor_violation > FLOOR_VIOLATION_LIMIT:  # as the loop: never "completed"
-            return self._end(
-                TickStatus.FAULT,
-                FaultReport(
-                    Fault.FIXTURE_VIOLATION,
-                    f"the commanded blade went {sup.floor_violation * 1e3:.6f} mm below the floor",
-                ),
-            )
+    def _step_from(self, source: Step) -> None:
+        """This controller's step from the engine's (the caller may hold it across ticks)."""
+        step = self._step
+        step.tick, step.t, step.status = source.tick, source.t, source.status
+        step.phase, step.pass_index = source.phase, source.pass_index
+        step.procedure, step.generator_on = source.procedure, source.generator_on
+        step.command[:] = source.command
+        step.margins[:] = source.margins
+        step.target[:] = source.target
+        step.tip[:] = source.tip
+        step.deflection[:] = source.deflection
+
+    def _end_program(self, engine: TickEngine) -> Step:
+        fault = engine.completion_fault()  # as the loop: never "completed" past the floor
+        if fault is not None:
+            return self._end(TickStatus.FAULT, fault)
         self._result.completed = True
         return self._end(TickStatus.DONE, None)
 
     def _end(self, status: TickStatus, report: FaultReport | None) -> Step:
         """End the run: the command stays the last verified one (or the measured start)."""
-        step = self._step
+        step, engine = self._step, self._engine
         step.status = status
-        step.command[:] = self._q_cmd
         step.generator_on = False
-        if self._procedure is not None:
-            step.procedure = self._procedure.state
+        if engine is not None:
+            step.procedure = engine.procedure.state
+            if engine.tick >= 0 or status is not TickStatus.REFUSED:
+                step.command[:] = engine.q_cmd
+            step.phase, step.pass_index = engine.phase, engine.pass_index
         if report is not None:
             step.fault, step.message = report.fault, report.message
             self._result.fault, self._result.fault_message = report.fault, report.message
-            tick, phase = (
-                self._retract_at
-                if report is self._retract_fault and self._retract_at is not None
-                else (self._k, step.phase)
-            )
+            tick, phase = engine.fault_place(report) if engine is not None else (-1, step.phase)
             self._result.fault_tick = tick
             self._result.fault_time = (tick + 1) * self.dt
             self._result.fault_phase = phase
@@ -355,24 +280,25 @@ class CutController:
     def result(self) -> RunResult:
         """What the run did so far (the counters of :class:`~usoctl.runtime.loop.RunResult`;
         no tick timing: the caller's loop owns the clock)."""
-        result, sup = self._result, self._supervisor
-        if sup is not None:
-            result.deadline_misses = sup.deadline_misses
-            result.shortened, result.holds = sup.shortened, sup.holds
-            result.first_shortened, result.first_hold = sup.first_shortened, sup.first_hold
-            result.floor_violation = sup.floor_violation
-            result.measured_floor_violation = sup.measured_floor_violation
-            result.joint_headroom = sup.joint_headroom.copy()
-        if self._procedure is not None:
-            result.transitions = list(self._procedure.transitions)
-        result.min_margins = {
-            name: float(v)
-            for name, v in zip(self.fixture_names, self._min_margins, strict=True)
-            if np.isfinite(v)
-        }
+        result = self._result
+        if self._engine is not None:
+            self._engine.fill_result(result)
         return result
+
+    def compensation_report(self) -> dict[str, Any] | None:
+        """What the deflection estimate did (its ``report()``; ``None`` without one)."""
+        comp = self._compensator
+        return comp.report() if comp is not None else None
 
     @property
     def report(self) -> dict[str, Any] | None:
         """The envelope rehearsal's report (``None`` before :meth:`preflight`)."""
         return self._report
+
+
+def compensation_kind(compensator: Any) -> str:
+    """``"off"`` (none), or the compensator's report ``kind`` (``"monitor"``, ``"torque"``,
+    ``"tracker"``)."""
+    if compensator is None:
+        return "off"
+    return str(compensator.report().get("kind", type(compensator).__name__))

@@ -8,13 +8,15 @@ import numpy as np
 
 from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
 from ..model.kinematics import RobotModel
-from ..motion import CutProgram
+from ..motion import CutProgram, Phase
 from ..plan import Plan
 from .loop import TICK_STAGES, RunResult
 from .runlog import read_log
 
 #: Worst ticks broken down in the summary's ``tick_profile``.
 WORST_TICKS = 10
+#: [mm] The bench's true blade past a tolerance by less than this is on it.
+BREACH_RESOLUTION_MM = 1e-3
 
 
 def trial_metrics(
@@ -88,6 +90,109 @@ def blade_edge_metrics(plan: Plan, robot: RobotModel, log_folder: Path) -> dict[
     }
 
 
+def breach_rows(plan: Plan, result: RunResult, log_folder: Path) -> list[dict]:
+    """The run's tolerance breaches in the plan's terms, for the summary.
+
+    Each: ``what`` (in words), ``concern`` (``lateral``, ``depth``, ``keep_out``,
+    ``orientation``), ``blade`` (``measured``, ``estimated true``, or the bench's ``true``),
+    ``worst`` and ``limit`` with their ``unit`` (``mm`` or ``deg``; the lateral offset of the
+    cutting edge against the lateral tolerance, the depth below the surface against the pass's
+    floor, the tilt against the orientation tolerance, the depth into the bone outside the
+    kerf against 0), and where: ``t_s``, ``phase``, ``along_mm`` (the commanded tip's arc length
+    along the path from the entry).
+    """
+    if not result.tolerance_breaches:
+        return []
+    ticks = read_log(log_folder)
+    tol = plan.tolerances
+    floors = plan.pass_floor_depths()
+    rows = []
+    for b in result.tolerance_breaches:
+        k = min(int(b["tick"]), len(ticks["t_s"]) - 1)
+        tip = np.array([ticks[f"tip_cmd_{a}_m"][k] for a in "xyz"])
+        row = {"concern": b["concern"], "blade": b["blade"], "fixture": b["fixture"]}
+        excess = float(b["excess"])
+        if b["concern"] == "lateral":
+            row.update(what="lateral offset of the cutting edge", unit="mm")
+            row.update(worst=(tol.lateral + excess) * 1e3, limit=tol.lateral * 1e3)
+        elif b["concern"] == "depth":
+            floor = float(floors[max(0, min(int(ticks["pass"][k]), len(floors) - 1))])
+            row.update(what="depth of the blade below the surface", unit="mm")
+            row.update(worst=(floor + excess) * 1e3, limit=floor * 1e3)
+        elif b["unit"] == "rad":
+            row.update(what="tilt of the blade from the cut plane", unit="deg")
+            row.update(
+                worst=float(np.rad2deg(tol.orientation + excess)),
+                limit=float(np.rad2deg(tol.orientation)),
+            )
+        else:
+            row.update(what="blade in the bone outside the kerf", unit="mm")
+            row.update(worst=excess * 1e3, limit=0.0)
+        row.update(
+            t_s=float(ticks["t_s"][k]),
+            phase=Phase(int(ticks["phase"][k])).name.lower(),
+            along_mm=along_path_mm(plan, tip),
+        )
+        rows.append(row)
+    return rows
+
+
+def true_blade_breaches(plan: Plan, true_blade: dict) -> list[dict]:
+    """Breaches of the bench plant's true (link-side) blade, from its figures
+    (``max_lateral_mm``, ``below_floor_mm``), as :func:`breach_rows` (no time or place: the
+    figures are the run's worst); a resolution of :data:`BREACH_RESOLUTION_MM`."""
+    rows = []
+    lateral = plan.tolerances.lateral * 1e3
+    if true_blade["max_lateral_mm"] > lateral + BREACH_RESOLUTION_MM:
+        rows.append(
+            {
+                "concern": "lateral",
+                "blade": "true",
+                "fixture": None,
+                "what": "lateral offset of the blade tip from the line",
+                "unit": "mm",
+                "worst": true_blade["max_lateral_mm"],
+                "limit": lateral,
+                "t_s": None,
+                "phase": None,
+                "along_mm": None,
+            }
+        )
+    if true_blade["below_floor_mm"] > BREACH_RESOLUTION_MM:
+        floor = plan.floor_depth * 1e3
+        rows.append(
+            {
+                "concern": "depth",
+                "blade": "true",
+                "fixture": None,
+                "what": "depth of the blade below the surface",
+                "unit": "mm",
+                "worst": floor + true_blade["below_floor_mm"],
+                "limit": floor,
+                "t_s": None,
+                "phase": None,
+                "along_mm": None,
+            }
+        )
+    return rows
+
+
+def add_breaches(summary: dict, rows: list[dict]) -> None:
+    """Add tolerance breaches to a summary; a completed run becomes
+    ``"completed_out_of_tolerance"``."""
+    summary["tolerance_breaches"] = [*summary.get("tolerance_breaches", []), *rows]
+    if summary["completed"] and summary["tolerance_breaches"]:
+        summary["outcome"] = "completed_out_of_tolerance"
+
+
+def along_path_mm(plan: Plan, point: np.ndarray) -> float:
+    """Arc length [mm] of ``point``'s foot on the plan's path (line or curve) from the entry."""
+    if plan.path is not None:
+        return float(plan.path.locate(point[None]).coords[0, 0]) * 1e3
+    frame = plan.plan_frame
+    return float((point - frame[:3, 3]) @ frame[:3, 0]) * 1e3
+
+
 def latency_figures_us(ns: np.ndarray) -> dict[str, float | None]:
     """Median, p99 and max [us] of durations ``ns`` [ns] (``None`` each when there are none)."""
     us = np.asarray(ns, dtype=float) * 1e-3
@@ -142,6 +247,8 @@ def summarize(
     edge = blade_edge_metrics(plan, robot, log_folder) if robot is not None else {}
     return {
         "completed": result.completed,
+        "outcome": result.outcome,
+        "tolerance_breaches": breach_rows(plan, result, log_folder),
         "fault": result.fault.value if result.fault else None,
         "fault_message": result.fault_message,
         **metrics.to_dict(),
@@ -169,4 +276,14 @@ def summarize(
     }
 
 
-__all__ = ["blade_edge_metrics", "latency_figures_us", "summarize", "tick_profile", "trial_metrics"]
+__all__ = [
+    "add_breaches",
+    "along_path_mm",
+    "blade_edge_metrics",
+    "breach_rows",
+    "latency_figures_us",
+    "summarize",
+    "tick_profile",
+    "trial_metrics",
+    "true_blade_breaches",
+]

@@ -16,7 +16,13 @@ of one tick, in the loop's order:
 4. :meth:`Supervisor.check_measurement`: the measurement is finite and tracks the command.
 5. :meth:`Supervisor.check_blade`: the measured (or estimated true) blade is inside every armed
    fixture within the cell's thresholds (``[supervisor]``); above the clearance plane, where it
-   cannot touch the bone, inside the keep-out.
+   cannot touch the bone, inside the keep-out. A measured blade past a fixture by less than its
+   threshold is no fault but a *tolerance breach* (the plan's tolerance left, the cell's hard
+   allowance kept): the worst of each fixture and its tick are kept
+   (:attr:`Supervisor.breach_excess`), the run goes on and never reports a plain "completed"
+   (:func:`tolerance_breaches`). Stopping there would leave the blade in the bone mid-pass,
+   where the command is still held inside every fixture; the allowance is the line where
+   going on is no longer sound.
 6. :meth:`Supervisor.check_stall`: the fixtures have not held the blade for too long.
 7. :meth:`Supervisor.check_latency`: the tick answered within its period (realtime only).
 8. :meth:`Supervisor.check_link` (a networked robot; in the loop right after 4, before the next
@@ -78,6 +84,10 @@ COMMAND_VIOLATION_TOLERANCE = 1e-9
 #: [m] :math:`\lambda` of the damped pseudo-inverse of the blade force estimate (regularises
 #: :math:`J J^T` near a singularity; the deflection compensator's value).
 BLADE_FORCE_DAMPING = 1e-4
+#: [m, or rad for an orientation fixture] A measured blade past a fixture by less than this
+#: is on it (no tolerance breach): the resolution of a breach (a MuJoCo servo's lag, float
+#: round-off of the estimate).
+BREACH_RESOLUTION = 1e-6
 
 
 class Fault(enum.Enum):
@@ -304,6 +314,11 @@ class Supervisor:
         self._measured_limit = [self._measured_limit_of(f) for f in self.fixtures]
         self.blade_force = 0.0
         self.max_blade_force = 0.0
+        #: Per fixture: the worst excursion of the measured (estimated true) blade past it
+        #: within its threshold [m or rad] (0: none beyond :data:`BREACH_RESOLUTION`), and
+        #: the tick of it (-1: none).
+        self.breach_excess = np.zeros(len(self.fixtures))
+        self.breach_tick = np.full(len(self.fixtures), -1, dtype=np.int64)
         self._force_high = 0  # consecutive ticks above the limit
         self._force_reported = False  # until the force is below the limit again
         #: Ticks with external joint torques to check the force from.
@@ -596,6 +611,9 @@ class Supervisor:
                 violation = -margin
             if violation > worst_ratio * limit:  # the fixture crossed the most, for its limit
                 worst, worst_ratio, worst_margin = i, violation / limit, margin
+            elif violation > BREACH_RESOLUTION and violation > self.breach_excess[i]:
+                self.breach_excess[i] = violation  # within the threshold: a breach
+                self.breach_tick[i] = self.steps - 1
         if worst < 0:
             return None
         fixture = self.fixtures[worst]

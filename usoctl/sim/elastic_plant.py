@@ -254,7 +254,7 @@ class ElasticPlant(RobotDriver):
     def _substeps_compiled(self, c: _CompiledSteps, steps: int) -> None:
         """The same steps in :func:`usoctl.sim.plant_kernel.substeps` (one call per command
         switch: once per cycle at a whole-cycle delay without jitter)."""
-        m, d, h = self.model, self.data, self.h
+        h = self.h
         u = self._u
         if self.force_model is not None:
             c.params[plant_kernel.P_ENABLED] = 1.0 if self.force_model.enabled else 0.0
@@ -266,39 +266,54 @@ class ElasticPlant(RobotDriver):
                     self._active[:] = self._queue.popleft()[1]
                 gu = self.Gam @ np.add(self._active, self._offset, out=u)
             t_act = self._queue[0][0] if self._queue else math.inf
-            done, self.t = plant_kernel.substeps(
-                c.m_addr,
-                c.d_addr,
-                steps,
-                self.t,
-                h,
-                t_act,
-                self._x,
-                self.Phi,
-                gu,
-                self.d,
-                m.qpos_spring,
-                d.qfrc_applied,
-                d.site_xpos,
-                self.site,
-                self.body,
-                self._p_prev,
-                self._v,
-                alpha,
-                c.has_force,
-                c.origin,
-                c.R,
-                c.params,
-                c.freq,
-                c.phase,
-                c.density,
-                self.extra_force,
-                self._ftot,
-                c.tmp2n,
-                self._zero3,
-                c.p,
-            )
+            done, self.t = self._kernel(c, steps, t_act, gu, alpha)
             steps -= done
+
+    def _kernel(
+        self, c: _CompiledSteps, steps: int, t_act: float, gu: np.ndarray, alpha: float
+    ) -> tuple[int, float]:
+        """:func:`usoctl.sim.plant_kernel.substeps` on this plant's state."""
+        m, d = self.model, self.data
+        return plant_kernel.substeps(
+            c.m_addr,
+            c.d_addr,
+            steps,
+            self.t,
+            self.h,
+            t_act,
+            self._x,
+            self.Phi,
+            gu,
+            self.d,
+            m.qpos_spring,
+            d.qfrc_applied,
+            d.site_xpos,
+            self.site,
+            self.body,
+            self._p_prev,
+            self._v,
+            alpha,
+            c.has_force,
+            c.origin,
+            c.R,
+            c.params,
+            c.freq,
+            c.phase,
+            c.density,
+            self.extra_force,
+            self._ftot,
+            c.tmp2n,
+            self._zero3,
+            c.p,
+        )
+
+    def warm(self) -> None:
+        """Load the compiled physics step (from numba's cache, or compile it) with no step
+        taken, so that a run's first command is an ordinary tick: nothing moves."""
+        if self._compiled is not None:
+            gu = np.zeros_like(self._x)
+            alpha = self.h / (VELOCITY_FILTER_S + self.h)
+            self._kernel(self._compiled, 0, math.inf, gu, alpha)
 
     def measured(self, out: np.ndarray) -> np.ndarray:
         np.subtract(self._x[: self.n], self._offset, out=out)
