@@ -15,7 +15,10 @@ procedure's speed, acceleration and jerk limits:
   :data:`SURFACE_CLEARANCE` above the surface, then at the insertion speed to the pass depth),
   ``cut`` along the line at the cutting speed, ``retract`` along the normal back to the
   approach height at the retraction speed, and (between passes) ``return`` above the surface
-  to the entry at the approach speed.
+  to the entry at the approach speed; along a curved path the return is slowed where its bends
+  need it (:func:`path_rate_limits`: the blade's orientation, the path's local frame, turns no
+  faster than the approach's rotation limits), so that a plan valid by the rules is not
+  refused for a speed the planner chose.
 
 The tip cuts from half the edge's width after the line's start to half of it before its end
 (each :data:`EDGE_INSET` further in), so that the whole edge stays between the line's ends: the
@@ -207,6 +210,40 @@ def edge_within_path(
     return ends[0], ends[1]
 
 
+def path_rate_limits(
+    path: SurfacePath,
+    s_from: float,
+    s_to: float,
+    limits: tuple[float, float, float],
+    angular: tuple[float, float, float],
+) -> tuple[float, float, float]:
+    r"""Speed, acceleration and jerk along ``path`` between arc lengths ``s_from`` and ``s_to``
+    [m] within ``limits`` (speed [m/s], acceleration [m/s^2], jerk [m/s^3]) and such that the
+    local cutting orientation turns within ``angular`` (rate [rad/s], acceleration
+    [rad/s^2], jerk [rad/s^3]).
+
+    The path's frame :math:`(t, l, n)` turns per arc length at
+    :math:`w = \sqrt{\kappa_g^2 + \|dn/ds\|^2}` [rad/m] (the geodesic bend and the normal's
+    turn, :meth:`SurfacePath.curvatures`; the angular velocity is
+    :math:`	au_g t - \kappa_n l + \kappa_g n`); with the segment's largest :math:`w` the
+    orientation's rate is at most :math:`w \dot s`, so :math:`\dot s \le \omega_{max} / w`, and
+    likewise for the acceleration and jerk (the term of :math:`w`'s change along the path is
+    left out: between stations it is constant). A straight path keeps ``limits``.
+    """
+    kg, _, turn = path.curvatures()
+    lo, hi = min(s_from, s_to), max(s_from, s_to)
+    starts, ends = path.s[:-1], path.s[1:]
+    overlap = (ends >= lo) & (starts <= hi)
+    w = float(np.hypot(kg, turn)[overlap].max()) if overlap.any() else 0.0
+    if not w > 0.0:
+        return limits
+    return (
+        min(limits[0], angular[0] / w),
+        min(limits[1], angular[1] / w),
+        min(limits[2], angular[2] / w),
+    )
+
+
 def _profile(
     distances: list[float],
     v_max: list[float],
@@ -339,7 +376,11 @@ class CutProgram:
         ) -> None:
             assert path is not None
             distance = abs(s_to - s_from)
-            traj = _profile([distance], [speed], a, j)
+            v, acc, jerk = speed, a, j
+            if phase == Phase.RETURN:  # the planner's speed: slowed where the bends need it
+                angular = (angular_speed, ANGULAR_ACCELERATION, ANGULAR_JERK)
+                v, acc, jerk = path_rate_limits(path, s_from, s_to, (speed, a, j), angular)
+            traj = _profile([distance], [v], acc, jerk)
             seg = PathSegment(
                 phase, pass_index, np.zeros(3), np.zeros(3), distance, rot_cut, np.zeros(3),
                 traj, path=path, s_start=s_from, sign=1.0 if s_to >= s_from else -1.0,
