@@ -18,7 +18,11 @@ name and run in the same rotation, so that a change is timed against its base in
 
     python bench/tick_latency.py                       # 10 s of the cut (10,000 ticks)
     python bench/tick_latency.py --seconds 30 --save bench/results/tick_latency.json
-    python bench/tick_latency.py --constraints constraints/sacral_s_curve.toml  # + a curved cut
+    python bench/tick_latency.py --plan constraints/sacral_s_curve.toml  # + the S-curve's ticks
+
+``--plan SET.toml`` times the same three controllers on that constraint set too (each from its
+own first insertion), in the same rotation, and holds the S-curve to the same targets: compiled
+>= 8x mink at the median, p99 <= 2.5x the median (``--constraints`` is its old name).
     python bench/tick_latency.py --peer /tmp/peer      # this tree vs another checkout
 """
 
@@ -203,10 +207,12 @@ def main(argv: list[str] | None = None) -> int:
         help="also time the default controller of this checkout, in the same rotation",
     )
     parser.add_argument(
+        "--plan",
         "--constraints",
+        dest="constraints",
         metavar="SET.toml",
-        help="also time the default controller on this constraint set (e.g. a curved path: "
-        "its fixtures run the reference tick), timed from its own first insertion",
+        help="also time the compiled, reference and mink controllers on this constraint set "
+        "(e.g. the S-curve), each from its own first insertion, in the same rotation",
     )
     args = parser.parse_args(argv)
     runners: dict = {"compiled": Runner("compiled"), "reference": Runner("daqp")}
@@ -220,9 +226,14 @@ def main(argv: list[str] | None = None) -> int:
     assert first.ctrl.tick_path == "compiled", first.ctrl.tick_note
     start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
     if args.constraints:
-        curved = runners["curved"] = Runner("compiled", constraints=args.constraints)
-        insert = next(s for s in curved.program.segments if s.phase == Phase.INSERT)
-        curved.offset = int(np.ceil(insert.t0 / curved.ctrl.dt)) - start
+        for name, backend in (
+            ("curved", "compiled"),
+            ("curved_ref", "daqp"),
+            ("curved_mink", "mink"),
+        ):
+            curved = runners[name] = Runner(backend, constraints=args.constraints)
+            insert = next(s for s in curved.program.segments if s.phase == Phase.INSERT)
+            curved.offset = int(np.ceil(insert.t0 / curved.ctrl.dt)) - start
     n = int(args.seconds / first.ctrl.dt)
     gc.collect()
     gc.disable()
@@ -262,7 +273,13 @@ def main(argv: list[str] | None = None) -> int:
         "loop_over_compiled_tick": results["loop"]["median_us"]
         / results["compiled_alone"]["median_us"],
     }
-    if "curved" in results:  # the curved cut's tick (reference path) beside the straight ones
+    if "curved" in results:  # the curved cut's ticks beside the straight ones
+        cv = results["curved"]
+        ratios["curved_mink_over_compiled"] = results["curved_mink"]["median_us"] / cv["median_us"]
+        ratios["curved_reference_over_compiled"] = (
+            results["curved_ref"]["median_us"] / cv["median_us"]
+        )
+        ratios["curved_compiled_p99_over_median"] = cv["p99_us"] / cv["median_us"]
         for key in ("median_us", "p99_us"):
             ratios[f"curved_over_reference_{key[:-3]}"] = (
                 results["curved"][key] / results["reference"][key]
@@ -292,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{ratios['curved_over_reference_p99']:.2f}x; / compiled, median "
             f"{ratios['curved_over_compiled_median']:.2f}x"
         )
-    for label, value, ok in (
+    checks = [
         ("mink / compiled (median)", ratios["mink_over_compiled"], f">= {TARGET_OVER_MINK:g}x",),
         ("reference / compiled", ratios["reference_over_compiled"],
          f">= {TARGET_OVER_REFERENCE:g}x"),
@@ -301,7 +318,17 @@ def main(argv: list[str] | None = None) -> int:
         ("compiled / floor", ratios["compiled_over_floor"], f"<= {TARGET_OVER_FLOOR:g}x"),
         ("loop / compiled tick", ratios["loop_over_compiled_tick"],
          f"<= {TARGET_LOOP_OVER_TICK:g}x"),
-    ):  # fmt: skip
+    ]  # fmt: skip
+    if "curved" in results:
+        checks += [
+            ("curved: mink / compiled", ratios["curved_mink_over_compiled"],
+             f">= {TARGET_OVER_MINK:g}x"),
+            ("curved: reference / compiled", ratios["curved_reference_over_compiled"],
+             f">= {TARGET_OVER_REFERENCE:g}x"),
+            ("curved: p99 / median", ratios["curved_compiled_p99_over_median"],
+             f"<= {TARGET_P99_OVER_MEDIAN:g}x"),
+        ]  # fmt: skip
+    for label, value, ok in checks:
         target = float(ok.split()[1][:-1])
         met = value >= target if ok.startswith(">=") else value <= target
         print(f"{label:26s} {value:6.2f}x  target {ok}: {'met' if met else 'NOT met'}")

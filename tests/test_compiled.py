@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import gc
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from path_scenes import path_plan_around_blade
 from scenes import plan_around_blade, random_configuration, random_target
 
 from usoctl.control.backends import make_backend
@@ -37,6 +39,7 @@ from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut, fixtures_for_plan
 
 DT = 1e-3
+S_CURVE = Path(__file__).resolve().parent.parent / "constraints" / "sacral_s_curve.toml"
 EQUAL_RAD = 1e-9  # [rad] (module docstring)
 EQUAL_M = 1e-9  # [m] the commanded tip position
 PROPERTY = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -97,6 +100,30 @@ def test_compiled_step_equals_the_reference_on_random_states(
     rng = np.random.default_rng(seed)
     q = random_configuration(robot, rng)
     plan = plan_around_blade(default_plan, robot, q, rng)
+    compare_on_random_targets(robot, limits, plan, q, rng, armed, far, deflected)
+
+
+@PROPERTY
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    armed=st.booleans(),
+    far=st.booleans(),
+    deflected=st.booleans(),
+)
+def test_compiled_step_equals_the_reference_along_a_curved_path(
+    robot, limits, default_plan, seed, armed, far, deflected
+):
+    # Every fixture along an arc (keep-out, tube, local floor, path orientation): the path's
+    # coordinates and gradients in the kernels, the tip's moving frame in the orientation rows.
+    rng = np.random.default_rng(seed)
+    q = random_configuration(robot, rng)
+    plan = path_plan_around_blade(default_plan, robot, q, rng)
+    compare_on_random_targets(robot, limits, plan, q, rng, armed, far, deflected)
+
+
+def compare_on_random_targets(robot, limits, plan, q, rng, armed, far, deflected) -> None:
+    """Compiled and reference controllers of ``plan`` step from the same states toward random
+    targets: the same QP data, statuses, commands and margins."""
     compiled, reference = pair(robot, limits, fixtures_for_plan(plan, robot.tool))
     deflection = rng.normal(size=3) * 2e-5 if deflected else np.zeros(3)
     state = robot.state(q)
@@ -152,6 +179,16 @@ def run_both(plan, ticks: int | None = None) -> tuple[float, float, int]:
         worst = max(worst, float(np.abs(commands[0] - commands[1]).max()))
         worst_tip = max(worst_tip, float(np.abs(states[0].position - states[1].position).max()))
     return worst, worst_tip, n
+
+
+@pytest.mark.slow
+def test_compiled_and_reference_command_the_same_curved_cut():
+    # The S-curve on the sacrum patch: the approach (nonlinear checks, keep-out modes), the
+    # insertion along the local normal and the first second of the cut along the path (the
+    # reference tick makes it slow: 20 s here; the random states above run in the default set).
+    worst, worst_tip, n = run_both(load_plan(S_CURVE), ticks=12000)
+    assert worst <= EQUAL_RAD, f"largest difference {worst:.3e} rad over {n} ticks"
+    assert worst_tip <= EQUAL_M, f"largest tip difference {worst_tip:.3e} m over {n} ticks"
 
 
 def test_compiled_and_reference_command_the_same_cut(tmp_path):
@@ -241,17 +278,19 @@ def test_a_failed_solve_in_the_workspace_is_a_solver_error_and_the_next_solve_re
     np.testing.assert_allclose(q_next, q_reference, rtol=0, atol=EQUAL_RAD)
 
 
-def test_the_steady_state_tick_allocates_nothing(robot, limits):
+@pytest.mark.parametrize("plan_file", [None, S_CURVE], ids=["line", "s_curve"])
+def test_the_steady_state_tick_allocates_nothing(robot, limits, plan_file):
     # Run alone, 1000 ticks retain 0 B (measured); under pytest numba's dispatcher keeps a
     # few one-off blocks (~2 KB in all, not per tick). So: no growth per tick, measured over
     # two windows: a tick that kept even one float (24 B) would keep 24 KB over 1000 ticks.
-    setup = build_cut(load_plan())
+    setup = build_cut(load_plan(plan_file))
     ctrl, program = setup.controller, setup.program
     assert ctrl.tick_path == "compiled"
     state = setup.robot.state(setup.cell.home)
     q_next, target = np.zeros(7), np.eye(4)
     dt = ctrl.dt
-    start = int(np.ceil(program.segments[1].t0 / dt)) + 500  # armed, inserting
+    insert = next(seg for seg in program.segments if seg.phase is Phase.INSERT)
+    start = int(np.ceil(insert.t0 / dt)) + 500  # armed, inserting
     for k in range(start):
         phase, _ = program.sample((k + 1) * dt, target)
         ctrl.armed = ctrl.armed or phase >= Phase.INSERT
@@ -289,20 +328,24 @@ def test_the_steady_state_tick_allocates_nothing(robot, limits):
 
 
 @PROPERTY
-@given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from([0, 1]))
-def test_the_supervisors_compiled_minima_equal_the_reference_set(robot, default_plan, seed, mode):
+@given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from([0, 1]), curved=st.booleans())
+def test_the_supervisors_compiled_minima_equal_the_reference_set(
+    robot, default_plan, seed, mode, curved
+):
     # The supervisor checks each command with its own evaluation of every fixture: compiled
-    # (CompiledMinima, its own tables) when it can, the reference FixtureSet otherwise.
+    # (CompiledMinima, its own tables; along a path too) when it can, the reference
+    # FixtureSet otherwise.
     from usoctl.control.compiled import CompiledMinima, fixture_minima
-    from usoctl.control.virtual_fixtures import BoneKeepOut, FixtureSet
+    from usoctl.control.virtual_fixtures import BoneKeepOut, FixtureSet, PathKeepOut
 
     rng = np.random.default_rng(seed)
     q = random_configuration(robot, rng)
-    plan = plan_around_blade(default_plan, robot, q, rng)
+    around = path_plan_around_blade if curved else plan_around_blade
+    plan = around(default_plan, robot, q, rng)
     fixtures = fixtures_for_plan(plan, robot.tool)
     compiled, reference = fixture_minima(fixtures, robot.nq), FixtureSet(fixtures, robot.nq)
     assert isinstance(compiled, CompiledMinima)
-    keep_out = next(f for f in fixtures if isinstance(f, BoneKeepOut))
+    keep_out = next(f for f in fixtures if isinstance(f, (BoneKeepOut, PathKeepOut)))
     keep_out.mode = mode
     for _ in range(10):
         state = robot.state(q + rng.normal(size=7) * 0.01)

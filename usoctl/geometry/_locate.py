@@ -127,3 +127,48 @@ def locate_kernel(
             normal[k, b] = nb
             d_tangent[k, b] = f[1, b]
             d_normal[k, b] = f[6, b]
+
+
+@njit(cache=True, fastmath=False)
+def locate_pose_kernel(
+    points: np.ndarray,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    offsets: np.ndarray,
+    world: np.ndarray,
+    c: np.ndarray,
+    s: np.ndarray,
+    seg_data: np.ndarray,
+    seg_len: np.ndarray,
+    frames: np.ndarray,
+    coarse: np.ndarray,
+    coarse_step: int,
+    coords: np.ndarray,
+    grads: np.ndarray,
+    tangent: np.ndarray,
+    normal: np.ndarray,
+    d_tangent: np.ndarray,
+    d_normal: np.ndarray,
+    du_dp: np.ndarray,
+) -> float:  # pragma: no cover - compiled
+    """:func:`locate_kernel` of the points (K, 3) of a body at the pose ``position``,
+    ``rotation``: ``offsets`` = R p_k, ``world`` = position + offsets (its rows past K: the
+    position itself, e.g. the tip); returns the lowest height (coordinate z) of the K points."""
+    k = points.shape[0]
+    for j in range(k):
+        for i in range(3):
+            o = rotation[i, 0] * points[j, 0] + rotation[i, 1] * points[j, 1]
+            o += rotation[i, 2] * points[j, 2]
+            offsets[j, i] = o
+            world[j, i] = o + position[i]
+    for j in range(k, world.shape[0]):
+        for i in range(3):
+            world[j, i] = position[i]
+    locate_kernel(
+        world, c, s, seg_data, seg_len, frames, coarse, coarse_step, coords, grads, tangent,
+        normal, d_tangent, d_normal, du_dp,
+    )  # fmt: skip
+    lowest = np.inf
+    for j in range(k):
+        lowest = min(lowest, coords[j, 2])
+    return lowest

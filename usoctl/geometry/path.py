@@ -176,9 +176,10 @@ class SurfacePath:
         self._frames = np.stack([t, self.l, n], axis=1)
         # The compiled query (imported here: numba costs ~0.5 s to import, straight cuts
         # never need it).
-        from ._locate import locate_kernel
+        from ._locate import locate_kernel, locate_pose_kernel
 
         self._kernel = locate_kernel
+        self._pose_kernel = locate_pose_kernel
 
     @property
     def length(self) -> float:
@@ -255,6 +256,46 @@ class SurfacePath:
             out.du_dp,
         )
         return out
+
+    def locate_pose_into(
+        self,
+        points: np.ndarray,
+        position: np.ndarray,
+        rotation: np.ndarray,
+        offsets: np.ndarray,
+        world: np.ndarray,
+        out: PathQuery,
+    ) -> float:
+        """:meth:`locate_into` of a body's points (K, 3) [m] at a pose, in one compiled call
+        (the control tick): ``offsets`` (K, 3) gets :math:`R p_k`, ``world`` (K + j, 3) the
+        points in the base frame (its last j rows the position itself), ``out`` their query.
+
+        Returns:
+            The lowest height above the local surface of the K points [m].
+        """
+        return float(
+            self._pose_kernel(
+                points,
+                position,
+                rotation,
+                offsets,
+                world,
+                self.c,
+                self.s,
+                self._seg,
+                self.seg_len,
+                self._frames,
+                self._coarse,
+                COARSE,
+                out.coords,
+                out.grads,
+                out.tangent,
+                out.normal,
+                out.d_tangent,
+                out.d_normal,
+                out.du_dp,
+            )
+        )
 
     def locate_reference(self, points: np.ndarray) -> PathQuery:
         """:meth:`locate` in numpy (the definition the kernel is tested against)."""

@@ -226,8 +226,10 @@ KIND, POINT_INDEX, AXIS, MODE, DOT = range(5)
     S_MAX_STEP,
     S_MIN_TRUST,
     S_TRUST,
-) = range(14)
-N_SCALARS = 14
+    S_PATH,
+    S_TARGET_ABOVE,
+) = range(16)
+N_SCALARS = 16
 
 #: "No bound" of DAQP.
 INF = 1e30
@@ -328,6 +330,37 @@ def scratch_views(dims, scratch):
     return small, offsets, coords, task6, jl6, je, dq, trial
 
 
+def path_buffer_size(points: int) -> int:
+    """Length of the path buffer of ``points`` blade points (and the tip)."""
+    kp = points + 1
+    return 3 * kp + 9 * kp + 5 * 3 * kp + 3 * points + 16
+
+
+@njit(cache=True)
+def path_views(dims, pbuf):
+    r"""Views of the path buffer (:class:`~.tick.CompiledTick` fills it with the path query of
+    the blade points, the tip last): coordinates (K+1, 3), their gradients (K+1, 3, 3),
+    tangent, normal, their changes over the foot's segment and the foot's gradient (K+1, 3)
+    each, the points' offsets :math:`R \ell_k` (K, 3) and the orientation frame (4, 4) (its
+    columns 0 and 2: the tip's tangent and normal)."""
+    kp = dims[D_POINTS] + 1
+    o = 0
+    coords = pbuf[o : o + 3 * kp].reshape((kp, 3))
+    o += 3 * kp
+    grads = pbuf[o : o + 9 * kp].reshape((kp, 3, 3))
+    o += 9 * kp
+    tangent = pbuf[o : o + 3 * kp].reshape((kp, 3))
+    normal = pbuf[o + 3 * kp : o + 6 * kp].reshape((kp, 3))
+    d_tangent = pbuf[o + 6 * kp : o + 9 * kp].reshape((kp, 3))
+    d_normal = pbuf[o + 9 * kp : o + 12 * kp].reshape((kp, 3))
+    du_dp = pbuf[o + 12 * kp : o + 15 * kp].reshape((kp, 3))
+    o += 15 * kp
+    offsets = pbuf[o : o + 3 * (kp - 1)].reshape((kp - 1, 3))
+    o += 3 * (kp - 1)
+    oframe = pbuf[o : o + 16].reshape((4, 4))
+    return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
+
+
 @njit(cache=True, inline="always")
 def _coordinates(pos, rot, deflection, points, frame, offsets, coords):
     """Offsets :math:`r_k = R\\ell_k` and plan coordinates of every blade point (K, 3)."""
@@ -389,6 +422,24 @@ def _choose_mode(m, rows, raw, frame, target, points, target_points, s):
             above = min(above, raw[r])
         elif tag == SLOT:
             slot = min(slot, raw[r])
+    if s[S_PATH] != 0.0:  # the target's lowest vertex above the local surface, given
+        preferred = ABOVE if s[S_TARGET_ABOVE] >= 0.0 else SLOT
+    else:
+        preferred = _preferred_on_plane(frame, target, points, target_points, s)
+    tol = s[S_FEASIBLE]
+    feasible_above, feasible_slot = above >= -tol, slot >= -tol
+    if feasible_above if preferred == ABOVE else feasible_slot:
+        return preferred
+    other = SLOT if preferred == ABOVE else ABOVE
+    if feasible_above if other == ABOVE else feasible_slot:
+        return other
+    return ABOVE if above >= slot else SLOT
+
+
+@njit(cache=True, inline="always")
+def _preferred_on_plane(frame, target, points, target_points, s):
+    """*slot* when the target pose puts a blade vertex below the clearance plane, else
+    *above*."""
     # Lowest whole-blade vertex of the target pose above the clearance plane.
     nt0 = target[0, 0] * frame[0, 2] + target[1, 0] * frame[1, 2] + target[2, 0] * frame[2, 2]
     nt1 = target[0, 1] * frame[0, 2] + target[1, 1] * frame[1, 2] + target[2, 1] * frame[2, 2]
@@ -400,19 +451,11 @@ def _choose_mode(m, rows, raw, frame, target, points, target_points, s):
     height = 0.0
     for i in range(3):
         height += frame[i, 2] * (target[i, 3] - frame[i, 3])
-    preferred = ABOVE if height + lowest - s[S_CLEARANCE] >= 0.0 else SLOT
-    tol = s[S_FEASIBLE]
-    feasible_above, feasible_slot = above >= -tol, slot >= -tol
-    if feasible_above if preferred == ABOVE else feasible_slot:
-        return preferred
-    other = SLOT if preferred == ABOVE else ABOVE
-    if feasible_above if other == ABOVE else feasible_slot:
-        return other
-    return ABOVE if above >= slot else SLOT
+    return ABOVE if height + lowest - s[S_CLEARANCE] >= 0.0 else SLOT
 
 
 @njit(cache=True)
-def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch):
+def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch, pbuf):
     """Fill this tick's QP; returns the keep-out's mode (-1: none) or :data:`BOUNDS_CROSSED`.
 
     Args:
@@ -423,6 +466,10 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch)
         dims: (5,) int64: n, active rows (a prefix), all rows, blade points, target points.
         tf, ti: The packed tables (:func:`tables`); ``s`` the scalar settings.
         qpbuf: The QP's buffer (output, :func:`qp_views`); ``scratch`` the kernels' scratch.
+        pbuf: With ``s[S_PATH]`` set, the path query of the blade points at this state
+            (:func:`path_views`, the compensated blade): the rows' coordinates are path
+            coordinates, their gradients the query's, the orientation rows' frame the tip's
+            local frame (and its change along the path); else unused.
     """
     n = q.size
     m, m_all = dims[D_ACTIVE], dims[D_ROWS]
@@ -441,9 +488,16 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch)
     ) = tables(dims, tf, ti)
     H, c, lb, ub, G, h, margins, upper, lower = qp_views(dims, qpbuf)
     scratch3, offsets, coords, task6, jl6, je, _, _ = scratch_views(dims, scratch)
-    _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+    on_path = s[S_PATH] != 0.0
+    pcoords, grads, _, _, d_tangent, d_normal, du_dp, poffsets, oframe = path_views(dims, pbuf)
+    tip = dims[D_POINTS]  # the tip's row in the path query
+    if on_path:
+        coords, offsets = pcoords, poffsets
+    else:
+        _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+        oframe = frame
     # -- fixture rows: G = -grad m, h = m - min(eps, max(m, 0)) ------------------------------
-    _raw_margins(m, rows, sign, const, coords, rot, frame, margins)
+    _raw_margins(m, rows, sign, const, coords, rot, oframe, margins)
     mode = _choose_mode(m, rows, margins, frame, target, points, target_points, s)
     inert = s[S_INERT]
     allowance = s[S_ALLOWANCE]
@@ -458,14 +512,23 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch)
             u = 0 if d < 2 else 2
             b = 1 if d % 2 == 0 else 2
             # (b x u) . J_w
-            x0 = rot[1, b] * frame[2, u] - rot[2, b] * frame[1, u]
-            x1 = rot[2, b] * frame[0, u] - rot[0, b] * frame[2, u]
-            x2 = rot[0, b] * frame[1, u] - rot[1, b] * frame[0, u]
+            x0 = rot[1, b] * oframe[2, u] - rot[2, b] * oframe[1, u]
+            x1 = rot[2, b] * oframe[0, u] - rot[0, b] * oframe[2, u]
+            x2 = rot[0, b] * oframe[1, u] - rot[1, b] * oframe[0, u]
             for j in range(n):
                 G[r, j] = -sign[r] * (x0 * jac[3, j] + x1 * jac[4, j] + x2 * jac[5, j])
+            if on_path:  # the frame moves with the tip: + (b . du) (du*/dp)^T J_v
+                du = d_tangent[tip] if u == 0 else d_normal[tip]
+                bd = rot[0, b] * du[0] + rot[1, b] * du[1] + rot[2, b] * du[2]
+                g0, g1, g2 = du_dp[tip, 0], du_dp[tip, 1], du_dp[tip, 2]
+                for j in range(n):
+                    G[r, j] -= sign[r] * bd * (g0 * jac[0, j] + g1 * jac[1, j] + g2 * jac[2, j])
         else:
             k, a = rows[r, POINT_INDEX], rows[r, AXIS]
-            a0, a1, a2 = frame[0, a], frame[1, a], frame[2, a]
+            if on_path:  # the gradient of the point's path coordinate
+                a0, a1, a2 = grads[k, a, 0], grads[k, a, 1], grads[k, a, 2]
+            else:
+                a0, a1, a2 = frame[0, a], frame[1, a], frame[2, a]
             o0, o1, o2 = offsets[k, 0], offsets[k, 1], offsets[k, 2]
             x0 = o1 * a2 - o2 * a1  # r_k x a
             x1 = o2 * a0 - o0 * a2
@@ -603,18 +666,23 @@ def trial_command(q, dims, scratch, alpha, q_next):
 
 
 @njit(cache=True)
-def check_trial(pos, rot, mode, deflection, dims, tf, ti, qpbuf, scratch, last, alpha, s):
+def check_trial(pos, rot, mode, deflection, dims, tf, ti, qpbuf, scratch, last, alpha, s, pbuf):
     """Nonlinear margins at the trial state (pose ``pos``, ``rot``) against the floor.
 
     The floor is :math:`\\min(m_{current}, -\\delta_v)`. Accepting fills ``last`` and adapts
-    the trust region. Returns True when the trial step is accepted.
+    the trust region. Returns True when the trial step is accepted. With ``s[S_PATH]`` set,
+    ``pbuf`` holds the path query at the trial state (as for :func:`build`).
     """
     m = dims[D_ACTIVE]
     frame, sign, const, points, rows = tables(dims, tf, ti)[5:10]
     margins = qp_views(dims, qpbuf)[6]
     _, offsets, coords, _, _, _, dq, trial = scratch_views(dims, scratch)
-    _coordinates(pos, rot, deflection, points, frame, offsets, coords)
-    _margins(m, mode, rows, sign, const, coords, rot, frame, s[S_INERT], trial)
+    oframe = frame
+    if s[S_PATH] != 0.0:
+        coords, oframe = path_views(dims, pbuf)[0], path_views(dims, pbuf)[8]
+    else:
+        _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+    _margins(m, mode, rows, sign, const, coords, rot, oframe, s[S_INERT], trial)
     verify = s[S_VERIFY_TOLERANCE]
     for r in range(m):
         if trial[r] < min(margins[r], -verify):
@@ -638,18 +706,26 @@ def hold(q, dims, qpbuf, last, q_next, s):
 
 
 @njit(cache=True)
-def fixture_minima(pos, rot, deflection, mode, inert, dims, tf, ti, scratch, starts, out):
+def fixture_minima(
+    pos, rot, deflection, mode, inert, dims, tf, ti, scratch, starts, out, pbuf, on_path
+):
     """Smallest nonlinear margin of each fixture at the pose ``pos``, ``rot`` into ``out``.
 
     ``starts`` (F,) int64: each fixture's first row (rows in the layout's order). The
     keep-out's rows of the mode not ``mode`` are ``inert``, as :meth:`BoneKeepOut.margins`
-    makes them; ``deflection`` (3,) shifts the blade [m].
+    makes them; ``deflection`` (3,) shifts the blade [m]. With ``on_path``, the fixtures along
+    a path read the path query in ``pbuf`` (:func:`path_views`, filled at that pose, shifted
+    by ``deflection``, by the caller).
     """
     m = dims[D_ROWS]
     frame, sign, const, points, rows = tables(dims, tf, ti)[5:10]
     _, offsets, coords, _, _, _, _, margins = scratch_views(dims, scratch)
-    _coordinates(pos, rot, deflection, points, frame, offsets, coords)
-    _margins(m, mode, rows, sign, const, coords, rot, frame, inert, margins)
+    oframe = frame
+    if on_path:
+        coords, oframe = path_views(dims, pbuf)[0], path_views(dims, pbuf)[8]
+    else:
+        _coordinates(pos, rot, deflection, points, frame, offsets, coords)
+    _margins(m, mode, rows, sign, const, coords, rot, oframe, inert, margins)
     n_fixtures = starts.size
     for f in range(n_fixtures):
         end = starts[f + 1] if f + 1 < n_fixtures else m

@@ -9,9 +9,15 @@ Every row of the controller (in its row order) is one entry of :attr:`KernelLayo
 - for the bone keep-out's rows also the *mode* they belong to (above / slot): the rows of the
   mode not chosen are inert, exactly as :class:`~..virtual_fixtures.BoneKeepOut` makes them.
 
-A fixture this layout does not know (e.g. a curved-path fixture) makes :class:`KernelUnsupported`
-: the controller then runs its reference (pure Python) tick, which handles any
-:class:`~..virtual_fixtures.Fixture`.
+The fixtures along a path (:class:`~..virtual_fixtures.PathKeepOut`, ``PathTube``,
+``LocalFloor``, ``PathOrientation``: a line is a path too) have the same rows with the plan
+coordinates replaced by the path coordinates of each point (arc length, lateral offset, height
+above the local surface) and the orientation's plan axes by the tip's local frame: with
+``path=True`` (the controller's compiled tick) they are laid out like the planar ones, their
+coordinates and gradients coming each tick from the path's compiled query
+(:class:`~.tick.CompiledTick`). A fixture this layout does not know makes
+:class:`KernelUnsupported`: the controller then runs its reference (pure Python) tick, which
+handles any :class:`~..virtual_fixtures.Fixture`.
 """
 
 from __future__ import annotations
@@ -21,9 +27,16 @@ from collections.abc import Sequence
 import numpy as np
 
 from ...errors import ConfigError
-from ..virtual_fixtures import BladeOrientation, BoneKeepOut, Fixture
+from ..virtual_fixtures import (
+    BladeOrientation,
+    BoneKeepOut,
+    Fixture,
+    PathKeepOut,
+    PathOrientation,
+)
 from ..virtual_fixtures.base import LINEARISATION_ALLOWANCE
 from ..virtual_fixtures.keep_out import FEASIBLE_TOLERANCE, INERT_MARGIN
+from ..virtual_fixtures.path_points import PathPointFixture
 from ..virtual_fixtures.points import PointFixture
 from .kernels import (
     AXIS,
@@ -44,6 +57,7 @@ from .kernels import (
     S_INERT,
     S_MAX_STEP,
     S_MIN_TRUST,
+    S_PATH,
     S_POSTURE_COST2,
     S_POSTURE_GAIN,
     S_ROW_TOLERANCE,
@@ -67,10 +81,13 @@ class KernelLayout:
         fixtures: The controller's fixtures, in its row order.
         posture: (n,) posture target [rad]. weights: (6,) task weights.
         lower, upper, v_max: (n,) joint limits with margin [rad], velocity limits [rad/s].
+        path: Whether fixtures along a path may be laid out (their coordinates then come from
+            the path's query each tick, :class:`~.tick.CompiledTick`).
 
     Raises:
         KernelUnsupported: a fixture type the kernel does not know, point fixtures on more
-            than one plan frame, or more than one keep-out.
+            than one plan frame or path, planar and path fixtures together, or more than one
+            keep-out.
 
     Attributes:
         rows: (R, 5) int64 per row: kind, point index, plan axis, keep-out mode tag, dot index.
@@ -79,7 +96,10 @@ class KernelLayout:
         frame: (4, 4) the plan frame of the point rows [m].
         target_points: (V,) int64 indices in :attr:`points` of the keep-out's whole-blade
             vertices (its mode choice tests the target pose with them).
-        keep_out: The :class:`BoneKeepOut` among the fixtures, or ``None``.
+        keep_out: The :class:`BoneKeepOut` (or :class:`PathKeepOut`) among the fixtures, or
+            ``None``.
+        path: The :class:`~usoctl.geometry.path.SurfacePath` of the fixtures along a path, or
+            ``None`` (planar fixtures).
     """
 
     def __init__(
@@ -90,39 +110,39 @@ class KernelLayout:
         lower: np.ndarray,
         upper: np.ndarray,
         v_max: np.ndarray,
+        path: bool = False,
     ):
         self.fixtures = list(fixtures)
         if not self.fixtures:
             raise KernelUnsupported("no fixtures (the reference tick runs a controller without)")
-        point_fixtures: list[PointFixture] = []
-        keep_outs = [f for f in self.fixtures if isinstance(f, BoneKeepOut)]
+        point_fixtures: list[PointFixture | PathPointFixture] = []
+        keep_outs = [f for f in self.fixtures if isinstance(f, (BoneKeepOut, PathKeepOut))]
         if len(keep_outs) > 1:
             raise KernelUnsupported("more than one bone keep-out")
         self.keep_out = keep_outs[0] if keep_outs else None
+        kinds = (PathKeepOut, PathPointFixture, PathOrientation)
         for f in self.fixtures:
-            if isinstance(f, BoneKeepOut):
-                point_fixtures += [f.above, f.kerf, f.upper]
-            elif isinstance(f, PointFixture):
-                point_fixtures.append(f)
-            elif type(f) is not BladeOrientation:
+            if isinstance(f, kinds) and not path:
                 raise KernelUnsupported(f"fixture {f.name!r} ({type(f).__name__}) is not compiled")
-        frame = np.asarray(point_fixtures[0].plan_frame if point_fixtures else np.eye(4), float)
-        if any(not np.array_equal(f.plan_frame, frame) for f in point_fixtures[1:]):
-            raise KernelUnsupported("point fixtures on more than one plan frame")
-        for f in self.fixtures:
-            if isinstance(f, BladeOrientation):
-                if not point_fixtures:
-                    frame = np.eye(4)
-                    frame[:3, 0], frame[:3, 2] = f.x, f.z
-                    frame[:3, 1] = np.cross(f.z, f.x)
-                if not (np.array_equal(f.x, frame[:3, 0]) and np.array_equal(f.z, frame[:3, 2])):
-                    raise KernelUnsupported("orientation fixture on another plan frame")
+            if isinstance(f, (BoneKeepOut, PathKeepOut)):
+                point_fixtures += [f.above, f.kerf, f.upper]
+            elif isinstance(f, (PointFixture, PathPointFixture)):
+                point_fixtures.append(f)
+            elif type(f) is not BladeOrientation and not isinstance(f, kinds):
+                raise KernelUnsupported(f"fixture {f.name!r} ({type(f).__name__}) is not compiled")
+        on_path = [f for f in self.fixtures if isinstance(f, kinds)]
+        self.path = on_path[0].path if on_path else None
+        if on_path:
+            self._check_one_path(on_path)
+            frame = np.eye(4)  # unused: every row reads the path's query
+        else:
+            frame = self._one_plan_frame(point_fixtures)
         self.frame = frame.copy()
         self._point_fixtures = point_fixtures
         for f in point_fixtures:  # a parameter change (a pass floor) reaches these tables too
             if not hasattr(f, "_compiled_in"):
                 f._compiled_in = []
-            f._compiled_in.append(self)
+            f._compiled_in.append(self)  # type: ignore[arg-type]  # both have refresh()
         n_rows = sum(f.rows for f in self.fixtures)
         n_points = sum(len(f.points) for f in point_fixtures)
         n = len(posture)
@@ -146,6 +166,30 @@ class KernelLayout:
         #: target points.
         self.dims = np.array([n, n_rows, n_rows, n_points, n_target], dtype=np.int64)
 
+    def _check_one_path(self, on_path: Sequence[Fixture]) -> None:
+        """Every fixture on the same path, none planar."""
+        if len(on_path) != len(self.fixtures):
+            planar = next(f for f in self.fixtures if f not in on_path)
+            raise KernelUnsupported(f"fixture {planar.name!r} is planar beside path fixtures")
+        for f in on_path:
+            if getattr(f, "path", None) is not self.path:
+                raise KernelUnsupported(f"fixture {f.name!r} is on another path")
+
+    def _one_plan_frame(self, point_fixtures: list) -> np.ndarray:
+        """The plan frame all planar fixtures share (orientation fixtures included)."""
+        frame = np.asarray(point_fixtures[0].plan_frame if point_fixtures else np.eye(4), float)
+        if any(not np.array_equal(f.plan_frame, frame) for f in point_fixtures[1:]):
+            raise KernelUnsupported("point fixtures on more than one plan frame")
+        for f in self.fixtures:
+            if isinstance(f, BladeOrientation):
+                if not point_fixtures:
+                    frame = np.eye(4)
+                    frame[:3, 0], frame[:3, 2] = f.x, f.z
+                    frame[:3, 1] = np.cross(f.z, f.x)
+                if not (np.array_equal(f.x, frame[:3, 0]) and np.array_equal(f.z, frame[:3, 2])):
+                    raise KernelUnsupported("orientation fixture on another plan frame")
+        return frame
+
     def refresh(self) -> None:
         """Re-read every row (after a fixture's parameter changed, e.g. a pass floor)."""
         self._point_offset: dict[int, int] = {}
@@ -158,15 +202,15 @@ class KernelLayout:
             offset += len(f.points)
         r = 0
         for fixture in self.fixtures:
-            if isinstance(fixture, BoneKeepOut):
+            if isinstance(fixture, (BoneKeepOut, PathKeepOut)):
                 modes = (BoneKeepOut.ABOVE, BoneKeepOut.SLOT, BoneKeepOut.SLOT)
                 parts = zip((fixture.above, fixture.kerf, fixture.upper), modes, strict=True)
                 for part, mode in parts:
                     r = self._point_rows(part, r, mode)
-            elif isinstance(fixture, PointFixture):
+            elif isinstance(fixture, (PointFixture, PathPointFixture)):
                 r = self._point_rows(fixture, r, NO_MODE)
-            else:  # BladeOrientation (checked in __init__)
-                assert isinstance(fixture, BladeOrientation)
+            else:  # BladeOrientation or PathOrientation (checked in __init__)
+                assert isinstance(fixture, (BladeOrientation, PathOrientation))
                 n = fixture.rows
                 self.rows[r : r + n, KIND] = ORIENTATION
                 self.rows[r : r + n, MODE] = NO_MODE
@@ -175,7 +219,7 @@ class KernelLayout:
                 self.const[r : r + n] = fixture.row_constants
                 r += n
 
-    def _point_rows(self, fixture: PointFixture, r: int, mode: int) -> int:
+    def _point_rows(self, fixture: PointFixture | PathPointFixture, r: int, mode: int) -> int:
         k, axis, sign, const = fixture.row_spec()
         n = len(k)
         self.rows[r : r + n, KIND] = POINT
@@ -208,7 +252,8 @@ class KernelLayout:
         out[S_INERT] = INERT_MARGIN
         out[S_ALLOWANCE] = LINEARISATION_ALLOWANCE
         out[S_FEASIBLE] = FEASIBLE_TOLERANCE
-        out[S_CLEARANCE] = self.keep_out.clearance if self.keep_out is not None else 0.0
+        out[S_CLEARANCE] = self.keep_out.above.clearance if self.keep_out is not None else 0.0
+        out[S_PATH] = 1.0 if self.path is not None else 0.0
         out[S_MAX_STEP] = max_step
         out[S_MIN_TRUST] = min_trust
         out[S_TRUST] = max_step

@@ -17,6 +17,7 @@ from ..virtual_fixtures import Fixture, FixtureSet
 from ..virtual_fixtures.keep_out import INERT_MARGIN
 from . import kernels
 from .layout import KernelLayout, KernelUnsupported
+from .path_buffer import PathBuffer
 
 
 class CompiledMinima:
@@ -32,7 +33,10 @@ class CompiledMinima:
     def __init__(self, fixtures: Sequence[Fixture], nq: int):
         self.fixtures = list(fixtures)
         zeros = np.zeros(nq)
-        self.layout = KernelLayout(self.fixtures, zeros, np.zeros(6), zeros, zeros, zeros)
+        self.layout = KernelLayout(
+            self.fixtures, zeros, np.zeros(6), zeros, zeros, zeros, path=True
+        )
+        self.paths = PathBuffer(self.layout)
         rows = self.layout.dims[kernels.D_ROWS]
         self.scratch = np.zeros(kernels.scratch_size(nq, rows, len(self.layout.points)))
         self.starts = np.cumsum([0] + [f.rows for f in self.fixtures[:-1]]).astype(np.int64)
@@ -42,9 +46,11 @@ class CompiledMinima:
         """Smallest margin of each fixture at ``state``'s pose, (len(fixtures),) into ``out``."""
         lay = self.layout
         keep_out = lay.keep_out
+        self.paths.locate(state.position, state.rotation, self._zero)
         kernels.fixture_minima(
             state.position, state.rotation, self._zero, -1 if keep_out is None else keep_out.mode,
             INERT_MARGIN, lay.dims, lay.tf, lay.ti, self.scratch, self.starts, out,
+            self.paths.pbuf, lay.path is not None,
         )  # fmt: skip
         return out
 

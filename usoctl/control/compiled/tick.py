@@ -8,6 +8,16 @@ kinematics at the trial command and :func:`.kernels.check_trial`, halving as the
 
 The QP has all the controller's rows on every tick; the rows of fixtures not armed get a zero
 row and an infinite bound, so that the workspace's size never changes.
+
+**Fixtures along a path** (every fixture of a curved plan, :mod:`.layout`): before
+:func:`.kernels.build` (and before each nonlinear check) the blade points at the compensated
+state are located on the path by its compiled query
+(:meth:`~usoctl.geometry.path.SurfacePath.locate_into`, the tip as the last point) into the
+path buffer the kernels read, with the same numpy operations as the reference fixtures
+(:class:`~usoctl.control.virtual_fixtures.path_points.CompiledPathPoints`); the keep-out's
+mode choice gets the target's lowest vertex above the local surface from the keep-out's own
+query. A curved path's second derivatives are unbounded at its stations: every step gets the
+nonlinear check, as on the reference tick.
 """
 
 from __future__ import annotations
@@ -18,10 +28,12 @@ import daqp
 import numpy as np
 
 from ...errors import SolverError
+from ...geometry.path import PathQuery
 from ..backends.daqp_backend import DAQP_PRIMAL_TOL
 from . import kernels
-from .kernels import S_TRUST
+from .kernels import S_TARGET_ABOVE, S_TRUST
 from .layout import KernelLayout
+from .path_buffer import PathBuffer
 
 if TYPE_CHECKING:
     from ...model.blade import BladeState
@@ -55,6 +67,7 @@ class CompiledTick:
             limits.lower,
             limits.upper,
             limits.v_max,
+            path=True,
         )
         self.rows = controller.rows
         row_tolerance = controller.backend.row_tolerance
@@ -71,6 +84,7 @@ class CompiledTick:
         self.scratch = np.zeros(kernels.scratch_size(n, self.rows, len(self.layout.points)))
         self.trial = controller.robot.new_state()
         self._qp = controller.qp
+        self._path_setup()
         self.model = daqp.Model()
         exitflag, _ = self.model.setup(
             np.eye(n), np.zeros(n), np.zeros((self.rows, n)), np.full(n + self.rows, 1.0),
@@ -81,6 +95,48 @@ class CompiledTick:
         settings = self.model.settings
         settings["primal_tol"] = DAQP_PRIMAL_TOL
         self.model.settings = settings
+
+    def _path_setup(self) -> None:
+        """The path buffer, and the keep-out's target query (its mode choice on a path)."""
+        self.paths = PathBuffer(self.layout)
+        self.pbuf = self.paths.pbuf
+        self.path = self.layout.path
+        keep_out = self.layout.keep_out
+        self._target_points = None
+        if self.path is not None and keep_out is not None:
+            self._target_points = np.ascontiguousarray(keep_out.above.points)
+            kt = len(self._target_points)
+            self._target_query = PathQuery(
+                np.zeros((kt, 3)), np.zeros((kt, 3, 3)), *[np.zeros((kt, 3)) for _ in range(5)]
+            )
+            self._target_offsets = np.zeros((kt, 3))
+            self._target_world = np.zeros((kt, 3))
+            # Contiguous copies of the target's position and rotation (no allocation per tick).
+            self._target_position = np.zeros(3)
+            self._target_rotation = np.zeros((3, 3))
+
+    def locate(self, position: np.ndarray, rotation: np.ndarray) -> None:
+        """The path query of the blade at the compensated pose (:class:`PathBuffer`)."""
+        self.paths.locate(position, rotation, self.controller.deflection)
+
+    def _target_above(self, target: np.ndarray) -> None:
+        """The lowest blade vertex of the target pose above the local surface, less the
+        clearance [m], for the keep-out's mode choice (the keep-out's rows at the target)."""
+        keep_out = self.layout.keep_out
+        if self._target_points is None or self.path is None or keep_out is None:
+            return
+        position, rotation = self._target_position, self._target_rotation
+        position[:] = target[:3, 3]
+        rotation[:] = target[:3, :3]
+        lowest = self.path.locate_pose_into(
+            self._target_points,
+            position,
+            rotation,
+            self._target_offsets,
+            self._target_world,
+            self._target_query,
+        )
+        self.scalars[S_TARGET_ABOVE] = lowest - keep_out.above.clearance
 
     @property
     def trust(self) -> float:
@@ -99,10 +155,13 @@ class CompiledTick:
         """
         lay = self.layout
         self.dims[1] = self._qp.active_rows
+        if self.path is not None:
+            self.locate(state.position, state.rotation)
+            self._target_above(target)
         mode = kernels.build(
             state.q, state.position, state.rotation, state.jacobian, target,
             self.controller.deflection, self.dims, lay.tf, lay.ti, self.scalars,
-            self._qp.buffer, self.scratch,
+            self._qp.buffer, self.scratch, self.pbuf,
         )  # fmt: skip
         if mode == kernels.BOUNDS_CROSSED:
             qp = self._qp
@@ -146,9 +205,10 @@ class CompiledTick:
         for _ in range(MAX_HALVINGS):
             kernels.trial_command(state.q, dims, scratch, alpha, q_next)
             c.robot.update_pose(q_next, trial)
+            self.locate(trial.position, trial.rotation)
             if kernels.check_trial(
                 trial.position, trial.rotation, mode, c.deflection, dims, lay.tf, lay.ti, buf,
-                scratch, last, alpha, s,
+                scratch, last, alpha, s, self.pbuf,
             ):  # fmt: skip
                 return status
             alpha *= 0.5

@@ -50,9 +50,9 @@ class PathOrientation(Fixture):
         self.sin_tol = float(np.sin(tolerance))
         self.cos_cone = float(np.cos(2.0 * tolerance))
         # Same layout as BladeOrientation: dots = (t.yb, t.zb, n.yb, n.zb).
-        self._index = np.array([0, 0, 2, 2, 1, 1, 3])
-        self._sign = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
-        self._const = np.array([self.sin_tol] * 6 + [-self.cos_cone])
+        self.row_dots = np.array([0, 0, 2, 2, 1, 1, 3])
+        self.row_signs = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+        self.row_constants = np.array([self.sin_tol] * 6 + [-self.cos_cone])
         self._tip = np.zeros((1, 3))
         v = [np.empty((1, 3)) for _ in range(6)]
         self._query = PathQuery(v[0], np.empty((1, 3, 3)), v[1], v[2], v[3], v[4], v[5])
@@ -77,15 +77,15 @@ class PathOrientation(Fixture):
         self._locate(state)
         self._axes = state.rotation[:, 1:]
         out = np.empty(self.rows)
-        np.multiply(self._sign, self._dots().ravel()[self._index], out=out)
-        out += self._const
+        np.multiply(self.row_signs, self._dots().ravel()[self.row_dots], out=out)
+        out += self.row_constants
         return out
 
     def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
         q = self._locate(state)
         axes = self._axes = state.rotation[:, 1:]  # columns y_b, z_b
-        np.multiply(self._sign, self._dots().ravel()[self._index], out=margins)
-        margins += self._const
+        np.multiply(self.row_signs, self._dots().ravel()[self.row_dots], out=margins)
+        margins += self.row_constants
         jv, jw = state.jacobian[:3], state.jacobian[3:]
         # Rows in the order of _dots().ravel(): (t, yb), (t, zb), (n, yb), (n, zb):
         # d(u.a)/dq = (a x u)^T J_w + (a . du) (du*/dp)^T J_v, with a x u = [a]_x u.
@@ -104,4 +104,4 @@ class PathOrientation(Fixture):
         d[1] += dt_a[1] * du_jv
         d[2] += dn_a[0] * du_jv
         d[3] += dn_a[1] * du_jv
-        np.multiply(self._sign[:, None], d[self._index], out=gradient)
+        np.multiply(self.row_signs[:, None], d[self.row_dots], out=gradient)
