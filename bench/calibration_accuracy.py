@@ -6,7 +6,9 @@ marker ~100 mm from the flange, body-frame Gaussian noise (per-axis std ``sigma`
 ``sigma`` deg) on both the flange and the marker measurements. For each noise level and pose
 count N, ``--trials`` seeded cells are solved by usoctl (closed form + robust refinement) and,
 on the same data, by OpenCV's ``calibrateRobotWorldHandEye`` (SHAH, LI) and
-``calibrateHandEye`` (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS; marker_in_flange only).
+``calibrateHandEye`` (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS; marker_in_flange only), in one
+run; the ratios of the issue's targets are printed and saved per (sigma, N), next to the
+propagated noise (:func:`usoctl.calibration.handeye.expected_error`, the Cramer-Rao bound).
 Pivot: usoctl's weighted solve against the plain algebraic one-step solve.
 
 Run::
@@ -64,6 +66,13 @@ def solve_all(d, sigma, cv2):
         *he.pose_error(r.marker_in_flange, X_true),
         *he.pose_error(r.tracker_in_base, T_true),
     )
+    ee = he.expected_error(A, X_true, T_true, noise)
+    out["usoctl_expected"] = (
+        ee.marker_in_flange_rot_deg,
+        ee.marker_in_flange_trans_mm,
+        ee.tracker_in_base_rot_deg,
+        ee.tracker_in_base_trans_mm,
+    )
     out["usoctl_closed_form"] = (
         *he.pose_error(r.closed_form[0], X_true),
         *he.pose_error(r.closed_form[1], T_true),
@@ -101,6 +110,27 @@ def stats(values):
     }
 
 
+def ratios(methods: dict) -> dict | None:
+    """The issue's targets on one (sigma, N) set of cells (medians over the same data).
+
+    ``marker_in_flange``: usoctl over the best OpenCV method (any of the seven; target <= 0.8);
+    ``tracker_in_base``: OpenCV SHAH over usoctl (target >= 5). ``None`` without OpenCV.
+    """
+    cv = {k: v for k, v in methods.items() if k.startswith("cv_")}
+    if not cv:
+        return None
+    key_x, key_t = "marker_in_flange_trans_mm", "tracker_in_base_trans_mm"
+    best = min(cv, key=lambda k: cv[k][key_x]["median"])
+    ours = methods["usoctl"]
+    return {
+        "best_cv_marker_in_flange": best,
+        "marker_in_flange_ratio": ours[key_x]["median"] / cv[best][key_x]["median"],
+        "marker_in_flange_ok": ours[key_x]["median"] <= 0.8 * cv[best][key_x]["median"],
+        "tracker_in_base_shah_ratio": cv["cv_SHAH"][key_t]["median"] / ours[key_t]["median"],
+        "tracker_in_base_ok": cv["cv_SHAH"][key_t]["median"] >= 5.0 * ours[key_t]["median"],
+    }
+
+
 def run(trials: int, cv2) -> dict:
     results: dict = {"hand_eye": [], "pivot": []}
     for sigma in SIGMAS:
@@ -127,6 +157,7 @@ def run(trials: int, cv2) -> dict:
                     "tracker_in_base_rot_deg": stats(e[:, 2]),
                     "tracker_in_base_trans_mm": stats(e[:, 3]),
                 }
+            row["ratios"] = ratios(row["methods"])
             results["hand_eye"].append(row)
             print(f"hand-eye sigma={sigma} N={n}: {row['seconds']:.1f} s", file=sys.stderr)
         for n in (20, 50, 100):
@@ -172,7 +203,26 @@ def markdown(results: dict) -> str:
             )
     lines += [
         "",
-        "X = marker_in_flange, T = tracker_in_base; cv AX=XB methods give X only.",
+        "X = marker_in_flange, T = tracker_in_base; cv AX=XB methods give X only; "
+        "usoctl_expected is the propagated noise (Cramer-Rao bound, RMS) on the same poses.",
+        "",
+        "## Targets: X usoctl / best OpenCV (<= 0.8), T OpenCV SHAH / usoctl (>= 5), medians",
+        "",
+        "| sigma | N | best OpenCV for X | X ratio | T ratio (SHAH) |",
+        "|---|---|---|---|---|",
+    ]
+    for row in results["hand_eye"]:
+        r = row.get("ratios")
+        if r is None:
+            continue
+        miss_x = "" if r["marker_in_flange_ok"] else " (missed)"
+        miss_t = "" if r["tracker_in_base_ok"] else " (missed)"
+        lines.append(
+            f"| {row['sigma']} | {row['n']} | {r['best_cv_marker_in_flange']} | "
+            f"{r['marker_in_flange_ratio']:.2f}{miss_x} | "
+            f"{r['tracker_in_base_shah_ratio']:.1f}{miss_t} |"
+        )
+    lines += [
         "",
         "## Pivot: tip error [mm], median [p99]",
         "",

@@ -115,3 +115,35 @@ def test_ill_conditioned_refused(monkeypatch):
     d = _cell(10, 9)
     with pytest.raises(DataError, match="ill-conditioned"):
         _solve(d)
+
+
+def test_expected_error_matches_the_spread_of_the_solutions():
+    # The propagated noise (Cramer-Rao bound) against the RMS error of the solver over seeds
+    # of one set of poses: the solver attains the bound, so both agree within sampling error.
+    sigma = 0.1
+    noise = he.Noise(sigma, sigma, sigma, sigma)
+    d0 = _cell(20, 11)
+    ee = he.expected_error(
+        d0["flange_in_base"], d0["marker_in_flange"], d0["tracker_in_base"], noise
+    )
+    Y = he.inverse(d0["tracker_in_base"])
+    A, X = d0["flange_in_base"], d0["marker_in_flange"]
+    ex, et = [], []
+    for seed in range(40):
+        rng = np.random.default_rng(1000 + seed)
+        An = he.perturb_body(A, sigma, sigma, rng)
+        Mn = he.perturb_body(Y @ A @ X, sigma, sigma, rng)
+        r = he.solve_hand_eye(An, Mn, noise=noise, reject_outliers=False)
+        ex.append(he.pose_error(r.marker_in_flange, X)[1])
+        et.append(he.pose_error(r.tracker_in_base, d0["tracker_in_base"])[1])
+    rms_x, rms_t = np.sqrt(np.mean(np.square(ex))), np.sqrt(np.mean(np.square(et)))
+    assert 0.75 < rms_x / ee.marker_in_flange_trans_mm < 1.33, (rms_x, ee)
+    assert 0.75 < rms_t / ee.tracker_in_base_trans_mm < 1.33, (rms_t, ee)
+    # More poses, less expected error; too few poses to determine the rotation are refused.
+    more = _cell(60, 11)
+    ee_more = he.expected_error(
+        more["flange_in_base"], more["marker_in_flange"], more["tracker_in_base"], noise
+    )
+    assert ee_more.marker_in_flange_trans_mm < ee.marker_in_flange_trans_mm
+    with pytest.raises(DataError, match="do not determine"):
+        he.expected_error(A[:1], X, d0["tracker_in_base"], noise)

@@ -479,6 +479,115 @@ def solve_hand_eye(
     )
 
 
+# --- expected error (Cramer-Rao bound) -------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExpectedError:
+    """RMS errors of the hand-eye result that the measurement noise alone causes.
+
+    The covariance of the twelve local increments of X and Y is the inverse of the Fisher
+    information :math:`\\sum_i J_i^T J_i` of the whitened loop errors (the Cramer-Rao bound: no
+    unbiased solver does better on the same poses; :func:`solve_hand_eye` attains it to first
+    order). Each figure is the square root of the trace of the 3 x 3 block (a 3D RMS).
+
+    Attributes:
+        marker_in_flange_trans_mm: RMS translation error of X [mm].
+        marker_in_flange_rot_deg: RMS rotation error of X [deg].
+        tracker_in_base_trans_mm: RMS translation error of ``Y^-1`` [mm].
+        tracker_in_base_rot_deg: RMS rotation error of ``Y^-1`` [deg].
+        covariance: (12, 12) covariance of the increments ``(X: omega [rad], v [mm]; Y: ...)``.
+    """
+
+    marker_in_flange_trans_mm: float
+    marker_in_flange_rot_deg: float
+    tracker_in_base_trans_mm: float
+    tracker_in_base_rot_deg: float
+    covariance: np.ndarray
+
+
+def information_blocks(
+    flange_in_base: np.ndarray,
+    marker_in_flange: np.ndarray,
+    base_in_tracker: np.ndarray,
+    noise: Noise,
+) -> np.ndarray:
+    """(N, 6, 12) Jacobians of each pose's whitened loop error with respect to the local
+    increments of X and Y at ``(X, Y)`` (central differences); pose ``i`` adds
+    ``J_i^T J_i`` to the Fisher information.
+
+    Args:
+        flange_in_base: (N, 4, 4) flange poses A_i [mm].
+        marker_in_flange: (4, 4) X [mm].
+        base_in_tracker: (4, 4) Y [mm].
+        noise: The :class:`Noise` model.
+    """
+    A = np.asarray(flange_in_base, dtype=float)
+    X, Y = np.asarray(marker_in_flange, float), np.asarray(base_in_tracker, float)
+    W = whitening(X, noise)
+    M = Y @ A @ X  # noise-free measurements: the loop errors are 0 there
+    J = np.empty((len(A), 6, 12))
+    for j in range(12):
+        step = np.zeros(12)
+        step[j] = 1e-6 if j % 6 < 3 else 1e-4  # [rad], [mm]
+        r = []
+        for sign in (1.0, -1.0):
+            w, t = loop_errors(_perturb(X, sign * step[:6]), _perturb(Y, sign * step[6:]), A, M)
+            r.append(np.hstack([w, t]) @ W.T)
+        J[:, :, j] = (r[0] - r[1]) / (2.0 * step[j])
+    return J
+
+
+def error_from_information(info: np.ndarray, tracker_in_base: np.ndarray) -> ExpectedError:
+    """:class:`ExpectedError` from a (12, 12) Fisher information at ``tracker_in_base``.
+
+    Raises:
+        DataError: the information is singular (the poses do not determine X and Y).
+    """
+    try:
+        if not np.linalg.cond(info) < 1e14:
+            raise np.linalg.LinAlgError("singular information")
+        C = np.linalg.inv(info)
+    except np.linalg.LinAlgError as e:
+        raise DataError("hand-eye: the poses do not determine both transforms") from e
+    if not np.all(np.isfinite(C)) or np.any(np.diag(C) < 0):
+        raise DataError("hand-eye: the poses do not determine both transforms")
+    # Y' = Y Exp(omega, v): T' = Y'^-1 has translation t_T - v - omega x t_T to first order.
+    G = np.hstack([skew(tracker_in_base[:3, 3]), -np.eye(3)])
+    CT = G @ C[6:, 6:] @ G.T
+    return ExpectedError(
+        marker_in_flange_trans_mm=float(np.sqrt(np.trace(C[3:6, 3:6]))),
+        marker_in_flange_rot_deg=float(np.rad2deg(np.sqrt(np.trace(C[:3, :3])))),
+        tracker_in_base_trans_mm=float(np.sqrt(np.trace(CT))),
+        tracker_in_base_rot_deg=float(np.rad2deg(np.sqrt(np.trace(C[6:9, 6:9])))),
+        covariance=C,
+    )
+
+
+def expected_error(
+    flange_in_base: np.ndarray,
+    marker_in_flange: np.ndarray,
+    tracker_in_base: np.ndarray,
+    noise: Noise | None = None,
+) -> ExpectedError:
+    """Propagated noise: the RMS errors to expect from these flange poses (see
+    :class:`ExpectedError`).
+
+    Args:
+        flange_in_base: (N, 4, 4) planned or recorded flange poses [mm].
+        marker_in_flange: (4, 4) X (a nominal value is enough) [mm].
+        tracker_in_base: (4, 4) ``Y^-1`` (likewise) [mm].
+        noise: The :class:`Noise` model (default :class:`Noise`).
+
+    Raises:
+        DataError: the poses do not determine both transforms.
+    """
+    noise = noise or Noise()
+    J = information_blocks(flange_in_base, marker_in_flange, inverse(tracker_in_base), noise)
+    info = np.einsum("nki,nkj->ij", J, J)
+    return error_from_information(info, np.asarray(tracker_in_base, dtype=float))
+
+
 # --- synthetic cells (tests, bench, dry runs) ---------------------------------------------
 
 
