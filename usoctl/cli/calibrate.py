@@ -1,4 +1,4 @@
-"""``usoctl calibrate {hand-eye, pivot, tip}`` and ``usoctl register``.
+"""``usoctl calibrate {hand-eye, pivot, tip, plan-poses, capture, verify}`` and ``usoctl register``.
 
 Handlers return an exit code: 0 success, 2 bad input (one line on stderr naming the file, row
 or flag and the value). Output files are checked before any work: not a folder, in an existing
@@ -24,7 +24,7 @@ from ..calibration.calibration_file import (
 )
 from ..calibration.register import register_points, write_registered
 from ..errors import UsageError, UsoctlError
-from .common import number_in, output_file, report_error
+from .common import number_in, output_file, port_number, report_error
 
 #: Argument types of the per-axis noise options.
 NOISE_MM = number_in(0.0, handeye.MAX_NOISE_MM, "mm")
@@ -82,13 +82,10 @@ def _hand_eye(args: argparse.Namespace) -> int:
     rec = io.read_record(args.poses)
     A = io.flange_poses(rec)
     M = io.poses(rec, "tool_")
-    noise = handeye.Noise(
-        args.tracker_noise_mm, args.tracker_noise_deg, args.robot_noise_mm, args.robot_noise_deg
-    )
     r = handeye.solve_hand_eye(
         A,
         M,
-        noise=noise,
+        noise=_noise(args),
         refine_solution=not args.no_refine,
         reject_outliers=not args.keep_outliers,
         labels=_labels(rec),
@@ -270,6 +267,285 @@ def _register(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- plan-poses, capture, verify ---------------------------------------------------------
+
+
+def _noise(args: argparse.Namespace) -> handeye.Noise:
+    return handeye.Noise(
+        args.tracker_noise_mm, args.tracker_noise_deg, args.robot_noise_mm, args.robot_noise_deg
+    )
+
+
+def _expected(e: handeye.ExpectedError) -> dict[str, float]:
+    return {
+        "marker_in_flange_trans_mm": e.marker_in_flange_trans_mm,
+        "marker_in_flange_rot_deg": e.marker_in_flange_rot_deg,
+        "tracker_in_base_trans_mm": e.tracker_in_base_trans_mm,
+        "tracker_in_base_rot_deg": e.tracker_in_base_rot_deg,
+    }
+
+
+def _plan_poses(args: argparse.Namespace) -> int:
+    from ..calibration import capture, poses
+    from ..calibration.setup import load_setup
+    from ..model.kinematics import RobotModel
+
+    if args.verify and not args.verify_out:
+        raise UsageError("--verify N needs --verify-out FILE (the held-out poses' plan)")
+    if args.verify_out:
+        output_file("--verify-out", args.verify_out)
+    setup = load_setup(args.setup, args.volume)
+    plan = poses.plan_poses(
+        RobotModel.load(),
+        setup,
+        args.poses,
+        n_verify=args.verify,
+        noise=_noise(args),
+        seed=args.seed,
+    )
+    e = plan.expected
+    summary = (
+        f"expected error (propagated noise, RMS): marker_in_flange "
+        f"{e.marker_in_flange_trans_mm:.3f} mm / {e.marker_in_flange_rot_deg:.4f} deg, "
+        f"tracker_in_base {e.tracker_in_base_trans_mm:.3f} mm / {e.tracker_in_base_rot_deg:.4f} deg"
+    )
+    feas = plan.feasibility
+    comments = [
+        f"usoctl calibrate plan-poses: {len(plan.q)} hand-eye poses, setup {setup.source}",
+        f"{len(feas.q)} of {feas.n_candidates} candidates feasible; refused {feas.refused}",
+        f"relative rotations: RMS {plan.spread_deg:.1f} deg; {summary}",
+    ]
+    _write("--out", args.out, capture.write_plan, args.out, plan.q, comments)
+    if args.verify_out:
+        held = [f"usoctl calibrate plan-poses: {args.verify} held-out poses for verify"]
+        _write(
+            "--verify-out",
+            args.verify_out,
+            capture.write_plan,
+            args.verify_out,
+            plan.verify_q,
+            held,
+        )
+    payload = {
+        "out": str(args.out),
+        "verify_out": args.verify_out,
+        "q_deg": np.rad2deg(plan.q).tolist(),
+        "verify_q_deg": np.rad2deg(plan.verify_q).tolist(),
+        "expected_error": _expected(e),
+        "relative_rotation_rms_deg": plan.spread_deg,
+        "candidates": feas.n_candidates,
+        "feasible": len(feas.q),
+        "refused": feas.refused,
+    }
+    text = (
+        f"plan-poses: {len(plan.q)} poses -> {args.out}"
+        + (f", {args.verify} held-out -> {args.verify_out}" if args.verify_out else "")
+        + f"\n{comments[1]}\n{comments[2]}\n"
+    )
+    _emit(args, payload, text)
+    return 0
+
+
+def _marker_source(args: argparse.Namespace):
+    from ..calibration import tracker_sources
+
+    if args.tracker == "ndi":
+        if not args.ndi_rom:
+            raise UsageError("--tracker ndi needs --ndi-rom FILE (the marker's ROM file)")
+        return tracker_sources.NdiMarkerSource(
+            args.ndi_rom, args.ndi_type, args.ndi_serial_port, args.ndi_ip
+        )
+    if not args.igtl_device:
+        raise UsageError("--tracker igtl needs --igtl-device NAME (e.g. MarkerToTracker)")
+    return tracker_sources.IgtlMarkerSource(args.igtl_device, args.igtl_host, args.igtl_port)
+
+
+def _capture(args: argparse.Namespace) -> int:
+    from ..calibration import capture
+    from ..calibration.setup import load_setup
+    from ..model.kinematics import RobotModel
+
+    setup = load_setup(args.setup)
+    model = RobotModel.load()
+    if (args.robot == "sim") != (args.tracker == "sim"):
+        raise UsageError(
+            f"--robot {args.robot} with --tracker {args.tracker}: the simulated tracker sees "
+            "only the simulated robot; allowed: --robot sim --tracker sim, or --robot fri "
+            "with --tracker ndi or igtl"
+        )
+    job = capture.CaptureJob(
+        plan=args.plan,
+        out=args.out,
+        setup=setup,
+        model=model,
+        v_max=model.v_max * (model.cell.velocity_scale if model.cell else 1.0),
+        dt=args.dt_ms * 1e-3,
+        log=args.log,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+    )
+    source: Any
+    robot: Any
+    if args.robot == "sim":
+        from ..drivers.kinematic import KinematicPlant
+
+        numbers, plan_q, _ = capture.read_plan(args.plan)
+        hidden = [
+            plan_q[i] for i, k in enumerate(numbers) if int(k) in setup.simulation.hidden_poses
+        ]
+        cell = capture.SimulatedCell(
+            KinematicPlant(), model, setup, np.array(hidden).reshape(-1, 7)
+        )
+        robot, source = cell.robot, cell
+    else:
+        from ..drivers.fri import FriDriver
+        from ..model.joint_limits import JointLimits
+
+        source = _marker_source(args)
+        margin = model.cell.joint_limit_margin if model.cell else 0.0
+        limits = JointLimits(model.q_lower, model.q_upper, margin, job.v_max)
+        robot = FriDriver(limits, host=args.fri_host, port=args.fri_port, version=args.fri_version)
+    try:
+        summary = capture.run_capture(job, robot, source)
+    finally:
+        if hasattr(source, "close"):
+            source.close()
+    payload = {
+        "out": summary.out,
+        "log": summary.log,
+        "recorded": summary.recorded,
+        "skipped": summary.skipped,
+    }
+    text = (
+        f"capture: {len(summary.recorded)} poses recorded, {len(summary.skipped)} already in "
+        f"{summary.out} (log {summary.log})\n"
+    )
+    _emit(args, payload, text)
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from ..calibration.setup import load_setup
+    from ..calibration.verify import verify_calibration
+    from .common import EXIT_FAULT, EXIT_OK
+
+    if not args.poses and not args.divots:
+        raise UsageError("verify needs --poses (held-out poses), --divots (pointer divots) or both")
+    cal = load_cell_calibration(args.calibration)
+    threshold = (
+        args.threshold_mm if args.threshold_mm is not None else load_setup(args.setup).tre_mm
+    )
+    kw: dict[str, Any] = {}
+    if args.poses:
+        rec = io.read_record(args.poses)
+        kw["flange_in_base"], kw["marker_in_tracker"] = io.flange_poses(rec), io.poses(rec, "tool_")
+    if args.divots:
+        drec = io.read_record(args.divots, text_columns=("label",))
+        kw["divot_in_base"] = io.points(drec, ("divot_x", "divot_y", "divot_z"))
+        kw["tip_in_tracker"] = io.points(drec, ("tip_x", "tip_y", "tip_z"))
+    r = verify_calibration(cal.tracker_in_base, cal.marker_in_flange, threshold, **kw)
+    verdict = "PASS" if r.passed else "FAIL"
+    payload = {
+        "passed": r.passed,
+        "threshold_mm": r.threshold_mm,
+        "pose_tre_mm": r.pose_tre_mm.tolist(),
+        "pose_rot_deg": r.pose_rot_deg.tolist(),
+        "divot_tre_mm": r.divot_tre_mm.tolist(),
+        "rms_pose_tre_mm": None if not len(r.pose_tre_mm) else r.rms_pose_mm,
+        "rms_divot_tre_mm": None if not len(r.divot_tre_mm) else r.rms_divot_mm,
+    }
+    text = f"verify: {verdict} (acceptance: RMS TRE <= {r.threshold_mm:g} mm)\n"
+    if len(r.pose_tre_mm):
+        text += (
+            f"held-out poses: {len(r.pose_tre_mm)}, TRE RMS {r.rms_pose_mm:.3f} mm, max "
+            f"{np.max(r.pose_tre_mm):.3f} mm; rotation RMS "
+            f"{np.sqrt(np.mean(r.pose_rot_deg**2)):.4f} deg\n"
+        )
+    if len(r.divot_tre_mm):
+        text += (
+            f"divots: {len(r.divot_tre_mm)}, TRE RMS {r.rms_divot_mm:.3f} mm, max "
+            f"{np.max(r.divot_tre_mm):.3f} mm\n"
+        )
+    _emit(args, payload, text)
+    return EXIT_OK if r.passed else EXIT_FAULT
+
+
+def _noise_flags(p: argparse.ArgumentParser) -> None:
+    d = handeye.Noise()
+    p.add_argument("--tracker-noise-mm", type=NOISE_MM, default=d.tracker_trans_mm)
+    p.add_argument("--tracker-noise-deg", type=NOISE_DEG, default=d.tracker_rot_deg)
+    p.add_argument("--robot-noise-mm", type=NOISE_MM, default=d.robot_trans_mm)
+    p.add_argument("--robot-noise-deg", type=NOISE_DEG, default=d.robot_rot_deg)
+
+
+def _pose_count(text: str) -> int:
+    """An argparse type: a number of poses, 0 to 10000."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= v <= 10000:
+        raise argparse.ArgumentTypeError(f"{v}: allowed: 0 to 10000 poses")
+    return v
+
+
+def _register_workflow(sub: argparse._SubParsersAction) -> None:
+    pp = sub.add_parser("plan-poses", help="plan hand-eye poses (joint limits, volume, collisions)")
+    pp.add_argument("--poses", type=_pose_count, default=25, help="hand-eye poses")
+    pp.add_argument(
+        "--verify",
+        type=_pose_count,
+        default=0,
+        help="held-out poses for verify (needs --verify-out)",
+    )
+    pp.add_argument("--out", required=True, help="pose plan CSV (pose, q1..q7 [deg])")
+    pp.add_argument("--verify-out", help="held-out pose plan CSV")
+    pp.add_argument("--setup", help="calibration setup (default: the shipped one)")
+    pp.add_argument("--volume", help="tracker volume file (default: the setup's)")
+    pp.add_argument("--seed", type=int, default=0)
+    pp.add_argument("--json", action="store_true")
+    _noise_flags(pp)
+    pp.set_defaults(func=lambda a: _run(_plan_poses, a))
+
+    cp = sub.add_parser("capture", help="drive through a pose plan and record robot + tracker")
+    cp.add_argument("plan", help="pose plan CSV (usoctl calibrate plan-poses)")
+    cp.add_argument("--out", required=True, help="record CSV (resumed when it exists)")
+    cp.add_argument("--log", help="JSON-lines log (default: <out>.log.jsonl)")
+    cp.add_argument("--setup", help="calibration setup (default: the shipped one)")
+    cp.add_argument("--robot", choices=("sim", "fri"), default="sim")
+    cp.add_argument("--tracker", choices=("sim", "ndi", "igtl"), default="sim")
+    cp.add_argument(
+        "--dt-ms",
+        type=number_in(0.5, 100.0, "ms"),
+        default=10.0,
+        help="command period [ms] (over FRI: the controller's send period)",
+    )
+    cp.add_argument("--fri-host", default="0.0.0.0")
+    cp.add_argument("--fri-port", type=port_number, default=30200)
+    cp.add_argument("--fri-version", default="2.5")
+    cp.add_argument("--ndi-rom", help="the marker's ROM file (--tracker ndi)")
+    cp.add_argument("--ndi-type", default="polaris", choices=("polaris", "vega"))
+    cp.add_argument("--ndi-serial-port")
+    cp.add_argument("--ndi-ip")
+    cp.add_argument("--igtl-host", default="127.0.0.1")
+    cp.add_argument("--igtl-port", type=port_number, default=18944)
+    cp.add_argument("--igtl-device", help="TRANSFORM device name of the marker")
+    cp.add_argument("--json", action="store_true")
+    cp.set_defaults(func=lambda a: _run(_capture, a))
+
+    vf = sub.add_parser("verify", help="target registration error against the acceptance")
+    vf.add_argument("--calibration", required=True, help="cell calibration file")
+    vf.add_argument("--poses", help="held-out record CSV (ee_* or q1..q7, tool_*)")
+    vf.add_argument("--divots", help="CSV: divot_x..z (base), tip_x..z (tracker) [mm]")
+    vf.add_argument("--setup", help="calibration setup with [acceptance] tre_mm")
+    vf.add_argument(
+        "--threshold-mm",
+        type=number_in(0.0, 100.0, "mm"),
+        help="acceptance threshold (default: the setup's)",
+    )
+    vf.add_argument("--json", action="store_true")
+    vf.set_defaults(func=lambda a: _run(_verify, a))
+
+
 # --- parsers -------------------------------------------------------------------------------
 
 
@@ -284,11 +560,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     he.add_argument("--out", help="write a cell calibration file (TOML)")
     he.add_argument("--no-refine", action="store_true", help="closed form (Shah 2013) only")
     he.add_argument("--keep-outliers", action="store_true", help="flag but do not drop")
-    d = handeye.Noise()
-    he.add_argument("--tracker-noise-mm", type=NOISE_MM, default=d.tracker_trans_mm)
-    he.add_argument("--tracker-noise-deg", type=NOISE_DEG, default=d.tracker_rot_deg)
-    he.add_argument("--robot-noise-mm", type=NOISE_MM, default=d.robot_trans_mm)
-    he.add_argument("--robot-noise-deg", type=NOISE_DEG, default=d.robot_rot_deg)
+    _noise_flags(he)
     he.set_defaults(func=lambda a: _run(_hand_eye, a))
 
     pv = sub.add_parser("pivot", help="pivot calibration: tip in the marker frame")
@@ -307,6 +579,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     tp.add_argument("--tool", help="tool file to copy (default: the shipped osteotome.toml)")
     tp.add_argument("--tool-out", help="write the tool file with the new tip_in_flange")
     tp.set_defaults(func=lambda a: _run(_tip, a))
+
+    _register_workflow(sub)
 
     rg = subparsers.add_parser("register", help="move a constraint set to digitised points")
     rg.add_argument("points", help="CSV: label (entry/end/surface), x, y, z in tracker [mm]")
