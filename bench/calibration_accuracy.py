@@ -1,10 +1,16 @@
 """Accuracy bench: usoctl hand-eye / pivot calibration against OpenCV on synthetic cells.
 
-Synthetic cells with known truth (:func:`usoctl.calibration.handeye.simulate_hand_eye`):
-flange positions in a 300 mm box, orientations +-30 deg per axis, tracker ~2 m from the base,
-marker ~100 mm from the flange, body-frame Gaussian noise (per-axis std ``sigma`` mm and
-``sigma`` deg) on both the flange and the marker measurements. For each noise level and pose
-count N, ``--trials`` seeded cells are solved by usoctl (closed form + robust refinement) and,
+Two families of synthetic cells with known truth, body-frame Gaussian noise (per-axis std
+``sigma`` mm and ``sigma`` deg) on both the flange and the marker measurements:
+
+- ``random`` (:func:`usoctl.calibration.handeye.simulate_hand_eye`): flange positions in a
+  300 mm box, orientations +-30 deg per axis, tracker ~2 m from the base, marker ~100 mm from
+  the flange;
+- ``planned`` (:class:`PlannedCells`): the flange poses ``usoctl calibrate plan-poses`` plans
+  for the shipped setup (joint limits, the tracker's volume, facing, collisions).
+
+For each family, noise level and pose count N, ``--trials`` seeded cells are solved by usoctl
+(closed form + robust refinement) and,
 on the same data, by OpenCV's ``calibrateRobotWorldHandEye`` (SHAH, LI) and
 ``calibrateHandEye`` (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS; marker_in_flange only), in one
 run; the ratios of the issue's targets are printed and saved per (sigma, N), next to the
@@ -13,7 +19,8 @@ Pivot: usoctl's weighted solve against the plain algebraic one-step solve.
 
 Run::
 
-    python bench/calibration_accuracy.py [--trials 100] [--save out.json] [--png out.png]
+    python bench/calibration_accuracy.py [--trials 100] [--cells random|planned|both]
+        [--save out.json] [--png out.png]
 
 Needs ``opencv-python-headless`` (a bench-only dependency, never a runtime one).
 """
@@ -31,6 +38,7 @@ from usoctl.calibration import handeye as he
 from usoctl.calibration import pivot
 
 NS = (10, 20, 50, 100)
+NS_PLANNED = (10, 20, 50)
 SIGMAS = (0.05, 0.1, 0.25)
 
 
@@ -131,18 +139,59 @@ def ratios(methods: dict) -> dict | None:
     }
 
 
-def run(trials: int, cv2) -> dict:
-    results: dict = {"hand_eye": [], "pivot": []}
+def random_cell(sigma: float, n: int, k: int) -> dict:
+    """Cell ``k`` of the random family: :func:`he.simulate_hand_eye`'s 300 mm box, +-30 deg."""
+    rng = np.random.default_rng([int(sigma * 1000), n, k])
+    return he.simulate_hand_eye(n, rng, noise_trans_mm=sigma, noise_rot_deg=sigma)
+
+
+class PlannedCells:
+    """The planned family: the shipped calibration setup (tracker ~1.9 m away, marker ~130 mm
+    from the flange), flange poses from ``usoctl calibrate plan-poses`` (four plans per N,
+    seeds 0 to 3), true transforms the nominal ones off by up to a few mm and deg (seeded),
+    the same body-frame noise as the random family."""
+
+    def __init__(self) -> None:
+        from usoctl.calibration import poses
+        from usoctl.calibration.setup import load_setup
+        from usoctl.model.kinematics import RobotModel
+
+        self.setup = load_setup()
+        self.model = RobotModel.load()
+        self.poses = poses
+        self.plans: dict[int, list[np.ndarray]] = {}
+
+    def __call__(self, sigma: float, n: int, k: int) -> dict:
+        if n not in self.plans:
+            self.plans[n] = [
+                self.poses.plan_poses(self.model, self.setup, n, seed=s).flange_in_base
+                for s in range(4)
+            ]
+        rng = np.random.default_rng([int(sigma * 1000), n, k, 29])
+        A = self.plans[n][k % 4]
+        X = he.perturb_body(self.setup.marker_in_flange[None], 2.0, 1.0, rng)[0]
+        T = he.perturb_body(self.setup.tracker_in_base[None], 10.0, 1.0, rng)[0]
+        M = he.inverse(T) @ A @ X
+        return {
+            "flange_in_base": he.perturb_body(A, sigma, sigma, rng),
+            "marker_in_tracker": he.perturb_body(M, sigma, sigma, rng),
+            "marker_in_flange": X,
+            "tracker_in_base": T,
+        }
+
+
+def hand_eye_rows(family: str, make_cell, ns, trials: int, cv2) -> list[dict]:
+    """One row per (sigma, N): every method's error statistics and the target ratios."""
+    rows = []
     for sigma in SIGMAS:
-        for n in NS:
+        for n in ns:
             errs: dict[str, list] = {}
             t0 = time.perf_counter()
             for k in range(trials):
-                rng = np.random.default_rng([int(sigma * 1000), n, k])
-                d = he.simulate_hand_eye(n, rng, noise_trans_mm=sigma, noise_rot_deg=sigma)
-                for name, e in solve_all(d, sigma, cv2).items():
+                for name, e in solve_all(make_cell(sigma, n, k), sigma, cv2).items():
                     errs.setdefault(name, []).append(e)
             row = {
+                "cells": family,
                 "sigma": sigma,
                 "n": n,
                 "trials": trials,
@@ -158,8 +207,18 @@ def run(trials: int, cv2) -> dict:
                     "tracker_in_base_trans_mm": stats(e[:, 3]),
                 }
             row["ratios"] = ratios(row["methods"])
-            results["hand_eye"].append(row)
-            print(f"hand-eye sigma={sigma} N={n}: {row['seconds']:.1f} s", file=sys.stderr)
+            rows.append(row)
+            print(f"hand-eye {family} sigma={sigma} N={n}: {row['seconds']:.1f} s", file=sys.stderr)
+    return rows
+
+
+def run(trials: int, cv2, families: tuple[str, ...] = ("random", "planned")) -> dict:
+    results: dict = {"hand_eye": [], "pivot": []}
+    if "random" in families:
+        results["hand_eye"] += hand_eye_rows("random", random_cell, NS, trials, cv2)
+    if "planned" in families:
+        results["hand_eye"] += hand_eye_rows("planned", PlannedCells(), NS_PLANNED, trials, cv2)
+    for sigma in SIGMAS:
         for n in (20, 50, 100):
             ours, alg = [], []
             for k in range(trials):
@@ -187,8 +246,8 @@ def markdown(results: dict) -> str:
     lines = [
         "## Hand-eye: median [p99] error over trials",
         "",
-        "| sigma | N | method | X rot deg | X trans mm | T rot deg | T trans mm |",
-        "|---|---|---|---|---|---|---|",
+        "| cells | sigma | N | method | X rot deg | X trans mm | T rot deg | T trans mm |",
+        "|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(s):
@@ -197,7 +256,7 @@ def markdown(results: dict) -> str:
     for row in results["hand_eye"]:
         for name, m in row["methods"].items():
             lines.append(
-                f"| {row['sigma']} | {row['n']} | {name} | "
+                f"| {row['cells']} | {row['sigma']} | {row['n']} | {name} | "
                 f"{cell(m['marker_in_flange_rot_deg'])} | {cell(m['marker_in_flange_trans_mm'])} | "
                 f"{cell(m['tracker_in_base_rot_deg'])} | {cell(m['tracker_in_base_trans_mm'])} |"
             )
@@ -208,8 +267,8 @@ def markdown(results: dict) -> str:
         "",
         "## Targets: X usoctl / best OpenCV (<= 0.8), T OpenCV SHAH / usoctl (>= 5), medians",
         "",
-        "| sigma | N | best OpenCV for X | X ratio | T ratio (SHAH) |",
-        "|---|---|---|---|---|",
+        "| cells | sigma | N | best OpenCV for X | X ratio | T ratio (SHAH) |",
+        "|---|---|---|---|---|---|",
     ]
     for row in results["hand_eye"]:
         r = row.get("ratios")
@@ -218,7 +277,7 @@ def markdown(results: dict) -> str:
         miss_x = "" if r["marker_in_flange_ok"] else " (missed)"
         miss_t = "" if r["tracker_in_base_ok"] else " (missed)"
         lines.append(
-            f"| {row['sigma']} | {row['n']} | {r['best_cv_marker_in_flange']} | "
+            f"| {row['cells']} | {row['sigma']} | {row['n']} | {r['best_cv_marker_in_flange']} | "
             f"{r['marker_in_flange_ratio']:.2f}{miss_x} | "
             f"{r['tracker_in_base_shah_ratio']:.1f}{miss_t} |"
         )
@@ -244,7 +303,7 @@ def plot(results: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    rows = [r for r in results["hand_eye"] if r["sigma"] == 0.1]
+    rows = [r for r in results["hand_eye"] if r["sigma"] == 0.1 and r["cells"] == "random"]
     for name in rows[0]["methods"]:
         for ax, key in zip(
             axes, ("tracker_in_base_trans_mm", "marker_in_flange_trans_mm"), strict=True
@@ -268,6 +327,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--save", help="write the results as JSON")
     parser.add_argument("--png", help="write a plot (sigma 0.1)")
     parser.add_argument("--no-opencv", action="store_true", help="usoctl only")
+    parser.add_argument(
+        "--cells",
+        choices=("random", "planned", "both"),
+        default="both",
+        help="cell families: random box poses, planned poses of the shipped setup, or both",
+    )
     args = parser.parse_args(argv)
     cv2 = None
     if not args.no_opencv:
@@ -275,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
             import cv2  # type: ignore[no-redef]
         except ImportError:
             print("opencv-python-headless is not installed: usoctl only", file=sys.stderr)
-    results = run(args.trials, cv2)
+    families = ("random", "planned") if args.cells == "both" else (args.cells,)
+    results = run(args.trials, cv2, families)
     results["opencv"] = None if cv2 is None else cv2.__version__
     print(markdown(results))
     if args.save:

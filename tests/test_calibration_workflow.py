@@ -159,11 +159,15 @@ def test_capture_stops_on_a_lost_marker_and_resumes(tmp_path, capsys):
     assert code == 2 and "not recorded from this plan" in err
 
 
-def test_capture_refuses_a_plan_without_joints(tmp_path, capsys):
+def test_capture_refuses_bad_plans(tmp_path, capsys):
     bad = tmp_path / "plan.csv"
     bad.write_text("pose,q1,q2\n1,0,0\n")
     code, _, err = _run(capsys, ["calibrate", "capture", bad, "--out", tmp_path / "o.csv"])
     assert code == 2 and "q1..q7" in err
+    bad.write_text("pose,q1,q2,q3,q4,q5,q6,q7\n1,0,35,0,-85,0,60,90\n2,0,35,0,-85,0,119.5,90\n")
+    code, _, err = _run(capsys, ["calibrate", "capture", bad, "--out", tmp_path / "o.csv"])
+    assert code == 2 and "pose 2: q6 = 119.500 deg is outside the joint limits" in err
+    assert not (tmp_path / "o.csv").exists()  # nothing commanded, nothing recorded
 
 
 def test_plan_capture_calibrate_verify_recovers_the_cell(tmp_path, capsys, model):

@@ -7,6 +7,11 @@ Submodules:
     pivot: pivot calibration (Yaniv 2015 algebraic one-step + sphere-fit cross-check).
     tip: tip-in-flange calibration with an optical digitizer.
     register: digitised entry point -> constraint set in the robot base frame.
+    setup: the calibration setup file and the tracker's measurement volume.
+    poses: hand-eye pose planning (joint limits, volume, facing, collisions, expected error).
+    capture: driving through planned poses and recording robot and tracker; the simulated cell.
+    tracker_sources: NDI (scikit-surgerynditracker) and OpenIGTLink marker sources.
+    verify: target registration error of held-out poses and pointer divots.
     compliance: joint compliance from tip loads (MAP fit with a prior at the nominal one).
     compliance_routine: the identification routine behind the ``IdentificationRig`` protocol.
     (the ``usoctl calibrate`` and ``usoctl register`` commands are in :mod:`usoctl.cli.calibrate`)

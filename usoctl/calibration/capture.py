@@ -262,6 +262,27 @@ class CaptureJob:
     dt: float = 0.01
     log: str | Path | None = None
     progress: Callable[[str], None] = field(default=lambda line: None)
+    limits: tuple[np.ndarray, np.ndarray] | None = None
+    """``(lower, upper)`` joint limits [rad] every planned pose must be within."""
+
+
+def check_plan_limits(
+    path: str | Path, numbers: np.ndarray, q: np.ndarray, limits: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """Refuse a plan with a pose outside the joint limits (naming the pose and joint).
+
+    Raises:
+        DataError: the first pose and joint beyond its limit.
+    """
+    lower, upper = limits
+    bad = np.argwhere((q < lower) | (q > upper))
+    if bad.size:
+        i, j = (int(v) for v in bad[0])
+        raise DataError(
+            f"{path}: pose {int(numbers[i])}: q{j + 1} = {np.rad2deg(q[i, j]):.3f} deg is outside "
+            f"the joint limits less the cell's margin [{np.rad2deg(lower[j]):.3f}, "
+            f"{np.rad2deg(upper[j]):.3f}] deg; nothing was commanded"
+        )
 
 
 def run_capture(job: CaptureJob, robot: JointRobot, tracker: MarkerSource) -> CaptureSummary:
@@ -272,6 +293,8 @@ def run_capture(job: CaptureJob, robot: JointRobot, tracker: MarkerSource) -> Ca
             the poses recorded so far stay in the output).
     """
     numbers, plan_q, sha = read_plan(job.plan)
+    if job.limits is not None:
+        check_plan_limits(job.plan, numbers, plan_q, job.limits)
     out = Path(job.out)
     log = Path(job.log) if job.log is not None else out.with_name(out.name + ".log.jsonl")
     done = recorded_poses(out, sha)

@@ -367,6 +367,7 @@ def _capture(args: argparse.Namespace) -> int:
 
     setup = load_setup(args.setup)
     model = RobotModel.load()
+    margin = model.cell.joint_limit_margin if model.cell else 0.0
     if (args.robot == "sim") != (args.tracker == "sim"):
         raise UsageError(
             f"--robot {args.robot} with --tracker {args.tracker}: the simulated tracker sees "
@@ -381,6 +382,7 @@ def _capture(args: argparse.Namespace) -> int:
         v_max=model.v_max * (model.cell.velocity_scale if model.cell else 1.0),
         dt=args.dt_ms * 1e-3,
         log=args.log,
+        limits=(model.q_lower + margin, model.q_upper - margin),
         progress=lambda line: print(line, file=sys.stderr, flush=True),
     )
     source: Any
@@ -401,7 +403,6 @@ def _capture(args: argparse.Namespace) -> int:
         from ..model.joint_limits import JointLimits
 
         source = _marker_source(args)
-        margin = model.cell.joint_limit_margin if model.cell else 0.0
         limits = JointLimits(model.q_lower, model.q_upper, margin, job.v_max)
         robot = FriDriver(limits, host=args.fri_host, port=args.fri_port, version=args.fri_version)
     try:
