@@ -452,7 +452,8 @@ class SimulatedCell:
         """The :class:`MarkerSource` of the cell: one frame every ``1 / rate_hz`` [s]."""
         if self.t + 1e-12 < self._next_frame:
             return False
-        self._next_frame += 1.0 / self.setup.simulation.rate_hz
+        # One frame per period from now on (no burst of frames after a poll-free move).
+        self._next_frame = max(self._next_frame, self.t) + 1.0 / self.setup.simulation.rate_hz
         M = self.true_marker_in_tracker(self.q_now)
         if not self._visible(M):
             out[:] = np.nan

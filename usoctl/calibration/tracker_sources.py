@@ -13,6 +13,7 @@ simulated cell only (:class:`.capture.SimulatedCell`).
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,11 @@ from ..errors import DataError
 
 
 class NdiMarkerSource:
-    """One tool of an NDI tracker (scikit-surgerynditracker).
+    """One tool of an NDI tracker (scikit-surgerynditracker), read by a background thread.
+
+    ``get_frame`` talks to the tracker and waits for its answer (milliseconds to tens of
+    them), longer than a robot controller's cycle: a thread reads the frames and
+    :meth:`poll` hands over the newest one without waiting.
 
     Args:
         rom: The marker's ROM file.
@@ -59,18 +64,42 @@ class NdiMarkerSource:
             self._tracker.start_tracking()
         except Exception as e:  # the library raises plain exceptions (IOError, ValueError)
             raise DataError(f"NDI tracker ({tracker_type}, ROM {rom!r}): {e}") from e
-        self._last_frame: Any = None
+        self._lock = threading.Lock()
+        self._frame: tuple[Any, np.ndarray] | None = None  # (frame number, pose)
+        self._taken: Any = None
+        self._error: BaseException | None = None
+        self._running = True
+        self._thread = threading.Thread(target=self._read, name="ndi-tracker", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        while self._running:
+            try:
+                _, _, numbers, tracking, _ = self._tracker.get_frame()
+            except Exception as e:  # handed to the capture by the next poll
+                self._error = e
+                return
+            if numbers:
+                T = np.asarray(tracking[0], dtype=float)
+                if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                    T = np.full((4, 4), np.nan)
+                with self._lock:
+                    self._frame = (numbers[0], T)
 
     def poll(self, out: np.ndarray) -> bool:
-        _, _, frames, tracking, _ = self._tracker.get_frame()
-        if not frames or frames[0] == self._last_frame:
+        if self._error is not None:
+            raise DataError(f"NDI tracker: {self._error}") from self._error
+        with self._lock:
+            frame = self._frame
+        if frame is None or frame[0] == self._taken:
             return False
-        self._last_frame = frames[0]
-        T = np.asarray(tracking[0], dtype=float)
-        out[:] = T if T.shape == (4, 4) and np.all(np.isfinite(T)) else np.nan
+        self._taken = frame[0]
+        out[:] = frame[1]
         return True
 
     def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=1.0)
         self._tracker.stop_tracking()
         self._tracker.close()
 
