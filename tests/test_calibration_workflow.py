@@ -223,3 +223,56 @@ def test_plan_capture_calibrate_verify_recovers_the_cell(tmp_path, capsys, model
         capsys, ["calibrate", "verify", "--calibration", off, "--poses", tmp_path / "verify.csv"]
     )
     assert code == 1 and "FAIL" in text
+
+
+def test_igtl_marker_source_over_loopback():
+    # A TRANSFORM stream on 127.0.0.1 (a one-client server of the test, as PLUS would send):
+    # the marker's device is read, another device ignored, a TransformStatus INVALID is a frame
+    # without the marker.
+    import socket
+    import threading
+    import time
+
+    import pyigtl
+
+    from usoctl.calibration.tracker_sources import IgtlMarkerSource
+
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    T = np.eye(4)
+    T[:3, 3] = [10.0, -20.0, 1500.0]
+
+    def message(device, status=None):
+        m = pyigtl.TransformMessage(matrix=T, device_name=device)
+        if status is not None:
+            m.header_version = 2
+            m.metadata["TransformStatus"] = status
+        return m.pack()
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            conn.sendall(message("OtherToTracker") + message("MarkerToTracker"))
+            time.sleep(0.3)
+            conn.sendall(message("MarkerToTracker", "INVALID"))
+            time.sleep(0.5)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    source = IgtlMarkerSource("MarkerToTracker", "127.0.0.1", port)
+    try:
+        out = np.zeros((4, 4))
+        frames = []
+        deadline = time.monotonic() + 3.0
+        while len(frames) < 2 and time.monotonic() < deadline:
+            if source.poll(out):
+                frames.append(out.copy())
+            time.sleep(0.01)
+    finally:
+        source.close()
+        server.close()
+    assert len(frames) == 2, frames
+    assert np.allclose(frames[0], T, atol=1e-3)
+    assert np.all(np.isnan(frames[1]))
