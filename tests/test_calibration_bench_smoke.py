@@ -3,10 +3,13 @@ JSON has every usoctl method per row, and the expected error is reported next to
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
 from pathlib import Path
+
+from usoctl.calibration import setup
 
 BENCH = Path(__file__).resolve().parent.parent / "bench" / "calibration_accuracy.py"
 
@@ -19,6 +22,8 @@ def test_bench_runs_both_families_without_opencv(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(module, "SIGMAS", (0.1,))
     monkeypatch.setattr(module, "NS", (10,))
     monkeypatch.setattr(module, "NS_PLANNED", (8,))
+    shipped = setup.load_setup()  # fewer candidates: a quicker plan
+    monkeypatch.setattr(setup, "load_setup", lambda: dataclasses.replace(shipped, candidates=800))
     out = tmp_path / "cal.json"
     assert module.main(["--trials", "2", "--no-opencv", "--save", str(out)]) == 0
     doc = json.loads(out.read_text())
