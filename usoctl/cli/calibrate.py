@@ -402,9 +402,13 @@ def _capture(args: argparse.Namespace) -> int:
         from ..drivers.fri import FriDriver
         from ..model.joint_limits import JointLimits
 
-        source = _marker_source(args)
         limits = JointLimits(model.q_lower, model.q_upper, margin, job.v_max)
         robot = FriDriver(limits, host=args.fri_host, port=args.fri_port, version=args.fri_version)
+        try:
+            source = _marker_source(args)
+        except BaseException:
+            robot.stop()  # nothing commanded yet: closes the socket
+            raise
     try:
         summary = capture.run_capture(job, robot, source)
     finally:
