@@ -279,7 +279,7 @@ def markdown(results: dict) -> str:
         lines.append(
             f"| {row['cells']} | {row['sigma']} | {row['n']} | {r['best_cv_marker_in_flange']} | "
             f"{r['marker_in_flange_ratio']:.2f}{miss_x} | "
-            f"{r['tracker_in_base_shah_ratio']:.1f}{miss_t} |"
+            f"{r['tracker_in_base_shah_ratio']:.2f}{miss_t} |"
         )
     lines += [
         "",
