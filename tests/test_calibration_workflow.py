@@ -159,6 +159,27 @@ def test_capture_stops_on_a_lost_marker_and_resumes(tmp_path, capsys):
     assert code == 2 and "not recorded from this plan" in err
 
 
+def test_an_interrupted_capture_resumes(tmp_path, capsys, monkeypatch):
+    plan = _plan(tmp_path, capsys, n=6)
+    out = tmp_path / "poses.csv"
+    real, calls = capture.wait_still, []
+
+    def interrupted(*args, **kwargs):  # Ctrl-C while the third pose settles
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(capture, "wait_still", interrupted)
+    code, _, err = _run(capsys, ["calibrate", "capture", plan, "--out", out])
+    assert code == 130 and "interrupted; 2 poses are in" in err
+    monkeypatch.setattr(capture, "wait_still", real)
+    code, text, err = _run(capsys, ["calibrate", "capture", plan, "--out", out, "--json"])
+    assert code == 0 and "resuming: 2 of 6 poses" in err
+    res = json.loads(text)
+    assert res["skipped"] == [1, 2] and res["recorded"] == [3, 4, 5, 6]
+
+
 def test_capture_refuses_bad_plans(tmp_path, capsys):
     bad = tmp_path / "plan.csv"
     bad.write_text("pose,q1,q2\n1,0,0\n")

@@ -411,6 +411,15 @@ def _capture(args: argparse.Namespace) -> int:
             raise
     try:
         summary = capture.run_capture(job, robot, source)
+    except KeyboardInterrupt:
+        _, _, sha = capture.read_plan(args.plan)
+        n = len(capture.recorded_poses(Path(args.out), sha))
+        print(
+            f"usoctl calibrate capture: interrupted; {n} poses are in {args.out}: run the same "
+            "command again to resume",
+            file=sys.stderr,
+        )
+        return 130
     finally:
         if hasattr(source, "close"):
             source.close()
