@@ -90,6 +90,9 @@ def _hand_eye(args: argparse.Namespace) -> int:
         reject_outliers=not args.keep_outliers,
         labels=_labels(rec),
     )
+    dropped = set(r.outlier_rows) if r.n_used < r.n_poses else set()
+    used = [i for i in range(r.n_poses) if i not in dropped]
+    e = handeye.expected_error(A[used], r.marker_in_flange, r.tracker_in_base, _noise(args))
     payload = {
         "marker_in_flange": r.marker_in_flange.tolist(),
         "tracker_in_base": r.tracker_in_base.tolist(),
@@ -105,6 +108,7 @@ def _hand_eye(args: argparse.Namespace) -> int:
         "cond_trans": r.cond_trans,
         "refined": r.refined,
         "notes": r.notes,
+        "expected_error": _expected(e),
         "input_sha256": rec.sha256,
     }
     if args.out:
@@ -116,6 +120,8 @@ def _hand_eye(args: argparse.Namespace) -> int:
             residuals={
                 "hand_eye_rms_rot_deg": r.rms_rot_deg,
                 "hand_eye_rms_trans_mm": r.rms_trans_mm,
+                "hand_eye_expected_marker_in_flange_mm": e.marker_in_flange_trans_mm,
+                "hand_eye_expected_tracker_in_base_mm": e.tracker_in_base_trans_mm,
             },
             inputs={Path(args.poses).name: rec.sha256},
         )
@@ -126,6 +132,9 @@ def _hand_eye(args: argparse.Namespace) -> int:
         f"marker_in_flange [mm]:\n{_fmt(r.marker_in_flange)}\n"
         f"tracker_in_base [mm]:\n{_fmt(r.tracker_in_base)}\n"
         f"RMS residual: {r.rms_trans_mm:.4f} mm, {r.rms_rot_deg:.4f} deg\n"
+        f"expected error (propagated noise, RMS): marker_in_flange "
+        f"{e.marker_in_flange_trans_mm:.3f} mm, tracker_in_base "
+        f"{e.tracker_in_base_trans_mm:.3f} mm\n"
     )
     for i in r.outlier_rows:
         text += (
