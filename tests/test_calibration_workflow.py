@@ -8,7 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from usoctl.calibration import capture, poses
+from usoctl.calibration import capture, io, poses
 from usoctl.calibration import handeye as he
 from usoctl.calibration.calibration_file import load_cell_calibration, save_cell_calibration
 from usoctl.calibration.setup import load_setup
@@ -297,3 +297,42 @@ def test_igtl_marker_source_over_loopback():
     assert len(frames) == 2, frames
     assert np.allclose(frames[0], T, atol=1e-3)
     assert np.all(np.isnan(frames[1]))
+
+
+@pytest.mark.slow  # about 6 s: 6 poses over FRI to the simulated KUKA controller
+def test_capture_over_fri_to_the_simulated_controller(tmp_path, model):
+    # The capture's FRI path: the FRI client answers usoctl sim-robot (virtual clock, 10 ms),
+    # the simulated tracker watches the joints the controller reports.
+    from usoctl.drivers.fri import FriDriver
+    from usoctl.model.joint_limits import JointLimits
+    from usoctl.sim.fri_process import SimRobotProcess
+
+    setup = load_setup()
+    plan = poses.plan_poses(model, setup, 6, seed=1)
+    capture.write_plan(tmp_path / "plan.csv", plan.q, ["six poses"])
+    margin = model.cell.joint_limit_margin
+    v_max = model.v_max * model.cell.velocity_scale
+    limits = JointLimits(model.q_lower, model.q_upper, margin, v_max)
+    driver = FriDriver(limits, host="127.0.0.1", port=0, start_timeout_s=10.0)
+    sim = SimRobotProcess(driver.port, ["--clock", "virtual", "--send-period-ms", 10])
+    try:
+        cell = capture.SimulatedCell(driver, model, setup)
+        job = capture.CaptureJob(
+            plan=tmp_path / "plan.csv",
+            out=tmp_path / "poses.csv",
+            setup=setup,
+            model=model,
+            v_max=v_max,
+            dt=0.01,
+            limits=(model.q_lower + margin, model.q_upper - margin),
+        )
+        summary = capture.run_capture(job, cell.robot, cell)
+    finally:
+        sim.close()
+    assert summary.recorded == [1, 2, 3, 4, 5, 6]
+    rec = io.read_record(tmp_path / "poses.csv")
+    q = np.stack([rec.columns[f"q{i}"] for i in range(1, 8)], axis=1)
+    assert np.max(np.abs(q - np.rad2deg(plan.q))) < 0.01  # the controller reached every pose
+    r = he.solve_hand_eye(io.flange_poses(rec), io.poses(rec, "tool_"))
+    assert he.pose_error(r.marker_in_flange, cell.marker_in_flange)[1] < 0.3
+    assert he.pose_error(r.tracker_in_base, cell.tracker_in_base)[1] < 0.5
