@@ -336,3 +336,25 @@ def test_capture_over_fri_to_the_simulated_controller(tmp_path, model):
     r = he.solve_hand_eye(io.flange_poses(rec), io.poses(rec, "tool_"))
     assert he.pose_error(r.marker_in_flange, cell.marker_in_flange)[1] < 0.3
     assert he.pose_error(r.tracker_in_base, cell.tracker_in_base)[1] < 0.5
+
+
+def test_collision_check_catches_table_self_and_line_of_sight():
+    setup = load_setup()  # table z = 0, clearance 80 mm, self clearance 110 mm
+    camera = np.array([0.0, -2000.0, 800.0])
+    up = np.array([[0, 0, 157], [0, 0, 360], [0, 0, 780], [0, 0, 1180], [0, 0, 1306], [0, 0, 1486]])
+    marker = np.array([0.0, -120.0, 1300.0])
+    assert poses.collision_reason(up.astype(float), marker, camera, setup) is None
+    # The tool down through the table plane.
+    down = up.astype(float).copy()
+    down[4:, :] = [[0, 400, 1100], [0, 400, 60]]
+    down[3] = [0, 300, 1150]
+    assert poses.collision_reason(down, np.array([0, 300, 900.0]), camera, setup) == "table"
+    # The forearm folded back along the upper arm (elbow angle ~0): self.
+    folded = np.array(
+        [[0, 0, 157], [0, 0, 360], [0, 0, 780], [60, 0, 380], [60, 120, 300], [60, 300, 300]],
+        dtype=float,
+    )
+    assert poses.collision_reason(folded, np.array([60, 200, 400.0]), camera, setup) == "self"
+    # The marker behind the arm as the camera sees it.
+    hidden = np.array([0.0, 150.0, 700.0])
+    assert poses.collision_reason(up.astype(float), hidden, camera, setup) == "line_of_sight"
