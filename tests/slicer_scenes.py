@@ -50,3 +50,24 @@ def ras_markup(kind: str, points_lps: np.ndarray, name: str) -> dict:
     for cp in m["controlPoints"]:
         cp["position"] = [-cp["position"][0], -cp["position"][1], cp["position"][2]]
     return m
+
+
+def arc_control_points(centre, radius_mm: float, length_mm: float, count: int) -> np.ndarray:
+    """``count`` points of a circular arc in the plane z = centre z, from the point
+    ``centre - radius x`` along +y, ``length_mm`` of arc long [mm] (count, 3)."""
+    phi = np.linspace(0.0, length_mm / radius_mm, count)
+    c = np.asarray(centre, dtype=float)
+    return np.column_stack(
+        [c[0] - radius_mm * np.cos(phi), c[1] + radius_mm * np.sin(phi), np.full(count, c[2])]
+    )
+
+
+def curve_template(path: Path) -> Path:
+    """The quick test template with the lateral tolerance of a curved path (0.25 mm: bends of
+    40.9 mm and more for the shipped blade)."""
+    from scenes import write_short_constraint_set
+
+    write_short_constraint_set(path)
+    text = path.read_text().replace("lateral_mm = 0.05", "lateral_mm = 0.25")
+    path.write_text(text)
+    return path

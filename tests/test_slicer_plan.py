@@ -113,7 +113,10 @@ def test_plane_markup_gives_the_normal_and_a_tilt_is_removed(scene, capsys):
             '{"markups": [{"type": "Angle", "controlPoints": []}]}',
             "markup type 'Angle' not allowed",
         ),
-        ('{"markups": [{"type": "Curve", "controlPoints": []}]}', "curved cuts are not supported"),
+        (
+            '{"markups": [{"type": "Curve", "controlPoints": []}]}',
+            "the Curve has 0 defined control points; allowed: at least 2",
+        ),
         (
             '{"markups": [{"type": "Line", "controlPoints": [{"position": [1, 2, 3]}]}]}',
             "the Line has 1 defined control points",

@@ -27,7 +27,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "plan",
         help="turn a 3D Slicer plan (markups) into a constraint set",
-        description="Read the planned line (a Line markup) and the surface normal (a Plane "
+        description="Read the planned cut (a Line markup, or a Curve markup for a curved cut "
+        "on a plane surface) and the surface normal (a Plane "
         "markup, a one-point Fiducial markup outside the bone, or --normal) from Slicer "
         "markups files, map them to the robot base with an image registration and write a "
         "constraint set that usoctl run accepts.",
@@ -50,6 +51,21 @@ def register(subparsers) -> None:
         metavar="TOML",
         help="constraint set to take speeds and tolerances from (default: the shipped one)",
     )
+    p.add_argument(
+        "--curve",
+        choices=("cardinal", "linear"),
+        default="cardinal",
+        help="how a Curve markup runs between its control points (the file does not say): "
+        "cardinal (Slicer's default curve type: a cubic spline through every point; default) "
+        "or linear (straight segments)",
+    )
+    p.add_argument(
+        "--curve-spacing",
+        type=positive_float,
+        default=1.0,
+        metavar="MM",
+        help="largest distance between two written points of a curved path [mm] (1; 0.1 to 10)",
+    )
     p.add_argument("--name", help="procedure name (default: from the markups file)")
     p.add_argument("--out", required=True, help="constraint set to write (TOML)")
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
@@ -59,14 +75,19 @@ def register(subparsers) -> None:
 def cmd_plan(args) -> int:
     from ..plan import load_plan
     from ..slicer.markups import read_markups_json
-    from ..slicer.planning import constraint_set_text, cut_from_markups, write_constraint_set
+    from ..slicer.planning import (
+        SlicerCurve,
+        constraint_set_text,
+        planned_cut,
+        write_constraint_set,
+    )
     from ..slicer.registration import load_registration
 
     out = output_file("--out", args.out)
     registration = load_registration(args.registration)
     markups = [m for path in args.markups for m in read_markups_json(path)]
     template = load_plan(args.template)
-    cut = cut_from_markups(markups, registration, args.normal)
+    cut = planned_cut(markups, registration, args.normal, args.curve, args.curve_spacing)
     name = args.name or f"Slicer plan {', '.join(args.markups)}"
     text = constraint_set_text(
         cut, template, args.depth, args.pass_depth, args.speed, name, args.registration
@@ -78,8 +99,14 @@ def cmd_plan(args) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        what = "line"
+        if isinstance(cut, SlicerCurve):
+            what = (
+                f"{cut.curve} path through {len(cut.control_mm)} control points "
+                f"({len(cut.points_mm)} points at most {cut.spacing_mm:g} mm apart)"
+            )
         sys.stdout.write(
-            f"wrote {out}: {summary['length_mm']:.2f} mm line from {summary['entry_mm']} mm, "
+            f"wrote {out}: {summary['length_mm']:.2f} mm {what} from {summary['entry_mm']} mm, "
             f"normal {np.round(plan.normal, 6).tolist()} ({cut.normal_source}"
             + (f", turned {cut.tilt_deg:.2f} deg" if cut.tilt_deg > 0.005 else "")
             + f"), {summary['target_depth_mm']:g} mm in {plan.passes} pass(es)\n"
