@@ -218,3 +218,59 @@ def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
     s = json.loads(usoctl("run", "c.toml", "--json", "--log", "log", "--quiet"))
     assert s["completed"] and s["floor_violation_mm"] == 0.0
     assert abs(s["depth_mm"] - 4.0) <= 0.01 and abs(s["length_mm"] - (100.0 - 6.4)) <= 0.05
+
+
+def test_plan_refuses_what_check_refuses_a_normal_into_the_bone(scene, capsys):
+    """A Plane markup whose normal points into the bone: refused by the envelope preflight
+    that check and run make, with check's own reason, and the file is not kept."""
+    tmp_path, T, reg, template = scene
+    line = markup_object("Line", to_image(T, [ENTRY, END]), name="cut")
+    plane = markup_object("Plane", to_image(T, [ENTRY]), name="bone")
+    plane["normal"] = (T[:3, :3].T @ -UP).tolist()  # into the bone
+    cut = write_markups(tmp_path / "cut.mrk.json", line, plane)
+    code, out = _plan(tmp_path, reg, template, cut)
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists() and err.count("\n") == 1, err
+    assert "not kept: the planned cut is refused before any motion" in err
+    # usoctl check of the same set (the plan made with the outward normal, turned): the same
+    # refusal.
+    code, good = _plan(tmp_path, reg, template, cut, extra=("--normal", "0,0,1"))
+    assert code == 0
+    flipped = tmp_path / "flipped.toml"
+    text = good.read_text()
+    flipped.write_text(
+        text.replace(
+            "normal = [0.000000000, 0.000000000, 1.000000000]", "normal = [0.0, 0.0, -1.0]"
+        )
+    )
+    assert flipped.read_text() != text
+    capsys.readouterr()
+    assert main(["check", str(flipped), "--json"]) == 1
+    refusal = json.loads(capsys.readouterr().out)["envelope"]["refusal"]
+    assert "bone_keep_out" in refusal and refusal in err
+
+
+@pytest.mark.parametrize(
+    ("end", "reason"),
+    [
+        (ENTRY + np.array([0.0, 5.0, 0.0]), "it must be longer than the blade's edge, 6.4 mm"),
+        (None, "out of reach"),
+    ],
+)
+def test_plan_refuses_a_line_too_short_or_out_of_reach(scene, capsys, end, reason):
+    tmp_path, T, reg, template = scene
+    entry = ENTRY if end is not None else np.array([1500.0, 0.0, 150.0])
+    end = end if end is not None else entry + np.array([0.0, 20.0, 0.0])
+    line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [entry, end])))
+    code, out = _plan(tmp_path, reg, template, line, extra=("--normal", "0,0,1"))
+    err = capsys.readouterr().err
+    assert code == 2 and reason in err and not out.exists() and err.count("\n") == 1, err
+
+
+def test_an_unwritable_out_is_one_line_naming_it(scene, capsys):
+    tmp_path, T, reg, _ = scene
+    line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [ENTRY, END])))
+    argv = ["plan", str(line), "--registration", str(reg), "--depth", "1", "--normal", "0,0,1"]
+    assert main([*argv, "--out", "/proc/x.toml"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usoctl plan: error: /proc/x.toml: cannot write") and err.count("\n") == 1

@@ -1,4 +1,13 @@
-"""``usoctl plan``: a cut planned in 3D Slicer (markups) -> a constraint set for ``usoctl run``."""
+"""``usoctl plan``: a cut planned in 3D Slicer (markups) -> a constraint set for ``usoctl run``.
+
+The written set is checked as ``usoctl check`` checks it before it is kept: it must load
+(:func:`usoctl.plan.load_plan`: the line or path longer than the blade's edge, inside the
+workspace, a path the blade can follow) and pass the envelope preflight
+(:func:`usoctl.runtime.envelope.plan_envelope`, the same function ``check`` and ``run`` call:
+the whole program rehearsed on the kinematic model of the cell, which refuses a normal into the
+bone, an end out of the arm's reach, a joint at its limit). A refused plan is not kept: one
+line on stderr, exit 2.
+"""
 
 from __future__ import annotations
 
@@ -68,6 +77,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("--name", help="procedure name (default: from the markups file)")
     p.add_argument("--out", required=True, help="constraint set to write (TOML)")
+    p.add_argument(
+        "--cell",
+        help="cell file the plan is rehearsed on (as usoctl check; default: the shipped one)",
+    )
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
     p.set_defaults(func=cmd_plan)
 
@@ -93,7 +106,9 @@ def cmd_plan(args) -> int:
         cut, template, args.depth, args.pass_depth, args.speed, name, args.registration
     )
     plan = write_constraint_set(text, out, tool=template.tool)
+    envelope = check_envelope(plan, args.cell, out)
     summary = plan.summary_dict()
+    summary["envelope"] = envelope
     summary["normal_source"] = cut.normal_source
     summary["normal_tilt_deg"] = cut.tilt_deg
     if args.json:
@@ -109,6 +124,34 @@ def cmd_plan(args) -> int:
             f"wrote {out}: {summary['length_mm']:.2f} mm {what} from {summary['entry_mm']} mm, "
             f"normal {np.round(plan.normal, 6).tolist()} ({cut.normal_source}"
             + (f", turned {cut.tilt_deg:.2f} deg" if cut.tilt_deg > 0.005 else "")
-            + f"), {summary['target_depth_mm']:g} mm in {plan.passes} pass(es)\n"
+            + f"), {summary['target_depth_mm']:g} mm in {plan.passes} pass(es); envelope "
+            f"preflight passed ({envelope['preflight_s']:.2f} s)\n"
         )
     return EXIT_OK
+
+
+def check_envelope(plan, cell_file: str | None, out) -> dict:
+    """The envelope preflight of the written plan on the cell (as ``usoctl check``); a refused
+    plan's file is removed.
+
+    Raises:
+        PreflightRefused: the rehearsal refused the plan (naming the file and the reason).
+    """
+    from ..errors import PreflightRefused, UsoctlError
+    from ..model.cell import load_cell
+    from ..runtime.cut import build_cut
+    from ..runtime.envelope import plan_envelope
+
+    try:
+        report = plan_envelope(build_cut(plan, load_cell(cell_file)))
+    except UsoctlError:
+        out.unlink(missing_ok=True)
+        raise
+    if not report["passed"]:
+        out.unlink(missing_ok=True)
+        raise PreflightRefused(
+            f"{out}: not kept: the planned cut is refused before any motion (the envelope "
+            f"preflight of usoctl check and run): {report['refusal']}",
+            report,
+        )
+    return report

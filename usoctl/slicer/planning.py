@@ -490,10 +490,17 @@ def write_constraint_set(text: str, out: str | Path, tool: ToolSpec | None = Non
     """Write ``text`` to ``out`` and load it back; a file that does not load is removed.
 
     Raises:
-        DataError: the written set is not a valid plan (the reason of :func:`load_plan`).
+        DataError: ``out`` cannot be written (naming it), or the written set is not a valid
+            plan (the reason of :func:`load_plan`).
     """
     out = Path(out)
-    out.write_text(text, encoding="utf-8")
+    try:
+        out.write_text(text, encoding="utf-8")
+    except OSError as e:
+        raise DataError(
+            f"{out}: cannot write the constraint set: {e.strerror or type(e).__name__}; allowed: "
+            "a file in a folder you may write to"
+        ) from e
     try:
         return load_plan(out, tool=tool)
     except UsoctlError as e:
