@@ -1,4 +1,5 @@
-"""``usoctl export``: a run (or a tracked trial) as 3D Slicer files in image coordinates."""
+"""``usoctl export``: a run (or a tracked trial) as 3D Slicer files in image coordinates; a
+constraint set (``.toml``) as a preview of the planned cut before cutting."""
 
 from __future__ import annotations
 
@@ -18,12 +19,19 @@ def register(subparsers) -> None:
     """Add the ``export`` subcommand."""
     p = subparsers.add_parser(
         "export",
-        help="a run or tracked trial as Slicer markups and a kerf model, in image coordinates",
-        description="Write the planned line, the executed tip path and the deepest-point "
-        "profile as Slicer markups files and the kerf as an OBJ model, in the image frame of "
-        "an image registration (usoctl register-image), for review on the CT.",
+        help="a plan, a run or a tracked trial as Slicer markups and a kerf model, in image "
+        "coordinates",
+        description="For a constraint set (.toml), before cutting: write the planned line or "
+        "path and the floor under it as Slicer markups files and the kerf volume as an OBJ "
+        "model. For a run or a tracked trial, for review: the planned line, the executed tip "
+        "path and the deepest-point profile as markups and the kerf cut as an OBJ model. "
+        "Everything in the image frame of an image registration (usoctl register-image).",
     )
-    p.add_argument("source", metavar="LOG_OR_TRIAL", help="run folder of usoctl run, or a track")
+    p.add_argument(
+        "source",
+        metavar="PLAN_LOG_OR_TRIAL",
+        help="constraint set (.toml), run folder of usoctl run, or a track",
+    )
     p.add_argument("--registration", required=True, help="image registration (TOML)")
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
     p.add_argument(
@@ -47,6 +55,8 @@ def cmd_export(args) -> int:
 
     folder = output_folder("--out", args.out)
     registration = load_registration(args.registration)
+    if Path(args.source).suffix.lower() == ".toml" and not is_run_folder(args.source):
+        return export_plan(args, registration, folder)
     if is_run_folder(args.source):
         track = read_run_log_track(args.source)
         header = read_json_object(Path(args.source) / "ticks.json", "the tick log of usoctl run")
@@ -100,5 +110,35 @@ def cmd_export(args) -> int:
             f"wrote {len(files)} files to {folder} (image frame LPS, load them in 3D Slicer): "
             + ", ".join(f.name for f in files)
             + "\n"
+        )
+    return EXIT_OK
+
+
+def export_plan(args, registration, folder: Path) -> int:
+    """``usoctl export PLAN.toml``: the preview of a constraint set's cut."""
+    from ..model.tool import load_tool
+    from ..plan import load_plan
+    from ..slicer.export import mesh_volume, plan_preview, write_plan_preview
+
+    plan = load_plan(args.source)
+    tool = plan.tool if plan.tool is not None else load_tool()
+    preview = plan_preview(
+        plan, registration.base_in_image(), kerf_width_mm=tool.blade_thickness * MM_PER_M
+    )
+    files = write_plan_preview(preview, folder, name=Path(args.source).stem or "plan")
+    payload = {
+        "files": [str(f) for f in files],
+        "path_points": len(preview.path),
+        "length_mm": plan.length * MM_PER_M,
+        "floor_depth_mm": preview.floor_depth_mm,
+        "kerf_volume_mm3": mesh_volume(preview.kerf_vertices, preview.kerf_faces),
+    }
+    if args.json:
+        print(json.dumps(payload))
+    else:
+        sys.stdout.write(
+            f"wrote the plan preview to {folder} (image frame LPS, load it in 3D Slicer): "
+            + ", ".join(f.name for f in files)
+            + f"; kerf {payload['kerf_volume_mm3']:.1f} mm3\n"
         )
     return EXIT_OK

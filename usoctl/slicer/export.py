@@ -10,11 +10,17 @@ the line, z the outward normal, [mm]) and mapped to the image with the registrat
   :data:`PATH_STEP_MM` of travel;
 - ``depth_profile.mrk.json``: a Curve markup through the deepest point of each depth bin
   (:func:`usoctl.analysis.metrics.depth_profile`) at the bin's centre, on the cut plane;
-- ``kerf.obj``: the kerf as a triangle mesh (Wavefront OBJ, mm, LPS, which Slicer assumes for
-  a model file without a coordinate-system header): one box per depth bin that the blade's
-  edge reached, the bin's length along the line, the kerf width (the blade's thickness) across
-  it, from the surface down to the deepest tip of the bins within half the edge's width (the
-  tip is the centre of the straight edge, so the edge cuts that far on either side of it).
+- ``kerf.obj``: the kerf as a triangle mesh (Wavefront OBJ, mm, LPS, ``# SPACE=LPS`` in its
+  header, which Slicer reads as the file's coordinate system): one box per depth bin that the
+  blade's edge reached, the bin's length along the line, the kerf width (the blade's
+  thickness) across it, from the surface down to the deepest tip of the bins within half the
+  edge's width (the tip is the centre of the straight edge, so the edge cuts that far on either
+  side of it).
+
+:func:`plan_preview` is the same for a constraint set before the cut (``usoctl export`` of a
+``.toml``, and the OpenIGTLink stream's plan): the planned line or path, the floor under it and
+the kerf volume (the blade's thickness across the cut surface, from the surface down to the
+target depth, along the path) as a closed triangle mesh.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import numpy as np
 
 from ..analysis.metrics import depth_profile, to_plan_frame
 from ..errors import DataError
+from ..plan import MM_PER_M, Plan
 from .markups import markup_object, write_markups_json
 from .registration import ImageRegistration, apply
 
@@ -190,9 +197,141 @@ def write_review(geometry: ReviewGeometry, folder: Path, name: str = "cut") -> l
             obj_text(
                 g.kerf_vertices,
                 g.kerf_faces,
-                f"usoctl export: the kerf of {name} (one box per depth bin), LPS [mm]",
+                f"SPACE=LPS\nusoctl export: the kerf of {name} (one box per depth bin), mm",
             ),
             encoding="utf-8",
         )
         files.append(kerf)
     return files
+
+
+PREVIEW_STEP_MM = 1.0
+"""[mm] Arc length between two points of a previewed curved path (and of its floor)."""
+
+
+@dataclass(frozen=True)
+class PlanPreview:
+    """A constraint set's planned cut, before cutting, in one frame (image LPS or base) [mm].
+
+    Attributes:
+        path: (M, 3) the planned line's ends, or points along the curved path.
+        floor: (M, 3) the final floor under them (the floor depth along the local normal).
+        kerf_vertices: (4 M, 3) the kerf volume's corners: at each path point the blade's
+            thickness across the cut surface, from the surface down to the target depth.
+        kerf_faces: (F, 3) 0-based triangles of the closed kerf volume, outward.
+        curved: Whether the path is curved (a Curve markup) or a line (a Line markup).
+        depth_mm: Target depth [mm]; floor_depth_mm: the floor's [mm]; width_mm: the kerf's.
+    """
+
+    path: np.ndarray
+    floor: np.ndarray
+    kerf_vertices: np.ndarray
+    kerf_faces: np.ndarray
+    curved: bool
+    depth_mm: float
+    floor_depth_mm: float
+    width_mm: float
+
+
+def _path_frames(plan: Plan, step_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points, laterals and normals (each (M, 3)) along the planned cut, base [mm]."""
+    if plan.path is None:
+        F = plan.plan_frame
+        ends = np.array([plan.entry, plan.entry + plan.length * F[:3, 0]]) * MM_PER_M
+        return ends, np.tile(F[:3, 1], (2, 1)), np.tile(F[:3, 2], (2, 1))
+    p = plan.path
+    s_mm = p.s * MM_PER_M
+    count = max(2, int(np.ceil(s_mm[-1] / step_mm)) + 1)
+    at = np.searchsorted(s_mm, np.linspace(0.0, s_mm[-1], count))
+    keep = np.unique(at.clip(0, len(s_mm) - 1))
+    keep[-1] = len(s_mm) - 1
+    return p.c[keep] * MM_PER_M, p.l[keep], p.n[keep]
+
+
+def _tube_faces(m: int) -> np.ndarray:
+    """Triangles of a closed tube of ``m`` rectangular sections (4 corners each), with caps."""
+    faces = []
+    for k in range(m - 1):
+        a, b = 4 * k, 4 * (k + 1)
+        for j in range(4):
+            i0, i1 = a + j, a + (j + 1) % 4
+            k0, k1 = b + j, b + (j + 1) % 4
+            faces += [(i0, k0, k1), (i0, k1, i1)]
+    last = 4 * (m - 1)
+    faces += [(0, 1, 2), (0, 2, 3), (last, last + 2, last + 1), (last, last + 3, last + 2)]
+    return np.array(faces, dtype=int)
+
+
+def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume of a closed triangle mesh (positive when its faces point outward)."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def plan_preview(
+    plan: Plan, to_frame_mm: np.ndarray, kerf_width_mm: float, step_mm: float = PREVIEW_STEP_MM
+) -> PlanPreview:
+    """The planned cut, floor and kerf volume of ``plan``, mapped by ``to_frame_mm``.
+
+    Args:
+        plan: The constraint set's plan (base frame).
+        to_frame_mm: (4, 4) base -> the frame to show it in, translation [mm] (the
+            registration's :meth:`~.registration.ImageRegistration.base_in_image`, or the
+            identity for the base frame).
+        kerf_width_mm: Width of the kerf across the cut (the blade's thickness) [mm].
+        step_mm: Arc length between the points of a curved path [mm].
+    """
+    c, lat, n = _path_frames(plan, step_mm)
+    depth = plan.target_depth * MM_PER_M
+    floor_depth = plan.floor_depth * MM_PER_M
+    h = 0.5 * kerf_width_mm
+    corners = np.stack([c + h * lat, c - h * lat, c - h * lat - depth * n, c + h * lat - depth * n])
+    vertices = corners.transpose(1, 0, 2).reshape(-1, 3)
+    faces = _tube_faces(len(c))
+    if mesh_volume(vertices, faces) < 0.0:
+        faces = faces[:, ::-1].copy()
+    return PlanPreview(
+        path=apply(to_frame_mm, c),
+        floor=apply(to_frame_mm, c - floor_depth * n),
+        kerf_vertices=apply(to_frame_mm, vertices),
+        kerf_faces=faces,
+        curved=plan.path is not None,
+        depth_mm=depth,
+        floor_depth_mm=floor_depth,
+        width_mm=kerf_width_mm,
+    )
+
+
+def write_plan_preview(preview: PlanPreview, folder: Path, name: str = "plan") -> list[Path]:
+    """Write the preview for Slicer (image frame, LPS [mm]): ``<name>_cut.mrk.json`` (a Line or
+    a Curve markup), ``<name>_floor.mrk.json`` (the same under the cut at the floor depth) and
+    ``<name>_kerf.obj`` (the kerf volume, ``SPACE=LPS`` in its header as Slicer reads it)."""
+    kind = "Curve" if preview.curved else "Line"
+    labels = [""] * len(preview.path) if preview.curved else ["entry", "end"]
+    cut = write_markups_json(
+        folder / f"{name}_cut.mrk.json",
+        [markup_object(kind, preview.path, labels, f"{name} cut", (0.2, 0.8, 0.2))],
+    )
+    floor = write_markups_json(
+        folder / f"{name}_floor.mrk.json",
+        [
+            markup_object(
+                kind,
+                preview.floor,
+                [""] * len(preview.floor) if preview.curved else ["floor entry", "floor end"],
+                f"{name} floor {preview.floor_depth_mm:g} mm",
+                (0.9, 0.1, 0.1),
+            )
+        ],
+    )
+    kerf = folder / f"{name}_kerf.obj"
+    kerf.write_text(
+        obj_text(
+            preview.kerf_vertices,
+            preview.kerf_faces,
+            f"SPACE=LPS\nusoctl export: the planned kerf of {name}, {preview.width_mm:g} mm wide, "
+            f"{preview.depth_mm:g} mm deep (floor at {preview.floor_depth_mm:g} mm), mm",
+        ),
+        encoding="utf-8",
+    )
+    return [cut, floor, kerf]
