@@ -1,10 +1,14 @@
-"""``usoctl run --igtl``: a pyigtl client on loopback receives the tip and status as logged."""
+"""``usoctl run --igtl``: a pyigtl client on loopback receives the tip and status as logged,
+the plan and the tool on connect, and pauses, resumes and aborts the run; another client's
+commands, unknown commands and malformed messages are refused."""
 
 from __future__ import annotations
 
 import json
 import re
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -55,6 +59,7 @@ def test_a_run_streams_tip_and_status_as_logged(tmp_path, capsys):
     thread.start()
     argv = ["run", str(plan), "--log", str(tmp_path / "log"), "--quiet", "--json"]
     argv += ["--igtl", f"127.0.0.1:{port}", "--igtl-wait", "30", "--registration", str(reg)]
+    argv += ["--no-igtl-models"]  # pyigtl's own client cannot decode POLYDATA
     t0 = time.monotonic()
     code = main(argv)
     wall_s = time.monotonic() - t0
@@ -67,10 +72,13 @@ def test_a_run_streams_tip_and_status_as_logged(tmp_path, capsys):
     assert set(by_name) == {TIP_DEVICE, TIP_IMAGE_DEVICE, STATUS_DEVICE}
     assert by_name[STATUS_DEVICE][-1].string == "state=done completed"
     statuses = [m for m in by_name[STATUS_DEVICE] if m.string.startswith("t_s=")]
-    # Rate: one batch per 1/30 s of wall time (the run is faster than real time: every
-    # sample is of a new row). The median interval of the sender's time stamps.
+    # Rate: one batch per 1/30 s of wall time while the loop runs (the run is faster than real
+    # time: every sample is of a new row), over the span of the sender's time stamps (the
+    # wall time of main() also holds the loading and the preflight, which on a loaded machine
+    # took most of it: the test was flaky), and the median interval of those time stamps.
     stamps = np.array([m.timestamp for m in statuses])
-    assert len(statuses) >= 0.5 * 30 * wall_s * 0.5
+    assert wall_s > stamps[-1] - stamps[0] > 0.5
+    assert len(statuses) >= 0.5 * 30 * (stamps[-1] - stamps[0])
     assert np.median(np.diff(stamps)) == pytest.approx(1 / 30, rel=0.25)
     # Poses: each status names its tick (t_s); the transforms of the same batch (the same
     # time stamp) hold that tick's measured tip, as logged, and its rotation (kinematics).
@@ -194,3 +202,247 @@ def test_a_taken_port_and_a_registration_without_igtl_exit_2(tmp_path, capsys):
     argv = ["run", str(plan), "--log", str(tmp_path / "b"), "--registration", str(reg)]
     assert main(argv) == 2
     assert "needs --igtl" in capsys.readouterr().err
+
+
+def _streamer(on_command=None, on_connect=None):
+    from usoctl.live.igtl import IgtlStreamer, RowReader
+    from usoctl.runtime.runlog import tick_columns
+
+    columns = tick_columns(7, ["floor"])
+    reader = RowReader(columns, lambda q: np.eye(3), np.eye(4), {2: "cut"}, {0: "running"})
+    buf = LatestRow(len(columns))
+    streamer = IgtlStreamer(
+        "127.0.0.1", 0, buf, reader, 50.0, on_connect=on_connect, on_command=on_command
+    )
+    return streamer, buf, columns
+
+
+def _ack(client, after):
+    return client.wait_for(STATUS_DEVICE, lambda m: m.string.startswith("command="), 5.0, after)
+
+
+def test_only_the_connected_clients_known_commands_are_acted_on():
+    from igtl_client import RecordingClient
+
+    from usoctl.live.igtl import COMMAND_DEVICE
+
+    calls = []
+    streamer, _, _ = _streamer(on_command=lambda c: (calls.append(c) or True, f"did {c}"))
+    first = RecordingClient(streamer.port)
+    assert streamer.wait_for_client(5.0)
+    second = RecordingClient(streamer.port)
+    time.sleep(0.1)  # the second is accepted after the first
+
+    def command(client, text, device=COMMAND_DEVICE):
+        n = client.count()
+        client.send(pyigtl.StringMessage(text, device_name=device))
+        return _ack(client, n).string
+
+    try:
+        assert command(second, "pause").startswith(
+            "command=pause refused: from a client other than the connected one"
+        )
+        assert calls == []
+        assert command(first, "pause") == "command=pause accepted: did pause"
+        assert command(first, " resume\n") == "command=resume accepted: did resume"
+        assert command(first, "jump").startswith("command=jump refused: unknown command")
+        # A message whose CRC does not match: refused, never decoded.
+        data = bytearray(pyigtl.StringMessage("abort", device_name=COMMAND_DEVICE).pack())
+        data[-1] ^= 0x01  # the body's last byte
+        n = first.count()
+        first.send_bytes(bytes(data))
+        assert "refused: malformed: the CRC does not match" in _ack(first, n).string
+        # Another type to the command device: refused.
+        n = first.count()
+        first.send(pyigtl.TransformMessage(np.eye(4), device_name=COMMAND_DEVICE))
+        assert "refused: message type 'TRANSFORM'; allowed: STRING" in _ack(first, n).string
+        # A message to another device (Slicer's own): no command, no answer.
+        first.send(pyigtl.StringMessage("abort", device_name="SomethingElse"))
+        time.sleep(0.2)
+        assert calls == ["pause", "resume"]
+        # A stream that cannot be framed (a 2 GB body) closes that connection only.
+        header = bytearray(pyigtl.StringMessage("x", device_name=COMMAND_DEVICE).pack()[:58])
+        header[42:50] = (2**31).to_bytes(8, "big")
+        second.send_bytes(bytes(header))
+        end = time.monotonic() + 5.0
+        while streamer.clients != 1 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert streamer.clients == 1
+        # The connected client leaves: the next to connect takes its place.
+        first.close()
+        while streamer.clients != 0 and time.monotonic() < end:
+            time.sleep(0.01)
+        third = RecordingClient(streamer.port)
+        time.sleep(0.1)
+        assert command(third, "abort") == "command=abort accepted: did abort"
+        third.close()
+    finally:
+        second.close()
+        streamer.close()
+    outcomes = [(e.command, e.accepted) for e in streamer.events]
+    assert outcomes == [
+        ("pause", False),
+        ("pause", True),
+        ("resume", True),
+        ("jump", False),
+        ("", False),
+        ("", False),
+        ("", False),
+        ("abort", True),
+    ]
+    assert "connection closed" in streamer.events[6].detail
+    assert calls == ["pause", "resume", "abort"]
+
+
+def test_the_plan_and_the_tool_are_sent_on_connect():
+    from igtl_client import RecordingClient
+
+    from usoctl.live.igtl import TOOL_DEVICE, points_message, polydata_message
+    from usoctl.model.tool import load_tool
+    from usoctl.slicer.export import tool_model
+
+    v, f = tool_model(load_tool())
+    path = np.array([[550.0, -50.0, 150.0], [550.0, -40.0, 150.0]])
+    greeting = [polydata_message(v, f, TOOL_DEVICE), points_message(path, "UsoctlPlanPath")]
+    streamer, _, _ = _streamer(on_connect=greeting)
+    client = RecordingClient(streamer.port)
+    try:
+        tool = client.wait_for(TOOL_DEVICE, lambda m: True, 5.0)
+        points = client.wait_for("UsoctlPlanPath", lambda m: True, 5.0)
+    finally:
+        client.close()
+        streamer.close()
+    np.testing.assert_allclose(tool.points, v, atol=1e-4)  # float32 on the wire
+    np.testing.assert_array_equal(tool.faces, f)
+    np.testing.assert_allclose(np.array(points.positions), path, atol=1e-4)
+    assert client.messages[0].device_name == TOOL_DEVICE  # before anything else
+
+
+def test_the_depth_is_positive_into_the_bone_and_zero_above_it():
+    from usoctl.live.igtl import RowReader
+    from usoctl.runtime.runlog import tick_columns
+
+    columns = tick_columns(7, ["floor"])
+    reader = RowReader(columns, lambda q: np.eye(3), np.eye(4), {2: "cut"}, {0: "running"})
+    row = np.zeros(len(columns))
+    x = columns.index("tip_meas_x_m")
+    for z_m, shown in ((-0.0025, "2.500"), (0.004, "0.000"), (0.0, "0.000")):
+        row[x : x + 3] = [0.01, 0.0, z_m]
+        assert f"depth_mm={shown} " in reader.status(row)
+
+
+def test_igtl_listens_on_this_machine_unless_told_and_warns_then():
+    from usoctl.cli.live import igtl_address, listen_warning
+
+    assert igtl_address("18944") == ("127.0.0.1", 18944)
+    assert igtl_address("0.0.0.0:18944") == ("0.0.0.0", 18944)
+    assert listen_warning("127.0.0.1", 18944) == ""
+    warning = listen_warning("0.0.0.0", 18944)
+    assert "every network interface" in warning and "no authentication" in warning
+
+
+@pytest.mark.slow
+def test_a_client_pauses_resumes_and_aborts_a_running_cut(tmp_path):
+    """``usoctl run --igtl --realtime`` in its own process, commanded by a pyigtl client
+    (about 15 s): the tip stops while paused, a second client's command is refused, abort
+    retracts and the exit status says aborted."""
+    from igtl_client import RecordingClient
+
+    from usoctl.live.igtl import COMMAND_DEVICE, PLAN_KERF_DEVICE, PLAN_PATH_DEVICE, TOOL_DEVICE
+
+    plan = tmp_path / "short.toml"
+    write_short_constraint_set(plan, length_mm=20.0, cutting_mm_s=3.0)
+    port = free_port()
+    log = tmp_path / "log"
+    argv = [sys.executable, "-m", "usoctl", "run", str(plan), "--log", str(log), "--json"]
+    argv += ["--quiet", "--realtime", "--igtl", f"127.0.0.1:{port}", "--igtl-wait", "60"]
+    run = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    a = b = None
+    try:
+        a = RecordingClient(port, timeout_s=60.0)
+        # The plan and the tool come first, before the approach.
+        kerf = a.wait_for(PLAN_KERF_DEVICE, lambda m: True, 60.0)
+        a.wait_for(PLAN_PATH_DEVICE, lambda m: True, 5.0)
+        a.wait_for(TOOL_DEVICE, lambda m: True, 5.0)
+        assert not a.of(STATUS_DEVICE) and len(kerf.faces) > 0
+        b = RecordingClient(port)
+
+        def status(m, **want):
+            fields = dict(kv.split("=", 1) for kv in m.string.split() if "=" in kv)
+            return all(fields.get(k) == v for k, v in want.items())
+
+        def command(client, text):
+            n = client.count()
+            client.send(pyigtl.StringMessage(text, device_name=COMMAND_DEVICE))
+            ack = client.wait_for(STATUS_DEVICE, lambda m: m.string.startswith("command="), 10, n)
+            return ack.string
+
+        a.wait_for(STATUS_DEVICE, lambda m: status(m, phase="cut"), 60.0)
+        assert command(a, "pause").startswith("command=pause accepted: pausing")
+        paused = a.wait_for(STATUS_DEVICE, lambda m: status(m, state="paused"), 10.0)
+        n = a.count()
+        time.sleep(0.6)
+        tips = [
+            np.asarray(m.matrix)[:3, 3]
+            for m in a.of(TIP_DEVICE)[-1000:]
+            if m.received > paused.received
+        ]
+        assert len(tips) >= 10
+        assert np.ptp(np.array(tips), axis=0).max() < 1e-3  # [mm] the tip stands still
+        assert all(status(m, state="paused") for m in a.of(STATUS_DEVICE)[-5:])
+        # Another client may watch, not command.
+        refused = command(b, "resume")
+        assert "refused: from a client other than the connected one" in refused
+        time.sleep(0.2)
+        assert status(a.of(STATUS_DEVICE)[-1], state="paused")
+        assert command(a, "resume").startswith("command=resume accepted: resuming")
+        a.wait_for(STATUS_DEVICE, lambda m: status(m, state="running"), 10.0, n)
+        moving = a.count()
+        time.sleep(0.5)
+        tips = [
+            np.asarray(m.matrix)[:3, 3]
+            for m in a.of(TIP_DEVICE)
+            if m.received > a.messages[moving - 1].received
+        ]
+        assert np.linalg.norm(tips[-1] - tips[0]) > 0.5  # [mm] cutting again at 3 mm/s
+        assert command(a, "abort").startswith("command=abort accepted: aborting")
+        final = a.wait_for(STATUS_DEVICE, lambda m: m.string.startswith("state=stopped"), 60.0)
+        out, err = run.communicate(timeout=60.0)
+    finally:
+        for client in (a, b):
+            if client is not None:
+                client.close()
+        if run.poll() is None:
+            run.kill()
+    assert "fault=operator_abort" in final.string
+    assert run.returncode == 1, err
+    summary = json.loads(out)
+    assert summary["fault"] == "operator_abort" and not summary["completed"]
+    # The abort retracted out of the kerf, then held: the log's last states and the tip.
+    ticks = read_log(log)
+    from usoctl.runtime.procedure import ProcedureState
+
+    states = set(ticks["state"].astype(int))
+    assert {ProcedureState.PAUSED, ProcedureState.RESUMING, ProcedureState.RETRACTING} <= states
+    # (the loop ends on the hold: its last logged tick is the retract's end)
+    assert int(ticks["state"][-1]) in (ProcedureState.RETRACTING, ProcedureState.HELD)
+    z_end = ticks["tip_meas_z_m"][-1] * 1e3
+    assert z_end >= 150.0 + 3.0 - 0.01  # [mm] back at the approach height above the surface
+    # Depth in the stream: never negative, 0 during the approach above the bone.
+    depths = [
+        float(m.string.split("depth_mm=")[1].split()[0])
+        for m in a.of(STATUS_DEVICE)
+        if "depth_mm=" in m.string
+    ]
+    assert min(depths) == 0.0 and max(depths) > 0.9
+    approach = [m for m in a.of(STATUS_DEVICE) if status(m, phase="approach")]
+    assert approach and all("depth_mm=0.000 " in m.string for m in approach)
+    # The commands, accepted and refused, are in the run folder.
+    events = json.loads((log / "igtl_commands.json").read_text())
+    assert [(e["command"], e["accepted"]) for e in events] == [
+        ("pause", True),
+        ("resume", False),
+        ("resume", True),
+        ("abort", True),
+    ]
+    assert "the connected client" in err and "REFUSED" in err

@@ -29,9 +29,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from ..analysis.metrics import depth_profile, to_plan_frame
 from ..errors import DataError
+from ..model.tool import ToolSpec
 from ..plan import MM_PER_M, Plan
 from .markups import markup_object, write_markups_json
 from .registration import ImageRegistration, apply
@@ -335,3 +337,31 @@ def write_plan_preview(preview: PlanPreview, folder: Path, name: str = "plan") -
         encoding="utf-8",
     )
     return [cut, floor, kerf]
+
+
+def tool_model(tool: ToolSpec, sections: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """The blade and the handpiece as one triangle mesh in the tip frame [mm].
+
+    The blade is its box (:meth:`~usoctl.model.tool.ToolSpec.blade_vertices`), the handpiece
+    a cylinder of ``sections`` sides along the flange z axis from the flange (as the MuJoCo
+    model has them). Shown under the streamed tip transform, it is the tool where the robot
+    measures it.
+
+    Returns:
+        (vertices (N, 3) [mm], faces (F, 3)), each part closed with outward faces.
+    """
+    blade = trimesh.convex.convex_hull(tool.blade_vertices() * MM_PER_M)
+    hp = trimesh.creation.cylinder(
+        radius=tool.handpiece_radius * MM_PER_M,
+        height=tool.handpiece_length * MM_PER_M,
+        sections=sections,
+    )
+    flange_in_tip = np.linalg.inv(tool.tip_in_flange)
+    shift = np.eye(4)
+    shift[2, 3] = 0.5 * tool.handpiece_length * MM_PER_M
+    to_tip = flange_in_tip.copy()
+    to_tip[:3, 3] *= MM_PER_M
+    hp.apply_transform(to_tip @ shift)
+    vertices = np.vstack([blade.vertices, hp.vertices])
+    faces = np.vstack([blade.faces, hp.faces + len(blade.vertices)])
+    return np.asarray(vertices, dtype=float), np.asarray(faces, dtype=int)
