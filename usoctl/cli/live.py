@@ -230,6 +230,14 @@ def open_stream(args, setup) -> LiveStream | None:
     if warning:
         print(f"usoctl run: warning: {warning}", file=sys.stderr)
     greeting = plan_messages(setup, image_in_base) if args.igtl_models else []
+    # Connections and commands (accepted or refused) as lines on stderr while the run goes on
+    # (attached before the server starts: a client may connect at once).
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("usoctl run: igtl: %(message)s"))
+    live_log = logging.getLogger("usoctl.live")
+    live_log.setLevel(logging.INFO)
+    live_log.propagate = False
+    live_log.addHandler(handler)
     try:
         streamer = IgtlStreamer(
             host,
@@ -242,17 +250,11 @@ def open_stream(args, setup) -> LiveStream | None:
             on_command=operator_command,
         )
     except OSError as e:
+        live_log.removeHandler(handler)
         raise UsageError(
             f"--igtl {host}:{port}: cannot listen: {e.strerror or e}; allowed: a free TCP port "
             "on an address of this machine"
         ) from e
-    # Connections and commands (accepted or refused) as lines on stderr while the run goes on.
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("usoctl run: igtl: %(message)s"))
-    live_log = logging.getLogger("usoctl.live")
-    live_log.setLevel(logging.INFO)
-    live_log.propagate = False
-    live_log.addHandler(handler)
     stream = LiveStream(tap, streamer, handler)
     if args.igtl_wait > 0 and not streamer.wait_for_client(args.igtl_wait):
         streamer.close("state=ended no client")
