@@ -267,10 +267,36 @@ def test_plan_refuses_a_line_too_short_or_out_of_reach(scene, capsys, end, reaso
     assert code == 2 and reason in err and not out.exists() and err.count("\n") == 1, err
 
 
-def test_an_unwritable_out_is_one_line_naming_it(scene, capsys):
-    tmp_path, T, reg, _ = scene
+@pytest.mark.parametrize("command", ["plan", "register-image", "export", "run"])
+def test_an_unwritable_out_or_log_is_one_line_naming_it(scene, capsys, command):
+    """The round trip's outputs in a folder nobody may write to (/proc): one line, exit 2."""
+    tmp_path, T, reg, template = scene
     line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [ENTRY, END])))
-    argv = ["plan", str(line), "--registration", str(reg), "--depth", "1", "--normal", "0,0,1"]
-    assert main([*argv, "--out", "/proc/x.toml"]) == 2
+    if command == "plan":
+        argv = ["plan", str(line), "--registration", str(reg), "--depth", "1", "--normal"]
+        argv += ["0,0,1", "--template", str(template), "--out", "/proc/x.toml"]
+        said = "/proc/x.toml: cannot write the constraint set"
+    elif command == "register-image":
+        argv = ["register-image", str(EXAMPLES / "fiducials.mrk.json")]
+        argv += [str(EXAMPLES / "digitised.csv"), "--calibration"]
+        argv += [str(EXAMPLES / "cell_calibration.toml"), "--out", "/proc/x.toml"]
+        said = "/proc/x.toml: cannot write the registration file"
+    elif command == "export":
+        argv = ["export", str(template), "--registration", str(reg), "--out", "/proc/x"]
+        said = "--out '/proc/x': cannot create the folder"
+    else:
+        argv = ["run", str(template), "--log", "/proc/x.toml"]
+        said = "--log '/proc/x.toml': cannot create the folder"
+    assert main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith("usoctl plan: error: /proc/x.toml: cannot write") and err.count("\n") == 1
+    assert err.startswith(f"usoctl {command}: error: ") and said in err, err
+    assert err.count("\n") == 1
+
+
+def test_usoctl_version(capsys):
+    import usoctl
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out == f"usoctl {usoctl.__version__}\n"

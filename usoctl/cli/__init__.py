@@ -47,10 +47,13 @@ SUBCOMMANDS = (
 
 def build_parser(subcommands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
     """The ``usoctl`` argument parser with the given subcommands (default: every one)."""
+    from .. import __version__
+
     parser = OneLineParser(
         prog="usoctl",
         description="Control software of a robotic ultrasonic osteotomy cell (KUKA LBR Med 14).",
     )
+    parser.add_argument("--version", action="version", version=f"usoctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name in subcommands:
         importlib.import_module(f"{__name__}.{name}").register(sub)

@@ -81,7 +81,7 @@ def cmd_register_image(args) -> int:
     from ..slicer.registration import (
         ImageRegistration,
         register_paired_points,
-        registration_text,
+        save_registration,
     )
 
     out = output_file("--out", args.out)
@@ -97,7 +97,7 @@ def cmd_register_image(args) -> int:
         residuals=residuals,
         inputs={p: file_hash(p) for p in (args.fiducials, args.digitised, args.calibration)},
     )
-    out.write_text(registration_text(reg, result), encoding="utf-8")
+    save_registration(out, reg, result)
     payload = {
         "image_in_base": result.image_in_base.tolist(),
         "labels": list(labels),

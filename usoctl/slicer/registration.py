@@ -267,3 +267,23 @@ def registration_text(
         lines += ["", "[registration.inputs]"]
         lines += [f"{json.dumps(k)} = {json.dumps(v)}" for k, v in sorted(reg.inputs.items())]
     return "\n".join(lines) + "\n"
+
+
+def save_registration(
+    path: str | Path, reg: ImageRegistration, result: PairedRegistration | None = None
+) -> Path:
+    """Write the registration file (:func:`registration_text`) to ``path``.
+
+    Raises:
+        DataError: ``path`` cannot be written (naming it and the reason).
+    """
+    path = Path(path)
+    text = registration_text(reg, result)
+    try:
+        path.write_text(text, encoding="utf-8")
+    except OSError as e:
+        raise DataError(
+            f"{path}: cannot write the registration file: {e.strerror or type(e).__name__}; "
+            "allowed: a file in a folder you may write to"
+        ) from e
+    return path
