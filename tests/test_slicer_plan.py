@@ -183,7 +183,8 @@ def test_a_normal_along_the_line_or_missing_is_refused(scene, capsys):
 def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
     """README's workflow on the shipped files, as a user types it; the speeds of the quick
     test template (about 10 s)."""
-    for name in ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json"):
+    files = ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json")
+    for name in (*files, "curve.mrk.json", "surface.mrk.json"):
         shutil.copy(EXAMPLES / name, tmp_path)
     write_short_constraint_set(tmp_path / "quick.toml", depth_mm=4.0, cutting_mm_s=20.0)
 
@@ -218,6 +219,14 @@ def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
     s = json.loads(usoctl("run", "c.toml", "--json", "--log", "log", "--quiet"))
     assert s["completed"] and s["floor_violation_mm"] == 0.0
     assert abs(s["depth_mm"] - 4.0) <= 0.01 and abs(s["length_mm"] - (100.0 - 6.4)) <= 0.05
+    # The curved example: the Curve and the Plane markup plan a 60 mm path; its preview.
+    usoctl("plan", "curve.mrk.json", "surface.mrk.json", "--registration", "reg.toml",
+           "--depth", "4", "--template", "quick.toml", "--out", "curve.toml")  # fmt: skip
+    assert abs(load_plan(tmp_path / "curve.toml").length * 1e3 - 60.0) < 0.01
+    preview = json.loads(
+        usoctl("export", "curve.toml", "--registration", "reg.toml", "--out", "p", "--json")
+    )
+    assert preview["path_points"] == 61 and abs(preview["kerf_volume_mm3"] - 240.0) < 0.1
 
 
 def test_plan_refuses_what_check_refuses_a_normal_into_the_bone(scene, capsys):

@@ -6,6 +6,9 @@ the paper's default cut (entry (550, -50, 150) mm, end (550, 50, 150) mm, normal
 - ``cut.mrk.json``: the planned line (a Line markup) and a third point above the bone (a
   Fiducial markup with one point: the normal's side), in RAS like a Slicer user sees them.
 - ``surface.mrk.json``: a Plane markup of the bone surface (another way to give the normal).
+- ``curve.mrk.json``: a curved cut (a Curve markup, RAS): 7 control points of a 60 mm arc of
+  radius 300 mm on the bone surface, from the default cut's entry (give the normal with
+  ``surface.mrk.json``).
 - ``fiducials.mrk.json``: six fiducials picked on the CT (LPS).
 - ``digitised.csv``: the same six points touched with the tracked pointer (tracker frame, mm,
   0.1 mm noise per axis), ``label, x, y, z``.
@@ -94,6 +97,11 @@ def main() -> None:
             markup("Fiducial", [ras(above)], "RAS", "above"),
         ],
     )
+    phi = np.linspace(0.0, 60.0 / 300.0, 7)
+    arc = ENTRY_BASE + np.column_stack(
+        [300.0 * (1.0 - np.cos(phi)), 300.0 * np.sin(phi), np.zeros_like(phi)]
+    )
+    write("curve.mrk.json", [markup("Curve", [ras(to_image(p)) for p in arc], "RAS", "curve")])
     mid = to_image(0.5 * (ENTRY_BASE + END_BASE))
     write(
         "surface.mrk.json",
