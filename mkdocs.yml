@@ -4,6 +4,7 @@ repo_url: https://github.com/usoctl/usoctl
 strict: true
 nav:
   - Home: index.md
+  - 3D Slicer workflow: slicer.md
   - Embedding: embedding.md
   - API reference: api.md
 hooks:
