@@ -35,6 +35,7 @@ def scene(tmp_path):
 def _plan(tmp_path, reg, template, *files, extra=()) -> tuple[int, object]:
     out = tmp_path / "curve_cut.toml"
     argv = ["plan", *map(str, files), "--registration", str(reg), "--depth", "1"]
+    argv += ["--tick-ms", "4"]  # the rehearsal at the end-to-end test's tick: 4x quicker
     code = main([*argv, "--template", str(template), "--out", str(out), *extra])
     return code, out
 
@@ -185,3 +186,79 @@ def test_a_curve_markup_cuts_along_its_path(scene, capsys):
     assert abs(summary["depth_mm"] - 1.0) <= 0.01
     # The tip travels the path less the blade's edge (6.4 mm): it cuts between the ends.
     assert abs(summary["length_mm"] - (30.0 - 6.4)) <= 0.1
+
+
+def _patch_model(tmp_path, T, space="LPS"):
+    """A convex patch as Slicer exports a model: z = 150 - (x - 560)^2 / 300 (radius 150 mm
+    across x) over a 1 mm grid around the arc, in the image frame (OBJ, with its SPACE)."""
+    x = np.arange(535.0, 600.0, 1.0)
+    y = np.arange(-60.0, 0.0, 1.0)
+    X, Y = np.meshgrid(x, y)
+    Z = 150.0 - (X - 560.0) ** 2 / 300.0
+    base = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    nx = len(x)
+    faces = []
+    for j in range(len(y) - 1):
+        for i in range(nx - 1):
+            a = j * nx + i
+            faces += [(a, a + 1, a + nx + 1), (a, a + nx + 1, a + nx)]
+    image = to_image(T, base)
+    if space == "RAS":
+        image = image * [-1.0, -1.0, 1.0]
+    lines = [f"# SPACE={space}"] + [f"v {a:.9f} {b:.9f} {c:.9f}" for a, b, c in image]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    model = tmp_path / f"bone_{space}.obj"
+    model.write_text("\n".join(lines) + "\n")
+    return model, lambda xy: 150.0 - (xy[:, 0] - 560.0) ** 2 / 300.0
+
+
+@pytest.mark.parametrize("space", ["LPS", "RAS"])
+def test_a_curve_on_a_surface_model_follows_the_model(scene, capsys, space):
+    tmp_path, T, reg, template = scene
+    model, height = _patch_model(tmp_path, T, space)
+    # An arc in xy (radius 80 mm) lifted onto the patch: the control points on its surface.
+    control = arc_control_points(np.array([640.0, -50.0, 0.0]), 80.0, 30.0, 5)
+    control[:, 2] = height(control)
+    curve = _curve_file(tmp_path, T, control)
+    code, out = _plan(tmp_path, reg, template, curve, extra=("--surface-model", str(model)))
+    assert code == 0, capsys.readouterr().err
+    assert "on the model" in capsys.readouterr().out
+    text = out.read_text()
+    assert 'surface = "mesh"' in text and 'mesh = "curve_cut_surface.stl"' in text
+    plan = load_plan(out)
+    assert plan.surface is not None and plan.surface.kind == "triangle mesh"
+    # The path lies on the patch and passes through every control point.
+    c = plan.path.c * 1e3
+    assert np.abs(c[:, 2] - height(c)).max() < 0.01  # the 1 mm facets: 0.8 um chord error
+    for p in control:
+        assert np.linalg.norm(c - p, axis=1).min() < 0.13
+    # Its normals are the patch's: tilted across x by the slope.
+    slope = -2.0 * (c[:, 0] - 560.0) / 300.0
+    expected = np.column_stack([-slope, np.zeros_like(slope), np.ones_like(slope)])
+    expected /= np.linalg.norm(expected, axis=1)[:, None]
+    assert np.abs(plan.path.n - expected).max() < 0.02
+
+
+def test_a_surface_model_with_a_normal_or_for_a_line_is_refused(scene, capsys):
+    tmp_path, T, reg, template = scene
+    model, height = _patch_model(tmp_path, T)
+    control = arc_control_points(np.array([640.0, -50.0, 0.0]), 80.0, 30.0, 5)
+    control[:, 2] = height(control)
+    curve = _curve_file(tmp_path, T, control)
+    extra = ("--surface-model", str(model), "--normal", "0,0,1")
+    code, out = _plan(tmp_path, reg, template, curve, extra=extra)
+    err = capsys.readouterr().err
+    assert code == 2 and "a surface model" in err and "allowed: one of them" in err, err
+    line = markup_object("Line", to_image(T, control[[0, -1]]), name="line")
+    lines = write_markups(tmp_path / "line.mrk.json", line)
+    code, _ = _plan(tmp_path, reg, template, lines, extra=extra)
+    err = capsys.readouterr().err
+    assert code == 2 and "for a Curve markup" in err, err
+    # A control point off the model: refused by the constraint set's rule, nothing kept.
+    control[2, 2] += 1.0
+    curve = _curve_file(tmp_path, T, control)
+    code, out = _plan(tmp_path, reg, template, curve, extra=("--surface-model", str(model)))
+    err = capsys.readouterr().err
+    assert code == 2 and "point 2 (" in err and "1 mm above the triangle mesh" in err, err
+    assert not out.exists()
+    assert not (tmp_path / "curve_cut_surface.stl").exists()

@@ -82,7 +82,8 @@ def test_a_curve_plan_is_previewed_along_its_path(tmp_path, capsys):
     curve = write_markups(tmp_path / "c.mrk.json", markup_object("Curve", to_image(T, control)))
     plan_path = tmp_path / "arc.toml"
     argv = ["plan", str(curve), "--registration", str(reg_path), "--depth", "1", "--normal"]
-    assert main([*argv, "0,0,1", "--template", str(template), "--out", str(plan_path)]) == 0
+    argv += ["0,0,1", "--template", str(template), "--tick-ms", "4"]
+    assert main([*argv, "--out", str(plan_path)]) == 0
     plan = load_plan(plan_path)
     written = _export(plan_path, reg_path, tmp_path / "preview", capsys)
     reg = load_registration(reg_path)

@@ -17,7 +17,8 @@ import sys
 
 import numpy as np
 
-from .common import EXIT_OK, output_file, positive_float
+from .common import EXIT_OK, number_in, output_file, positive_float
+from .run import TICK_MS_RANGE
 
 
 def _vector(text: str) -> np.ndarray:
@@ -75,17 +76,33 @@ def register(subparsers) -> None:
         metavar="MM",
         help="largest distance between two written points of a curved path [mm] (1; 0.1 to 10)",
     )
+    p.add_argument(
+        "--surface-model",
+        metavar="MODEL",
+        help="the bone surface of a Curve as a model exported from Slicer (STL, OBJ or PLY, "
+        "image frame, mm; SPACE=RAS/LPS as its header says): written next to --out in the "
+        "robot base as <out>_surface.stl (instead of a Plane or --normal)",
+    )
     p.add_argument("--name", help="procedure name (default: from the markups file)")
     p.add_argument("--out", required=True, help="constraint set to write (TOML)")
     p.add_argument(
         "--cell",
         help="cell file the plan is rehearsed on (as usoctl check; default: the shipped one)",
     )
+    p.add_argument(
+        "--tick-ms",
+        type=number_in(*TICK_MS_RANGE, "ms"),
+        default=1.0,
+        metavar="MS",
+        help="control period of the rehearsal [ms] (1, the default of usoctl run; give the "
+        "run's own when it differs)",
+    )
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
     p.set_defaults(func=cmd_plan)
 
 
 def cmd_plan(args) -> int:
+    from ..errors import UsoctlError
     from ..plan import load_plan
     from ..slicer.markups import read_markups_json
     from ..slicer.planning import (
@@ -93,6 +110,7 @@ def cmd_plan(args) -> int:
         constraint_set_text,
         planned_cut,
         write_constraint_set,
+        write_surface_model,
     )
     from ..slicer.registration import load_registration
 
@@ -100,13 +118,30 @@ def cmd_plan(args) -> int:
     registration = load_registration(args.registration)
     markups = [m for path in args.markups for m in read_markups_json(path)]
     template = load_plan(args.template)
-    cut = planned_cut(markups, registration, args.normal, args.curve, args.curve_spacing)
-    name = args.name or f"Slicer plan {', '.join(args.markups)}"
-    text = constraint_set_text(
-        cut, template, args.depth, args.pass_depth, args.speed, name, args.registration
+    cut = planned_cut(
+        markups, registration, args.normal, args.curve, args.curve_spacing, args.surface_model
     )
-    plan = write_constraint_set(text, out, tool=template.tool)
-    envelope = check_envelope(plan, args.cell, out)
+    name = args.name or f"Slicer plan {', '.join(args.markups)}"
+    model = None
+    if isinstance(cut, SlicerCurve) and cut.model is not None:
+        model = write_surface_model(*cut.model, out.with_name(f"{out.stem}_surface.stl"))
+    text = constraint_set_text(
+        cut,
+        template,
+        args.depth,
+        args.pass_depth,
+        args.speed,
+        name,
+        args.registration,
+        model.name if model is not None else "",
+    )
+    try:
+        plan = write_constraint_set(text, out, tool=template.tool)
+        envelope = check_envelope(plan, args.cell, out, args.tick_ms * 1e-3)
+    except UsoctlError:
+        if model is not None:
+            model.unlink(missing_ok=True)
+        raise
     summary = plan.summary_dict()
     summary["envelope"] = envelope
     summary["normal_source"] = cut.normal_source
@@ -116,9 +151,10 @@ def cmd_plan(args) -> int:
     else:
         what = "line"
         if isinstance(cut, SlicerCurve):
-            what = (
-                f"{cut.curve} path through {len(cut.control_mm)} control points "
-                f"({len(cut.points_mm)} points at most {cut.spacing_mm:g} mm apart)"
+            what = f"{cut.curve} path through {len(cut.control_mm)} control points " + (
+                f"on the model {model}"
+                if model is not None
+                else f"({len(cut.points_mm)} points at most {cut.spacing_mm:g} mm apart)"
             )
         sys.stdout.write(
             f"wrote {out}: {summary['length_mm']:.2f} mm {what} from {summary['entry_mm']} mm, "
@@ -130,9 +166,9 @@ def cmd_plan(args) -> int:
     return EXIT_OK
 
 
-def check_envelope(plan, cell_file: str | None, out) -> dict:
-    """The envelope preflight of the written plan on the cell (as ``usoctl check``); a refused
-    plan's file is removed.
+def check_envelope(plan, cell_file: str | None, out, tick_s: float = 1e-3) -> dict:
+    """The envelope preflight of the written plan on the cell at the tick ``tick_s`` [s] (as
+    ``usoctl check``); a refused plan's file is removed.
 
     Raises:
         PreflightRefused: the rehearsal refused the plan (naming the file and the reason).
@@ -143,7 +179,7 @@ def check_envelope(plan, cell_file: str | None, out) -> dict:
     from ..runtime.envelope import plan_envelope
 
     try:
-        report = plan_envelope(build_cut(plan, load_cell(cell_file)))
+        report = plan_envelope(build_cut(plan, load_cell(cell_file), tick_s))
     except UsoctlError:
         out.unlink(missing_ok=True)
         raise

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from ..analysis.metrics import depth_profile, to_plan_frame
 from ..errors import DataError
@@ -350,6 +349,8 @@ def tool_model(tool: ToolSpec, sections: int = 24) -> tuple[np.ndarray, np.ndarr
     Returns:
         (vertices (N, 3) [mm], faces (F, 3)), each part closed with outward faces.
     """
+    import trimesh  # only the tool model needs it (about 0.3 s to import)
+
     blade = trimesh.convex.convex_hull(tool.blade_vertices() * MM_PER_M)
     hp = trimesh.creation.cylinder(
         radius=tool.handpiece_radius * MM_PER_M,

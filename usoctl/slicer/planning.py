@@ -102,6 +102,9 @@ class SlicerCurve:
         spacing_mm: Largest arc length between two resampled points [mm].
         control_lps: (P, 3) the control points on the image, LPS [mm].
         labels: (P,) the control points' labels.
+        model: The surface model in the base frame, ``(vertices (V, 3) [mm], faces (F, 3))``,
+            or ``None`` (the plane of :attr:`normal`).
+        model_source: The model file (``""`` without one).
     """
 
     control_mm: np.ndarray
@@ -114,6 +117,44 @@ class SlicerCurve:
     spacing_mm: float
     control_lps: np.ndarray
     labels: tuple[str, ...]
+    model: tuple[np.ndarray, np.ndarray] | None = None
+    model_source: str = ""
+
+
+def read_surface_model(path: str | Path, registration: ImageRegistration):
+    """A surface model exported from Slicer (STL, OBJ or PLY, mm) in the robot base frame.
+
+    Its coordinate system is read from the file's header as Slicer writes it (``SPACE=RAS`` or
+    ``SPACE=LPS``; LPS, Slicer's default since 4.11, when it says neither).
+
+    Returns:
+        ``(vertices (V, 3) [mm], faces (F, 3))`` in the base.
+
+    Raises:
+        DataError: not readable, no triangle mesh, or non-finite (naming the file).
+    """
+    import trimesh  # only a surface model needs it (about 0.3 s to import)
+
+    path = Path(path)
+    try:
+        head = path.read_bytes()[:1024]
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises what its readers raise
+        reason = getattr(e, "strerror", None) or f"{type(e).__name__}: {e}"
+        raise DataError(
+            f"{path}: cannot read the surface model: {shown(str(reason), 120)}; allowed: an "
+            "STL, OBJ or PLY model in mm, as Slicer exports it"
+        ) from e
+    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=float)
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=int)
+    if not len(faces) or not np.all(np.isfinite(vertices)):
+        raise DataError(
+            f"{path}: the surface model has no triangles or non-finite vertices; allowed: a "
+            "triangle mesh in mm"
+        )
+    if b"SPACE=RAS" in head:
+        vertices = vertices * [-1.0, -1.0, 1.0]
+    return registration.to_base(vertices), faces
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
@@ -218,11 +259,24 @@ def planned_cut(
     normal_base: np.ndarray | None = None,
     curve: str = DEFAULT_CURVE,
     spacing_mm: float = DEFAULT_CURVE_SPACING_MM,
+    surface_model: str | Path | None = None,
 ) -> SlicerCut | SlicerCurve:
     """The planned cut of the markups: a :class:`SlicerCurve` when they hold a Curve, else the
-    Line's :class:`SlicerCut` (:func:`curve_from_markups`, :func:`cut_from_markups`)."""
+    Line's :class:`SlicerCut` (:func:`curve_from_markups`, :func:`cut_from_markups`).
+
+    Raises:
+        DataError: a surface model for a Line (a straight cut lies on a plane), or the
+            refusals of those two.
+    """
     if any(m.type == "Curve" for m in markups):
-        return curve_from_markups(markups, registration, normal_base, curve, spacing_mm)
+        return curve_from_markups(
+            markups, registration, normal_base, curve, spacing_mm, surface_model
+        )
+    if surface_model is not None:
+        raise DataError(
+            f"--surface-model {surface_model}: for a Curve markup; a Line's surface is the "
+            "plane of its normal"
+        )
     return cut_from_markups(markups, registration, normal_base)
 
 
@@ -309,8 +363,10 @@ def curve_from_markups(
     normal_base: np.ndarray | None = None,
     curve: str = DEFAULT_CURVE,
     spacing_mm: float = DEFAULT_CURVE_SPACING_MM,
+    surface_model: str | Path | None = None,
 ) -> SlicerCurve:
-    """The curved cut of the one Curve markup among ``markups`` on a plane surface.
+    """The curved cut of the one Curve markup among ``markups`` on a plane surface, or on a
+    surface model.
 
     The control points are mapped to the base in order. The surface is the plane through
     the first one whose normal is the given one (:func:`_given_normal`: ``--normal``, a
@@ -319,6 +375,11 @@ def curve_from_markups(
     made perpendicular to it). Every control point must lie within
     :data:`usoctl.plan.MAX_PLANE_OFFSET_MM` of that plane: a point off it is refused, never
     projected. The path is :func:`resample_curve` of the control points.
+
+    With ``surface_model`` (:func:`read_surface_model`) the surface is that model instead (no
+    normal source may be given): the path is the control points themselves, each within
+    0.1 mm of the model, and the constraint set samples the curve between them and places it
+    on the model (its ``mesh`` surface: a height field, the robot above, the bone below).
 
     Raises:
         DataError: a Line besides the Curve, more than one Curve, fewer than 2 control points,
@@ -361,6 +422,19 @@ def curve_from_markups(
             "allowed: at least 1 mm (a kerf is open, it has two ends)"
         )
     along = chord / float(np.linalg.norm(chord))
+    if surface_model is not None:
+        given = [m.source for m in by_type.get("Plane", []) + by_type.get("Fiducial", [])]
+        if normal_base is not None or given:
+            raise DataError(
+                f"{sources}: a surface model ({surface_model}) and a normal "
+                f"({', '.join(given) or '--normal'}); allowed: one of them (the model's "
+                "normals are the surface's)"
+            )
+        model = read_surface_model(surface_model, registration)
+        return SlicerCurve(
+            control, control.copy(), np.zeros(3), f"the model {surface_model}", 0.0,
+            c.source, curve, spacing_mm, c.points, c.labels, model, str(surface_model),
+        )  # fmt: skip
     n, source = _given_normal(by_type, registration, normal_base, control[0], along, sources)
     fit = _plane_normal(control)
     if fit is None:
@@ -406,9 +480,12 @@ def constraint_set_text(
     speed_mm_s: float | None,
     name: str,
     registration_source: str,
+    model_file: str = "",
 ) -> str:
     """The commented TOML of the constraint set (values not given come from ``template``): a
-    ``[line]`` table for a :class:`SlicerCut`, a ``[path]`` table for a :class:`SlicerCurve`."""
+    ``[line]`` table for a :class:`SlicerCut`, a ``[path]`` table for a :class:`SlicerCurve`
+    (on the surface model ``model_file`` next to the set when the curve has one,
+    :func:`write_surface_model`)."""
     s, t = template.summary_dict()["speeds"], template.summary_dict()["tolerances"]
     per_pass = pass_depth_mm if pass_depth_mm is not None else template.pass_depth * MM_PER_M
     cutting = speed_mm_s if speed_mm_s is not None else s["cutting_mm_s"]
@@ -418,14 +495,28 @@ def constraint_set_text(
         )
         rows = ",\n".join(f"    {_vec(p)}" for p in cut.points_mm)
         interpolation = "spline" if cut.curve == "cardinal" else "polyline"
+        if cut.model is not None:
+            sampled = (
+                "the control points, sampled by the constraint set\n# (0.25 mm stations) and "
+                "placed on the model"
+            )
+            surface = f'surface = "mesh"\nmesh = "{model_file}"  # the surface model, base [mm]'
+            surface_comment = f"the model {cut.model_source}, in the base: {model_file}"
+        else:
+            sampled = f"resampled at most {cut.spacing_mm:g} mm apart\n# (--curve-spacing)"
+            surface = (
+                f'surface = "plane"\nnormal = {_vec(cut.normal, 9)}  # outward unit surface normal'
+            )
+            surface_comment = (
+                f"the plane through the first point; normal: {cut.normal_source}{tilt}"
+            )
         geometry = f"""# Curve: {cut.curve_source},
 # mapped to the robot base with {registration_source}.
 # On the image (LPS [mm]), its {len(cut.control_lps)} control points: first
 # {_vec(cut.control_lps[0], 3)}, last {_vec(cut.control_lps[-1], 3)}.
 # Between them: {cut.curve} (--curve; Slicer's own default curve is a cardinal spline, and the
-# markups file does not say which type it drew), resampled at most {cut.spacing_mm:g} mm apart
-# (--curve-spacing), every control point on the path.
-# Surface: the plane through the first point; normal: {cut.normal_source}{tilt}.
+# markups file does not say which type it drew), {sampled}, every control point on the path.
+# Surface: {surface_comment}.
 # Speeds and tolerances: {template.source or "built in"}.
 # Every key's meaning and allowed range: see the shipped constraints/sacral_s_curve.toml.
 # Positions and the normal are in the ROBOT BASE frame [mm].
@@ -438,8 +529,7 @@ points_mm = [
 {rows},
 ]
 interpolation = "{interpolation}"
-surface = "plane"
-normal = {_vec(cut.normal, 9)}  # outward unit surface normal
+{surface}
 """
     else:
         tilt = f"; turned {cut.tilt_deg:.2f} deg to be perpendicular to the line" * (
@@ -484,6 +574,25 @@ orientation_deg = {t["orientation_deg"]!r}  # max blade tilt from the cut surfac
 surface_clearance_mm = {t["surface_clearance_mm"]!r}
 end_overrun_mm = {t["end_overrun_mm"]!r}
 """
+
+
+def write_surface_model(vertices_mm: np.ndarray, faces: np.ndarray, out: str | Path) -> Path:
+    """Write a surface model (base frame [mm]) as a binary STL for a constraint set's ``mesh``.
+
+    Raises:
+        DataError: ``out`` cannot be written (naming it).
+    """
+    import trimesh  # only a surface model needs it
+
+    out = Path(out)
+    mesh = trimesh.Trimesh(vertices_mm, faces, process=False)
+    try:
+        mesh.export(out, file_type="stl")
+    except OSError as e:
+        raise DataError(
+            f"{out}: cannot write the surface model: {e.strerror or type(e).__name__}"
+        ) from e
+    return out
 
 
 def write_constraint_set(text: str, out: str | Path, tool: ToolSpec | None = None) -> Plan:
