@@ -23,8 +23,10 @@ does not store how Slicer interpolated the curve (cardinal spline by default; li
 Kochanek and polynomial exist), so the type is chosen here (``--curve``: ``cardinal``, the
 default, or ``linear``); the path passes through every control point and is written resampled
 (``--curve-spacing``, 1 mm by default) as a ``[path]`` table on the plane surface of the
-normal (:func:`resample_curve`). The written path is what is cut: review it against the curve
-Slicer draws with ``usoctl export`` of the constraint set.
+normal (:func:`resample_curve`), or, with a surface model exported from Slicer
+(``--surface-model``), as its control points on that model, written beside the set in the
+robot base (:func:`read_surface_model`, :func:`write_surface_model`). The written path is
+what is cut: review it against the curve Slicer draws with ``usoctl export`` of the set.
 
 The depth, passes and speeds come from the command line and a template constraint set (the
 shipped default unless given); the result is a commented constraint set that
@@ -388,6 +390,55 @@ def curve_from_markups(
             holds, or the normal's refusals of :func:`cut_from_markups`.
     """
     by_type, sources = _by_type(markups)
+    c = _the_curve(by_type, sources, curve, spacing_mm)
+    name = f"{c.source} ({shown(c.name)})"
+    control = registration.to_base(c.points)
+    chord = control[-1] - control[0]
+    if float(np.linalg.norm(chord)) < 1.0:
+        raise DataError(
+            f"{name}: the Curve ends {np.linalg.norm(chord):.3g} mm from where it starts; "
+            "allowed: at least 1 mm (a kerf is open, it has two ends)"
+        )
+    along = chord / float(np.linalg.norm(chord))
+    if surface_model is not None:
+        given = [m.source for m in by_type.get("Plane", []) + by_type.get("Fiducial", [])]
+        if normal_base is not None or given:
+            raise DataError(
+                f"{sources}: a surface model ({surface_model}) and a normal "
+                f"({', '.join(given) or '--normal'}); allowed: one of them (the model's "
+                "normals are the surface's)"
+            )
+        model = read_surface_model(surface_model, registration)
+        return SlicerCurve(
+            control, control.copy(), np.zeros(3), f"the model {surface_model}", 0.0,
+            c.source, curve, spacing_mm, c.points, c.labels, model, str(surface_model),
+        )  # fmt: skip
+    n, source = _given_normal(by_type, registration, normal_base, control[0], along, sources)
+    n_surface, tilt = _curve_plane_normal(control, n, along, source, c)
+    off = (control - control[0]) @ n_surface
+    worst = int(np.argmax(np.abs(off)))
+    if abs(off[worst]) > MAX_PLANE_OFFSET_MM:
+        raise DataError(
+            f"{name}: control point {worst} ({shown(c.labels[worst])}) is "
+            f"{abs(off[worst]):.3g} mm off the surface plane (through the first point, normal "
+            f"of the control points' plane); allowed: at most {MAX_PLANE_OFFSET_MM:g} mm (a "
+            "curve on a plane surface: place the points on one plane; points are not projected)"
+        )
+    points = resample_curve(control, curve, spacing_mm)
+    if len(points) > MAX_PATH_POINTS:
+        raise DataError(
+            f"{name}: {len(points)} path points at --curve-spacing {spacing_mm:g} mm; allowed: "
+            f"at most {MAX_PATH_POINTS} (a larger spacing)"
+        )
+    return SlicerCurve(
+        control, points, n_surface, source, tilt, c.source, curve, spacing_mm, c.points, c.labels
+    )
+
+
+def _the_curve(
+    by_type: dict[str, list[Markup]], sources: str, curve: str, spacing_mm: float
+) -> Markup:
+    """The one Curve markup (no Line beside it), its points usable; the curve options."""
     curves, lines = by_type.get("Curve", []), by_type.get("Line", [])
     if len(curves) != 1 or lines:
         found = ", ".join(m.source for m in curves + lines)
@@ -414,62 +465,94 @@ def curve_from_markups(
             f"{name}: control points {j} ({shown(c.labels[j])}) and {j + 1} "
             f"({shown(c.labels[j + 1])}) coincide; allowed: distinct consecutive points"
         )
-    control = registration.to_base(c.points)
-    chord = control[-1] - control[0]
-    if float(np.linalg.norm(chord)) < 1.0:
-        raise DataError(
-            f"{name}: the Curve ends {np.linalg.norm(chord):.3g} mm from where it starts; "
-            "allowed: at least 1 mm (a kerf is open, it has two ends)"
-        )
-    along = chord / float(np.linalg.norm(chord))
-    if surface_model is not None:
-        given = [m.source for m in by_type.get("Plane", []) + by_type.get("Fiducial", [])]
-        if normal_base is not None or given:
-            raise DataError(
-                f"{sources}: a surface model ({surface_model}) and a normal "
-                f"({', '.join(given) or '--normal'}); allowed: one of them (the model's "
-                "normals are the surface's)"
-            )
-        model = read_surface_model(surface_model, registration)
-        return SlicerCurve(
-            control, control.copy(), np.zeros(3), f"the model {surface_model}", 0.0,
-            c.source, curve, spacing_mm, c.points, c.labels, model, str(surface_model),
-        )  # fmt: skip
-    n, source = _given_normal(by_type, registration, normal_base, control[0], along, sources)
+    return c
+
+
+def _curve_plane_normal(
+    control: np.ndarray, n: np.ndarray, along: np.ndarray, source: str, c: Markup
+) -> tuple[np.ndarray, float]:
+    """The given normal ``n`` turned onto the normal of the control points' plane (or made
+    perpendicular to the chord ``along`` for points on a straight line) and the angle [deg]."""
     fit = _plane_normal(control)
     if fit is None:
-        n_surface, tilt = _perpendicular(n, along, source, c.source)
-    else:
-        n_surface = fit if float(fit @ n) >= 0.0 else -fit
-        tilt = angle_deg(n, n_surface)
-        if tilt > MAX_NORMAL_TILT_DEG:
-            raise DataError(
-                f"{source}: the normal is {tilt:.1f} deg off the normal of the plane of the "
-                f"Curve's control points ({c.source}); allowed: at most "
-                f"{MAX_NORMAL_TILT_DEG:g} deg (the curve must run along the surface)"
-            )
-    off = (control - control[0]) @ n_surface
-    worst = int(np.argmax(np.abs(off)))
-    if abs(off[worst]) > MAX_PLANE_OFFSET_MM:
+        return _perpendicular(n, along, source, c.source)
+    n_surface = fit if float(fit @ n) >= 0.0 else -fit
+    tilt = angle_deg(n, n_surface)
+    if tilt > MAX_NORMAL_TILT_DEG:
         raise DataError(
-            f"{name}: control point {worst} ({shown(c.labels[worst])}) is "
-            f"{abs(off[worst]):.3g} mm off the surface plane (through the first point, normal "
-            f"of the control points' plane); allowed: at most {MAX_PLANE_OFFSET_MM:g} mm (a "
-            "curve on a plane surface: place the points on one plane; points are not projected)"
+            f"{source}: the normal is {tilt:.1f} deg off the normal of the plane of the "
+            f"Curve's control points ({c.source}); allowed: at most "
+            f"{MAX_NORMAL_TILT_DEG:g} deg (the curve must run along the surface)"
         )
-    points = resample_curve(control, curve, spacing_mm)
-    if len(points) > MAX_PATH_POINTS:
-        raise DataError(
-            f"{name}: {len(points)} path points at --curve-spacing {spacing_mm:g} mm; allowed: "
-            f"at most {MAX_PATH_POINTS} (a larger spacing)"
-        )
-    return SlicerCurve(
-        control, points, n_surface, source, tilt, c.source, curve, spacing_mm, c.points, c.labels
-    )
+    return n_surface, tilt
 
 
 def _vec(v: np.ndarray, digits: int = 6) -> str:
     return "[" + ", ".join(f"{float(x):.{digits}f}" for x in v) + "]"
+
+
+def _path_table_text(
+    cut: SlicerCurve, name: str, registration_source: str, source: str, model_file: str
+) -> str:
+    """The comments, ``[procedure]`` and ``[path]`` tables of a curved cut's set."""
+    tilt = f"; turned {cut.tilt_deg:.2f} deg onto the control points' plane" * (cut.tilt_deg > 0)
+    rows = ",\n".join(f"    {_vec(p)}" for p in cut.points_mm)
+    interpolation = "spline" if cut.curve == "cardinal" else "polyline"
+    if cut.model is not None:
+        sampled = (
+            "the control points, sampled by the constraint set\n# (0.25 mm stations) and "
+            "placed on the model"
+        )
+        surface = f'surface = "mesh"\nmesh = "{model_file}"  # the surface model, base [mm]'
+        surface_comment = f"the model {cut.model_source}, in the base: {model_file}"
+    else:
+        sampled = f"resampled at most {cut.spacing_mm:g} mm apart\n# (--curve-spacing)"
+        surface = (
+            f'surface = "plane"\nnormal = {_vec(cut.normal, 9)}  # outward unit surface normal'
+        )
+        surface_comment = f"the plane through the first point; normal: {cut.normal_source}{tilt}"
+    return f"""# Curve: {cut.curve_source},
+# mapped to the robot base with {registration_source}.
+# On the image (LPS [mm]), its {len(cut.control_lps)} control points: first
+# {_vec(cut.control_lps[0], 3)}, last {_vec(cut.control_lps[-1], 3)}.
+# Between them: {cut.curve} (--curve; Slicer's own default curve is a cardinal spline, and the
+# markups file does not say which type it drew), {sampled}, every control point on the path.
+# Surface: {surface_comment}.
+# Speeds and tolerances: {source}.
+# Every key's meaning and allowed range: see the shipped constraints/sacral_s_curve.toml.
+# Positions and the normal are in the ROBOT BASE frame [mm].
+
+[procedure]
+name = "{name.replace('"', "'")}"
+
+[path]
+points_mm = [
+{rows},
+]
+interpolation = "{interpolation}"
+{surface}
+"""
+
+
+def _line_table_text(cut: SlicerCut, name: str, registration_source: str, source: str) -> str:
+    """The comments, ``[procedure]`` and ``[line]`` tables of a straight cut's set."""
+    tilt = f"; turned {cut.tilt_deg:.2f} deg to be perpendicular to the line" * (cut.tilt_deg > 0)
+    mapped = f"mapped to the robot base with {registration_source}"
+    return f"""# Line: {cut.line_source}, {mapped}.
+# On the image (LPS [mm]): entry {_vec(cut.entry_lps, 3)}, end {_vec(cut.end_lps, 3)}.
+# Normal: {cut.normal_source}{tilt}.
+# Speeds and tolerances: {source}.
+# Every key's meaning and allowed range: see the shipped constraints/sacral_transverse.toml.
+# Positions and the normal are in the ROBOT BASE frame [mm].
+
+[procedure]
+name = "{name.replace('"', "'")}"
+
+[line]
+entry_mm = {_vec(cut.entry_mm)}  # start of the line on the bone surface [mm]
+end_mm = {_vec(cut.end_mm)}  # its end [mm]
+normal = {_vec(cut.normal, 9)}  # outward unit surface normal
+"""
 
 
 def constraint_set_text(
@@ -489,68 +572,11 @@ def constraint_set_text(
     s, t = template.summary_dict()["speeds"], template.summary_dict()["tolerances"]
     per_pass = pass_depth_mm if pass_depth_mm is not None else template.pass_depth * MM_PER_M
     cutting = speed_mm_s if speed_mm_s is not None else s["cutting_mm_s"]
+    source = template.source or "built in"
     if isinstance(cut, SlicerCurve):
-        tilt = f"; turned {cut.tilt_deg:.2f} deg onto the control points' plane" * (
-            cut.tilt_deg > 0
-        )
-        rows = ",\n".join(f"    {_vec(p)}" for p in cut.points_mm)
-        interpolation = "spline" if cut.curve == "cardinal" else "polyline"
-        if cut.model is not None:
-            sampled = (
-                "the control points, sampled by the constraint set\n# (0.25 mm stations) and "
-                "placed on the model"
-            )
-            surface = f'surface = "mesh"\nmesh = "{model_file}"  # the surface model, base [mm]'
-            surface_comment = f"the model {cut.model_source}, in the base: {model_file}"
-        else:
-            sampled = f"resampled at most {cut.spacing_mm:g} mm apart\n# (--curve-spacing)"
-            surface = (
-                f'surface = "plane"\nnormal = {_vec(cut.normal, 9)}  # outward unit surface normal'
-            )
-            surface_comment = (
-                f"the plane through the first point; normal: {cut.normal_source}{tilt}"
-            )
-        geometry = f"""# Curve: {cut.curve_source},
-# mapped to the robot base with {registration_source}.
-# On the image (LPS [mm]), its {len(cut.control_lps)} control points: first
-# {_vec(cut.control_lps[0], 3)}, last {_vec(cut.control_lps[-1], 3)}.
-# Between them: {cut.curve} (--curve; Slicer's own default curve is a cardinal spline, and the
-# markups file does not say which type it drew), {sampled}, every control point on the path.
-# Surface: {surface_comment}.
-# Speeds and tolerances: {template.source or "built in"}.
-# Every key's meaning and allowed range: see the shipped constraints/sacral_s_curve.toml.
-# Positions and the normal are in the ROBOT BASE frame [mm].
-
-[procedure]
-name = "{name.replace('"', "'")}"
-
-[path]
-points_mm = [
-{rows},
-]
-interpolation = "{interpolation}"
-{surface}
-"""
+        geometry = _path_table_text(cut, name, registration_source, source, model_file)
     else:
-        tilt = f"; turned {cut.tilt_deg:.2f} deg to be perpendicular to the line" * (
-            cut.tilt_deg > 0
-        )
-        mapped = f"mapped to the robot base with {registration_source}"
-        geometry = f"""# Line: {cut.line_source}, {mapped}.
-# On the image (LPS [mm]): entry {_vec(cut.entry_lps, 3)}, end {_vec(cut.end_lps, 3)}.
-# Normal: {cut.normal_source}{tilt}.
-# Speeds and tolerances: {template.source or "built in"}.
-# Every key's meaning and allowed range: see the shipped constraints/sacral_transverse.toml.
-# Positions and the normal are in the ROBOT BASE frame [mm].
-
-[procedure]
-name = "{name.replace('"', "'")}"
-
-[line]
-entry_mm = {_vec(cut.entry_mm)}  # start of the line on the bone surface [mm]
-end_mm = {_vec(cut.end_mm)}  # its end [mm]
-normal = {_vec(cut.normal, 9)}  # outward unit surface normal
-"""
+        geometry = _line_table_text(cut, name, registration_source, source)
     return f"""# usoctl constraint set written by `usoctl plan` from a 3D Slicer plan.
 #
 {geometry}
