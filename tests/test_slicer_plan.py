@@ -221,7 +221,8 @@ def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
     assert abs(s["depth_mm"] - 4.0) <= 0.01 and abs(s["length_mm"] - (100.0 - 6.4)) <= 0.05
     # The curved example: the Curve and the Plane markup plan a 60 mm path; its preview.
     usoctl("plan", "curve.mrk.json", "surface.mrk.json", "--registration", "reg.toml",
-           "--depth", "4", "--template", "quick.toml", "--out", "curve.toml")  # fmt: skip
+           "--depth", "4", "--template", "quick.toml", "--out", "curve.toml",
+           "--tick-ms", "4")  # fmt: skip
     assert abs(load_plan(tmp_path / "curve.toml").length * 1e3 - 60.0) < 0.01
     preview = json.loads(
         usoctl("export", "curve.toml", "--registration", "reg.toml", "--out", "p", "--json")
