@@ -113,7 +113,10 @@ def test_plane_markup_gives_the_normal_and_a_tilt_is_removed(scene, capsys):
             '{"markups": [{"type": "Angle", "controlPoints": []}]}',
             "markup type 'Angle' not allowed",
         ),
-        ('{"markups": [{"type": "Curve", "controlPoints": []}]}', "curved cuts are not supported"),
+        (
+            '{"markups": [{"type": "Curve", "controlPoints": []}]}',
+            "the Curve has 0 defined control points; allowed: at least 2",
+        ),
         (
             '{"markups": [{"type": "Line", "controlPoints": [{"position": [1, 2, 3]}]}]}',
             "the Line has 1 defined control points",
@@ -180,7 +183,8 @@ def test_a_normal_along_the_line_or_missing_is_refused(scene, capsys):
 def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
     """README's workflow on the shipped files, as a user types it; the speeds of the quick
     test template (about 10 s)."""
-    for name in ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json"):
+    files = ("fiducials.mrk.json", "digitised.csv", "cell_calibration.toml", "cut.mrk.json")
+    for name in (*files, "curve.mrk.json", "surface.mrk.json"):
         shutil.copy(EXAMPLES / name, tmp_path)
     write_short_constraint_set(tmp_path / "quick.toml", depth_mm=4.0, cutting_mm_s=20.0)
 
@@ -215,3 +219,94 @@ def test_the_shipped_example_plans_a_cut_that_runs(tmp_path):
     s = json.loads(usoctl("run", "c.toml", "--json", "--log", "log", "--quiet"))
     assert s["completed"] and s["floor_violation_mm"] == 0.0
     assert abs(s["depth_mm"] - 4.0) <= 0.01 and abs(s["length_mm"] - (100.0 - 6.4)) <= 0.05
+    # The curved example: the Curve and the Plane markup plan a 60 mm path; its preview.
+    usoctl("plan", "curve.mrk.json", "surface.mrk.json", "--registration", "reg.toml",
+           "--depth", "4", "--template", "quick.toml", "--out", "curve.toml",
+           "--tick-ms", "4")  # fmt: skip
+    assert abs(load_plan(tmp_path / "curve.toml").length * 1e3 - 60.0) < 0.01
+    preview = json.loads(
+        usoctl("export", "curve.toml", "--registration", "reg.toml", "--out", "p", "--json")
+    )
+    assert preview["path_points"] == 61 and abs(preview["kerf_volume_mm3"] - 240.0) < 0.1
+
+
+def test_plan_refuses_what_check_refuses_a_normal_into_the_bone(scene, capsys):
+    """A Plane markup whose normal points into the bone: refused by the envelope preflight
+    that check and run make, with check's own reason, and the file is not kept."""
+    tmp_path, T, reg, template = scene
+    line = markup_object("Line", to_image(T, [ENTRY, END]), name="cut")
+    plane = markup_object("Plane", to_image(T, [ENTRY]), name="bone")
+    plane["normal"] = (T[:3, :3].T @ -UP).tolist()  # into the bone
+    cut = write_markups(tmp_path / "cut.mrk.json", line, plane)
+    code, out = _plan(tmp_path, reg, template, cut)
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists() and err.count("\n") == 1, err
+    assert "not kept: the planned cut is refused before any motion" in err
+    # usoctl check of the same set (the plan made with the outward normal, turned): the same
+    # refusal.
+    code, good = _plan(tmp_path, reg, template, cut, extra=("--normal", "0,0,1"))
+    assert code == 0
+    flipped = tmp_path / "flipped.toml"
+    text = good.read_text()
+    flipped.write_text(
+        text.replace(
+            "normal = [0.000000000, 0.000000000, 1.000000000]", "normal = [0.0, 0.0, -1.0]"
+        )
+    )
+    assert flipped.read_text() != text
+    capsys.readouterr()
+    assert main(["check", str(flipped), "--json"]) == 1
+    refusal = json.loads(capsys.readouterr().out)["envelope"]["refusal"]
+    assert "bone_keep_out" in refusal and refusal in err
+
+
+@pytest.mark.parametrize(
+    ("end", "reason"),
+    [
+        (ENTRY + np.array([0.0, 5.0, 0.0]), "it must be longer than the blade's edge, 6.4 mm"),
+        (None, "out of reach"),
+    ],
+)
+def test_plan_refuses_a_line_too_short_or_out_of_reach(scene, capsys, end, reason):
+    tmp_path, T, reg, template = scene
+    entry = ENTRY if end is not None else np.array([1500.0, 0.0, 150.0])
+    end = end if end is not None else entry + np.array([0.0, 20.0, 0.0])
+    line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [entry, end])))
+    code, out = _plan(tmp_path, reg, template, line, extra=("--normal", "0,0,1"))
+    err = capsys.readouterr().err
+    assert code == 2 and reason in err and not out.exists() and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize("command", ["plan", "register-image", "export", "run"])
+def test_an_unwritable_out_or_log_is_one_line_naming_it(scene, capsys, command):
+    """The round trip's outputs in a folder nobody may write to (/proc): one line, exit 2."""
+    tmp_path, T, reg, template = scene
+    line = write_markups(tmp_path / "l.mrk.json", markup_object("Line", to_image(T, [ENTRY, END])))
+    if command == "plan":
+        argv = ["plan", str(line), "--registration", str(reg), "--depth", "1", "--normal"]
+        argv += ["0,0,1", "--template", str(template), "--out", "/proc/x.toml"]
+        said = "/proc/x.toml: cannot write the constraint set"
+    elif command == "register-image":
+        argv = ["register-image", str(EXAMPLES / "fiducials.mrk.json")]
+        argv += [str(EXAMPLES / "digitised.csv"), "--calibration"]
+        argv += [str(EXAMPLES / "cell_calibration.toml"), "--out", "/proc/x.toml"]
+        said = "/proc/x.toml: cannot write the registration file"
+    elif command == "export":
+        argv = ["export", str(template), "--registration", str(reg), "--out", "/proc/x"]
+        said = "--out '/proc/x': cannot create the folder"
+    else:
+        argv = ["run", str(template), "--log", "/proc/x.toml"]
+        said = "--log '/proc/x.toml': cannot create the folder"
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"usoctl {command}: error: ") and said in err, err
+    assert err.count("\n") == 1
+
+
+def test_usoctl_version(capsys):
+    import usoctl
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out == f"usoctl {usoctl.__version__}\n"
