@@ -4,12 +4,43 @@ repo_url: https://github.com/usoctl/usoctl
 strict: true
 nav:
   - Home: index.md
-  - Embedding: embedding.md
-  - API reference: api.md
+  - Getting started: getting-started.md
+  - Tutorials:
+      - First simulated cut: tutorials/first-cut.md
+      - "Slicer: plan, register, check, cut, export": tutorials/slicer.md
+      - Curved osteotomies: tutorials/curved.md
+      - A real LBR over FRI: tutorials/fri.md
+      - Embedding in your own loop: embedding.md
+      - Analysing tracked trials: tutorials/analyze.md
+      - Calibrating the cell: tutorials/calibration.md
+      - The speed bench: tutorials/bench.md
+  - Concepts:
+      - The safety model: concepts/safety.md
+      - The true blade: concepts/true-blade.md
+      - The control tick: concepts/tick.md
+      - Architecture: concepts/architecture.md
+  - Reference:
+      - Command line: reference/cli.md
+      - File formats: reference/formats.md
+      - Constraint sets: reference/constraint-set.md
+      - Python API: api.md
+  - Benchmarks: benchmarks.md
+  - Troubleshooting: troubleshooting.md
 hooks:
   - mkdocs_hooks.py
 theme:
-  name: mkdocs
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+markdown_extensions:
+  - tables
+  - toc:
+      permalink: true
+  - admonition
+  - md_in_html
 plugins:
   - search
   - mkdocstrings:
@@ -27,3 +58,5 @@ plugins:
             members_order: source
             filters: ["!^_"]
             heading_level: 3
+validation:
+  anchors: warn
