@@ -1,5 +1,6 @@
 """The documentation keeps up with the code: the command-line reference is the parser's, the
-safety page's reaction table is the supervisor's, every image of a page exists."""
+safety page's reaction table is the supervisor's, every image of a page exists, and the README
+stays a few screens long with both set-up commands."""
 
 from __future__ import annotations
 
@@ -69,6 +70,16 @@ def test_the_safety_page_gives_every_fault_its_reaction():
     assert set(rows) == {fault.value for fault in Fault}
     for fault, reaction in REACTIONS.items():
         assert rows[fault.value].split()[0].rstrip(",").lower() == reaction.name.lower(), fault
+
+
+def test_the_readme_is_a_few_screens_with_both_set_up_commands():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len(readme.splitlines()) <= 250
+    assert "python3 -m venv .venv && . .venv/bin/activate && pip install . && usoctl run" in readme
+    assert (
+        'python3 -m venv .venv && . .venv/bin/activate && pip install ".[test]" && pytest -q -n 2'
+        in readme
+    )
 
 
 @pytest.mark.parametrize("page", sorted((ROOT / "docs").rglob("*.md")), ids=lambda p: p.name)
