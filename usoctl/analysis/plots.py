@@ -24,6 +24,134 @@ def _pyplot():
     return plt
 
 
+#: Samples drawn at most per panel (evenly thinned: a 1 kHz log of a 2 min cut has 120k).
+MAX_DRAWN = 6000
+
+
+def _thin(P: np.ndarray) -> np.ndarray:
+    step = max(1, math.ceil(len(P) / MAX_DRAWN))
+    return P[::step]
+
+
+def _labels(along_path: bool) -> tuple[str, str, str]:
+    """(x label, lateral label, height label) in the plan frame or along a curved path."""
+    if along_path:
+        return (
+            "s along the path [mm]",
+            "lateral from the path [mm]",
+            "height above the local surface [mm]",
+        )
+    return ("x along the planned line [mm]", "y lateral [mm]", "z (outward normal) [mm]")
+
+
+def _zoom(values: np.ndarray, band: tuple[float, float], pad: float) -> tuple[float, float]:
+    """Axis limits holding the tolerance ``band`` and the finite ``values``, padded."""
+    finite = values[np.isfinite(values)]
+    lo, hi = band
+    if finite.size:
+        lo, hi = min(lo, float(finite.min())), max(hi, float(finite.max()))
+    span = max(hi - lo, 1e-6)
+    return lo - pad * span, hi + pad * span
+
+
+def depth_error_axes(
+    ax,
+    p_plan_mm: np.ndarray,
+    metrics: CutMetrics,
+    floor_mm: float | None = None,
+    along_path: bool = False,
+) -> None:
+    """The depth along the kerf at the scale of the tolerance: each bin's deepest tip point
+    minus the target depth [mm] (positive: deeper), the in-bone samples, the band from the
+    target down to the floor fixture, on a y axis zoomed on the bins and the band (the
+    insertion and retraction samples, far shallower, fall outside it).
+
+    Args:
+        ax: A matplotlib axes to draw into.
+        p_plan_mm: (N, 3) plan-frame (or path) samples [mm].
+        metrics: The trial's metrics (the profile, L, D).
+        floor_mm: Depth of the floor fixture below the surface [mm], or None.
+        along_path: The samples are path coordinates.
+    """
+    D, L = metrics.target_depth_mm, metrics.line_length_mm
+    inside = in_bone_mask(p_plan_mm, L)
+    P = _thin(p_plan_mm[inside])
+    ax.plot(P[:, 0], -P[:, 2] - D, ".", ms=1.5, color="0.6", label="tip in the bone")
+    e, d = metrics.profile_edges_mm, metrics.profile_depth_mm
+    ax.stairs(d - D, e, baseline=None, color="C3", lw=1.5, label="deepest per bin - target")
+    margin = (floor_mm - D) if floor_mm is not None else 0.0
+    if floor_mm is not None:
+        ax.fill_between(
+            [0.0, L], 0.0, margin, color="C0", alpha=0.2, label=f"target to floor (+{margin:g} mm)"
+        )
+        ax.axhline(margin, color="C0", lw=1.0, label=f"floor {floor_mm:g} mm deep")
+    ax.axhline(0.0, color="C0", ls="--", lw=1.0, label=f"target {D:g} mm")
+    if math.isfinite(metrics.depth_mm):
+        ax.axhline(metrics.depth_mm - D, color="C2", ls=":", lw=1.0, label="mean depth")
+    band = (min(0.0, margin) - max(abs(margin), 0.05), max(0.0, margin) + max(abs(margin), 0.05))
+    ax.set_ylim(*_zoom(d - D, band, 0.08))
+    ax.set_xlim(-0.02 * L, 1.02 * L)
+    ax.set_xlabel(_labels(along_path)[0])
+    ax.set_ylabel("depth - target [mm] (+ deeper)")
+    ax.grid(alpha=0.3)
+
+
+def lateral_error_axes(
+    ax,
+    p_plan_mm: np.ndarray,
+    metrics: CutMetrics,
+    tolerance_mm: float | None = None,
+    along_path: bool = False,
+) -> None:
+    """The lateral error of the tip in the bone along the kerf [mm], with the tolerance band
+    |y| <= tolerance_mm, on a y axis zoomed on the band and the samples.
+
+    Args:
+        ax: A matplotlib axes to draw into.
+        p_plan_mm: (N, 3) plan-frame (or path) samples [mm].
+        metrics: The trial's metrics (L, the RMSE in the legend).
+        tolerance_mm: Corridor half-width [mm]; no band if None.
+        along_path: The samples are path coordinates.
+    """
+    L = metrics.line_length_mm
+    inside = in_bone_mask(p_plan_mm, L)
+    P = _thin(p_plan_mm[inside])
+    tol = tolerance_mm if tolerance_mm is not None else 0.0
+    if tolerance_mm is not None:
+        ax.fill_between([0.0, L], -tol, tol, color="C0", alpha=0.15, label=f"tolerance ±{tol:g} mm")
+    rm = "-" if not math.isfinite(metrics.rmse_mm) else f"{metrics.rmse_mm:.4f}"
+    ax.plot(P[:, 0], P[:, 1], ".", ms=1.5, color="C3", label=f"tip in the bone (RMSE {rm} mm)")
+    ax.axhline(0.0, color="k", lw=0.8, label="planned path" if along_path else "planned line")
+    half = max(tol, 0.05)
+    ax.set_ylim(*_zoom(P[:, 1] if len(P) else np.zeros(0), (-half, half), 0.15))
+    ax.set_xlim(-0.02 * L, 1.02 * L)
+    ax.set_xlabel(_labels(along_path)[0])
+    ax.set_ylabel(_labels(along_path)[1])
+    ax.grid(alpha=0.3)
+
+
+def _overview_axes(ax, p_plan_mm: np.ndarray, metrics: CutMetrics, column: int, label: str):
+    """The whole motion at its own scale (the approach included), the in-bone part red."""
+    L = metrics.line_length_mm
+    inside = in_bone_mask(p_plan_mm, L)
+    out, bone = _thin(p_plan_mm[~inside]), _thin(p_plan_mm[inside])
+    ax.plot(out[:, 0], out[:, column], ".", ms=1, color="0.7", label="outside the bone")
+    ax.plot(bone[:, 0], bone[:, column], ".", ms=1, color="C3", label="in the bone")
+    ax.plot([0.0, L], [0.0, 0.0], "k-", lw=0.8)
+    ax.set_title("whole motion (approach included)", fontsize=8)
+    ax.set_xlabel("x [mm]", fontsize=8)
+    ax.set_ylabel(label, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+
+
+def _two_panel_figure(plt, height: float):
+    fig, (main, overview) = plt.subplots(
+        1, 2, figsize=(12, height), gridspec_kw={"width_ratios": [3.2, 1.0]}
+    )
+    return fig, main, overview
+
+
 def plot_side_view(
     p_plan_mm: np.ndarray,
     metrics: CutMetrics,
@@ -32,9 +160,9 @@ def plot_side_view(
     floor_mm: float | None = None,
     along_path: bool = False,
 ) -> Path:
-    """Side view: x [mm] against z [mm] with the samples, the per-bin deepest profile -d_j,
-    the bone surface (z = 0), the target depth -D (with the band down to the floor fixture
-    -floor_mm if given), the mean depth and the plan's ends.
+    """Side view: on the left the depth along the kerf zoomed to the tolerance
+    (:func:`depth_error_axes`: tenths of a millimetre, the target-to-floor band drawn), on
+    the right the whole motion x against z at its own scale (the approach).
 
     Args:
         p_plan_mm: (N, 3) plan-frame samples [mm] (e.g. from :func:`to_plan_frame`).
@@ -49,34 +177,11 @@ def plot_side_view(
     """
     plt = _pyplot()
     path = Path(path)
-    fig, ax = plt.subplots(figsize=(10, 4))
-    ax.plot(p_plan_mm[:, 0], p_plan_mm[:, 2], ".", ms=2, color="0.6", label="tip samples")
-    e, d = metrics.profile_edges_mm, metrics.profile_depth_mm
-    ax.stairs(-d, e, baseline=None, color="C3", lw=1.5, label="deepest per bin (-d_j)")
-    D, L = metrics.target_depth_mm, metrics.line_length_mm
-    ax.axhline(0.0, color="k", lw=0.8, label="surface z = 0")
-    ax.hlines(-D, 0.0, L, colors="C0", linestyles="--", label=f"target depth {D:g} mm")
-    if floor_mm is not None:
-        ax.fill_between(
-            [0.0, L],
-            -D,
-            -floor_mm,
-            color="C0",
-            alpha=0.2,
-            label=f"target to floor ({floor_mm:g} mm)",
-        )
-    if math.isfinite(metrics.depth_mm):
-        ax.hlines(-metrics.depth_mm, 0.0, L, colors="C2", linestyles=":", label="mean depth")
-    ax.axvline(0.0, color="0.3", lw=0.5)
-    ax.axvline(L, color="0.3", lw=0.5)
-    if along_path:
-        ax.set_xlabel("s along the path [mm]")
-        ax.set_ylabel("height above the local surface [mm]")
-    else:
-        ax.set_xlabel("x along the planned line [mm]")
-        ax.set_ylabel("z (outward normal) [mm]")
-    ax.set_title(title or "side view")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    fig, main, overview = _two_panel_figure(plt, 4.2)
+    depth_error_axes(main, p_plan_mm, metrics, floor_mm, along_path)
+    main.set_title(title or "side view: depth along the kerf")
+    main.legend(loc="upper left", fontsize=7, ncols=3)
+    _overview_axes(overview, p_plan_mm, metrics, 2, _labels(along_path)[2])
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -91,8 +196,9 @@ def plot_top_view(
     tolerance_mm: float | None = None,
     along_path: bool = False,
 ) -> Path:
-    """Top view: x [mm] against lateral y [mm]; samples in the bone highlighted, the planned
-    line y = 0 and, if given, the tolerance band |y| <= tolerance_mm (the corridor).
+    """Top view: on the left the lateral error of the tip in the bone along the kerf zoomed
+    to the tolerance band |y| <= tolerance_mm (:func:`lateral_error_axes`), on the right the
+    whole motion x against y at its own scale.
 
     Args:
         p_plan_mm: (N, 3) plan-frame samples [mm].
@@ -107,50 +213,95 @@ def plot_top_view(
     """
     plt = _pyplot()
     path = Path(path)
+    fig, main, overview = _two_panel_figure(plt, 3.8)
+    lateral_error_axes(main, p_plan_mm, metrics, tolerance_mm, along_path)
+    main.set_title(title or "top view: lateral error along the kerf")
+    main.legend(loc="upper left", fontsize=7, ncols=3)
+    _overview_axes(overview, p_plan_mm, metrics, 1, _labels(along_path)[1])
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def kerf_top_axes(
+    ax,
+    p_plan_mm: np.ndarray,
+    metrics: CutMetrics,
+    kerf_mm: tuple[float, float] | None = None,
+    thickness_mm: float | None = None,
+    tolerance_mm: float | None = None,
+    along_path: bool = False,
+) -> None:
+    """The kerf seen from above: the bone the blade's edge cut (from ``kerf_mm``, start and
+    end along the line, the blade's thickness wide about the tip's mean lateral position),
+    the planned line with its tolerance band and the tip's track in the bone.
+
+    Args:
+        ax: A matplotlib axes to draw into.
+        p_plan_mm: (N, 3) plan-frame (or path) samples [mm].
+        metrics: The trial's metrics (L).
+        kerf_mm: (start, end) of the kerf along the line [mm], or None (a tracked trial: the
+            extent of the tip in the bone).
+        thickness_mm: The blade's thickness [mm], or None (then the kerf is drawn as a line).
+        tolerance_mm: Corridor half-width [mm], or None.
+        along_path: The samples are path coordinates.
+    """
     L = metrics.line_length_mm
     inside = in_bone_mask(p_plan_mm, L)
-    fig, ax = plt.subplots(figsize=(10, 3.5))
+    P = p_plan_mm[inside]
+    y0 = float(np.mean(P[:, 1])) if len(P) else 0.0
+    if kerf_mm is None and len(P):
+        kerf_mm = (float(P[:, 0].min()), float(P[:, 0].max()))
+    half = (thickness_mm or 0.0) / 2
+    if kerf_mm is not None and kerf_mm[1] > kerf_mm[0]:
+        a, b = kerf_mm
+        label = f"kerf {a:.2f} to {b:.2f} mm ({b - a:.2f} mm long)"
+        if half > 0:
+            ax.fill_between([a, b], y0 - half, y0 + half, color="C1", alpha=0.35, label=label)
+        else:
+            ax.plot([a, b], [y0, y0], "-", color="C1", lw=4, alpha=0.5, label=label)
     if tolerance_mm is not None:
         ax.fill_between(
             [0.0, L],
             -tolerance_mm,
             tolerance_mm,
             color="C0",
-            alpha=0.15,
+            alpha=0.25,
             label=f"tolerance ±{tolerance_mm:g} mm",
         )
     ax.plot(
-        p_plan_mm[~inside, 0],
-        p_plan_mm[~inside, 1],
-        ".",
-        ms=2,
-        color="0.7",
-        label="outside the bone",
-    )
-    rm = "-" if not math.isfinite(metrics.rmse_mm) else f"{metrics.rmse_mm:.3f}"
-    ax.plot(
-        p_plan_mm[inside, 0],
-        p_plan_mm[inside, 1],
-        ".",
-        ms=2,
-        color="C3",
-        label=f"in the bone (RMSE {rm} mm)",
-    )
-    ax.plot(
         [0.0, L], [0.0, 0.0], "k-", lw=0.8, label="planned path" if along_path else "planned line"
     )
-    if along_path:
-        ax.set_xlabel("s along the path [mm]")
-        ax.set_ylabel("lateral from the path [mm]")
-    else:
-        ax.set_xlabel("x along the planned line [mm]")
-        ax.set_ylabel("y lateral [mm]")
-    ax.set_title(title or "top view")
+    T = _thin(P)
+    ax.plot(T[:, 0], T[:, 1], ".", ms=1, color="C3", label="tip in the bone")
+    reach = max(half, tolerance_mm or 0.0, 0.1)
+    ax.set_ylim(-3 * reach, 3 * reach)
+    ax.set_xlim(-0.05 * L, 1.05 * L)
+    ax.set_xlabel(_labels(along_path)[0])
+    ax.set_ylabel(_labels(along_path)[1])
+    ax.grid(alpha=0.3)
+
+
+def figure_png(draw, size: tuple[float, float] = (10.0, 3.6), dpi: int = 110) -> bytes:
+    """A figure drawn by ``draw(ax)`` as PNG bytes (for an HTML report: nothing on disk).
+
+    Args:
+        draw: Called with one matplotlib axes to draw into.
+        size: Figure size [in].
+        dpi: Resolution [dots per inch].
+    """
+    import io
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=size)
+    draw(ax)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
     plt.close(fig)
-    return path
+    return buffer.getvalue()
 
 
 def plot_groups(groups: Mapping[str, Sequence[CutMetrics]], path: str | Path) -> Path:

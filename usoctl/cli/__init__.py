@@ -5,6 +5,7 @@ package.
 - ``check`` (:mod:`.check`): the checks before a cut, without moving the robot.
 - ``analyze`` (:mod:`.analyze`): the paper's metrics of tracked trials (or of run logs).
 - ``replay`` (:mod:`.replay`): the summary, state timeline and metrics of a past run.
+- ``report`` (:mod:`.report`): one self-contained HTML report of a run or a tracked trial.
 - ``calibrate``, ``register`` (:mod:`.calibrate`): cell calibration.
 - ``identify`` (:mod:`.identify`): the joint compliance of the (simulated) cell, into a bench
   cell file for the deflection compensator.
@@ -36,6 +37,7 @@ SUBCOMMANDS = (
     "check",
     "analyze",
     "replay",
+    "report",
     "calibrate",
     "identify",
     "plan",
