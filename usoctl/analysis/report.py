@@ -73,6 +73,8 @@ class ReportInput:
         cell: The cell file's text, or ``None``.
         cell_source: Where the cell text comes from, in words.
         blade_thickness_mm: The blade's thickness for the kerf's top view [mm], or ``None``.
+        edge_width_mm: The width of the blade's cutting edge [mm] (why bins near the line's
+            ends hold no tip sample), or ``None``.
         command: The command line that made the report.
     """
 
@@ -91,6 +93,7 @@ class ReportInput:
     cell: str | None = None
     cell_source: str = ""
     blade_thickness_mm: float | None = None
+    edge_width_mm: float | None = None
     command: str = ""
 
 
@@ -216,6 +219,48 @@ def _run_checks(s: Mapping[str, Any], plan: Mapping[str, Any], m: CutMetrics) ->
     return checks
 
 
+def bins_beyond_the_tip(
+    metrics: CutMetrics, edge_width_mm: float, end_overrun_mm: float = 0.0
+) -> tuple[int, int]:
+    """The empty depth bins, split: those the tip cannot reach and those it could.
+
+    The tip is the centre of the blade's cutting edge, and the edge stays between the line's
+    ends (plus ``end_overrun_mm``), so the tip stays half an edge width inside them: a bin
+    wholly within that distance of an end is cut by the edge but never holds a tip sample.
+
+    Args:
+        metrics: The trial's metrics (the depth profile).
+        edge_width_mm: Width of the blade's cutting edge [mm].
+        end_overrun_mm: How far the edge may pass each end [mm].
+
+    Returns:
+        (empty bins beyond the tip's reach, empty bins within it: a gap in the cut).
+    """
+    edges = np.asarray(metrics.profile_edges_mm, dtype=float)
+    empty = ~np.isfinite(np.asarray(metrics.profile_depth_mm, dtype=float))
+    reach = edge_width_mm / 2 - max(end_overrun_mm, 0.0)
+    L = metrics.line_length_mm
+    beyond = (edges[1:] <= reach + 1e-9) | (edges[:-1] >= L - reach - 1e-9)
+    return int(np.count_nonzero(empty & beyond)), int(np.count_nonzero(empty & ~beyond))
+
+
+def depth_bins_text(metrics: CutMetrics, edge_width_mm: float | None, overrun_mm: float) -> str:
+    """The depth bins in words: how many hold a tip sample, and why the others are empty."""
+    held = metrics.bins - metrics.empty_bins
+    text = f"{held} of {metrics.bins} depth bins hold a tip sample"
+    if not metrics.empty_bins or edge_width_mm is None:
+        return text
+    beyond, gap = bins_beyond_the_tip(metrics, edge_width_mm, overrun_mm)
+    if beyond:
+        text += (
+            f"; {beyond} within {edge_width_mm / 2:g} mm (half the blade's edge) of the line's "
+            "ends: cut by the edge, never under the tip"
+        )
+    if gap:
+        text += f"; {gap} empty within the tip's reach (a gap, or the cut ended early)"
+    return text
+
+
 def _img(png: bytes, alt: str) -> str:
     data = base64.b64encode(png).decode("ascii")
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
@@ -305,7 +350,9 @@ def _checks_html(checks: Sequence[Check]) -> str:
     return f'<table class="checks"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
-def _metrics_rows(m: CutMetrics, s: Mapping[str, Any] | None) -> list[tuple[str, str]]:
+def _metrics_rows(inp: ReportInput) -> list[tuple[str, str]]:
+    m, s = inp.metrics, inp.summary
+    overrun = _finite(inp.plan.get("tolerances", {}).get("end_overrun_mm")) or 0.0
     rows = [
         ("lateral RMSE / max (tip in the bone)", f"{_mm(m.rmse_mm)} / {_mm(m.max_lateral_mm)}"),
         (
@@ -319,7 +366,7 @@ def _metrics_rows(m: CutMetrics, s: Mapping[str, Any] | None) -> list[tuple[str,
             "samples: valid / in the bone / dropped",
             f"{m.samples} / {m.samples_in_bone} / {m.dropped_rows}",
         ),
-        ("depth bins with a tip sample", f"{m.bins - m.empty_bins} of {m.bins} ({m.bin_mm:g} mm)"),
+        (f"depth bins ({m.bin_mm:g} mm)", depth_bins_text(m, inp.edge_width_mm, overrun)),
     ]
     if s is not None:
         start, end = _finite(s.get("kerf_start_mm")), _finite(s.get("kerf_end_mm"))
@@ -461,7 +508,7 @@ def render_report(inp: ReportInput) -> str:
         "<h2>Metrics against the plan's tolerances</h2>",
         _checks_html(checks),
         "<h2>Metrics</h2>",
-        _table(_metrics_rows(inp.metrics, inp.summary), ("figure", "value"), "metrics"),
+        _table(_metrics_rows(inp), ("figure", "value"), "metrics"),
         "<h2>Along the path</h2>",
     ]
     for caption, png in figures(inp):
@@ -503,6 +550,8 @@ def write_report(inp: ReportInput, out: str | Path) -> Path:
 __all__ = [
     "Check",
     "ReportInput",
+    "bins_beyond_the_tip",
+    "depth_bins_text",
     "figures",
     "render_report",
     "tolerance_checks",

@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # the heavy modules (Pinocchio, MuJoCo) load when the command
     from ..sim.bench_cell import BenchCell
     from ..sim.identification_rig import SimulatedRig
 from .common import EXIT_OK, number_in, output_file
+from .progress import Progress
 
 #: Prior spread used when the bench cell claims an exact stiffness (spread 0).
 FALLBACK_PRIOR_SPREAD = 0.2
@@ -200,6 +201,7 @@ def cmd_identify(args) -> int:
     bench = resolve_bench_cell(args.bench_cell)
     plan = load_plan(args.constraints)
     started = False
+    bar = Progress()
 
     def progress(done: int, total: int, simulated: float) -> None:
         nonlocal started
@@ -210,12 +212,10 @@ def cmd_identify(args) -> int:
                 f"{args.load:g} N, {args.window:g} s windows, prior spread {prior:g}",
                 flush=True,
             )
-        fill = 30 * done // total
-        sys.stderr.write(
-            f"\r[{'#' * fill}{'.' * (30 - fill)}] {done}/{total} measurements, "
-            f"{simulated:5.1f} s simulated\033[K" + ("\n" if done == total else "")
-        )
-        sys.stderr.flush()
+        text = f"{done}/{total} measurements, {simulated:5.1f} s simulated"
+        bar.update(done / total, text + ("\033[K" if bar.terminal else ""), 10 * done // total)
+        if done == total:
+            bar.close()
 
     prior = prior_spread(bench, args.prior_spread)
     result = identify_simulated(

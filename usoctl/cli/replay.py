@@ -581,6 +581,29 @@ def notes(run: RunFolder) -> list[str]:
     return out
 
 
+def _edge_width_mm(plan: Plan) -> float:
+    """The width of the blade's cutting edge [mm]: the plan's tool, else the shipped one."""
+    from ..model.cell import load_cell
+    from ..model.tool import load_tool
+
+    tool = plan.tool if plan.tool is not None else load_tool(load_cell(None).tool)
+    return tool.blade_width * 1e3
+
+
+def depth_bins_line(m: dict[str, Any]) -> str:
+    """The depth bins in words: how many hold a tip sample, why the others are empty."""
+    text = f"{m['bins'] - m['empty_bins']} of {m['bins']} depth bins hold a tip sample"
+    beyond, gap = m.get("empty_bins_beyond_the_tip", 0), m.get("empty_bins_within_reach", 0)
+    if beyond:
+        text += (
+            f"; the {beyond} empty ones lie within {m['edge_width_mm'] / 2:g} mm (half the "
+            "blade's edge) of the line's ends: cut by the edge, never under the tip"
+        )
+    if gap:
+        text += f"; {gap} empty within the tip's reach (a gap, or the cut ended early)"
+    return text
+
+
 def replay(path: str | Path) -> tuple[RunFolder, dict[str, Any]]:
     """Everything ``usoctl replay`` reports of the run folder ``path``.
 
@@ -592,10 +615,20 @@ def replay(path: str | Path) -> tuple[RunFolder, dict[str, Any]]:
     Raises:
         DataError: ``path`` is not a run folder or holds a malformed file.
     """
+    from ..analysis.report import bins_beyond_the_tip
     from ..runtime.summary import trial_metrics
 
     run = read_run_folder(path)
-    metrics = trial_metrics(run.plan, run.folder)[3].to_dict()
+    cut_metrics = trial_metrics(run.plan, run.folder)[3]
+    metrics = cut_metrics.to_dict()
+    # Why bins are empty: the tip (the edge's centre) stays half an edge inside the line's
+    # ends, so the bins there are cut by the edge but never hold a tip sample.
+    edge_mm = _edge_width_mm(run.plan)
+    overrun_mm = run.plan.tolerances.end_overrun * 1e3
+    beyond, gap = bins_beyond_the_tip(cut_metrics, edge_mm, overrun_mm)
+    metrics["edge_width_mm"] = edge_mm
+    metrics["empty_bins_beyond_the_tip"] = beyond
+    metrics["empty_bins_within_reach"] = gap
     status = "killed" if run.killed else "completed" if run.completed else "stopped"
     report = {
         "log": str(run.folder),
@@ -644,7 +677,7 @@ def format_replay(report: dict[str, Any]) -> str:
         ("figures from", s["source"]),
         ("trajectory RMSE", _fmt(s["rmse_mm"], unit=" mm")),
         ("depth (mean of 1 mm bins)", _fmt(s["depth_mm"], unit=" mm")),
-        ("executed length", _fmt(s["length_mm"], "{:.2f}", " mm")),
+        ("executed length (tip)", _fmt(s["length_mm"], "{:.2f}", " mm")),
         ("kerf length (blade edge)", _fmt(s["kerf_length_mm"], "{:.2f}", " mm")),
         ("edge max depth", _fmt(s["edge_max_depth_mm"], unit=" mm")),
         ("floor violation", _fmt(s["floor_violation_mm"], unit=" mm")),
@@ -671,9 +704,11 @@ def format_replay(report: dict[str, Any]) -> str:
         f"  RMSE {_fmt(m['rmse_mm'])} mm, max lateral {_fmt(m['max_lateral_mm'])} mm, "
         f"depth {_fmt(m['depth_mm'])} ± {_fmt(m['depth_std_mm'])} mm, "
         f"max depth {_fmt(m['max_depth_mm'])} mm, overcut {_fmt(m['overcut_mm'])} mm",
-        f"  length {_fmt(m['length_mm'], '{:.2f}')} mm, time in bone "
-        f"{_fmt(m['time_s'], '{:.2f}')} s, {m['samples_in_bone']} of {m['samples']} samples "
-        f"in the bone, {m['empty_bins']} of {m['bins']} depth bins empty",
+        f"  executed length (the tip's travel along the line in the bone) "
+        f"{_fmt(m['length_mm'], '{:.2f}')} mm of the {_fmt(m['line_length_mm'], '{:.2f}')} mm "
+        f"line, time in bone {_fmt(m['time_s'], '{:.2f}')} s, {m['samples_in_bone']} of "
+        f"{m['samples']} samples in the bone",
+        f"  {depth_bins_line(m)}",
     ]
     return "\n".join(lines)
 

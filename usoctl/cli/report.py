@@ -71,8 +71,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_report)
 
 
-def _cell(args, plan_tool) -> tuple[str | None, str, float | None]:
-    """(cell file text, where it comes from, blade thickness [mm])."""
+def _cell(args, plan_tool) -> tuple[str | None, str, tuple[float, float]]:
+    """(cell file text, where it comes from, (blade thickness, edge width) [mm])."""
     from ..model.cell import load_cell
     from ..model.tool import load_tool
 
@@ -88,7 +88,7 @@ def _cell(args, plan_tool) -> tuple[str | None, str, float | None]:
         text = Path(cell.source).read_text(encoding="utf-8")
     except OSError:
         text = None
-    return text, where, tool.blade_thickness * 1e3
+    return text, where, (tool.blade_thickness * 1e3, tool.blade_width * 1e3)
 
 
 def _samples(plan, t_s: np.ndarray, tip_mm: np.ndarray, frame_mm: np.ndarray) -> np.ndarray:
@@ -115,7 +115,7 @@ def run_report_input(args, command: str):
         plan = load_plan(args.constraints)
     t_s, tip_mm, frame_mm, metrics = trial_metrics(plan, run.folder)
     status = "killed" if run.killed else "completed" if run.completed else "stopped"
-    cell_text, cell_source, thickness = _cell(args, plan.tool)
+    cell_text, cell_source, (thickness, edge) = _cell(args, plan.tool)
     events = timeline(run)
     return ReportInput(
         title=f"{plan.name or 'usoctl run'}: {status}",
@@ -133,6 +133,7 @@ def run_report_input(args, command: str):
         cell=cell_text,
         cell_source=cell_source,
         blade_thickness_mm=thickness,
+        edge_width_mm=edge,
         command=command,
     )
 
@@ -169,7 +170,7 @@ def trial_report_input(args, command: str):
         metrics = mt.compute_metrics(
             track.t_s, tip, frame, plan.length * 1e3, depth, dropped_rows=track.dropped_rows
         )
-    cell_text, cell_source, thickness = _cell(args, plan.tool)
+    cell_text, cell_source, (thickness, edge) = _cell(args, plan.tool)
     notes = [f"{track.dropped_rows} invalid rows dropped"] if track.dropped_rows else []
     return ReportInput(
         title=f"{plan.name or 'tracked trial'}: tracked trial {Path(args.source).name}",
@@ -183,6 +184,7 @@ def trial_report_input(args, command: str):
         cell=cell_text,
         cell_source=cell_source,
         blade_thickness_mm=thickness,
+        edge_width_mm=edge,
         command=command,
     )
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ from ..errors import UsageError
 from ..motion import Phase
 from .common import EXIT_FAULT, EXIT_OK, cpu_number, output_folder, port_number
 from .live import add_live_arguments, open_stream
+from .progress import Progress
 from .video import add_video_arguments, check_video, write_video
 
 #: Allowed control periods [ms].
@@ -149,14 +149,16 @@ def add_cut_arguments(p: argparse.ArgumentParser, elastic: bool = False) -> None
     )
 
 
-def progress_bar(t: float, duration: float, phase: Phase) -> None:
-    """Progress on stderr: a bar, program time and phase."""
-    width = 30
-    done = int(width * min(t / duration, 1.0)) if duration > 0 else width
-    sys.stderr.write(
-        f"\r[{'#' * done}{'.' * (width - done)}] {t:7.1f}/{duration:.1f} s  {phase.name.lower():8s}"
-    )
-    sys.stderr.flush()
+def run_progress(progress: Progress):
+    """The loop's progress callback: program time and phase, one line per phase when the
+    output is not a terminal (:class:`~usoctl.cli.progress.Progress`)."""
+
+    def show(t: float, duration: float, phase: Phase) -> None:
+        fraction = t / duration if duration > 0 else 1.0
+        text = f"{t:7.1f}/{duration:.1f} s  {phase.name.lower():8s}"
+        progress.update(fraction, text, phase)
+
+    return show
 
 
 def load_setup(args, cell=None):
@@ -225,7 +227,8 @@ def cmd_run(args) -> int:
                 args.robot, setup, port=args.port, host=args.fri_host, fri_version=args.fri_version
             )
             setup = tick_from_robot(args, setup, driver, TICK_MS_RANGE)
-        progress = None if (args.quiet or args.json) else progress_bar
+        bar = None if (args.quiet or args.json) else Progress()
+        progress = run_progress(bar) if bar is not None else None
         result, summary = run_cut(
             setup,
             driver,
@@ -247,8 +250,8 @@ def cmd_run(args) -> int:
     finally:
         if stream is not None:
             stream.close(summary)
-    if progress is not None:
-        sys.stderr.write("\n")
+    if bar is not None:
+        bar.close()
     if plot_dir is not None:
         summary["plots"] = [str(p) for p in _plot(setup, folder, plot_dir)]
     if video is not None:
@@ -260,7 +263,7 @@ def cmd_run(args) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(format_summary(summary))
+        print(format_summary(summary, not args.realtime and args.robot != "fri"))
     return EXIT_OK if result.completed else EXIT_FAULT
 
 
@@ -402,8 +405,35 @@ def _preflight_rows(report: dict | None) -> list[tuple[str, str]]:
     ]
 
 
-def format_summary(s: dict) -> str:
-    """The human-readable summary table of a run."""
+def _kerf_row(s: dict) -> list[tuple[str, str]]:
+    """The kerf cut by the blade's edge beside the tip's executed length (absent: n/a)."""
+    length = s.get("kerf_length_mm")
+    if length is None:
+        return []
+    start, end = s.get("kerf_start_mm"), s.get("kerf_end_mm")
+    where = f" ({start:.3f} to {end:.3f} mm)" if start is not None and end is not None else ""
+    return [("kerf length (blade edge)", f"{length:.2f} mm{where}")]
+
+
+def _deadline_text(s: dict, simulated_clock: bool | None) -> str:
+    """The deadline misses with what a miss means on the run's clock."""
+    misses, ticks, period = s["deadline_misses"], s["ticks"], f"{s['tick_ms']:g} ms"
+    text = f"{misses} of {ticks} ticks took longer than {period} to compute"
+    if simulated_clock is True and misses:
+        text += " (simulated clock: the plant waited for each tick, the cut is unaffected)"
+    elif simulated_clock is False and misses:
+        text += " (real time: a late reply is late for the robot; late_ticks in a row stop it)"
+    return text
+
+
+def format_summary(s: dict, simulated_clock: bool | None = None) -> str:
+    """The human-readable summary table of a run.
+
+    Args:
+        s: The run's summary.
+        simulated_clock: The plant ran on a simulated clock (nothing waited for a late tick),
+            ``False`` in real time (``--realtime``, FRI), ``None`` unknown.
+    """
 
     def f(v, fmt="{:.4f}"):
         return "n/a" if v is None else fmt.format(v)
@@ -419,14 +449,15 @@ def format_summary(s: dict) -> str:
         ("depth (mean of 1 mm bins)", f(s["depth_mm"]) + " mm"),
         ("max depth", f(s["max_depth_mm"]) + " mm"),
         ("floor violation", f(s["floor_violation_mm"]) + " mm"),
-        ("executed length", f(s["length_mm"], "{:.2f}") + " mm"),
+        ("executed length (tip, in the bone)", f(s["length_mm"], "{:.2f}") + " mm"),
+        *_kerf_row(s),
         ("cutting time", f(s["time_s"], "{:.1f}") + " s"),
         ("ticks", f"{s['ticks']} x {s['tick_ms']:g} ms"),
         (
             "tick time median / p99 / max",
             " / ".join(f(s["tick_us"][k], "{:.0f}") for k in ("median", "p99", "max")) + " us",
         ),
-        ("deadline misses", str(s["deadline_misses"])),
+        ("deadline misses", _deadline_text(s, simulated_clock)),
         *_compensation_rows(s.get("bench_cell"), s.get("true_blade"), s.get("compensation")),
         *_preflight_rows(s.get("preflight")),
         *(("real-time", note) for note in s.get("realtime", [])),

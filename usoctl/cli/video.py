@@ -65,8 +65,15 @@ def write_video(out: Path, plan, cell, tool, log_folder: Path, fps: float, progr
     """
     from ..model.mjcf import build_model
     from ..render.scene import CutRenderer
-    from ..render.video import progress_bar, render_frames, write_mp4
+    from ..render.video import render_frames, write_mp4
     from ..runtime.runlog import read_log
+    from .progress import Progress
+
+    bar = Progress()
+
+    def show(i: int, n: int) -> None:  # a line per tenth of the frames when piped
+        done = (i + 1) / n if n else 1.0
+        bar.update(done, f"video {i + 1}/{n} frames", 10 * (i + 1) // max(n, 1))
 
     ticks = read_log(log_folder)
     renderer = CutRenderer(
@@ -82,10 +89,11 @@ def write_video(out: Path, plan, cell, tool, log_folder: Path, fps: float, progr
             frames,
             (renderer.width, renderer.height),
             fps,
-            progress_bar if progress else None,
+            show if progress else None,
         )
     finally:
         renderer.close_context()
+        bar.close()
     if progress:
         sys.stderr.write(f"wrote {out} ({count} frames)\n")
     return count
