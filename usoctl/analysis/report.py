@@ -202,7 +202,7 @@ def _run_checks(s: Mapping[str, Any], plan: Mapping[str, Any], m: CutMetrics) ->
                 f"{start:.3f} to {end:.3f} mm",
                 f"0 to {m.line_length_mm:g} mm ± {overrun:g}",
                 ok,
-                "end_overrun_mm",
+                "end_overrun_mm; the edge placed from the measured joints",
             )
         )
     completed = bool(s.get("completed"))
@@ -387,7 +387,36 @@ def _metrics_rows(inp: ReportInput) -> list[tuple[str, str]]:
             ("max_blade_force_n", "largest blade force estimate [N]"),
         ):
             if key in s:
-                rows.append((label, str(s[key])))
+                rows.append((label, _short(s[key])))
+        rows += _true_blade_rows(s)
+    return rows
+
+
+def _true_blade_rows(s: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """The bench plant's own (link-side) blade beside the log's measured (motor-side) one."""
+    true, bench = s.get("true_blade"), s.get("bench_cell")
+    if not isinstance(true, Mapping):
+        return []
+    rows = []
+    if isinstance(bench, Mapping):
+        rows.append(("bench cell", f"{bench.get('name')}, seed {bench.get('seed')}"))
+    rmse, lateral, depth, below, command = (
+        _mm(_finite(true.get(key)))
+        for key in (
+            "rmse_mm",
+            "max_lateral_mm",
+            "depth_mm",
+            "below_floor_mm",
+            "command_below_floor_mm",
+        )
+    )
+    rows.append(
+        (
+            "true blade (the plant's link side; the figures above are the measured blade's)",
+            f"RMSE {rmse}, max lateral {lateral}, depth {depth}, {below} below the floor "
+            f"(command {command})",
+        )
+    )
     return rows
 
 
@@ -452,7 +481,7 @@ def _plan_rows(plan: Mapping[str, Any]) -> list[tuple[str, str]]:
 
 def _short(value: Any) -> str:
     if isinstance(value, float):
-        return f"{value:g}"
+        return f"{value:.6g}"
     if isinstance(value, (list, tuple)):
         text = ", ".join(_short(v) for v in value[:12])
         return f"[{text}{', ...' if len(value) > 12 else ''}]"
