@@ -1,4 +1,4 @@
-"""Step the cut controller from your own loop (the README's embedding example).
+"""Step the cut controller from your own loop (the embedding example of docs/embedding.md).
 
 Run: ``python examples/own_loop.py [CONSTRAINT_SET.toml]`` (default: the short cut beside it).
 The "robot" here goes exactly where it is commanded; send ``step.command`` to yours.

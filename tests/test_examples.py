@@ -30,8 +30,8 @@ def test_own_loop(monkeypatch, capsys):
     assert "envelope: accepted" in out and "DONE: program end" in out
 
 
-def test_own_loop_example_is_the_readmes():
-    readme = (EXAMPLES.parent / "README.md").read_text()
+def test_own_loop_example_is_the_docs():
+    readme = (EXAMPLES.parent / "docs" / "embedding.md").read_text()
     code = (EXAMPLES / "own_loop.py").read_text()
     body = code[code.index("import sys") :].strip()  # all but the docstring
     assert f"```python\n{body}\n```" in readme
