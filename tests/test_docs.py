@@ -86,3 +86,12 @@ def test_the_readme_is_a_few_screens_with_both_set_up_commands():
 def test_every_image_of_the_docs_exists(page):
     for target in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", page.read_text(encoding="utf-8")):
         assert (page.parent / target).resolve().is_file(), (page.name, target)
+
+
+def test_every_link_of_the_readme_into_the_repository_exists():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    targets = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", readme)
+    local = [t for t in targets if not re.match(r"[a-z]+://", t)]
+    assert local, "the README links into the docs"
+    for target in local:
+        assert (ROOT / target).is_file(), target
