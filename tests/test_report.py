@@ -112,7 +112,7 @@ def test_the_report_of_a_run_is_one_self_contained_file_with_the_metrics(short_r
     phases = [r[2] for r in page.rows if len(r) == 4 and r[1] == "phase"]
     assert phases[:3] == ["approach", "insert (pass 1)", "cut (pass 1)"]
     text = "".join(page.text)
-    assert "Made by: usoctl" in text and "report" in text
+    assert f"Made by: usoctl report {folder}" in text
     assert page.row("usoctl")[1]  # a version
 
 

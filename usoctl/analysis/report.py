@@ -564,6 +564,14 @@ def render_report(inp: ReportInput) -> str:
         "<p>The versions of the software that wrote this report (a run folder does not record "
         "the versions that ran it).</p>",
         f"<p>Made by: <code>{html.escape(inp.command)}</code></p>",
+        "<p>"
+        + (
+            "The run folder records the run's plan but not the command line or the "
+            "versions that ran it."
+            if inp.kind == "run"
+            else ""
+        )
+        + "</p>",
         "</body></html>",
     ]
     return "\n".join(parts) + "\n"

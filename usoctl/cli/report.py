@@ -15,7 +15,6 @@ URL. Exit codes: 0 written, 2 bad input (one line on stderr).
 from __future__ import annotations
 
 import shlex
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -189,6 +188,23 @@ def trial_report_input(args, command: str):
     )
 
 
+def report_command(args) -> str:
+    """The ``usoctl report`` command line of ``args`` (its source and the options given)."""
+    words = ["usoctl", "report", str(args.source)]
+    for flag, value in (
+        ("--out", args.out),
+        ("--constraints", args.constraints),
+        ("--calibration", args.calibration),
+        ("--tool", args.tool),
+        ("--cell", args.cell),
+    ):
+        if value is not None:
+            words += [flag, str(value)]
+    if args.frame_rate != 60.0:
+        words += ["--frame-rate", f"{args.frame_rate:g}"]
+    return shlex.join(words)
+
+
 def cmd_report(args) -> int:
     """Run ``usoctl report``: write the HTML file, print its path.
 
@@ -198,7 +214,7 @@ def cmd_report(args) -> int:
     from ..analysis.report import write_report
     from .replay import is_run_folder
 
-    command = shlex.join(["usoctl", *sys.argv[1:]]) if sys.argv else "usoctl report"
+    command = report_command(args)
     source = Path(args.source)
     if is_run_folder(source):
         inp = run_report_input(args, command)
