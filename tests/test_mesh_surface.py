@@ -362,3 +362,14 @@ def test_a_garbled_mesh_file_is_accepted_or_refused_with_a_typed_error(
     if message is not None:
         code, _, err = cli(capsys, ["check", set_path])
         assert code == 2 and message in err, (message, err)
+
+
+def test_an_obj_of_two_coordinate_vertices_is_refused_naming_the_shape(tmp_path):
+    # Found by the garbled-file test: trimesh reads "v x y" lines as (V, 2) vertices, and the
+    # surface's normals then raised numpy's AxisError, untyped.
+    from usoctl.geometry.mesh import MeshFileError
+
+    bad = tmp_path / "flat.obj"
+    bad.write_text("v 1 2\nv 3 4\nv 5 6\nf 1 2 3\n")
+    with pytest.raises(MeshFileError, match=r"vertices of shape \(3, 2\); allowed: x, y, z"):
+        read_mesh(bad)

@@ -117,6 +117,11 @@ def read_mesh(file: Path) -> tuple[np.ndarray, np.ndarray]:
             f"{_name(file)} is not a triangle mesh (faces of shape {faces.shape}); allowed: "
             "triangles only"
         )
+    if vertices.ndim != 2 or vertices.shape[1] != 3:  # e.g. an OBJ of 2-coordinate vertices
+        raise MeshFileError(
+            f"{_name(file)} has vertices of shape {vertices.shape}; allowed: x, y, z of each "
+            "vertex [mm]"
+        )
     if len(faces) > MAX_TRIANGLES:
         raise MeshFileError(
             f"{_name(file)} has {len(faces)} triangles; allowed: at most {MAX_TRIANGLES}"

@@ -33,6 +33,7 @@ from ..drivers.base import RobotDriver
 from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
+from ..model.kinematics import RobotModel
 
 
 def springs_deflection(
@@ -99,7 +100,7 @@ class DeflectionCompensator:
 
     def __init__(
         self,
-        robot_model,
+        robot_model: RobotModel,
         nominal_stiffness: np.ndarray,
         dt: float = 1e-3,
         filter_time: float = 0.0,
