@@ -179,8 +179,10 @@ def test_a_run_streams_tip_and_status_as_logged(tmp_path, capsys):
     # time: every sample is of a new row), over the span of the sender's time stamps (the
     # wall time of main() also holds the loading and the preflight, which on a loaded machine
     # took most of it: the test was flaky), and the median interval of those time stamps.
+    # The span is as long as the loop runs, faster than real time: 0.4 s on a quiet 2-core
+    # machine, longer loaded; 0.2 s is 6 batches, enough for the rate and the median below.
     stamps = np.array([m.timestamp for m in statuses])
-    assert wall_s > stamps[-1] - stamps[0] > 0.5
+    assert wall_s > stamps[-1] - stamps[0] > 0.2
     assert len(statuses) >= 0.5 * 30 * (stamps[-1] - stamps[0])
     assert np.median(np.diff(stamps)) == pytest.approx(1 / 30, rel=0.25)
     # Poses: each status names its tick (t_s); the transforms of the same batch (the same
