@@ -15,7 +15,7 @@ through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut
   optical tracker in the loop: :class:`usoctl.sim.tracker.OnlineTracker`, the cell's tracker
   model with its own seed);
 - ``identified``: ``torque`` with the stiffness that ``usoctl identify --quick`` identifies on
-  the same seed's plant first (:func:`usoctl.cli.identify.identify_simulated`).
+  the same seed's plant first (:func:`usoctl.testbed.identification.identify_simulated`).
 
 ``torque`` and ``tracker`` start from the bench cell's compensation stiffness (``[compensation]
 stiffness_nm_rad`` when the file has one, else the nominal ``[joints]`` one). The full sweep runs
@@ -61,14 +61,6 @@ from pathlib import Path
 
 import numpy as np
 
-from usoctl.cli.bench_robot import (
-    below_floor,
-    bench_compensator,
-    elastic_plant,
-    plan_metrics,
-    true_blade_metrics,
-)
-from usoctl.cli.identify import identify_simulated
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.loop import ControlLoop
@@ -76,6 +68,14 @@ from usoctl.runtime.supervisor import SupervisorLimits
 from usoctl.runtime.tracker_fusion import TrackedDeflection
 from usoctl.sim import Tracker, resolve_bench_cell
 from usoctl.sim.bench_cell import FriSpec
+from usoctl.testbed.elastic_robot import (
+    below_floor,
+    bench_compensator,
+    elastic_plant,
+    plan_metrics,
+    true_blade_metrics,
+)
+from usoctl.testbed.identification import identify_simulated
 
 SPEEDS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 10.0)
 DEPTHS = (4.0, 8.0)

@@ -10,6 +10,8 @@ against the intended direction::
     api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
     slicer (markups, image registration) -> calibration, plan, analysis, model
     live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
+    testbed (the bench cell's elastic robot and its estimates, the simulated identification:
+        usoctl run --robot elastic, usoctl identify and bench/) -> runtime, sim, calibration
     render (offscreen MuJoCo video of a run log) -> model
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
@@ -44,6 +46,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.motion", "procedure"),
     ("usoctl.drivers", "drivers"),
     ("usoctl.sim", "sim"),
+    ("usoctl.testbed", "testbed"),
     ("usoctl.analysis", "analysis"),
     ("usoctl.calibration", "calibration"),
     ("usoctl.slicer", "slicer"),
@@ -71,6 +74,7 @@ ALLOWED = {
     "cli": {
         "api",
         "cli",
+        "testbed",
         "runtime",
         "control",
         "fixtures",
@@ -93,6 +97,21 @@ ALLOWED = {
         "procedure",
         "drivers",
         "analysis",
+        "model",
+        "geometry",
+        "base",
+    },
+    # The bench's assemblies: what usoctl run --robot elastic and bench/ share (not the CLI).
+    "testbed": {
+        "testbed",
+        "runtime",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "sim",
+        "analysis",
+        "calibration",
         "model",
         "geometry",
         "base",
@@ -365,3 +384,25 @@ def test_a_planted_private_read_is_caught(tmp_path):
         "usoctl/b.py:2: a._x",  # A's, in another module
         "usoctl/b.py:2: a.controller._slices",
     ]
+
+
+#: Benches that still import the command line, each with what it imports: the OpenIGTLink
+#: stream's assembly from the run's arguments (usoctl.cli.live.open_stream) is still the CLI's.
+BENCH_CLI_IMPORTS_LEFT = {"igtl_latency.py: usoctl.cli.live"}
+
+
+def test_the_benches_import_no_command_line():
+    # bench/ uses the library (the test bed, the runtime), never usoctl.cli: what a bench
+    # needs of the command line's assembly lives in the library (but for the one named above).
+    bench = Path(__file__).resolve().parent.parent / "bench"
+    offenders = []
+    for path in sorted(bench.glob("*.py")):
+        tree = ast.parse(path.read_text(), str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            offenders += [f"{path.name}: {n}" for n in names if n.startswith("usoctl.cli")]
+    assert set(offenders) == BENCH_CLI_IMPORTS_LEFT, offenders

@@ -66,7 +66,7 @@ def add_cut_arguments(p: argparse.ArgumentParser, elastic: bool = False) -> None
     elastic robot, ``--robot elastic``, and its options)."""
     from ..control.backends import BACKENDS
     from ..runtime.cut import ROBOTS
-    from .bench_robot import COMPENSATIONS
+    from ..testbed.elastic_robot import COMPENSATIONS
 
     robots = (*ROBOTS, "elastic") if elastic else ROBOTS
 
@@ -222,7 +222,7 @@ def cmd_run(args) -> int:
         driver: RobotDriver
         if bench is not None:
             from ..runtime.supervisor import SupervisorLimits
-            from .bench_robot import bench_compensator, elastic_plant
+            from ..testbed.elastic_robot import bench_compensator, elastic_plant
 
             driver = plant = elastic_plant(bench, setup, args.seed)
             limits = SupervisorLimits.from_cell(setup.cell)
@@ -248,7 +248,7 @@ def cmd_run(args) -> int:
         )
         if bench is not None and plant is not None:
             from ..runtime.summary import add_breaches, true_blade_breaches
-            from .bench_robot import true_blade_summary
+            from ..testbed.elastic_robot import true_blade_summary
 
             # The plant's own figures, beside the log's (the measured blade): in the run
             # folder's summary too.
