@@ -267,13 +267,9 @@ class ControlLoop:
         """The ticks until the run ends: the engine's halves around the robot's I/O, the
         timing, the log and the callbacks; returns the fault that ended it (``None``:
         completed)."""
-        drv, engine, generator, prog = self.driver, self.engine, self.generator, self.program
-        proc, link = engine.procedure, drv.link
-        dt = self.controller.dt
+        drv, engine = self.driver, self.engine
+        link, dt = drv.link, self.controller.dt
         record = self._record = TickRecord(self.robot.nq, self.controller.fixture_names)
-        step = engine.step
-        progress_every = max(1, int(0.5 / dt))
-        on_tick = self.on_tick
         clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
         t_wall0 = clock()
         # t_arrival: when the last measurement arrived (the driver's stamp, else t_recv: when
@@ -299,18 +295,9 @@ class ControlLoop:
             if fault is not None:
                 return fault
             t_solved = clock()
-            cutting = engine.cutting
-            if cutting != generator.is_on:
-                try:
-                    generator.switch(cutting, t_next)
-                except Exception as e:  # the generator's output is lost: stop here
-                    return FaultReport(
-                        Fault.DRIVER, f"generator {generator.name}: {type(e).__name__}: {e}"
-                    )
-            try:
-                drv.command(engine.q_next, dt)
-            except Exception as e:  # a driver fault must end in the safe state too
-                return FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
+            fault = self._send(t_next)
+            if fault is not None:
+                return fault
             t_sent = clock()
             latency = t_sent - t_arrival
             result.tick_ns[k] = latency
@@ -324,31 +311,9 @@ class ControlLoop:
                 t_sent - t_solved,
             )
             # -- off the reply path: the robot moves, the next measurement is not due yet.
-            # A target fault ends the run only after this tick's row is begun: its command
-            # was sent, so it is logged.
-            target_fault = engine.commit()
-            step.generator_on = generator.is_on
-            if self.log is not None:
-                if self._row_pending:
-                    self._finish_row(record, q_meas, self._measured)
-                record.set_header(
-                    t_next, step.phase, step.pass_index, engine.status, latency * 1e-3
-                )
-                record.set_procedure(proc.state, generator.is_on)
-                record.q_cmd[:] = step.command
-                record.target[:] = step.target
-                record.tip_cmd[:] = step.tip
-                record.margins[:] = step.margins
-                self._row_pending, self._measured = True, False
-            if target_fault is not None:
-                return target_fault
-            if self.progress is not None and k % progress_every == 0:
-                self.progress(proc.tau, prog.duration, step.phase)
-            if on_tick is not None:
-                try:
-                    on_tick(step)
-                except Exception as e:  # the caller's code: end in the safe state too
-                    return FaultReport(Fault.DRIVER, f"on_tick callback: {type(e).__name__}: {e}")
+            fault = self._off_path(record, q_meas, k, t_next, latency)
+            if fault is not None:
+                return fault
             # -- the next measurement, and its supervision (on the reply path again).
             try:
                 drv.measured(q_meas)
@@ -365,16 +330,71 @@ class ControlLoop:
             t_free = clock()
             measurement_ns = t_free - t_recv
             if self.realtime:
-                deadline = t_wall0 + int((k + 1) * dt * 1e9)
-                cpu_wait = cpu_clock()
-                while clock() < deadline:
-                    pass
-                waited = clock() - t_free
+                waited, cpu_waited = _wait_until(t_wall0 + int((k + 1) * dt * 1e9), t_free)
                 t_arrival += waited  # waiting is not latency
                 t_free += waited
-                cpu_recv += cpu_clock() - cpu_wait
+                cpu_recv += cpu_waited
             if engine.done:
                 return None
+
+    def _off_path(
+        self, record: TickRecord, q_meas: np.ndarray, k: int, t_next: float, latency_ns: int
+    ) -> FaultReport | None:
+        """After the command left: the engine's commit, the log row, progress and the
+        caller's callback. A target fault ends the run only after this tick's row is begun
+        (its command was sent, so it is logged); so does an exception in the callback."""
+        engine = self.engine
+        step = engine.step
+        target_fault = engine.commit()
+        step.generator_on = self.generator.is_on
+        if self.log is not None:
+            self._begin_row(record, q_meas, t_next, latency_ns)
+        if target_fault is not None:
+            return target_fault
+        if self.progress is not None and k % max(1, int(0.5 / self.controller.dt)) == 0:
+            self.progress(engine.procedure.tau, self.program.duration, step.phase)
+        if self.on_tick is not None:
+            try:
+                self.on_tick(step)
+            except Exception as e:  # the caller's code: end in the safe state too
+                return FaultReport(Fault.DRIVER, f"on_tick callback: {type(e).__name__}: {e}")
+        return None
+
+    def _send(self, t_next: float) -> FaultReport | None:
+        """The generator switched for this command, then the command sent (a fault of either
+        ends the run: nothing more is sent)."""
+        engine, generator = self.engine, self.generator
+        cutting = engine.cutting
+        if cutting != generator.is_on:
+            try:
+                generator.switch(cutting, t_next)
+            except Exception as e:  # the generator's output is lost: stop here
+                return FaultReport(
+                    Fault.DRIVER, f"generator {generator.name}: {type(e).__name__}: {e}"
+                )
+        try:
+            self.driver.command(engine.q_next, self.controller.dt)
+        except Exception as e:  # a driver fault must end in the safe state too
+            return FaultReport(Fault.DRIVER, f"{type(e).__name__}: {e}")
+        return None
+
+    def _begin_row(
+        self, record: TickRecord, q_meas: np.ndarray, t_next: float, latency_ns: int
+    ) -> None:
+        """Log the pending row (its measurement came) and begin this tick's (off the reply
+        path: the robot moves)."""
+        step = self.engine.step
+        if self._row_pending:
+            self._finish_row(record, q_meas, self._measured)
+        record.set_header(
+            t_next, step.phase, step.pass_index, self.engine.status, latency_ns * 1e-3
+        )
+        record.set_procedure(self.engine.procedure.state, self.generator.is_on)
+        record.q_cmd[:] = step.command
+        record.target[:] = step.target
+        record.tip_cmd[:] = step.tip
+        record.margins[:] = step.margins
+        self._row_pending, self._measured = True, False
 
     def _result(self, result: RunResult, fault: FaultReport | None) -> RunResult:
         """The run's outcome: the fault and where it was, the counters, trimmed buffers."""
@@ -440,3 +460,13 @@ class ControlLoop:
         result.fault = report.fault
         result.fault_message = report.message
         result.completed = False
+
+
+def _wait_until(deadline_ns: int, since_ns: int) -> tuple[int, int]:
+    """Busy-wait to ``deadline_ns`` (``time.perf_counter_ns``); the wall time since
+    ``since_ns`` and the thread CPU time spent waiting [ns]."""
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
+    cpu_start = cpu_clock()
+    while clock() < deadline_ns:
+        pass
+    return clock() - since_ns, cpu_clock() - cpu_start
