@@ -517,6 +517,7 @@ def test_a_client_pauses_resumes_and_aborts_a_running_cut(tmp_path):
     assert run.returncode == 1, err
     summary = json.loads(out)
     assert summary["fault"] == "operator_abort" and not summary["completed"]
+    assert "OpenIGTLink abort" in summary["fault_message"], summary["fault_message"]
     # The abort retracted out of the kerf, then held: the log's last states and the tip.
     ticks = read_log(log)
     from usoctl.runtime.procedure import ProcedureState

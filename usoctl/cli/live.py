@@ -14,9 +14,9 @@ own client cannot decode POLYDATA).
 
 Commands from the connected client (:mod:`usoctl.live.igtl`) reach the run through the
 operator's controls (:class:`usoctl.runtime.operator.OperatorControls`) that ``run_cut``
-installs: :func:`operator_command` calls their installed signal handler, exactly as SIGUSR1
-(pause / resume) and SIGTERM (abort; a second abort holds at once) would, after checking the
-procedure's state so that ``pause`` only pauses and ``resume`` only resumes.
+installs: :func:`operator_command` calls their pause, resume and abort (the state machine of
+SIGUSR1 and SIGTERM: a second abort holds at once; the summary's reason "OpenIGTLink abort"),
+after checking the procedure's state so that ``pause`` only pauses and ``resume`` only resumes.
 """
 
 from __future__ import annotations
@@ -151,14 +151,17 @@ def operator_command(command: str) -> tuple[bool, str]:
     if command == "abort":
         if state in (S.HELD, S.DONE):
             return False, f"the run is over ({name})"
-        handler(signal.SIGTERM, None)  # as SIGTERM: slow to rest, retract, hold
+        controls.abort("OpenIGTLink abort")  # as SIGTERM: slow to rest, retract, hold
         return True, f"aborting from {name}: slow to rest, retract along the normal, hold"
     pausing = command == "pause"
     if state in ((S.PAUSED, S.PAUSING) if pausing else (S.RUNNING, S.RESUMING)):
         return True, f"already {name}"
     if state not in ((S.RUNNING, S.RESUMING) if pausing else (S.PAUSED, S.PAUSING)):
         return False, f"cannot {command} while {name}"
-    handler(signal.SIGUSR1, None)  # as SIGUSR1: the pause toggle
+    if pausing:
+        controls.pause()
+    else:
+        controls.resume()
     return True, ("pausing" if pausing else "resuming") + f" from {name}"
 
 

@@ -6,7 +6,10 @@
 - In an interactive terminal: ``p`` pauses / resumes, ``a`` or ``q`` aborts.
 
 Handlers only set the procedure's request flags (:class:`~usoctl.runtime.procedure.Procedure`):
-nothing runs in them that could block, and the loop applies the request at its next tick.
+nothing runs in them that could block, and the loop applies the request at its next tick. Other
+sources (Slicer's commands over OpenIGTLink) call :meth:`OperatorControls.pause`,
+:meth:`~OperatorControls.resume` and :meth:`~OperatorControls.abort` with their own reason: the
+same state machine (a second abort, from any source, holds).
 """
 
 from __future__ import annotations
@@ -37,12 +40,24 @@ class OperatorControls:
         self._aborts = 0
         self._stop = threading.Event()
 
-    def _abort(self, why: str) -> None:
+    def abort(self, why: str) -> None:
+        """Abort for ``why`` (the summary's reason): slow to rest, retract, hold; a second abort
+        (from any source) holds at once."""
         self._aborts += 1
         if self._aborts == 1:
             self.procedure.request_abort(why)
         else:
             self.procedure.request_hold(f"second {why}")
+
+    def pause(self) -> None:
+        """Slow the target to rest on its path (effective next tick)."""
+        self.procedure.request_pause()
+
+    def resume(self) -> None:
+        """Go on from where the pause stopped (effective next tick)."""
+        self.procedure.request_resume()
+
+    _abort = abort
 
     def _toggle_pause(self) -> None:
         state = self.procedure.state
