@@ -105,9 +105,11 @@ def test_the_rehearsal_follows_the_program_from_its_start(default_plan):
     for _ in range(int(np.ceil(insert / 5e-3)) + 5):
         rehearsal.tick()
     assert rehearsal.controller.armed  # reached the insertion: the fixtures are armed
-    tip = rehearsal.state.position
+    # The rehearsal is the run's tick (the engine), its checks included.
+    engine = rehearsal.engine
+    tip = engine.state.position
     target = np.eye(4)
-    phase, _ = setup.program.sample(rehearsal.k * 5e-3, target)
+    phase, _ = setup.program.sample((engine.tick + 1) * 5e-3, target)
     assert phase == Phase.INSERT
     np.testing.assert_allclose(tip, target[:3, 3], atol=1e-6)
     assert rehearsal.controller is not setup.controller

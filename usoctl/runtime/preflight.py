@@ -4,10 +4,11 @@ Over FRI the controller judges every reply; a PC that answers late loses the ses
 below GOOD) in the middle of a cut, with the blade in the bone. So before anything is
 commanded the client answers the controller for ``preflight_s`` of controller time
 (:class:`~usoctl.model.cell.TimingSpec`), each reply sent after one *rehearsed* control tick
-(:class:`TickRehearsal`: the loop's own controller code on a copy of the controller, following
-the program from its start on the kinematic model), and measures its reply latency, receive to
-send. The cut is refused, nothing commanded, when the p99 of those latencies exceeds
-``max_reply_p99_share`` of the period or the controller's quality is below GOOD at the end.
+(:class:`TickRehearsal`: the loop's own tick, :class:`~.engine.TickEngine`, with its checks, on
+a copy of the controller, following the program from its start on the kinematic model), and
+measures its reply latency, receive to send. The cut is refused, nothing commanded, when the
+p99 of those latencies exceeds ``max_reply_p99_share`` of the period or the controller's
+quality is below GOOD at the end.
 
 The garbage collector is collected, frozen and disabled meanwhile, as in the loop, so that the
 preflight measures what the run will see.
@@ -22,12 +23,13 @@ import numpy as np
 
 from ..control.controller import DiffIKController
 from ..drivers.base import ReplyTiming, RobotDriver
-from ..errors import PreflightRefused, SolverError
+from ..errors import PreflightRefused
 from ..model.cell import TimingSpec
-from ..motion import CutProgram, Phase
-from .arming import FixtureSchedule
+from ..motion import CutProgram
 from .cut import CutSetup, fixtures_for_plan
+from .engine import NoTorques, TickEngine
 from .summary import latency_figures_us
+from .supervisor import SupervisorLimits
 
 #: Qualities the controller accepts for commanding.
 COMMANDING_QUALITIES = ("GOOD", "EXCELLENT")
@@ -62,29 +64,42 @@ class TickRehearsal:
             setup.robot.tool,
             blade_turned=setup.program.blade_turned,
         )
-        self.schedule = FixtureSchedule(self.controller, setup.plan)
         self.home = np.asarray(setup.cell.home, dtype=float)
-        self.state = setup.robot.state(self.home)
-        self.target = np.eye(4)
-        self.q_next = np.zeros(setup.robot.nq)
-        self.k = 0
+        self.limits = SupervisorLimits.from_cell(setup.cell)
         self.tick_ns: list[int] = []
+        self._begin()
+
+    def _begin(self) -> None:
+        """A run of the engine from the start (the kinematic model: measured = commanded)."""
+        self.engine = TickEngine(self.robot, self.controller, self.program, self.limits)
+        fault = self.engine.start(self.home)
+        if fault is not None:
+            raise RehearsalFailed(fault.message)
 
     def tick(self) -> None:
-        """One tick: target, controller step, next blade state (from the start at the end)."""
+        """One tick of the engine (command, commit, the measurement's supervision), from the
+        start again at the program's end.
+
+        Raises:
+            RehearsalFailed: the tick faulted (its words).
+        """
         t0 = time.perf_counter_ns()
-        ctrl = self.controller
-        phase, pass_index = self.program.sample((self.k + 1) * ctrl.dt, self.target)
-        if phase == Phase.DONE:  # start over (a preflight longer than the program)
-            self.k = 0
-            self.schedule = FixtureSchedule(ctrl, self.program.plan)
-            self.robot.update(self.home, self.state)
+        engine = self.engine
+        if engine.done:  # start over (a preflight longer than the program)
+            self._begin()
             return
-        self.schedule.update(phase, pass_index, self.state)
-        ctrl.update(self.state, self.target, self.q_next)
-        self.robot.update(self.q_next, self.state)
-        self.k += 1
+        fault = engine.command() or engine.commit()
+        fault = fault or engine.supervise(engine.q_cmd, None, NO_TORQUES, None)
+        if fault is not None:
+            raise RehearsalFailed(fault.message)
         self.tick_ns.append(time.perf_counter_ns() - t0)
+
+
+class RehearsalFailed(Exception):
+    """The rehearsed tick of the timing preflight faulted (internal: becomes a refusal)."""
+
+
+NO_TORQUES = NoTorques()
 
 
 def judge(timing: ReplyTiming, spec: TimingSpec, rehearsal_ns: list[int]) -> dict:
@@ -151,7 +166,7 @@ def timing_preflight(setup: CutSetup, driver: RobotDriver, spec: TimingSpec) -> 
             return
         try:
             rehearsal.tick()
-        except SolverError as e:
+        except RehearsalFailed as e:
             failure.append(str(e))
 
     gc.collect()
