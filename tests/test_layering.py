@@ -11,6 +11,7 @@ against the intended direction::
     slicer (markups, image registration) -> calibration, plan, analysis, model
     live (OpenIGTLink stream) -> base only: the command line hands it the loop's rows
     render (offscreen MuJoCo video of a run log) -> model
+    study (Monte-Carlo studies) -> api and what it imports, sim (the elastic plant), geometry
 
 Drivers, sim and analysis never import control; the virtual fixtures never import the plan file
 model or a kinematics library (only the blade state). The last tests plant a bad import and a
@@ -37,6 +38,7 @@ LAYER_OF_PREFIX = (
     ("usoctl.api", "api"),
     ("usoctl.__main__", "cli"),
     ("usoctl.cli", "cli"),
+    ("usoctl.study", "study"),
     ("usoctl.runtime", "runtime"),
     ("usoctl.control.virtual_fixtures", "fixtures"),
     ("usoctl.control", "control"),
@@ -71,6 +73,7 @@ ALLOWED = {
     "cli": {
         "api",
         "cli",
+        "study",
         "runtime",
         "control",
         "fixtures",
@@ -92,6 +95,22 @@ ALLOWED = {
         "fixtures",
         "procedure",
         "drivers",
+        "analysis",
+        "model",
+        "geometry",
+        "base",
+    },
+    # A study runs every case through the public API and the simulator's plants: what the
+    # API may import, plus sim (and geometry, which sim uses).
+    "study": {
+        "study",
+        "api",
+        "runtime",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "sim",
         "analysis",
         "model",
         "geometry",
@@ -311,7 +330,7 @@ def test_the_public_api_sits_on_top(graph):
     # The root re-exports from usoctl.api; nothing below the command line imports either.
     assert "usoctl.api" in graph["usoctl"]
     users = sorted(m for m, t in graph.items() if t & {"usoctl", "usoctl.api"} and m != "usoctl")
-    assert all(layer_of(m) in ("api", "cli") for m in users), users
+    assert all(layer_of(m) in ("api", "cli", "study") for m in users), users
 
 
 def foreign_private_reads(root: Path = PACKAGE_DIR) -> list[str]:

@@ -11,6 +11,7 @@ package.
 - ``plan``, ``register-image``, ``export`` (:mod:`.plan`, :mod:`.register_image`,
   :mod:`.export`): 3D Slicer plans, image-to-robot registration, review exports.
 - ``sim-robot`` (:mod:`.sim_robot`): the simulated KUKA controller.
+- ``study`` (:mod:`.study`): a seeded Monte-Carlo safety study (local or a Dask cluster).
 
 Exit codes (:mod:`.common`): 0 success, 1 the supervisor stopped the run, 2 bad input or a
 refusal before the first command. Every error of usoctl (:class:`~usoctl.errors.UsoctlError`:
@@ -42,6 +43,7 @@ SUBCOMMANDS = (
     "register_image",
     "export",
     "sim_robot",
+    "study",
 )
 
 
