@@ -190,6 +190,7 @@ def run_study(
         client.register_plugin(WarmUp(study), name=WarmUp.name)
         report["workers"] = len(client.scheduler_info()["workers"])
         futures = client.map(_case_task, [study] * len(todo), todo, pure=False)
+        progress.started = time.perf_counter()  # the rate of the cases, not of the start-up
         for _, row in as_completed(futures, with_results=True):
             store.append(row)
             report["ran"] += 1

@@ -40,7 +40,9 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     denominator = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denominator
     half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / denominator
-    return max(0.0, centre - half), min(1.0, centre + half)
+    low = 0.0 if k == 0 else max(0.0, centre - half)
+    high = 1.0 if k == n else min(1.0, centre + half)
+    return low, high
 
 
 def _ran(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -95,7 +97,8 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
                 ax.hist(v, bins=20, alpha=0.6, label=f"{name} (n={v.size})")
         ax.set_xlabel(label)
         ax.set_ylabel("cases")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.suptitle(f"Accuracy of the {len(done)} completed cases")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -178,7 +181,7 @@ def write_report(folder: str | Path, study_file: str) -> Path:
         v = _values(done, key)
         if v.size:
             lines.append(
-                f"| {key} | {np.median(v):.4f} | {np.percentile(v, 95):.4f} | {v.max():.4f} |"
+                f"| {key} | {np.median(v):.4g} | {np.percentile(v, 95):.4g} | {v.max():.4g} |"
             )
     lines += ["", "## Worst cases (largest audited excursion past a boundary)", ""]
     lines.append("| case | excursion [mm] | status | fault | cell | shape | injected | rerun |")
