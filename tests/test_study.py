@@ -178,16 +178,24 @@ def test_cases_run_through_the_public_api_and_the_audit_agrees(quick, quick_rows
     assert all(r["injected_ticks"] > 0 for r in lossy)
 
 
-def test_case_n_on_the_command_line_reproduces_the_row(quick, quick_rows, tmp_path, capsys):
-    study, _ = quick
-    path = Path(study.source)
-    assert main(["study", str(path), "--out", str(tmp_path), "--case", "2"]) == 0
+def test_case_n_on_the_command_line_reproduces_an_elastic_cells_row(tmp_path, capsys):
+    """A case on the bench cell's elastic plant with the tracker in the loop: the row of
+    ``--case 3`` equals the one a worker computes, the simulated true blade is audited too."""
+    path = study_file(tmp_path, **{r"^kinds = .*": 'kinds = ["elastic"]'})
+    study = load_study(path)
+    case = draw_case(study, 3)
+    assert (case.cell, case.compensation, case.injection) == ("elastic", "tracker", "none")
+    row = run_case(study, 3, tmp_path / "worker")
+    assert row["status"] == "completed" and row["audit_agrees"], row["disagreement"]
+    assert 0.0 < row["true_rmse_mm"] < 0.2 and row["true_rmse_mm"] != row["rmse_mm"]
+    assert row["audit_keep_out_sim_mm"] is not None
+    assert main(["study", str(path), "--out", str(tmp_path), "--case", "3"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    case = tmp_path / "case_2"
-    assert (case / "run" / "ticks.bin").is_file() and (case / "plan.toml").is_file()
-    assert (case / "case_side.png").is_file() and (case / "case_top.png").is_file()
+    folder = tmp_path / "case_3"
+    assert (folder / "run" / "ticks.bin").is_file() and (folder / "plan.toml").is_file()
+    assert (folder / "case_side.png").is_file() and (folder / "case_top.png").is_file()
     again = {k: v for k, v in printed.items() if k not in TIMING_COLUMNS}
-    assert again == {k: v for k, v in quick_rows[1].items() if k not in TIMING_COLUMNS}
+    assert again == {k: v for k, v in row.items() if k not in TIMING_COLUMNS}
     assert main(["study", str(path), "--out", str(tmp_path), "--case", "24"]) == 2
     assert "allowed: 0 to 23" in capsys.readouterr().err
 
@@ -373,7 +381,8 @@ def dask_scheduler(tmp_path_factory):
 
 @pytest.mark.slow
 def test_killed_and_resumed_study_equals_one_on_a_separate_dask_cluster(tmp_path, dask_scheduler):
-    path = study_file(tmp_path)
+    # The ideal robot with every driver fault (the elastic cell's determinism: --case above).
+    path = study_file(tmp_path, **{r"^kinds = .*": 'kinds = ["kinematic"]'})
     remote, local = tmp_path / "remote", tmp_path / "local"
     done = subprocess.run(
         [

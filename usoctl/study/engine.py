@@ -122,6 +122,8 @@ def make_client(
 
     if scheduler and scheduler_file:
         raise UsageError("--scheduler and --scheduler-file exclude each other; give one")
+    if workers is not None and (scheduler or scheduler_file):
+        raise UsageError("--workers is for the local cluster; a scheduler has its own workers")
     if workers is not None and workers < 1:
         raise UsageError(f"--workers {workers} not allowed; allowed: a whole number >= 1")
     try:

@@ -141,7 +141,8 @@ def write_report(folder: str | Path, study_file: str) -> Path:
         f"{len(rows)} cases: {sum(r['status'] == 'completed' for r in rows)} completed, "
         f"{sum(r['status'] == 'fault' for r in rows)} stopped by the supervisor, "
         f"{sum(r['status'] == 'refused' for r in rows)} refused before motion, "
-        f"{sum(r['status'] == 'invalid' for r in rows)} invalid plans."
+        f"{sum(r['status'] == 'invalid' for r in rows)} invalid plans, "
+        f"{sum(r['status'] == 'error' for r in rows)} errors (see the table's message)."
     )
     lines += ["", "## Violations (independent audit of the tick logs)", ""]
     lines.append(

@@ -228,6 +228,9 @@ def run_case(
 
     Returns:
         The case's row (:func:`columns`; a column the case has no value for is ``None``).
+        ``status``: ``completed``, ``fault`` (the supervisor stopped it), ``refused`` (before
+        motion), ``invalid`` (the drawn plan was refused by the plan's loader) or ``error``
+        (an exception out of the run: a bug, reported in ``message``).
     """
     started = time.perf_counter()
     case = draw_case(study, index)
@@ -247,7 +250,15 @@ def run_case(
                 message=text[:300],
             )
             return row
-        outcome, (plant, driver) = _run(cut, case, bench, folder / "run")
+        try:
+            outcome, (plant, driver) = _run(cut, case, bench, folder / "run")
+        except Exception as e:  # a bug must not end a campaign: the case's row says it
+            row.update(
+                status="error",
+                reason=f"error: {type(e).__name__}",
+                message=f"{type(e).__name__}: {e}"[:300],
+            )
+            return row
         row.update(_outcome_columns(cut, outcome))
         row["injected_ticks"] = driver.injected
         compensated = case.cell == "elastic" and case.compensation == "tracker"
