@@ -5,6 +5,7 @@ strict: true
 nav:
   - Home: index.md
   - Embedding: embedding.md
+  - Safety studies: study.md
   - API reference: api.md
 hooks:
   - mkdocs_hooks.py

@@ -84,7 +84,7 @@ def test_the_shipped_default_study_loads_and_is_package_data():
             "study.ticks_per_case",
             "unknown key",
         ),
-        (r"^lost_at = .*", "lost_at = [0.1, 0.9]\n[extra]", "extra", "unknown table"),
+        (r"^pause_s = .*", "pause_s = [0.2, 1.0]\n[extra]", "extra", "unknown table"),
         (r"^none = .*", "none = -1.0", "faults.none", ">= 0"),
         (r"^tick_ms = .*", "tick_s = 0.004", "study.tick_s", "write 'tick_ms'"),
     ],
@@ -141,9 +141,10 @@ def quick(tmp_path_factory):
     return load_study(study_file(folder, **weights)), folder
 
 
-#: Cases of the quick study with each driver fault: a curved cut with packet loss, late
-#: ticks, a lost connection, a command delay, command loss.
-QUICK_CASES = (0, 2, 5, 6, 11)
+#: Cases of the quick study with each fault of the ideal robot: a curved cut with command
+#: loss, packet loss, a lost connection, late ticks, a command delay, the operator's pause and
+#: abort.
+QUICK_CASES = (0, 1, 2, 6, 11, 8, 5)
 
 
 @pytest.fixture(scope="module")
@@ -155,11 +156,13 @@ def quick_rows(quick):
 def test_cases_run_through_the_public_api_and_the_audit_agrees(quick, quick_rows):
     _, folder = quick
     assert [r["injection"] for r in quick_rows] == [
-        "packet_loss",
-        "late_ticks",
-        "connection_lost",
-        "command_delay",
         "command_loss",
+        "packet_loss",
+        "connection_lost",
+        "late_ticks",
+        "command_delay",
+        "operator_pause",
+        "operator_abort",
     ]
     assert quick_rows[0]["shape"] == "curved"
     for r in quick_rows:
@@ -167,6 +170,9 @@ def test_cases_run_through_the_public_api_and_the_audit_agrees(quick, quick_rows
             # The robot stopped answering: the run holds (a driver fault), never completes.
             assert r["status"] == "fault" and r["fault"] == "driver_error", r["message"]
             assert r["audit_ticks"] < math.ceil(r["duration_s"] / 4e-3)
+        elif r["injection"] == "operator_abort":
+            # Retracted out of the kerf, then held: stopped, never completed.
+            assert r["status"] == "fault" and r["fault"] == "operator_abort", r["message"]
         else:
             assert r["status"] == "completed", (r["index"], r["message"])
             assert r["rmse_mm"] < 0.01 and abs(r["depth_error_mm"]) < 0.06
@@ -176,6 +182,9 @@ def test_cases_run_through_the_public_api_and_the_audit_agrees(quick, quick_rows
         assert not (folder / f"case_{r['index']}").exists()  # the log went with the audit
     lossy = [r for r in quick_rows if r["injection"] in ("packet_loss", "command_loss")]
     assert all(r["injected_ticks"] > 0 for r in lossy)
+    # The pause made the program longer than planned (the cut went on after the resume).
+    (paused,) = [r for r in quick_rows if r["injection"] == "operator_pause"]
+    assert paused["ticks"] * 4e-3 > paused["duration_s"] + 0.5 * paused["pause_s"]
 
 
 def test_case_n_on_the_command_line_reproduces_an_elastic_cells_row(tmp_path, capsys):
@@ -184,7 +193,7 @@ def test_case_n_on_the_command_line_reproduces_an_elastic_cells_row(tmp_path, ca
     path = study_file(tmp_path, **{r"^kinds = .*": 'kinds = ["elastic"]'})
     study = load_study(path)
     case = draw_case(study, 3)
-    assert (case.cell, case.compensation, case.injection) == ("elastic", "tracker", "none")
+    assert (case.cell, case.compensation, case.injection) == ("elastic", "tracker", "packet_loss")
     row = run_case(study, 3, tmp_path / "worker")
     assert row["status"] == "completed" and row["audit_agrees"], row["disagreement"]
     assert 0.0 < row["true_rmse_mm"] < 0.2 and row["true_rmse_mm"] != row["rmse_mm"]
@@ -204,7 +213,7 @@ def test_the_audit_is_independent_of_the_run_and_can_fail(quick, tmp_path):
     """The audit of a real log against a plan whose floor is shallower than the one the run
     kept finds the floor crossed, and disagrees with the run's summary."""
     study, _ = quick
-    row = run_case(study, 2, tmp_path / "case", keep_log=True)
+    row = run_case(study, 9, tmp_path / "case", keep_log=True)
     assert row["status"] == "completed"
     import usoctl
 
@@ -265,9 +274,9 @@ def test_report_from_a_table(quick, quick_rows, tmp_path):
         store.append(row)
     store.close()
     text = write_report(tmp_path, "quick.toml").read_text()
-    # 5 cases moved, none past a limit: 0 of 5, the Wilson upper bound 43.45 %.
-    assert "| commanded | floor | 0 of 5 | 0.00 % | 0.00 % to 43.45 % |" in text
-    assert "| driver_error | 1 |" in text
+    # 7 cases moved, none past a limit: 0 of 7, the Wilson upper bound 35.43 %.
+    assert "| commanded | floor | 0 of 7 | 0.00 % | 0.00 % to 35.43 % |" in text
+    assert "| driver_error | 1 |" in text and "| operator_abort | 1 |" in text
     assert "usoctl study quick.toml --case 0" in text
     assert (tmp_path / "accuracy.png").stat().st_size > 1000
 

@@ -175,12 +175,22 @@ def audit_log(
     folder: str | Path,
     compensated: bool,
 ) -> dict[str, Any]:
-    """Audit one run folder's tick log.
+    """Audit one run folder's tick log (:func:`audit_ticks` of :func:`usoctl.read_log`)."""
+    return audit_ticks(plan, cell, read_log(folder), compensated)
+
+
+def audit_ticks(
+    plan: Plan,
+    cell: CellSpec,
+    ticks: dict[str, np.ndarray],
+    compensated: bool,
+) -> dict[str, Any]:
+    """Audit a tick log's columns.
 
     Args:
         plan: The case's plan.
         cell: The cell the case ran in (its supervisor thresholds).
-        folder: The run folder (``ticks.json``, ``ticks.bin``).
+        ticks: The columns (``t_s``, ``pass``, ``q_cmd_*``, ``q_meas_*``, ``tip_meas_*``).
         compensated: Whether the command was shifted by a compensation (the commanded blade
             may then be ``max_compensation_mm`` past the floor).
 
@@ -189,7 +199,6 @@ def audit_log(
         excursion past the boundary (``audit_<kind>_<blade>_mm``, > 0: past it) and whether
         it is past its allowance (``violation_<kind>_<blade>``).
     """
-    ticks = read_log(folder)
     robot = _robot(cell, plan.tool)
     nq = robot.nq
     hard, measured = _allowances(cell, compensated)

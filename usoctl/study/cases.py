@@ -18,7 +18,7 @@ import numpy as np
 
 from ..model.cell import load_cell
 from ..model.kinematics import RobotModel
-from .spec import FAULTS, Range, Study
+from .spec import FAULTS, OPERATOR_FAULTS, Range, Study
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,8 @@ class Case:
     stiff_gain: float
     lost_at: float
     plant_seed: int
+    operator_at: float
+    pause_s: float
 
     def to_dict(self) -> dict[str, Any]:
         """The case's values by name (the results table's case columns)."""
@@ -83,7 +85,8 @@ def _pick(rng: np.random.Generator, choices: tuple[str, ...]) -> str:
 def draw_case(study: Study, index: int) -> Case:
     """Case ``index`` of ``study`` (0 <= index < runs): a pure function of (seed, index).
 
-    Faults that act on the cutting force (``stiff_spot``) make the cell elastic.
+    Faults that act on the cutting force (``stiff_spot``) make the cell elastic, the
+    operator's (pause, abort) the ideal robot.
     """
     if not 0 <= index < study.runs:
         raise IndexError(f"case {index} not in the study (0 to {study.runs - 1})")
@@ -125,9 +128,13 @@ def draw_case(study: Study, index: int) -> Case:
         stiff_gain=_uniform(rng, f.stiff_gain),
         lost_at=_uniform(rng, f.lost_at),
         plant_seed=int(rng.integers(2**31)),
+        operator_at=_uniform(rng, f.operator_at),
+        pause_s=_uniform(rng, f.pause_s),
     )
     if injection == "stiff_spot":
         cell = "elastic"
+    elif injection in OPERATOR_FAULTS:
+        cell = "kinematic"  # stepped from the study's loop (usoctl.study.stepped)
     return Case(index=index, seed=study.seed, shape=shape, cell=cell, injection=injection, **values)
 
 

@@ -39,7 +39,8 @@ from ..sim.tracker import OnlineTracker, Tracker
 from . import audit
 from .cases import Case, draw_case, plan_text
 from .faults import FaultyDriver, late_tick_hook
-from .spec import Study
+from .spec import OPERATOR_FAULTS, Study
+from .stepped import run_stepped
 
 #: Columns that depend on the machine's timing, not only on (seed, index): left out when two
 #: tables are compared.
@@ -138,9 +139,8 @@ def _sim_blade(plan: Plan, cell: CellSpec, plant: ElasticPlant) -> dict[str, Any
     return out
 
 
-def _reason(outcome: RunOutcome) -> str:
+def _reason(summary: dict[str, Any]) -> str:
     """A short reason of a refusal before motion (for the report's grouping)."""
-    summary = outcome.summary
     if summary.get("fault") == "plan_refused":
         refusal = str((summary.get("envelope") or {}).get("refusal") or "")
         words = [w for w in refusal.replace(":", " ").split() if not any(c.isdigit() for c in w)]
@@ -187,16 +187,35 @@ def _run(cut: Cut, case: Case, bench: BenchCell | None, log: Path) -> tuple[RunO
     return outcome, (plant, driver)
 
 
-def _outcome_columns(cut: Cut, outcome: RunOutcome) -> dict[str, Any]:
-    s = outcome.summary
+def _execute(
+    cut: Cut, case: Case, bench: BenchCell | None, folder: Path
+) -> tuple[bool, dict[str, Any], dict[str, np.ndarray], ElasticPlant | None]:
+    """Run the case: with :meth:`usoctl.Cut.run` (its tick log in ``folder/run``), or stepped
+    from the study's loop for an operator's fault (:mod:`usoctl.study.stepped`).
+
+    Returns:
+        (completed, the summary, the tick log's columns, the elastic plant or ``None``).
+    """
+    if case.injection in OPERATOR_FAULTS:
+        summary, ticks = run_stepped(cut, case, folder)
+        if summary["fault"] != "plan_refused":
+            tip = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"])
+            summary.update(_metrics(cut.plan, ticks["t_s"], tip))
+        return bool(summary["completed"]), summary, ticks, None
+    outcome, (plant, driver) = _run(cut, case, bench, folder / "run")
+    summary = dict(outcome.summary, injected_ticks=driver.injected)
+    return outcome.completed, summary, read_log(folder / "run"), plant
+
+
+def _outcome_columns(cut: Cut, completed: bool, s: dict[str, Any]) -> dict[str, Any]:
     depth = cut.plan.target_depth * 1e3
     margins = s.get("min_fixture_margin") or {}
     floor = [v for k, v in margins.items() if k in ("depth_floor", "local_floor")]
     refused = s.get("fault") in ("plan_refused", "timing_preflight")
     row: dict[str, Any] = {
-        "status": "completed" if outcome.completed else ("refused" if refused else "fault"),
+        "status": "completed" if completed else ("refused" if refused else "fault"),
         "fault": s.get("fault"),
-        "reason": _reason(outcome) if refused else (s.get("fault") or ""),
+        "reason": _reason(s) if refused else (s.get("fault") or ""),
         "message": str(s.get("fault_message") or "")[:300],
         "ticks": s.get("ticks"),
         "duration_s": cut.duration_s,
@@ -251,7 +270,7 @@ def run_case(
             )
             return row
         try:
-            outcome, (plant, driver) = _run(cut, case, bench, folder / "run")
+            completed, summary, ticks, plant = _execute(cut, case, bench, folder)
         except Exception as e:  # a bug must not end a campaign: the case's row says it
             row.update(
                 status="error",
@@ -259,10 +278,10 @@ def run_case(
                 message=f"{type(e).__name__}: {e}"[:300],
             )
             return row
-        row.update(_outcome_columns(cut, outcome))
-        row["injected_ticks"] = driver.injected
+        row.update(_outcome_columns(cut, completed, summary))
+        row["injected_ticks"] = summary["injected_ticks"]
         compensated = case.cell == "elastic" and case.compensation == "tracker"
-        found = audit.audit_log(cut.plan, cut.cell, folder / "run", compensated)
+        found = audit.audit_ticks(cut.plan, cut.cell, ticks, compensated)
         row.update(found)
         if plant is not None and row["status"] != "refused":
             row.update(_sim_blade(cut.plan, cut.cell, plant))
@@ -274,7 +293,7 @@ def run_case(
             )
         if row["true_depth_mm"] is not None:
             row["true_depth_error_mm"] = row["true_depth_mm"] - cut.plan.target_depth * 1e3
-        disagreements = audit.compare(found, outcome.summary, compensated)
+        disagreements = audit.compare(found, summary, compensated)
         row.update(audit_agrees=not disagreements, disagreement="; ".join(disagreements))
         return row
     finally:
@@ -298,9 +317,14 @@ def reproduce_case(study: Study, index: int, folder: str | Path) -> dict[str, An
     folder = Path(folder)
     row = run_case(study, index, folder, keep_log=True)
     (folder / "row.json").write_text(json.dumps(row, indent=1, default=str))
-    if (folder / "run" / "ticks.json").is_file() and row["status"] != "refused":
+    run = folder / "run"
+    if row["status"] in ("completed", "fault"):
         plan = load_plan(folder / "plan.toml")
-        ticks = read_log(folder / "run")
+        if (run / "ticks.json").is_file():
+            ticks = read_log(run)
+        else:  # stepped from the study's loop (an operator's fault)
+            with np.load(run / "ticks.npz") as saved:
+                ticks = dict(saved)
         tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
         frame = plan.plan_frame.copy()
         frame[:3, 3] *= 1e3

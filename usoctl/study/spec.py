@@ -30,7 +30,11 @@ FAULTS = (
     "late_ticks",
     "stiff_spot",
     "connection_lost",
+    "operator_pause",
+    "operator_abort",
 )
+#: Faults of the operator: stepped from the study's own loop (:mod:`usoctl.study.stepped`).
+OPERATOR_FAULTS = ("operator_pause", "operator_abort")
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,8 @@ class FaultMix:
     late_ms: Range
     stiff_gain: Range
     lost_at: Range
+    operator_at: Range
+    pause_s: Range
 
 
 @dataclass(frozen=True)
@@ -206,6 +212,8 @@ def _read_faults(t: Table) -> FaultMix:
         late_ms=_range(t, "late_ms", 0.0, 100.0),
         stiff_gain=_range(t, "stiff_gain", 1.0, 100.0),
         lost_at=_range(t, "lost_at", 0.0, 1.0),
+        operator_at=_range(t, "operator_at", 0.0, 1.0),
+        pause_s=_range(t, "pause_s", 0.0, 10.0),
     )
     t.finish()
     return mix
