@@ -1,5 +1,9 @@
 """Study throughput: cases per second of ``usoctl study`` at 1 and 2 local Dask workers.
 
+Also the cases' own wall and CPU time, and the machine's load average around each run: on a
+shared machine the ratio of the rates is bounded by the cores the others leave free, while a
+case's CPU time shows whether the workers themselves slow each other down.
+
 The same cases (the first ``--cases`` of the study file, default the shipped default study)
 run on a fresh :class:`distributed.LocalCluster` of 1 worker process, then of 2, in one run of
 this script: each cluster first warms every worker (the study's warm-up plugin), then the
@@ -32,6 +36,7 @@ from usoctl.study.store import deterministic
 
 def measure(study, workers: int) -> dict:
     """Run every case of ``study`` on a new local cluster of ``workers`` processes."""
+    load_before = os.getloadavg()[0]
     client = make_client(workers)
     try:
         warm = time.perf_counter()
@@ -46,6 +51,7 @@ def measure(study, workers: int) -> dict:
         client.close()
         cluster.close()
     case_s = np.array([r["wall_s"] for r in rows])
+    cpu_s = np.array([r["cpu_s"] for r in rows])
     return {
         "workers": workers,
         "cases": study.runs,
@@ -57,6 +63,14 @@ def measure(study, workers: int) -> dict:
             "p99": float(np.percentile(case_s, 99)),
             "max": float(case_s.max()),
         },
+        "case_cpu_s": {
+            "median": float(np.median(cpu_s)),
+            "p99": float(np.percentile(cpu_s, 99)),
+            "max": float(cpu_s.max()),
+            "total": float(cpu_s.sum()),
+        },
+        # The 1-minute load average of the machine before and after (other users' work too).
+        "load_average": [load_before, os.getloadavg()[0]],
         "rows": rows,
     }
 
@@ -82,11 +96,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{'case median/p99/max s':>22}"
     )
     for r in results:
-        c = r["case_wall_s"]
+        c, u, load = r["case_wall_s"], r["case_cpu_s"], r["load_average"]
         print(
             f"{r['workers']:>7} {r['cases_per_s']:>8.3f} {r['cases_per_s'] / base:>6.2f} "
             f"{r['wall_s']:>7.1f} {r['warm_up_s']:>9.1f} "
-            f"{c['median']:>8.2f}/{c['p99']:.2f}/{c['max']:.2f}"
+            f"{c['median']:>13.2f}/{c['p99']:.2f}/{c['max']:.2f} "
+            f"{u['median']:>13.2f}/{u['p99']:.2f}/{u['max']:.2f} "
+            f"{load[0]:>12.1f}/{load[1]:.1f}"
         )
     print("rows equal at every worker count (timing columns aside)")
     if args.save:

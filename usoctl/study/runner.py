@@ -44,7 +44,7 @@ from .stepped import run_stepped
 
 #: Columns that depend on the machine's timing, not only on (seed, index): left out when two
 #: tables are compared.
-TIMING_COLUMNS = ("wall_s", "deadline_misses", "worker")
+TIMING_COLUMNS = ("wall_s", "cpu_s", "deadline_misses", "worker")
 #: The outcome columns of a row, after the case's own (:class:`usoctl.study.cases.Case`).
 OUTCOME_COLUMNS = (
     "status",
@@ -251,7 +251,7 @@ def run_case(
         motion), ``invalid`` (the drawn plan was refused by the plan's loader) or ``error``
         (an exception out of the run: a bug, reported in ``message``).
     """
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     case = draw_case(study, index)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -298,6 +298,7 @@ def run_case(
         return row
     finally:
         row["wall_s"] = time.perf_counter() - started
+        row["cpu_s"] = time.process_time() - cpu  # of the whole process (every thread)
         if not keep_log:
             shutil.rmtree(folder, ignore_errors=True)
 
