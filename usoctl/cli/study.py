@@ -13,7 +13,8 @@ command skips the cases already done. At the end ``DIR/report.md`` (and ``accura
 report violations with Wilson 95 % intervals, refusals, accuracy and the worst cases.
 ``--case N`` reruns one case into ``DIR/case_N`` with its plan, log, row and plots.
 
-Exit codes: 0 done, 1 interrupted (Ctrl-C; rerun to resume), 2 bad input.
+Exit codes: 0 done, 1 interrupted (Ctrl-C) or cases failed on the cluster (rerun to resume),
+2 bad input.
 """
 
 from __future__ import annotations
@@ -92,7 +93,14 @@ def cmd_study(args) -> int:
         f"report {path}",
         file=sys.stderr,
     )
+    if report["failed"]:
+        print(
+            f"study: {len(report['failed'])} cases failed on the cluster (no row): "
+            f"{report['failed'][:20]}; rerun the same command to try them again",
+            file=sys.stderr,
+        )
     if report["interrupted"]:
         print("study: interrupted; rerun the same command to resume", file=sys.stderr)
+    if report["interrupted"] or report["failed"]:
         return EXIT_FAULT
     return EXIT_OK

@@ -96,7 +96,7 @@ class Progress:
             return
         self._last = now
         if self.tty:
-            self.out.write("\r" + self.line() + ("\n" if final else ""))
+            self.out.write("\r" + self.line().ljust(72) + ("\n" if final else ""))
         else:
             self.out.write(self.line() + "\n")
         self.out.flush()
@@ -166,7 +166,9 @@ def run_study(
         on_row: Called with every new row (after it was committed).
 
     Returns:
-        ``{"total", "skipped", "ran", "interrupted", "wall_s", "workers"}``.
+        ``{"total", "skipped", "ran", "interrupted", "wall_s", "workers", "failed"}``;
+        ``failed``: the cases whose task failed on the cluster (a worker lost on it more
+        often than Dask retries): no row, so a rerun tries them again.
     """
     from distributed import as_completed
 
@@ -180,20 +182,27 @@ def run_study(
         "ran": 0,
         "interrupted": False,
         "workers": 0,
+        "failed": [],
     }
     progress = Progress(study.runs, len(done), progress_out)
     if not todo:
         store.close()
         report["wall_s"] = 0.0
         return report
-    client = make_client(workers, scheduler, scheduler_file)
+    client = None
     futures: list[Any] = []
     try:
+        client = make_client(workers, scheduler, scheduler_file)
         client.register_plugin(WarmUp(study), name=WarmUp.name)
         report["workers"] = len(client.scheduler_info()["workers"])
         futures = client.map(_case_task, [study] * len(todo), todo, pure=False)
+        index_of = {f.key: i for f, i in zip(futures, todo, strict=True)}
         progress.started = time.perf_counter()  # the rate of the cases, not of the start-up
-        for _, row in as_completed(futures, with_results=True):
+        for future, row in as_completed(futures, with_results=True, raise_errors=False):
+            if isinstance(row, BaseException):  # the worker died on it (Dask's retries too)
+                report["failed"].append(index_of[future.key])
+                progress.out.write(f"study: case {index_of[future.key]} failed: {row!r}\n")
+                continue
             store.append(row)
             report["ran"] += 1
             progress.case_done()
@@ -205,10 +214,11 @@ def run_study(
         for f in futures:
             f.cancel()
         store.close()
-        cluster = getattr(client, "cluster", None)
-        client.close()
-        if cluster is not None and not (scheduler or scheduler_file):
-            cluster.close()
+        if client is not None:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None and not (scheduler or scheduler_file):
+                cluster.close()
         progress.update(final=True)
     report["wall_s"] = time.perf_counter() - started
     return report
