@@ -154,7 +154,8 @@ def _build(study: Study, case: Case, folder: Path) -> tuple[Cut, BenchCell | Non
     bench = _bench(study, case) if case.cell == "elastic" else None
     cell = bench.cell if bench is not None else load_cell()
     plan = load_plan(path)
-    return Cut.from_plan(plan, cell, tick_s=study.tick_s), bench
+    # The compiled tick, as usoctl run's default (Cut's own default is the reference tick).
+    return Cut.from_plan(plan, cell, tick_s=study.tick_s, backend="compiled"), bench
 
 
 def _run(cut: Cut, case: Case, bench: BenchCell | None, log: Path) -> tuple[RunOutcome, Any]:
