@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"study throughput: {study.runs} cases of {study.source} ({os.cpu_count()} cores)")
     print(
         f"{'workers':>7} {'cases/s':>8} {'ratio':>6} {'wall s':>7} {'warm-up s':>9} "
-        f"{'case median/p99/max s':>22}"
+        f"{'case wall median/p99/max s':>27} {'case CPU median/p99/max s':>26} "
+        f"{'load before/after':>18}"
     )
     for r in results:
         c, u, load = r["case_wall_s"], r["case_cpu_s"], r["load_average"]

@@ -83,11 +83,15 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    done = [r for r in rows if r["status"] == "completed"]
+    done = [dict(r) for r in rows if r["status"] == "completed"]
+    for r in done:  # the deepest point past the target [mm]
+        for blade in ("", "true_"):
+            deepest = r.get(f"{blade}max_depth_mm")
+            r[f"{blade}overcut_mm"] = None if deepest is None else deepest - r["target_depth_mm"]
     panels = (
         ("rmse_mm", "true_rmse_mm", "lateral RMSE [mm]"),
         ("depth_error_mm", "true_depth_error_mm", "depth error (mean depth - target) [mm]"),
-        ("max_depth_mm", "true_max_depth_mm", "max depth [mm]"),
+        ("overcut_mm", "true_overcut_mm", "max depth - target [mm]"),
     )
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for ax, (measured, true, label) in zip(axes, panels, strict=True):
