@@ -267,17 +267,73 @@ def test_wilson_interval():
     assert wilson(1, 10) == (pytest.approx(0.01787, abs=1e-4), pytest.approx(0.40415, abs=1e-4))
 
 
-def test_report_from_a_table(quick, quick_rows, tmp_path):
+def _row(index: int, status: str, **values) -> dict:
+    """A row of the table with the values of a case that moved (nothing past a limit)."""
+    row = dict.fromkeys(columns())
+    flags = {f"violation_{k}_{b}": False for k in audit.KINDS for b in ("cmd", "true")}
+    row.update(
+        index=index,
+        status=status,
+        cell="kinematic",
+        shape="straight",
+        injection="none",
+        target_depth_mm=1.0,
+        audit_agrees=True,
+        disagreement="",
+        **flags,
+    )
+    row.update(values)
+    return row
+
+
+def test_report_counts_violations_faults_and_refusals(quick, tmp_path):
     study, _ = quick
     store = ResultStore(tmp_path, study)
-    for row in quick_rows:
+    rows = [
+        _row(i, "completed", rmse_mm=0.01 * i, depth_mm=1.0 + 0.001 * i, max_depth_mm=1.01)
+        for i in range(5)
+    ]
+    rows += [
+        _row(
+            5,
+            "fault",
+            fault="fixture_violation",
+            violation_keep_out_true=True,
+            audit_keep_out_true_mm=0.12,
+            injection="stiff_spot",
+        ),
+        _row(6, "fault", fault="driver_error", injection="connection_lost"),
+        _row(7, "refused", fault="plan_refused", reason="plan_refused: joint limit"),
+        _row(8, "invalid", reason="invalid plan: line.end_mm"),
+        _row(
+            9,
+            "fault",
+            fault="fixture_violation",
+            violation_keep_out_true=True,
+            audit_keep_out_true_mm=0.15,
+            audit_agrees=False,
+            disagreement="a finding",
+        ),
+    ]
+    for row in rows:
         store.append(row)
     store.close()
     text = write_report(tmp_path, "quick.toml").read_text()
-    # 7 cases moved, none past a limit: 0 of 7, the Wilson upper bound 35.43 %.
-    assert "| commanded | floor | 0 of 7 | 0.00 % | 0.00 % to 35.43 % |" in text
-    assert "| driver_error | 1 |" in text and "| operator_abort | 1 |" in text
-    assert "usoctl study quick.toml --case 0" in text
+    # 8 cases moved: 0 of 8 commanded (upper bound 32.44 %), 2 of 8 true blades past the
+    # keep-out (Wilson 7.15 % to 59.07 %).
+    assert "| commanded | floor | 0 of 8 | 0.00 % | 0.00 % to 32.44 % |" in text
+    lo, hi = wilson(2, 8)
+    assert f"| keep_out | 2 of 8 | 25.00 % | {100 * lo:.2f} % to {100 * hi:.2f} % |" in text
+    assert "| fixture_violation | 2 |" in text and "| driver_error | 1 |" in text
+    assert (
+        "| plan_refused: joint limit | 1 |" in text and "| invalid plan: line.end_mm | 1 |" in text
+    )
+    assert "disagrees with the run's own summary in 1 of 8" in text and "case 9: a finding" in text
+    # The worst case first, with the command that reruns it.
+    worst = text.split("## Worst cases")[1].splitlines()[4]
+    assert (
+        worst.startswith("| 9 | 0.1500 | fault |") and "`usoctl study quick.toml --case 9`" in worst
+    )
     assert (tmp_path / "accuracy.png").stat().st_size > 1000
 
 
