@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 
 from usoctl.cli import main
@@ -388,7 +389,7 @@ def _stop_when(proc: subprocess.Popen, folder: Path, rows: int, sig: int) -> Non
 @pytest.fixture(scope="module")
 def dask_scheduler(tmp_path_factory):
     """A separately started ``dask scheduler`` and ``dask worker`` (2 processes) on
-    127.0.0.1; yields the scheduler's address."""
+    127.0.0.1; yields the scheduler's address and the worker command's process id."""
     folder = tmp_path_factory.mktemp("dask")
     file = folder / "scheduler.json"
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
@@ -433,7 +434,7 @@ def dask_scheduler(tmp_path_factory):
             stderr=subprocess.DEVNULL,
             start_new_session=True,
         )
-        yield address
+        yield address, worker.pid
     finally:
         for proc in (worker, scheduler):
             if proc is not None and proc.poll() is None:
@@ -449,24 +450,21 @@ def test_killed_and_resumed_study_equals_one_on_a_separate_dask_cluster(tmp_path
     # The ideal robot with every driver fault (the elastic cell's determinism: --case above).
     path = study_file(tmp_path, **{r"^kinds = .*": 'kinds = ["kinematic"]'})
     remote, local = tmp_path / "remote", tmp_path / "local"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "usoctl",
-            "study",
-            str(path),
-            "--out",
-            str(remote),
-            "--scheduler",
-            dask_scheduler,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert "24 cases run, 0 already done, of 24" in done.stderr
+    # The separate cluster loses a worker process a quarter way (its nanny starts another;
+    # Dask runs the lost worker's case again).
+    address, worker_pid = dask_scheduler
+    remote_run = _study_process([str(path), "--out", str(remote), "--scheduler", address])
+    deadline = time.monotonic() + 240
+    while _rows(remote) < 6:
+        assert remote_run.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
+    workers = psutil.Process(worker_pid).children(recursive=True)
+    busy = [p for p in workers if "multiprocessing" in " ".join(p.cmdline())]
+    assert busy, [p.cmdline() for p in workers]
+    busy[0].kill()
+    _, err = remote_run.communicate(timeout=600)
+    assert remote_run.returncode == 0, err[-2000:]
+    assert "24 cases run, 0 already done, of 24" in err
     # The local cluster: killed (SIGKILL, the whole process group) a quarter way, then
     # interrupted (SIGINT, as Ctrl-C) half way, then resumed to the end.
     first = _study_process([str(path), "--out", str(local)])
