@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usoctl.study.engine import WarmUp, _case_task, make_client
+from usoctl.study.engine import WarmUp, case_task, make_client
 from usoctl.study.spec import load_study, with_runs
 from usoctl.study.store import deterministic
 
@@ -43,7 +43,7 @@ def measure(study, workers: int) -> dict:
         client.register_plugin(WarmUp(study), name=WarmUp.name)
         warm_s = time.perf_counter() - warm
         started = time.perf_counter()
-        futures = client.map(_case_task, [study] * study.runs, range(study.runs), pure=False)
+        futures = client.map(case_task, [study] * study.runs, range(study.runs), pure=False)
         rows = client.gather(futures)
         wall = time.perf_counter() - started
     finally:

@@ -34,20 +34,33 @@ def register(subparsers) -> None:
         "through the public API on a local Dask cluster (one worker process per core) or any "
         "Dask scheduler; audit each tick log independently; append one row per case to "
         "DIR/results.sqlite (a rerun skips the cases done); write DIR/report.md. Exit 0: "
-        "done, 1: interrupted (rerun to resume), 2: bad input.",
+        "done, 1: interrupted or cases failed on the cluster (rerun to resume), 2: bad input.",
     )
     p.add_argument(
-        "study", nargs="?", default=None, help="the study file (default: the shipped default study)"
+        "study",
+        metavar="STUDY.toml",
+        nargs="?",
+        default=None,
+        help="the study file (default: the shipped default study)",
     )
-    p.add_argument("--out", required=True, help="output folder (results table, report)")
     p.add_argument(
-        "--workers", type=int, default=None, help="local worker processes (default: one per core)"
+        "--out", metavar="DIR", required=True, help="output folder (results table, report)"
+    )
+    p.add_argument(
+        "--workers",
+        metavar="N",
+        type=int,
+        default=None,
+        help="local worker processes (default: one per core)",
     )
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--scheduler", help="a Dask scheduler's address, tcp://host:port")
-    where.add_argument("--scheduler-file", help="a Dask scheduler file")
+    where.add_argument(
+        "--scheduler", metavar="ADDRESS", help="a Dask scheduler's address, tcp://host:port"
+    )
+    where.add_argument("--scheduler-file", metavar="FILE", help="a Dask scheduler file")
     p.add_argument(
         "--case",
+        metavar="N",
         type=int,
         default=None,
         help="rerun case N alone (in this process) into DIR/case_N",

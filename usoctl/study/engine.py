@@ -58,7 +58,7 @@ class WarmUp(WorkerPlugin):
         warm_up(self.study)
 
 
-def _case_task(study: Study, index: int) -> dict[str, Any]:
+def case_task(study: Study, index: int) -> dict[str, Any]:
     """One case on a worker, in a scratch folder of the worker's own (removed after the
     audit)."""
     with tempfile.TemporaryDirectory(prefix="usoctl-study-") as scratch:
@@ -195,7 +195,7 @@ def run_study(
         client = make_client(workers, scheduler, scheduler_file)
         client.register_plugin(WarmUp(study), name=WarmUp.name)
         report["workers"] = len(client.scheduler_info()["workers"])
-        futures = client.map(_case_task, [study] * len(todo), todo, pure=False)
+        futures = client.map(case_task, [study] * len(todo), todo, pure=False)
         index_of = {f.key: i for f, i in zip(futures, todo, strict=True)}
         progress.started = time.perf_counter()  # the rate of the cases, not of the start-up
         for future, row in as_completed(futures, with_results=True, raise_errors=False):
