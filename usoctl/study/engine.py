@@ -14,9 +14,12 @@ queued are cancelled, the rows written so far stay, the cluster is closed.
 
 from __future__ import annotations
 
+import logging
 import os
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -135,13 +138,23 @@ def make_client(
         where = scheduler or scheduler_file
         raise UsageError(f"cannot reach the Dask scheduler {where!r}: {e}") from e
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        host="127.0.0.1",
-    )
+    # The worker processes are started with Ctrl-C ignored (they keep it across their exec):
+    # a terminal's Ctrl-C goes to the whole process group, and this process alone stops the
+    # study (cancels the cases, closes the cluster) instead of each worker printing its own.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            host="127.0.0.1",
+            silence_logs=logging.ERROR,  # not the workers' warnings of cancelled cases
+        )
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
     return Client(cluster)
 
 
