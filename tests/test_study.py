@@ -87,6 +87,7 @@ def test_the_shipped_default_study_loads_and_is_package_data():
         ),
         (r"^pause_s = .*", "pause_s = [0.2, 1.0]\n[extra]", "extra", "unknown table"),
         (r"^none = .*", "none = -1.0", "faults.none", ">= 0"),
+        (r"^bench_cell = .*", 'bench_cell = "nope.toml"', "cell.bench_cell", "'stress'] or a"),
         (r"^tick_ms = .*", "tick_s = 0.004", "study.tick_s", "write 'tick_ms'"),
     ],
 )

@@ -183,10 +183,32 @@ def _read_plan(t: Table) -> PlanSpace:
     return space
 
 
-def _read_cell(t: Table) -> CellSpace:
+def _bench_cell(t: Table, folder: Path) -> str:
+    """``bench_cell``: a shipped bench cell's name, or a file (relative to the study file),
+    read once here so that a bad one is refused before any case runs."""
+    from ..sim.bench_cell import SHIPPED, resolve_bench_cell
+
+    name = t.string("bench_cell", "default")
+    if name not in SHIPPED:
+        path = Path(name) if Path(name).is_absolute() else folder / name
+        if not path.is_file():
+            raise t.error(
+                "bench_cell",
+                f"value {shown(name)} not allowed; allowed: {sorted(SHIPPED)} or a bench cell "
+                "file (relative to the study file)",
+            )
+        name = str(path)
+    try:
+        resolve_bench_cell(name)
+    except ConfigError as e:
+        raise t.error("bench_cell", f"the bench cell {shown(name)} is refused: {e}") from e
+    return name
+
+
+def _read_cell(t: Table, folder: Path) -> CellSpace:
     space = CellSpace(
         kinds=_choices(t, "kinds", CELL_KINDS),
-        bench_cell=t.string("bench_cell", "default"),
+        bench_cell=_bench_cell(t, folder),
         stiffness_error=_range(t, "stiffness_error", 0.0, 0.9),
         tracker_noise_mm=_range(t, "tracker_noise_mm", 0.0, 1.0),
         tracker_dropout=_range(t, "tracker_dropout", 0.0, 0.9),
@@ -253,7 +275,7 @@ def load_study(path: str | Path | None = None) -> Study:
         seed=seed,
         tick_s=tick_s,
         plan=_read_plan(root.table("plan")),
-        cell=_read_cell(root.table("cell")),
+        cell=_read_cell(root.table("cell"), path.parent),
         faults=_read_faults(root.table("faults")),
         digest=hashlib.sha256(path.read_bytes()).hexdigest(),
     )
