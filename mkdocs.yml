@@ -15,6 +15,7 @@ nav:
       - Calibrating the cell end to end: calibration.md
       - Calibration files and joint compliance: tutorials/calibration.md
       - The speed bench: tutorials/bench.md
+      - "Safety evidence at scale: studies": study.md
   - Concepts:
       - The safety model: concepts/safety.md
       - The true blade: concepts/true-blade.md
