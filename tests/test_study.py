@@ -295,6 +295,8 @@ def test_report_counts_violations_faults_and_refusals(quick, tmp_path):
         _row(i, "completed", rmse_mm=0.01 * i, depth_mm=1.0 + 0.001 * i, max_depth_mm=1.01)
         for i in range(5)
     ]
+    rows[1]["tolerance_breaches"] = "lateral (estimated true); keep_out (estimated true)"
+    rows[2]["tolerance_breaches"] = "lateral (estimated true)"
     rows += [
         _row(
             5,
@@ -331,6 +333,9 @@ def test_report_counts_violations_faults_and_refusals(quick, tmp_path):
         "| plan_refused: joint limit | 1 |" in text and "| invalid plan: line.end_mm | 1 |" in text
     )
     assert "disagrees with the run's own summary in 1 of 8" in text and "case 9: a finding" in text
+    assert "2 of 5 completed cases left a tolerance" in text
+    assert "| lateral (estimated true) | 2 |" in text
+    assert "| keep_out (estimated true) | 1 |" in text
     # The worst case first, with the command that reruns it.
     worst = text.split("## Worst cases")[1].splitlines()[4]
     assert (

@@ -164,6 +164,16 @@ def write_report(folder: str | Path, study_file: str) -> Path:
     )
     for r in disagree[:WORST]:
         lines.append(f"- case {r['index']}: {r['disagreement']}")
+    out_of_tolerance = [r for r in rows if r["status"] == "completed" and r["tolerance_breaches"]]
+    lines += ["", "## Completed out of tolerance", ""]
+    lines.append(
+        f"{len(out_of_tolerance)} of {sum(r['status'] == 'completed' for r in rows)} completed "
+        "cases left a tolerance of the plan within the supervisor's allowance (the run's "
+        "tolerance_breaches; usoctl run exits 3 for them):"
+    )
+    lines += ["", "| tolerance (blade) | cases |", "|---|---|"]
+    breaches = [b for r in out_of_tolerance for b in r["tolerance_breaches"].split("; ")]
+    lines += [f"| {k} | {n} |" for k, n in collections.Counter(breaches).most_common()]
     lines += ["", "## Supervisor faults by reason", "", "| fault | cases |", "|---|---|"]
     lines += [
         f"| {k} | {n} |" for k, n in _counts([r for r in rows if r["status"] == "fault"], "fault")

@@ -48,6 +48,7 @@ TIMING_COLUMNS = ("wall_s", "cpu_s", "deadline_misses", "worker")
 #: The outcome columns of a row, after the case's own (:class:`usoctl.study.cases.Case`).
 OUTCOME_COLUMNS = (
     "status",
+    "tolerance_breaches",
     "fault",
     "reason",
     "message",
@@ -215,6 +216,11 @@ def _outcome_columns(cut: Cut, completed: bool, s: dict[str, Any]) -> dict[str, 
     refused = s.get("fault") in ("plan_refused", "timing_preflight")
     row: dict[str, Any] = {
         "status": "completed" if completed else ("refused" if refused else "fault"),
+        # The tolerances a blade left within the supervisor's allowance (the run's summary:
+        # "completed" with any is "completed out of tolerance"), as "concern (blade)" words.
+        "tolerance_breaches": "; ".join(
+            f"{b['concern']} ({b['blade']})" for b in s.get("tolerance_breaches") or []
+        ),
         "fault": s.get("fault"),
         "reason": _reason(s) if refused else (s.get("fault") or ""),
         "message": str(s.get("fault_message") or "")[:300],
