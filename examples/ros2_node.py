@@ -39,7 +39,11 @@ def make_node(cut: usoctl.Cut):  # pragma: no cover - needs rclpy
 
         def on_joints(self, msg: JointState) -> None:
             t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-            step = self.controller.update(msg.position, t)
+            # The joints and their time; a robot that publishes its external joint torques
+            # (not JointState.effort: the measured torque, gravity included) and its link
+            # quality adds them (tau_ext=..., link=...): the force limit and the link checks
+            # of usoctl run then apply here too.
+            step = self.controller.update(usoctl.Measurement(msg.position, t))
             self.publisher.publish(Float64MultiArray(data=step.command.tolist()))
             if step.ended:
                 self.get_logger().info(f"{step.status.name}: {step.message}")
