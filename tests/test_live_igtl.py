@@ -160,13 +160,19 @@ def test_a_run_streams_tip_and_status_as_logged(tmp_path, capsys):
     port, got, done = free_port(), [], threading.Event()
     thread = threading.Thread(target=collect, args=(port, done, got), daemon=True)
     thread.start()
+    # Paced to the wall clock (at 4 ms, easy to keep on a loaded machine), as a cut on a robot
+    # is: run as fast as it can, the loop streamed for 0.18 s on a quiet 2-core machine and
+    # left the streamer's thread too little time for its rate.
     argv = ["run", str(plan), "--log", str(tmp_path / "log"), "--quiet", "--json"]
+    argv += ["--realtime", "--tick-ms", "4"]
     argv += ["--igtl", f"127.0.0.1:{port}", "--igtl-wait", "30", "--registration", str(reg)]
     argv += ["--no-igtl-models"]  # pyigtl's own client cannot decode POLYDATA
     t0 = time.monotonic()
     code = main(argv)
     wall_s = time.monotonic() - t0
-    assert code == 0 and json.loads(capsys.readouterr().out)["completed"]
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["completed"], summary["fault_message"]
+    program_s = summary["program_duration_s"]
     assert done.wait(30.0)
     ticks = read_log(tmp_path / "log")
     by_name: dict[str, list] = {}
@@ -175,14 +181,12 @@ def test_a_run_streams_tip_and_status_as_logged(tmp_path, capsys):
     assert set(by_name) == {TIP_DEVICE, TIP_IMAGE_DEVICE, STATUS_DEVICE}
     assert by_name[STATUS_DEVICE][-1].string == "state=done completed"
     statuses = [m for m in by_name[STATUS_DEVICE] if m.string.startswith("t_s=")]
-    # Rate: one batch per 1/30 s of wall time while the loop runs (the run is faster than real
-    # time: every sample is of a new row), over the span of the sender's time stamps (the
-    # wall time of main() also holds the loading and the preflight, which on a loaded machine
-    # took most of it: the test was flaky), and the median interval of those time stamps.
-    # The span is as long as the loop runs, faster than real time: 0.4 s on a quiet 2-core
-    # machine, longer loaded; 0.2 s is 6 batches, enough for the rate and the median below.
+    # Rate: one batch per 1/30 s of wall time while the loop runs, over the span of the
+    # sender's time stamps (the wall time of main() also holds the loading and the
+    # preflight, which on a loaded machine took most of it: the test was flaky), and the
+    # median interval of those time stamps.
     stamps = np.array([m.timestamp for m in statuses])
-    assert wall_s > stamps[-1] - stamps[0] > 0.2
+    assert wall_s > stamps[-1] - stamps[0] > 0.5 * program_s
     assert len(statuses) >= 0.5 * 30 * (stamps[-1] - stamps[0])
     assert np.median(np.diff(stamps)) == pytest.approx(1 / 30, rel=0.25)
     # Poses: each status names its tick (t_s); the transforms of the same batch (the same
