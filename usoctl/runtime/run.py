@@ -62,10 +62,7 @@ def run_cut(
             was commanded. The summary is written first.
     """
     timing = timing if timing is not None else setup.cell.timing
-    ctrl = setup.controller
-    columns = tick_columns(setup.robot.nq, ctrl.fixture_names)
-    meta = {"plan": setup.plan.summary_dict(), "tick_s": ctrl.dt, "robot": driver.name}
-    log = TickLogWriter(log_folder, columns, meta=meta)
+    log = _log_writer(setup, driver, log_folder)
     envelope = plan_envelope(setup, limits)
     refused: PreflightRefused | None = None
     if not envelope["passed"]:
@@ -88,31 +85,81 @@ def run_cut(
                 driver.stop()
                 result = RunResult(fault=Fault.DRIVER, fault_message=f"{type(e).__name__}: {e}")
             else:
-                loop = ControlLoop(
-                    setup.robot,
-                    ctrl,
-                    driver,
-                    setup.program,
-                    log,
-                    limits if limits is not None else SupervisorLimits.from_cell(setup.cell),
-                    realtime=realtime,
-                    progress=progress,
-                    generator=make_generator(setup.cell, driver),
-                )
-                loop.before_tick = loop_hook
-                loop.on_tick = on_tick
-                loop.tap = tap
-                loop.compensator = compensator
-                if operator:
-                    with OperatorControls(loop.procedure).installed():
-                        result = loop.run(setup.cell.home)
-                else:
-                    result = loop.run(setup.cell.home)
+                result = _run_loop(
+                    setup, driver, log, limits, realtime, progress, loop_hook, on_tick, tap,
+                    compensator, operator,
+                )  # fmt: skip
     finally:
         log.close()
         grant.restore()
-    summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder, setup.robot)
+    summary = _summary(setup, driver, result, log_folder, envelope, compensator)
     summary["realtime"] = grant.notes
+    if preflight is not None:
+        summary["preflight"] = preflight
+    elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:
+        summary["preflight"] = refused.report
+    (log_folder / "summary.json").write_text(json.dumps(summary, indent=1))
+    if refused is not None:
+        raise refused
+    return result, summary
+
+
+def _log_writer(setup: CutSetup, driver: RobotDriver, log_folder: Path) -> TickLogWriter:
+    """The run's tick log (its columns; the plan, the tick and the robot in its header)."""
+    ctrl = setup.controller
+    columns = tick_columns(setup.robot.nq, ctrl.fixture_names)
+    meta = {"plan": setup.plan.summary_dict(), "tick_s": ctrl.dt, "robot": driver.name}
+    return TickLogWriter(log_folder, columns, meta=meta)
+
+
+def _run_loop(
+    setup: CutSetup,
+    driver: RobotDriver,
+    log: TickLogWriter,
+    limits: SupervisorLimits | None,
+    realtime: bool,
+    progress: Callable[[float, float, Phase], None] | None,
+    loop_hook: Callable[[int], None] | None,
+    on_tick: Callable[[Step], None] | None,
+    tap,
+    compensator,
+    operator: bool,
+) -> RunResult:
+    """The loop of :func:`run_cut` (its arguments), with the operator's controls installed
+    when ``operator``."""
+    loop = ControlLoop(
+        setup.robot,
+        setup.controller,
+        driver,
+        setup.program,
+        log,
+        limits if limits is not None else SupervisorLimits.from_cell(setup.cell),
+        realtime=realtime,
+        progress=progress,
+        generator=make_generator(setup.cell, driver),
+    )
+    loop.before_tick = loop_hook
+    loop.on_tick = on_tick
+    loop.tap = tap
+    loop.compensator = compensator
+    if not operator:
+        return loop.run(setup.cell.home)
+    with OperatorControls(loop.procedure).installed():
+        return loop.run(setup.cell.home)
+
+
+def _summary(
+    setup: CutSetup,
+    driver: RobotDriver,
+    result: RunResult,
+    log_folder: Path,
+    envelope: dict,
+    compensator,
+) -> dict:
+    """The run's summary: the metrics and faults (:func:`~.summary.summarize`), the envelope,
+    the controller's tick, the compensation's report, the robot's timing and events."""
+    ctrl = setup.controller
+    summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder, setup.robot)
     summary["envelope"] = envelope
     summary["blade_turned"] = setup.program.blade_turned
     summary["controller"] = {
@@ -121,14 +168,7 @@ def run_cut(
         "note": ctrl.tick_note,
     }
     summary["compensation"] = compensator.report() if compensator is not None else None
-    if preflight is not None:
-        summary["preflight"] = preflight
-    elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:
-        summary["preflight"] = refused.report
     timing_figures = driver.timing()
     if timing_figures is not None:
         summary["fri"] = {**timing_figures, "events": driver.event_texts()}
-    (log_folder / "summary.json").write_text(json.dumps(summary, indent=1))
-    if refused is not None:
-        raise refused
-    return result, summary
+    return summary
