@@ -10,6 +10,7 @@ The regression case: a sine path of 38 mm bending at 20 mm radius, 2 passes, app
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from usoctl import Cut
 from usoctl.geometry.path import minimum_radius
 from usoctl.motion import ANGULAR_ACCELERATION, ANGULAR_JERK, Phase, path_rate_limits
 
-SHORT_CUT = "examples/short_cut.toml"
+SHORT_CUT = Path(__file__).resolve().parent.parent / "examples" / "short_cut.toml"
 LATERAL_MM = 1.0
 
 
@@ -86,3 +87,19 @@ def test_random_curved_plans_are_never_refused_for_the_planners_speed(
     report = Cut.from_plan(plan, tick_s=4e-3).check()
     refusal = report["refusal"] or ""
     assert report["passed"] or not any(w in refusal for w in SPEED_WORDS), refusal
+
+
+def test_a_cut_too_fast_for_a_bend_is_refused_with_a_speed_that_follows(tmp_path) -> None:
+    # 20 mm/s along a 10.5 mm bend (the rules allow 10 mm at this corridor): the rehearsal
+    # refuses it during the cut and names the speed that keeps the blade's turn within the
+    # approach's 0.25 rad/s; at that speed the same plan is accepted.
+    plan = sine_plan(tmp_path, 10.5, 1, 20.0)
+    plan.write_text(plan.read_text().replace("cutting_mm_s = 5.0", "cutting_mm_s = 20.0"))
+    report = Cut.from_plan(plan, tick_s=4e-3).check()
+    assert not report["passed"] and "into the cut of pass 1" in report["refusal"]
+    words = report["refusal"].split("a cutting speed of at most ")[1]
+    speed = float(words.split(" mm/s")[0])
+    assert speed == pytest.approx(0.25 * 10.5, rel=0.05)
+    plan.write_text(plan.read_text().replace("cutting_mm_s = 20.0", f"cutting_mm_s = {speed}"))
+    report = Cut.from_plan(plan, tick_s=4e-3).check()
+    assert report["passed"], report["refusal"]

@@ -295,6 +295,8 @@ class CutProgram:
         if tool is None:
             raise PlanningError("the cut program needs the tool (its blade); the plan has none")
         self.plan = plan
+        #: [rad/s] Max rotation speed of the approach (and of the returns along a path).
+        self.angular_speed = float(angular_speed)
         frame = plan.plan_frame
         sp = plan.speeds
         a, j = sp.max_acceleration, sp.max_jerk

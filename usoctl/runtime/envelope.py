@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from ..drivers.kinematic import KinematicPlant
-from ..motion import CutProgram, Phase
+from ..motion import ANGULAR_ACCELERATION, ANGULAR_JERK, CutProgram, Phase, path_rate_limits
 from .cut import CutSetup, build_cut
 from .loop import ControlLoop, RunResult
 from .supervisor import SupervisorLimits
@@ -177,7 +177,8 @@ def _judge(result: RunResult, program: CutProgram, dt: float) -> str:
     """The refusal for a rehearsal's result (``""`` when it passes)."""
     when = _phase_words(program, result.fault_phase, result.fault_time)
     if result.fault is not None:
-        return f"{result.fault_message}, {when} [{result.fault.value}]"
+        hint = _speed_hint(program) if result.fault_phase == Phase.CUT else ""
+        return f"{result.fault_message}, {when}{hint} [{result.fault.value}]"
     if not result.completed:
         return f"the rehearsal did not reach the end of the program, {when}"
     if result.holds > MAX_HOLDS:
@@ -197,6 +198,27 @@ def _judge(result: RunResult, program: CutProgram, dt: float) -> str:
             "fixture's boundary [shortened]"
         )
     return ""
+
+
+def _speed_hint(program: CutProgram) -> str:
+    """For a cut along a curved path: the cutting speed at which the blade's orientation turns
+    within the approach's rotation limits at the path's tightest bend
+    (:func:`usoctl.motion.path_rate_limits`), when the plan's is faster (``""`` otherwise): the
+    speed the user fixed, and one the arm can follow."""
+    plan = program.plan
+    if plan.path is None or not plan.path.curved:
+        return ""
+    sp = plan.speeds
+    limits = (sp.cutting, sp.max_acceleration, sp.max_jerk)
+    angular = (program.angular_speed, ANGULAR_ACCELERATION, ANGULAR_JERK)
+    speed, _, _ = path_rate_limits(plan.path, program.tip_start, program.tip_end, limits, angular)
+    if not speed < sp.cutting:
+        return ""
+    return (
+        f" (at the path's tightest bend the cutting speed {sp.cutting * 1e3:.3g} mm/s turns the "
+        f"blade faster than the approach's {program.angular_speed:.3g} rad/s; a cutting speed "
+        f"of at most {speed * 1e3:.3g} mm/s keeps it within that)"
+    )
 
 
 def _phase_at(program: CutProgram, tick: int, dt: float) -> Phase:
