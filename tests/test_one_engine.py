@@ -352,3 +352,36 @@ print("ok")
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False
     )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_a_run_is_paused_resumed_and_aborted_from_the_callers_code(
+    cut: Cut, tmp_path: Path
+) -> None:
+    # usoctl.RunRequests: the operator's state machine for a lab's own code (any thread; here
+    # the tick callback, so that the ticks are known), without signals.
+    requests = usoctl.RunRequests()
+    assert not requests.running and not requests.pause()  # no run: not delivered
+    seen: list[tuple[int, usoctl.ProcedureState]] = []
+
+    def on_tick(step: usoctl.Step) -> None:
+        seen.append((step.tick, step.procedure))
+        if step.tick == 100:
+            assert requests.pause()
+        elif step.tick == 400:
+            assert requests.resume()
+        elif step.tick == 700:
+            assert requests.abort("stopped by the test")
+
+    outcome = cut.run("kinematic", log=tmp_path / "run", on_tick=on_tick, requests=requests)
+    assert not requests.running
+    assert outcome.fault is Fault.OPERATOR_ABORT and outcome.result.outcome == "fault"
+    assert "stopped by the test" in outcome.result.fault_message
+    states = [s for _, s in seen]
+    P = usoctl.ProcedureState
+    assert P.PAUSED in states and P.RESUMING in states and P.RETRACTING in states
+    paused = [k for k, s in seen if s is P.PAUSED]
+    assert 100 < paused[0] < 400 <= paused[-1] + 1
+    log = usoctl.read_log(tmp_path / "run")
+    tip = np.column_stack([log[f"tip_cmd_{a}_m"] for a in "xyz"])
+    i, j = paused[0], paused[-1]
+    assert np.abs(tip[i:j] - tip[i]).max() < 1e-9  # at rest while paused

@@ -21,6 +21,7 @@ from .runtime.deflection_monitor import DeflectionMonitor
 from .runtime.facade import Cut, RunOutcome
 from .runtime.loop import RunResult
 from .runtime.measurement import Measurement
+from .runtime.operator import RunRequests
 from .runtime.procedure import ProcedureState
 from .runtime.runlog import read_log
 from .runtime.step import Step, TickStatus
@@ -49,6 +50,7 @@ __all__ = [
     "ProcedureState",
     "RobotDriver",
     "RunOutcome",
+    "RunRequests",
     "RunResult",
     "Step",
     "SupervisorLimits",

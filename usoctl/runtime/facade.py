@@ -31,6 +31,7 @@ from .deflection_monitor import DeflectionMonitor
 from .envelope import plan_envelope
 from .loop import RunResult
 from .measurement import DEFAULT_TRACKER_NOISE, MeasuredTracker
+from .operator import RunRequests
 from .run import run_cut
 from .step import Step
 from .stepper import CutController
@@ -311,6 +312,7 @@ class Cut:
         operator: bool = False,
         compensator: Any = None,
         tracker: TrackerSource | None = None,
+        requests: RunRequests | None = None,
     ) -> RunOutcome:
         """Run the cut on a robot with the built-in loop (what ``usoctl run`` does).
 
@@ -338,6 +340,9 @@ class Cut:
                 estimate. ``None``: the cut's ``compensation`` (none for ``"off"``: the
                 measured blade as the robot reports it).
             tracker: The optical tracker of a ``"tracker"`` compensation (required for it).
+            requests: Pause, resume and abort from your own code, any thread, while the run
+                goes (:class:`~usoctl.runtime.operator.RunRequests`; the operator's state
+                machine, without signals).
 
         Raises:
             ConfigError: a ``"tracker"`` compensation without a ``tracker``.
@@ -350,10 +355,11 @@ class Cut:
                 )
             compensator = self._compensator(tracker)
         robot = self.driver(driver) if isinstance(driver, str) else driver
+        options = (on_tick, realtime, operator)
         if log is not None:
-            return self._run(robot, Path(log), on_tick, realtime, operator, True, compensator)
+            return self._run(robot, Path(log), options, True, compensator, requests)
         with tempfile.TemporaryDirectory(prefix="usoctl-run-") as folder:
-            return self._run(robot, Path(folder), on_tick, realtime, operator, False, compensator)
+            return self._run(robot, Path(folder), options, False, compensator, requests)
 
     def tracked_deflection(
         self,
@@ -434,12 +440,12 @@ class Cut:
         self,
         robot: RobotDriver,
         folder: Path,
-        on_tick: Callable[[Step], None] | None,
-        realtime: bool,
-        operator: bool,
+        options: tuple[Callable[[Step], None] | None, bool, bool],
         keep: bool,
         compensator: Any = None,
+        requests: RunRequests | None = None,
     ) -> RunOutcome:
+        on_tick, realtime, operator = options
         summary: dict[str, Any]
         try:
             result, summary = run_cut(
@@ -451,6 +457,7 @@ class Cut:
                 operator=operator,
                 on_tick=on_tick,
                 compensator=compensator,
+                requests=requests,
             )
         except PreflightRefused as e:
             summary = json.loads((folder / "summary.json").read_text())

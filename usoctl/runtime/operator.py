@@ -119,3 +119,52 @@ class OperatorControls:
                 restore_tty()
             for s, handler in previous.items():
                 signal.signal(s, handler)
+
+
+class RunRequests:
+    """Pause, resume and abort a run of :meth:`usoctl.Cut.run` from your own code, any thread
+    (a GUI, a foot switch, a study's scheduler): ``cut.run(driver, requests=requests)``.
+
+    The same state machine as the operator's signals and keys (:class:`OperatorControls`):
+    a pause slows the target to rest on its path, a resume goes on from there, an abort slows
+    to rest, retracts along the normal out of the kerf and holds; a second abort holds at
+    once. Each request takes effect at the loop's next tick. A request while no run is going
+    is not delivered (the method returns False).
+    """
+
+    def __init__(self) -> None:
+        self._controls: OperatorControls | None = None
+
+    def attach(self, procedure: Procedure) -> None:
+        """Deliver the requests to ``procedure`` (a run starts; :func:`~.run.run_cut`)."""
+        self._controls = OperatorControls(procedure, keys=False)
+
+    def detach(self) -> None:
+        """The run ended: further requests are not delivered."""
+        self._controls = None
+
+    @property
+    def running(self) -> bool:
+        """Whether a run takes the requests now."""
+        return self._controls is not None
+
+    def pause(self) -> bool:
+        """Pause the run; whether it was delivered."""
+        controls = self._controls
+        if controls is not None:
+            controls.pause()
+        return controls is not None
+
+    def resume(self) -> bool:
+        """Resume the paused run; whether it was delivered."""
+        controls = self._controls
+        if controls is not None:
+            controls.resume()
+        return controls is not None
+
+    def abort(self, why: str = "abort requested") -> bool:
+        """Abort the run for ``why`` (the summary's reason); whether it was delivered."""
+        controls = self._controls
+        if controls is not None:
+            controls.abort(why)
+        return controls is not None

@@ -14,7 +14,7 @@ from ..realtime import request_realtime
 from .cut import CutSetup, make_generator
 from .envelope import plan_envelope
 from .loop import ControlLoop, RunResult
-from .operator import OperatorControls
+from .operator import OperatorControls, RunRequests
 from .preflight import timing_preflight
 from .runlog import TickLogWriter, tick_columns
 from .step import Step
@@ -35,6 +35,7 @@ def run_cut(
     on_tick: Callable[[Step], None] | None = None,
     tap=None,
     compensator=None,
+    requests: RunRequests | None = None,
 ) -> tuple[RunResult, dict]:
     """Run the cut, write the log and summary, return the result and the summary dict.
 
@@ -53,7 +54,8 @@ def run_cut(
     (:attr:`~usoctl.runtime.loop.ControlLoop.on_tick`). ``compensator`` (optional) estimates
     the true blade's deflection (:attr:`~usoctl.runtime.loop.ControlLoop.compensator`, e.g.
     :class:`~usoctl.runtime.tracker_fusion.TrackedDeflection`); its ``report()`` goes into the
-    summary's ``"compensation"``.
+    summary's ``"compensation"``. ``requests`` (optional) takes pause, resume and abort from
+    the caller's code while the loop runs (:class:`~usoctl.runtime.operator.RunRequests`).
 
     Raises:
         PreflightRefused: the rehearsal found a tick that would fail (``"fault":
@@ -87,7 +89,7 @@ def run_cut(
             else:
                 result = _run_loop(
                     setup, driver, log, limits, realtime, progress, loop_hook, on_tick, tap,
-                    compensator, operator,
+                    compensator, operator, requests,
                 )  # fmt: skip
     finally:
         log.close()
@@ -124,9 +126,10 @@ def _run_loop(
     tap,
     compensator,
     operator: bool,
+    requests: RunRequests | None = None,
 ) -> RunResult:
     """The loop of :func:`run_cut` (its arguments), with the operator's controls installed
-    when ``operator``."""
+    when ``operator`` and the caller's ``requests`` attached while it runs."""
     loop = ControlLoop(
         setup.robot,
         setup.controller,
@@ -142,10 +145,16 @@ def _run_loop(
     loop.on_tick = on_tick
     loop.tap = tap
     loop.compensator = compensator
-    if not operator:
-        return loop.run(setup.cell.home)
-    with OperatorControls(loop.procedure).installed():
-        return loop.run(setup.cell.home)
+    if requests is not None:
+        requests.attach(loop.procedure)
+    try:
+        if not operator:
+            return loop.run(setup.cell.home)
+        with OperatorControls(loop.procedure).installed():
+            return loop.run(setup.cell.home)
+    finally:
+        if requests is not None:
+            requests.detach()
 
 
 def _summary(
