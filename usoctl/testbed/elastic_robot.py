@@ -19,7 +19,7 @@ import numpy as np
 
 from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
 from ..control.virtual_fixtures import DepthFloor, LocalFloor
-from ..errors import UsageError
+from ..errors import ConfigError
 from ..plan import Plan
 from ..runtime.compensation import DeflectionCompensator
 from ..runtime.cut import CutSetup
@@ -65,7 +65,7 @@ def bench_compensator(
             stiffness (identified when its file has one, else the nominal one).
 
     Raises:
-        UsageError: ``kind`` not in :data:`COMPENSATIONS`.
+        ConfigError: ``kind`` not in :data:`COMPENSATIONS`.
     """
     robot, plan, dt = setup.robot, setup.plan, setup.controller.dt
     k = bench.compensation_stiffness if stiffness is None else stiffness
@@ -94,7 +94,9 @@ def bench_compensator(
             max_compensation=limits.max_compensation,
             cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
         )
-    raise UsageError(f"--compensation {kind!r} not allowed; allowed: {', '.join(COMPENSATIONS)}")
+    raise ConfigError(
+        f"compensation mode {kind!r} not allowed; allowed: {', '.join(COMPENSATIONS)}"
+    )
 
 
 def plan_metrics(plan: Plan, t_s: np.ndarray, tip_m: np.ndarray) -> CutMetrics:
