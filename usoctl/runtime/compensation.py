@@ -34,6 +34,7 @@ from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
+from ..plan import Plan
 
 
 def springs_deflection(
@@ -171,6 +172,31 @@ class DeflectionCompensator:
         self._dq_springs = np.zeros(n)
         #: The supervisor's estimate came from the springs' own torque this tick.
         self.dynamic = False
+
+    @classmethod
+    def for_plan(
+        cls,
+        robot_model: RobotModel,
+        plan: Plan,
+        stiffness: np.ndarray,
+        dt: float,
+        max_compensation: float,
+        filter_time: float = 0.0,
+    ) -> DeflectionCompensator:
+        """The compensator of a cut: its floor's normal, a straight cut's direction (none
+        along a path), the tick [s], the commanded blade's limit below the floor [m]
+        (``max_compensation_mm``) and the filter [s]; what :meth:`usoctl.Cut.torque_compensation`
+        and ``usoctl run --robot elastic --compensation torque`` build."""
+        frame = plan.plan_frame
+        return cls(
+            robot_model,
+            stiffness,
+            dt=dt,
+            filter_time=filter_time,
+            max_deflection=max_compensation,
+            floor_normal=frame[:3, 2],
+            cut_direction=frame[:3, 0] if plan.path is None else None,
+        )
 
     def reset(self) -> None:
         """A new run: no estimate, no counts."""

@@ -385,16 +385,14 @@ class Cut:
         :attr:`limits`) come from this cut.
         """
         limits = self._limits or SupervisorLimits.from_cell(self._cell)
-        plan = self._plan
-        return TrackedDeflection(
+        return TrackedDeflection.for_plan(
             self._robot,
+            self._plan,
             stiffness,
             tracker if tracker is not None else MeasuredTracker(tracker_noise),
-            floor_normal=plan.normal,
-            dt=self._tick_s,
-            spec=spec,
-            max_compensation=limits.max_compensation,
-            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
+            self._tick_s,
+            limits.max_compensation,
+            spec,
         )
 
     def torque_compensation(
@@ -410,15 +408,8 @@ class Cut:
             filter_time: Low-pass of the estimate [s].
         """
         limits = self._limits or SupervisorLimits.from_cell(self._cell)
-        plan = self._plan
-        return DeflectionCompensator(
-            self._robot,
-            stiffness,
-            dt=self._tick_s,
-            filter_time=filter_time,
-            max_deflection=limits.max_compensation,
-            floor_normal=plan.plan_frame[:3, 2],
-            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
+        return DeflectionCompensator.for_plan(
+            self._robot, self._plan, stiffness, self._tick_s, limits.max_compensation, filter_time
         )
 
     def deflection_monitor(

@@ -116,6 +116,7 @@ from ..errors import ConfigError
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
+from ..plan import Plan
 from .compensation import DeflectionCompensator, springs_deflection
 from .supervisor import Fault, FaultReport
 
@@ -334,6 +335,33 @@ class TrackedDeflection:
         self.reset()
 
     # -- state --------------------------------------------------------------------------------
+
+    @classmethod
+    def for_plan(
+        cls,
+        robot_model: RobotModel,
+        plan: Plan,
+        stiffness: np.ndarray,
+        tracker: TrackerSource,
+        dt: float,
+        max_compensation: float,
+        spec: FusionSpec | None = None,
+    ) -> TrackedDeflection:
+        """The tracker in the loop of a cut: its floor's normal, a straight cut's direction
+        (none along a path), the tick [s] and the commanded blade's limit below the floor [m];
+        what :meth:`usoctl.Cut.tracked_deflection` and ``usoctl run --robot elastic
+        --compensation tracker`` build."""
+        frame = plan.plan_frame
+        return cls(
+            robot_model,
+            stiffness,
+            tracker,
+            frame[:3, 2],
+            dt=dt,
+            spec=spec,
+            max_compensation=max_compensation,
+            cut_direction=frame[:3, 0] if plan.path is None else None,
+        )
 
     def reset(self) -> None:
         """Back to the prior (a new run)."""

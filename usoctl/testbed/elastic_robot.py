@@ -72,28 +72,16 @@ def bench_compensator(
     if kind == "off":
         return DeflectionMonitor(robot, k, dt=dt)
     if kind == "torque":
-        return DeflectionCompensator(
-            robot,
-            k,
-            dt=dt,
-            filter_time=bench.compensation.filter_time,
-            max_deflection=limits.max_compensation,
-            floor_normal=plan.plan_frame[:3, 2],
-            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
+        filter_time = bench.compensation.filter_time
+        return DeflectionCompensator.for_plan(
+            robot, plan, k, dt, limits.max_compensation, filter_time
         )
     if kind == "tracker":
         tracker = Tracker(
             bench.tracker, bench.calibration, plan.entry, seed=seed + ONLINE_TRACKER_SEED
         )
-        return TrackedDeflection(
-            robot,
-            k,
-            OnlineTracker(tracker, lambda: plant.t, plant.true_tip),
-            plan.plan_frame[:3, 2],
-            dt=dt,
-            max_compensation=limits.max_compensation,
-            cut_direction=plan.plan_frame[:3, 0] if plan.path is None else None,
-        )
+        online = OnlineTracker(tracker, lambda: plant.t, plant.true_tip)
+        return TrackedDeflection.for_plan(robot, plan, k, online, dt, limits.max_compensation)
     raise ConfigError(
         f"compensation mode {kind!r} not allowed; allowed: {', '.join(COMPENSATIONS)}"
     )
