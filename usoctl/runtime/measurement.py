@@ -127,8 +127,6 @@ class MeasurementInputs:
         self._tau_springs = np.zeros(nq)
         self._has_ext = self._has_springs = False
         self._tracker = tracker if isinstance(tracker, MeasuredTracker) else None
-        self._tips = np.zeros((MAX_TRACKED_SAMPLES, 3))
-        self._taken = np.zeros(MAX_TRACKED_SAMPLES)
 
     def load(self, measurement: Measurement | npt.ArrayLike, t: float | None) -> FaultReport | None:
         """Take this tick's measurement (or joints ``measurement`` and time ``t``); a fault
@@ -195,9 +193,7 @@ class MeasurementInputs:
                 f"finite instants [s], one per sample, at most {MAX_TRACKED_SAMPLES}"
             )
         if self._tracker is not None:
-            self._tips[:k] = tips
-            self._taken[:k] = taken
-            self._tracker.feed(self.t, self._tips[:k], self._taken[:k])
+            self._tracker.feed(self.t, tips, taken)  # it copies them
         return None
 
     # -- the engine's torque source ------------------------------------------------------------

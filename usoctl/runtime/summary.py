@@ -20,14 +20,15 @@ BREACH_RESOLUTION_MM = 1e-3
 
 
 def trial_metrics(
-    plan: Plan, log_folder: Path
+    plan: Plan, log_folder: Path, ticks: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, CutMetrics]:
-    """The paper's metrics of a logged run, on the measured tip track.
+    """The paper's metrics of a logged run, on the measured tip track (``ticks``: the log
+    already read, else it is read from ``log_folder``).
 
     Returns:
         (t_s (N,), tip_mm (N, 3) base frame, plan_frame_mm (4, 4), :class:`CutMetrics`).
     """
-    ticks = read_log(log_folder)
+    ticks = ticks if ticks is not None else read_log(log_folder)
     tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
     frame_mm = plan.plan_frame.copy()
     frame_mm[:3, 3] *= 1e3
@@ -40,7 +41,9 @@ def trial_metrics(
     return ticks["t_s"], tip_mm, frame_mm, metrics
 
 
-def blade_edge_metrics(plan: Plan, robot: RobotModel, log_folder: Path) -> dict[str, float]:
+def blade_edge_metrics(
+    plan: Plan, robot: RobotModel, log_folder: Path, ticks: dict | None = None
+) -> dict[str, float]:
     """The bone cut by the blade's edge (not only its tip), from the logged measured joints.
 
     For every logged tick the four corners of the cutting edge are placed with the robot's
@@ -50,9 +53,9 @@ def blade_edge_metrics(plan: Plan, robot: RobotModel, log_folder: Path) -> dict[
         ``kerf_start_mm`` / ``kerf_end_mm`` (along the line from the entry; 0 and the line's
         length when the edge stayed within its ends), ``kerf_length_mm`` (their difference;
         0 when the edge never went below the surface) and ``edge_max_depth_mm`` (the deepest
-        edge corner below the surface).
+        edge corner below the surface). ``ticks``: the log already read (else read).
     """
-    ticks = read_log(log_folder)
+    ticks = ticks if ticks is not None else read_log(log_folder)
     q = np.column_stack([ticks[f"q_meas_{i + 1}"] for i in range(robot.nq)])
     q = q[np.all(np.isfinite(q), axis=1)]
     frame = plan.plan_frame
@@ -90,7 +93,7 @@ def blade_edge_metrics(plan: Plan, robot: RobotModel, log_folder: Path) -> dict[
     }
 
 
-def breach_rows(plan: Plan, result: RunResult, log_folder: Path) -> list[dict]:
+def breach_rows(plan: Plan, result: RunResult, ticks: dict) -> list[dict]:
     """The run's tolerance breaches in the plan's terms, for the summary.
 
     Each: ``what`` (in words), ``concern`` (``lateral``, ``depth``, ``keep_out``,
@@ -103,7 +106,6 @@ def breach_rows(plan: Plan, result: RunResult, log_folder: Path) -> list[dict]:
     """
     if not result.tolerance_breaches:
         return []
-    ticks = read_log(log_folder)
     tol = plan.tolerances
     floors = plan.pass_floor_depths()
     rows = []
@@ -243,12 +245,13 @@ def summarize(
 ) -> dict:
     """The run summary: the paper's metrics on the measured tip track, the kerf cut by the
     blade's edge (with ``robot``), timing, faults."""
-    _, _, _, metrics = trial_metrics(plan, log_folder)
-    edge = blade_edge_metrics(plan, robot, log_folder) if robot is not None else {}
+    ticks = read_log(log_folder)  # once, for every figure below
+    _, _, _, metrics = trial_metrics(plan, log_folder, ticks)
+    edge = blade_edge_metrics(plan, robot, log_folder, ticks) if robot is not None else {}
     return {
         "completed": result.completed,
         "outcome": result.outcome,
-        "tolerance_breaches": breach_rows(plan, result, log_folder),
+        "tolerance_breaches": breach_rows(plan, result, ticks),
         "fault": result.fault.value if result.fault else None,
         "fault_message": result.fault_message,
         **metrics.to_dict(),
