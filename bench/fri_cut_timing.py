@@ -28,13 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from usoctl.drivers.fri import FriDriver
+from usoctl.engine.loop import TICK_STAGES
 from usoctl.errors import PreflightRefused
 from usoctl.model.cell import TimingSpec
 from usoctl.plan import load_plan
 from usoctl.realtime import pin_process
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import build_cut
-from usoctl.runtime.loop import TICK_STAGES
 from usoctl.runtime.run import run_cut
 from usoctl.sim.fri_process import SimRobotProcess
 

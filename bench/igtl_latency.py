@@ -5,7 +5,7 @@ as it goes (``--realtime``: paced to the wall clock at 1 kHz, as on the robot; o
 machine that run may stop on late ticks), alternately without and with the stream (30 Hz, a
 pyigtl client connected on loopback, in another process), after one warm-up
 run of each. Per configuration: the reply latency of every tick (measurement to command sent,
-:attr:`usoctl.runtime.loop.RunResult.tick_ns`) pooled over the rounds; prints median / p99 /
+:attr:`usoctl.engine.loop.RunResult.tick_ns`) pooled over the rounds; prints median / p99 /
 max [us] and the ratios with/without; ``--save`` writes them as JSON.
 
     python bench/igtl_latency.py                      # 3 rounds of each

@@ -46,16 +46,16 @@ from usoctl.control.controller import StepStatus
 from usoctl.drivers import KinematicPlant
 from usoctl.drivers.base import LinkStatus
 from usoctl.drivers.fri import Quality, SafetyState
+from usoctl.engine.loop import ControlLoop, RunResult
+from usoctl.engine.procedure import ProcedureState
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
+from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import CutSetup, build_cut, make_driver
 from usoctl.runtime.envelope import plan_envelope
-from usoctl.runtime.loop import ControlLoop, RunResult
-from usoctl.runtime.procedure import ProcedureState
-from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
-from usoctl.runtime.supervisor import SupervisorLimits
+from usoctl.safety.supervisor import SupervisorLimits
 
 EVENTS = (
     "none",

@@ -3,15 +3,15 @@
 Cutting speeds x target depths x seeded trials x deflection compensation, per bench cell
 (``robots/bench_cell_default.toml``, ``robots/bench_cell_stress.toml`` or a file), each run
 through the real controller and motion code (:func:`usoctl.runtime.cut.build_cut` +
-:class:`usoctl.runtime.loop.ControlLoop`) on the elastic-joint MuJoCo plant
+:class:`usoctl.engine.loop.ControlLoop`) on the elastic-joint MuJoCo plant
 (:class:`usoctl.sim.elastic_plant.ElasticPlant`). Compensation (``comp`` column):
 
 - ``off``: no compensation; the supervisor guards the measured blade shifted by the deflection
-  the springs' torque shows (:class:`usoctl.runtime.deflection_monitor.DeflectionMonitor`,
+  the springs' torque shows (:class:`usoctl.estimation.deflection_monitor.DeflectionMonitor`,
   the command unshifted);
-- ``torque``: :class:`usoctl.runtime.compensation.DeflectionCompensator` (joint torques and
+- ``torque``: :class:`usoctl.estimation.compensation.DeflectionCompensator` (joint torques and
   the nominal stiffness) as ``loop.compensator``;
-- ``tracker``: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection` (torques and the
+- ``tracker``: :class:`usoctl.estimation.tracker_fusion.TrackedDeflection` (torques and the
   optical tracker in the loop: :class:`usoctl.sim.tracker.OnlineTracker`, the cell's tracker
   model with its own seed);
 - ``identified``: ``torque`` with the stiffness that ``usoctl identify --quick`` identifies on
@@ -61,11 +61,11 @@ from pathlib import Path
 
 import numpy as np
 
+from usoctl.engine.loop import ControlLoop
+from usoctl.estimation.tracker_fusion import TrackedDeflection
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
-from usoctl.runtime.loop import ControlLoop
-from usoctl.runtime.supervisor import SupervisorLimits
-from usoctl.runtime.tracker_fusion import TrackedDeflection
+from usoctl.safety.supervisor import SupervisorLimits
 from usoctl.sim import Tracker, resolve_bench_cell
 from usoctl.sim.bench_cell import FriSpec
 from usoctl.testbed.elastic_robot import (

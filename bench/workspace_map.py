@@ -11,7 +11,7 @@ second or two, at a coarse control tick (``--tick-ms``, default 4 ms). For each 
 2. for each accepted plan (or every ``--complete-every`` N-th one) the cut on the kinematic
    robot through :func:`usoctl.runtime.run.run_cut` (which rehearses the plan once more) into a
    temporary log folder: whether it completed; from the tick log
-   (:func:`usoctl.runtime.runlog.read_log`) the deepest violation of any fixture, the most
+   (:func:`usoctl.records.runlog.read_log`) the deepest violation of any fixture, the most
    negative ``margin_<fixture>`` value (m, or sin for the orientation fixture) or
    ``floor_margin_meas_m`` (0 if none negative); the summary's ``floor_violation_mm``.
 
@@ -59,10 +59,10 @@ from usoctl.errors import PreflightRefused
 from usoctl.model.cell import CellSpec, load_cell
 from usoctl.model.kinematics import RobotModel
 from usoctl.plan import MM_PER_M, Plan, load_plan
+from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut, make_driver
 from usoctl.runtime.envelope import plan_envelope
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.runlog import read_log
 
 #: [m] A completed run may log a fixture margin this far below 0 (float noise), no farther.
 VIOLATION_TOL_M = 1e-9

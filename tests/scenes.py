@@ -17,7 +17,7 @@ import numpy as np
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import cutting_orientation
 from usoctl.plan import Plan, load_plan
-from usoctl.runtime.runlog import read_log
+from usoctl.records.runlog import read_log
 from usoctl.transforms import rotation_exp
 
 

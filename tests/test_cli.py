@@ -11,8 +11,8 @@ import pytest
 from scenes import write_short_constraint_set
 
 from usoctl.cli import main
+from usoctl.records.runlog import read_log
 from usoctl.resources import default_constraint_set
-from usoctl.runtime.runlog import read_log
 
 
 def run_json(capsys, *args: str) -> tuple[int, dict]:

@@ -12,9 +12,9 @@ import pytest
 from usoctl.drivers import KinematicPlant
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
+from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.runlog import read_log
 
 #: The README's task (3 mm/s, 4 mm) runs by default; the other speeds and the two-pass 8 mm
 #: cut (up to a minute or two each on a slow machine) are in the slow set that CI runs too.

@@ -1,4 +1,4 @@
-"""Deflection compensation (usoctl.runtime.compensation) against the elastic plant."""
+"""Deflection compensation (usoctl.estimation.compensation) against the elastic plant."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from usoctl.errors import ConfigError
+from usoctl.estimation.compensation import DeflectionCompensator
 from usoctl.model.kinematics import RobotModel
 from usoctl.model.tool import load_tool
-from usoctl.runtime.compensation import DeflectionCompensator
 from usoctl.sim import resolve_bench_cell
 from usoctl.sim.elastic_plant import ElasticPlant
 

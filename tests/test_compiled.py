@@ -357,7 +357,7 @@ def test_the_supervisors_compiled_minima_equal_the_reference_set(
 
 def test_the_supervisor_checks_a_curved_plan_with_the_reference_set(robot, limits):
     from usoctl.control.virtual_fixtures import FixtureSet
-    from usoctl.runtime.supervisor import Supervisor
+    from usoctl.safety.supervisor import Supervisor
 
     state = robot.state(robot.cell.home)
     sphere = Sphere(state.position, 0.01)

@@ -1,4 +1,4 @@
-"""The deflection monitor (usoctl.runtime.deflection_monitor): without compensation, the
+"""The deflection monitor (usoctl.estimation.deflection_monitor): without compensation, the
 supervisor guards the true blade the joint torques show, and the command is not shifted."""
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from scenes import short_default_plan
 
 from usoctl.control.virtual_fixtures import BoneKeepOut, DepthFloor
 from usoctl.drivers.kinematic import KinematicPlant
+from usoctl.engine.loop import ControlLoop
 from usoctl.errors import ConfigError
+from usoctl.estimation.deflection_monitor import DeflectionMonitor
 from usoctl.motion import Phase
 from usoctl.runtime.cut import build_cut
-from usoctl.runtime.deflection_monitor import DeflectionMonitor
-from usoctl.runtime.loop import ControlLoop
-from usoctl.runtime.supervisor import REACTIONS, Fault, Reaction, SupervisorLimits
+from usoctl.safety.supervisor import REACTIONS, Fault, Reaction, SupervisorLimits
 from usoctl.sim import resolve_bench_cell
 from usoctl.sim.elastic_plant import ElasticPlant
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from usoctl.runtime.supervisor import REACTIONS, Fault
+from usoctl.safety.supervisor import REACTIONS, Fault
 
 ROOT = Path(__file__).resolve().parent.parent
 

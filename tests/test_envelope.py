@@ -29,16 +29,16 @@ from usoctl.cli import main
 from usoctl.control.controller import VERIFY_TOLERANCE, DiffIKController, StepStatus
 from usoctl.control.virtual_fixtures import BoneKeepOut, LineCorridor
 from usoctl.drivers import KinematicPlant
+from usoctl.engine.loop import ControlLoop
 from usoctl.errors import PreflightRefused
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
-from usoctl.runtime.arming import FixtureSchedule
+from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import CutSetup, build_cut, fixtures_for_plan
 from usoctl.runtime.envelope import envelope_preflight
-from usoctl.runtime.loop import ControlLoop
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.runlog import read_log
-from usoctl.runtime.supervisor import Fault, SupervisorLimits
+from usoctl.safety.arming import FixtureSchedule
+from usoctl.safety.supervisor import Fault, SupervisorLimits
 
 #: Random plans per run of the closed-loop property (``USOCTL_ENVELOPE_EXAMPLES`` for more;
 #: the slow set runs :data:`SLOW_EXAMPLES` more).

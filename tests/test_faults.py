@@ -1,6 +1,6 @@
 """Fault injection: every supervisor fault ends a short run in the defined safe state.
 
-Safe state (:mod:`usoctl.runtime.loop`): the run stops (``completed`` False, the right
+Safe state (:mod:`usoctl.engine.loop`): the run stops (``completed`` False, the right
 :class:`Fault`), nothing after the fault tick is commanded (the robot keeps the last verified
 command), every tick whose command was sent is logged (the fault tick too, when its command had
 left), nothing after it, and the tick log and ``summary.json`` are still written.
@@ -24,17 +24,17 @@ from usoctl.control.controller import VERIFY_TOLERANCE, StepStatus
 from usoctl.control.qp import QPProblem
 from usoctl.control.virtual_fixtures import DepthFloor
 from usoctl.drivers import KinematicPlant
+from usoctl.engine.loop import ControlLoop, RunResult
 from usoctl.errors import PreflightRefused, SolverError
 from usoctl.model.cell import load_cell
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
+from usoctl.records.runlog import read_log
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import CutSetup, build_cut
-from usoctl.runtime.loop import ControlLoop, RunResult
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.runlog import read_log
-from usoctl.runtime.supervisor import Fault, SupervisorLimits
+from usoctl.safety.supervisor import Fault, SupervisorLimits
 
 #: Edits of the default constraint set for a short cut: 1 mm deep, 2 mm approach height,
 #: fast (but allowed) speeds and limits. The line is set by :func:`short_plan`.

@@ -27,10 +27,10 @@ from usoctl.drivers import KinematicPlant
 from usoctl.errors import PreflightRefused
 from usoctl.model.cell import TimingSpec, load_cell
 from usoctl.plan import load_plan
+from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.runlog import read_log
-from usoctl.runtime.supervisor import SupervisorLimits
+from usoctl.safety.supervisor import SupervisorLimits
 from usoctl.sim.fri_process import SimRobotProcess
 
 METRICS = ("rmse_mm", "max_lateral_mm", "depth_mm", "max_depth_mm", "length_mm", "time_s")

@@ -31,7 +31,7 @@ from usoctl.model.joint_limits import JointLimits
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.supervisor import Fault
+from usoctl.safety.supervisor import Fault
 from usoctl.sim.fri_process import SimRobotProcess
 
 

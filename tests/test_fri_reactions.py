@@ -30,17 +30,17 @@ from usoctl.cli.replay import replay
 from usoctl.drivers import KinematicPlant
 from usoctl.drivers.base import LinkStatus
 from usoctl.drivers.fri import Quality, SafetyState
+from usoctl.engine.loop import ControlLoop, RunResult
+from usoctl.engine.procedure import ProcedureState
 from usoctl.errors import ConfigError
 from usoctl.model.cell import GuardSpec, load_cell
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
+from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
+from usoctl.records.summary import summarize
 from usoctl.runtime.cut import CutSetup, build_cut
-from usoctl.runtime.loop import ControlLoop, RunResult
-from usoctl.runtime.procedure import ProcedureState
-from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
-from usoctl.runtime.summary import summarize
-from usoctl.runtime.supervisor import (
+from usoctl.safety.supervisor import (
     REACTIONS,
     Fault,
     FaultReport,

@@ -47,8 +47,8 @@ from usoctl.cli.replay import replay
 from usoctl.model.cell import load_cell
 from usoctl.model.tool import load_tool
 from usoctl.plan import load_plan
+from usoctl.records.runlog import read_log_checked, tick_columns
 from usoctl.resources import default_constraint_set, robot_file, robots_dir
-from usoctl.runtime.runlog import read_log_checked, tick_columns
 from usoctl.transforms import pose_from_rpy
 
 TOOL = load_tool()

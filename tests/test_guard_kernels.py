@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from usoctl.runtime import guard_kernels as g
+from usoctl.safety import guard_kernels as g
 
 VECTOR = st.lists(st.floats(-4.0, 4.0, allow_nan=False), min_size=7, max_size=7).map(np.array)
 

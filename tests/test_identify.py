@@ -25,7 +25,7 @@ from usoctl.calibration.compliance_routine import (
 )
 from usoctl.cli import main
 from usoctl.errors import ConfigError, IdentificationError
-from usoctl.runtime.compensation import DeflectionCompensator
+from usoctl.estimation.compensation import DeflectionCompensator
 from usoctl.sim.bench_cell import (
     load_bench_cell,
     resolve_bench_cell,

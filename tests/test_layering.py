@@ -4,8 +4,10 @@ The imports of every module of ``usoctl`` (module level, inside functions and un
 ``TYPE_CHECKING`` alike) are read with :mod:`ast`, resolved to modules of the package, and held
 against the intended direction::
 
-    cli -> runtime -> control -> virtual fixtures / model -> base
-    runtime -> plan, motion, drivers, analysis;  sim -> drivers;  calibration -> plan, model
+    cli -> runtime (assembly) -> engine (the tick) -> safety, estimation, records
+    engine, safety, estimation -> control -> virtual fixtures / model -> base
+    records -> safety, analysis;  runtime, engine -> plan, motion, drivers
+    sim -> drivers;  calibration -> plan, model
     fixtures, plan, motion, analysis, sim -> geometry (curved paths) -> base
     api (the package root and usoctl.api: the public names) -> runtime, analysis, ...
     slicer (markups, image registration) -> calibration, plan, analysis, model
@@ -42,6 +44,10 @@ LAYER_OF_PREFIX = (
     ("usoctl.cli", "cli"),
     ("usoctl.study", "study"),
     ("usoctl.runtime", "runtime"),
+    ("usoctl.engine", "engine"),
+    ("usoctl.safety", "safety"),
+    ("usoctl.estimation", "estimation"),
+    ("usoctl.records", "records"),
     ("usoctl.control.virtual_fixtures", "fixtures"),
     ("usoctl.control", "control"),
     ("usoctl.plan", "procedure"),
@@ -65,6 +71,10 @@ ALLOWED = {
     "api": {
         "api",
         "runtime",
+        "engine",
+        "safety",
+        "estimation",
+        "records",
         "control",
         "fixtures",
         "procedure",
@@ -79,6 +89,10 @@ ALLOWED = {
         "testbed",
         "study",
         "runtime",
+        "engine",
+        "safety",
+        "estimation",
+        "records",
         "control",
         "fixtures",
         "procedure",
@@ -93,8 +107,13 @@ ALLOWED = {
         "geometry",
         "base",
     },
+    # The assembly of a cut: plan, cell and controller put together, the rehearsal, the run.
     "runtime": {
         "runtime",
+        "engine",
+        "safety",
+        "estimation",
+        "records",
         "control",
         "fixtures",
         "procedure",
@@ -104,10 +123,53 @@ ALLOWED = {
         "geometry",
         "base",
     },
+    # The tick: one owner of the per-tick sequence, and the loop around it.
+    "engine": {
+        "engine",
+        "safety",
+        "estimation",
+        "records",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "model",
+        "geometry",
+        "base",
+    },
+    # The supervisor and its guards: what every tick checks before a command leaves.
+    "safety": {
+        "safety",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "model",
+        "geometry",
+        "base",
+    },
+    # Deflection estimates (torques, tracker) and the compensation they drive.
+    "estimation": {
+        "estimation",
+        "safety",
+        "control",
+        "fixtures",
+        "procedure",
+        "drivers",
+        "model",
+        "geometry",
+        "base",
+    },
+    # The run's records: tick log, result, summary.
+    "records": {"records", "safety", "procedure", "analysis", "model", "geometry", "base"},
     # The bench's assemblies: what usoctl run --robot elastic and bench/ share (not the CLI).
     "testbed": {
         "testbed",
         "runtime",
+        "engine",
+        "safety",
+        "estimation",
+        "records",
         "control",
         "fixtures",
         "procedure",
@@ -125,6 +187,10 @@ ALLOWED = {
         "study",
         "api",
         "runtime",
+        "engine",
+        "safety",
+        "estimation",
+        "records",
         "control",
         "fixtures",
         "procedure",
@@ -318,6 +384,8 @@ def test_a_planted_bad_import_is_caught(graph):
     planted["usoctl.control.virtual_fixtures.floor"].add("pinocchio")
     planted["usoctl.drivers.kinematic"].add("usoctl.control.controller")
     planted["usoctl.analysis.metrics"].add("usoctl.runtime.cut")
+    planted["usoctl.safety.supervisor"].add("usoctl.engine.loop")
+    planted["usoctl.records.runlog"].add("usoctl.engine.tick")
     assert violations(planted) == [
         "usoctl.analysis.metrics -> usoctl.runtime.cut: analysis may not import runtime",
         "usoctl.control.virtual_fixtures.floor -> pinocchio: fixtures may not use pinocchio",
@@ -325,6 +393,8 @@ def test_a_planted_bad_import_is_caught(graph):
         "the blade state",
         "usoctl.control.virtual_fixtures.floor -> usoctl.plan: fixtures may not import procedure",
         "usoctl.drivers.kinematic -> usoctl.control.controller: drivers may not import control",
+        "usoctl.records.runlog -> usoctl.engine.tick: records may not import engine",
+        "usoctl.safety.supervisor -> usoctl.engine.loop: safety may not import engine",
     ]
 
 
@@ -340,7 +410,7 @@ def test_relative_imports_resolve_to_modules(graph):
     # A few known edges, so that a resolver bug cannot make the checks above vacuous.
     assert "usoctl.model.blade" in graph["usoctl.control.virtual_fixtures.points"]
     assert "usoctl.control.backends.base" in graph["usoctl.control.backends.daqp_backend"]
-    assert "usoctl.runtime.supervisor" in graph["usoctl.runtime.loop"]
+    assert "usoctl.safety.supervisor" in graph["usoctl.engine.loop"]
     assert "usoctl.analysis.plots" in graph["usoctl.cli.analyze"]
     assert "pinocchio" in graph["usoctl.model.kinematics"]
 

@@ -24,7 +24,7 @@ from usoctl.cli import main
 from usoctl.live.handover import LatestRow
 from usoctl.live.igtl import STATUS_DEVICE, TIP_DEVICE, TIP_IMAGE_DEVICE
 from usoctl.model.kinematics import RobotModel
-from usoctl.runtime.runlog import read_log
+from usoctl.records.runlog import read_log
 
 #: A test client of OpenIGTLink built on pyigtl's messages: it keeps every message it
 #: receives (pyigtl's own client keeps only the latest per device, and pyigtl 0.3.4 cannot
@@ -220,7 +220,7 @@ def test_a_run_streams_tip_and_status_as_logged(tmp_path, capsys):
 def test_the_streamer_sends_the_latest_row_at_its_rate():
     """The server alone, fed synthetic rows by a writer thread at 1 kHz, for 0.6 s."""
     from usoctl.live.igtl import IgtlStreamer, RowReader
-    from usoctl.runtime.runlog import tick_columns
+    from usoctl.records.runlog import tick_columns
 
     columns = tick_columns(7, ["floor"])
     index = {c: i for i, c in enumerate(columns)}
@@ -315,7 +315,7 @@ def test_a_taken_port_and_a_registration_without_igtl_exit_2(tmp_path, capsys):
 
 def _streamer(on_command=None, on_connect=None):
     from usoctl.live.igtl import IgtlStreamer, RowReader
-    from usoctl.runtime.runlog import tick_columns
+    from usoctl.records.runlog import tick_columns
 
     columns = tick_columns(7, ["floor"])
     reader = RowReader(columns, lambda q: np.eye(3), np.eye(4), {2: "cut"}, {0: "running"})
@@ -425,7 +425,7 @@ def test_the_plan_and_the_tool_are_sent_on_connect():
 
 def test_the_depth_is_positive_into_the_bone_and_zero_above_it():
     from usoctl.live.igtl import RowReader
-    from usoctl.runtime.runlog import tick_columns
+    from usoctl.records.runlog import tick_columns
 
     columns = tick_columns(7, ["floor"])
     reader = RowReader(columns, lambda q: np.eye(3), np.eye(4), {2: "cut"}, {0: "running"})
@@ -524,7 +524,7 @@ def test_a_client_pauses_resumes_and_aborts_a_running_cut(tmp_path):
     assert "OpenIGTLink abort" in summary["fault_message"], summary["fault_message"]
     # The abort retracted out of the kerf, then held: the log's last states and the tip.
     ticks = read_log(log)
-    from usoctl.runtime.procedure import ProcedureState
+    from usoctl.engine.procedure import ProcedureState
 
     states = set(ticks["state"].astype(int))
     assert {ProcedureState.PAUSED, ProcedureState.RESUMING, ProcedureState.RETRACTING} <= states

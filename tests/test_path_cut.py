@@ -20,10 +20,10 @@ from usoctl.drivers.kinematic import KinematicPlant
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
-from usoctl.runtime.arming import FixtureSchedule
+from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
-from usoctl.runtime.runlog import read_log
+from usoctl.safety.arming import FixtureSchedule
 
 CONSTRAINTS = Path(__file__).resolve().parents[1] / "constraints"
 S_CURVE = CONSTRAINTS / "sacral_s_curve.toml"
@@ -191,10 +191,10 @@ def test_the_s_curve_example_cuts_with_no_floor_violation(tmp_path, robot):
 
 
 def test_an_abort_mid_curve_retracts_along_the_local_normal(tmp_path, robot):
-    from usoctl.runtime.loop import ControlLoop
-    from usoctl.runtime.procedure import ProcedureState
-    from usoctl.runtime.runlog import TickLogWriter, tick_columns
-    from usoctl.runtime.supervisor import Fault
+    from usoctl.engine.loop import ControlLoop
+    from usoctl.engine.procedure import ProcedureState
+    from usoctl.records.runlog import TickLogWriter, tick_columns
+    from usoctl.safety.supervisor import Fault
 
     plan = load_plan(_short_s_set(tmp_path))
     setup = build_cut(plan, tick_s=4e-3, robot=robot)

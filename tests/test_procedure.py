@@ -15,14 +15,14 @@ from scenes import check_log_independently, write_short_constraint_set
 
 from usoctl.control.controller import StepStatus
 from usoctl.drivers import KinematicPlant
+from usoctl.engine.loop import ControlLoop, RunResult
+from usoctl.engine.procedure import ProcedureState
 from usoctl.motion import Phase
 from usoctl.plan import Plan, load_plan
+from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
+from usoctl.records.summary import blade_edge_metrics, trial_metrics
 from usoctl.runtime.cut import CutSetup, build_cut
-from usoctl.runtime.loop import ControlLoop, RunResult
-from usoctl.runtime.procedure import ProcedureState
-from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
-from usoctl.runtime.summary import blade_edge_metrics, trial_metrics
-from usoctl.runtime.supervisor import Fault, SupervisorLimits
+from usoctl.safety.supervisor import Fault, SupervisorLimits
 from usoctl.sim.fri_process import child_env
 
 

@@ -14,8 +14,8 @@ from usoctl.model.cell import load_cell
 from usoctl.model.mjcf import build_model
 from usoctl.model.tool import load_tool
 from usoctl.plan import load_plan
+from usoctl.records.runlog import read_log
 from usoctl.render.gl import RenderError, gl_context
-from usoctl.runtime.runlog import read_log
 
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
 

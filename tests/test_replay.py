@@ -20,13 +20,13 @@ from scenes import write_short_constraint_set
 
 from usoctl.cli import main
 from usoctl.drivers import KinematicPlant
+from usoctl.engine.loop import ControlLoop
 from usoctl.errors import DataError
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
+from usoctl.records.runlog import TickLogWriter, read_log, read_log_checked, tick_columns
+from usoctl.records.summary import summarize
 from usoctl.runtime.cut import CutSetup, build_cut
-from usoctl.runtime.loop import ControlLoop
-from usoctl.runtime.runlog import TickLogWriter, read_log, read_log_checked, tick_columns
-from usoctl.runtime.summary import summarize
 from usoctl.sim.fri_process import child_env
 
 TICK_S = 5e-3

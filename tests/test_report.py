@@ -17,7 +17,7 @@ import pytest
 
 from usoctl.analysis.report import ReportInput, render_report, tolerance_checks
 from usoctl.cli import main
-from usoctl.runtime.runlog import read_log
+from usoctl.records.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT_CUT = ROOT / "examples" / "short_cut.toml"
@@ -130,7 +130,7 @@ def test_a_stopped_run_and_a_metric_out_of_tolerance_fail(short_run, tmp_path, c
     assert "stalled" in "".join(page.text)
 
     from usoctl.plan import load_plan
-    from usoctl.runtime.summary import trial_metrics
+    from usoctl.records.summary import trial_metrics
 
     plan = load_plan(SHORT_CUT)
     _, _, _, metrics = trial_metrics(plan, folder)

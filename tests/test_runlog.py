@@ -1,4 +1,4 @@
-"""The run log (usoctl.runtime.runlog): the binary tick log, its reader, a log cut by SIGKILL."""
+"""The run log (usoctl.records.runlog): the binary tick log, its reader, a log cut by SIGKILL."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from usoctl.errors import DataError
-from usoctl.runtime.runlog import TickLogWriter, read_log, tick_columns
+from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
 from usoctl.sim.fri_process import child_env
 
 FIXTURES = ["bone_keep_out", "line_corridor", "depth_floor", "blade_orientation"]

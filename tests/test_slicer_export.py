@@ -12,7 +12,7 @@ from test_slicer_plan import plan_from_ras_line_and_third_point
 
 from usoctl.cli import main
 from usoctl.plan import load_plan
-from usoctl.runtime.runlog import read_log
+from usoctl.records.runlog import read_log
 from usoctl.slicer.markups import read_markups_json
 from usoctl.slicer.registration import load_registration
 

@@ -1,4 +1,4 @@
-"""Tracker in the loop (usoctl.runtime.tracker_fusion): the Kalman filter on the compliance and
+"""Tracker in the loop (usoctl.estimation.tracker_fusion): the Kalman filter on the compliance and
 the tracker's offset, against a synthetic arm whose true deflection is known exactly.
 
 The synthetic cell: the blade at a fixed pose near the cut (the cell's home), a tip force that
@@ -19,11 +19,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from usoctl.errors import ConfigError
+from usoctl.estimation.compensation import DeflectionCompensator
+from usoctl.estimation.tracker_fusion import FusionSpec, TrackedDeflection
 from usoctl.model.kinematics import RobotModel
 from usoctl.model.tool import load_tool
-from usoctl.runtime.compensation import DeflectionCompensator
-from usoctl.runtime.supervisor import Fault
-from usoctl.runtime.tracker_fusion import FusionSpec, TrackedDeflection
+from usoctl.safety.supervisor import Fault
 from usoctl.sim import resolve_bench_cell
 
 DT = 5e-3

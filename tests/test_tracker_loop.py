@@ -1,5 +1,5 @@
 """Tracker in the loop, closed: the control loop on the elastic-joint plant with
-:class:`~usoctl.runtime.tracker_fusion.TrackedDeflection` reading the bench tracker online, and
+:class:`~usoctl.estimation.tracker_fusion.TrackedDeflection` reading the bench tracker online, and
 tracker faults injected mid-cut (the source goes silent, the tracker jumps)."""
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ from hypothesis import strategies as st
 from scenes import short_default_plan
 
 from usoctl.control.virtual_fixtures import DepthFloor
+from usoctl.engine.loop import ControlLoop
+from usoctl.estimation.tracker_fusion import TrackedDeflection
 from usoctl.motion import Phase
 from usoctl.runtime.cut import build_cut
-from usoctl.runtime.loop import ControlLoop
-from usoctl.runtime.supervisor import REACTIONS, Fault, Reaction, SupervisorLimits
-from usoctl.runtime.tracker_fusion import TrackedDeflection
+from usoctl.safety.supervisor import REACTIONS, Fault, Reaction, SupervisorLimits
 from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
 from usoctl.sim.elastic_plant import ElasticPlant
 

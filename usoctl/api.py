@@ -12,22 +12,22 @@ from .analysis.track_files import Track, read_track
 from .drivers.base import LinkStatus, RobotDriver
 from .drivers.kinematic import KinematicPlant
 from .drivers.tracker import TrackerSource
+from .engine.loop import RunResult
+from .engine.measurement import Measurement
+from .engine.operator import RunRequests
+from .engine.procedure import ProcedureState
+from .engine.step import Step, TickStatus
 from .errors import ConfigError, DataError, DriverFault, PreflightRefused, UsoctlError
+from .estimation.compensation import DeflectionCompensator
+from .estimation.deflection_monitor import DeflectionMonitor
+from .estimation.tracker_fusion import FusionSpec, TrackedDeflection
 from .model.cell import CellSpec, load_cell
 from .motion import Phase
 from .plan import Plan, load_plan
-from .runtime.compensation import DeflectionCompensator
-from .runtime.deflection_monitor import DeflectionMonitor
+from .records.runlog import read_log
 from .runtime.facade import Cut, RunOutcome
-from .runtime.loop import RunResult
-from .runtime.measurement import Measurement
-from .runtime.operator import RunRequests
-from .runtime.procedure import ProcedureState
-from .runtime.runlog import read_log
-from .runtime.step import Step, TickStatus
 from .runtime.stepper import CutController
-from .runtime.supervisor import Fault, SupervisorLimits
-from .runtime.tracker_fusion import FusionSpec, TrackedDeflection
+from .safety.supervisor import Fault, SupervisorLimits
 
 __all__ = [
     "CellSpec",

@@ -225,7 +225,7 @@ def read_run_log_track(folder: str | Path) -> Track:
     Raises:
         DataError: the folder holds no readable tick log or no measured tip columns.
     """
-    from ..runtime.runlog import read_log_checked
+    from ..records.runlog import read_log_checked
 
     ticks, dropped = read_log_checked(folder)
     columns = ["t_s", *(f"tip_meas_{a}_m" for a in "xyz")]

@@ -13,7 +13,7 @@ it has the plan before the blade moves. ``--no-igtl-models`` leaves them out (py
 own client cannot decode POLYDATA).
 
 Commands from the connected client (:mod:`usoctl.live.igtl`) reach the run through the
-operator's controls (:class:`usoctl.runtime.operator.OperatorControls`) that ``run_cut``
+operator's controls (:class:`usoctl.engine.operator.OperatorControls`) that ``run_cut``
 installs: :func:`operator_command` calls their pause, resume and abort (the state machine of
 SIGUSR1 and SIGTERM: a second abort holds at once; the summary's reason "OpenIGTLink abort"),
 after checking the procedure's state so that ``pause`` only pauses and ``resume`` only resumes.
@@ -139,8 +139,8 @@ def listen_warning(host: str, port: int) -> str:
 def operator_command(command: str) -> tuple[bool, str]:
     """Deliver ``pause``, ``resume`` or ``abort`` to the run's operator controls (module
     docstring); ``(acted on, what was done or why not)``. Called from the stream's thread."""
-    from ..runtime.operator import OperatorControls
-    from ..runtime.procedure import ProcedureState as S
+    from ..engine.operator import OperatorControls
+    from ..engine.procedure import ProcedureState as S
 
     handler = signal.getsignal(signal.SIGUSR1)
     controls = getattr(handler, "__self__", None)
@@ -203,12 +203,12 @@ def open_stream(args, setup) -> LiveStream | None:
         if args.registration is not None:
             raise UsageError("--registration streams the image frame: it needs --igtl")
         return None
+    from ..engine.procedure import ProcedureState
     from ..live.handover import LatestRow
     from ..live.igtl import IgtlStreamer, RowReader
     from ..model.kinematics import RobotModel
     from ..motion import Phase
-    from ..runtime.procedure import ProcedureState
-    from ..runtime.runlog import tick_columns
+    from ..records.runlog import tick_columns
 
     image_in_base = None
     if args.registration is not None:

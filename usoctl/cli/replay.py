@@ -4,7 +4,7 @@ Usage::
 
     usoctl replay LOG [--json] [--plot DIR]
 
-``LOG`` is a run folder written by ``usoctl run`` (:mod:`usoctl.runtime.runlog`):
+``LOG`` is a run folder written by ``usoctl run`` (:mod:`usoctl.records.runlog`):
 ``ticks.json`` (the columns and the run's plan), ``ticks.bin`` (one float64 row per tick) and,
 when the run ended, ``summary.json``. Replay prints
 
@@ -16,7 +16,7 @@ when the run ended, ``summary.json``. Replay prints
   change with its program time (with the reason ``summary.json`` gives for a state change),
   the pauses, and how the run ended (completed, its fault, or killed);
 - the paper's metrics recomputed from the logged measured tip track
-  (:func:`usoctl.runtime.summary.trial_metrics`, with the plan rebuilt from ``ticks.json``).
+  (:func:`usoctl.records.summary.trial_metrics`, with the plan rebuilt from ``ticks.json``).
 
 A killed run's log is readable up to its last flushed block; a torn last row (a size of
 ``ticks.bin`` that is not a multiple of the row width) is dropped, and replay says so.
@@ -320,7 +320,7 @@ def read_run_folder(path: str | Path) -> RunFolder:
         DataError: ``path`` is not a run folder, or a file of it is malformed (naming the
             file and what is allowed).
     """
-    from ..runtime.runlog import read_log_checked
+    from ..records.runlog import read_log_checked
 
     folder = Path(path)
     try:
@@ -443,7 +443,7 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
 
     Returns:
         ``{"events": [...], "pauses": [...]}``. Events in time order, each ``{"t_s", "kind",
-        "value"}``: kind ``"state"`` (a :class:`~usoctl.runtime.procedure.ProcedureState`
+        "value"}``: kind ``"state"`` (a :class:`~usoctl.engine.procedure.ProcedureState`
         name, with the ``"reason"`` from ``summary.json`` when it gives one; a change the log
         holds no tick of, such as the HELD the loop ends on, from ``summary.json``),
         ``"phase"`` (a :class:`~usoctl.motion.Phase` name, with the 1-based ``"pass"`` of a
@@ -452,8 +452,8 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
         ``{"start_s", "end_s", "duration_s"}`` from entering PAUSING (or PAUSED) to leaving
         PAUSED (``end_s`` is ``None`` when the log ends paused).
     """
+    from ..engine.procedure import ProcedureState
     from ..motion import Phase
-    from ..runtime.procedure import ProcedureState
 
     ticks = run.ticks
     t = ticks["t_s"]
@@ -616,7 +616,7 @@ def replay(path: str | Path) -> tuple[RunFolder, dict[str, Any]]:
         DataError: ``path`` is not a run folder or holds a malformed file.
     """
     from ..analysis.report import bins_beyond_the_tip
-    from ..runtime.summary import trial_metrics
+    from ..records.summary import trial_metrics
 
     run = read_run_folder(path)
     cut_metrics = trial_metrics(run.plan, run.folder)[3]

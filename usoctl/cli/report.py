@@ -103,7 +103,7 @@ def _samples(plan, t_s: np.ndarray, tip_mm: np.ndarray, frame_mm: np.ndarray) ->
 def run_report_input(args, command: str):
     """The :class:`~usoctl.analysis.report.ReportInput` of a run folder."""
     from ..analysis.report import ReportInput
-    from ..runtime.summary import trial_metrics
+    from ..records.summary import trial_metrics
     from .replay import notes, read_run_folder, timeline
 
     run = read_run_folder(args.source)

@@ -26,7 +26,7 @@ from .video import add_video_arguments, check_video, write_video
 
 #: Allowed control periods [ms].
 TICK_MS_RANGE = (0.1, 20.0)
-#: The files of a run's log in its folder (:mod:`usoctl.runtime.runlog`, ``run_cut``): a
+#: The files of a run's log in its folder (:mod:`usoctl.records.runlog`, ``run_cut``): a
 #: ``--log`` folder holding one of them already holds a run's log, which is not overwritten.
 RUN_LOG_FILES = ("ticks.json", "ticks.bin", "summary.json")
 
@@ -202,9 +202,9 @@ def load_setup(args, cell=None):
 
 
 def cmd_run(args) -> int:
+    from ..records.runlog import new_run_folder
     from ..runtime.cut import make_driver
     from ..runtime.run import run_cut
-    from ..runtime.runlog import new_run_folder
     from .fri_tick import tick_from_robot
 
     video = check_video(args)
@@ -221,7 +221,7 @@ def cmd_run(args) -> int:
         plant = None
         driver: RobotDriver
         if bench is not None:
-            from ..runtime.supervisor import SupervisorLimits
+            from ..safety.supervisor import SupervisorLimits
             from ..testbed.elastic_robot import bench_compensator, elastic_plant
 
             driver = plant = elastic_plant(bench, setup, args.seed)
@@ -247,7 +247,7 @@ def cmd_run(args) -> int:
             compensator=compensator,
         )
         if bench is not None and plant is not None:
-            from ..runtime.summary import add_breaches, true_blade_breaches
+            from ..records.summary import add_breaches, true_blade_breaches
             from ..testbed.elastic_robot import true_blade_summary
 
             # The plant's own figures, beside the log's (the measured blade): in the run
@@ -355,7 +355,7 @@ def calibrated_tool(path: str, cell_path: str | None):
 
 def _plot(setup, folder: Path, out_dir: Path) -> list[Path]:
     from ..analysis.plots import plot_trial
-    from ..runtime.summary import trial_metrics
+    from ..records.summary import trial_metrics
 
     t_s, tip_mm, frame_mm, metrics = trial_metrics(setup.plan, folder)
     return plot_trial(

@@ -64,9 +64,9 @@ def write_video(out: Path, plan, cell, tool, log_folder: Path, fps: float, progr
         progress: Show a progress bar on stderr.
     """
     from ..model.mjcf import build_model
+    from ..records.runlog import read_log
     from ..render.scene import CutRenderer
     from ..render.video import render_frames, write_mp4
-    from ..runtime.runlog import read_log
     from .progress import Progress
 
     bar = Progress()

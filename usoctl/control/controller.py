@@ -141,7 +141,7 @@ class DiffIKController:
         self._lb_limits = np.zeros(n)
         self._trial = robot.new_state()
         #: Estimated deflection of the true blade from the commanded one, in the base frame [m]
-        #: (deflection compensation, :mod:`usoctl.runtime.compensation`): the task and the
+        #: (deflection compensation, :mod:`usoctl.estimation.compensation`): the task and the
         #: fixtures act on the commanded blade shifted by it. Zero (off) by default.
         self.deflection = np.zeros(3)
         self._shifted = robot.new_state()

@@ -1,6 +1,6 @@
 """The ultrasonic generator: an effector the loop switches on only while the blade cuts.
 
-The loop (:mod:`usoctl.runtime.loop`) switches it on during the insertion and the cut of each
+The loop (:mod:`usoctl.engine.loop`) switches it on during the insertion and the cut of each
 pass while the procedure runs, and off before any retract, on a pause, an abort, any fault and
 when the run ends (also on an exception). :class:`SimulatedGenerator` records what it was told;
 a cell drives a real one through an output of the robot controller (FRI digital IO).

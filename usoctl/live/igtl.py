@@ -32,7 +32,7 @@ are read and dropped.
 
 The messages are packed by pyigtl; the socket server is a small one of this module, not
 pyigtl's ``OpenIGTLinkServer``, because that one replaces the process's SIGINT/SIGTERM
-handlers (the operator's pause and abort, :mod:`usoctl.runtime.operator`) and binds only
+handlers (the operator's pause and abort, :mod:`usoctl.engine.operator`) and binds only
 127.0.0.1 or a named network interface. A client that does not take its data within
 :data:`SEND_TIMEOUT_S` is dropped; nothing here ever waits on the control loop.
 """
@@ -124,7 +124,7 @@ def points_message(points_mm: np.ndarray, device: str, name: str = "path"):
 
 
 class RowReader:
-    """What the stream reads from a tick row (:func:`usoctl.runtime.runlog.tick_columns`).
+    """What the stream reads from a tick row (:func:`usoctl.records.runlog.tick_columns`).
 
     Args:
         columns: The tick log's column names.

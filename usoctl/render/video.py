@@ -60,7 +60,7 @@ def render_frames(
 
     Args:
         renderer: The renderer (its plan frame is the log's plan's).
-        ticks: The tick log (:func:`usoctl.runtime.runlog.read_log`).
+        ticks: The tick log (:func:`usoctl.records.runlog.read_log`).
         length: Line length [m].
         edge_width: Blade edge width [m].
         fps: Frames per second of program time.

@@ -55,7 +55,7 @@ def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
     the kerf slot over the line; the slot holds the blade part that can be below the
     clearance at the final floor, tilted by up to the orientation fixture's cone
     (:meth:`ToolSpec.immersion_height`). The floor starts at the first pass's
-    (:func:`usoctl.runtime.arming.FixtureSchedule` moves it pass by pass).
+    (:func:`usoctl.safety.arming.FixtureSchedule` moves it pass by pass).
     """
     frame = plan.plan_frame
     tol = plan.tolerances

@@ -26,10 +26,10 @@ import time
 import numpy as np
 
 from ..drivers.kinematic import KinematicPlant
+from ..engine.loop import ControlLoop, RunResult
 from ..motion import ANGULAR_ACCELERATION, ANGULAR_JERK, CutProgram, Phase, path_rate_limits
+from ..safety.supervisor import SupervisorLimits
 from .cut import CutSetup, build_cut
-from .loop import ControlLoop, RunResult
-from .supervisor import SupervisorLimits
 
 #: [rad] A commanded joint this close to its limit minus margin refuses the plan.
 JOINT_CONTACT = 1e-3

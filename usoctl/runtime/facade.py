@@ -20,23 +20,23 @@ import numpy.typing as npt
 
 from ..drivers.base import RobotDriver
 from ..drivers.tracker import TrackerSource
+from ..engine.loop import RunResult
+from ..engine.measurement import DEFAULT_TRACKER_NOISE, MeasuredTracker
+from ..engine.operator import RunRequests
+from ..engine.step import Step
 from ..errors import ConfigError, PreflightRefused
+from ..estimation.compensation import DeflectionCompensator
+from ..estimation.deflection_monitor import DeflectionMonitor
+from ..estimation.tracker_fusion import FusionSpec, TrackedDeflection
 from ..model.cell import CellSpec, load_cell
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram
 from ..plan import Plan, load_plan
-from .compensation import DeflectionCompensator
+from ..safety.supervisor import Fault, SupervisorLimits
 from .cut import ROBOTS, CutSetup, build_cut, make_driver
-from .deflection_monitor import DeflectionMonitor
 from .envelope import plan_envelope
-from .loop import RunResult
-from .measurement import DEFAULT_TRACKER_NOISE, MeasuredTracker
-from .operator import RunRequests
 from .run import run_cut
-from .step import Step
 from .stepper import CutController
-from .supervisor import Fault, SupervisorLimits
-from .tracker_fusion import FusionSpec, TrackedDeflection
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +44,7 @@ class RunOutcome:
     """What :meth:`Cut.run` did.
 
     Attributes:
-        result: The loop's :class:`~usoctl.runtime.loop.RunResult` (counters, timing, fault).
+        result: The loop's :class:`~usoctl.engine.loop.RunResult` (counters, timing, fault).
         summary: The run summary (the paper's metrics on the measured tip, timing, faults;
             the ``summary.json`` of the run folder).
         log: The run folder (``None`` when the run was not logged to a folder of the caller).
@@ -86,7 +86,7 @@ class Cut:
             torques show; the command not shifted), ``"torque"`` (the command shifted by it),
             ``"tracker"`` (torques and the optical tracker fused: a tracker passed to
             :meth:`run`, or the tracked samples of each
-            :class:`~usoctl.runtime.measurement.Measurement` of a stepped run).
+            :class:`~usoctl.engine.measurement.Measurement` of a stepped run).
         stiffness: (n,) joint stiffness [N m/rad] (``usoctl identify`` measures it): required
             unless ``compensation`` is ``"off"``.
     """
@@ -246,7 +246,7 @@ class Cut:
 
         ``step = cut.controller.update(measurement)`` (or ``update(measured_q, t)``) returns the
         command, a status and the
-        fixture margins (:class:`~usoctl.runtime.step.Step`); call
+        fixture margins (:class:`~usoctl.engine.step.Step`); call
         ``cut.controller.preflight()`` first to rehearse the program before connecting.
         :meth:`new_controller` starts another run.
         """
@@ -261,7 +261,7 @@ class Cut:
             realtime: Whether late ticks are faults (else only counted).
             compensator: The run's deflection estimate (``None``: the cut's
                 ``compensation``; with ``"tracker"`` it reads the tracked samples of each
-                :class:`~usoctl.runtime.measurement.Measurement`).
+                :class:`~usoctl.engine.measurement.Measurement`).
         """
         if compensator is None:
             compensator = self._compensator(None)
@@ -326,7 +326,7 @@ class Cut:
                 (:meth:`driver`).
             log: The run folder to write (``ticks.bin``, ``ticks.json``, ``summary.json``);
                 ``None``: a temporary one, removed after the summary is computed.
-            on_tick: Called with every sent tick's :class:`~usoctl.runtime.step.Step` (one
+            on_tick: Called with every sent tick's :class:`~usoctl.engine.step.Step` (one
                 object filled in place; copy what you keep), off the robot's reply path:
                 keep it short. An exception in it ends the run (hold, fault
                 ``driver_error``).
@@ -341,7 +341,7 @@ class Cut:
                 measured blade as the robot reports it).
             tracker: The optical tracker of a ``"tracker"`` compensation (required for it).
             requests: Pause, resume and abort from your own code, any thread, while the run
-                goes (:class:`~usoctl.runtime.operator.RunRequests`; the operator's state
+                goes (:class:`~usoctl.engine.operator.RunRequests`; the operator's state
                 machine, without signals).
 
         Raises:
@@ -368,13 +368,13 @@ class Cut:
         spec: FusionSpec | None = None,
         tracker_noise: float = DEFAULT_TRACKER_NOISE,
     ) -> TrackedDeflection:
-        """The tracker in the loop for this cut (:mod:`usoctl.runtime.tracker_fusion`), for
+        """The tracker in the loop for this cut (:mod:`usoctl.estimation.tracker_fusion`), for
         :meth:`run`'s or :meth:`new_controller`'s ``compensator``.
 
         Args:
             tracker: Your tracker (``poll(out)`` -> the sample's age [s] or NaN; ``noise``);
                 ``None``: the tracked samples of each
-                :class:`~usoctl.runtime.measurement.Measurement` of a stepped run.
+                :class:`~usoctl.engine.measurement.Measurement` of a stepped run.
             stiffness: (n,) the joint stiffness [Nm/rad] (``usoctl identify`` measures it).
             spec: Filter settings (``None``: the defaults).
             tracker_noise: Per-axis noise of the measurements' samples, RMS [m] (without
@@ -399,7 +399,7 @@ class Cut:
         self, stiffness: np.ndarray, filter_time: float = 0.0
     ) -> DeflectionCompensator:
         """The command shifted by the deflection the joint torques show
-        (:mod:`usoctl.runtime.compensation`), for :meth:`run`'s or :meth:`new_controller`'s
+        (:mod:`usoctl.estimation.compensation`), for :meth:`run`'s or :meth:`new_controller`'s
         ``compensator``; the commanded blade is held to the cell's ``max_compensation_mm``
         below the floor.
 
@@ -416,7 +416,7 @@ class Cut:
         self, stiffness: np.ndarray, filter_time: float = 0.0
     ) -> DeflectionMonitor:
         """The true blade guarded without compensation
-        (:mod:`usoctl.runtime.deflection_monitor`), for :meth:`run`'s ``compensator``: the
+        (:mod:`usoctl.estimation.deflection_monitor`), for :meth:`run`'s ``compensator``: the
         measured blade shifted by the deflection the joint torques show, the command not
         shifted.
 

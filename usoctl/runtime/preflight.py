@@ -1,14 +1,14 @@
 """The timing preflight: before the first command, can this PC answer the robot in time?
 
-Over FRI the controller judges every reply; a PC that answers late loses the session (quality
-below GOOD) in the middle of a cut, with the blade in the bone. So before anything is
-commanded the client answers the controller for ``preflight_s`` of controller time
+Over FRI the controller judges every reply; a PC that answers late loses the session (quality below
+GOOD) in the middle of a cut, with the blade in the bone. So before anything is commanded the client
+answers the controller for ``preflight_s`` of controller time
 (:class:`~usoctl.model.cell.TimingSpec`), each reply sent after one *rehearsed* control tick
-(:class:`TickRehearsal`: the loop's own tick, :class:`~.engine.TickEngine`, with its checks, on
-a copy of the controller, following the program from its start on the kinematic model), and
-measures its reply latency, receive to send. The cut is refused, nothing commanded, when the
-p99 of those latencies exceeds ``max_reply_p99_share`` of the period or the controller's
-quality is below GOOD at the end.
+(:class:`TickRehearsal`: the loop's own tick, :class:`~usoctl.engine.tick.TickEngine`, with its
+checks, on a copy of the controller, following the program from its start on the kinematic model),
+and measures its reply latency, receive to send. The cut is refused, nothing commanded, when the p99
+of those latencies exceeds ``max_reply_p99_share`` of the period or the controller's quality is
+below GOOD at the end.
 
 The garbage collector is collected, frozen and disabled meanwhile, as in the loop, so that the
 preflight measures what the run will see.
@@ -23,13 +23,13 @@ import numpy as np
 
 from ..control.controller import DiffIKController
 from ..drivers.base import ReplyTiming, RobotDriver
+from ..engine.tick import NoTorques, TickEngine
 from ..errors import PreflightRefused
 from ..model.cell import TimingSpec
 from ..motion import CutProgram
+from ..records.summary import latency_figures_us
+from ..safety.supervisor import SupervisorLimits
 from .cut import CutSetup, fixtures_for_plan
-from .engine import NoTorques, TickEngine
-from .summary import latency_figures_us
-from .supervisor import SupervisorLimits
 
 #: Qualities the controller accepts for commanding.
 COMMANDING_QUALITIES = ("GOOD", "EXCELLENT")

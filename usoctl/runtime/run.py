@@ -7,19 +7,19 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..drivers.base import RobotDriver
+from ..engine.loop import ControlLoop, RunResult
+from ..engine.operator import OperatorControls, RunRequests
+from ..engine.step import Step
 from ..errors import PreflightRefused
 from ..model.cell import TimingSpec
 from ..motion import Phase
 from ..realtime import request_realtime
+from ..records.runlog import TickLogWriter, tick_columns
+from ..records.summary import summarize
+from ..safety.supervisor import Fault, SupervisorLimits
 from .cut import CutSetup, make_generator
 from .envelope import plan_envelope
-from .loop import ControlLoop, RunResult
-from .operator import OperatorControls, RunRequests
 from .preflight import timing_preflight
-from .runlog import TickLogWriter, tick_columns
-from .step import Step
-from .summary import summarize
-from .supervisor import Fault, SupervisorLimits
 
 
 def run_cut(
@@ -49,13 +49,13 @@ def run_cut(
     ``tap`` (optional) receives every tick row after the log does (:attr:`ControlLoop.tap`).
 
     With ``operator`` the operator's signals (and keys, in a terminal) pause, resume and abort
-    the run (:mod:`usoctl.runtime.operator`); an abort retracts out of the kerf, then holds.
-    ``on_tick`` is called with every sent tick's :class:`~usoctl.runtime.step.Step`
-    (:attr:`~usoctl.runtime.loop.ControlLoop.on_tick`). ``compensator`` (optional) estimates
-    the true blade's deflection (:attr:`~usoctl.runtime.loop.ControlLoop.compensator`, e.g.
-    :class:`~usoctl.runtime.tracker_fusion.TrackedDeflection`); its ``report()`` goes into the
+    the run (:mod:`usoctl.engine.operator`); an abort retracts out of the kerf, then holds.
+    ``on_tick`` is called with every sent tick's :class:`~usoctl.engine.step.Step`
+    (:attr:`~usoctl.engine.loop.ControlLoop.on_tick`). ``compensator`` (optional) estimates
+    the true blade's deflection (:attr:`~usoctl.engine.loop.ControlLoop.compensator`, e.g.
+    :class:`~usoctl.estimation.tracker_fusion.TrackedDeflection`); its ``report()`` goes into the
     summary's ``"compensation"``. ``requests`` (optional) takes pause, resume and abort from
-    the caller's code while the loop runs (:class:`~usoctl.runtime.operator.RunRequests`).
+    the caller's code while the loop runs (:class:`~usoctl.engine.operator.RunRequests`).
 
     Raises:
         PreflightRefused: the rehearsal found a tick that would fail (``"fault":
@@ -165,8 +165,9 @@ def _summary(
     envelope: dict,
     compensator,
 ) -> dict:
-    """The run's summary: the metrics and faults (:func:`~.summary.summarize`), the envelope,
-    the controller's tick, the compensation's report, the robot's timing and events."""
+    """The run's summary: the metrics and faults (:func:`~usoctl.records.summary.summarize`),
+    the envelope, the controller's tick, the compensation's report, the robot's timing and
+    events."""
     ctrl = setup.controller
     summary = summarize(setup.plan, setup.program, ctrl.dt, result, log_folder, setup.robot)
     summary["envelope"] = envelope

@@ -1,19 +1,19 @@
 """The cut controller for a caller's own loop: one :meth:`CutController.update` per tick.
 
 The caller owns the robot interface and the clock; every tick it passes the measurement (a
-:class:`~usoctl.runtime.measurement.Measurement`: the joints and the time, and what else the
+:class:`~usoctl.engine.measurement.Measurement`: the joints and the time, and what else the
 robot and the tracker report: external joint torques, the link's quality, tracked tip samples;
 ``update(q, t)`` is the short form of joints and time alone) and sends the returned
-:attr:`~usoctl.runtime.step.Step.command`. The tick is the built-in loop's
-(:class:`~usoctl.runtime.engine.TickEngine`: the same code, the same checks, in its order):
+:attr:`~usoctl.engine.step.Step.command`. The tick is the built-in loop's
+(:class:`~usoctl.engine.tick.TickEngine`: the same code, the same checks, in its order):
 
 1. before the first command: the envelope rehearsal of the whole program
    (:func:`~usoctl.runtime.envelope.plan_envelope`; :meth:`CutController.preflight` runs it
    ahead of time, else the first :meth:`~CutController.update` does), then the start checks
-   (:meth:`~usoctl.runtime.supervisor.Supervisor.check_start`); a refusal is
-   :attr:`~usoctl.runtime.step.TickStatus.REFUSED`, nothing commanded;
+   (:meth:`~usoctl.safety.supervisor.Supervisor.check_start`); a refusal is
+   :attr:`~usoctl.engine.step.TickStatus.REFUSED`, nothing commanded;
 2. from the second tick on, the measurement of the previous command
-   (:meth:`~usoctl.runtime.engine.TickEngine.supervise`): finite and tracking, the link (a
+   (:meth:`~usoctl.engine.tick.TickEngine.supervise`): finite and tracking, the link (a
    lost link or a POOR quality holds, FAIR retracts), the blade force from the external
    torques (above the cell's limit: a retract) or torques that stopped coming, the deflection
    estimate of the compensation (``Cut.from_plan(..., compensation=...)``) and its faults,
@@ -22,19 +22,19 @@ robot and the tracker report: external joint torques, the link's quality, tracke
 3. the target (the procedure: pause, resume, abort), the fixture schedule, the controller's
    verified step, the command checks (``check_command``, then ``check_target``).
 
-A fault is a status, never an exception: :attr:`~usoctl.runtime.step.TickStatus.FAULT` with the
-:class:`~usoctl.runtime.supervisor.Fault` and its words, and the command to hold (the last
-verified one). A fault whose reaction is a retract (:data:`~.supervisor.REACTIONS`: a stall,
-a target not followed, an abort) first retracts along the normal with every fixture armed,
+A fault is a status, never an exception: :attr:`~usoctl.engine.step.TickStatus.FAULT` with the
+:class:`~usoctl.safety.supervisor.Fault` and its words, and the command to hold (the last
+verified one). A fault whose reaction is a retract (:data:`~usoctl.safety.supervisor.REACTIONS`:
+a stall, a target not followed, an abort) first retracts along the normal with every fixture armed,
 tick by tick, then ends in FAULT. Once ended, every further call returns the same step.
 
 Time: ``t`` is the measurement's time on the caller's clock [s] (e.g. ``k * dt``, or the
 robot's timestamp); ticks are ``dt`` apart. A tick more than half a period late counts as a
 deadline miss, and with ``realtime`` more than the cell's ``late_ticks`` misses in a row are a
-fault (:attr:`~usoctl.runtime.supervisor.Fault.LATE_TICKS`); the procedure advances one tick per
+fault (:attr:`~usoctl.safety.supervisor.Fault.LATE_TICKS`); the procedure advances one tick per
 call whatever the gap (a late tick moves the robot slower, never faster). A tick less than half
 a period after the previous one (a time that does not advance; it would move the robot faster
-than its velocity limits) is a fault (:attr:`~usoctl.runtime.supervisor.Fault.BAD_MEASUREMENT`).
+than its velocity limits) is a fault (:attr:`~usoctl.safety.supervisor.Fault.BAD_MEASUREMENT`).
 """
 
 from __future__ import annotations
@@ -46,14 +46,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ..engine.loop import RunResult
+from ..engine.measurement import Measurement, MeasurementInputs
+from ..engine.procedure import Procedure
+from ..engine.step import Step, TickStatus
+from ..engine.tick import TickEngine
+from ..safety.supervisor import Fault, FaultReport, SupervisorLimits
 from .cut import CutSetup
-from .engine import TickEngine
 from .envelope import plan_envelope
-from .loop import RunResult
-from .measurement import Measurement, MeasurementInputs
-from .procedure import Procedure
-from .step import Step, TickStatus
-from .supervisor import Fault, FaultReport, SupervisorLimits
 
 
 class CutController:
@@ -152,7 +152,7 @@ class CutController:
             t: With joint positions: the measurement's time on the caller's clock [s].
 
         Returns:
-            The tick's :class:`~usoctl.runtime.step.Step` (the same object every tick, filled
+            The tick's :class:`~usoctl.engine.step.Step` (the same object every tick, filled
             in place): send ``step.command``; ``step.ended``: the run is over.
         """
         step = self._step
@@ -278,7 +278,7 @@ class CutController:
     # -- after the run -----------------------------------------------------------------------
 
     def result(self) -> RunResult:
-        """What the run did so far (the counters of :class:`~usoctl.runtime.loop.RunResult`;
+        """What the run did so far (the counters of :class:`~usoctl.engine.loop.RunResult`;
         no tick timing: the caller's loop owns the clock)."""
         result = self._result
         if self._engine is not None:

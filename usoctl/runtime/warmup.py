@@ -1,9 +1,10 @@
 """Compile (or load from numba's cache) every kernel of the tick once, before real work.
 
 The compiled tick (:mod:`usoctl.control.compiled`) and the supervisor's guard kernels
-(:mod:`.guard_kernels`) are compiled on their first call and cached on disk. A first call in
-several processes at once (test workers, a run started in a subprocess) compiles them in each;
-:func:`compile_kernels` in one process first makes the others load the cache (about a second).
+(:mod:`usoctl.safety.guard_kernels`) are compiled on their first call and cached on disk. A
+first call in several processes at once (test workers, a run started in a subprocess) compiles
+them in each; :func:`compile_kernels` in one process first makes the others load the cache
+(about a second).
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import numpy as np
 
 from ..motion import Phase
 from ..plan import load_plan
+from ..safety.supervisor import Supervisor
 from .cut import build_cut, make_driver
-from .supervisor import Supervisor
 
 
 def compile_kernels(ticks: int = 3000) -> float:

@@ -5,11 +5,11 @@ that runs with it, assembled once for ``usoctl run --robot elastic`` and
 Compensation (``--compensation``):
 
 - ``off``: the command as planned; the supervisor guards the true blade the springs' torque
-  shows (:class:`~usoctl.runtime.deflection_monitor.DeflectionMonitor`);
+  shows (:class:`~usoctl.estimation.deflection_monitor.DeflectionMonitor`);
 - ``torque``: the joint torques and the stiffness
-  (:class:`~usoctl.runtime.compensation.DeflectionCompensator`);
+  (:class:`~usoctl.estimation.compensation.DeflectionCompensator`);
 - ``tracker``: the torques and the bench cell's optical tracker read online
-  (:class:`~usoctl.runtime.tracker_fusion.TrackedDeflection`,
+  (:class:`~usoctl.estimation.tracker_fusion.TrackedDeflection`,
   :class:`~usoctl.sim.tracker.OnlineTracker`).
 """
 
@@ -20,12 +20,12 @@ import numpy as np
 from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
 from ..control.virtual_fixtures import DepthFloor, LocalFloor
 from ..errors import ConfigError
+from ..estimation.compensation import DeflectionCompensator
+from ..estimation.deflection_monitor import DeflectionMonitor
+from ..estimation.tracker_fusion import TrackedDeflection
 from ..plan import Plan
-from ..runtime.compensation import DeflectionCompensator
 from ..runtime.cut import CutSetup
-from ..runtime.deflection_monitor import DeflectionMonitor
-from ..runtime.supervisor import SupervisorLimits
-from ..runtime.tracker_fusion import TrackedDeflection
+from ..safety.supervisor import SupervisorLimits
 from ..sim.bench_cell import BenchCell
 from ..sim.elastic_plant import ElasticPlant
 from ..sim.tracker import OnlineTracker, Tracker

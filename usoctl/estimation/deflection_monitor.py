@@ -19,7 +19,7 @@ The estimate :math:`\hat d` [m], from the best torque the driver reports:
 2. otherwise the external torques :math:`\tau_{ext}` through the rigid model: the static
    deflection the tip force causes, :math:`\hat d = J K^{-1} J^T \hat f` with
    :math:`\hat f = -(J J^T + \lambda^2 I)^{-1} J \tau_{ext}`
-   (:meth:`~usoctl.runtime.compensation.DeflectionCompensator.estimate`), low-passed;
+   (:meth:`~.compensation.DeflectionCompensator.estimate`), low-passed;
 3. otherwise nothing: the ticks are counted (``unavailable_ticks``) and the last estimate is
    kept (a driver that never reports torques leaves it at zero: the measured blade, as before).
 

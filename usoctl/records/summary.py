@@ -10,7 +10,7 @@ from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
 from ..plan import Plan
-from .loop import TICK_STAGES, RunResult
+from .result import TICK_STAGES, RunResult
 from .runlog import read_log
 
 #: Worst ticks broken down in the summary's ``tick_profile``.

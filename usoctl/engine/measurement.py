@@ -4,12 +4,12 @@ A lab that runs its own loop (:class:`~usoctl.runtime.stepper.CutController`) pa
 :class:`Measurement` per tick: the joint positions and the time, and, when its robot and
 tracker have them, the external joint torques, the springs' own torque (an elastic-joint
 robot's torque sensors minus its gravity model), the link's quality and the tracked tip
-samples. The engine (:mod:`.engine`) applies every check ``usoctl run`` applies to the same
+samples. The engine (:mod:`.tick`) applies every check ``usoctl run`` applies to the same
 inputs: the blade force limit and torques that stop coming, a lost or degraded link, the
 deflection compensation with the tracker in the loop.
 
 :class:`MeasurementInputs` holds one tick's measurement in preallocated buffers and presents it
-to the engine as a driver would (:class:`~usoctl.runtime.engine.TorqueSource`,
+to the engine as a driver would (:class:`~.tick.TorqueSource`,
 :class:`~usoctl.drivers.base.LinkStatus`); :class:`MeasuredTracker` is the
 :class:`~usoctl.drivers.tracker.TrackerSource` of a tracker compensation whose samples come in
 the measurements.
@@ -26,7 +26,7 @@ import numpy.typing as npt
 
 from ..config import shown
 from ..drivers.base import LinkStatus
-from .supervisor import Fault, FaultReport
+from ..safety.supervisor import Fault, FaultReport
 
 #: FRI's connection quality scale (:class:`~usoctl.drivers.fri.messages.Quality`) by name, and
 #: ``"ok"`` for a link without a quality scale of its own. ``"lost"`` is not on it: a lost link

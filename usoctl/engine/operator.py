@@ -5,7 +5,7 @@
 - SIGUSR1: pause, or resume when paused.
 - In an interactive terminal: ``p`` pauses / resumes, ``a`` or ``q`` aborts.
 
-Handlers only set the procedure's request flags (:class:`~usoctl.runtime.procedure.Procedure`):
+Handlers only set the procedure's request flags (:class:`~.procedure.Procedure`):
 nothing runs in them that could block, and the loop applies the request at its next tick. Other
 sources (Slicer's commands over OpenIGTLink) call :meth:`OperatorControls.pause`,
 :meth:`~OperatorControls.resume` and :meth:`~OperatorControls.abort` with their own reason: the

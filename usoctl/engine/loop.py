@@ -1,13 +1,13 @@
 """The built-in loop: the robot's I/O, the clock, the log and the generator around the one
-tick (:class:`~.engine.TickEngine`, which the public stepped controller runs too).
+tick (:class:`~.tick.TickEngine`, which the public stepped controller runs too).
 
 One tick ``k`` (program time :math:`t = (k + 1) dt`); 1 to 3 are the engine's
-:meth:`~.engine.TickEngine.command` and the send, 4 begins with its
-:meth:`~.engine.TickEngine.commit`, 5 is its :meth:`~.engine.TickEngine.supervise`:
+:meth:`~.tick.TickEngine.command` and the send, 4 begins with its
+:meth:`~.tick.TickEngine.commit`, 5 is its :meth:`~.tick.TickEngine.supervise`:
 
 1. sample the target (:mod:`.procedure`: the cut program, paused, resumed or aborted on
-   request); the fixture schedule (:mod:`.arming`) arms the procedure's fixtures at the first
-   insertion and moves the pass floor (the bone keep-out is armed from the first tick);
+   request); the fixture schedule (:mod:`usoctl.safety.arming`) arms the procedure's fixtures
+   at the first insertion and moves the pass floor (the bone keep-out is armed from the first tick);
 2. the controller computes the next verified command from the current one
    (:meth:`~usoctl.control.controller.DiffIKController.update`);
 3. the blade state at the command is computed (kinematics + Jacobian: the next tick starts
@@ -22,14 +22,14 @@ One tick ``k`` (program time :math:`t = (k + 1) dt`); 1 to 3 are the engine's
    joint torques (when the driver reports them), the measured blade against every armed
    fixture, stalls and the reply latency. These come before the next command leaves.
 
-The reply latency of a tick is the time from the measurement (5 of the previous tick) to the
-command leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Every
-fault ends in the defined state chosen for it (:data:`~.supervisor.REACTIONS`): *hold* (the run
-ends, the driver keeps the last verified command) or *retract* (the procedure slows to rest,
-retracts along the normal with every fixture armed, then holds). Nothing unverified is ever
-sent; the ultrasonic generator is on only during the insertion and the cut while the
-procedure runs, and off at any end. Every tick whose command was sent is logged, also the one
-that faulted (with NaN for a measurement that never came).
+The reply latency of a tick is the time from the measurement (5 of the previous tick) to the command
+leaving (3): steps 5's checks, 1, 2, 3; everything in step 4 is off that path. Every fault ends in
+the defined state chosen for it (:data:`~usoctl.safety.supervisor.REACTIONS`): *hold* (the run ends,
+the driver keeps the last verified command) or *retract* (the procedure slows to rest, retracts
+along the normal with every fixture armed, then holds). Nothing unverified is ever sent; the
+ultrasonic generator is on only during the insertion and the cut while the procedure runs, and off
+at any end. Every tick whose command was sent is logged, also the one that faulted (with NaN for a
+measurement that never came).
 """
 
 from __future__ import annotations
@@ -38,8 +38,6 @@ import gc
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -48,95 +46,13 @@ from ..drivers.base import RobotDriver
 from ..drivers.generator import Generator, SimulatedGenerator
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
-from .engine import FLOOR_VIOLATION_LIMIT, TickEngine
-from .runlog import TickLogWriter, TickRecord
+from ..records.result import TICK_STAGES, RunResult
+from ..records.runlog import TickLogWriter, TickRecord
+from ..safety.supervisor import Fault, FaultReport, SupervisorLimits
 from .step import Step
-from .supervisor import Fault, FaultReport, SupervisorLimits
+from .tick import FLOOR_VIOLATION_LIMIT, TickEngine
 
 __all__ = ["FLOOR_VIOLATION_LIMIT", "TICK_STAGES", "ControlLoop", "RunResult"]
-#: Stages of a tick's reply latency, in :attr:`RunResult.tick_stages_ns` column order.
-TICK_STAGES = ("receive", "measurement", "controller", "command")
-
-
-@dataclass
-class RunResult:
-    """What a run did.
-
-    Attributes:
-        completed: True when the whole program ran without fault.
-        fault: The fault that stopped the run (``None`` if none).
-        fault_message: Human-readable detail.
-        ticks: Ticks executed.
-        tick_ns: (ticks,) reply latency of each tick [ns]: from the measurement's arrival (for
-            FRI the datagram, stamped by the driver) to the command sent.
-        tick_cpu_ns: (ticks,) CPU time the loop's thread used from the driver's return of the
-            measurement to the command sent [ns]; the rest of that span it was not running
-            (preempted, or waiting for the GIL).
-        tick_stages_ns: (ticks, 4) the latency split into :data:`TICK_STAGES` [ns]: the
-            driver reading the measurement (FRI: decoding the message), supervising it (and
-            the next blade state), the controller (target and step), checking and sending the
-            command.
-        deadline_misses: Ticks whose latency exceeded ``dt``.
-        shortened, holds: Steps the controller shortened / held to respect the fixtures.
-        first_shortened, first_hold: Tick of the first of them (-1: none).
-        min_margins: Smallest nonlinear margin of each fixture over the commanded states.
-        floor_violation: Deepest excursion of a commanded blade corner below its pass floor
-            [m] (0 when never; a run with more than :data:`FLOOR_VIOLATION_LIMIT` never
-            completes).
-        measured_floor_violation: The same for the measured (estimated true) blade [m].
-        command_below_floor: With deflection compensation, the deepest the commanded (not
-            shifted) blade went below the floor [m]: at most the cell's
-            ``max_compensation_mm`` (0 without compensation).
-        joint_headroom: (n,) smallest distance of each commanded joint to its margined limit
-            [rad].
-        fault_tick, fault_time, fault_phase: Tick, tick time [s] and phase of the fault.
-        transitions: ``(tick time [s], state, reason)`` of the procedure's state changes.
-        generator_switchings: ``(tick time [s], on)`` of the generator (a simulated one).
-        generator_notes: ``(tick time [s], text)`` of the generator beyond its switchings
-            (``"off (session lost)"``: the controller switched its output off itself).
-        max_blade_force: Largest blade force estimated from the external joint torques [N]
-            (0 when the driver reports none).
-        tolerance_breaches: The fixtures the measured (or estimated true) blade went past
-            within the supervisor's thresholds (:func:`~.engine.tolerance_breaches`): a run
-            with any never reports a plain "completed" (:attr:`outcome`).
-    """
-
-    completed: bool = False
-    fault: Fault | None = None
-    fault_message: str = ""
-    ticks: int = 0
-    tick_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    tick_cpu_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    tick_stages_ns: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))
-    deadline_misses: int = 0
-    shortened: int = 0
-    holds: int = 0
-    min_margins: dict[str, float] = field(default_factory=dict)
-    floor_violation: float = 0.0
-    measured_floor_violation: float = 0.0
-    command_below_floor: float = 0.0
-    joint_headroom: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    first_shortened: int = -1
-    first_hold: int = -1
-    fault_tick: int = -1
-    fault_time: float = 0.0
-    fault_phase: Phase | None = None
-    transitions: list[tuple[float, str, str]] = field(default_factory=list)
-    generator_switchings: list[tuple[float, bool]] = field(default_factory=list)
-    generator_notes: list[tuple[float, str]] = field(default_factory=list)
-    max_blade_force: float = 0.0
-    tolerance_breaches: list[dict[str, Any]] = field(default_factory=list)
-
-    @property
-    def outcome(self) -> str:
-        """``"completed"``, ``"completed_out_of_tolerance"`` (the program ended; a blade left
-        a tolerance: :attr:`tolerance_breaches`), ``"refused"`` (nothing commanded) or
-        ``"fault"``."""
-        if self.completed:
-            return "completed_out_of_tolerance" if self.tolerance_breaches else "completed"
-        if self.fault in (Fault.PLAN_REFUSED, Fault.TIMING_PREFLIGHT) or self.ticks == 0:
-            return "refused"
-        return "fault"
 
 
 class ControlLoop:
@@ -176,7 +92,7 @@ class ControlLoop:
         self.log = log
         self.realtime = realtime
         self.progress = progress
-        #: The one tick (:mod:`.engine`): its supervisor, fixture schedule and procedure are
+        #: The one tick (:mod:`.tick`): its supervisor, fixture schedule and procedure are
         #: this loop's (pause / resume / abort requests go to :attr:`procedure`, see
         #: :mod:`.procedure`; safe to call from a signal handler or another thread).
         self.engine = TickEngine(robot, controller, program, limits, realtime)
@@ -204,9 +120,9 @@ class ControlLoop:
         #: ``fault()`` (a :class:`FaultReport` or ``None``) gets the supervisor's reaction, and
         #: the measured blade is guarded shifted by ``blade_offset`` (``None``: by the
         #: controller's ``deflection``)
-        #: (:class:`usoctl.runtime.compensation.DeflectionCompensator`,
-        #: :class:`usoctl.runtime.tracker_fusion.TrackedDeflection`; or
-        #: :class:`usoctl.runtime.deflection_monitor.DeflectionMonitor`, which leaves
+        #: (:class:`usoctl.estimation.compensation.DeflectionCompensator`,
+        #: :class:`usoctl.estimation.tracker_fusion.TrackedDeflection`; or
+        #: :class:`usoctl.estimation.deflection_monitor.DeflectionMonitor`, which leaves
         #: ``deflection`` at zero and only shifts the measured blade).
         self.compensator = None
 

@@ -117,8 +117,8 @@ from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
+from ..safety.supervisor import Fault, FaultReport
 from .compensation import DeflectionCompensator, springs_deflection
-from .supervisor import Fault, FaultReport
 
 #: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
 _NS = 7

@@ -13,8 +13,8 @@ import enum
 import numpy as np
 
 from ..motion import Phase
+from ..safety.supervisor import Fault
 from .procedure import ProcedureState
-from .supervisor import Fault
 
 
 class TickStatus(enum.IntEnum):
@@ -63,7 +63,7 @@ class Step:
         fixture_names: Names of the fixtures.
         phase: :class:`~usoctl.motion.Phase` of the tick's target (approach, insert, ...).
         pass_index: The pass (0-based; -1 during the approach).
-        procedure: :class:`~usoctl.runtime.procedure.ProcedureState` (running, paused, ...).
+        procedure: :class:`~.procedure.ProcedureState` (running, paused, ...).
         generator_on: Whether the ultrasonic generator is to be on with this command (only
             while inserting or cutting, with the procedure running).
         target: (3,) tip target position of the tick, robot base frame [m].

@@ -1,6 +1,6 @@
 """The one control tick: every entry point steps this engine, and only this engine.
 
-``usoctl run``'s loop (:class:`~usoctl.runtime.loop.ControlLoop`), the public stepped
+``usoctl run``'s loop (:class:`~.loop.ControlLoop`), the public stepped
 controller (:class:`~usoctl.runtime.stepper.CutController`) and, through the loop, the
 envelope rehearsal (:mod:`.envelope`) own the robot's I/O and the clock; the sequence of a tick
 and its checks are here, once. The shape is Pinocchio's ``Model`` / ``Data`` split: the built
@@ -25,8 +25,8 @@ A tick has two halves around the robot's I/O:
    blade inside every armed fixture; stalls; the reply latency. These come before the next
    command is computed.
 
-Every fault is a :class:`~usoctl.runtime.supervisor.FaultReport` whose reaction
-(:data:`~usoctl.runtime.supervisor.REACTIONS`) the engine applies: a *retract* fault starts the
+Every fault is a :class:`~usoctl.safety.supervisor.FaultReport` whose reaction
+(:data:`~usoctl.safety.supervisor.REACTIONS`) the engine applies: a *retract* fault starts the
 procedure's retract (the run goes on, every fixture armed, and ends in that fault once held);
 a *hold* fault is returned and ends the run, the last verified command held. Nothing here
 allocates per tick, formats text on a fault-free tick or does file I/O.
@@ -51,10 +51,17 @@ from ..drivers.base import LinkStatus
 from ..errors import SolverError
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
-from .arming import FixtureSchedule
+from ..safety.arming import FixtureSchedule
+from ..safety.supervisor import (
+    REACTIONS,
+    Fault,
+    FaultReport,
+    Reaction,
+    Supervisor,
+    SupervisorLimits,
+)
 from .procedure import Procedure, ProcedureState
 from .step import Step, TickStatus
-from .supervisor import REACTIONS, Fault, FaultReport, Reaction, Supervisor, SupervisorLimits
 
 #: [m] A run whose commanded blade went deeper than this below a floor never completes.
 FLOOR_VIOLATION_LIMIT = 1e-9
@@ -327,7 +334,7 @@ class TickEngine:
         return self.tick, self.phase
 
     def fill_result(self, result) -> None:
-        """Copy the run's counters into a :class:`~usoctl.runtime.loop.RunResult`."""
+        """Copy the run's counters into a :class:`~.loop.RunResult`."""
         sup = self.supervisor
         result.deadline_misses = sup.deadline_misses
         result.shortened, result.holds = sup.shortened, sup.holds

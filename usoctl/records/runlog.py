@@ -76,7 +76,7 @@ class TickRecord:
         v[0], v[1], v[2], v[3], v[4] = t_s, phase, pass_index, status, tick_us
 
     def set_procedure(self, state: int, generator_on: bool) -> None:
-        """The procedure's state (:class:`~usoctl.runtime.procedure.ProcedureState`) and
+        """The procedure's state (:class:`~usoctl.engine.procedure.ProcedureState`) and
         whether the ultrasonic generator is on."""
         v = self.values
         v[self._state_index], v[self._state_index + 1] = state, 1.0 if generator_on else 0.0

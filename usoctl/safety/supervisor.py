@@ -1,9 +1,9 @@
 """The supervisor: every check between the controller and the robot, each returning a fault.
 
 A check returns a :class:`FaultReport` (what happened, in words that name the joint, the value
-and the limit) or ``None``; the loop (:mod:`.loop`) ends the run at the first report, in the
-defined safe state: the robot keeps the last verified command, nothing more is sent. The checks
-of one tick, in the loop's order:
+and the limit) or ``None``; the loop (:mod:`usoctl.engine.loop`) ends the run at the first report,
+in the defined safe state: the robot keeps the last verified command, nothing more is sent. The
+checks of one tick, in the loop's order:
 
 1. :meth:`Supervisor.check_start` (once, before the first command): the measured start lies
    within one velocity step of the margined joint limits, the tip at the program's start, and
