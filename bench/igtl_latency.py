@@ -23,15 +23,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
-from usoctl.cli.live import open_stream
 from usoctl.model.cell import load_cell
 from usoctl.plan import load_plan
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import build_cut, make_driver
+from usoctl.runtime.live_stream import start_live_stream
 from usoctl.runtime.run import run_cut
 
 CLIENT = """
@@ -80,19 +79,16 @@ def one_run(plan_path: Path, folder: Path, igtl: bool, realtime: bool) -> tuple[
     stream, client = None, None
     if igtl:
         port = free_port()
-        args = SimpleNamespace(
-            igtl=("127.0.0.1", port), igtl_rate=30.0, igtl_wait=10.0, registration=None
-        )
         client = subprocess.Popen(
             [sys.executable, "-c", CLIENT, str(port), "120"], stdout=subprocess.PIPE
         )
-        stream = open_stream(args, setup)
+        stream = start_live_stream(setup, "127.0.0.1", port, rate_hz=30.0, wait_s=10.0)
     try:
         result, _ = run_cut(
             setup, driver, folder, realtime=realtime, tap=stream.tap if stream else None
         )
     finally:
-        batches = stream.streamer.batches if stream else 0  # type: ignore[attr-defined]
+        batches = stream.streamer.batches if stream else 0
         if stream is not None:
             stream.close(None)
         if client is not None:

@@ -119,6 +119,8 @@ ALLOWED = {
         "procedure",
         "drivers",
         "analysis",
+        "slicer",
+        "live",
         "model",
         "geometry",
         "base",
@@ -475,14 +477,9 @@ def test_a_planted_private_read_is_caught(tmp_path):
     ]
 
 
-#: Benches that still import the command line, each with what it imports: the OpenIGTLink
-#: stream's assembly from the run's arguments (usoctl.cli.live.open_stream) is still the CLI's.
-BENCH_CLI_IMPORTS_LEFT = {"igtl_latency.py: usoctl.cli.live"}
-
-
 def test_the_benches_import_no_command_line():
     # bench/ uses the library (the test bed, the runtime), never usoctl.cli: what a bench
-    # needs of the command line's assembly lives in the library (but for the one named above).
+    # needs of the command line's assembly lives in the library.
     bench = Path(__file__).resolve().parent.parent / "bench"
     offenders = []
     for path in sorted(bench.glob("*.py")):
@@ -494,4 +491,4 @@ def test_the_benches_import_no_command_line():
             elif isinstance(node, ast.ImportFrom) and node.level == 0:
                 names = [node.module or ""]
             offenders += [f"{path.name}: {n}" for n in names if n.startswith("usoctl.cli")]
-    assert set(offenders) == BENCH_CLI_IMPORTS_LEFT, offenders
+    assert offenders == []

@@ -15,11 +15,11 @@ from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
 from usoctl.analysis.metrics import compute_path_metrics
-from usoctl.cli.replay import read_run_folder
 from usoctl.drivers.kinematic import KinematicPlant
 from usoctl.model.kinematics import RobotModel
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
+from usoctl.records.run_folder import read_run_folder
 from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut

@@ -74,6 +74,19 @@ class RunLogError(UsoctlError, OSError):
     """A run folder or tick log cannot be created or written."""
 
 
+class StreamError(UsoctlError, OSError):
+    """The live stream of a run cannot start: its port cannot be listened on, or no client
+    connected in the time allowed.
+
+    Attributes:
+        no_client: True when no client connected in time (the port was listened on).
+    """
+
+    def __init__(self, message: str, *, no_client: bool = False):
+        super().__init__(message)
+        self.no_client = no_client
+
+
 class DriverFault(UsoctlError):
     """A robot driver refused a command or lost the robot; the robot is held (or unreachable)."""
 

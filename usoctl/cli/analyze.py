@@ -192,7 +192,7 @@ def _plan_from_args(args) -> PlanMM:
 
         return _plan_mm(load_plan(args.constraints), args, str(args.constraints))
     if all(a is None for a in line_args):
-        from .replay import is_run_folder, plan_from_log_header, read_json_object
+        from ..records.run_folder import is_run_folder, plan_from_log_header, read_json_object
 
         folder = next((Path(f) for f in args.files if is_run_folder(f)), None)
         if folder is not None:
@@ -242,7 +242,7 @@ def read_run_log_track(folder: str | Path) -> Track:
 
 
 def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
-    from .replay import is_run_folder
+    from ..records.run_folder import is_run_folder
 
     if is_run_folder(path):
         track = read_run_log_track(path)

@@ -48,10 +48,10 @@ def cmd_export(args) -> int:
     from ..analysis.track_files import read_track
     from ..model.tool import load_tool
     from ..plan import load_plan
+    from ..records.run_folder import is_run_folder, plan_from_log_header, read_json_object
     from ..slicer.export import review_geometry, write_review
     from ..slicer.registration import load_registration
     from .analyze import read_run_log_track
-    from .replay import is_run_folder, plan_from_log_header, read_json_object
 
     folder = output_folder("--out", args.out)
     registration = load_registration(args.registration)

@@ -103,8 +103,9 @@ def _samples(plan, t_s: np.ndarray, tip_mm: np.ndarray, frame_mm: np.ndarray) ->
 def run_report_input(args, command: str):
     """The :class:`~usoctl.analysis.report.ReportInput` of a run folder."""
     from ..analysis.report import ReportInput
+    from ..records.run_folder import read_run_folder
     from ..records.summary import trial_metrics
-    from .replay import notes, read_run_folder, timeline
+    from .replay import notes, timeline
 
     run = read_run_folder(args.source)
     plan = run.plan
@@ -212,7 +213,7 @@ def cmd_report(args) -> int:
         0. Bad input raises a :class:`~usoctl.errors.UsoctlError` (one line, exit 2).
     """
     from ..analysis.report import write_report
-    from .replay import is_run_folder
+    from ..records.run_folder import is_run_folder
 
     command = report_command(args)
     source = Path(args.source)
