@@ -363,3 +363,50 @@ def test_the_supervisor_checks_a_curved_plan_with_the_reference_set(robot, limit
     sphere = Sphere(state.position, 0.01)
     supervisor = Supervisor(robot, limits, [sphere], DT)
     assert isinstance(supervisor._set, FixtureSet)
+
+
+def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
+    # The accepted trial's query is reused by the next tick's build when (and only when) the
+    # pose and the deflection are the same to the bit: a run reusing it commands exactly what
+    # a run locating anew every time commands, along the S-curve's approach, insertion and cut.
+    plan = load_plan(S_CURVE)
+    setups = [build_cut(plan, backend="compiled") for _ in range(2)]
+    fresh = setups[1].controller._compiled.paths
+    locate = fresh.locate
+
+    def locate_anew(position, rotation, deflection):
+        fresh._located[:] = np.nan  # forget the last pose: every call locates
+        locate(position, rotation, deflection)
+
+    fresh.locate = locate_anew
+    states = [s.robot.state(s.cell.home) for s in setups]
+    commands = [np.zeros(s.robot.nq) for s in setups]
+    targets = [np.eye(4), np.eye(4)]
+    dt = setups[0].controller.dt
+    reused = kernels.same_located_pose
+    hits = [0]
+
+    def counting(key, position, rotation, deflection):
+        same = reused(key, position, rotation, deflection)
+        hits[0] += same
+        return same
+
+    kernels.same_located_pose = counting
+    try:
+        for k in range(9000):
+            for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
+                phase, _ = s.program.sample((k + 1) * dt, target)
+                s.controller.armed = s.controller.armed or phase >= Phase.INSERT
+                s.controller.update(state, target, q_next)
+                s.robot.update(q_next, state)
+            assert np.array_equal(commands[0], commands[1]), f"tick {k}"
+    finally:
+        kernels.same_located_pose = reused
+    assert hits[0] > 4000  # the reuse happened (most ticks), and changed nothing
+    # A pose one bit away is located anew.
+    key = np.full(12, np.nan)
+    position, rotation, zero = np.array([0.1, 0.2, 0.3]), np.eye(3), np.zeros(3)
+    assert not kernels.same_located_pose(key, position, rotation, zero)
+    assert kernels.same_located_pose(key, position, rotation, zero)
+    assert not kernels.same_located_pose(key, np.nextafter(position, 1.0), rotation, zero)
+    assert not kernels.same_located_pose(key, np.nextafter(position, 1.0), rotation, zero + 1e-9)

@@ -10,6 +10,7 @@ import dataclasses
 import inspect
 import math
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,12 +24,14 @@ from usoctl.motion import (
     ANGULAR_JERK,
     EDGE_INSET,
     CutProgram,
+    PathSegment,
     Phase,
     Segment,
     cutting_orientation,
 )
 from usoctl.plan import Plan, load_plan
 
+CONSTRAINTS = Path(__file__).resolve().parents[1] / "constraints"
 EXACT = 1e-12
 """[m] / [-] Tolerance of the exact geometric invariants (float round-off only)."""
 SPEED_TOL = 1e-9
@@ -520,3 +523,33 @@ def test_check_program_detects_a_wrong_speed():
     with pytest.raises(AssertionError):
         check_program(CutProgram(fast, home_tip_pose()), plan)
     check_program(program, plan)
+
+
+@pytest.mark.parametrize("turned", [False, True])
+def test_a_path_segments_compiled_pose_is_its_numpy_definition(turned: bool):
+    # The target of every tick of a curved cut comes from one compiled call; its definition is
+    # SurfacePath.frame_at and local_cutting_orientation (numpy). Before, inside and beyond
+    # each segment's ends, both ways along the path, the blade turned or not.
+    plan = load_plan(CONSTRAINTS / "sacral_s_curve.toml")
+    cell = load_cell()
+    program = CutProgram(plan, home_tip_pose(), RobotModel.load(cell).tool, blade_turned=turned)
+    cuts = [s for s in program.segments if isinstance(s, PathSegment)]
+    assert cuts and {s.turned for s in cuts} == {turned}
+    # A return runs back along the path (one pass here: made from the cut).
+    segments = [*cuts, *(dataclasses.replace(s, sign=-1.0, s_start=s.s_start + 0.02) for s in cuts)]
+    compiled, numpy_pose = np.eye(4), np.eye(4)
+    worst = 0.0
+    for seg in segments:
+        for t in np.linspace(-0.1, seg.duration + 0.1, 301):
+            seg.pose_at(t, compiled)
+            seg.pose_reference(t, numpy_pose)
+            worst = max(worst, float(np.abs(compiled - numpy_pose).max()))
+    assert worst <= 1e-15
+    # Beyond the path's ends the pose goes on along the end tangent.
+    path, seg = plan.path, segments[0]
+    assert path is not None
+    for s_beyond in (-2e-3, path.length + 2e-3):
+        moved = dataclasses.replace(seg, s_start=s_beyond, trajectory=seg.trajectory)
+        moved.pose_at(-1.0, compiled)  # t clipped to 0: the pose at s_beyond
+        moved.pose_reference(-1.0, numpy_pose)
+        assert np.abs(compiled - numpy_pose).max() <= 1e-15

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
 from .errors import PlanningError
@@ -93,6 +94,59 @@ def local_cutting_orientation(
     if turned:
         x = -x
     return np.column_stack([x, np.cross(zb, x), zb])
+
+
+@njit(cache=True)
+def _path_pose_kernel(
+    s_at: np.ndarray,
+    c: np.ndarray,
+    t: np.ndarray,
+    n: np.ndarray,
+    dc: np.ndarray,
+    dt: np.ndarray,
+    dn: np.ndarray,
+    seg_len: np.ndarray,
+    s: float,
+    offset: float,
+    turned: bool,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """:meth:`~usoctl.geometry.path.SurfacePath.frame_at` and
+    :func:`local_cutting_orientation` of a pose :math:`c(s) + h\\,n(s)` into ``out`` (4, 4), in
+    one compiled call with no allocation (the target of every tick of a curved cut; the numpy
+    functions are its definition, the tests hold the two to 1e-15)."""
+    last = s_at.shape[0] - 1
+    if s <= 0.0:
+        i, u, base = 0, s, 0  # beyond the start: straight on along the end tangent
+    elif s >= s_at[last]:
+        i, u, base = last, s - s_at[last], 0
+    else:
+        i = min(np.searchsorted(s_at, s, side="right") - 1, last - 1)
+        u, base = (s - s_at[i]) / seg_len[i], 1
+    cx = np.empty(3)
+    tx = np.empty(3)
+    nx = np.empty(3)
+    for k in range(3):
+        if base:
+            cx[k] = c[i, k] + u * dc[i, k]
+            tx[k] = t[i, k] + u * dt[i, k]
+            nx[k] = n[i, k] + u * dn[i, k]
+        else:
+            cx[k] = c[i, k] + u * t[i, k]
+            tx[k] = t[i, k]
+            nx[k] = n[i, k]
+    norm_n = np.sqrt(nx[0] * nx[0] + nx[1] * nx[1] + nx[2] * nx[2])
+    z0, z1, z2 = -nx[0] / norm_n, -nx[1] / norm_n, -nx[2] / norm_n
+    along = tx[0] * z0 + tx[1] * z1 + tx[2] * z2
+    x0, x1, x2 = tx[0] - along * z0, tx[1] - along * z1, tx[2] - along * z2
+    norm_x = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    sign = -1.0 if turned else 1.0
+    x0, x1, x2 = sign * x0 / norm_x, sign * x1 / norm_x, sign * x2 / norm_x
+    out[0, 0], out[1, 0], out[2, 0] = x0, x1, x2
+    out[0, 1], out[1, 1], out[2, 1] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    out[0, 2], out[1, 2], out[2, 2] = z0, z1, z2
+    for k in range(3):
+        out[k, 3] = cx[k] + offset * nx[k]
 
 
 @dataclass
@@ -167,6 +221,17 @@ class PathSegment(Segment):
     turned: bool = False
 
     def pose_at(self, t: float, out: np.ndarray) -> None:
+        pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self.duration))
+        path = self.path
+        assert path is not None
+        _path_pose_kernel(
+            path.s, path.c, path.t, path.n, path.dc, path.dt, path.dn, path.seg_len,
+            self.s_start + self.sign * pos[0], self.offset, self.turned, out,
+        )  # fmt: skip
+
+    def pose_reference(self, t: float, out: np.ndarray) -> None:
+        """:meth:`pose_at` in numpy (:meth:`~usoctl.geometry.path.SurfacePath.frame_at` and
+        :func:`local_cutting_orientation`: the definition the kernel is tested against)."""
         pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self.duration))
         assert self.path is not None
         c, tangent, _, normal = self.path.frame_at(self.s_start + self.sign * pos[0])

@@ -361,6 +361,26 @@ def path_views(dims, pbuf):
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
 
 
+@njit(cache=True)
+def same_located_pose(key, position, rotation, deflection):  # pragma: no cover - compiled
+    """Whether ``key`` (12,) holds exactly the pose the path buffer was last located at: the
+    position shifted by the deflection (as ``np.add`` computes it) and the rotation, bit for
+    bit. If not, ``key`` takes them and the caller locates anew (a NaN key never matches)."""
+    same = True
+    for i in range(3):
+        shifted = position[i] + deflection[i]
+        if key[i] != shifted:
+            same = False
+            key[i] = shifted
+    for i in range(3):
+        for j in range(3):
+            r = rotation[i, j]
+            if key[3 + 3 * i + j] != r:
+                same = False
+                key[3 + 3 * i + j] = r
+    return same
+
+
 @njit(cache=True, inline="always")
 def _coordinates(pos, rot, deflection, points, frame, offsets, coords):
     """Offsets :math:`r_k = R\\ell_k` and plan coordinates of every blade point (K, 3)."""

@@ -4,6 +4,11 @@
 the rows of fixtures along a path from the path coordinates of the layout's blade points and
 of the tip (:func:`.kernels.path_views`). :class:`PathBuffer` fills that buffer with one
 compiled call (:meth:`~usoctl.geometry.path.SurfacePath.locate_pose_into`) before each of them.
+
+The buffer remembers the pose it was located at (:func:`.kernels.same_located_pose`): the pose
+the nonlinear check accepted is the next tick's commanded pose, bit for bit, so the next
+:func:`.kernels.build` reads the same query without locating again. Only an identical pose
+(position, deflection and rotation, every bit) reuses it; the query is a pure function of them.
 """
 
 from __future__ import annotations
@@ -42,11 +47,15 @@ class PathBuffer:
         self._oframe = self.pbuf[o : o + 16].reshape((4, 4))
         self._world = np.zeros((kp, 3))
         self._shifted = np.zeros(3)
+        #: The shifted position and rotation of the last query (NaN: none yet).
+        self._located = np.full(12, np.nan)
 
     def locate(self, position: np.ndarray, rotation: np.ndarray, deflection: np.ndarray) -> None:
         """The query of the blade points and the tip (last) at the pose shifted by
         ``deflection`` (3,) [m], and the tip's local frame; nothing for a planar layout."""
-        if self.path is None:
+        if self.path is None or kernels.same_located_pose(
+            self._located, position, rotation, deflection
+        ):
             return
         shifted = self._shifted
         np.add(position, deflection, out=shifted)
