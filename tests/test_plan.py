@@ -109,23 +109,25 @@ def test_overrides():
 
 
 @pytest.mark.parametrize(
-    ("overrides", "flag", "value"),
+    ("overrides", "key", "value"),
     [
-        ({"target_depth_mm": 25.0}, "--depth", "25"),
-        ({"target_depth_mm": 19.96}, "--depth", "19.96"),  # + 0.05 mm margin > 20 mm blade
-        ({"target_depth_mm": -1.0}, "--depth", "-1"),
-        ({"cutting_speed_mm_s": 0.0}, "--speed", "0"),
-        ({"cutting_speed_mm_s": 25.0}, "--speed", "25"),
-        ({"pass_depth_mm": 0.0}, "--pass-depth", "0"),
-        ({"pass_depth_mm": math.nan}, "--pass-depth", "nan"),
+        ({"target_depth_mm": 25.0}, "depth.target_mm", "25"),
+        ({"target_depth_mm": 19.96}, "depth.target_mm", "19.96"),  # + 0.05 mm > 20 mm blade
+        ({"target_depth_mm": -1.0}, "depth.target_mm", "-1"),
+        ({"cutting_speed_mm_s": 0.0}, "speeds.cutting_mm_s", "0"),
+        ({"cutting_speed_mm_s": 25.0}, "speeds.cutting_mm_s", "25"),
+        ({"pass_depth_mm": 0.0}, "depth.per_pass_mm", "0"),
+        ({"pass_depth_mm": math.nan}, "depth.per_pass_mm", "nan"),
     ],
 )
-def test_overrides_are_validated(overrides, flag, value):
+def test_overrides_are_validated_in_the_constraint_sets_words(overrides, key, value):
+    # The library names the constraint set's key (the command line maps it to its flag).
     with pytest.raises(ConfigError) as info:
         default_plan().with_overrides(**overrides)
-    assert info.value.key == flag
+    assert info.value.key == key
     assert info.value.path is None
     assert value in str(info.value)
+    assert "--" not in str(info.value)
 
 
 def test_short_blade_is_refused():

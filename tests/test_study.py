@@ -498,3 +498,36 @@ def test_killed_and_resumed_study_equals_one_on_a_separate_dask_cluster(tmp_path
     assert all(r["audit_agrees"] for r in a), [r["disagreement"] for r in a]
     assert {r["worker"].rsplit(":", 1)[0] for r in a} and len({r["worker"] for r in b}) >= 2
     assert (local / "report.md").is_file() and (remote / "report.md").is_file()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "key", "flags", "words"),
+    [
+        ({"workers": 0}, "workers", ["--workers", "0"], "0 not allowed"),
+        (
+            {"workers": 2, "scheduler": "tcp://127.0.0.1:1"},
+            "workers",
+            ["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"],
+            "a scheduler has its own workers",
+        ),
+        (
+            {"scheduler": "tcp://127.0.0.1:1", "scheduler_file": "s.json"},
+            "scheduler_file",
+            None,  # argparse refuses the pair before the study (a mutually exclusive group)
+            "exclude each other",
+        ),
+    ],
+)
+def test_bad_cluster_arguments_are_refused_in_the_studys_words_and_the_cli_names_the_flag(
+    tmp_path, capsys, kwargs, key, flags, words
+):
+    from usoctl.study.engine import make_client
+
+    with pytest.raises(ConfigError) as info:
+        make_client(**kwargs)
+    assert info.value.key == key and words in str(info.value)
+    assert "--" not in str(info.value)  # the library's words, not the command line's
+    if flags is not None:
+        code = main(["study", "--out", str(tmp_path / "out"), *flags])
+        err = capsys.readouterr().err
+        assert code == 2 and "error: --workers: " in err and words in err

@@ -23,9 +23,12 @@ class ConfigError(UsoctlError, ValueError):
         path: File that holds the bad value (``None`` for values from the command line or
             from code).
         key: Dotted key of the bad value, e.g. ``"speeds.cutting_mm_s"``.
+        detail: The message without the file and the key (for a caller that names the value
+            in its own words, e.g. the command line's flag).
     """
 
     def __init__(self, message: str, *, path: str | None = None, key: str | None = None):
+        self.detail = message
         where = ""
         if path is not None:
             where += f"{path}: "
@@ -62,7 +65,16 @@ class PlanningError(UsoctlError):
 
 
 class DataError(UsoctlError, ValueError):
-    """Input data (tracked trajectories, calibration records, run logs) is malformed."""
+    """Input data (tracked trajectories, calibration records, run logs) is malformed.
+
+    Attributes:
+        key: The argument a caller can change to resolve it (e.g. ``"tool"``: which tool of a
+            file to read), or ``None``.
+    """
+
+    def __init__(self, message: str, *, key: str | None = None):
+        super().__init__(message)
+        self.key = key
 
 
 class IdentificationError(UsoctlError, ValueError):

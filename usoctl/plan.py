@@ -201,31 +201,36 @@ class Plan:
         pass_depth_mm: float | None = None,
         tool: ToolSpec | None = None,
     ) -> Plan:
-        """A copy with command-line overrides, validated with the file's rules.
+        """A copy with overridden values, validated with the file's rules.
 
         Args:
-            target_depth_mm: ``--depth`` [mm]; the file's per-pass depth is kept.
-            cutting_speed_mm_s: ``--speed`` [mm/s].
-            pass_depth_mm: ``--pass-depth`` [mm].
+            target_depth_mm: The target depth [mm] (``depth.target_mm``); the file's per-pass
+                depth is kept.
+            cutting_speed_mm_s: The cutting speed [mm/s] (``speeds.cutting_mm_s``).
+            pass_depth_mm: The depth per pass [mm] (``depth.per_pass_mm``).
             tool: Tool to check the depth against; ``None`` keeps the plan's tool (or the
                 shipped tool file if the plan has none).
 
         Raises:
-            ConfigError: with key ``--depth``, ``--speed`` or ``--pass-depth`` and no path.
+            ConfigError: an override out of its bounds, with the constraint set's key of the
+                value (``depth.target_mm``, ``depth.per_pass_mm``, ``speeds.cutting_mm_s``)
+                and no path (the command line maps the keys to its flags).
         """
         changes: dict[str, Any] = {}
         if target_depth_mm is not None:
-            changes["target_depth"] = _flag("--depth", target_depth_mm, TARGET_MM) / MM_PER_M
+            target = _override("depth.target_mm", target_depth_mm, TARGET_MM)
+            changes["target_depth"] = target / MM_PER_M
         if pass_depth_mm is not None:
-            changes["pass_depth"] = _flag("--pass-depth", pass_depth_mm, PER_PASS_MM) / MM_PER_M
+            per_pass = _override("depth.per_pass_mm", pass_depth_mm, PER_PASS_MM)
+            changes["pass_depth"] = per_pass / MM_PER_M
         if cutting_speed_mm_s is not None:
-            cutting = _flag("--speed", cutting_speed_mm_s, CUTTING_MM_S) / MM_PER_M
+            cutting = _override("speeds.cutting_mm_s", cutting_speed_mm_s, CUTTING_MM_S) / MM_PER_M
             changes["speeds"] = dataclasses.replace(self.speeds, cutting=cutting)
         if tool is None:
             tool = self.tool if self.tool is not None else load_tool()
         changes["tool"] = tool
         if target_depth_mm is not None:
-            _check_depth(target_depth_mm, self.tolerances, tool, None, "--depth")
+            _check_depth(target_depth_mm, self.tolerances, tool, None, "depth.target_mm")
         else:
             _check_depth(
                 self.target_depth * MM_PER_M,
@@ -290,9 +295,11 @@ class Plan:
         }
 
 
-def _flag(flag: str, value: float, bounds: dict[str, float]) -> float:
-    """A command-line number checked against ``bounds`` (errors name the flag, no path)."""
-    return Table({flag: value}, None, "").number(flag, **bounds)  # type: ignore[arg-type]
+def _override(key: str, value: float, bounds: dict[str, float]) -> float:
+    """An overriding number checked against ``bounds`` as the file's ``key`` would be (errors
+    name the key, no path)."""
+    table, _, name = key.rpartition(".")
+    return Table({name: value}, None, table).number(name, **bounds)  # type: ignore[arg-type]
 
 
 def _check_depth(

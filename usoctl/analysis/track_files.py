@@ -107,9 +107,9 @@ class Track:
         return tips
 
 
-def _err(path: Path, line: int | None, msg: str) -> DataError:
+def _err(path: Path, line: int | None, msg: str, key: str | None = None) -> DataError:
     where = f"{path}" + (f", line {line}" if line is not None else "")
-    return DataError(f"{where}: {msg}")
+    return DataError(f"{where}: {msg}", key=key)
 
 
 def _is_number(s: str) -> bool:
@@ -324,7 +324,9 @@ def _select_tool(path: Path, labels: list[str], tool: str | None) -> str:
     if tool is None:
         if len(labels) == 1:
             return labels[0]
-        raise _err(path, None, f"several tools {shown(labels, 160)}: pick one with --tool NAME")
+        raise _err(
+            path, None, f"several tools {shown(labels, 160)}: pick one by its label", key="tool"
+        )
     hits = [lb for lb in labels if tool.lower() in lb.lower()]
     if len(hits) == 1:
         return hits[0]

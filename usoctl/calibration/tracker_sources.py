@@ -52,7 +52,8 @@ class NdiMarkerSource:
             from sksurgerynditracker.nditracker import NDITracker
         except ImportError as e:
             raise DataError(
-                "--tracker ndi needs scikit-surgerynditracker: pip install scikit-surgerynditracker"
+                "the NDI tracker needs scikit-surgerynditracker: pip install "
+                "scikit-surgerynditracker"
             ) from e
         settings: dict[str, Any] = {"tracker type": tracker_type, "romfiles": [rom]}
         if serial_port is not None:

@@ -247,7 +247,12 @@ def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
     if is_run_folder(path):
         track = read_run_log_track(path)
     else:
-        track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
+        try:
+            track = read_track(path, tool=args.tool, frame_rate_hz=args.frame_rate)
+        except DataError as e:
+            if e.key != "tool":
+                raise
+            raise DataError(f"{e} (--tool NAME: part of it)") from e
     if track.frame == "tracker" and args.calibration is not None and cal[1] is None:
         raise UsageError(f"{args.calibration}: no tip_in_marker_mm, needed for {path}")
     tip = track.tip_in_base(*cal)

@@ -13,11 +13,12 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import NoReturn
 
 from ..config import shown
-from ..errors import UsageError
+from ..errors import ConfigError, UsageError
 
 #: Exit codes: success; the supervisor stopped the run; bad input (nothing was commanded).
 EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
@@ -33,6 +34,19 @@ def error_line(prefix: str, error: BaseException) -> str:
     """``"<prefix>: error: <message>"`` on one line (the lines of a longer message joined)."""
     lines = [part.strip() for part in str(error).splitlines() if part.strip()]
     return f"{prefix}: error: {' | '.join(lines) or type(error).__name__}"
+
+
+def flag_error(error: ConfigError, flags: Mapping[str, str]) -> UsageError | ConfigError:
+    """A library's error about a value the command line gave, in the command line's words.
+
+    The library names the value by its key (``depth.target_mm``); ``flags`` maps the keys the
+    command line sets to its flags (``--depth``). An error of a file (it has a path) or of a
+    key no flag sets is returned as it is.
+    """
+    flag = flags.get(error.key or "")
+    if flag is None or error.path is not None:
+        return error
+    return UsageError(f"{flag}: {error.detail}")
 
 
 def report_error(prefix: str, error: BaseException) -> int:

@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from ..drivers.base import RobotDriver
-from ..errors import UsageError
+from ..errors import ConfigError, UsageError
 from ..motion import Phase
 from .common import (
     EXIT_FAULT,
     EXIT_OK,
     EXIT_OUT_OF_TOLERANCE,
     cpu_number,
+    flag_error,
     output_folder,
     port_number,
 )
@@ -26,6 +27,12 @@ from .video import add_video_arguments, check_video, write_video
 
 #: Allowed control periods [ms].
 TICK_MS_RANGE = (0.1, 20.0)
+#: The constraint set's keys the cut's flags override (:meth:`~usoctl.plan.Plan.with_overrides`).
+OVERRIDE_FLAGS = {
+    "depth.target_mm": "--depth",
+    "depth.per_pass_mm": "--pass-depth",
+    "speeds.cutting_mm_s": "--speed",
+}
 #: The files of a run's log in its folder (:mod:`usoctl.records.runlog`, ``run_cut``): a
 #: ``--log`` folder holding one of them already holds a run's log, which is not overwritten.
 RUN_LOG_FILES = ("ticks.json", "ticks.bin", "summary.json")
@@ -182,12 +189,15 @@ def load_setup(args, cell=None):
     tool = calibrated_tool(args.calibration, args.cell) if args.calibration else None
     plan = load_plan(args.constraints, tool=tool)
     if args.depth is not None or args.speed is not None or args.pass_depth is not None:
-        plan = plan.with_overrides(
-            target_depth_mm=args.depth,
-            cutting_speed_mm_s=args.speed,
-            pass_depth_mm=args.pass_depth,
-            tool=plan.tool,
-        )
+        try:
+            plan = plan.with_overrides(
+                target_depth_mm=args.depth,
+                cutting_speed_mm_s=args.speed,
+                pass_depth_mm=args.pass_depth,
+                tool=plan.tool,
+            )
+        except ConfigError as e:
+            raise flag_error(e, OVERRIDE_FLAGS) from e
     cell = load_cell(args.cell) if cell is None else cell
     if args.rt_priority is not None or args.cpu:
         if args.rt_priority is not None and not 0 <= args.rt_priority <= 99:

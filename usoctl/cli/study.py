@@ -22,7 +22,14 @@ from __future__ import annotations
 import json
 import sys
 
-from .common import EXIT_FAULT, EXIT_OK, output_folder
+from .common import EXIT_FAULT, EXIT_OK, flag_error, output_folder
+
+#: The cluster arguments of :func:`~usoctl.study.engine.run_study` -> the flags that set them.
+CLUSTER_FLAGS = {
+    "workers": "--workers",
+    "scheduler": "--scheduler",
+    "scheduler_file": "--scheduler-file",
+}
 
 
 def register(subparsers) -> None:
@@ -69,7 +76,7 @@ def register(subparsers) -> None:
 
 
 def cmd_study(args) -> int:
-    from ..errors import UsageError
+    from ..errors import ConfigError, UsageError
     from ..study.engine import run_study
     from ..study.report import write_report
     from ..study.runner import reproduce_case
@@ -92,13 +99,16 @@ def cmd_study(args) -> int:
             file=sys.stderr,
         )
         return EXIT_OK
-    report = run_study(
-        study,
-        out,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        scheduler_file=args.scheduler_file,
-    )
+    try:
+        report = run_study(
+            study,
+            out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            scheduler_file=args.scheduler_file,
+        )
+    except ConfigError as e:
+        raise flag_error(e, CLUSTER_FLAGS) from e
     path = write_report(out, shown_file)
     print(
         f"study: {report['ran']} cases run, {report['skipped']} already done, of "

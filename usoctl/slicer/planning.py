@@ -201,12 +201,13 @@ def _given_normal(
     it came from."""
     planes, fiducials = by_type.get("Plane", []), by_type.get("Fiducial", [])
     if normal_base is not None:
-        return _unit(np.asarray(normal_base, dtype=float), "--normal"), "--normal (base frame)"
+        unit = _unit(np.asarray(normal_base, dtype=float), "the given normal")
+        return unit, "the given normal (base frame)"
     if len(planes) + len(fiducials) != 1:
         given = ", ".join(m.source for m in planes + fiducials) or "none"
         raise DataError(
             f"{sources}: the surface normal needs exactly one source: a Plane markup, a "
-            f"Fiducial markup with one point (outside the bone), or --normal; found: {given}"
+            f"Fiducial markup with one point (outside the bone), or a given normal; found: {given}"
         )
     if planes:
         plane = planes[0]
@@ -276,8 +277,8 @@ def planned_cut(
         )
     if surface_model is not None:
         raise DataError(
-            f"--surface-model {surface_model}: for a Curve markup; a Line's surface is the "
-            "plane of its normal"
+            f"surface model {surface_model}: for a Curve markup; a Line's surface is the plane "
+            "of its normal"
         )
     return cut_from_markups(markups, registration, normal_base)
 
@@ -405,7 +406,7 @@ def curve_from_markups(
         if normal_base is not None or given:
             raise DataError(
                 f"{sources}: a surface model ({surface_model}) and a normal "
-                f"({', '.join(given) or '--normal'}); allowed: one of them (the model's "
+                f"({', '.join(given) or 'the given normal'}); allowed: one of them (the model's "
                 "normals are the surface's)"
             )
         model = read_surface_model(surface_model, registration)
@@ -427,7 +428,7 @@ def curve_from_markups(
     points = resample_curve(control, curve, spacing_mm)
     if len(points) > MAX_PATH_POINTS:
         raise DataError(
-            f"{name}: {len(points)} path points at --curve-spacing {spacing_mm:g} mm; allowed: "
+            f"{name}: {len(points)} path points at a curve spacing of {spacing_mm:g} mm; allowed: "
             f"at most {MAX_PATH_POINTS} (a larger spacing)"
         )
     return SlicerCurve(
@@ -447,10 +448,12 @@ def _the_curve(
             f"one Curve or one Line (the planned cut); found: {found}"
         )
     if curve not in CURVES:
-        raise DataError(f"--curve {shown(curve)} not allowed; allowed: {list(CURVES)}")
+        raise DataError(f"curve type {shown(curve)} not allowed; allowed: {list(CURVES)}")
     low, high = CURVE_SPACING_MM
     if not low <= spacing_mm <= high:
-        raise DataError(f"--curve-spacing {spacing_mm:g} not allowed; allowed: {low:g} to {high:g}")
+        raise DataError(
+            f"curve spacing {spacing_mm:g} mm not allowed; allowed: {low:g} to {high:g} mm"
+        )
     c = curves[0]
     name = f"{c.source} ({shown(c.name)})"
     if len(c.points) < 2:

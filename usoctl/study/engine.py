@@ -28,7 +28,7 @@ from typing import Any
 
 from distributed import WorkerPlugin
 
-from ..errors import UsageError
+from ..errors import ConfigError
 from .runner import run_case
 from .spec import Study
 from .store import ResultStore
@@ -119,16 +119,23 @@ def make_client(
     or of the scheduler at ``scheduler`` or named in ``scheduler_file``.
 
     Raises:
-        UsageError: both a scheduler and a scheduler file, or workers < 1.
+        ConfigError: both a scheduler and a scheduler file, workers with a scheduler, workers
+            < 1, or the scheduler cannot be reached (the key names the argument).
     """
     from distributed import Client, LocalCluster
 
     if scheduler and scheduler_file:
-        raise UsageError("--scheduler and --scheduler-file exclude each other; give one")
+        raise ConfigError(
+            "a scheduler address and a scheduler file exclude each other; give one",
+            key="scheduler_file",
+        )
     if workers is not None and (scheduler or scheduler_file):
-        raise UsageError("--workers is for the local cluster; a scheduler has its own workers")
+        raise ConfigError(
+            "a number of workers is for the local cluster; a scheduler has its own workers",
+            key="workers",
+        )
     if workers is not None and workers < 1:
-        raise UsageError(f"--workers {workers} not allowed; allowed: a whole number >= 1")
+        raise ConfigError(f"{workers} not allowed; allowed: a whole number >= 1", key="workers")
     try:
         if scheduler:
             return Client(scheduler, timeout="20s")
@@ -136,7 +143,8 @@ def make_client(
             return Client(scheduler_file=scheduler_file, timeout="20s")
     except OSError as e:
         where = scheduler or scheduler_file
-        raise UsageError(f"cannot reach the Dask scheduler {where!r}: {e}") from e
+        key = "scheduler" if scheduler else "scheduler_file"
+        raise ConfigError(f"cannot reach the Dask scheduler {where!r}: {e}", key=key) from e
     n = workers or os.cpu_count() or 1
     # The worker processes are started with Ctrl-C ignored (they keep it across their exec):
     # a terminal's Ctrl-C goes to the whole process group, and this process alone stops the
