@@ -492,3 +492,26 @@ def test_the_benches_import_no_command_line():
                 names = [node.module or ""]
             offenders += [f"{path.name}: {n}" for n in names if n.startswith("usoctl.cli")]
     assert offenders == []
+
+
+def usage_errors_below_the_command_line(root: Path = PACKAGE_DIR) -> list[str]:
+    """Modules outside ``usoctl/cli`` that name :class:`~usoctl.errors.UsageError` (a
+    command-line argument's error): the library raises in its own words, the CLI maps them."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        relative = path.relative_to(root)
+        if relative.parts[0] in ("cli", "errors.py", "__main__.py"):
+            continue
+        tree = ast.parse(path.read_text(), str(path))
+        if any(isinstance(n, ast.Name | ast.alias) and "UsageError" in ast.unparse(n)
+               for n in ast.walk(tree)):  # fmt: skip
+            found.append(str(relative))
+    return found
+
+
+def test_only_the_command_line_raises_usage_errors(tmp_path):
+    assert usage_errors_below_the_command_line() == []
+    planted = tmp_path / "usoctl" / "study"
+    planted.mkdir(parents=True)
+    (planted / "engine.py").write_text("from ..errors import UsageError\nraise UsageError('x')\n")
+    assert usage_errors_below_the_command_line(tmp_path / "usoctl") == ["study/engine.py"]
