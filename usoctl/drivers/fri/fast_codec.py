@@ -180,123 +180,167 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
         _Unlearnable: A tracked field given twice, joint values not in the canonical unpacked
             form, a non-canonical enum, or anything the learner does not expect.
     """
-    n = len(data)
-    variable = np.zeros(n, dtype=bool)
-    doubles: list[tuple[int, float]] = []  # (offset, bound)
-    arrays: list[tuple[str, int, int]] = []
-    tracking = -1
-    counters: list[tuple[str, int, int, int, int]] = []
-    enums: list[tuple[str, int, int]] = []
-    seen: set = set()
+    walk = _LayoutWalk(data, msg.n_joints)
+    walk.message()
+    return _layout(walk, msg, generation)
 
-    def once(where) -> None:
-        if where in seen:
+
+class _LayoutWalk:
+    """One walk through a message the full decoder accepted, noting where the per-cycle values
+    sit: every byte of a value is *variable*, every other byte is the skeleton.
+
+    Attributes:
+        data: The datagram.
+        n_joints: Joints of the message (values per joint array).
+        variable: (len(data),) True at the bytes of a per-cycle value.
+        doubles: (offset, range bound) of each joint value, in message order.
+        arrays: (attribute, index of its first value in ``doubles``, count) of each joint array.
+        tracking: Offset of trackingPerformance's double (-1: absent).
+        counters: :func:`_counter` of each uint32 varint.
+        enums: (attribute, offset, largest value) of each one-byte enum.
+        seen: The tracked fields met so far (each may be given once).
+    """
+
+    def __init__(self, data: bytes, n_joints: int) -> None:
+        self.data = data
+        self.n_joints = n_joints
+        self.variable = np.zeros(len(data), dtype=bool)
+        self.doubles: list[tuple[int, float]] = []
+        self.arrays: list[tuple[str, int, int]] = []
+        self.tracking = -1
+        self.counters: list[tuple[str, int, int, int, int]] = []
+        self.enums: list[tuple[str, int, int]] = []
+        self.seen: set = set()
+
+    def once(self, where) -> None:
+        """Note the tracked field ``where``; raise if it was given before."""
+        if where in self.seen:
             raise _Unlearnable(f"{where} given twice")
-        seen.add(where)
+        self.seen.add(where)
 
-    def varint_at(pos: int, end: int) -> tuple[int, int]:
+    def varint_at(self, pos: int, end: int) -> tuple[int, int]:
+        """Mark the varint at ``pos`` variable; its (offset, length [B])."""
         start = pos
-        _, pos = decode_varint(data, pos, end)
-        variable[start:pos] = True
+        _, pos = decode_varint(self.data, pos, end)
+        self.variable[start:pos] = True
         return start, pos - start
 
-    def walk(sub: int, pos: int, end: int) -> None:
-        nonlocal tracking
-        while pos < end:
-            tag, pos = decode_varint(data, pos, end)
-            field, wt = tag >> 3, tag & 7
-            where = (sub, field)
-            if where in _ARRAYS and wt == LENGTH:
-                once(where)
-                attr, bound = _ARRAYS[where]
-                size, pos = decode_varint(data, pos, end)
-                nj = msg.n_joints
-                if size != 9 * nj or any(data[pos + 9 * i] != 0x09 for i in range(nj)):
-                    raise _Unlearnable(f"{attr} not in the canonical unpacked form")
-                arrays.append((attr, len(doubles), nj))
-                for i in range(nj):
-                    off = pos + 9 * i + 1
-                    doubles.append((off, bound))
-                    variable[off : off + 8] = True
-                pos += size
-            elif where in _COUNTERS and wt == VARINT and sub == 1:
-                once(where)
-                off, size = varint_at(pos, end)
-                counters.append(_counter(_COUNTERS[where], off, size))
-                pos = off + size
-            elif where in _ENUMS and wt == VARINT:
-                once(where)
-                off, size = varint_at(pos, end)
-                if size != 1:
-                    raise _Unlearnable(f"{_ENUMS[where][0]} in {size} bytes")
-                attr, top = _ENUMS[where]
-                enums.append((attr, off, top))
-                pos = off + 1
-            elif where == _TRACKING and wt == FIXED64:
-                once(where)
-                tracking = pos
-                variable[pos : pos + 8] = True
-                pos += 8
-            elif where == (3, 15) and wt == LENGTH:
-                once(where)
-                size, pos = decode_varint(data, pos, end)
-                stop = pos + size
-                while pos < stop:
-                    tag, pos = decode_varint(data, pos, stop)
-                    ts = (15, tag >> 3)
-                    if ts in _COUNTERS and tag & 7 == VARINT:
-                        once(ts)
-                        off, size = varint_at(pos, stop)
-                        counters.append(_counter(_COUNTERS[ts], off, size))
-                        pos = off + size
-                    else:
-                        raise _Unlearnable(f"timestamp field {tag >> 3}")
-            elif wt == VARINT:
-                _, pos = decode_varint(data, pos, end)
-            elif wt == FIXED64:
-                pos += 8
-            elif wt == LENGTH:
-                size, pos = decode_varint(data, pos, end)
-                pos += size
-            elif wt == 5:
-                pos += 4
-            else:
-                raise _Unlearnable(f"wire type {wt}")
-        if pos != end:
-            raise _Unlearnable("a field runs past its submessage")
-
-    pos = 0
-    while pos < n:
-        tag, pos = decode_varint(data, pos, n)
-        field, wt = tag >> 3, tag & 7
-        if wt == LENGTH:
-            size, pos = decode_varint(data, pos, n)
-            if field in _SUBMESSAGES:
-                once(("top", field))
-                walk(field, pos, pos + size)
-            pos += size
-        elif wt == VARINT:
-            _, pos = decode_varint(data, pos, n)
+    def skip(self, wt: int, pos: int, end: int) -> int:
+        """Skip the value of wire type ``wt`` at ``pos`` (a field not tracked); the position
+        after it."""
+        if wt == VARINT:
+            _, pos = decode_varint(self.data, pos, end)
         elif wt == FIXED64:
             pos += 8
+        elif wt == LENGTH:
+            size, pos = decode_varint(self.data, pos, end)
+            pos += size
         elif wt == 5:
             pos += 4
         else:
             raise _Unlearnable(f"wire type {wt}")
-    if pos != n:
-        raise _Unlearnable("a field runs past the message")
-    if not any(a == "sequence_counter" for a, *_ in counters) or not any(
-        a == "session_state" for a, _, _ in enums
-    ):
-        raise _Unlearnable("no sequence counter or session state at a known place")
+        return pos
 
+    def message(self) -> None:
+        """Walk the top-level fields, into each submessage whose insides are learnt."""
+        data, n = self.data, len(self.data)
+        pos = 0
+        while pos < n:
+            tag, pos = decode_varint(data, pos, n)
+            field, wt = tag >> 3, tag & 7
+            if wt == LENGTH and field in _SUBMESSAGES:
+                size, pos = decode_varint(data, pos, n)
+                self.once(("top", field))
+                self.submessage(field, pos, pos + size)
+                pos += size
+            else:
+                pos = self.skip(wt, pos, n)
+        if pos != n:
+            raise _Unlearnable("a field runs past the message")
+        if not any(a == "sequence_counter" for a, *_ in self.counters) or not any(
+            a == "session_state" for a, _, _ in self.enums
+        ):
+            raise _Unlearnable("no sequence counter or session state at a known place")
+
+    def submessage(self, sub: int, pos: int, end: int) -> None:
+        """Walk the fields of top-level submessage ``sub`` in ``data[pos:end]``."""
+        while pos < end:
+            tag, pos = decode_varint(self.data, pos, end)
+            field, wt = tag >> 3, tag & 7
+            where = (sub, field)
+            if where in _ARRAYS and wt == LENGTH:
+                self.once(where)
+                pos = self.joint_array(_ARRAYS[where], pos, end)
+            elif where in _COUNTERS and wt == VARINT and sub == 1:
+                self.once(where)
+                off, size = self.varint_at(pos, end)
+                self.counters.append(_counter(_COUNTERS[where], off, size))
+                pos = off + size
+            elif where in _ENUMS and wt == VARINT:
+                self.once(where)
+                off, size = self.varint_at(pos, end)
+                if size != 1:
+                    raise _Unlearnable(f"{_ENUMS[where][0]} in {size} bytes")
+                attr, top = _ENUMS[where]
+                self.enums.append((attr, off, top))
+                pos = off + 1
+            elif where == _TRACKING and wt == FIXED64:
+                self.once(where)
+                self.tracking = pos
+                self.variable[pos : pos + 8] = True
+                pos += 8
+            elif where == (3, 15) and wt == LENGTH:
+                self.once(where)
+                pos = self.timestamp(pos, end)
+            else:
+                pos = self.skip(wt, pos, end)
+        if pos != end:
+            raise _Unlearnable("a field runs past its submessage")
+
+    def joint_array(self, attr_bound: tuple[str, float], pos: int, end: int) -> int:
+        """The joint array (attribute, range bound) whose length is at ``pos``, which must be in
+        the canonical unpacked form (a key 0x09 before each double); the position after it."""
+        attr, bound = attr_bound
+        data, nj = self.data, self.n_joints
+        size, pos = decode_varint(data, pos, end)
+        if size != 9 * nj or any(data[pos + 9 * i] != 0x09 for i in range(nj)):
+            raise _Unlearnable(f"{attr} not in the canonical unpacked form")
+        self.arrays.append((attr, len(self.doubles), nj))
+        for i in range(nj):
+            off = pos + 9 * i + 1
+            self.doubles.append((off, bound))
+            self.variable[off : off + 8] = True
+        return pos + size
+
+    def timestamp(self, pos: int, end: int) -> int:
+        """monitorData.timestamp, whose length is at ``pos``: its two uint32 varints (seconds,
+        nanoseconds) are counters; the position after it."""
+        size, pos = decode_varint(self.data, pos, end)
+        stop = pos + size
+        while pos < stop:
+            tag, pos = decode_varint(self.data, pos, stop)
+            ts = (15, tag >> 3)
+            if ts in _COUNTERS and tag & 7 == VARINT:
+                self.once(ts)
+                off, size = self.varint_at(pos, stop)
+                self.counters.append(_counter(_COUNTERS[ts], off, size))
+                pos = off + size
+            else:
+                raise _Unlearnable(f"timestamp field {tag >> 3}")
+        return pos
+
+
+def _layout(walk: _LayoutWalk, msg: MonitoringMessage, generation: int) -> _Layout:
+    """The :class:`_Layout` of the message ``walk`` went through (decoded into ``msg``): the
+    gather indices, the preallocated buffers and views, the skeleton and the template."""
+    data, doubles, tracking = walk.data, walk.doubles, walk.tracking
     lay = _Layout()
-    lay.length = n
+    lay.length = len(data)
     lay.generation = generation
     offsets = [off for off, _ in doubles] + ([tracking] if tracking >= 0 else [])
     k, kc = len(offsets), len(doubles)
     double_bytes = (np.array(offsets, dtype=np.intp)[:, None] + np.arange(8)).ravel()
-    skeleton_pos = np.flatnonzero(~variable)
+    skeleton_pos = np.flatnonzero(~walk.variable)
     lay.gather = np.concatenate([double_bytes, skeleton_pos]).astype(np.intp)
     lay.skeleton = np.frombuffer(bytes(data), dtype=np.uint8)[skeleton_pos].tobytes()
     lay.gathered = g = np.zeros(lay.gather.size, dtype=np.uint8)
@@ -307,10 +351,10 @@ def _learn(data: bytes, msg: MonitoringMessage, generation: int) -> _Layout:
     lay.abs = np.zeros(kc)
     lay.in_range = np.zeros(kc, dtype=bool)
     lay.all_in_range = np.ones(kc, dtype=bool).tobytes()
-    lay.arrays = tuple((attr, vals[start : start + count]) for attr, start, count in arrays)
+    lay.arrays = tuple((attr, vals[start : start + count]) for attr, start, count in walk.arrays)
     lay.tracking = vals[k - 1 : k] if tracking >= 0 else None
-    lay.counters = tuple(counters)
-    lay.enums = tuple(enums)
+    lay.counters = tuple(walk.counters)
+    lay.enums = tuple(walk.enums)
     tmpl = MonitoringMessage(msg.n_joints)
     _copy_message(msg, tmpl)
     lay.template = tmpl
