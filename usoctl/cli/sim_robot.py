@@ -7,8 +7,12 @@ subcommands (the subprocess of :class:`usoctl.sim.fri_process.SimRobotProcess`).
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from .common import non_negative_float, positive_float, probability
+
+if TYPE_CHECKING:
+    from ..sim.fri_controller import SimRobotOptions
 
 
 def _host_port(text: str) -> tuple[str, int]:
@@ -43,41 +47,59 @@ def _non_negative_int(text: str) -> int:
 
 def register(subparsers) -> None:
     """Add the ``sim-robot`` subcommand."""
-    from ..sim.fri_controller import CLOCKS, SEND_PERIODS_MS, SimRobotOptions
-    from ..sim.ipo_motion import IPO_MOTION_FORM
+    from ..sim.fri_controller import SimRobotOptions
 
-    d = SimRobotOptions()
+    defaults = SimRobotOptions()
     p = subparsers.add_parser(
         "sim-robot",
         help="simulated KUKA controller speaking FRI (for tests and benches)",
         description="Play the KUKA Sunrise side of FRI over UDP: monitoring messages every send "
         "period, the session states, quality from the replies, a plant for the commands.",
     )
+    _add_link_options(p, defaults)
+    _add_network_fault_options(p)
+    _add_session_event_options(p, defaults)
+    _add_digital_io_options(p)
+    _add_quality_degradation_options(p, defaults)
+    _add_process_options(p, defaults)
+    p.set_defaults(func=cmd_sim_robot)
+
+
+def _add_link_options(p: argparse.ArgumentParser, defaults: SimRobotOptions) -> None:
+    """The FRI link: the client, the send period and FRI version, the plant and the clock."""
+    from ..sim.fri_controller import CLOCKS, SEND_PERIODS_MS
+
     p.add_argument(
         "--client",
         type=_host_port,
-        default=d.client,
+        default=defaults.client,
         metavar="HOST:PORT",
         help="the FRI client to send to (default 127.0.0.1:30200)",
     )
-    p.add_argument("--send-period-ms", type=int, choices=SEND_PERIODS_MS, default=d.send_period_ms)
+    p.add_argument(
+        "--send-period-ms", type=int, choices=SEND_PERIODS_MS, default=defaults.send_period_ms
+    )
     p.add_argument("--receive-multiplier", type=int, default=1, choices=range(1, 11), metavar="N")
-    p.add_argument("--fri-version", choices=["1.15", "2.5"], default=d.fri_version)
-    p.add_argument("--plant", choices=["kinematic", "mujoco"], default=d.plant)
+    p.add_argument("--fri-version", choices=["1.15", "2.5"], default=defaults.fri_version)
+    p.add_argument("--plant", choices=["kinematic", "mujoco"], default=defaults.plant)
     p.add_argument(
         "--clock",
         choices=CLOCKS,
-        default=d.clock,
+        default=defaults.clock,
         help="wall: a message every period of the wall clock (a real controller); virtual: "
         "wait for each reply, advance one period (tests; needs --receive-multiplier 1)",
     )
     p.add_argument(
         "--virtual-timeout-s",
         type=positive_float,
-        default=d.virtual_timeout_s,
+        default=defaults.virtual_timeout_s,
         metavar="S",
         help="virtual clock: a reply not there after S wall seconds is missing (default 2)",
     )
+
+
+def _add_network_fault_options(p: argparse.ArgumentParser) -> None:
+    """The faults of the network: lost, duplicated, delayed and jittered packets."""
     p.add_argument(
         "--loss",
         type=probability,
@@ -106,6 +128,13 @@ def register(subparsers) -> None:
         metavar="J",
         help="plus a uniform random delay in [0, J] ms (reorders when J > period)",
     )
+
+
+def _add_session_event_options(p: argparse.ArgumentParser, defaults: SimRobotOptions) -> None:
+    """The events of the FRI session: safety stop, fallback, reply window, overlay start, the
+    robot program's motion."""
+    from ..sim.ipo_motion import IPO_MOTION_FORM
+
     p.add_argument(
         "--safety-stop-at",
         type=non_negative_float,
@@ -128,15 +157,15 @@ def register(subparsers) -> None:
     p.add_argument(
         "--overlay-after-s",
         type=non_negative_float,
-        default=d.overlay_after_s,
+        default=defaults.overlay_after_s,
         metavar="S",
         help="the application starts the motion overlay S seconds after the session is "
-        f"MONITORING_READY (default {d.overlay_after_s:g})",
+        f"MONITORING_READY (default {defaults.overlay_after_s:g})",
     )
     p.add_argument(
         "--idle-preamble",
         type=_non_negative_int,
-        default=d.idle_preamble,
+        default=defaults.idle_preamble,
         metavar="N",
         help="send N IDLE messages before the session opens (default 0: the first message is "
         "MONITORING_WAIT, as on a cell)",
@@ -147,6 +176,10 @@ def register(subparsers) -> None:
         help="the robot program's motion under the overlay while COMMANDING_ACTIVE (default: "
         f"hold position): {IPO_MOTION_FORM}",
     )
+
+
+def _add_digital_io_options(p: argparse.ArgumentParser) -> None:
+    """The boolean inputs and outputs of the controller's IO groups."""
     p.add_argument(
         "--digital-output",
         action="append",
@@ -170,28 +203,36 @@ def register(subparsers) -> None:
         help="a --digital-output the controller switches off itself when the session stops "
         "commanding (as a cell configures its ultrasonic generator's output; repeatable)",
     )
+
+
+def _add_quality_degradation_options(p: argparse.ArgumentParser, defaults: SimRobotOptions) -> None:
+    """A degraded connection quality, and how long the session tolerates it."""
     p.add_argument(
         "--degrade-at",
         type=non_negative_float,
         metavar="S",
         help="from S seconds after start report at most the --degrade-quality",
     )
-    p.add_argument("--degrade-quality", choices=("FAIR", "POOR"), default=d.degrade_quality)
+    p.add_argument("--degrade-quality", choices=("FAIR", "POOR"), default=defaults.degrade_quality)
     p.add_argument(
         "--degrade-s",
         type=non_negative_float,
-        default=d.degrade_s,
+        default=defaults.degrade_s,
         metavar="S",
         help="for S seconds (default: to the end)",
     )
     p.add_argument(
         "--quality-grace",
         type=_non_negative_int,
-        default=d.quality_grace,
+        default=defaults.quality_grace,
         metavar="N",
         help="messages below GOOD in COMMANDING_ACTIVE before the session ends "
-        f"(default {d.quality_grace})",
+        f"(default {defaults.quality_grace})",
     )
+
+
+def _add_process_options(p: argparse.ArgumentParser, defaults: SimRobotOptions) -> None:
+    """The process: the cell, when to exit, the local address, seed, priority and output."""
     p.add_argument("--cell", help="cell file (default: the shipped robots/cell.toml)")
     p.add_argument(
         "--duration",
@@ -202,12 +243,14 @@ def register(subparsers) -> None:
     p.add_argument(
         "--client-timeout",
         type=non_negative_float,
-        default=d.client_timeout_s,
+        default=defaults.client_timeout_s,
         metavar="S",
         help="exit when a client that answered is silent for S seconds (0: never)",
     )
-    p.add_argument("--bind", default=d.bind, metavar="HOST", help="local address to send from")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument(
+        "--bind", default=defaults.bind, metavar="HOST", help="local address to send from"
+    )
+    p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument(
         "--rt-priority",
         type=int,
@@ -217,7 +260,6 @@ def register(subparsers) -> None:
     )
     p.add_argument("--stats", metavar="FILE", help="write what the controller saw as JSON at exit")
     p.add_argument("--verbose", action="store_true", help="print state changes on stderr")
-    p.set_defaults(func=cmd_sim_robot)
 
 
 def cmd_sim_robot(args) -> int:

@@ -273,6 +273,16 @@ class SimController:
             window = o.reply_window_ms * 1e-3
         self.window_s = window * self.multiplier
         self.rng = random.Random(o.seed)
+        self._start_plant()
+        self._open_link()
+        self._init_session()
+        self.stats: dict = self._initial_stats()
+        self._init_recorders()
+
+    def _start_plant(self) -> None:
+        """The plant (MuJoCo or none: the kinematic one), the joint positions and the robot
+        program's motion under the overlay."""
+        o = self.options
         self.plant = None
         if o.plant == "mujoco":
             from ..drivers.mujoco_plant import MujocoPlant
@@ -292,6 +302,10 @@ class SimController:
         # ipoData.jointPosition of the recent messages, by sequence counter (overlays answer
         # one of them; older replies are late anyway)
         self.ipo_hist = np.zeros((max(256, 2 * round(self.window_s / self.period) + 8), self.n))
+
+    def _open_link(self) -> None:
+        """The IO values, the UDP socket towards the client and the message buffers."""
+        o = self.options
         self.io: dict[str, IoValue] = {}
         for name in o.digital_outputs:
             self.io[name] = IoValue(name, IoType.BOOLEAN, IoDirection.OUTPUT, 0)
@@ -307,6 +321,10 @@ class SimController:
         self.cmd = CommandMessage(self.n)
         # (deliver_at, seq, bytes, needs_reply) for delayed messages
         self.out_queue: list[tuple[float, int, bytes, bool]] = []
+
+    def _init_session(self) -> None:
+        """The session at its start: its states, the reply judging, the client's counters."""
+        o = self.options
         self.state = SessionState.IDLE if o.idle_preamble else SessionState.MONITORING_WAIT
         self.safety = SafetyState.NORMAL
         self.quality = Quality.POOR
@@ -334,7 +352,11 @@ class SimController:
         self.delivered_max = -1
         self.expect_reply: int | None = None
         self.heard_max = -1
-        self.stats: dict = {
+
+    def _initial_stats(self) -> dict:
+        """What the controller saw (written with ``--stats``), all counters at zero."""
+        o = self.options
+        return {
             "fri_version": self.version,
             "send_period_ms": o.send_period_ms,
             "clock": o.clock,
@@ -371,6 +393,9 @@ class SimController:
             "rebased": 0,
             "rebased_s": 0.0,
         }
+
+    def _init_recorders(self) -> None:
+        """The rings of the reply latency and the commanded joint range."""
         # Send-to-reply latency of the first reply to each message, wall clock [s] (a ring).
         self._reply_latency = np.zeros(REPLY_LATENCY_CAPACITY)
         self._n_reply_latency = 0
