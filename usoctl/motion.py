@@ -268,6 +268,72 @@ def _profile(
     return trajectory
 
 
+@dataclass(frozen=True)
+class _CutEnds:
+    """Where every pass of a cut goes into and out of the bone (base frame).
+
+    Attributes:
+        entry: (3,) point the start's height is measured from [m]: the line's entry, or the
+            tip's start on a curved path.
+        cut_start: (3,) tip on the surface where it starts cutting [m].
+        cut_end: (3,) tip on the surface where it stops cutting [m].
+        normal: (3,) unit outward surface normal at ``cut_start``.
+        normal_end: (3,) unit outward surface normal at ``cut_end``.
+        rot_cut: (3, 3) cutting orientation at ``cut_start``.
+        rot_end: (3, 3) cutting orientation at ``cut_end``.
+        tip_start: Along the line (path), where the tip cuts from [m].
+        tip_end: Along the line (path), where the tip cuts to [m].
+        above_entry: (3,) the approach height above ``cut_start`` [m].
+        above_surface: (3,) :data:`SURFACE_CLEARANCE` (at most the approach height) above
+            ``cut_start`` [m], where the insertion speed takes over.
+    """
+
+    entry: np.ndarray
+    cut_start: np.ndarray
+    cut_end: np.ndarray
+    normal: np.ndarray
+    normal_end: np.ndarray
+    rot_cut: np.ndarray
+    rot_end: np.ndarray
+    tip_start: float
+    tip_end: float
+    above_entry: np.ndarray
+    above_surface: np.ndarray
+
+
+def _cut_ends(plan: Plan, tool: ToolSpec, turned: bool) -> _CutEnds:
+    """The :class:`_CutEnds` of ``plan`` cut with ``tool``'s edge (``turned``: the blade
+    turned 180 deg): on a line, half the edge and :data:`EDGE_INSET` in from its ends, in the
+    plan's cutting orientation; on a curved path (:func:`edge_within_path`), insert along the
+    local normal at the tip's start and retract along the one at its end, in the local cutting
+    orientation there."""
+    frame = plan.plan_frame
+    entry, x_axis, normal = frame[:3, 3], frame[:3, 0], frame[:3, 2]
+    rot_cut = cutting_orientation(frame, turned)
+    half_edge = tool.blade_width / 2
+    tip_start = half_edge + EDGE_INSET
+    tip_end = plan.length - half_edge - EDGE_INSET
+    cut_start = entry + tip_start * x_axis
+    cut_end = entry + tip_end * x_axis
+    path = plan.path
+    normal_end, rot_end = normal, rot_cut
+    if path is not None:
+        tip_start, tip_end = edge_within_path(path, tool, float(plan.pass_depths()[-1]), turned)
+        cut_start, t0, _, normal = path.frame_at(tip_start)
+        cut_end, t1, _, normal_end = path.frame_at(tip_end)
+        entry = cut_start
+        rot_cut = local_cutting_orientation(t0, normal, turned)
+        rot_end = local_cutting_orientation(t1, normal_end, turned)
+        normal = normal / float(np.linalg.norm(normal))
+        normal_end = normal_end / float(np.linalg.norm(normal_end))
+    above_entry = cut_start + plan.approach_height * normal
+    above_surface = cut_start + min(SURFACE_CLEARANCE, plan.approach_height) * normal
+    return _CutEnds(
+        entry, cut_start, cut_end, normal, normal_end, rot_cut, rot_end,
+        tip_start, tip_end, above_entry, above_surface,
+    )  # fmt: skip
+
+
 class CutProgram:
     """The whole timed target of a cut: a list of segments, sampled tick by tick.
 
@@ -297,131 +363,138 @@ class CutProgram:
         self.plan = plan
         #: [rad/s] Max rotation speed of the approach (and of the returns along a path).
         self.angular_speed = float(angular_speed)
-        frame = plan.plan_frame
-        sp = plan.speeds
-        a, j = sp.max_acceleration, sp.max_jerk
-        entry, x_axis, normal = frame[:3, 3], frame[:3, 0], frame[:3, 2]
         self.blade_turned = bool(blade_turned)
-        rot_cut = cutting_orientation(frame, self.blade_turned)
-        half_edge = tool.blade_width / 2
+        ends = _cut_ends(plan, tool, self.blade_turned)
         #: [m] Along the line, where the tip cuts from and to (the edge within the ends).
-        self.tip_start = half_edge + EDGE_INSET
-        self.tip_end = plan.length - half_edge - EDGE_INSET
-        cut_start = entry + self.tip_start * x_axis
-        cut_end = entry + self.tip_end * x_axis
-        path = plan.path
-        normal_end, rot_end = normal, rot_cut
-        if path is not None:
-            # A curved path: insert along the local normal at the tip's start, retract along
-            # the one at its end, in the local cutting orientation there.
-            self.tip_start, self.tip_end = edge_within_path(
-                path, tool, float(plan.pass_depths()[-1]), self.blade_turned
-            )
-            cut_start, t0, _, normal = path.frame_at(self.tip_start)
-            cut_end, t1, _, normal_end = path.frame_at(self.tip_end)
-            entry = cut_start
-            rot_cut = local_cutting_orientation(t0, normal, self.blade_turned)
-            rot_end = local_cutting_orientation(t1, normal_end, self.blade_turned)
-            normal = normal / float(np.linalg.norm(normal))
-            normal_end = normal_end / float(np.linalg.norm(normal_end))
-        above_entry = cut_start + plan.approach_height * normal
-        above_surface = cut_start + min(SURFACE_CLEARANCE, plan.approach_height) * normal
+        self.tip_start, self.tip_end = ends.tip_start, ends.tip_end
         radius = float(np.linalg.norm(tool.blade_vertices(), axis=1).max())
         #: [m] Tip height above the surface at which no blade point can be below the clearance.
         self.safe_height = plan.tolerances.surface_clearance + radius + SAFE_HEIGHT_MARGIN
         self.segments: list[Segment] = []
-
-        def straight(
-            phase: Phase,
-            pass_index: int,
-            p0: np.ndarray,
-            p1: np.ndarray,
-            speed: float,
-            rotation: np.ndarray = rot_cut,
-        ) -> None:
-            delta = p1 - p0
-            length = float(np.linalg.norm(delta))
-            direction = delta / length if length > 0 else np.zeros(3)
-            traj = _profile([length], [speed], a, j)
-            self.segments.append(
-                Segment(phase, pass_index, p0, direction, length, rotation, np.zeros(3), traj)
-            )
-
-        # Approach: lift (if low), travel and rotate at the safe height, descend.
-        p_start = start_pose[:3, 3].copy()
-        r_start = start_pose[:3, :3].copy()
-        start_height = float(np.dot(p_start - entry, normal))
-        if start_height < self.safe_height:
-            lifted = p_start + (self.safe_height - start_height) * normal
-            straight(Phase.APPROACH, -1, p_start, lifted, sp.approach, r_start)
-            p_start = lifted
-        travel_end = cut_start + max(plan.approach_height, self.safe_height) * normal
-        rotvec = rotation_log(r_start.T @ rot_cut)
-        delta = travel_end - p_start
-        length = float(np.linalg.norm(delta))
-        angle = float(np.linalg.norm(rotvec))
-        traj = _profile(
-            [length, angle],
-            [sp.approach, angular_speed],
-            [a, ANGULAR_ACCELERATION],
-            [j, ANGULAR_JERK],
-        )
-        direction = delta / length if length > 0 else np.zeros(3)
-        self.segments.append(
-            Segment(Phase.APPROACH, -1, p_start, direction, length, r_start, rotvec, traj)
-        )
-        if self.safe_height > plan.approach_height:
-            straight(Phase.APPROACH, -1, travel_end, above_entry, sp.approach)
-
-        def along(
-            phase: Phase, pass_index: int, s_from: float, s_to: float, offset: float, speed: float
-        ) -> None:
-            assert path is not None
-            distance = abs(s_to - s_from)
-            v, acc, jerk = speed, a, j
-            if phase == Phase.RETURN:  # the planner's speed: slowed where the bends need it
-                angular = (angular_speed, ANGULAR_ACCELERATION, ANGULAR_JERK)
-                v, acc, jerk = path_rate_limits(path, s_from, s_to, (speed, a, j), angular)
-            traj = _profile([distance], [v], acc, jerk)
-            seg = PathSegment(
-                phase, pass_index, np.zeros(3), np.zeros(3), distance, rot_cut, np.zeros(3),
-                traj, path=path, s_start=s_from, sign=1.0 if s_to >= s_from else -1.0,
-                offset=offset, turned=self.blade_turned,
-            )  # fmt: skip
-            pose = np.eye(4)
-            seg.pose_at(0.0, pose)
-            seg.start, seg.rotation_start = pose[:3, 3].copy(), pose[:3, :3].copy()
-            self.segments.append(seg)
-
-        depths = plan.pass_depths()
-        for k, depth in enumerate(depths):
-            bottom_start = cut_start - depth * normal
-            bottom_end = cut_end - depth * normal_end
-            # Down to just above the surface at the approach speed, then into the bone at the
-            # insertion speed.
-            straight(Phase.INSERT, k, above_entry, above_surface, sp.approach)
-            straight(Phase.INSERT, k, above_surface, bottom_start, sp.insertion)
-            above_end = cut_end + plan.approach_height * normal_end
-            if path is None:
-                straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting)
-                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction)
-            else:
-                along(Phase.CUT, k, self.tip_start, self.tip_end, -depth, sp.cutting)
-                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction, rot_end)
-            if k + 1 < len(depths):
-                if path is None:
-                    straight(Phase.RETURN, k, above_end, above_entry, sp.approach)
-                else:  # back along the path at the approach height (not a chord over bone)
-                    along(
-                        Phase.RETURN, k, self.tip_end, self.tip_start, plan.approach_height,
-                        sp.approach,
-                    )  # fmt: skip
+        self._add_approach(start_pose, ends, angular_speed)
+        self._add_passes(ends, angular_speed)
         t = 0.0
         for seg in self.segments:
             seg.t0 = t
             t += seg.duration
         self.duration = t
         self._index = 0
+
+    def _add_straight(
+        self,
+        phase: Phase,
+        pass_index: int,
+        p0: np.ndarray,
+        p1: np.ndarray,
+        speed: float,
+        rotation: np.ndarray,
+    ) -> None:
+        """Append a straight rest-to-rest segment from ``p0`` to ``p1`` [m] at ``speed``
+        [m/s] (the plan's acceleration and jerk), in the fixed orientation ``rotation``."""
+        sp = self.plan.speeds
+        delta = p1 - p0
+        length = float(np.linalg.norm(delta))
+        direction = delta / length if length > 0 else np.zeros(3)
+        traj = _profile([length], [speed], sp.max_acceleration, sp.max_jerk)
+        self.segments.append(
+            Segment(phase, pass_index, p0, direction, length, rotation, np.zeros(3), traj)
+        )
+
+    def _add_along_path(
+        self,
+        phase: Phase,
+        pass_index: int,
+        s_from: float,
+        s_to: float,
+        offset: float,
+        speed: float,
+        ends: _CutEnds,
+        angular_speed: float,
+    ) -> None:
+        """Append a segment along the plan's path from arc length ``s_from`` to ``s_to`` [m],
+        ``offset`` [m] along the local normal, at ``speed`` [m/s]; a return is slowed where the
+        bends need it (:func:`path_rate_limits` with ``angular_speed`` [rad/s])."""
+        path = self.plan.path
+        assert path is not None
+        a, j = self.plan.speeds.max_acceleration, self.plan.speeds.max_jerk
+        distance = abs(s_to - s_from)
+        v, acc, jerk = speed, a, j
+        if phase == Phase.RETURN:  # the planner's speed: slowed where the bends need it
+            angular = (angular_speed, ANGULAR_ACCELERATION, ANGULAR_JERK)
+            v, acc, jerk = path_rate_limits(path, s_from, s_to, (speed, a, j), angular)
+        traj = _profile([distance], [v], acc, jerk)
+        seg = PathSegment(
+            phase, pass_index, np.zeros(3), np.zeros(3), distance, ends.rot_cut, np.zeros(3),
+            traj, path=path, s_start=s_from, sign=1.0 if s_to >= s_from else -1.0,
+            offset=offset, turned=self.blade_turned,
+        )  # fmt: skip
+        pose = np.eye(4)
+        seg.pose_at(0.0, pose)
+        seg.start, seg.rotation_start = pose[:3, 3].copy(), pose[:3, :3].copy()
+        self.segments.append(seg)
+
+    def _add_approach(self, start_pose: np.ndarray, ends: _CutEnds, angular_speed: float) -> None:
+        """Append the approach from ``start_pose``: lift (if low), travel and rotate at the safe
+        height (position and angle time-synchronised), descend to the approach height."""
+        plan, sp, normal = self.plan, self.plan.speeds, ends.normal
+        p_start = start_pose[:3, 3].copy()
+        r_start = start_pose[:3, :3].copy()
+        start_height = float(np.dot(p_start - ends.entry, normal))
+        if start_height < self.safe_height:
+            lifted = p_start + (self.safe_height - start_height) * normal
+            self._add_straight(Phase.APPROACH, -1, p_start, lifted, sp.approach, r_start)
+            p_start = lifted
+        travel_end = ends.cut_start + max(plan.approach_height, self.safe_height) * normal
+        rotvec = rotation_log(r_start.T @ ends.rot_cut)
+        delta = travel_end - p_start
+        length = float(np.linalg.norm(delta))
+        angle = float(np.linalg.norm(rotvec))
+        traj = _profile(
+            [length, angle],
+            [sp.approach, angular_speed],
+            [sp.max_acceleration, ANGULAR_ACCELERATION],
+            [sp.max_jerk, ANGULAR_JERK],
+        )
+        direction = delta / length if length > 0 else np.zeros(3)
+        self.segments.append(
+            Segment(Phase.APPROACH, -1, p_start, direction, length, r_start, rotvec, traj)
+        )
+        if self.safe_height > plan.approach_height:
+            self._add_straight(
+                Phase.APPROACH, -1, travel_end, ends.above_entry, sp.approach, ends.rot_cut
+            )
+
+    def _add_passes(self, ends: _CutEnds, angular_speed: float) -> None:
+        """Append every pass: insert (at the approach speed down to just above the surface,
+        then at the insertion speed into the bone), cut, retract, and between passes return
+        (along a curved path at the approach height, not a chord over bone)."""
+        plan, sp, path = self.plan, self.plan.speeds, self.plan.path
+        straight, along = self._add_straight, self._add_along_path
+        above_entry, rot_cut = ends.above_entry, ends.rot_cut
+        depths = plan.pass_depths()
+        for k, depth in enumerate(depths):
+            bottom_start = ends.cut_start - depth * ends.normal
+            bottom_end = ends.cut_end - depth * ends.normal_end
+            straight(Phase.INSERT, k, above_entry, ends.above_surface, sp.approach, rot_cut)
+            straight(Phase.INSERT, k, ends.above_surface, bottom_start, sp.insertion, rot_cut)
+            above_end = ends.cut_end + plan.approach_height * ends.normal_end
+            if path is None:
+                straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting, rot_cut)
+                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction, rot_cut)
+            else:
+                along(
+                    Phase.CUT, k, self.tip_start, self.tip_end, -depth, sp.cutting, ends,
+                    angular_speed,
+                )  # fmt: skip
+                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction, ends.rot_end)
+            if k + 1 < len(depths):
+                if path is None:
+                    straight(Phase.RETURN, k, above_end, above_entry, sp.approach, rot_cut)
+                else:
+                    along(
+                        Phase.RETURN, k, self.tip_end, self.tip_start, plan.approach_height,
+                        sp.approach, ends, angular_speed,
+                    )  # fmt: skip
 
     @property
     def passes(self) -> int:
