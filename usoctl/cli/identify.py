@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import datetime as _dt
 import sys
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -93,18 +95,38 @@ def _matrix_rows(*mats: np.ndarray) -> list[str]:
 
 
 def cmd_identify(args) -> int:
-    from ..calibration.compliance import cartesian_compliance
+    """Identify the simulated cell's joint stiffness, print the table and the Cartesian
+    compliance, write the bench cell file with the identified stiffness."""
     from ..plan import load_plan
-    from ..sim.bench_cell import (
-        IDENTIFIED_MARK,
-        load_bench_cell,
-        resolve_bench_cell,
-        with_compensation_stiffness,
-    )
+    from ..sim.bench_cell import resolve_bench_cell
 
     out = output_file("--out", args.out)
     bench = resolve_bench_cell(args.bench_cell)
     plan = load_plan(args.constraints)
+    prior = prior_spread(bench, args.prior_spread)
+    result = identify_simulated(
+        bench,
+        args.seed,
+        plan,
+        quick=args.quick,
+        load=args.load,
+        window=args.window,
+        prior=prior,
+        progress=_progress_printer(bench, args, prior),
+    )
+    fit = result.run.fit
+    lines = _stiffness_table(bench, fit, result.rig.true_stiffness, prior)
+    lines += _compliance_lines(bench, plan, result)
+    comment = _identified_comment(bench, args, prior, result)
+    _write_identified_cell(out, bench, fit.stiffness, comment)
+    lines.append(f"wrote {out}: [compensation] stiffness_nm_rad = identified")
+    sys.stdout.write("\n".join(lines) + "\n")
+    return EXIT_OK
+
+
+def _progress_printer(bench, args, prior: float) -> Callable[[int, int, float], None]:
+    """The routine's progress callback: a header line at the first measurement, then a bar of
+    the measurements done and the time simulated [s]."""
     started = False
     bar = Progress()
 
@@ -122,23 +144,14 @@ def cmd_identify(args) -> int:
         if done == total:
             bar.close()
 
-    prior = prior_spread(bench, args.prior_spread)
-    result = identify_simulated(
-        bench,
-        args.seed,
-        plan,
-        quick=args.quick,
-        load=args.load,
-        window=args.window,
-        prior=prior,
-        progress=progress,
-    )
-    run, rig, robot = result.run, result.rig, result.robot
-    poses = run.poses
-    fit = run.fit
-    k_true = rig.true_stiffness
+    return progress
+
+
+def _stiffness_table(bench, fit, k_true: np.ndarray, prior: float) -> list[str]:
+    """Per joint: the nominal, identified (+- std) and true stiffness [Nm/rad], and the
+    posterior std of the compliance over the prior's."""
     ratio = fit.compliance_std / (prior / bench.joints.stiffness)
-    lines = [
+    return [
         "joint   nominal   identified +- std      true   [Nm/rad]   std/prior (compliance)",
         *(
             f"A{j + 1}   {bench.joints.stiffness[j]:9.0f}   {fit.stiffness[j]:9.0f} +- "
@@ -147,7 +160,16 @@ def cmd_identify(args) -> int:
             for j in range(len(k_true))
         ),
     ]
-    J = robot.state(result.cut_pose).jacobian[:3]
+
+
+def _compliance_lines(bench, plan, result) -> list[str]:
+    """The Cartesian compliance J C J^T at the cut pose [mm/N], identified, true and nominal,
+    the errors against the true one and the fit's figures."""
+    from ..calibration.compliance import cartesian_compliance
+
+    fit, rig = result.run.fit, result.rig
+    k_true = rig.true_stiffness
+    J = result.robot.state(result.cut_pose).jacobian[:3]
     C_id = fit.cartesian_compliance(J)
     C_true = cartesian_compliance(J, 1.0 / k_true)
     C_nom = cartesian_compliance(J, 1.0 / bench.joints.stiffness)
@@ -155,7 +177,7 @@ def cmd_identify(args) -> int:
     def rel(C: np.ndarray) -> float:
         return float(np.linalg.norm(C - C_true) / np.linalg.norm(C_true))
 
-    lines += [
+    return [
         "Cartesian compliance J C J^T at the cut pose (line start, "
         f"{plan.target_depth * 1e3:g} mm deep) [mm/N]:",
         f"{'identified':>26}   {'true':>26}   {'nominal':>26}",
@@ -165,25 +187,40 @@ def cmd_identify(args) -> int:
         f"fit: {fit.samples} load pairs, residual RMS {fit.residual_rms * 1e3:.4f} mm, "
         f"chi2/dof {fit.chi2_per_dof:.2f}, {rig.time:.1f} s simulated",
     ]
+
+
+def _identified_comment(bench, args, prior: float, result) -> list[str]:
+    """The comment over the written stiffness: how, when and how well it was identified."""
+    from ..sim.bench_cell import IDENTIFIED_MARK
+
+    fit = result.run.fit
     well = " ".join(f"A{j + 1}" for j in np.flatnonzero(fit.well_identified)) or "none"
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    comment = [
-        f"{IDENTIFIED_MARK[2:]} (pair-load routine, {len(poses)} poses x 6 loads",
+    return [
+        f"{IDENTIFIED_MARK[2:]} (pair-load routine, {len(result.run.poses)} poses x 6 loads",
         f"of {args.load:g} N, {args.window:g} s windows) on the simulated {bench.name} cell, "
         f"seed {args.seed},",
         f"{now}; residual RMS {fit.residual_rms * 1e3:.4f} mm, chi2/dof {fit.chi2_per_dof:.2f}.",
         f"std [Nm/rad]: {[round(float(s), 1) for s in fit.stiffness_std]}",
         f"well identified: {well} (the others stay near the nominal prior, spread {prior:g}).",
     ]
-    text = with_compensation_stiffness(bench, fit.stiffness, comment, out.parent)
+
+
+def _write_identified_cell(out: Path, bench, stiffness: np.ndarray, comment: list[str]) -> None:
+    """Write ``bench`` with ``[compensation] stiffness_nm_rad`` = ``stiffness`` [Nm/rad] to
+    ``out``, and check that the file reads back as the cell with this stiffness.
+
+    Raises:
+        UsageError: ``--out`` cannot be written, or its stiffness does not read back.
+    """
+    from ..sim.bench_cell import load_bench_cell, with_compensation_stiffness
+
+    text = with_compensation_stiffness(bench, stiffness, comment, out.parent)
     try:
         out.write_text(text, encoding="utf-8")
     except OSError as e:
         raise UsageError(f"--out {str(out)!r}: cannot write the file: {e.strerror or e}") from e
     written = load_bench_cell(out)  # the file must read back as the cell with this stiffness
     k_written = written.compensation.stiffness
-    if k_written is None or not np.allclose(k_written, fit.stiffness, rtol=1e-4):
+    if k_written is None or not np.allclose(k_written, stiffness, rtol=1e-4):
         raise UsageError(f"--out {str(out)!r}: the written stiffness does not read back")
-    lines.append(f"wrote {out}: [compensation] stiffness_nm_rad = identified")
-    sys.stdout.write("\n".join(lines) + "\n")
-    return EXIT_OK

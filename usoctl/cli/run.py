@@ -64,18 +64,31 @@ def register(subparsers) -> None:
 def add_cut_arguments(p: argparse.ArgumentParser, elastic: bool = False) -> None:
     """What defines a cut and its robot (``run`` and ``check``; ``elastic``: also the bench's
     elastic robot, ``--robot elastic``, and its options)."""
-    from ..control.backends import BACKENDS
-    from ..runtime.cut import ROBOTS
-    from ..testbed.elastic_robot import COMPENSATIONS
+    _add_plan_arguments(p)
+    _add_robot_arguments(p, elastic)
+    _add_fri_arguments(p)
+    _add_tick_arguments(p)
+    _add_cell_arguments(p)
 
-    robots = (*ROBOTS, "elastic") if elastic else ROBOTS
 
+def _add_plan_arguments(p: argparse.ArgumentParser) -> None:
+    """The constraint set and the command line's overrides of its depths and speed."""
     p.add_argument("constraints", nargs="?", help="constraint set (TOML); default: the shipped one")
     p.add_argument("--depth", type=float, metavar="MM", help="override the target depth [mm]")
     p.add_argument("--speed", type=float, metavar="MM_S", help="override the cutting speed [mm/s]")
     p.add_argument(
         "--pass-depth", type=float, metavar="MM", help="override the depth per pass [mm]"
     )
+
+
+def _add_robot_arguments(p: argparse.ArgumentParser, elastic: bool) -> None:
+    """The robot (plant) to cut with; ``elastic``: also the bench's elastic robot and its
+    bench cell, compensation and seed."""
+    from ..runtime.cut import ROBOTS
+    from ..testbed.elastic_robot import COMPENSATIONS
+
+    robots = (*ROBOTS, "elastic") if elastic else ROBOTS
+
     p.add_argument(
         "--robot",
         choices=robots,
@@ -110,11 +123,21 @@ def add_cut_arguments(p: argparse.ArgumentParser, elastic: bool = False) -> None
             default=0,
             help="--robot elastic: seed of the arm's true stiffness and its tracker (default 0)",
         )
+
+
+def _add_fri_arguments(p: argparse.ArgumentParser) -> None:
+    """The FRI link of ``--robot fri``: local port and address, FRI version."""
     p.add_argument(
         "--port", type=port_number, default=30200, help="FRI: local UDP port (default 30200)"
     )
     p.add_argument("--fri-host", default="0.0.0.0", help="FRI: local address to bind")
     p.add_argument("--fri-version", choices=["1.15", "2.5"], default="2.5", help="FRI version")
+
+
+def _add_tick_arguments(p: argparse.ArgumentParser) -> None:
+    """The controller tick: its backend (and qpsolvers solver) and period."""
+    from ..control.backends import BACKENDS
+
     p.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -134,6 +157,10 @@ def add_cut_arguments(p: argparse.ArgumentParser, elastic: bool = False) -> None
         help="control period [ms] (default 1; --robot fri: the robot's sendPeriod x "
         "receiveMultiplier, which an explicit value must equal)",
     )
+
+
+def _add_cell_arguments(p: argparse.ArgumentParser) -> None:
+    """The cell: its file, calibration, and the control thread's priority and CPUs."""
     p.add_argument("--cell", help="cell file (TOML); default: the shipped robots/cell.toml")
     p.add_argument(
         "--calibration",
