@@ -147,38 +147,10 @@ def fit_compliance(
             :data:`MIN_SAMPLES` samples, no torque at all, a noise or stiffness <= 0, a prior
             fraction outside (0, 10].
     """
-    J = _array("jacobians", jacobians, (None, 3, None))
+    J, tau, d, k0, sigma = _checked_samples(
+        jacobians, torques, displacements, noise, nominal_stiffness, prior_fraction
+    )
     N, _, n = J.shape
-    tau = _array("torques", torques, (N, n))
-    d = _array("displacements", displacements, (N, 3))
-    k0 = _array("nominal_stiffness", nominal_stiffness, (n,))
-    if N < MIN_SAMPLES:
-        raise IdentificationError(
-            f"{N} samples; need at least {MIN_SAMPLES} (3 equations each, {n} compliances)"
-        )
-    if np.any(k0 <= 0.0):
-        j = int(np.argmin(k0))
-        raise IdentificationError(f"nominal_stiffness[{j}] = {k0[j]:g} Nm/rad; allowed: > 0 Nm/rad")
-    if not (np.isfinite(prior_fraction) and 0.0 < prior_fraction <= 10.0):
-        raise IdentificationError(f"prior_fraction {prior_fraction!r}; allowed: (0, 10]")
-    sigma = np.asarray(noise, dtype=float)
-    if sigma.ndim == 1:
-        sigma = sigma[:, None]
-    try:
-        sigma = np.broadcast_to(sigma, (N, 3))
-    except ValueError:
-        raise IdentificationError(
-            f"noise has shape {np.shape(noise)}; allowed: a number, ({N},) or ({N}, 3)"
-        ) from None
-    bad = ~(np.isfinite(sigma) & (sigma > 0.0))
-    if np.any(bad):
-        i, a = np.argwhere(bad)[0]
-        raise IdentificationError(
-            f"noise of sample {i} axis {a} is {float(sigma[i, a])!r} m; allowed: finite and > 0 m"
-        )
-    if not np.any(tau):
-        raise IdentificationError("every torque is zero: no load excites the joints")
-
     c0 = 1.0 / k0
     # d_i = A_i c with A_i = -J_i diag(tau_i); in x = c / c0: columns scaled by c0.
     A = -(J * tau[:, None, :]) * c0  # (N, 3, n)
@@ -213,3 +185,57 @@ def fit_compliance(
         well_identified=np.sqrt(np.diag(cov_x)) < WELL_IDENTIFIED_RATIO * f,
         at_bound=at_bound,
     )
+
+
+def _checked_samples(
+    jacobians, torques, displacements, noise, nominal_stiffness, prior_fraction: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arguments of :func:`fit_compliance` as arrays, checked: the Jacobians (N, 3, n),
+    torques (N, n), displacements (N, 3), nominal stiffness (n,) and noise (N, 3).
+
+    Raises:
+        IdentificationError: as :func:`fit_compliance` says.
+    """
+    J = _array("jacobians", jacobians, (None, 3, None))
+    N, _, n = J.shape
+    tau = _array("torques", torques, (N, n))
+    d = _array("displacements", displacements, (N, 3))
+    k0 = _array("nominal_stiffness", nominal_stiffness, (n,))
+    if N < MIN_SAMPLES:
+        raise IdentificationError(
+            f"{N} samples; need at least {MIN_SAMPLES} (3 equations each, {n} compliances)"
+        )
+    if np.any(k0 <= 0.0):
+        j = int(np.argmin(k0))
+        raise IdentificationError(f"nominal_stiffness[{j}] = {k0[j]:g} Nm/rad; allowed: > 0 Nm/rad")
+    if not (np.isfinite(prior_fraction) and 0.0 < prior_fraction <= 10.0):
+        raise IdentificationError(f"prior_fraction {prior_fraction!r}; allowed: (0, 10]")
+    sigma = _checked_noise(noise, N)
+    if not np.any(tau):
+        raise IdentificationError("every torque is zero: no load excites the joints")
+    return J, tau, d, k0, sigma
+
+
+def _checked_noise(noise, N: int) -> np.ndarray:
+    """The per-axis std of the displacements [m] (a number, (N,) or (N, 3)) as (N, 3), every
+    entry finite and > 0.
+
+    Raises:
+        IdentificationError: another shape, or an entry not finite or <= 0.
+    """
+    sigma = np.asarray(noise, dtype=float)
+    if sigma.ndim == 1:
+        sigma = sigma[:, None]
+    try:
+        sigma = np.broadcast_to(sigma, (N, 3))
+    except ValueError:
+        raise IdentificationError(
+            f"noise has shape {np.shape(noise)}; allowed: a number, ({N},) or ({N}, 3)"
+        ) from None
+    bad = ~(np.isfinite(sigma) & (sigma > 0.0))
+    if np.any(bad):
+        i, a = np.argwhere(bad)[0]
+        raise IdentificationError(
+            f"noise of sample {i} axis {a} is {float(sigma[i, a])!r} m; allowed: finite and > 0 m"
+        )
+    return sigma

@@ -391,6 +391,87 @@ def _outliers(X, Y, A, M, W) -> np.ndarray:
     return np.flatnonzero(d > s * np.sqrt(chi2.ppf(1 - OUTLIER_P, 6)))
 
 
+@dataclass(frozen=True)
+class _RowsSolution:
+    """The hand-eye solution from one set of rows: the closed form and its refinement.
+
+    Attributes:
+        closed_form: (marker_in_flange, tracker_in_base) of the closed form [mm].
+        cond_rot: Condition number of the closed form's rotation system.
+        cond_trans: Condition number of its translation system.
+        X: (4, 4) marker_in_flange after the refinement [mm].
+        Y: (4, 4) base_in_tracker after the refinement [mm].
+        cost_start: Robust cost at the closed form.
+        cost_final: Robust cost at the solution.
+        refined: The refinement lowered the cost (else X, Y are the closed form).
+    """
+
+    closed_form: tuple[np.ndarray, np.ndarray]
+    cond_rot: float
+    cond_trans: float
+    X: np.ndarray
+    Y: np.ndarray
+    cost_start: float
+    cost_final: float
+    refined: bool
+
+
+def _solve_rows(A: np.ndarray, M: np.ndarray, noise: Noise, refine_solution: bool) -> _RowsSolution:
+    """The closed form of the rows ``A``, ``M`` (refused when ill-conditioned), refined
+    (``refine_solution``) or with its cost only.
+
+    Raises:
+        DataError: a condition number beyond :data:`COND_MAX`.
+    """
+    Xc, Tc, cond_rot, cond_trans = shah_closed_form(A, M)
+    cond = max(cond_rot, cond_trans)
+    if not cond <= COND_MAX:
+        raise DataError(
+            f"hand-eye system is ill-conditioned: condition number {cond:.3g} "
+            f"(rotation {cond_rot:.3g}, translation {cond_trans:.3g}) exceeds {COND_MAX:g}; "
+            "record poses with larger, more varied rotations"
+        )
+    Yc = inverse(Tc)
+    if refine_solution:
+        X, Y, cost0, cost, refined = refine(Xc, Yc, A, M, noise)
+    else:
+        W = whitening(Xc, noise)
+        X, Y, refined = Xc, Yc, False
+        cost0 = cost = _robust_cost(_whitened(X, Y, A, M, W))
+    return _RowsSolution((Xc, Tc), cond_rot, cond_trans, X, Y, cost0, cost, refined)
+
+
+def _rows_without_outliers(
+    solution: _RowsSolution,
+    A: np.ndarray,
+    M: np.ndarray,
+    noise: Noise,
+    labels: Sequence[str] | None,
+    notes: list[str],
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """The outliers of ``solution`` over all rows, and the rows to solve again without them:
+    None (keep ``solution``) when there are none, too few poses would remain or the rest is
+    degenerate (each said in ``notes``).
+
+    Returns:
+        (rows to solve again with or None, the outlier rows flagged).
+    """
+    n = len(A)
+    bad = _outliers(solution.X, solution.Y, A, M, whitening(solution.X, noise))
+    if bad.size == 0 or n - bad.size < MIN_POSES:
+        if bad.size:
+            notes.append("outliers flagged but not dropped: too few poses would remain")
+            return None, bad
+        return None, np.array([], dtype=int)
+    used = np.setdiff1d(np.arange(n), bad)
+    try:
+        check_hand_eye_data(A[used], M[used], [_label(labels, int(i)) for i in used])
+    except DataError as e:
+        notes.append(f"outliers flagged but not dropped: {e}")
+        return None, bad
+    return used, bad
+
+
 def solve_hand_eye(
     flange_in_base: np.ndarray,
     marker_in_tracker: np.ndarray,
@@ -424,38 +505,13 @@ def solve_hand_eye(
     used = np.arange(n)
     notes: list[str] = []
     outliers: np.ndarray = np.array([], dtype=int)
-    for attempt in range(2):
-        Xc, Tc, cond_rot, cond_trans = shah_closed_form(A[used], M[used])
-        cond = max(cond_rot, cond_trans)
-        if not cond <= COND_MAX:
-            raise DataError(
-                f"hand-eye system is ill-conditioned: condition number {cond:.3g} "
-                f"(rotation {cond_rot:.3g}, translation {cond_trans:.3g}) exceeds {COND_MAX:g}; "
-                "record poses with larger, more varied rotations"
-            )
-        Yc = inverse(Tc)
-        if refine_solution:
-            X, Y, cost0, cost, refined = refine(Xc, Yc, A[used], M[used], noise)
-        else:
-            W = whitening(Xc, noise)
-            X, Y, refined = Xc, Yc, False
-            cost0 = cost = _robust_cost(_whitened(X, Y, A[used], M[used], W))
-        if attempt == 1 or not reject_outliers:
-            break
-        bad = _outliers(X, Y, A, M, whitening(X, noise))
-        if bad.size == 0 or n - bad.size < MIN_POSES:
-            if bad.size:
-                notes.append("outliers flagged but not dropped: too few poses would remain")
-                outliers = bad
-            break
-        outliers = bad
-        used = np.setdiff1d(np.arange(n), bad)
-        try:
-            check_hand_eye_data(A[used], M[used], [_label(labels, int(i)) for i in used])
-        except DataError as e:
-            notes.append(f"outliers flagged but not dropped: {e}")
-            used = np.arange(n)
-            break
+    solution = _solve_rows(A[used], M[used], noise, refine_solution)
+    if reject_outliers:
+        again, outliers = _rows_without_outliers(solution, A, M, noise, labels, notes)
+        if again is not None:
+            used = again
+            solution = _solve_rows(A[used], M[used], noise, refine_solution)
+    X, Y = solution.X, solution.Y
     w, t = loop_errors(X, Y, A, M)
     rot = np.rad2deg(np.linalg.norm(w, axis=1))
     trans = np.linalg.norm(t, axis=1)
@@ -469,12 +525,12 @@ def solve_hand_eye(
         n_poses=n,
         n_used=len(used),
         outlier_rows=[int(i) for i in outliers],
-        cond_rot=cond_rot,
-        cond_trans=cond_trans,
-        closed_form=(Xc, Tc),
-        cost_start=cost0,
-        cost_final=cost,
-        refined=refined,
+        cond_rot=solution.cond_rot,
+        cond_trans=solution.cond_trans,
+        closed_form=solution.closed_form,
+        cost_start=solution.cost_start,
+        cost_final=solution.cost_final,
+        refined=solution.refined,
         notes=notes,
     )
 
