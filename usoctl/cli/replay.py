@@ -151,12 +151,29 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
         ``{"start_s", "end_s", "duration_s"}`` from entering PAUSING (or PAUSED) to leaving
         PAUSED (``end_s`` is ``None`` when the log ends paused).
     """
-    from ..engine.procedure import ProcedureState
+    ticks = run.ticks
+    events = _phase_events(ticks)  # (t, order, event): states first, then phases, generator
+    pauses: list[dict[str, Any]] = []
+    if "state" in ticks:
+        states = _state_events(run)
+        events += [(event["t_s"], 0, event) for event in states]
+        pauses = _pauses(states)
+    events += _generator_events(run)
+    events.sort(key=lambda e: (e[0], e[1]))
+    out = [e for _, _, e in events]
+    end_t = run.last_t_s
+    if out and (end_t is None or out[-1]["t_s"] > end_t):
+        end_t = out[-1]["t_s"]  # a last state change the loop ended on before logging it
+    out.append(_end_event(run, end_t))
+    return {"events": out, "pauses": pauses}
+
+
+def _phase_events(ticks) -> list[tuple[float, int, dict[str, Any]]]:
+    """The phase changes of the log, with the 1-based pass of a pass's phases."""
     from ..motion import Phase
 
-    ticks = run.ticks
     t = ticks["t_s"]
-    events: list[tuple[float, int, dict[str, Any]]] = []  # (t, order, event)
+    events: list[tuple[float, int, dict[str, Any]]] = []
     for i in _changes(ticks["phase"]):
         name = _enum_name(Phase, float(ticks["phase"][i]))
         event: dict[str, Any] = {"t_s": float(t[i]), "kind": "phase", "value": name}
@@ -164,37 +181,61 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
         if name in ("insert", "cut", "retract") and 0 <= pass_index < 2**31:
             event["pass"] = int(pass_index) + 1
         events.append((float(t[i]), 1, event))
+    return events
+
+
+def _state_events(run: RunFolder) -> list[dict[str, Any]]:
+    """The procedure state changes of the log in time order, with ``summary.json``'s reasons,
+    and the changes it holds no tick of (the last one: the loop ends as it is entered)."""
+    from ..engine.procedure import ProcedureState
+
+    ticks = run.ticks
+    t = ticks["t_s"]
+    tick = _tick_s(run)
+    transitions = _transitions(run, tick)
+    changes = [
+        (float(t[i]), _enum_name(ProcedureState, float(ticks["state"][i])))
+        for i in _changes(ticks["state"])
+    ]
+    states: list[dict[str, Any]] = []
+    for t_i, name in changes:
+        event = {"t_s": t_i, "kind": "state", "value": name}
+        known = transitions.pop((name, _tick_number(t_i, tick)), None)
+        if known is not None:
+            event["reason"] = known[1]
+        states.append(event)
+    states += [
+        {"t_s": t_i, "kind": "state", "value": name, "reason": reason}
+        for (name, _), (t_i, reason) in transitions.items()
+    ]
+    states.sort(key=lambda e: e["t_s"])
+    return states
+
+
+def _pauses(states: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The pauses of the state events in time order: from entering PAUSING (or PAUSED) to
+    leaving PAUSED (``end_s`` None when the log ends paused)."""
+    from ..engine.procedure import ProcedureState
+
+    paused = (ProcedureState.PAUSING.name.lower(), ProcedureState.PAUSED.name.lower())
     pauses: list[dict[str, Any]] = []
-    if "state" in ticks:
-        tick = _tick_s(run)
-        transitions = _transitions(run, tick)
-        changes = [
-            (float(t[i]), _enum_name(ProcedureState, float(ticks["state"][i])))
-            for i in _changes(ticks["state"])
-        ]
-        states: list[dict[str, Any]] = []
-        for t_i, name in changes:
-            event = {"t_s": t_i, "kind": "state", "value": name}
-            known = transitions.pop((name, _tick_number(t_i, tick)), None)
-            if known is not None:
-                event["reason"] = known[1]
-            states.append(event)
-        # A state the log holds no tick of (the last one: the loop ends as it is entered).
-        states += [
-            {"t_s": t_i, "kind": "state", "value": name, "reason": reason}
-            for (name, _), (t_i, reason) in transitions.items()
-        ]
-        states.sort(key=lambda e: e["t_s"])
-        paused = (ProcedureState.PAUSING.name.lower(), ProcedureState.PAUSED.name.lower())
-        for event in states:
-            events.append((event["t_s"], 0, event))
-            t_i, name = event["t_s"], event["value"]
-            if name in paused and (not pauses or pauses[-1]["end_s"] is not None):
-                pauses.append({"start_s": t_i, "end_s": None, "duration_s": None})
-            elif name not in paused and pauses and pauses[-1]["end_s"] is None:
-                pauses[-1]["end_s"] = t_i
-                pauses[-1]["duration_s"] = t_i - pauses[-1]["start_s"]
+    for event in states:
+        t_i, name = event["t_s"], event["value"]
+        if name in paused and (not pauses or pauses[-1]["end_s"] is not None):
+            pauses.append({"start_s": t_i, "end_s": None, "duration_s": None})
+        elif name not in paused and pauses and pauses[-1]["end_s"] is None:
+            pauses[-1]["end_s"] = t_i
+            pauses[-1]["duration_s"] = t_i - pauses[-1]["start_s"]
+    return pauses
+
+
+def _generator_events(run: RunFolder) -> list[tuple[float, int, dict[str, Any]]]:
+    """The generator's switchings in the log, and the ones it cannot show
+    (``summary.json``'s ``generator_notes``)."""
+    ticks = run.ticks
+    events: list[tuple[float, int, dict[str, Any]]] = []
     if "generator" in ticks:
+        t = ticks["t_s"]
         for i in _changes(ticks["generator"], initial=0.0):
             on = float(ticks["generator"][i]) == 1.0
             event = {"t_s": float(t[i]), "kind": "generator", "value": "on" if on else "off"}
@@ -205,27 +246,24 @@ def timeline(run: RunFolder) -> dict[str, list[dict[str, Any]]]:
         if isinstance(note, dict) and isinstance(note.get("t_s"), (int, float)):
             event = {"t_s": float(note["t_s"]), "kind": "generator", "value": str(note["note"])}
             events.append((float(note["t_s"]), 2, event))
-    events.sort(key=lambda e: (e[0], e[1]))
-    out = [e for _, _, e in events]
-    end_t = run.last_t_s
-    if out and (end_t is None or out[-1]["t_s"] > end_t):
-        end_t = out[-1]["t_s"]  # a last state change the loop ended on before logging it
+    return events
+
+
+def _end_event(run: RunFolder, end_t: float | None) -> dict[str, Any]:
+    """The timeline's last event at ``end_t`` [s]: completed, stopped (the fault and its
+    message) or killed (no summary)."""
     if run.summary is None:
         reason = "no summary.json: the process ended before the run did"
-        out.append({"t_s": end_t, "kind": "end", "value": "killed", "reason": reason})
-    elif run.completed:
-        out.append({"t_s": end_t, "kind": "end", "value": "completed"})
-    else:
-        fault = run.summary.get("fault")
-        out.append(
-            {
-                "t_s": end_t,
-                "kind": "end",
-                "value": str(fault) if fault is not None else "stopped",
-                "reason": str(run.summary.get("fault_message") or ""),
-            }
-        )
-    return {"events": out, "pauses": pauses}
+        return {"t_s": end_t, "kind": "end", "value": "killed", "reason": reason}
+    if run.completed:
+        return {"t_s": end_t, "kind": "end", "value": "completed"}
+    fault = run.summary.get("fault")
+    return {
+        "t_s": end_t,
+        "kind": "end",
+        "value": str(fault) if fault is not None else "stopped",
+        "reason": str(run.summary.get("fault_message") or ""),
+    }
 
 
 def summary_figures(run: RunFolder, metrics: dict[str, Any]) -> dict[str, Any]:
