@@ -172,6 +172,33 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
         raise DataError(
             f"{path}: no plan in the header; allowed: the header of a run written by usoctl run"
         )
+    entry, end, normal = _logged_line(meta, where)
+    sp, tol = _table(meta, "speeds", where), _table(meta, "tolerances", where)
+    speeds = _logged_speeds(sp, f"{where}.speeds")
+    tolerances = _logged_tolerances(tol, f"{where}.tolerances")
+    curved = _logged_path(meta, where)
+    return Plan(
+        path=curved,
+        name=str(meta.get("name", "")),
+        source=str(meta.get("source", "")),
+        entry=entry,
+        end=end,
+        normal=normal,
+        target_depth=_number(meta, "target_depth_mm", where, positive=True) / 1e3,
+        pass_depth=_number(meta, "pass_depth_mm", where, positive=True) / 1e3,
+        approach_height=_number(meta, "approach_height_mm", where, positive=True) / 1e3,
+        speeds=speeds,
+        tolerances=tolerances,
+    )
+
+
+def _logged_line(meta: dict[str, Any], where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The logged plan's line: entry [m], end [m] (within the workspace) and unit normal,
+    making a line of non-zero length across the normal, at most the constraint sets' bound.
+
+    Raises:
+        DataError: naming the key and what is allowed.
+    """
     points = {key: _vector(meta, key, where) for key in ("entry_mm", "end_mm")}
     for key, point in points.items():
         if not np.all(np.abs(point) <= WORKSPACE_MM):
@@ -197,10 +224,14 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
             f"{where}: entry_mm, end_mm and normal make a line {length_mm:g} mm long; allowed: "
             f"at most {LENGTH_MM['le']:g} mm (the constraint sets' bound)"
         )
-    sp, tol = _table(meta, "speeds", where), _table(meta, "tolerances", where)
-    speeds = Speeds(
+    return entry, end, normal / norm
+
+
+def _logged_speeds(sp: dict[str, Any], where: str) -> Speeds:
+    """The logged plan's speeds [m/s], acceleration [m/s^2] and jerk [m/s^3], each > 0."""
+    return Speeds(
         *(
-            _number(sp, key, f"{where}.speeds", positive=True) / 1e3
+            _number(sp, key, where, positive=True) / 1e3
             for key in (
                 "approach_mm_s",
                 "insertion_mm_s",
@@ -211,30 +242,20 @@ def plan_from_log_header(header: dict[str, Any], path: str | Path) -> Plan:
             )
         )
     )
-    twhere = f"{where}.tolerances"
-    tolerances = Tolerances(
-        lateral=_number(tol, "lateral_mm", twhere, positive=True) / 1e3,
-        floor_margin=_number(tol, "floor_margin_mm", twhere) / 1e3,
-        orientation=math.radians(_number(tol, "orientation_deg", twhere, positive=True)),
+
+
+def _logged_tolerances(tol: dict[str, Any], where: str) -> Tolerances:
+    """The logged plan's tolerances [m], [rad] (surface clearance and end overrun when
+    logged, else the defaults)."""
+    return Tolerances(
+        lateral=_number(tol, "lateral_mm", where, positive=True) / 1e3,
+        floor_margin=_number(tol, "floor_margin_mm", where) / 1e3,
+        orientation=math.radians(_number(tol, "orientation_deg", where, positive=True)),
         **{
-            name: _number(tol, f"{name}_mm", twhere) / 1e3
+            name: _number(tol, f"{name}_mm", where) / 1e3
             for name in ("surface_clearance", "end_overrun")
             if f"{name}_mm" in tol
         },
-    )
-    curved = _logged_path(meta, where)
-    return Plan(
-        path=curved,
-        name=str(meta.get("name", "")),
-        source=str(meta.get("source", "")),
-        entry=entry,
-        end=end,
-        normal=normal / norm,
-        target_depth=_number(meta, "target_depth_mm", where, positive=True) / 1e3,
-        pass_depth=_number(meta, "pass_depth_mm", where, positive=True) / 1e3,
-        approach_height=_number(meta, "approach_height_mm", where, positive=True) / 1e3,
-        speeds=speeds,
-        tolerances=tolerances,
     )
 
 
