@@ -95,15 +95,28 @@ def run_cut(
         log.close()
         grant.restore()
     summary = _summary(setup, driver, result, log_folder, envelope, compensator)
-    summary["realtime"] = grant.notes
+    _write_summary(summary, log_folder, grant.notes, preflight, refused, result)
+    if refused is not None:
+        raise refused
+    return result, summary
+
+
+def _write_summary(
+    summary: dict,
+    log_folder: Path,
+    realtime_notes: list[str],
+    preflight: dict | None,
+    refused: PreflightRefused | None,
+    result: RunResult,
+) -> None:
+    """Write ``summary.json`` with the notes of the real-time request and the timing preflight's
+    figures (those of a refusal by it when it refused)."""
+    summary["realtime"] = realtime_notes
     if preflight is not None:
         summary["preflight"] = preflight
     elif refused is not None and result.fault == Fault.TIMING_PREFLIGHT:
         summary["preflight"] = refused.report
     (log_folder / "summary.json").write_text(json.dumps(summary, indent=1))
-    if refused is not None:
-        raise refused
-    return result, summary
 
 
 def _log_writer(setup: CutSetup, driver: RobotDriver, log_folder: Path) -> TickLogWriter:
