@@ -156,6 +156,21 @@ if AVAILABLE:
             out[i] = a * v[i] + b * R[i, 2]
 
     @njit(cache=True, nogil=True)
+    def _apply_tip_force(m_addr, d_addr, f, zero3, p, body, qfrc_applied):  # pragma: no cover
+        """Add :math:`J^T f` of the force ``f`` (3,) [N] at the tip ``p`` (3,) [m] on ``body``
+        to ``qfrc_applied`` [Nm] (``mj_applyFT``, no torque: ``zero3``); nothing when f = 0."""
+        if f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0:
+            _mj_apply_ft(
+                m_addr,
+                d_addr,
+                f.ctypes.data,
+                zero3.ctypes.data,
+                p.ctypes.data,
+                body,
+                qfrc_applied.ctypes.data,
+            )
+
+    @njit(cache=True, nogil=True)
     def substeps(  # pragma: no cover - compiled
         m_addr,
         d_addr,
@@ -224,16 +239,7 @@ if AVAILABLE:
             if has_extra:
                 for i in range(3):
                     f[i] += extra[i]
-            if f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0:
-                _mj_apply_ft(
-                    m_addr,
-                    d_addr,
-                    f.ctypes.data,
-                    zero3.ctypes.data,
-                    p.ctypes.data,
-                    body,
-                    qfrc_applied.ctypes.data,
-                )
+            _apply_tip_force(m_addr, d_addr, f, zero3, p, body, qfrc_applied)
             _mj_step(m_addr, d_addr)
             t += h
             done += 1
