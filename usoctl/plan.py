@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,9 +28,11 @@ from .geometry.path import (
     polyline_length,
 )
 from .geometry.surface import HeightMapSurface, PlaneSurface, Surface
+from .model.collision import DEFAULT_APPROACH_SPEED, DEFAULT_INFLUENCE, SHAPES, Obstacle, Scene
+from .model.registration import load_registration
 from .model.tool import ToolSpec, load_tool
 from .resources import default_constraint_set
-from .transforms import frame_from_line
+from .transforms import frame_from_line, rot_rpy
 
 MM_PER_M = 1000.0
 """Millimetres per metre (files are in mm; divide to get metres)."""
@@ -130,6 +133,8 @@ class Plan:
         path: The curved cut path of a ``[path]`` table (``None`` for a straight ``[line]``);
             ``entry``/``end``/``normal`` are then its first point, last point and first normal.
         surface: The bone surface the path lies on (``None`` for a ``[line]``).
+        scene: The obstacles the arm and the handpiece keep clear of (``[[obstacle]]``,
+            ``[scene]``); none by default.
     """
 
     name: str
@@ -145,6 +150,7 @@ class Plan:
     tool: ToolSpec | None = dataclasses.field(default=None, repr=False, compare=False)
     path: SurfacePath | None = dataclasses.field(default=None, repr=False, compare=False)
     surface: Surface | None = dataclasses.field(default=None, repr=False, compare=False)
+    scene: Scene = dataclasses.field(default_factory=Scene, repr=False, compare=False)
 
     @property
     def length(self) -> float:
@@ -256,6 +262,11 @@ class Plan:
                 "stations_mm": [[round(float(v) * MM_PER_M, 9) for v in c] for c in self.path.c],
                 "normals": [[round(float(v), 12) for v in n] for n in self.path.n],
             }
+        if self.scene.obstacles:
+            extra["obstacles"] = [
+                {"name": o.name, "shape": o.shape, "frame": o.frame, "margin_mm": mm(o.margin)}
+                for o in self.scene.obstacles
+            ]
         return {
             "name": self.name,
             "source": self.source,
@@ -540,6 +551,7 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
             "the clearance)",
         )
     tol.finish()
+    scene = read_scene(root, Path(path))
     root.finish()
 
     _check_depth(target_mm, tolerances, tool, str(path), "depth.target_mm")
@@ -568,7 +580,175 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
         tool=tool,
         path=cut_path,
         surface=surface if cut_path is not None else None,
+        scene=scene,
     )
+
+
+#: [mm] The scene's influence distance beyond an obstacle's margin, its damper's approach speed.
+INFLUENCE_MM = {"gt": 0.0, "le": 500.0}
+APPROACH_SPEED_MM_S = {"gt": 0.0, "le": 1000.0}
+#: [mm] An obstacle's safety distance (every body keeps at least this far from it).
+OBSTACLE_MARGIN_MM = {"gt": 0.0, "le": 500.0}
+#: [mm] Box edges, capsule radii.
+OBSTACLE_SIZE_MM = {"gt": 0.0, "le": 2 * 5000.0}
+MAX_OBSTACLES = 32
+OBSTACLE_NAME = re.compile(r"[A-Za-z0-9_-]{1,40}")
+FRAMES = ("robot", "image")
+
+
+def read_scene(root: Table, file: Path) -> Scene:
+    """The ``[[obstacle]]`` tables and the ``[scene]`` table of a constraint set.
+
+    Each obstacle: ``name``, ``frame`` (``robot``: the base frame; ``image``: the image's LPS
+    frame, mapped with ``[scene] registration``), ``margin_mm`` and exactly one shape: ``box =
+    { center_mm, size_mm, rpy_deg }``, ``capsule = { a_mm, b_mm, radius_mm }``, ``halfspace =
+    { point_mm, normal }`` (the solid opposite the normal: the table) or ``mesh = "file"`` (a
+    closed STL, OBJ or PLY surface in mm, relative to the constraint set).
+
+    Raises:
+        ConfigError: naming the file, the key, the value and what is allowed.
+    """
+    sc = root.table("scene", required=False)
+    influence = sc.number("influence_mm", DEFAULT_INFLUENCE * MM_PER_M, **INFLUENCE_MM)
+    speed = sc.number(
+        "approach_speed_mm_s", DEFAULT_APPROACH_SPEED * MM_PER_M, **APPROACH_SPEED_MM_S
+    )
+    registration = sc.string("registration") if sc.has("registration") else ""
+    sc.allow("registration")
+    sc.finish()
+    raw = root.data.get("obstacle", [])
+    root.allow("obstacle")
+    if not isinstance(raw, list) or not all(isinstance(t, dict) for t in raw):
+        raise root.error("obstacle", f"expected [[obstacle]] tables, got {shown(raw)}")
+    if len(raw) > MAX_OBSTACLES:
+        raise root.error("obstacle", f"{len(raw)} obstacles; allowed: at most {MAX_OBSTACLES}")
+    image_in_base = None
+    tables = [Table(t, root.path, f"obstacle[{i}]") for i, t in enumerate(raw)]
+    if any(t.data.get("frame") == "image" for t in tables):
+        if not registration:
+            raise sc.error(
+                "registration",
+                "missing: obstacles in frame 'image' need the image registration file "
+                "(usoctl register-image) that maps them to the robot base",
+            )
+        reg_file = Path(registration)
+        image_in_base = load_registration(
+            reg_file if reg_file.is_absolute() else file.parent / reg_file
+        ).image_in_base
+    obstacles: list[Obstacle] = []
+    for t in tables:
+        obstacle = _read_obstacle(t, file, image_in_base)
+        if any(o.name == obstacle.name for o in obstacles):
+            raise t.error("name", f"value {obstacle.name!r}: two obstacles of that name")
+        obstacles.append(obstacle)
+    return Scene(tuple(obstacles), influence / MM_PER_M, speed / MM_PER_M, registration)
+
+
+def _read_obstacle(t: Table, file: Path, image_in_base: np.ndarray | None) -> Obstacle:
+    """One ``[[obstacle]]`` table, in the base frame [m] (``image_in_base`` [mm] maps an
+    image-frame one)."""
+    name = t.string("name")
+    if not OBSTACLE_NAME.fullmatch(name):
+        raise t.error(
+            "name", f"value {shown(name)} not allowed; allowed: 1 to 40 letters, digits, _ or -"
+        )
+    frame = t.string("frame", choices=FRAMES)
+    margin = t.number("margin_mm", **OBSTACLE_MARGIN_MM) / MM_PER_M
+    given = [k for k in SHAPES if t.has(k)]
+    t.allow(*SHAPES)
+    if len(given) != 1:
+        raise t.error(
+            given[1] if len(given) > 1 else "box",
+            f"give exactly one shape of {', '.join(SHAPES)}; got {given or 'none'}",
+        )
+    shape = given[0]
+    T = image_in_base if frame == "image" else np.eye(4)
+    T = T.copy() if T is not None else np.eye(4)
+    T[:3, 3] /= MM_PER_M  # translations in [m]
+    base = Obstacle(name, shape, margin, frame=frame)
+    if shape == "mesh":
+        vertices, faces = _read_obstacle_mesh(t, file)
+        vertices = vertices @ T[:3, :3].T + T[:3, 3]
+        _check_workspace(t, "mesh", vertices)
+        t.finish()
+        return dataclasses.replace(base, vertices=vertices, faces=faces, source=t.string("mesh"))
+    s = t.table(shape)
+    if shape == "halfspace":
+        point = T[:3, :3] @ (s.vector("point_mm", 3) / MM_PER_M) + T[:3, 3]
+        _check_workspace(s, "point_mm", point[None])
+        n = s.vector("normal", 3)
+        if not np.linalg.norm(n) > 0.0:
+            raise s.error("normal", f"value {n.tolist()} is zero; allowed: any non-zero vector")
+        n = T[:3, :3] @ (n / np.linalg.norm(n))
+        s.finish()
+        t.finish()
+        return dataclasses.replace(base, normal=n, offset=float(n @ point))
+    pose = np.eye(4)
+    if shape == "box":
+        size = s.vector("size_mm", 3)
+        if not np.all((size > 0.0) & (size <= OBSTACLE_SIZE_MM["le"])):
+            raise s.error(
+                "size_mm",
+                f"value {size.tolist()} mm not allowed; allowed: edges > 0 and <= "
+                f"{OBSTACLE_SIZE_MM['le']:g} mm",
+            )
+        pose[:3, :3] = T[:3, :3] @ rot_rpy(np.deg2rad(s.vector("rpy_deg", 3, [0.0, 0.0, 0.0])))
+        pose[:3, 3] = T[:3, :3] @ (s.vector("center_mm", 3) / MM_PER_M) + T[:3, 3]
+        size_m = size / MM_PER_M
+    else:  # capsule
+        a = T[:3, :3] @ (s.vector("a_mm", 3) / MM_PER_M) + T[:3, 3]
+        b = T[:3, :3] @ (s.vector("b_mm", 3) / MM_PER_M) + T[:3, 3]
+        radius = s.number("radius_mm", **OBSTACLE_SIZE_MM) / MM_PER_M
+        pose = _capsule_pose(a, b)
+        size_m = np.array([radius, float(np.linalg.norm(b - a))])
+    _check_workspace(s, "center_mm" if shape == "box" else "a_mm", pose[None, :3, 3])
+    s.finish()
+    t.finish()
+    return dataclasses.replace(base, pose=pose, size=size_m)
+
+
+def _capsule_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose of a capsule from ``a`` to ``b`` [m]: its centre, z along the segment."""
+    pose = np.eye(4)
+    pose[:3, 3] = 0.5 * (a + b)
+    axis = b - a
+    if np.linalg.norm(axis) > 0.0:
+        z = axis / np.linalg.norm(axis)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(helper, z)
+        x /= np.linalg.norm(x)
+        pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    return pose
+
+
+def _check_workspace(t: Table, key: str, points_m: np.ndarray) -> None:
+    if np.abs(points_m).max() * MM_PER_M > WORKSPACE_MM:
+        raise t.error(
+            key,
+            f"lies beyond +-{WORKSPACE_MM:g} mm of the robot base (in the base frame); "
+            "allowed: an obstacle in the cell, in mm (a mesh in mm, an image-frame one mapped "
+            "by the registration)",
+        )
+
+
+def _read_obstacle_mesh(t: Table, file: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The obstacle's ``mesh`` file [m]: a closed (watertight) triangle surface."""
+    import trimesh
+
+    name = t.string("mesh")
+    mesh_file = (file.parent / name) if not Path(name).is_absolute() else Path(name)
+    try:
+        vertices, faces = read_mesh(mesh_file)
+    except MeshFileError as e:
+        raise t.error("mesh", str(e)) from e
+    if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
+        raise t.error(
+            "mesh",
+            f"{shown(str(mesh_file), 120)} is not a closed surface (not watertight: edges with "
+            "other than two triangles); allowed: a closed triangle mesh, whose inside is "
+            "defined (close the segmentation's model before exporting it)",
+        )
+    return vertices, faces
 
 
 #: [mm] Largest height-map grid (cells per side) and spacing bounds.

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+
+from .errors import ConfigError
+
+ROTATION_TOL = 1e-6
+"""Allowed deviation of a stored rotation from orthonormality and of det R from +1."""
 
 
 def rot_rpy(rpy: np.ndarray) -> np.ndarray:
@@ -103,3 +110,31 @@ def quat_to_rot(q: np.ndarray) -> np.ndarray:
     R[..., 2, 1] = 2 * (y * z + w * x)
     R[..., 2, 2] = 1 - 2 * (x * x + y * y)
     return R
+
+
+def check_rigid(T: Any, what: str) -> np.ndarray:
+    """Return ``T`` as a (4, 4) float array if it is a rigid transform.
+
+    Args:
+        T: Candidate matrix (nested lists or array).
+        what: Name used in the error message.
+
+    Raises:
+        ConfigError: describing the defect (shape, last row, rotation); a ``ValueError``.
+    """
+    arr = np.asarray(T, dtype=float)
+    if arr.shape != (4, 4):
+        raise ConfigError(f"{what}: expected a 4x4 matrix, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{what}: has non-finite entries")
+    if np.max(np.abs(arr[3] - [0.0, 0.0, 0.0, 1.0])) > ROTATION_TOL:
+        raise ConfigError(f"{what}: last row is {arr[3].tolist()}, must be [0, 0, 0, 1]")
+    R = arr[:3, :3]
+    ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+        raise ConfigError(
+            f"{what}: rotation part is not a proper rotation (max |R^T R - I| = {ortho:.3g}, "
+            f"det R = {det:.9g}); allowed: orthonormal within {ROTATION_TOL:g} and det +1"
+        )
+    return arr

@@ -21,15 +21,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ..config import Table, load_toml, shown
 from ..errors import ConfigError
 
-ROTATION_TOL = 1e-6
-"""Allowed deviation of a stored rotation from orthonormality and of det R from +1."""
+# Shared with the image registration file (usoctl.model.registration).
+from ..transforms import ROTATION_TOL as ROTATION_TOL
+from ..transforms import check_rigid as check_rigid
 
 
 @dataclass(frozen=True)
@@ -65,34 +65,6 @@ def _inverse(T: np.ndarray) -> np.ndarray:
     inv[:3, :3] = T[:3, :3].T
     inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return inv
-
-
-def check_rigid(T: Any, what: str) -> np.ndarray:
-    """Return ``T`` as a (4, 4) float array if it is a rigid transform.
-
-    Args:
-        T: Candidate matrix (nested lists or array).
-        what: Name used in the error message.
-
-    Raises:
-        ConfigError: describing the defect (shape, last row, rotation); a ``ValueError``.
-    """
-    arr = np.asarray(T, dtype=float)
-    if arr.shape != (4, 4):
-        raise ConfigError(f"{what}: expected a 4x4 matrix, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{what}: has non-finite entries")
-    if np.max(np.abs(arr[3] - [0.0, 0.0, 0.0, 1.0])) > ROTATION_TOL:
-        raise ConfigError(f"{what}: last row is {arr[3].tolist()}, must be [0, 0, 0, 1]")
-    R = arr[:3, :3]
-    ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    det = float(np.linalg.det(R))
-    if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
-        raise ConfigError(
-            f"{what}: rotation part is not a proper rotation (max |R^T R - I| = {ortho:.3g}, "
-            f"det R = {det:.9g}); allowed: orthonormal within {ROTATION_TOL:g} and det +1"
-        )
-    return arr
 
 
 def _matrix(t: Table, key: str, required: bool) -> np.ndarray | None:

@@ -163,6 +163,8 @@ class DiffIKController:
             try:
                 self._compiled = CompiledTick(self, VERIFY_TOLERANCE, MIN_TRUST)
                 self.tick_path, self.tick_note = "compiled", "all fixtures compiled"
+                if self._compiled.layout.external:
+                    self.tick_note += "; obstacle clearance rows from coal in Python"
             except KernelUnsupported as e:
                 self.tick_note = f"reference tick: {e}"
 

@@ -43,6 +43,8 @@ class RobotModel:
             raise ModelError(f"URDF {str(urdf)!r} has no frame {FLANGE_FRAME!r}")
         self.tool = tool
         self.cell = cell
+        #: The URDF file (its link cylinders are the collision bodies, :mod:`.collision`).
+        self.urdf = str(urdf)
         flange_id = self.model.getFrameId(FLANGE_FRAME)
         flange = self.model.frames[flange_id]
         tip_in_flange = pin.SE3(tool.tip_in_flange[:3, :3].copy(), tool.tip_in_flange[:3, 3].copy())

@@ -18,6 +18,7 @@ from ..control.virtual_fixtures import (
     Fixture,
     LineCorridor,
     LocalFloor,
+    ObstacleClearance,
     PathKeepOut,
     PathOrientation,
     PathTube,
@@ -27,6 +28,7 @@ from ..drivers.generator import Generator, OutputGenerator, SimulatedGenerator
 from ..drivers.kinematic import KinematicPlant
 from ..errors import ConfigError
 from ..model.cell import CellSpec, load_cell
+from ..model.collision import CollisionScene
 from ..model.joint_limits import JointLimits
 from ..model.kinematics import RobotModel
 from ..model.tool import ToolSpec
@@ -106,6 +108,25 @@ def path_fixtures(plan: Plan, tool: ToolSpec, slot: np.ndarray) -> list[Fixture]
     ]
 
 
+def clearance_fixtures(plan: Plan, robot: RobotModel, dt: float) -> list[Fixture]:
+    """One :class:`ObstacleClearance` per obstacle of the plan's scene (none without), all on
+    one :class:`~usoctl.model.collision.CollisionScene` (one forward kinematics per state)."""
+    scene = plan.scene
+    if not scene.obstacles:
+        return []
+    distances = CollisionScene(robot, scene.obstacles)
+    return [
+        ObstacleClearance(distances, k, scene.influence, scene.approach_speed, dt)
+        for k in range(len(scene.obstacles))
+    ]
+
+
+def cut_fixtures(plan: Plan, robot: RobotModel, dt: float) -> list[Fixture]:
+    """Every fixture of a cut: the blade's (:func:`fixtures_for_plan`) and the obstacles'
+    (:func:`clearance_fixtures`), for a controller at tick ``dt`` [s]."""
+    return fixtures_for_plan(plan, robot.tool) + clearance_fixtures(plan, robot, dt)
+
+
 def joint_limits(robot: RobotModel, cell: CellSpec) -> JointLimits:
     """The cell's joint limits: datasheet positions minus the margin, scaled velocities."""
     return JointLimits(
@@ -139,7 +160,7 @@ def build_cut(
     qp_backend = make_backend(backend, solver) if isinstance(backend, str) else backend
     controller = DiffIKController(
         robot,
-        fixtures_for_plan(plan, robot.tool),
+        cut_fixtures(plan, robot, tick_s),
         joint_limits(robot, cell),
         tick_s,
         cell.home,

@@ -14,8 +14,15 @@ commanded, when any tick would
   or arm a fixture the blade is outside of.
 
 A line end farther from the robot's first joint than its kinematic chain is long is refused
-at once ("out of reach"). The report names the phase, the time and the reason, and gives the
-smallest margin of each fixture and the headroom of each joint over the rehearsal.
+at once ("out of reach"), so is a start pose with a body inside a mesh obstacle.
+
+With obstacles (the plan's scene) the rehearsal also keeps, for each obstacle, the smallest
+clearance of the arm's bodies beyond its margin, which body and when
+(:class:`ClearanceWatch`): a refusal while a body is within the influence distance of an
+obstacle names the body, the obstacle, the phase and the time first.
+
+The report names the phase, the time and the reason, and gives the smallest margin of each
+fixture and the headroom of each joint over the rehearsal.
 """
 
 from __future__ import annotations
@@ -25,8 +32,11 @@ import time
 
 import numpy as np
 
+from ..control.virtual_fixtures import ObstacleClearance
 from ..drivers.kinematic import KinematicPlant
 from ..engine.loop import ControlLoop, RunResult
+from ..engine.step import Step
+from ..model.blade import BladeState
 from ..motion import ANGULAR_ACCELERATION, ANGULAR_JERK, CutProgram, Phase, path_rate_limits
 from ..safety.supervisor import SupervisorLimits
 from .cut import CutSetup, build_cut
@@ -71,6 +81,90 @@ def _out_of_reach(setup: CutSetup) -> str:
     return ""
 
 
+def _start_in_obstacle(setup: CutSetup) -> str:
+    """A body inside a mesh obstacle at the cell's home (its coal distance is to the surface,
+    so only this check sees it): the refusal, or ``""``."""
+    for fixture in setup.controller.fixtures:
+        if isinstance(fixture, ObstacleClearance):
+            inside = fixture.scene.inside_mesh(np.asarray(setup.cell.home, dtype=float))
+            if inside is not None:
+                k, b = inside
+                return (
+                    f"at the start the {fixture.scene.body_names[b]} is inside obstacle "
+                    f"{fixture.scene.obstacle_names[k]!r} (a closed mesh): move the robot clear "
+                    "of it or check the scene [start_in_obstacle]"
+                )
+            return ""
+    return ""
+
+
+class ClearanceWatch:
+    """Per obstacle, the smallest clearance over a rehearsal: which body, when (``on_tick``).
+
+    Args:
+        fixtures: The rehearsal controller's fixtures (its :class:`ObstacleClearance` ones are
+            watched).
+        nq: Number of joints.
+    """
+
+    def __init__(self, fixtures: list, nq: int):
+        self.watched = [(i, f) for i, f in enumerate(fixtures) if isinstance(f, ObstacleClearance)]
+        self.lowest = np.full(len(self.watched), np.inf)
+        self.at = [(0.0, Phase.APPROACH, -1, np.zeros(nq)) for _ in self.watched]
+        self.last: tuple[float, Phase, int, np.ndarray] | None = None
+        self._last_q = np.zeros(nq)
+
+    def __call__(self, step: Step) -> None:
+        self._last_q[:] = step.command
+        self.last = (step.t, step.phase, step.pass_index, self._last_q)
+        for j, (i, _) in enumerate(self.watched):
+            margin = step.margins[i]
+            if margin < self.lowest[j]:
+                self.lowest[j] = margin
+                q = self.at[j][3]
+                q[:] = step.command
+                self.at[j] = (step.t, step.phase, step.pass_index, q)
+
+    def report(self, program: CutProgram) -> dict:
+        """``{obstacle: {"mm", "body", "t_s", "when"}}``: the smallest clearance of each."""
+        out = {}
+        state = BladeState(self._last_q.size)
+        for j, (_, fixture) in enumerate(self.watched):
+            t, phase, _, q = self.at[j]
+            state.q[:] = q
+            body, clearance = fixture.closest(state)
+            out[fixture.obstacle_name] = {
+                "mm": round(clearance * 1e3, 6),
+                "margin_mm": round(fixture.safety_distance * 1e3, 6),
+                "body": body,
+                "t_s": round(t, 6),
+                "when": _phase_words(program, phase, t),
+            }
+        return out
+
+    def near(self, program: CutProgram) -> str:
+        """At the last tick: the body nearest an obstacle within its influence distance, in
+        words (``""`` when none is)."""
+        if self.last is None:
+            return ""
+        t, phase, _, q = self.last
+        state = BladeState(q.size)
+        state.q[:] = q
+        worst: tuple[float, str, ObstacleClearance] | None = None
+        for _, fixture in self.watched:
+            body, clearance = fixture.closest(state)
+            if clearance < fixture.influence and (worst is None or clearance < worst[0]):
+                worst = (clearance, body, fixture)
+        if worst is None:
+            return ""
+        clearance, body, fixture = worst
+        return (
+            f"the {body} is held {clearance * 1e3:.3g} mm outside the "
+            f"{fixture.safety_distance * 1e3:g} mm margin of obstacle {fixture.obstacle_name!r} "
+            f"{_phase_words(program, phase, t)}: "
+        )
+
+
 def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) -> dict:
     """Rehearse ``setup``'s program on the kinematic model; judge every tick.
 
@@ -86,8 +180,9 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
         ``program_duration_s``, ``preflight_s`` (wall time) and ``cost_ratio`` (the two).
     """
     t0 = time.perf_counter()
-    refusal = _out_of_reach(setup)
+    refusal = _out_of_reach(setup) or _start_in_obstacle(setup)
     report: dict = {"passed": False, "refusal": refusal}
+    watch: ClearanceWatch | None = None
     result: RunResult | None = None
     program = setup.program
     if not refusal:
@@ -110,8 +205,13 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
             log=None,
             limits=dataclasses.replace(base, joint_contact=JOINT_CONTACT),
         )
+        watch = ClearanceWatch(rehearsal.controller.fixtures, setup.robot.nq)
+        if watch.watched:
+            loop.on_tick = watch
         result = loop.run(setup.cell.home)
         refusal = _judge(result, program, ctrl.dt)
+        if refusal and watch.watched:
+            refusal = watch.near(program) + refusal
     report["passed"] = not refusal
     report["refusal"] = refusal
     if result is not None:
@@ -124,6 +224,8 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
         report["joint_headroom_deg"] = [
             round(float(v), 4) for v in np.rad2deg(result.joint_headroom)
         ]
+        if watch is not None and watch.watched:
+            report["min_clearance"] = watch.report(program)
         report["holds"] = result.holds
         report["shortened"] = result.shortened
         report["ticks"] = result.ticks

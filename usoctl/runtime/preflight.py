@@ -29,7 +29,7 @@ from ..model.cell import TimingSpec
 from ..motion import CutProgram
 from ..records.summary import latency_figures_us
 from ..safety.supervisor import SupervisorLimits
-from .cut import CutSetup, fixtures_for_plan
+from .cut import CutSetup, cut_fixtures
 
 #: Qualities the controller accepts for commanding.
 COMMANDING_QUALITIES = ("GOOD", "EXCELLENT")
@@ -51,7 +51,7 @@ class TickRehearsal:
         self.robot = setup.robot
         self.controller = DiffIKController(
             setup.robot,
-            fixtures_for_plan(setup.plan, setup.robot.tool),
+            cut_fixtures(setup.plan, setup.robot, ctrl.dt),
             ctrl.limits,
             ctrl.dt,
             setup.cell.home,

@@ -50,6 +50,7 @@ from ..control.virtual_fixtures import (
     Fixture,
     LineCorridor,
     LocalFloor,
+    ObstacleClearance,
     PathKeepOut,
     PathTube,
 )
@@ -375,6 +376,14 @@ class Supervisor:
         state = self.robot.state(q_meas)
         for fixture in self.fixtures[:active]:
             margin = fixture.clearance_margin(state)
+            if margin < 0.0 and isinstance(fixture, ObstacleClearance):
+                body, clearance = fixture.closest(state)
+                return FaultReport(
+                    Fault.FIXTURE_VIOLATION,
+                    f"at the start the {body} is {-clearance * 1e3:.4g} mm inside the "
+                    f"{fixture.safety_distance * 1e3:g} mm margin of obstacle "
+                    f"{fixture.obstacle_name!r}: move the robot clear of it or check the scene",
+                )
             if margin < 0.0:
                 where = (
                     " (below the plan's surface plane plus its clearance, outside the kerf)"
@@ -452,6 +461,7 @@ class Supervisor:
         blade = state_next
         if deflection is not None and any_nonzero(deflection):
             blade = self._shifted
+            blade.q[:] = state_next.q  # the arm's clearance fixtures read the joints
             blade.rotation[:] = state_next.rotation
             np.add(state_next.position, deflection, out=blade.position)
             fault = self._check_commanded_floor(state_next, active)
@@ -463,6 +473,15 @@ class Supervisor:
             if active > self._floor_index and -minima[self._floor_index] > self.floor_violation:
                 self.floor_violation = float(-minima[self._floor_index])
         i = lowest_below(minima, active, COMMAND_VIOLATION_TOLERANCE)
+        if i != GUARD_OK and isinstance(self.fixtures[i], ObstacleClearance):
+            fixture = self.fixtures[i]
+            body, clearance = fixture.closest(blade)
+            return FaultReport(
+                Fault.FIXTURE_VIOLATION,
+                f"the commanded {body} would be {-clearance * 1e3:.4g} mm inside the "
+                f"{fixture.safety_distance * 1e3:g} mm margin of obstacle "
+                f"{fixture.obstacle_name!r}",
+            )
         if i != GUARD_OK:
             past = violation_words(self.fixtures[i], -minima[i])
             return FaultReport(

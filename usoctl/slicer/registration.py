@@ -39,8 +39,12 @@ from pathlib import Path
 import numpy as np
 
 from ..calibration.calibration_file import check_rigid
-from ..config import Table, load_toml, shown
 from ..errors import ConfigError, DataError
+
+# The registration file lives in the model (a constraint set's image-frame obstacles read it).
+from ..model.registration import ImageRegistration as ImageRegistration
+from ..model.registration import apply as apply
+from ..model.registration import load_registration as load_registration
 
 MIN_POINTS = 3
 MIN_SPREAD_MM = 1.0
@@ -92,11 +96,6 @@ def line_spread_mm(P: np.ndarray) -> float:
     C = P - P.mean(axis=0)
     s = np.linalg.svd(C, compute_uv=False)
     return float(math.sqrt(float(np.sum(s[1:] ** 2)) / len(P)))
-
-
-def apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Points (N, 3) mapped by a (4, 4) transform."""
-    return P @ T[:3, :3].T + T[:3, 3]
 
 
 def register_paired_points(
@@ -151,84 +150,6 @@ def register_paired_points(
         outliers=outliers,
         labels=tuple(labels),
     )
-
-
-@dataclass(frozen=True)
-class ImageRegistration:
-    """A registration file.
-
-    Attributes:
-        image_in_base: (4, 4) pose of the image (LPS) frame in the base [mm].
-        source: File it was read from.
-        created: ISO 8601 time or ``None``.
-        residuals: Named residuals [unit in the name].
-        inputs: Input file name -> ``"sha256:..."``.
-    """
-
-    image_in_base: np.ndarray
-    source: str = ""
-    created: str | None = None
-    residuals: dict[str, float] = field(default_factory=dict)
-    inputs: dict[str, str] = field(default_factory=dict)
-
-    def base_in_image(self) -> np.ndarray:
-        """(4, 4) inverse of :attr:`image_in_base` [mm]."""
-        T = self.image_in_base
-        inv = np.eye(4)
-        inv[:3, :3] = T[:3, :3].T
-        inv[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-        return inv
-
-    def to_base(self, P_lps: np.ndarray) -> np.ndarray:
-        """Image points (N, 3) LPS [mm] in the base frame [mm]."""
-        return apply(self.image_in_base, np.asarray(P_lps, dtype=float).reshape(-1, 3))
-
-    def to_image(self, P_base: np.ndarray) -> np.ndarray:
-        """Base points (N, 3) [mm] in the image frame, LPS [mm]."""
-        return apply(self.base_in_image(), np.asarray(P_base, dtype=float).reshape(-1, 3))
-
-
-def load_registration(path: str | Path) -> ImageRegistration:
-    """Read a registration file (module docstring).
-
-    Raises:
-        ConfigError: naming the file, the key, the value and what is allowed.
-    """
-    path = Path(path)
-    root = Table(load_toml(path), str(path))
-    reg = root.table("registration")
-    created = reg.string("created") if reg.has("created") else None
-    reg.allow("created")
-    reg.string("image_coordinate_system", choices=("LPS",))
-    raw = reg.value("image_in_base")
-    if (
-        not isinstance(raw, list)
-        or len(raw) != 4
-        or any(not isinstance(row, list) or len(row) != 4 for row in raw)
-        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for row in raw for v in row)
-    ):
-        raise reg.error("image_in_base", f"expected a 4x4 list of numbers (mm), got {shown(raw)}")
-    try:
-        T = check_rigid(raw, "image_in_base")
-    except ValueError as e:
-        raise reg.error("image_in_base", str(e)) from e
-    residuals: dict[str, float] = {}
-    if reg.has("residuals"):
-        res = reg.table("residuals")
-        for key in list(res.data):
-            residuals[key] = res.number(key, ge=0.0)
-        res.finish()
-    reg.allow("residuals")
-    inputs: dict[str, str] = {}
-    if reg.has("inputs"):
-        inp = reg.table("inputs")
-        for key in list(inp.data):
-            inputs[key] = inp.string(key)
-        inp.finish()
-    reg.allow("inputs")
-    reg.finish()
-    root.finish()
-    return ImageRegistration(T, str(path), created, residuals, inputs)
 
 
 def _num(x: float) -> str:

@@ -202,8 +202,11 @@ def jlog6(R: np.ndarray, p: np.ndarray, out: np.ndarray, w: np.ndarray, C: np.nd
             out[i, 3 + j] = s
 
 
-#: Row kinds.
-POINT, ORIENTATION = 0, 1
+#: Row kinds. An *external* row is filled by the caller, not here: its margin, G row and h
+#: before :func:`build`, its trial margin (in the scratch's trial margins,
+#: :func:`trial_offset`) before :func:`check_trial` and :func:`fixture_minima` (the obstacle
+#: clearance: coal distances, :class:`~usoctl.control.virtual_fixtures.ObstacleClearance`).
+POINT, ORIENTATION, EXTERNAL = 0, 1, 2
 #: Mode tag of a row that belongs to no keep-out mode.
 NO_MODE = -1
 #: Columns of :attr:`KernelLayout.rows`.
@@ -307,7 +310,12 @@ def qp_views(dims, qpbuf):
 
 def scratch_size(n: int, rows: int, points: int) -> int:
     """Length of the kernels' scratch buffer."""
-    return 36 + 6 * points + 6 + 36 + 6 * n + n + rows
+    return trial_offset(n, points) + rows
+
+
+def trial_offset(n: int, points: int) -> int:
+    """Index of the trial margins (R,) in the scratch buffer (:func:`scratch_views`)."""
+    return 36 + 6 * points + 6 + 36 + 6 * n + n
 
 
 @njit(cache=True)
@@ -384,7 +392,10 @@ def _raw_margins(m, rows, sign, const, coords, rot, frame, out):
     per row cost ~0.1 us each (its array arguments), 60 times a tick.
     """
     for r in range(m):
-        if rows[r, KIND] == ORIENTATION:
+        kind = rows[r, KIND]
+        if kind == EXTERNAL:  # filled by the caller
+            continue
+        if kind == ORIENTATION:
             d = rows[r, DOT]
             u = 0 if d < 2 else 2  # plan x or z
             b = 1 if d % 2 == 0 else 2  # blade y or z
@@ -504,6 +515,8 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
     _apply_inert(m, mode, rows, inert, margins)
     for r in range(m):
         tag = rows[r, MODE]
+        if rows[r, KIND] == EXTERNAL:  # G, h and the margin filled by the caller
+            continue
         if tag != NO_MODE and tag != mode:
             for j in range(n):
                 G[r, j] = 0.0

@@ -15,7 +15,10 @@ coordinates replaced by the path coordinates of each point (arc length, lateral 
 above the local surface) and the orientation's plan axes by the tip's local frame: with
 ``path=True`` (the controller's compiled tick) they are laid out like the planar ones, their
 coordinates and gradients coming each tick from the path's compiled query
-(:class:`~.tick.CompiledTick`). A fixture this layout does not know makes
+(:class:`~.tick.CompiledTick`). The obstacle clearance
+(:class:`~..virtual_fixtures.ObstacleClearance`: coal distances, no kernel) has *external* rows:
+the caller fills them each tick (:attr:`KernelLayout.external`). A fixture this layout does not
+know makes
 :class:`KernelUnsupported`: the controller then runs its reference (pure Python) tick, which
 handles any :class:`~..virtual_fixtures.Fixture`.
 """
@@ -31,6 +34,7 @@ from ..virtual_fixtures import (
     BladeOrientation,
     BoneKeepOut,
     Fixture,
+    ObstacleClearance,
     PathKeepOut,
     PathOrientation,
 )
@@ -41,6 +45,7 @@ from ..virtual_fixtures.points import PointFixture
 from .kernels import (
     AXIS,
     DOT,
+    EXTERNAL,
     KIND,
     MODE,
     N_SCALARS,
@@ -128,6 +133,8 @@ class KernelLayout:
                 point_fixtures += [f.above, f.kerf, f.upper]
             elif isinstance(f, (PointFixture, PathPointFixture)):
                 point_fixtures.append(f)
+            elif isinstance(f, ObstacleClearance):
+                pass  # external rows, filled by the caller (kernels.EXTERNAL)
             elif type(f) is not BladeOrientation and not isinstance(f, kinds):
                 raise KernelUnsupported(f"fixture {f.name!r} ({type(f).__name__}) is not compiled")
         on_path = [f for f in self.fixtures if isinstance(f, kinds)]
@@ -162,14 +169,22 @@ class KernelLayout:
         if self.keep_out is not None:
             offset = self._point_offset[id(self.keep_out.above)]
             self.target_points[:] = offset + np.arange(n_target)
+        #: The fixtures whose rows the caller fills (kernels.EXTERNAL) and their rows.
+        starts = np.cumsum([0] + [f.rows for f in self.fixtures])
+        self.external: list[tuple[ObstacleClearance, slice]] = [
+            (f, slice(int(starts[i]), int(starts[i + 1])))
+            for i, f in enumerate(self.fixtures)
+            if isinstance(f, ObstacleClearance)
+        ]
         #: (5,) int64 ``dims`` of the kernels: n, active rows (set per tick), rows, points,
         #: target points.
         self.dims = np.array([n, n_rows, n_rows, n_points, n_target], dtype=np.int64)
 
     def _check_one_path(self, on_path: Sequence[Fixture]) -> None:
-        """Every fixture on the same path, none planar."""
-        if len(on_path) != len(self.fixtures):
-            planar = next(f for f in self.fixtures if f not in on_path)
+        """Every blade fixture on the same path, none planar."""
+        blade = [f for f in self.fixtures if not isinstance(f, ObstacleClearance)]
+        if len(on_path) != len(blade):
+            planar = next(f for f in blade if f not in on_path)
             raise KernelUnsupported(f"fixture {planar.name!r} is planar beside path fixtures")
         for f in on_path:
             if getattr(f, "path", None) is not self.path:
@@ -209,6 +224,13 @@ class KernelLayout:
                     r = self._point_rows(part, r, mode)
             elif isinstance(fixture, (PointFixture, PathPointFixture)):
                 r = self._point_rows(fixture, r, NO_MODE)
+            elif isinstance(fixture, ObstacleClearance):
+                n = fixture.rows
+                self.rows[r : r + n, KIND] = EXTERNAL
+                self.rows[r : r + n, MODE] = NO_MODE
+                self.sign[r : r + n] = 0.0
+                self.const[r : r + n] = 0.0
+                r += n
             else:  # BladeOrientation or PathOrientation (checked in __init__)
                 assert isinstance(fixture, (BladeOrientation, PathOrientation))
                 n = fixture.rows

@@ -40,6 +40,8 @@ class CompiledMinima:
         rows = self.layout.dims[kernels.D_ROWS]
         self.scratch = np.zeros(kernels.scratch_size(nq, rows, len(self.layout.points)))
         self.starts = np.cumsum([0] + [f.rows for f in self.fixtures[:-1]]).astype(np.int64)
+        first = kernels.trial_offset(nq, len(self.layout.points))
+        self._external_margins = self.scratch[first : first + rows]  # kernels.EXTERNAL rows
         self._zero = np.zeros(3)
 
     def minima(self, state: BladeState, out: np.ndarray) -> np.ndarray:
@@ -47,6 +49,8 @@ class CompiledMinima:
         lay = self.layout
         keep_out = lay.keep_out
         self.paths.locate(state.position, state.rotation, self._zero)
+        for fixture, rows in lay.external:  # the obstacle clearance: coal, at state.q
+            self._external_margins[rows] = fixture.margins(state)
         kernels.fixture_minima(
             state.position, state.rotation, self._zero, -1 if keep_out is None else keep_out.mode,
             INERT_MARGIN, lay.dims, lay.tf, lay.ti, self.scratch, self.starts, out,

@@ -9,6 +9,12 @@ kinematics at the trial command and :func:`.kernels.check_trial`, halving as the
 The QP has all the controller's rows on every tick; the rows of fixtures not armed get a zero
 row and an infinite bound, so that the workspace's size never changes.
 
+**Obstacle clearance** (:class:`~usoctl.control.virtual_fixtures.ObstacleClearance`): its rows
+are computed in Python (coal distances and Pinocchio joint Jacobians, no kernel) and written
+into the QP before :func:`.kernels.build`, which leaves them (*external* rows); its margins at
+each trial state go where :func:`.kernels.check_trial` reads them. Its Taylor bound is
+infinite, so every step of a controller with an obstacle takes the nonlinear check.
+
 **Fixtures along a path** (every fixture of a curved plan, :mod:`.layout`): before
 :func:`.kernels.build` (and before each nonlinear check) the blade points at the compensated
 state are located on the path by its compiled query
@@ -30,6 +36,7 @@ import numpy as np
 from ...errors import SolverError
 from ...geometry.path import PathQuery
 from ..backends.daqp_backend import DAQP_PRIMAL_TOL
+from ..virtual_fixtures.base import tightened
 from . import kernels
 from .kernels import S_TARGET_ABOVE, S_TRUST
 from .layout import KernelLayout
@@ -82,6 +89,9 @@ class CompiledTick:
         )
         self.dims = self.layout.dims
         self.scratch = np.zeros(kernels.scratch_size(n, self.rows, len(self.layout.points)))
+        # The trial margins of the external rows (the obstacle clearance) are written here.
+        first = kernels.trial_offset(n, len(self.layout.points))
+        self._trial_margins = self.scratch[first : first + self.rows]
         self.trial = controller.robot.new_state()
         self._qp = controller.qp
         self._path_setup()
@@ -155,6 +165,7 @@ class CompiledTick:
         """
         lay = self.layout
         self.dims[1] = self._qp.active_rows
+        self._external_rows(state)
         if self.path is not None:
             self.locate(state.position, state.rotation)
             self._target_above(target)
@@ -176,6 +187,21 @@ class CompiledTick:
         if mode >= 0 and lay.keep_out is not None:
             lay.keep_out.mode = mode
         return mode
+
+    def _external_rows(self, state: BladeState) -> None:
+        """The rows the kernels do not compute (the obstacle clearance's, from coal): margins,
+        ``G = -gradient``, ``h``, as the reference :meth:`DiffIKController.build` fills them."""
+        qp = self._qp
+        for fixture, rows in self.layout.external:
+            fixture.evaluate(state, qp.margins[rows], qp.G[rows])
+            np.negative(qp.G[rows], out=qp.G[rows])
+            tightened(qp.margins[rows], out=qp.h[rows])
+
+    def _external_trial(self, trial: BladeState) -> None:
+        """The external rows' margins at a trial state, where :func:`.kernels.check_trial` reads
+        them."""
+        for fixture, rows in self.layout.external:
+            self._trial_margins[rows] = fixture.margins(trial)
 
     def solve(self) -> np.ndarray:
         """DAQP on the built QP (workspace reused, hot start); the raw step (n,) [rad]."""
@@ -206,6 +232,7 @@ class CompiledTick:
             kernels.trial_command(state.q, dims, scratch, alpha, q_next)
             c.robot.update_pose(q_next, trial)
             self.locate(trial.position, trial.rotation)
+            self._external_trial(trial)
             if kernels.check_trial(
                 trial.position, trial.rotation, mode, c.deflection, dims, lay.tf, lay.ti, buf,
                 scratch, last, alpha, s, self.pbuf,

@@ -7,6 +7,7 @@ from plain numbers (a plan frame, tolerances, blade points) by the runtime
 """
 
 from .base import LINEARISATION_ALLOWANCE, Constraint, Fixture, tightened
+from .clearance import ClearanceSource, ObstacleClearance
 from .corridor import LineCorridor
 from .fixture_set import FixtureSet
 from .floor import DepthFloor
@@ -25,6 +26,7 @@ __all__ = [
     "BladeOrientation",
     "BoneKeepOut",
     "ClearancePlane",
+    "ClearanceSource",
     "CompiledPathPoints",
     "CompiledPointFixtures",
     "Constraint",
@@ -34,6 +36,7 @@ __all__ = [
     "Kerf",
     "LineCorridor",
     "LocalFloor",
+    "ObstacleClearance",
     "PathClearance",
     "PathKeepOut",
     "PathKerf",

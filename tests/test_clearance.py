@@ -1,0 +1,483 @@
+"""The arm and the handpiece keep clear of the declared obstacles (the patient, the table).
+
+The closed-loop tests check the logged joint commands with an *independent* distance: the
+bodies placed by a second Pinocchio model's forward kinematics and coal's distance called
+here directly, not :class:`usoctl.model.collision.CollisionScene` nor the fixture.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+import trimesh
+from scenes import write_short_constraint_set
+
+from usoctl.control.controller import VERIFY_TOLERANCE
+from usoctl.control.virtual_fixtures import ObstacleClearance
+from usoctl.drivers import KinematicPlant
+from usoctl.engine.loop import ControlLoop
+from usoctl.errors import ConfigError
+from usoctl.model.collision import CollisionScene, Obstacle, robot_bodies
+from usoctl.model.kinematics import RobotModel
+from usoctl.plan import load_plan
+from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
+from usoctl.resources import default_constraint_set
+from usoctl.runtime.cut import build_cut
+from usoctl.runtime.envelope import envelope_preflight
+from usoctl.safety.supervisor import Fault, Supervisor
+
+#: A box the wrist passes through on the straight approach from home to above the entry.
+TRAY = """
+[[obstacle]]
+name = "tray"
+frame = "robot"
+margin_mm = 5.0
+box = { center_mm = [568.5, -25.0, 300.0], size_mm = [10.0, 10.0, 30.0] }
+"""
+#: The table below the patient and the patient's body beside the cut (within the influence
+#: distance of the handpiece during the cut: its damper rows are active).
+TABLE_AND_PATIENT = """
+[[obstacle]]
+name = "table"
+frame = "robot"
+margin_mm = 20.0
+halfspace = { point_mm = [0.0, 0.0, -50.0], normal = [0.0, 0.0, 1.0] }
+
+[[obstacle]]
+name = "patient"
+frame = "robot"
+margin_mm = 10.0
+box = { center_mm = [900.0, 0.0, 90.0], size_mm = [500.0, 400.0, 280.0] }
+"""
+
+
+def plan_file(tmp_path: Path, scene: str, short: bool = True, name: str = "plan.toml") -> Path:
+    path = tmp_path / name
+    if short:
+        write_short_constraint_set(path)
+    else:
+        path.write_text(default_constraint_set().read_text())
+    path.write_text(path.read_text() + scene)
+    return path
+
+
+class IndependentDistance:
+    """Body-obstacle distances from a second Pinocchio model and coal called directly."""
+
+    def __init__(self, robot: RobotModel, obstacles: tuple[Obstacle, ...]):
+        self.model = pin.buildModelFromUrdf(robot.urdf)
+        self.data = self.model.createData()
+        self.bodies = robot_bodies(robot)
+        self.obstacles = obstacles
+        self.shapes = []
+        for o in obstacles:
+            tf = coal.Transform3s(o.pose[:3, :3].copy(), o.pose[:3, 3].copy())
+            if o.shape == "box":
+                self.shapes.append((coal.Box(*o.size), tf))
+            elif o.shape == "halfspace":
+                self.shapes.append((coal.Halfspace(o.normal, o.offset), tf))
+            else:
+                raise AssertionError(o.shape)
+
+    def clearances(self, q: np.ndarray) -> np.ndarray:
+        """(obstacles, bodies) distance minus margin [m]."""
+        pin.forwardKinematics(self.model, self.data, q)
+        out = np.zeros((len(self.obstacles), len(self.bodies)))
+        for i, b in enumerate(self.bodies):
+            joint = self.data.oMi[b.joint]
+            a = joint.act(b.a)
+            e = joint.act(b.b)
+            # A capsule from a to e: coal's capsule is centred, along its z axis.
+            z = (e - a) / np.linalg.norm(e - a)
+            x = np.cross([1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0], z)
+            x /= np.linalg.norm(x)
+            tf = coal.Transform3s(np.column_stack([x, np.cross(z, x), z]), 0.5 * (a + e))
+            capsule = coal.Capsule(b.radius, float(np.linalg.norm(e - a)))
+            for k, (shape, placement) in enumerate(self.shapes):
+                result = coal.DistanceResult()
+                d = coal.distance(capsule, tf, shape, placement, coal.DistanceRequest(), result)
+                out[k, i] = d - self.obstacles[k].margin
+        return out
+
+
+def run_logged(setup, folder: Path):
+    """The program on the kinematic model without the preflight (the loop's own checks only),
+    logged."""
+    ctrl = setup.controller
+    log = TickLogWriter(folder, tick_columns(setup.robot.nq, ctrl.fixture_names))
+    loop = ControlLoop(setup.robot, ctrl, KinematicPlant(setup.robot.nq), setup.program, log=log)
+    try:
+        result = loop.run(setup.cell.home)
+    finally:
+        log.close()
+    return result, read_log(folder)
+
+
+# -- the scene file ----------------------------------------------------------------------------
+
+
+def test_every_shape_loads_in_the_base_frame_in_metres(tmp_path):
+    mesh = trimesh.creation.box(extents=[40.0, 50.0, 60.0])
+    mesh.apply_translation([700.0, 100.0, 30.0])
+    mesh.export(tmp_path / "block.stl")
+    scene = (
+        TABLE_AND_PATIENT
+        + """
+[[obstacle]]
+name = "rail"
+frame = "robot"
+margin_mm = 3.0
+capsule = { a_mm = [400.0, -300.0, 100.0], b_mm = [400.0, 300.0, 100.0], radius_mm = 15.0 }
+
+[[obstacle]]
+name = "block"
+frame = "robot"
+margin_mm = 2.0
+mesh = "block.stl"
+
+[scene]
+influence_mm = 40.0
+approach_speed_mm_s = 80.0
+"""
+    )
+    plan = load_plan(plan_file(tmp_path, scene))
+    obstacles = {o.name: o for o in plan.scene.obstacles}
+    assert list(obstacles) == ["table", "patient", "rail", "block"]
+    assert plan.scene.influence == pytest.approx(0.04)
+    assert plan.scene.approach_speed == pytest.approx(0.08)
+    table = obstacles["table"]
+    assert table.margin == pytest.approx(0.02) and table.offset == pytest.approx(-0.05)
+    np.testing.assert_allclose(obstacles["patient"].pose[:3, 3], [0.9, 0.0, 0.09])
+    np.testing.assert_allclose(obstacles["patient"].size, [0.5, 0.4, 0.28])
+    rail = obstacles["rail"]
+    np.testing.assert_allclose(rail.size, [0.015, 0.6])
+    np.testing.assert_allclose(rail.pose[:3, 2] * np.sign(rail.pose[1, 2]), [0.0, 1.0, 0.0])
+    block = obstacles["block"]
+    np.testing.assert_allclose(block.vertices.min(axis=0), [0.68, 0.075, 0.0])
+    np.testing.assert_allclose(block.vertices.max(axis=0), [0.72, 0.125, 0.06])
+    assert [o["name"] for o in plan.summary_dict()["obstacles"]] == list(obstacles)
+
+
+BAD_SCENES = {
+    "negative margin": (
+        'name = "p"\nframe = "robot"\nmargin_mm = -1.0\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 1.0, 1.0] }",
+        "obstacle[0].margin_mm",
+        "value -1 mm not allowed; must be > 0 mm",
+    ),
+    "missing mesh": (
+        'name = "p"\nframe = "robot"\nmargin_mm = 1.0\nmesh = "nowhere.stl"',
+        "obstacle[0].mesh",
+        "nowhere.stl",
+    ),
+    "empty mesh": (
+        'name = "p"\nframe = "robot"\nmargin_mm = 1.0\nmesh = "empty.stl"',
+        "obstacle[0].mesh",
+        "is empty",
+    ),
+    "open mesh": (
+        'name = "p"\nframe = "robot"\nmargin_mm = 1.0\nmesh = "open.stl"',
+        "obstacle[0].mesh",
+        "not watertight",
+    ),
+    "two shapes": (
+        'name = "p"\nframe = "robot"\nmargin_mm = 1.0\nmesh = "open.stl"\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 1.0, 1.0] }",
+        "obstacle[0].mesh",
+        "exactly one shape of box, capsule, halfspace, mesh",
+    ),
+    "unknown frame": (
+        'name = "p"\nframe = "ct"\nmargin_mm = 1.0\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 1.0, 1.0] }",
+        "obstacle[0].frame",
+        "allowed: ['image', 'robot']",
+    ),
+    "wrong unit": (
+        'name = "p"\nframe = "robot"\nmargin_m = 1.0\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 1.0, 1.0] }",
+        "obstacle[0].margin_m",
+        "wrong unit 'm'",
+    ),
+    "zero box edge": (
+        'name = "p"\nframe = "robot"\nmargin_mm = 1.0\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 0.0, 1.0] }",
+        "obstacle[0].box.size_mm",
+        "edges > 0",
+    ),
+    "zero normal": (
+        'name = "p"\nframe = "robot"\nmargin_mm = 1.0\n'
+        "halfspace = { point_mm = [0.0, 0.0, 0.0], normal = [0.0, 0.0, 0.0] }",
+        "obstacle[0].halfspace.normal",
+        "is zero",
+    ),
+    "bad name": (
+        'name = "a b"\nframe = "robot"\nmargin_mm = 1.0\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 1.0, 1.0] }",
+        "obstacle[0].name",
+        "letters, digits, _ or -",
+    ),
+    "image without registration": (
+        'name = "p"\nframe = "image"\nmargin_mm = 1.0\n'
+        "box = { center_mm = [0.0, 0.0, 0.0], size_mm = [1.0, 1.0, 1.0] }",
+        "scene.registration",
+        "need the image registration file",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SCENES))
+def test_bad_scene_input_is_refused_naming_file_key_and_value(tmp_path, case):
+    body, key, words = BAD_SCENES[case]
+    (tmp_path / "empty.stl").write_text("")
+    open_mesh = trimesh.creation.box(extents=[10.0, 10.0, 10.0])
+    open_mesh.update_faces(np.arange(len(open_mesh.faces) - 1))  # one triangle missing
+    open_mesh.export(tmp_path / "open.stl")
+    path = plan_file(tmp_path, "\n[[obstacle]]\n" + body + "\n")
+    with pytest.raises(ConfigError) as e:
+        load_plan(path)
+    message = str(e.value)
+    assert str(path) in message and key in message and words in message, message
+
+
+def test_two_obstacles_of_one_name_are_refused(tmp_path):
+    box = 'name = "p"\nframe = "robot"\nmargin_mm = 1.0\nbox = { center_mm = [0.0, 0.0, 0.0], '
+    box += "size_mm = [1.0, 1.0, 1.0] }\n"
+    path = plan_file(tmp_path, "\n[[obstacle]]\n" + box + "\n[[obstacle]]\n" + box)
+    with pytest.raises(ConfigError, match=r"obstacle\[1\]\.name.*two obstacles of that name"):
+        load_plan(path)
+
+
+def test_image_frame_mesh_goes_through_the_registration(tmp_path):
+    """A mesh segmented in the image (LPS, mm) lands where the registration puts it: the same
+    distances as the box it is, declared in the robot frame."""
+    rotation = pin.rpy.rpyToMatrix(0.3, -0.2, 1.1)
+    image_in_base = np.eye(4)
+    image_in_base[:3, :3] = rotation
+    image_in_base[:3, 3] = [620.0, -40.0, 80.0]
+    rows = ", ".join("[" + ", ".join(f"{v:.17g}" for v in row) + "]" for row in image_in_base)
+    (tmp_path / "registration.toml").write_text(
+        f'[registration]\nimage_coordinate_system = "LPS"\nimage_in_base = [{rows}]\n'
+    )
+    # The box in the base frame: centre (640, 40, 60) mm, axes of the base.
+    centre_base = np.array([640.0, 40.0, 60.0])
+    extents = np.array([60.0, 80.0, 100.0])
+    box_base = trimesh.creation.box(extents=extents)
+    box_base.apply_translation(centre_base)
+    base_in_image = np.linalg.inv(image_in_base)
+    box_image = box_base.copy()
+    box_image.apply_transform(base_in_image)
+    box_image.export(tmp_path / "pelvis_lps.stl")
+    scene = """
+[scene]
+registration = "registration.toml"
+
+[[obstacle]]
+name = "pelvis"
+frame = "image"
+margin_mm = 5.0
+mesh = "pelvis_lps.stl"
+"""
+    plan = load_plan(plan_file(tmp_path, scene))
+    (pelvis,) = plan.scene.obstacles
+    assert pelvis.frame == "image" and plan.scene.registration == "registration.toml"
+    # (an STL stores float32: micrometres in mm)
+    lo, hi = (centre_base - extents / 2) / 1e3, (centre_base + extents / 2) / 1e3
+    np.testing.assert_allclose(pelvis.vertices.min(axis=0), lo, atol=1e-7)
+    np.testing.assert_allclose(pelvis.vertices.max(axis=0), hi, atol=1e-7)
+    robot = RobotModel.load()
+    pose = np.eye(4)
+    pose[:3, 3] = centre_base / 1e3
+    as_box = Obstacle("box", "box", 0.005, pose=pose, size=extents / 1e3)
+    mesh_scene = CollisionScene(robot, plan.scene.obstacles)
+    box_scene = CollisionScene(robot, [as_box])
+    rng = np.random.default_rng(3)
+    for _ in range(10):  # apart (a mesh's distance is to its surface, a box's is signed)
+        q = robot.cell.home + rng.uniform(-0.3, 0.3, 7)
+        d = box_scene.update(q)
+        apart = d > 0.0
+        np.testing.assert_allclose(mesh_scene.update(q)[apart], d[apart], atol=1e-6)
+    assert apart.sum() >= 4
+
+
+# -- the distances and the fixture -------------------------------------------------------------
+
+
+def test_distance_gradients_match_finite_differences():
+    robot = RobotModel.load()
+    plan = load_plan(default_constraint_set())
+    pose = np.eye(4)
+    pose[:3, 3] = [0.62, 0.1, 0.25]
+    obstacles = [
+        Obstacle("box", "box", 0.01, pose=pose, size=np.array([0.05, 0.08, 0.1])),
+        Obstacle("table", "halfspace", 0.02, normal=np.array([0.0, 0.0, 1.0]), offset=0.0),
+    ]
+    scene = CollisionScene(robot, obstacles)
+    rng = np.random.default_rng(7)
+    gradient = np.zeros((len(scene.bodies), robot.nq))
+    eps = 1e-6
+    for _ in range(10):
+        q = robot.cell.home + rng.uniform(-0.4, 0.4, robot.nq)
+        for k in range(len(obstacles)):
+            numeric = np.zeros_like(gradient)
+            for j in range(robot.nq):
+                step = np.zeros(robot.nq)
+                step[j] = eps
+                ahead = scene.update(q + step)[k].copy()
+                numeric[:, j] = (ahead - scene.update(q - step)[k]) / (2 * eps)
+            scene.gradients(q, k, gradient)
+            np.testing.assert_allclose(gradient, numeric, atol=1e-6)
+    assert plan.scene.obstacles == ()
+
+
+def test_the_damper_rows_bound_the_approach_speed():
+    """Within the influence distance a row allows d to fall by at most rho (d - d_s) per tick;
+    beyond it the row is inert."""
+    robot = RobotModel.load()
+    pose = np.eye(4)
+    pose[:3, 3] = [0.587, 0.0, 0.45]  # above the flange at home
+    scene = CollisionScene(robot, [Obstacle("lamp", "box", 0.01, pose=pose, size=np.full(3, 0.05))])
+    fixture = ObstacleClearance(scene, 0, influence=0.2, approach_speed=0.1, dt=1e-3)
+    state = robot.state(robot.cell.home)
+    margins, gradient = np.zeros(fixture.rows), np.zeros((fixture.rows, robot.nq))
+    fixture.evaluate(state, margins, gradient)
+    true_gradient = scene.gradients(state.q, 0, np.zeros_like(gradient))
+    for b in range(fixture.rows):
+        if margins[b] < fixture.influence:
+            np.testing.assert_allclose(gradient[b] * fixture.ratio, true_gradient[b])
+        else:
+            assert not gradient[b].any()
+    assert fixture.ratio == pytest.approx(0.1 * 1e-3 / 0.2)
+    with pytest.raises(ConfigError, match="less than one tick"):
+        ObstacleClearance(scene, 0, influence=1e-4, approach_speed=0.5, dt=1e-3)
+
+
+def test_without_obstacles_the_cut_is_unchanged():
+    setup = build_cut(load_plan(None))
+    assert setup.controller.fixture_names == [
+        "bone_keep_out",
+        "line_corridor",
+        "depth_floor",
+        "blade_orientation",
+    ]
+    assert setup.controller.tick_path == "compiled"
+    assert setup.controller.tick_note == "all fixtures compiled"
+    assert math.isfinite(setup.controller.curvature_bound)
+
+
+# -- closed loop: every tick clear, or refused before motion -----------------------------------
+
+
+def test_a_program_through_an_obstacle_never_brings_a_body_inside_its_margin(tmp_path):
+    """The straight approach swings the wrist through the tray: the loop, run without the
+    preflight, holds every body outside the margin on every tick (independent distance), and
+    the preflight refuses the plan naming the body, the obstacle, the phase and the time."""
+    plan = load_plan(plan_file(tmp_path, TRAY))
+    setup = build_cut(plan, tick_s=2e-3)
+    assert setup.controller.tick_path == "compiled"
+    result, log = run_logged(setup, tmp_path / "log")
+    assert not result.completed  # the tray blocks the way
+    independent = IndependentDistance(setup.robot, plan.scene.obstacles)
+    q = np.column_stack([log[f"q_cmd_{i + 1}"] for i in range(7)])
+    worst = min(float(independent.clearances(qk).min()) for qk in q)
+    assert worst >= -VERIFY_TOLERANCE
+    assert worst < 1e-3  # it did come close: the fixture held it
+    np.testing.assert_allclose(
+        log["margin_clearance_tray"],
+        [independent.clearances(qk).min() for qk in q],
+        atol=1e-9,
+    )
+    report = envelope_preflight(build_cut(plan, tick_s=2e-3))
+    assert not report["passed"]
+    refusal = report["refusal"]
+    body = report["min_clearance"]["tray"]["body"]
+    assert body in {b.name for b in robot_bodies(setup.robot)}
+    assert f"the {body} is held" in refusal and "obstacle 'tray'" in refusal
+    assert "into the approach (t = " in refusal, refusal
+
+
+def test_the_reference_tick_keeps_the_same_clearance(tmp_path):
+    """The reference tick (another backend) gives the compiled tick's commands to round-off."""
+    plan = load_plan(plan_file(tmp_path, TRAY))
+    compiled = build_cut(plan, tick_s=2e-3)
+    reference = build_cut(plan, tick_s=2e-3, backend="daqp")
+    assert reference.controller.tick_path == "reference"
+    logs = [run_logged(s, tmp_path / name)[1] for s, name in ((compiled, "c"), (reference, "r"))]
+    n = min(len(logs[0]["t_s"]), len(logs[1]["t_s"]))
+    for i in range(7):
+        np.testing.assert_allclose(logs[0][f"q_cmd_{i + 1}"][:n], logs[1][f"q_cmd_{i + 1}"][:n],
+                                   atol=1e-9)  # fmt: skip
+
+
+def test_a_cut_beside_the_patient_completes_clear_on_every_tick(tmp_path):
+    """Table and patient within the influence distance during the cut: the run completes, the
+    rehearsal reports each obstacle's smallest clearance, every tick is clear."""
+    plan = load_plan(plan_file(tmp_path, TABLE_AND_PATIENT))
+    setup = build_cut(plan, tick_s=2e-3)
+    report = envelope_preflight(setup)
+    assert report["passed"], report["refusal"]
+    clearance = report["min_clearance"]
+    assert set(clearance) == {"table", "patient"}
+    assert 0.0 < clearance["patient"]["mm"] < plan.scene.influence * 1e3  # damper rows active
+    result, log = run_logged(build_cut(plan, tick_s=2e-3), tmp_path / "log")
+    assert result.completed, result.fault_message
+    independent = IndependentDistance(setup.robot, plan.scene.obstacles)
+    q = np.column_stack([log[f"q_cmd_{i + 1}"] for i in range(7)])
+    lowest = np.min([independent.clearances(qk).min(axis=1) for qk in q], axis=0)
+    assert np.all(lowest >= 0.0)
+    np.testing.assert_allclose(lowest * 1e3, [clearance["table"]["mm"], clearance["patient"]["mm"]],
+                               atol=1e-6)  # fmt: skip
+
+
+def test_a_start_inside_an_obstacle_is_refused_before_motion(tmp_path):
+    scene = """
+[[obstacle]]
+name = "drape"
+frame = "robot"
+margin_mm = 5.0
+box = { center_mm = [587.0, 0.0, 300.0], size_mm = [10.0, 10.0, 10.0] }
+"""
+    report = envelope_preflight(build_cut(load_plan(plan_file(tmp_path, scene)), tick_s=2e-3))
+    assert not report["passed"]
+    assert "at the start the handpiece is" in report["refusal"]
+    assert "margin of obstacle 'drape'" in report["refusal"]
+
+
+def test_a_start_inside_a_mesh_obstacle_is_refused_before_motion(tmp_path):
+    """A closed mesh around the whole wrist: its coal distance (to the surface) is positive,
+    the containment check refuses."""
+    mesh = trimesh.creation.box(extents=[600.0, 600.0, 600.0])
+    mesh.apply_translation([587.0, 0.0, 400.0])
+    mesh.export(tmp_path / "tent.stl")
+    scene = '\n[[obstacle]]\nname = "tent"\nframe = "robot"\nmargin_mm = 5.0\nmesh = "tent.stl"\n'
+    report = envelope_preflight(build_cut(load_plan(plan_file(tmp_path, scene)), tick_s=2e-3))
+    assert not report["passed"]
+    assert "inside obstacle 'tent' (a closed mesh)" in report["refusal"]
+    assert report["refusal"].endswith("[start_in_obstacle]")
+
+
+def test_the_supervisor_refuses_a_command_inside_a_margin(tmp_path):
+    plan = load_plan(plan_file(tmp_path, TRAY))
+    setup = build_cut(plan, tick_s=2e-3)
+    ctrl = setup.controller
+    fixture = next(f for f in ctrl.fixtures if isinstance(f, ObstacleClearance))
+    # The clearance alone (a random pose puts the blade in the bone too).
+    supervisor = Supervisor(setup.robot, ctrl.limits, [fixture], ctrl.dt)
+    rng = np.random.default_rng(1)
+    home = setup.cell.home
+    for _ in range(200):
+        q = home + rng.uniform(-0.15, 0.15, 7)
+        state = setup.robot.state(q)
+        if fixture.clearance_margin(state) < -1e-4:
+            break
+    else:
+        pytest.fail("no configuration inside the tray's margin found")
+    fault = supervisor.check_command(q, state, 1)
+    assert fault is not None and fault.fault == Fault.FIXTURE_VIOLATION
+    body, _ = fixture.closest(state)
+    assert f"the commanded {body} would be" in fault.message
+    assert "margin of obstacle 'tray'" in fault.message
