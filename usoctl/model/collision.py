@@ -49,6 +49,8 @@ if TYPE_CHECKING:
 FLANGE_ADAPTER_LENGTH = 0.025
 #: URDF links whose cylinders become bodies (the wrist: the links that pass over the patient).
 WRIST_LINKS = ("link_5", "link_6", "link_7")
+#: Convergence tolerance of coal's GJK / EPA distance iterations (its default: 1e-6).
+GJK_TOLERANCE = 1e-12
 #: Obstacle shapes of a constraint set's ``[[obstacle]]`` tables.
 SHAPES = ("box", "capsule", "halfspace", "mesh")
 
@@ -168,7 +170,7 @@ def robot_bodies(robot: RobotModel) -> list[RobotBody]:
 
 
 def _coal_shape(obstacle: Obstacle):
-    """The coal geometry of an obstacle and its placement (the obstacles do not move)."""
+    """The coal geometry of an obstacle (placed by its pose, :attr:`Obstacle.pose`)."""
     import coal
 
     if obstacle.shape == "box":
@@ -185,10 +187,7 @@ def _coal_shape(obstacle: Obstacle):
         shape.endModel()
     else:
         raise ModelError(f"obstacle {obstacle.name!r}: shape {obstacle.shape!r} not in {SHAPES}")
-    placement = coal.Transform3s()
-    placement.setRotation(np.ascontiguousarray(obstacle.pose[:3, :3]))
-    placement.setTranslation(np.ascontiguousarray(obstacle.pose[:3, 3]))
-    return shape, placement
+    return shape
 
 
 def _segment_frame(body: RobotBody) -> tuple[np.ndarray, np.ndarray]:
@@ -205,9 +204,10 @@ def _segment_frame(body: RobotBody) -> tuple[np.ndarray, np.ndarray]:
 class CollisionScene:
     """The robot's bodies and the obstacles: coal distances, witness points and gradients.
 
-    Its own Pinocchio data (the robot model's is not touched); the body placements are computed
-    once per joint configuration (a second call at the same ``q`` reuses them), the joint
-    Jacobians only when a gradient is asked for.
+    Its own Pinocchio data (the robot model's is not touched) and geometry model (the capsules
+    and the obstacles, one collision pair per body and obstacle): one
+    ``pinocchio.computeDistances`` per joint configuration (a second call at the same ``q``
+    reuses it), the joint Jacobians only when a gradient is asked for.
 
     Args:
         robot: The kinematics (its model, URDF and tool give the bodies).
@@ -237,24 +237,43 @@ class CollisionScene:
         self.body_names = tuple(b.name for b in self.bodies)
         self.obstacle_names = tuple(o.name for o in self.obstacles)
         self.margins = np.array([o.margin for o in self.obstacles])
-        self._capsules = [coal.Capsule(b.radius, b.length) for b in self.bodies]
-        self._in_joint = [_segment_frame(b) for b in self.bodies]
-        self._placements = [coal.Transform3s() for _ in self.bodies]
-        self._shapes = [_coal_shape(o) for o in self.obstacles]
-        self._request = coal.DistanceRequest()
-        self._result = coal.DistanceResult()
-        self._coal_distance = coal.distance
+        # Pinocchio's geometry model: the capsules on their joints, the obstacles on the
+        # universe, one collision pair per (obstacle, body), obstacle-major;
+        # pinocchio.computeDistances places them and runs coal on every pair in one call.
+        self.geometry = pin.GeometryModel()
+        bodies_ids = []
+        for body in self.bodies:
+            rotation, centre = _segment_frame(body)
+            capsule = coal.Capsule(body.radius, body.length)
+            obj = pin.GeometryObject(body.name, body.joint, pin.SE3(rotation, centre), capsule)
+            bodies_ids.append(self.geometry.addGeometryObject(obj))
+        for obstacle in self.obstacles:
+            shape = _coal_shape(obstacle)
+            placement = pin.SE3(obstacle.pose[:3, :3].copy(), obstacle.pose[:3, 3].copy())
+            k = self.geometry.addGeometryObject(
+                pin.GeometryObject(f"obstacle_{obstacle.name}", 0, placement, shape)
+            )
+            for i in bodies_ids:
+                self.geometry.addCollisionPair(pin.CollisionPair(i, k))
+        self.geometry_data = self.geometry.createData()
+        for request in self.geometry_data.distanceRequests:
+            # GJK's default tolerance (1e-6, relative) is coarser than the controller's
+            # verification (5e-10 m): converge to GJK_TOLERANCE.
+            request.gjk_tolerance = GJK_TOLERANCE
+            request.epa_tolerance = GJK_TOLERANCE
+        # The results, one per pair (kept: computeDistances fills them in place).
+        self._results = list(self.geometry_data.distanceResults)
         nb, no = len(self.bodies), len(self.obstacles)
-        #: (obstacles, bodies) signed distance [m], witness points on the body and the obstacle
-        #: and the unit normal from body to obstacle, at the last :meth:`update`'s ``q``.
-        self.distance = np.full((no, nb), np.inf)
+        self._flat = np.full(no * nb, np.inf)
+        #: (obstacles, bodies) signed distance [m] at the last :meth:`update`'s ``q``; the
+        #: witness points on the body and the obstacle and the unit normal from body to
+        #: obstacle of an obstacle's pairs are filled by :meth:`gradients`.
+        self.distance = self._flat.reshape(no, nb)
         self.witness_body = np.zeros((no, nb, 3))
         self.witness_obstacle = np.zeros((no, nb, 3))
         self.normal = np.zeros((no, nb, 3))
         self._q = np.full(robot.nq, np.nan)
         self._q_jacobians = np.full(robot.nq, np.nan)
-        self._rotation = np.zeros((3, 3))
-        self._centre = np.zeros(3)
         self._jacobians = np.zeros((nb, 6, robot.nq))
         self._origins = np.zeros((nb, 3))
         self._cross = np.zeros((nb, 3))
@@ -263,28 +282,11 @@ class CollisionScene:
         """Distances of every body to every obstacle at ``q`` [rad]; (obstacles, bodies) [m]."""
         if np.array_equal(q, self._q):
             return self.distance
-        pin = self._pin
-        pin.forwardKinematics(self.model, self.data, q)
+        self._pin.computeDistances(self.model, self.data, self.geometry, self.geometry_data, q)
         self._q[:] = q
-        for i, ((rotation, centre), placement) in enumerate(
-            zip(self._in_joint, self._placements, strict=True)
-        ):
-            joint = self.data.oMi[self.bodies[i].joint]
-            np.matmul(joint.rotation, rotation, out=self._rotation)
-            np.matmul(joint.rotation, centre, out=self._centre)
-            self._centre += joint.translation
-            placement.setRotation(self._rotation)
-            placement.setTranslation(self._centre)
-        request, result = self._request, self._result
-        for k, (shape, shape_placement) in enumerate(self._shapes):
-            for i, capsule in enumerate(self._capsules):
-                result.clear()
-                self.distance[k, i] = self._coal_distance(
-                    capsule, self._placements[i], shape, shape_placement, request, result
-                )
-                self.witness_body[k, i] = result.getNearestPoint1()
-                self.witness_obstacle[k, i] = result.getNearestPoint2()
-                self.normal[k, i] = result.normal
+        flat = self._flat
+        for p, result in enumerate(self._results):
+            flat[p] = result.min_distance
         return self.distance
 
     def gradients(self, q: np.ndarray, obstacle: int, out: np.ndarray) -> np.ndarray:
@@ -301,6 +303,11 @@ class CollisionScene:
                 self._jacobians[i] = pin.getJointJacobian(self.model, self.data, body.joint, frame)
                 self._origins[i] = self.data.oMi[body.joint].translation
             self._q_jacobians[:] = q
+        nb = len(self.bodies)
+        for i, result in enumerate(self._results[obstacle * nb : (obstacle + 1) * nb]):
+            self.witness_body[obstacle, i] = result.getNearestPoint1()
+            self.witness_obstacle[obstacle, i] = result.getNearestPoint2()
+            self.normal[obstacle, i] = result.normal
         n = self.normal[obstacle]
         r = self.witness_body[obstacle] - self._origins
         c = self._cross

@@ -1,0 +1,152 @@
+"""Tick cost of N obstacles: the compiled tick with 0, 1, 2, 4, 8 obstacles, side by side.
+
+Each controller follows the default cut on its own commanded state with all fixtures armed
+(from the insertion on). A tick is what the loop does before a command leaves: the controller
+step (with obstacles: coal distances and the damper rows filled in Python, the nonlinear check
+on every step), the next blade state, and the supervisor's command check (every fixture's
+margin at the command, the clearances included). The controllers tick in rotating order so that
+machine drift hits all alike. The first obstacle is the patient's body beside the cut (within
+the influence distance of the handpiece: its damper rows are active), the second the table,
+the others boxes around the cell out of the influence distance (inert rows, distances still
+computed and checked). Prints median / p99 / max [us] and the ratio of each to the tick without
+obstacles; ``--save`` writes them as JSON.
+
+    python bench/clearance_cost.py                      # 5 s of the cut (5,000 ticks)
+    python bench/clearance_cost.py --seconds 10 --save bench/results/clearance_cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from usoctl.motion import Phase
+from usoctl.plan import load_plan
+from usoctl.resources import default_constraint_set
+from usoctl.runtime.cut import build_cut
+from usoctl.safety.supervisor import Supervisor
+
+COUNTS = (0, 1, 2, 4, 8)
+
+PATIENT = """
+[[obstacle]]
+name = "patient"
+frame = "robot"
+margin_mm = 10.0
+box = { center_mm = [900.0, 0.0, 90.0], size_mm = [500.0, 400.0, 280.0] }
+"""
+TABLE = """
+[[obstacle]]
+name = "table"
+frame = "robot"
+margin_mm = 20.0
+halfspace = { point_mm = [0.0, 0.0, -50.0], normal = [0.0, 0.0, 1.0] }
+"""
+
+
+def scene(count: int) -> str:
+    """``count`` obstacles: the patient, the table, then boxes on a ring around the tool."""
+    parts = [PATIENT, TABLE][:count]
+    for k in range(count - 2):
+        angle = 2 * math.pi * k / max(count - 2, 1) + 0.4
+        x, y = 560.0 - 260.0 * math.cos(angle), 260.0 * math.sin(angle)
+        parts.append(
+            f'\n[[obstacle]]\nname = "box{k}"\nframe = "robot"\nmargin_mm = 5.0\n'
+            f"box = {{ center_mm = [{x:.1f}, {y:.1f}, 250.0], size_mm = [40.0, 40.0, 40.0] }}\n"
+        )
+    return "".join(parts)
+
+
+class Runner:
+    """The default cut with ``count`` obstacles, on its own commanded state."""
+
+    def __init__(self, count: int, folder: Path):
+        path = folder / f"plan_{count}.toml"
+        path.write_text(default_constraint_set().read_text() + scene(count))
+        setup = build_cut(load_plan(path))
+        self.count = count
+        self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
+        self.supervisor = Supervisor(self.robot, self.ctrl.limits, self.ctrl.fixtures, self.ctrl.dt)
+        self.state = self.robot.state(setup.cell.home)
+        self.q_next = np.zeros(self.robot.nq)
+        self.target = np.eye(4)
+        self.times: list[int] = []
+        self.tick_path = f"{self.ctrl.tick_path} ({self.ctrl.tick_note})"
+
+    def tick(self, k: int, record: bool) -> None:
+        t0 = time.perf_counter_ns()
+        phase, _ = self.program.sample((k + 1) * self.ctrl.dt, self.target)
+        if phase >= Phase.INSERT:
+            self.ctrl.armed = True
+        self.ctrl.update(self.state, self.target, self.q_next)
+        self.robot.update(self.q_next, self.state)
+        active = len(self.ctrl.fixtures) if self.ctrl.armed else self.ctrl.start_fixtures
+        fault = self.supervisor.check_command(self.q_next, self.state, active)
+        t1 = time.perf_counter_ns()
+        if fault is not None:
+            raise RuntimeError(f"{self.count} obstacles, tick {k}: {fault.message}")
+        if record:
+            self.times.append(t1 - t0)
+
+
+def stats(ns: list[int]) -> dict[str, float]:
+    us = np.asarray(ns, dtype=float) * 1e-3
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "max_us": float(us.max()),
+        "ticks": int(us.size),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="cut time to time [s]")
+    parser.add_argument("--warmup", type=int, default=500, help="armed ticks not timed")
+    parser.add_argument("--save", metavar="JSON", help="write the numbers to this file")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as folder:
+        runners = [Runner(n, Path(folder)) for n in COUNTS]
+    first = runners[0]
+    start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # the first insertion
+    ticks = int(args.seconds / first.ctrl.dt)
+    for k in range(start + args.warmup + ticks):
+        record = k >= start + args.warmup
+        for runner in runners[k % len(runners) :] + runners[: k % len(runners)]:
+            runner.tick(k, record)
+    base = stats(first.times)
+    results = {}
+    print(f"{'obstacles':>9}  {'median':>8}  {'p99':>8}  {'max':>8}  median/0  p99/0  tick")
+    for runner in runners:
+        s = stats(runner.times)
+        s["median_over_none"] = s["median_us"] / base["median_us"]
+        s["p99_over_none"] = s["p99_us"] / base["p99_us"]
+        s["tick"] = runner.tick_path
+        results[str(runner.count)] = s
+        print(
+            f"{runner.count:>9}  {s['median_us']:>6.1f}us  {s['p99_us']:>6.1f}us  "
+            f"{s['max_us']:>6.0f}us  {s['median_over_none']:>8.2f}  {s['p99_over_none']:>5.2f}"
+            f"  {runner.tick_path}"
+        )
+    if args.save:
+        out = {
+            "bench": "clearance_cost",
+            "seconds": args.seconds,
+            "machine": platform.platform(),
+            "python": platform.python_version(),
+            "results": results,
+        }
+        Path(args.save).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.save).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
