@@ -29,6 +29,7 @@ from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
 from usoctl.resources import default_constraint_set
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.envelope import envelope_preflight
+from usoctl.runtime.run import run_cut
 from usoctl.safety.supervisor import Fault, Supervisor
 
 #: A box the wrist passes through on the straight approach from home to above the entry.
@@ -414,23 +415,27 @@ def test_the_reference_tick_keeps_the_same_clearance(tmp_path):
 
 
 def test_a_cut_beside_the_patient_completes_clear_on_every_tick(tmp_path):
-    """Table and patient within the influence distance during the cut: the run completes, the
-    rehearsal reports each obstacle's smallest clearance, every tick is clear."""
+    """Table and patient within the influence distance during the cut: the run (preflight,
+    loop, log, summary) completes; the rehearsal and the summary report each obstacle's
+    smallest clearance; every logged tick is clear (independent distance)."""
     plan = load_plan(plan_file(tmp_path, TABLE_AND_PATIENT))
     setup = build_cut(plan, tick_s=2e-3)
-    report = envelope_preflight(setup)
-    assert report["passed"], report["refusal"]
-    clearance = report["min_clearance"]
-    assert set(clearance) == {"table", "patient"}
-    assert 0.0 < clearance["patient"]["mm"] < plan.scene.influence * 1e3  # damper rows active
-    result, log = run_logged(build_cut(plan, tick_s=2e-3), tmp_path / "log")
+    result, summary = run_cut(setup, KinematicPlant(7), tmp_path / "log")
     assert result.completed, result.fault_message
+    rehearsed = summary["envelope"]["min_clearance"]
+    assert set(rehearsed) == {"table", "patient"}
+    assert 0.0 < rehearsed["patient"]["mm"] < plan.scene.influence * 1e3  # damper rows active
+    reported = summary["min_clearance_mm"]
+    log = read_log(tmp_path / "log")
     independent = IndependentDistance(setup.robot, plan.scene.obstacles)
     q = np.column_stack([log[f"q_cmd_{i + 1}"] for i in range(7)])
     lowest = np.min([independent.clearances(qk).min(axis=1) for qk in q], axis=0)
     assert np.all(lowest >= 0.0)
-    np.testing.assert_allclose(lowest * 1e3, [clearance["table"]["mm"], clearance["patient"]["mm"]],
-                               atol=1e-6)  # fmt: skip
+    for k, name in enumerate(("table", "patient")):
+        assert reported[name]["mm"] == pytest.approx(lowest[k] * 1e3, abs=1e-6)
+        assert reported[name]["mm"] == pytest.approx(rehearsed[name]["mm"], abs=1e-3)
+        assert reported[name]["margin_mm"] == pytest.approx(plan.scene.obstacles[k].margin * 1e3)
+    assert reported["patient"]["phase"] in {"approach", "insert", "cut", "retract", "return"}
 
 
 def test_a_start_inside_an_obstacle_is_refused_before_motion(tmp_path):
@@ -481,3 +486,18 @@ def test_the_supervisor_refuses_a_command_inside_a_margin(tmp_path):
     body, _ = fixture.closest(state)
     assert f"the commanded {body} would be" in fault.message
     assert "margin of obstacle 'tray'" in fault.message
+
+
+def test_usoctl_check_shows_the_smallest_clearance_of_each_obstacle(tmp_path, capsys):
+    from usoctl.cli import main
+
+    path = plan_file(tmp_path, TABLE_AND_PATIENT)
+    assert main(["check", str(path), "--tick-ms", "4"]) == 0
+    out = capsys.readouterr().out
+    for name in ("table", "patient"):
+        line = next(x for x in out.splitlines() if x.startswith(f"min clearance {name}"))
+        assert "mm beyond its" in line and "mm margin (" in line and "s into the" in line
+    path = plan_file(tmp_path, TRAY, name="tray.toml")
+    assert main(["check", str(path), "--tick-ms", "4"]) == 1
+    out = capsys.readouterr().out
+    assert "obstacle 'tray'" in out and "min clearance tray" in out

@@ -48,6 +48,14 @@ def format_envelope(report: dict) -> str:
     for name, margin in report.get("min_fixture_margin", {}).items():
         ((unit, value),) = margin.items()
         rows.append((f"min margin {name}", f"{value:.6g} {unit}"))
+    for name, c in report.get("min_clearance", {}).items():
+        rows.append(
+            (
+                f"min clearance {name}",
+                f"{c['mm']:.6g} mm beyond its {c['margin_mm']:g} mm margin ({c['body']}, "
+                f"{c['when']})",
+            )
+        )
     headroom = report.get("joint_headroom_deg")
     if headroom:
         rows.append(("joint headroom A1..A7", " ".join(f"{v:.1f}" for v in headroom) + " deg"))

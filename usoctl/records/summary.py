@@ -195,6 +195,25 @@ def along_path_mm(plan: Plan, point: np.ndarray) -> float:
     return float((point - frame[:3, 3]) @ frame[:3, 0]) * 1e3
 
 
+def obstacle_clearances(plan: Plan, ticks: dict) -> dict[str, dict]:
+    """Per obstacle of the plan's scene, the smallest clearance of the commanded arm beyond its
+    margin over the run (the tick log's ``margin_clearance_<name>`` column): ``mm``,
+    ``margin_mm``, the tick time ``t_s`` and the ``phase`` of it (``{}`` without obstacles)."""
+    out: dict[str, dict] = {}
+    for obstacle in plan.scene.obstacles:
+        column = ticks.get(f"margin_clearance_{obstacle.name}")
+        if column is None or not np.isfinite(column).any():
+            continue
+        k = int(np.nanargmin(column))
+        out[obstacle.name] = {
+            "mm": float(column[k]) * 1e3,
+            "margin_mm": obstacle.margin * 1e3,
+            "t_s": float(ticks["t_s"][k]),
+            "phase": Phase(int(ticks["phase"][k])).name.lower(),
+        }
+    return out
+
+
 def latency_figures_us(ns: np.ndarray) -> dict[str, float | None]:
     """Median, p99 and max [us] of durations ``ns`` [ns] (``None`` each when there are none)."""
     us = np.asarray(ns, dtype=float) * 1e-3
@@ -248,6 +267,9 @@ def summarize(
     ticks = read_log(log_folder)  # once, for every figure below
     _, _, _, metrics = trial_metrics(plan, log_folder, ticks)
     edge = blade_edge_metrics(plan, robot, log_folder, ticks) if robot is not None else {}
+    scene: dict[str, dict] = {}
+    if plan.scene.obstacles:  # the arm's clearance of the scene (none without obstacles)
+        scene["min_clearance_mm"] = obstacle_clearances(plan, ticks)
     return {
         "completed": result.completed,
         "outcome": result.outcome,
@@ -256,6 +278,7 @@ def summarize(
         "fault_message": result.fault_message,
         **metrics.to_dict(),
         **edge,
+        **scene,
         "floor_violation_mm": result.floor_violation * 1e3,
         "measured_floor_violation_mm": result.measured_floor_violation * 1e3,
         "command_below_floor_mm": result.command_below_floor * 1e3,
@@ -285,6 +308,7 @@ __all__ = [
     "blade_edge_metrics",
     "breach_rows",
     "latency_figures_us",
+    "obstacle_clearances",
     "summarize",
     "tick_profile",
     "trial_metrics",
