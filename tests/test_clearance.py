@@ -501,3 +501,21 @@ def test_usoctl_check_shows_the_smallest_clearance_of_each_obstacle(tmp_path, ca
     assert main(["check", str(path), "--tick-ms", "4"]) == 1
     out = capsys.readouterr().out
     assert "obstacle 'tray'" in out and "min clearance tray" in out
+
+
+def test_the_shipped_examples_cut_beside_the_patient_and_refuse_the_holder():
+    from usoctl.resources import constraints_dir
+
+    scene = load_plan(constraints_dir() / "sacral_transverse_scene.toml")
+    assert [o.name for o in scene.scene.obstacles] == ["table", "patient"]
+    report = envelope_preflight(build_cut(scene, tick_s=4e-3))
+    assert report["passed"], report["refusal"]
+    assert all(c["mm"] > 0.0 for c in report["min_clearance"].values())
+    holder = load_plan(constraints_dir() / "approach_through_holder.toml")
+    report = envelope_preflight(build_cut(holder, tick_s=4e-3))
+    assert not report["passed"]
+    assert (
+        report["refusal"].startswith("the handpiece is held ")
+        and "mm outside the 5 mm margin of obstacle 'holder'" in report["refusal"]
+    )
+    assert "into the approach (t = " in report["refusal"]
