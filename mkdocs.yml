@@ -19,6 +19,7 @@ nav:
   - Concepts:
       - The safety model: concepts/safety.md
       - The true blade: concepts/true-blade.md
+      - Obstacle clearance: concepts/clearance.md
       - The control tick: concepts/tick.md
       - Architecture: concepts/architecture.md
   - Reference:

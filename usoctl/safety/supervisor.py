@@ -616,11 +616,16 @@ class Supervisor:
                     self.measured_floor_violation, float(-minima[self._floor_index])
                 )
         # Above the clearance plane (in_air) the blade cannot touch the bone: there (an elastic
-        # arm sways in free air) only the keep-out is supervised on the measured blade.
+        # arm sways in free air) only the keep-out and the arm's obstacle clearances are
+        # supervised on the measured state.
         worst, worst_ratio, worst_margin = -1, 1.0, 0.0
         for i in range(active):
             fixture = self.fixtures[i]
-            if in_air and fixture is not self.keep_out:
+            if (
+                in_air
+                and fixture is not self.keep_out
+                and not isinstance(fixture, ObstacleClearance)
+            ):
                 continue
             margin = float(minima[i])
             limit = self._measured_limit[i]
