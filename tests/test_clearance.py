@@ -436,6 +436,13 @@ def test_a_cut_beside_the_patient_completes_clear_on_every_tick(tmp_path):
         assert reported[name]["mm"] == pytest.approx(rehearsed[name]["mm"], abs=1e-3)
         assert reported[name]["margin_mm"] == pytest.approx(plan.scene.obstacles[k].margin * 1e3)
     assert reported["patient"]["phase"] in {"approach", "insert", "cut", "retract", "return"}
+    from usoctl.cli.replay import format_replay, replay
+
+    _, replayed = replay(tmp_path / "log")
+    for name in ("table", "patient"):
+        assert replayed["min_clearance"][name]["mm"] == pytest.approx(reported[name]["mm"])
+        assert replayed["min_clearance"][name]["t_s"] == pytest.approx(reported[name]["t_s"])
+    assert "min clearance patient" in format_replay(replayed)
 
 
 def test_a_start_inside_an_obstacle_is_refused_before_motion(tmp_path):
@@ -519,3 +526,17 @@ def test_the_shipped_examples_cut_beside_the_patient_and_refuse_the_holder():
         and "mm outside the 5 mm margin of obstacle 'holder'" in report["refusal"]
     )
     assert "into the approach (t = " in report["refusal"]
+
+
+def test_the_live_status_line_carries_the_smallest_clearance():
+    from usoctl.live.igtl import RowReader
+
+    columns = tick_columns(7, ["depth_floor", "clearance_table", "clearance_patient"])
+    index = {c: i for i, c in enumerate(columns)}
+    row = np.zeros(len(columns))
+    row[index["margin_clearance_table"]], row[index["margin_clearance_patient"]] = 0.19, 0.0387
+    reader = RowReader(columns, lambda q: np.eye(3), np.eye(4), {0: "approach"}, {0: "running"})
+    assert reader.status(row).endswith(" generator=off clearance_mm=38.700")
+    plain_columns = tick_columns(7, ["depth_floor"])
+    plain = RowReader(plain_columns, lambda q: np.eye(3), np.eye(4), {}, {})
+    assert "clearance" not in plain.status(np.zeros(len(plain_columns)))

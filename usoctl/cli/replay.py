@@ -47,6 +47,8 @@ from .video import add_video_arguments, check_video, write_video
 
 #: Columns replay needs in a tick log (``state`` and ``generator`` are used when present).
 REQUIRED_COLUMNS = ("t_s", "phase", "pass", "tip_meas_x_m", "tip_meas_y_m", "tip_meas_z_m")
+#: Prefix of the obstacle clearance columns [m] (:mod:`usoctl.control.virtual_fixtures.clearance`).
+CLEARANCE_COLUMN = "margin_clearance_"
 #: The column of the depth floor's margin [m] (the commanded blade; NaN while unarmed).
 FLOOR_MARGIN_COLUMN = "margin_depth_floor"
 #: The summary figures replay reports, in order.
@@ -638,8 +640,24 @@ def replay(path: str | Path) -> tuple[RunFolder, dict[str, Any]]:
         "timeline": timeline(run),
         "metrics": metrics,
         "plan": run.header["plan"],
+        "min_clearance": logged_clearances(run.ticks),
     }
     return run, report
+
+
+def logged_clearances(ticks: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per obstacle the smallest logged clearance of the commanded arm beyond its margin
+    (the ``margin_clearance_<name>`` columns: ``mm``, ``t_s``), a killed run's too; ``{}``
+    for a run without obstacles."""
+    out = {}
+    for column, values in ticks.items():
+        if column.startswith(CLEARANCE_COLUMN) and np.isfinite(values).any():
+            k = int(np.nanargmin(values))
+            out[column[len(CLEARANCE_COLUMN) :]] = {
+                "mm": float(values[k]) * 1e3,
+                "t_s": float(ticks["t_s"][k]),
+            }
+    return out
 
 
 # -- output ---------------------------------------------------------------------------------
@@ -683,6 +701,10 @@ def format_replay(report: dict[str, Any]) -> str:
         ("floor violation", _fmt(s["floor_violation_mm"], unit=" mm")),
         ("ticks", str(s["ticks"])),
         ("duration", _fmt(s["duration_s"], "{:.3f}", " s")),
+        *(
+            (f"min clearance {name}", f"{c['mm']:.4f} mm beyond its margin at {c['t_s']:.3f} s")
+            for name, c in report.get("min_clearance", {}).items()
+        ),
     ]
     width = max(len(k) for k, _ in rows)
     lines = [f"{k:<{width}}  {v}" for k, v in rows]

@@ -11,7 +11,8 @@ connected client:
   frame (LPS [mm]): :math:`{}^{I}T_{tip} = ({}^{B}T_{I})^{-1}\\,{}^{B}T_{tip}`;
 - ``STRING`` :data:`STATUS_DEVICE`: ``t_s=... phase=... pass=... depth_mm=... state=...
   generator=...`` (the depth of the tip below the surface, positive into the bone and 0 above
-  it), and at the end of the run the outcome (``completed`` or ``fault=...``).
+  it; with obstacles also ``clearance_mm=...``, the arm's smallest clearance beyond an
+  obstacle's margin), and at the end of the run the outcome (``completed`` or ``fault=...``).
 
 Each client, when it connects, is first sent the messages given as ``on_connect`` (the command
 line gives the plan: the kerf volume as ``POLYDATA``, the path as ``POINT`` messages, and the
@@ -158,6 +159,9 @@ class RowReader:
         self._frame = np.asarray(plan_frame_m, dtype=float)
         self._phase_names, self._state_names = phase_names, state_names
         self._depth_of = depth_of
+        #: The obstacle clearance columns (``margin_clearance_<name>``, [m]): their smallest
+        #: goes into the status line as ``clearance_mm``.
+        self._clearance = [i for name, i in index.items() if name.startswith("margin_clearance_")]
 
     def depth_mm(self, tip_m: np.ndarray) -> float:
         """Depth of the tip below the surface [mm]: positive into the bone, 0 above it."""
@@ -185,11 +189,14 @@ class RowReader:
         depth = self.depth_mm(row[self._tip])
         phase = self._phase_names.get(int(row[self._phase]), str(int(row[self._phase])))
         state = self._state_names.get(int(row[self._state]), str(int(row[self._state])))
-        return (
+        line = (
             f"t_s={row[self._t]:.3f} phase={phase} pass={int(row[self._pass]) + 1} "
             f"depth_mm={depth:.3f} state={state} "
             f"generator={'on' if row[self._generator] else 'off'}"
         )
+        if self._clearance:  # the arm's smallest clearance beyond an obstacle's margin
+            line += f" clearance_mm={float(np.min(row[self._clearance])) * 1e3:.3f}"
+        return line
 
 
 class IgtlStreamer:
