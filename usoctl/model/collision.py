@@ -266,16 +266,21 @@ class CollisionScene:
         nb, no = len(self.bodies), len(self.obstacles)
         self._flat = np.full(no * nb, np.inf)
         #: (obstacles, bodies) signed distance [m] at the last :meth:`update`'s ``q``; the
-        #: witness points on the body and the obstacle and the unit normal from body to
-        #: obstacle of an obstacle's pairs are filled by :meth:`gradients`.
+        #: witness points on the body and the unit normal from body to obstacle of an
+        #: obstacle's pairs are filled by :meth:`gradients`.
         self.distance = self._flat.reshape(no, nb)
         self.witness_body = np.zeros((no, nb, 3))
-        self.witness_obstacle = np.zeros((no, nb, 3))
         self.normal = np.zeros((no, nb, 3))
         self._q = np.full(robot.nq, np.nan)
         self._q_jacobians = np.full(robot.nq, np.nan)
-        self._jacobians = np.zeros((nb, 6, robot.nq))
-        self._origins = np.zeros((nb, 3))
+        self._world_jacobian = np.zeros((6, robot.model.nv))
+        #: (bodies, nv) 1 where a joint moves the body (its joint's support), else 0.
+        self._support = np.zeros((nb, robot.model.nv))
+        for i, body in enumerate(self.bodies):
+            for joint in robot.model.supports[body.joint]:
+                if joint > 0:
+                    idx, nv = robot.model.joints[joint].idx_v, robot.model.joints[joint].nv
+                    self._support[i, idx : idx + nv] = 1.0
         self._cross = np.zeros((nb, 3))
 
     def update(self, q: np.ndarray) -> np.ndarray:
@@ -292,33 +297,31 @@ class CollisionScene:
     def gradients(self, q: np.ndarray, obstacle: int, out: np.ndarray) -> np.ndarray:
         r""":math:`\nabla d` of every body's distance to ``obstacle`` at ``q``, (bodies, n).
 
-        :math:`\nabla d = -n^T (J_v - [p - o_j]_\times J_\omega)` (module docstring).
+        With Pinocchio's joint Jacobians in the world frame (the spatial velocity
+        :math:`(v_0, \omega)` of each joint axis at the world origin), the witness point
+        moves at :math:`v_0 + \omega \times p`, so :math:`\nabla d = -(n^T J_{v_0} + (p \times
+        n)^T J_\omega)` over the columns of the body's joint's support (the module docstring's
+        form, at the world origin instead of the joint's).
         """
         self.update(q)
         if not np.array_equal(q, self._q_jacobians):
-            pin = self._pin
-            pin.computeJointJacobians(self.model, self.data, q)
-            frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            for i, body in enumerate(self.bodies):
-                self._jacobians[i] = pin.getJointJacobian(self.model, self.data, body.joint, frame)
-                self._origins[i] = self.data.oMi[body.joint].translation
+            self._world_jacobian[:] = self._pin.computeJointJacobians(self.model, self.data, q)
             self._q_jacobians[:] = q
         nb = len(self.bodies)
+        p, n = self.witness_body[obstacle], self.normal[obstacle]
         for i, result in enumerate(self._results[obstacle * nb : (obstacle + 1) * nb]):
-            self.witness_body[obstacle, i] = result.getNearestPoint1()
-            self.witness_obstacle[obstacle, i] = result.getNearestPoint2()
-            self.normal[obstacle, i] = result.normal
-        n = self.normal[obstacle]
-        r = self.witness_body[obstacle] - self._origins
+            p[i] = result.getNearestPoint1()
+            n[i] = result.normal
         c = self._cross
-        # r x n, row by row (np.cross costs ~15 us a call)
-        c[:, 0] = r[:, 1] * n[:, 2] - r[:, 2] * n[:, 1]
-        c[:, 1] = r[:, 2] * n[:, 0] - r[:, 0] * n[:, 2]
-        c[:, 2] = r[:, 0] * n[:, 1] - r[:, 1] * n[:, 0]
-        # -n^T (Jv - [r]x Jw) = -n^T Jv - (r x n)^T Jw
-        np.einsum("bi,bin->bn", n, self._jacobians[:, :3], out=out)
+        # p x n, row by row (np.cross costs ~15 us a call)
+        c[:, 0] = p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1]
+        c[:, 1] = p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2]
+        c[:, 2] = p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0]
+        J = self._world_jacobian
+        np.matmul(n, J[:3], out=out)
+        out += c @ J[3:]
         np.negative(out, out=out)
-        out -= np.einsum("bi,bin->bn", c, self._jacobians[:, 3:])
+        out *= self._support  # a body moves with its joint's ancestors only
         return out
 
     def closest(self, q: np.ndarray) -> tuple[int, int, float]:
