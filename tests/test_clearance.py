@@ -540,3 +540,55 @@ def test_the_live_status_line_carries_the_smallest_clearance():
     plain_columns = tick_columns(7, ["depth_floor"])
     plain = RowReader(plain_columns, lambda q: np.eye(3), np.eye(4), {}, {})
     assert "clearance" not in plain.status(np.zeros(len(plain_columns)))
+
+
+@pytest.mark.parametrize("body", ["link_5", "link_6", "link_7", "flange", "handpiece"])
+def test_an_obstacle_where_a_body_ends_its_approach_is_never_entered(tmp_path, body):
+    """A box placed beside where ``body`` ends the approach (2 mm into it, far from its start):
+    the direct motion would hit it. Run without the preflight, every logged tick keeps every
+    body outside the margin (independent distance), ``body`` came within the influence distance;
+    the preflight refuses the plan naming a body and the box, or passes it when the arm's
+    redundancy takes the body round the box (the logged run then completed)."""
+    path = tmp_path / "free.toml"
+    write_short_constraint_set(path)
+    free = build_cut(load_plan(path), tick_s=2e-3)
+    commands, phases = [], []
+    loop = ControlLoop(free.robot, free.controller, KinematicPlant(7), free.program)
+    loop.on_tick = lambda step: (commands.append(step.command.copy()), phases.append(step.phase))
+    assert loop.run(free.cell.home).completed
+    end = max(i for i, phase in enumerate(phases) if phase.name == "APPROACH")
+    model = pin.buildModelFromUrdf(free.robot.urdf)
+    data = model.createData()
+    spec = next(b for b in robot_bodies(free.robot) if b.name == body)
+
+    def middle(q):
+        pin.forwardKinematics(model, data, q)
+        return data.oMi[spec.joint].act(0.5 * (spec.a + spec.b))
+
+    start, stop = middle(commands[0]), middle(commands[end])
+    ahead = np.r_[(stop - start)[:2], 0.0]
+    ahead /= np.linalg.norm(ahead)
+    half, margin = 5.0, 3.0  # [mm]
+    centre = stop * 1e3 + ahead * (spec.radius * 1e3 + half - 2.0)
+    scene = (
+        f'\n[[obstacle]]\nname = "box"\nframe = "robot"\nmargin_mm = {margin}\n'
+        f"box = {{ center_mm = [{centre[0]:.3f}, {centre[1]:.3f}, {centre[2]:.3f}], "
+        f"size_mm = [{2 * half}, {2 * half}, {2 * half}] }}\n"
+    )
+    path.write_text(path.read_text() + scene)
+    plan = load_plan(path)
+    setup = build_cut(plan, tick_s=2e-3)
+    independent = IndependentDistance(setup.robot, plan.scene.obstacles)
+    names = [b.name for b in independent.bodies]
+    assert independent.clearances(setup.cell.home).min() > 0.02  # clear at the start
+    assert independent.clearances(commands[end])[0, names.index(body)] < 0.0  # hit at the end
+    result, log = run_logged(setup, tmp_path / "log")
+    q = np.column_stack([log[f"q_cmd_{i + 1}"] for i in range(7)])
+    clearances = np.array([independent.clearances(qk)[0] for qk in q])
+    assert clearances.min() >= -VERIFY_TOLERANCE
+    assert clearances[:, names.index(body)].min() < plan.scene.influence
+    report = envelope_preflight(build_cut(plan, tick_s=2e-3))
+    if report["passed"]:  # the elbow went round: the cut avoids the box
+        assert result.completed and report["min_clearance"]["box"]["mm"] >= 0.0
+    else:
+        assert "obstacle 'box'" in report["refusal"] and report["refusal"].split()[1] in names
