@@ -24,6 +24,7 @@ name and run in the same rotation, so that a change is timed against its base in
 own first insertion), in the same rotation, and holds the S-curve to the same targets: compiled
 >= 8x mink at the median, p99 <= 2.5x the median (``--constraints`` is its old name).
     python bench/tick_latency.py --peer /tmp/peer      # this tree vs another checkout
+    python bench/tick_latency.py --peer /tmp/peer --peer-backend compiled  # their compiled ticks
 """
 
 from __future__ import annotations
@@ -207,6 +208,13 @@ def main(argv: list[str] | None = None) -> int:
         help="also time the default controller of this checkout, in the same rotation",
     )
     parser.add_argument(
+        "--peer-backend",
+        choices=("daqp", "compiled"),
+        default="daqp",
+        help="the peer's tick: the reference (daqp, the default) or the compiled one, compared "
+        "with this tree's same tick",
+    )
+    parser.add_argument(
         "--plan",
         "--constraints",
         dest="constraints",
@@ -221,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     scratch = tempfile.TemporaryDirectory() if args.peer else None
     if args.peer:
         assert scratch is not None
-        runners["peer"] = Runner("daqp", load_peer(args.peer.resolve(), Path(scratch.name)))
+        peer_api = load_peer(args.peer.resolve(), Path(scratch.name))
+        runners["peer"] = Runner(args.peer_backend, peer_api)
     first = runners["compiled"]
     assert first.ctrl.tick_path == "compiled", first.ctrl.tick_note
     start = int(np.ceil(first.program.segments[1].t0 / first.ctrl.dt))  # first insertion tick
@@ -299,9 +308,10 @@ def main(argv: list[str] | None = None) -> int:
         "tick run alone just before the loop)"
     )
     if "peer" in results:
+        mine = "reference" if args.peer_backend == "daqp" else "compiled"
         for key in ("median_us", "p99_us"):
-            peer = results["reference"][key] / results["peer"][key]
-            print(f"reference tick of this tree / peer ({args.peer}), {key[:-3]}: {peer:.3f}")
+            peer = results[mine][key] / results["peer"][key]
+            print(f"{mine} tick of this tree / peer ({args.peer}), {key[:-3]}: {peer:.3f}")
     if "curved" in results:
         print(
             f"curved ({args.constraints}; {runners['curved'].ctrl.tick_note}) / straight "

@@ -49,8 +49,9 @@ class CompiledMinima:
         lay = self.layout
         keep_out = lay.keep_out
         self.paths.locate(state.position, state.rotation, self._zero)
-        for fixture, rows in lay.external:  # the obstacle clearance: coal, at state.q
-            self._external_margins[rows] = fixture.margins(state)
+        if lay.external:  # the obstacle clearance: coal, at state.q
+            for fixture, rows in lay.external:
+                self._external_margins[rows] = fixture.margins(state)
         kernels.fixture_minima(
             state.position, state.rotation, self._zero, -1 if keep_out is None else keep_out.mode,
             INERT_MARGIN, lay.dims, lay.tf, lay.ti, self.scratch, self.starts, out,

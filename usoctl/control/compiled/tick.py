@@ -165,7 +165,8 @@ class CompiledTick:
         """
         lay = self.layout
         self.dims[1] = self._qp.active_rows
-        self._external_rows(state)
+        if self.layout.external:
+            self._external_rows(state)
         if self.path is not None:
             self.locate(state.position, state.rotation)
             self._target_above(target)
@@ -232,7 +233,8 @@ class CompiledTick:
             kernels.trial_command(state.q, dims, scratch, alpha, q_next)
             c.robot.update_pose(q_next, trial)
             self.locate(trial.position, trial.rotation)
-            self._external_trial(trial)
+            if self.layout.external:
+                self._external_trial(trial)
             if kernels.check_trial(
                 trial.position, trial.rotation, mode, c.deflection, dims, lay.tf, lay.ti, buf,
                 scratch, last, alpha, s, self.pbuf,
