@@ -155,6 +155,12 @@ class DiffIKController:
         self._trial_margins = np.zeros(self.rows)
         self.backend = backend if backend is not None else CompiledBackend()
         self.backend.attach(robot, self.fixtures, self.gains, self.posture, self.dt)
+        self._choose_tick()
+
+    def _choose_tick(self) -> None:
+        """The compiled tick when the backend is the compiled one and it compiles every
+        fixture, else the reference tick; :attr:`tick_path` and :attr:`tick_note` say which
+        and why."""
         #: Which tick runs: ``"compiled"`` or ``"reference"`` (:attr:`tick_note` says why).
         self.tick_path = "reference"
         self.tick_note = f"backend {self.backend.name!r}"
@@ -163,6 +169,8 @@ class DiffIKController:
             try:
                 self._compiled = CompiledTick(self, VERIFY_TOLERANCE, MIN_TRUST)
                 self.tick_path, self.tick_note = "compiled", "all fixtures compiled"
+                if self._compiled.layout.external:
+                    self.tick_note += "; obstacle clearance rows from coal in Python"
             except KernelUnsupported as e:
                 self.tick_note = f"reference tick: {e}"
 
