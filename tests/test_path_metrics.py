@@ -3,6 +3,7 @@ the arc length and below the local surface on a curved one; ``usoctl analyze --p
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -49,6 +50,39 @@ def test_straight_path_metrics_equal_the_line_metrics(tmp_path):
         assert (math.isnan(va) and math.isnan(vb)) or abs(va - vb) <= 1e-9, key
     np.testing.assert_allclose(b.profile_depth_mm, a.profile_depth_mm, atol=1e-9)
     assert a.samples_in_bone > 1000 and a.empty_bins < a.bins
+
+
+@pytest.mark.parametrize("tilted", [False, True])
+def test_a_lines_cut_path_gives_the_papers_plan_frame_metrics(tilted: bool):
+    # Every caller computes the metrics along Plan.cut_path; for a [line] it is the line as a
+    # path of zero curvature, whose coordinates are the plan frame's (also beyond the ends and
+    # for an end point off the surface plane: the line is its component across the normal).
+    line = load_plan()
+    if tilted:
+        line = dataclasses.replace(
+            line,
+            end=line.end + 0.004 * line.normal,
+            normal=line.normal + np.array([0.0, 0.05, 0.0]),
+        )
+        line = dataclasses.replace(line, normal=line.normal / np.linalg.norm(line.normal))
+    assert line.path is None and not line.cut_path.curved
+    assert line.cut_path.length == pytest.approx(line.length, abs=1e-15)
+    frame_mm = line.plan_frame.copy()
+    frame_mm[:3, 3] *= 1e3
+    t, tip = _track(np.random.default_rng(5))
+    a = compute_metrics(t, tip, frame_mm, line.length * 1e3, 4.0, dropped_rows=1)
+    b = compute_path_metrics(t, tip, line.cut_path, 4.0, dropped_rows=1)
+    for key in METRIC_KEYS:
+        va, vb = getattr(a, key), getattr(b, key)
+        assert (math.isnan(va) and math.isnan(vb)) or abs(va - vb) <= 1e-9, key
+    rng = np.random.default_rng(6)
+    points = line.entry + rng.uniform(-0.02, 0.12, (500, 3))
+    coords = line.cut_path.coordinates(points)
+    np.testing.assert_allclose(
+        coords, (points - frame_mm[:3, 3] / 1e3) @ frame_mm[:3, :3], atol=1e-15
+    )
+    curved = load_plan(S_CURVE)
+    assert curved.cut_path is curved.path
 
 
 def test_curved_metrics_follow_the_path_and_the_local_surface():

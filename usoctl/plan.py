@@ -9,6 +9,7 @@ for the commented template. Files are in mm, mm/s and deg; a :class:`Plan` is in
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -159,6 +160,15 @@ class Plan:
             return self.path.length
         d = self.end - self.entry
         return float(np.linalg.norm(d - np.dot(d, self.normal) * self.normal))
+
+    @functools.cached_property
+    def cut_path(self) -> SurfacePath:
+        """The cut as a path: the curved :attr:`path`, or the straight line as a path of zero
+        curvature (:meth:`~usoctl.geometry.path.SurfacePath.straight`: its coordinates are the
+        plan frame's). The metrics are computed along it, the same way for every plan."""
+        if self.path is not None:
+            return self.path
+        return SurfacePath.straight(self.entry, self.end, self.normal)
 
     @property
     def plan_frame(self) -> np.ndarray:

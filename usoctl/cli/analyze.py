@@ -47,7 +47,7 @@ BIN_MM_RANGE = (0.01, 1000.0)
 
 @dataclass(frozen=True)
 class PlanMM:
-    """The plan as :func:`usoctl.analysis.metrics.compute_metrics` needs it (all [mm]).
+    """The plan as the metrics need it (all [mm]; the path in [m]).
 
     Attributes:
         frame_mm: (4, 4) plan frame in the base frame, translation [mm].
@@ -65,6 +65,16 @@ class PlanMM:
     floor_mm: float | None
     source: str
     path: SurfacePath | None = None
+
+    @property
+    def cut_path(self) -> SurfacePath:
+        """The cut as a path: the curved one, or the line as a path of zero curvature (its
+        coordinates are the plan frame's), in metres."""
+        if self.path is not None:
+            return self.path
+        origin, x_axis = self.frame_mm[:3, 3] / 1e3, self.frame_mm[:3, 0]
+        end = origin + self.length_mm / 1e3 * x_axis
+        return SurfacePath.straight(origin, end, self.frame_mm[:3, 2])
 
 
 @dataclass(frozen=True)
@@ -256,21 +266,10 @@ def _analyse_file(path: str, args, plan: PlanMM, cal) -> Trial:
     if track.frame == "tracker" and args.calibration is not None and cal[1] is None:
         raise UsageError(f"{args.calibration}: no tip_in_marker_mm, needed for {path}")
     tip = track.tip_in_base(*cal)
-    if plan.path is not None:
-        m = mt.compute_path_metrics(
-            track.t_s,
-            tip,
-            plan.path,
-            plan.target_depth_mm,
-            bin_mm=args.bin_mm,
-            dropped_rows=track.dropped_rows,
-        )
-        return Trial(Path(path).stem, track, tip, m)
-    m = mt.compute_metrics(
+    m = mt.compute_path_metrics(
         track.t_s,
         tip,
-        plan.frame_mm,
-        plan.length_mm,
+        plan.cut_path,
         plan.target_depth_mm,
         bin_mm=args.bin_mm,
         dropped_rows=track.dropped_rows,

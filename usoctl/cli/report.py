@@ -90,14 +90,13 @@ def _cell(args, plan_tool) -> tuple[str | None, str, tuple[float, float]]:
     return text, where, (tool.blade_thickness * 1e3, tool.blade_width * 1e3)
 
 
-def _samples(plan, t_s: np.ndarray, tip_mm: np.ndarray, frame_mm: np.ndarray) -> np.ndarray:
-    """The valid tip samples in the plan frame (or path coordinates) [mm]."""
-    from ..analysis.metrics import to_plan_frame, valid_rows
+def _samples(plan, t_s: np.ndarray, tip_mm: np.ndarray) -> np.ndarray:
+    """The valid tip samples in the cut's path coordinates (a line's: its plan frame's) [mm]."""
+    from ..analysis.metrics import valid_rows
 
     tip = np.asarray(tip_mm, dtype=float)[valid_rows(t_s, tip_mm)]
-    if plan.path is not None:
-        return plan.path.coordinates(tip / 1e3) * 1e3
-    return to_plan_frame(tip, frame_mm)
+    coords: np.ndarray = plan.cut_path.coordinates(tip / 1e3) * 1e3
+    return coords
 
 
 def run_report_input(args, command: str):
@@ -113,7 +112,7 @@ def run_report_input(args, command: str):
         from ..plan import load_plan
 
         plan = load_plan(args.constraints)
-    t_s, tip_mm, frame_mm, metrics = trial_metrics(plan, run.folder)
+    t_s, tip_mm, _, metrics = trial_metrics(plan, run.folder)
     status = "killed" if run.killed else "completed" if run.completed else "stopped"
     cell_text, cell_source, (thickness, edge) = _cell(args, plan.tool)
     events = timeline(run)
@@ -122,7 +121,7 @@ def run_report_input(args, command: str):
         source=str(run.folder),
         kind="run",
         metrics=metrics,
-        samples_mm=_samples(plan, t_s, tip_mm, frame_mm),
+        samples_mm=_samples(plan, t_s, tip_mm),
         plan=plan.summary_dict() if args.constraints is not None else run.header["plan"],
         along_path=plan.path is not None,
         summary=run.summary,
@@ -159,17 +158,10 @@ def trial_report_input(args, command: str):
         calibration = load_cell_calibration(args.calibration)
         cal = (calibration.tracker_in_base, calibration.tip_in_marker_mm)
     tip = track.tip_in_base(*cal)
-    frame = np.array(plan.plan_frame, dtype=float)
-    frame[:3, 3] *= 1e3
     depth = plan.target_depth * 1e3
-    if plan.path is not None:
-        metrics = mt.compute_path_metrics(
-            track.t_s, tip, plan.path, depth, dropped_rows=track.dropped_rows
-        )
-    else:
-        metrics = mt.compute_metrics(
-            track.t_s, tip, frame, plan.length * 1e3, depth, dropped_rows=track.dropped_rows
-        )
+    metrics = mt.compute_path_metrics(
+        track.t_s, tip, plan.cut_path, depth, dropped_rows=track.dropped_rows
+    )
     cell_text, cell_source, (thickness, edge) = _cell(args, plan.tool)
     notes = [f"{track.dropped_rows} invalid rows dropped"] if track.dropped_rows else []
     return ReportInput(
@@ -177,7 +169,7 @@ def trial_report_input(args, command: str):
         source=str(track.source),
         kind="trial",
         metrics=metrics,
-        samples_mm=_samples(plan, track.t_s, tip, frame),
+        samples_mm=_samples(plan, track.t_s, tip),
         plan=plan.summary_dict(),
         along_path=plan.path is not None,
         notes=notes,

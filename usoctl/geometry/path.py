@@ -181,6 +181,24 @@ class SurfacePath:
         self._kernel = locate_kernel
         self._pose_kernel = locate_pose_kernel
 
+    @classmethod
+    def straight(cls, entry: np.ndarray, end: np.ndarray, normal: np.ndarray) -> SurfacePath:
+        """A straight line on a plane as a path of zero curvature: two stations, ``entry`` and
+        the end moved onto the plane through ``entry`` (the line's component perpendicular to
+        ``normal``), one frame (:func:`~usoctl.transforms.frame_from_line`).
+
+        Its path coordinates are the plan-frame coordinates of the line (to round-off, beyond
+        its ends too): arc length = x, lateral = y, height = z.
+
+        Raises:
+            PathGeometryError: the line has no length across the normal.
+        """
+        frame = frame_from_line(np.asarray(entry, float), np.asarray(end, float), normal)
+        d = np.asarray(end, float) - frame[:3, 3]
+        length = float(d @ frame[:3, 0])
+        stations = np.array([frame[:3, 3], frame[:3, 3] + length * frame[:3, 0]])
+        return cls(stations, np.array([frame[:3, 2], frame[:3, 2]]))
+
     @property
     def length(self) -> float:
         """Arc length of the path [m]."""

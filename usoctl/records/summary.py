@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
+from ..analysis.metrics import CutMetrics, compute_path_metrics
 from ..model.kinematics import RobotModel
 from ..motion import CutProgram, Phase
 from ..plan import Plan
@@ -32,12 +32,8 @@ def trial_metrics(
     tip_mm = np.column_stack([ticks[f"tip_meas_{a}_m"] for a in "xyz"]) * 1e3
     frame_mm = plan.plan_frame.copy()
     frame_mm[:3, 3] *= 1e3
-    if plan.path is not None:  # along the curved path (arc length, local depth)
-        metrics = compute_path_metrics(ticks["t_s"], tip_mm, plan.path, plan.target_depth * 1e3)
-    else:
-        metrics = compute_metrics(
-            ticks["t_s"], tip_mm, frame_mm, plan.length * 1e3, plan.target_depth * 1e3
-        )
+    # Along the cut's path (a straight line's coordinates are its plan frame's).
+    metrics = compute_path_metrics(ticks["t_s"], tip_mm, plan.cut_path, plan.target_depth * 1e3)
     return ticks["t_s"], tip_mm, frame_mm, metrics
 
 
@@ -58,26 +54,19 @@ def blade_edge_metrics(
     ticks = ticks if ticks is not None else read_log(log_folder)
     q = np.column_stack([ticks[f"q_meas_{i + 1}"] for i in range(robot.nq)])
     q = q[np.all(np.isfinite(q), axis=1)]
-    frame = plan.plan_frame
-    origin, axes = frame[:3, 3], frame[:3, :3]
     corners = robot.tool.edge_corners()
     reach = float(np.linalg.norm(corners, axis=1).max())
-    x_min, x_max, deepest = np.inf, -np.inf, 0.0
-    for qk in q:
-        pose = robot.tip_pose(qk)
-        if plan.path is not None:  # path coordinates: arc length, lateral, local height
-            if float(plan.path.locate(pose[:3, 3][None]).coords[0, 2]) > reach:
-                continue
-            coords = plan.path.locate(corners @ pose[:3, :3].T + pose[:3, 3]).coords
-        elif float((pose[:3, 3] - origin) @ axes[:, 2]) > reach:
-            continue  # no edge corner can be below the surface
-        else:
-            coords = (corners @ pose[:3, :3].T + (pose[:3, 3] - origin)) @ axes
-        below = coords[:, 2] < 0.0
-        if below.any():
-            x_min = min(x_min, float(coords[below, 0].min()))
-            x_max = max(x_max, float(coords[below, 0].max()))
-            deepest = max(deepest, float(-coords[:, 2].min()))
+    poses = np.array([robot.tip_pose(qk) for qk in q]).reshape(-1, 4, 4)
+    path = plan.cut_path  # path coordinates: arc length, lateral, height over the surface
+    # Only a tip within the edge's reach of the surface can put an edge corner below it.
+    near = poses[path.coordinates(poses[:, :3, 3])[:, 2] <= reach]
+    points = np.einsum("kj,tij->tki", corners, near[:, :3, :3]) + near[:, None, :3, 3]
+    coords = path.coordinates(points.reshape(-1, 3)).reshape(points.shape)
+    below = coords[..., 2] < 0.0
+    x_min = float(coords[..., 0][below].min()) if below.any() else np.inf
+    x_max = float(coords[..., 0][below].max()) if below.any() else -np.inf
+    cutting = below.any(axis=1)
+    deepest = max(0.0, float(-coords[cutting, :, 2].min())) if cutting.any() else 0.0
     if not np.isfinite(x_min):
         return {
             "kerf_start_mm": 0.0,
@@ -189,10 +178,7 @@ def add_breaches(summary: dict, rows: list[dict]) -> None:
 
 def along_path_mm(plan: Plan, point: np.ndarray) -> float:
     """Arc length [mm] of ``point``'s foot on the plan's path (line or curve) from the entry."""
-    if plan.path is not None:
-        return float(plan.path.locate(point[None]).coords[0, 0]) * 1e3
-    frame = plan.plan_frame
-    return float((point - frame[:3, 3]) @ frame[:3, 0]) * 1e3
+    return float(plan.cut_path.locate(point[None]).coords[0, 0]) * 1e3
 
 
 def obstacle_clearances(plan: Plan, ticks: dict) -> dict[str, dict]:

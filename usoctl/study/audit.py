@@ -70,13 +70,9 @@ def _blade_points(robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def _coordinates(plan: Plan, points: np.ndarray) -> np.ndarray:
     """(k, 3) along, lateral and height coordinates [m] of base-frame points (k, 3): in the
     plan frame of a line, along the path (arc length, lateral, height over the local surface)
-    of a curved plan."""
-    if plan.path is not None:
-        coords: np.ndarray = plan.path.coordinates(points)
-        return coords
-    frame = plan.plan_frame
-    out: np.ndarray = (points - frame[:3, 3]) @ frame[:3, :3]
-    return out
+    of a curved plan (:attr:`~usoctl.plan.Plan.cut_path`: one path for either)."""
+    coords: np.ndarray = plan.cut_path.coordinates(points)
+    return coords
 
 
 def _worst(plan: Plan, robot: RobotModel, poses: np.ndarray, passes: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.metrics import compute_metrics, compute_path_metrics
+from ..analysis.metrics import compute_path_metrics
 from ..api import (
     CellSpec,
     Cut,
@@ -115,13 +115,7 @@ def _bench(study: Study, case: Case) -> BenchCell:
 
 def _metrics(plan: Plan, t_s: np.ndarray, tip_m: np.ndarray) -> dict[str, float | None]:
     """rmse, depth, max depth [mm] of tip samples against the plan."""
-    depth = plan.target_depth * 1e3
-    if plan.path is not None:
-        m = compute_path_metrics(t_s, tip_m * 1e3, plan.path, depth)
-    else:
-        frame = plan.plan_frame.copy()
-        frame[:3, 3] *= 1e3
-        m = compute_metrics(t_s, tip_m * 1e3, frame, plan.length * 1e3, depth)
+    m = compute_path_metrics(t_s, tip_m * 1e3, plan.cut_path, plan.target_depth * 1e3)
     d = m.to_dict()
     return {k: d.get(k) for k in ("rmse_mm", "depth_mm", "max_depth_mm")}
 
@@ -337,10 +331,7 @@ def reproduce_case(study: Study, index: int, folder: str | Path) -> dict[str, An
         frame = plan.plan_frame.copy()
         frame[:3, 3] *= 1e3
         depth = plan.target_depth * 1e3
-        if plan.path is not None:
-            metrics = compute_path_metrics(ticks["t_s"], tip_mm, plan.path, depth)
-        else:
-            metrics = compute_metrics(ticks["t_s"], tip_mm, frame, plan.length * 1e3, depth)
+        metrics = compute_path_metrics(ticks["t_s"], tip_mm, plan.cut_path, depth)
         plot_trial(
             ticks["t_s"],
             tip_mm,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..analysis.metrics import CutMetrics, compute_metrics, compute_path_metrics
+from ..analysis.metrics import CutMetrics, compute_path_metrics
 from ..control.virtual_fixtures import DepthFloor, LocalFloor
 from ..errors import ConfigError
 from ..estimation.compensation import DeflectionCompensator
@@ -90,12 +90,7 @@ def bench_compensator(
 def plan_metrics(plan: Plan, t_s: np.ndarray, tip_m: np.ndarray) -> CutMetrics:
     """The paper's metrics of tip samples (N,) [s], (N, 3) [m] against ``plan`` (along the
     path and below the local surface for a curved plan)."""
-    depth_mm = plan.target_depth * 1e3
-    if plan.path is not None:
-        return compute_path_metrics(t_s, tip_m * 1e3, plan.path, depth_mm)
-    frame_mm = plan.plan_frame.copy()
-    frame_mm[:3, 3] *= 1e3
-    return compute_metrics(t_s, tip_m * 1e3, frame_mm, plan.length * 1e3, depth_mm)
+    return compute_path_metrics(t_s, tip_m * 1e3, plan.cut_path, plan.target_depth * 1e3)
 
 
 def true_blade_metrics(setup: CutSetup, plant: ElasticPlant) -> CutMetrics:
