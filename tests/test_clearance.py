@@ -514,7 +514,7 @@ def test_the_shipped_examples_cut_beside_the_patient_and_refuse_the_holder():
     from usoctl.resources import constraints_dir
 
     scene = load_plan(constraints_dir() / "sacral_transverse_scene.toml")
-    assert [o.name for o in scene.scene.obstacles] == ["table", "patient"]
+    assert [o.name for o in scene.scene.obstacles] == ["bone", "table", "patient"]
     report = envelope_preflight(build_cut(scene, tick_s=4e-3))
     assert report["passed"], report["refusal"]
     assert all(c["mm"] > 0.0 for c in report["min_clearance"].values())
@@ -592,3 +592,36 @@ def test_an_obstacle_where_a_body_ends_its_approach_is_never_entered(tmp_path, b
         assert result.completed and report["min_clearance"]["box"]["mm"] >= 0.0
     else:
         assert "obstacle 'box'" in report["refusal"] and report["refusal"].split()[1] in names
+
+
+def test_the_bone_surface_keeps_the_handpiece_above_it(tmp_path):
+    """``[scene] bone_margin_mm``: the half-space below a straight cut's surface plane is an
+    obstacle of the handpiece and the wrist. 5 mm is met by the short cut (1 mm deep: the
+    handpiece ends 19 mm above the surface); 25 mm cannot be (the approach ends with the
+    handpiece 23 mm above it), and is refused naming the handpiece and the bone."""
+    plan = load_plan(plan_file(tmp_path, "\n[scene]\nbone_margin_mm = 5.0\n"))
+    (bone,) = plan.scene.obstacles
+    assert bone.name == "bone" and bone.shape == "halfspace"
+    np.testing.assert_allclose(bone.normal, plan.normal)
+    assert bone.offset == pytest.approx(float(plan.normal @ plan.entry))
+    report = envelope_preflight(build_cut(plan, tick_s=2e-3))
+    assert report["passed"], report["refusal"]
+    assert report["min_clearance"]["bone"]["body"] == "handpiece"
+    deep = load_plan(plan_file(tmp_path, "\n[scene]\nbone_margin_mm = 25.0\n", name="deep.toml"))
+    report = envelope_preflight(build_cut(deep, tick_s=2e-3))
+    assert not report["passed"]
+    assert "the handpiece is held" in report["refusal"]
+    assert "obstacle 'bone'" in report["refusal"] and " s into the " in report["refusal"]
+
+
+def test_a_bone_margin_on_a_curved_path_is_refused(tmp_path):
+    from usoctl.resources import constraints_dir
+
+    text = (constraints_dir() / "sacral_s_curve.toml").read_text()
+    (tmp_path / "sacrum_patch.csv").write_bytes(
+        (constraints_dir() / "sacrum_patch.csv").read_bytes()
+    )
+    path = tmp_path / "curve.toml"
+    path.write_text(text + "\n[scene]\nbone_margin_mm = 5.0\n")
+    with pytest.raises(ConfigError, match=r"scene\.bone_margin_mm.*straight \[line\] cut"):
+        load_plan(path)

@@ -551,7 +551,7 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
             "the clearance)",
         )
     tol.finish()
-    scene = read_scene(root, Path(path))
+    scene = read_scene(root, Path(path), None if has_path else (entry, normal))
     root.finish()
 
     _check_depth(target_mm, tolerances, tool, str(path), "depth.target_mm")
@@ -587,6 +587,8 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
 #: [mm] The scene's influence distance beyond an obstacle's margin, its damper's approach speed.
 INFLUENCE_MM = {"gt": 0.0, "le": 500.0}
 APPROACH_SPEED_MM_S = {"gt": 0.0, "le": 1000.0}
+#: [mm] The handpiece's and the wrist's clearance above a straight cut's surface plane (0: none).
+BONE_MARGIN_MM = {"ge": 0.0, "le": 50.0}
 #: [mm] An obstacle's safety distance (every body keeps at least this far from it).
 OBSTACLE_MARGIN_MM = {"gt": 0.0, "le": 500.0}
 #: [mm] Box edges, capsule radii.
@@ -596,8 +598,15 @@ OBSTACLE_NAME = re.compile(r"[A-Za-z0-9_-]{1,40}")
 FRAMES = ("robot", "image")
 
 
-def read_scene(root: Table, file: Path) -> Scene:
+def read_scene(
+    root: Table, file: Path, bone_plane: tuple[np.ndarray, np.ndarray] | None = None
+) -> Scene:
     """The ``[[obstacle]]`` tables and the ``[scene]`` table of a constraint set.
+
+    ``[scene] bone_margin_mm`` (optional) adds the obstacle ``bone``: the half-space below the
+    surface plane of a straight cut (``bone_plane``: the entry [m] and the outward normal; the
+    surface of a ``[path]`` is not a plane: refused there), which the handpiece and the wrist
+    keep this far above (the blade is the blade fixtures' concern).
 
     Each obstacle: ``name``, ``frame`` (``robot``: the base frame; ``image``: the image's LPS
     frame, mapped with ``[scene] registration``), ``margin_mm`` and exactly one shape: ``box =
@@ -615,6 +624,13 @@ def read_scene(root: Table, file: Path) -> Scene:
     )
     registration = sc.string("registration") if sc.has("registration") else ""
     sc.allow("registration")
+    bone_margin = sc.number("bone_margin_mm", 0.0, ge=0.0, le=BONE_MARGIN_MM["le"]) / MM_PER_M
+    if bone_margin > 0.0 and bone_plane is None:
+        raise sc.error(
+            "bone_margin_mm",
+            f"value {bone_margin * MM_PER_M:g} mm: allowed only with a straight [line] cut (the "
+            "surface of a [path] is no plane); declare the bone as a mesh obstacle instead",
+        )
     sc.finish()
     raw = root.data.get("obstacle", [])
     root.allow("obstacle")
@@ -636,6 +652,13 @@ def read_scene(root: Table, file: Path) -> Scene:
             reg_file if reg_file.is_absolute() else file.parent / reg_file
         ).image_in_base
     obstacles: list[Obstacle] = []
+    if bone_margin > 0.0 and bone_plane is not None:
+        entry, normal = bone_plane
+        obstacles.append(
+            Obstacle(
+                "bone", "halfspace", bone_margin, normal=normal.copy(), offset=float(normal @ entry)
+            )
+        )
     for t in tables:
         obstacle = _read_obstacle(t, file, image_in_base)
         if any(o.name == obstacle.name for o in obstacles):
