@@ -6,9 +6,10 @@ step (with obstacles: coal distances and the damper rows filled in Python, the n
 on every step), the next blade state, and the supervisor's command check (every fixture's
 margin at the command, the clearances included). The controllers tick in rotating order so that
 machine drift hits all alike. The first obstacle is the patient's body beside the cut (within
-the influence distance of the handpiece: its damper rows are active), the second the table,
-the others boxes around the cell out of the influence distance (inert rows, distances still
-computed and checked). Prints median / p99 / max [us] and the ratio of each to the tick without
+the influence distance of the handpiece on every timed tick: its damper rows are active, their
+gradients computed; the share of such ticks is printed), the second the table, the others
+boxes around the cell out of the influence distance (inert rows: distances computed and
+checked, no gradient). Prints median / p99 / max [us] and the ratio of each to the tick without
 obstacles; ``--save`` writes them as JSON.
 
     python bench/clearance_cost.py                      # 5 s of the cut (5,000 ticks)
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from usoctl.control.virtual_fixtures import ObstacleClearance
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
 from usoctl.resources import default_constraint_set
@@ -40,7 +42,7 @@ PATIENT = """
 name = "patient"
 frame = "robot"
 margin_mm = 10.0
-box = { center_mm = [900.0, 0.0, 90.0], size_mm = [500.0, 400.0, 280.0] }
+box = { center_mm = [870.0, 0.0, 90.0], size_mm = [500.0, 400.0, 280.0] }
 """
 TABLE = """
 [[obstacle]]
@@ -79,6 +81,9 @@ class Runner:
         self.target = np.eye(4)
         self.times: list[int] = []
         self.tick_path = f"{self.ctrl.tick_path} ({self.ctrl.tick_note})"
+        self.clearances = [f for f in self.ctrl.fixtures if isinstance(f, ObstacleClearance)]
+        #: Timed ticks with a body within an obstacle's influence distance (damper rows on).
+        self.active = 0
 
     def tick(self, k: int, record: bool) -> None:
         t0 = time.perf_counter_ns()
@@ -94,6 +99,7 @@ class Runner:
             raise RuntimeError(f"{self.count} obstacles, tick {k}: {fault.message}")
         if record:
             self.times.append(t1 - t0)
+            self.active += any(f.margins(self.state).min() < f.influence for f in self.clearances)
 
 
 def stats(ns: list[int]) -> dict[str, float]:
@@ -123,17 +129,18 @@ def main(argv: list[str] | None = None) -> int:
             runner.tick(k, record)
     base = stats(first.times)
     results = {}
-    print(f"{'obstacles':>9}  {'median':>8}  {'p99':>8}  {'max':>8}  median/0  p99/0  tick")
+    print(f"{'obstacles':>9}  {'median':>8}  {'p99':>8}  {'max':>8}  median/0  p99/0  active  tick")
     for runner in runners:
         s = stats(runner.times)
         s["median_over_none"] = s["median_us"] / base["median_us"]
         s["p99_over_none"] = s["p99_us"] / base["p99_us"]
         s["tick"] = runner.tick_path
+        s["damper_active_share"] = runner.active / max(len(runner.times), 1)
         results[str(runner.count)] = s
         print(
             f"{runner.count:>9}  {s['median_us']:>6.1f}us  {s['p99_us']:>6.1f}us  "
             f"{s['max_us']:>6.0f}us  {s['median_over_none']:>8.2f}  {s['p99_over_none']:>5.2f}"
-            f"  {runner.tick_path}"
+            f"  {s['damper_active_share']:>6.0%}  {runner.tick_path}"
         )
     if args.save:
         out = {

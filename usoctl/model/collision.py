@@ -271,8 +271,9 @@ class CollisionScene:
         self.distance = self._flat.reshape(no, nb)
         self.witness_body = np.zeros((no, nb, 3))
         self.normal = np.zeros((no, nb, 3))
-        self._q = np.full(robot.nq, np.nan)
-        self._q_jacobians = np.full(robot.nq, np.nan)
+        # The joints (their bytes) of the last distances and of the last Jacobians.
+        self._q = b""
+        self._q_jacobians = b""
         self._world_jacobian = np.zeros((6, robot.model.nv))
         #: (bodies, nv) 1 where a joint moves the body (its joint's support), else 0.
         self._support = np.zeros((nb, robot.model.nv))
@@ -285,16 +286,19 @@ class CollisionScene:
 
     def update(self, q: np.ndarray) -> np.ndarray:
         """Distances of every body to every obstacle at ``q`` [rad]; (obstacles, bodies) [m]."""
-        if np.array_equal(q, self._q):
+        key = q.tobytes()  # 0.1 us; np.array_equal costs 2.5 us, called per fixture
+        if key == self._q:
             return self.distance
         self._pin.computeDistances(self.model, self.data, self.geometry, self.geometry_data, q)
-        self._q[:] = q
+        self._q = key
         flat = self._flat
         for p, result in enumerate(self._results):
             flat[p] = result.min_distance
         return self.distance
 
-    def gradients(self, q: np.ndarray, obstacle: int, out: np.ndarray) -> np.ndarray:
+    def gradients(
+        self, q: np.ndarray, obstacle: int, out: np.ndarray, bodies: np.ndarray | None = None
+    ) -> np.ndarray:
         r""":math:`\nabla d` of every body's distance to ``obstacle`` at ``q``, (bodies, n).
 
         With Pinocchio's joint Jacobians in the world frame (the spatial velocity
@@ -302,16 +306,23 @@ class CollisionScene:
         moves at :math:`v_0 + \omega \times p`, so :math:`\nabla d = -(n^T J_{v_0} + (p \times
         n)^T J_\omega)` over the columns of the body's joint's support (the module docstring's
         form, at the world origin instead of the joint's).
+
+        Args:
+            q: (n,) joints [rad]. obstacle: Its index. out: (bodies, n) output [m/rad].
+            bodies: (bodies,) bool: the rows wanted (the others are left unspecified, finite);
+                ``None``: all.
         """
         self.update(q)
-        if not np.array_equal(q, self._q_jacobians):
+        key = q.tobytes()
+        if key != self._q_jacobians:
             self._world_jacobian[:] = self._pin.computeJointJacobians(self.model, self.data, q)
-            self._q_jacobians[:] = q
+            self._q_jacobians = key
         nb = len(self.bodies)
         p, n = self.witness_body[obstacle], self.normal[obstacle]
         for i, result in enumerate(self._results[obstacle * nb : (obstacle + 1) * nb]):
-            p[i] = result.getNearestPoint1()
-            n[i] = result.normal
+            if bodies is None or bodies[i]:  # the witness getters cost ~1 us a pair
+                p[i] = result.getNearestPoint1()
+                n[i] = result.normal
         c = self._cross
         # p x n, row by row (np.cross costs ~15 us a call)
         c[:, 0] = p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1]

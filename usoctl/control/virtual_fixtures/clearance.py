@@ -62,8 +62,11 @@ class ClearanceSource(Protocol):
         """(obstacles, bodies) signed distances [m] at ``q`` [rad]."""
         ...
 
-    def gradients(self, q: np.ndarray, obstacle: int, out: np.ndarray) -> np.ndarray:
-        """(bodies, n) gradients of the distances to ``obstacle`` [m/rad] into ``out``."""
+    def gradients(
+        self, q: np.ndarray, obstacle: int, out: np.ndarray, bodies: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(bodies, n) gradients of the distances to ``obstacle`` [m/rad] into ``out`` (of the
+        ``bodies`` rows, a bool mask; ``None``: all)."""
         ...
 
     def inside_mesh(self, q: np.ndarray) -> tuple[int, int] | None:
@@ -120,6 +123,8 @@ class ObstacleClearance(Fixture):
         self.influence = float(influence)
         self.ratio = float(ratio)
         self._margins = np.zeros(self.rows)
+        self._near = np.zeros(self.rows, dtype=bool)
+        self._row_scale = np.zeros(self.rows)
 
     def second_derivative_bound(self, reach: float) -> float:
         """Infinite: every step is checked nonlinearly (module docstring)."""
@@ -134,12 +139,14 @@ class ObstacleClearance(Fixture):
         """Clearances and the damper rows' gradients :math:`\\nabla d_b / \\rho` (zero beyond
         the influence distance)."""
         margins[:] = self.margins(state)
-        self.scene.gradients(state.q, self.obstacle, gradient)
-        for b in range(self.rows):
-            if margins[b] < self.influence:
-                gradient[b] /= self.ratio
-            else:
-                gradient[b] = 0.0
+        near = np.less(margins, self.influence, out=self._near)
+        if not near.any():  # every row inert
+            gradient[:] = 0.0
+            return
+        self.scene.gradients(state.q, self.obstacle, gradient, near)
+        # 1 / rho within the influence distance, 0 beyond (an inert row)
+        np.multiply(near, 1.0 / self.ratio, out=self._row_scale)
+        gradient *= self._row_scale[:, None]
 
     def closest(self, state: BladeState) -> tuple[str, float]:
         """The body nearest the obstacle and its clearance :math:`d_b - d_s` [m]."""
