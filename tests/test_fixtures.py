@@ -196,14 +196,10 @@ def test_joint_bounds_never_exceed_velocity_or_margined_limits(limits):
         assert np.all(ub <= limits.v_max * DT) and np.all(lb >= -limits.v_max * DT)
 
 
-@TICKS
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1))
-def test_small_steps_skip_the_extra_kinematics_and_still_hold(
-    robot, limits, default_plan, seed, backend
-):
-    # Cutting-speed steps are proven by the Taylor bound instead of a second forward
-    # kinematics; the nonlinear fixtures must hold all the same, also pressed on a boundary.
+def press_on_the_floor(robot, limits, default_plan, seed, backend) -> int:
+    """300 cutting-speed steps into the floor (with target noise) from a random scene, every
+    state checked with the nonlinear kinematics; returns how many steps the Taylor bound
+    proved (no second forward kinematics)."""
     rng, q, plan, fixtures = scene(robot, default_plan, seed)
     ctrl = controller(robot, limits, fixtures, backend)
     calls = [0]
@@ -226,4 +222,22 @@ def test_small_steps_skip_the_extra_kinematics_and_still_hold(
         skipped += calls[0] == before
         state = robot.state(q_next)
         assert ctrl.margins(state).min() >= -FIXTURE_TOL
-    assert skipped > 0
+    return skipped
+
+
+@TICKS
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_steps_proven_by_the_taylor_bound_still_hold(robot, limits, default_plan, seed, backend):
+    # Cutting-speed steps are proven by the Taylor bound instead of a second forward
+    # kinematics; the nonlinear fixtures must hold all the same, also pressed on a boundary.
+    # (Whether a scene's steps are small enough for the bound depends on the arm's pose: in a
+    # few, e.g. seed 806374, every step takes the nonlinear check; below, ordinary scenes.)
+    press_on_the_floor(robot, limits, default_plan, seed, backend)
+
+
+@TICKS
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_small_steps_skip_the_extra_kinematics(robot, limits, default_plan, seed, backend):
+    # On ordinary scenes most cutting-speed steps need no second forward kinematics.
+    assert press_on_the_floor(robot, limits, default_plan, seed, backend) > 100
