@@ -35,6 +35,7 @@ from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
+from .servo_lag import ServoLag
 
 
 def springs_deflection(
@@ -97,6 +98,11 @@ class DeflectionCompensator:
         leave_speed: [m/s], see ``floor_normal``.
         max_rate: [m/s], see ``floor_normal``.
         speed_filter: [s], see ``floor_normal``.
+        servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
+            offset across the motion is added to the shift after the retract ramp (the lag
+            grows in the retract, where the force's shift ramps out), along the cut too (the
+            blade late at the line's end), and the sum is held to ``max_deflection`` (counted
+            as clamped).
     """
 
     def __init__(
@@ -112,6 +118,7 @@ class DeflectionCompensator:
         max_rate: float = 2e-3,
         speed_filter: float = 0.03,
         cut_direction: np.ndarray | None = None,
+        servo_lag: ServoLag | None = None,
     ):
         n = int(robot_model.nq)
         k = np.asarray(nominal_stiffness, dtype=float)
@@ -145,11 +152,16 @@ class DeflectionCompensator:
         self.leave_speed, self.max_rate = float(leave_speed), float(max_rate)
         self._beta = 1.0 if speed_filter == 0.0 else dt / (speed_filter + dt)
         self.dt = float(dt)
+        if servo_lag is not None and servo_lag.lag.shape != (n,):
+            raise ConfigError(f"servo lag of {servo_lag.lag.size} joints for a {n}-joint arm")
+        #: The servo lag term of the shift (``None``: none).
+        self.servo_lag = servo_lag
         #: The shift's retract ramp: 1 in the bone, 0 once ramped out.
         self.leave = 1.0
         self._filtered = np.zeros(3)
         self._p_prev = np.zeros(3)
         self._step_cmd = np.zeros(3)
+        self._shift_prev = np.zeros(3)
         self._v_up = 0.0
         self._ticks = 0
         #: Ticks whose estimate was clamped to :attr:`max_deflection`.
@@ -182,11 +194,13 @@ class DeflectionCompensator:
         dt: float,
         max_compensation: float,
         filter_time: float = 0.0,
+        servo_lag: ServoLag | None = None,
     ) -> DeflectionCompensator:
         """The compensator of a cut: its floor's normal, a straight cut's direction (none
         along a path), the tick [s], the commanded blade's limit below the floor [m]
-        (``max_compensation_mm``) and the filter [s]; what :meth:`usoctl.Cut.torque_compensation`
-        and ``usoctl run --robot elastic --compensation torque`` build."""
+        (``max_compensation_mm``), the filter [s] and the joints' servo lag; what
+        :meth:`usoctl.Cut.torque_compensation` and ``usoctl run --robot elastic
+        --compensation torque`` build."""
         frame = plan.plan_frame
         return cls(
             robot_model,
@@ -196,10 +210,13 @@ class DeflectionCompensator:
             max_deflection=max_compensation,
             floor_normal=frame[:3, 2],
             cut_direction=frame[:3, 0] if plan.path is None else None,
+            servo_lag=servo_lag,
         )
 
     def reset(self) -> None:
         """A new run: no estimate, no counts."""
+        if self.servo_lag is not None:
+            self.servo_lag.reset()
         self.force[:] = 0.0
         self.dq[:] = 0.0
         self.raw[:] = 0.0
@@ -268,6 +285,7 @@ class DeflectionCompensator:
             self.available = False
             return
         raw = self.estimate(state_cmd, self.tau)
+        self._shift_prev[:] = deflection  # what this command was computed with
         if self._ticks == 0:
             self._filtered[:] = deflection  # a run may start from a given shift
         self._ticks += 1
@@ -280,6 +298,12 @@ class DeflectionCompensator:
             deflection -= float(deflection @ self.along) * self.along
         if self.normal is not None:
             deflection *= self._retract_ramp(state_cmd.position, deflection)
+        if self.servo_lag is not None:
+            deflection += self.servo_lag.update(state_cmd, self._shift_prev)
+            norm = float(np.sqrt(deflection @ deflection))
+            if norm > self.max_deflection:
+                deflection *= self.max_deflection / norm
+                self.clamped_ticks += 1
 
     def _retract_ramp(self, p_cmd: np.ndarray, shift: np.ndarray) -> float:
         """The factor (0 to 1) of the shift this tick: ramped out at ``max_rate`` while the

@@ -119,6 +119,7 @@ from ..model.kinematics import RobotModel
 from ..plan import Plan
 from ..safety.supervisor import Fault, FaultReport
 from .compensation import DeflectionCompensator, springs_deflection
+from .servo_lag import ServoLag
 
 #: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
 _NS = 7
@@ -242,6 +243,11 @@ class TrackedDeflection:
             component along it (``None``: all three). The drag along the line does not move
             the kerf; compensated, it makes the command lead the blade, which springs past the
             line's end when the force goes at the end of the cut.
+        servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
+            offset across the motion is added to the shaped shift, along the cut too, before
+            the limits (not ramped out in a retract, where it is largest; withdrawn with the
+            rest). Without its part along the cut the default cell's retract put the blade
+            9 um past the line's end (1.6 um past the kerf's start in the insertion with it).
     """
 
     def __init__(
@@ -255,8 +261,15 @@ class TrackedDeflection:
         max_compensation: float = GuardSpec.max_compensation,
         max_lateral: float = 1e-3,
         cut_direction: np.ndarray | None = None,
+        servo_lag: ServoLag | None = None,
     ):
         self.spec = spec = spec or FusionSpec()
+        if servo_lag is not None and servo_lag.lag.shape != (int(robot_model.nq),):
+            raise ConfigError(
+                f"servo lag of {servo_lag.lag.size} joints for a {robot_model.nq}-joint arm"
+            )
+        #: The servo lag term of the shift (``None``: none).
+        self.servo_lag = servo_lag
         self.torque = DeflectionCompensator(
             robot_model, nominal_stiffness, dt=dt, max_deflection=math.inf
         )
@@ -346,6 +359,7 @@ class TrackedDeflection:
         dt: float,
         max_compensation: float,
         spec: FusionSpec | None = None,
+        servo_lag: ServoLag | None = None,
     ) -> TrackedDeflection:
         """The tracker in the loop of a cut: its floor's normal, a straight cut's direction
         (none along a path), the tick [s] and the commanded blade's limit below the floor [m];
@@ -361,10 +375,13 @@ class TrackedDeflection:
             spec=spec,
             max_compensation=max_compensation,
             cut_direction=frame[:3, 0] if plan.path is None else None,
+            servo_lag=servo_lag,
         )
 
     def reset(self) -> None:
         """Back to the prior (a new run)."""
+        if self.servo_lag is not None:
+            self.servo_lag.reset()
         self.x[:] = 0.0
         self.P[:] = self._P0
         self._k = 0  # ticks seen
@@ -549,6 +566,8 @@ class TrackedDeflection:
             out *= self._leave
         if self.along is not None:
             out -= float(out @ self.along) * self.along
+        if self.servo_lag is not None:
+            out += self._withdraw * self.servo_lag.update(state_cmd, deflection)
         self._limit(out)
         # Rate limit of a deeper command and of a sideways one: the arm cannot follow a force
         # spike, and a command that chases one moves the blade only after the spike ended. A

@@ -96,13 +96,16 @@ class CalibrationSpec:
 
 @dataclass(frozen=True)
 class CompensationSpec:
-    """Deflection compensation switch, low-pass time constant [s] (0: no filter) and the
+    """Deflection compensation switch, low-pass time constant [s] (0: no filter), the
     compensator's joint stiffness (7,) [Nm/rad] (``[compensation] stiffness_nm_rad``, e.g.
-    identified by ``usoctl identify``; ``None``: the nominal ``[joints]`` stiffness)."""
+    identified by ``usoctl identify``; ``None``: the nominal ``[joints]`` stiffness) and
+    whether the compensating modes also shift the command by the servos' lag across the
+    motion (``servo_lag``, :class:`usoctl.estimation.servo_lag.ServoLag`)."""
 
     enabled: bool
     filter_time: float
     stiffness: np.ndarray | None = None
+    servo_lag: bool = False
 
 
 @dataclass(frozen=True)
@@ -189,6 +192,7 @@ class BenchCell:
                 "enabled": m.enabled,
                 "filter_ms": m.filter_time * 1e3,
                 "max_compensation_mm": self.cell.guards.max_compensation * 1e3,
+                "servo_lag": m.servo_lag,
                 **({} if m.stiffness is None else {"stiffness_nm_rad": m.stiffness.tolist()}),
             },
         }
@@ -295,6 +299,7 @@ def load_bench_cell(path: str | Path) -> BenchCell:
         stiffness=(
             _positive_vector(m, "stiffness_nm_rad", 1e8) if m.has("stiffness_nm_rad") else None
         ),
+        servo_lag=_bool(m, "servo_lag", False),
     )
     if m.has("max_compensation_mm"):
         # This cell's own limit of the commanded blade below the floor (its compliance and

@@ -22,6 +22,7 @@ from ..control.virtual_fixtures import DepthFloor, LocalFloor
 from ..errors import ConfigError
 from ..estimation.compensation import DeflectionCompensator
 from ..estimation.deflection_monitor import DeflectionMonitor
+from ..estimation.servo_lag import ServoLag
 from ..estimation.tracker_fusion import TrackedDeflection
 from ..plan import Plan
 from ..runtime.cut import CutSetup
@@ -51,6 +52,7 @@ def bench_compensator(
     limits: SupervisorLimits,
     seed: int,
     stiffness: np.ndarray | None = None,
+    servo_lag: bool | None = None,
 ) -> DeflectionMonitor | DeflectionCompensator | TrackedDeflection:
     """The true blade's estimate for a run on ``plant`` (the loop's ``compensator``).
 
@@ -63,6 +65,10 @@ def bench_compensator(
         seed: The run's seed (the tracker's is ``seed + ONLINE_TRACKER_SEED``).
         stiffness: (7,) joint stiffness [Nm/rad]; ``None``: the bench cell's compensation
             stiffness (identified when its file has one, else the nominal one).
+        servo_lag: The compensating modes also shift the command by the bench cell's servo
+            lag across the motion (:class:`~usoctl.estimation.servo_lag.ServoLag` of its
+            ``[servo]`` gains); ``None``: as the cell's ``[compensation] servo_lag`` says.
+            ``off`` never shifts the command.
 
     Raises:
         ConfigError: ``kind`` not in :data:`COMPENSATIONS`.
@@ -71,17 +77,22 @@ def bench_compensator(
     k = bench.compensation_stiffness if stiffness is None else stiffness
     if kind == "off":
         return DeflectionMonitor(robot, k, dt=dt)
+    if servo_lag is None:
+        servo_lag = bench.compensation.servo_lag
+    lag = ServoLag(bench.servo.kp, bench.servo.zeta, dt) if servo_lag else None
     if kind == "torque":
         filter_time = bench.compensation.filter_time
         return DeflectionCompensator.for_plan(
-            robot, plan, k, dt, limits.max_compensation, filter_time
+            robot, plan, k, dt, limits.max_compensation, filter_time, servo_lag=lag
         )
     if kind == "tracker":
         tracker = Tracker(
             bench.tracker, bench.calibration, plan.entry, seed=seed + ONLINE_TRACKER_SEED
         )
         online = OnlineTracker(tracker, lambda: plant.t, plant.true_tip)
-        return TrackedDeflection.for_plan(robot, plan, k, online, dt, limits.max_compensation)
+        return TrackedDeflection.for_plan(
+            robot, plan, k, online, dt, limits.max_compensation, servo_lag=lag
+        )
     raise ConfigError(
         f"compensation mode {kind!r} not allowed; allowed: {', '.join(COMPENSATIONS)}"
     )
