@@ -214,3 +214,49 @@ def test_bad_retract_settings_are_refused(setup, kwargs):
     bench, robot = setup
     with pytest.raises(ConfigError):
         DeflectionCompensator(robot, bench.joints.stiffness, **kwargs)
+
+
+def test_a_force_drop_is_followed_fast_a_spike_slowly(setup):
+    """With ``release_filter``: the shift's normal component is the lower of the slow and the
+    fast low-pass. A push-out force that drops is followed at the fast pace (the command rises
+    before the blade sinks), one that jumps up at the slow pace (a spike does not push the
+    command down at once); the in-plane part follows the slow filter either way."""
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    normal = np.array([0.0, 0.0, 1.0])
+    dt, slow, fast = 5e-3, 0.1, 0.02
+
+    def run(f0, f1, ticks=10, release=fast):
+        comp = DeflectionCompensator(
+            robot,
+            bench.joints.stiffness,
+            dt=dt,
+            filter_time=slow,
+            damping=0.0,
+            floor_normal=normal,
+            release_filter=release,
+        )
+        deflection = np.zeros(3)
+        for _ in range(400):  # settled on f0
+            comp.update(state, state.q, _Torques(-J.T @ f0), deflection)
+        for _ in range(ticks):
+            comp.update(state, state.q, _Torques(-J.T @ f1), deflection)
+        return deflection.copy(), comp
+
+    before = np.array([0.5, 0.2, 3.0])
+    after = np.array([0.5, 0.2, 1.0])
+    d_fast, comp = run(before, after)
+    d_slow, _ = run(before, after, release=None)
+    target = comp.estimate(state, -J.T @ after) @ normal
+    start = comp.estimate(state, -J.T @ before) @ normal
+    # 10 ticks = 50 ms: the fast filter is 1 - e^(-2.5)-ish of the way, the slow one ~ 40 %.
+    assert (d_fast @ normal - target) < 0.15 * (start - target)
+    assert (d_slow @ normal - target) > 0.5 * (start - target)
+    lateral = d_fast - (d_fast @ normal) * normal
+    np.testing.assert_allclose(lateral, d_slow - (d_slow @ normal) * normal, rtol=1e-12)
+    d_spike, _ = run(after, before)
+    d_spike_slow, _ = run(after, before, release=None)
+    np.testing.assert_allclose(d_spike, d_spike_slow, rtol=1e-12)
+    with pytest.raises(ConfigError, match="release_filter"):
+        DeflectionCompensator(robot, bench.joints.stiffness, filter_time=0.02, release_filter=0.05)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from usoctl.errors import ConfigError
 from usoctl.model.kinematics import RobotModel
 from usoctl.model.tool import load_tool
 from usoctl.sim import load_bench_cell, resolve_bench_cell
@@ -32,6 +33,14 @@ def test_cell_files_load_and_refuse_unknown_keys(tmp_path, bench):
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace('base_cell = "cell.toml"', f'base_cell = "{bench.cell.source}"'))
     with pytest.raises(Exception, match="mass_lb"):
+        load_bench_cell(bad)
+    assert stress.compensation.release_time == pytest.approx(0.02)
+    assert bench.compensation.release_time is None
+    slow = text.replace("mass_lb = 2\n", "").replace(
+        "filter_ms = 20.0\n", "filter_ms = 20.0\nrelease_ms = 30.0\n"
+    )
+    bad.write_text(slow.replace('base_cell = "cell.toml"', f'base_cell = "{bench.cell.source}"'))
+    with pytest.raises(ConfigError, match="release_ms"):
         load_bench_cell(bad)
 
 

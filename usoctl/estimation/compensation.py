@@ -98,6 +98,11 @@ class DeflectionCompensator:
         leave_speed: [m/s], see ``floor_normal``.
         max_rate: [m/s], see ``floor_normal``.
         speed_filter: [s], see ``floor_normal``.
+        release_filter: A faster low-pass [s] (at most ``filter_time``; ``None``: none, the
+            normal component as filtered). With it and ``floor_normal``, the shift's normal
+            component is the lower of the two filters' (the tracker filter's rule): a force
+            drop lets the blade sink at once, so the command rises at the fast pace, while a
+            spike pushes it down only at the slow one.
         servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
             offset across the motion is added to the shift after the retract ramp (the lag
             grows in the retract, where the force's shift ramps out), along the cut too (the
@@ -118,6 +123,7 @@ class DeflectionCompensator:
         max_rate: float = 2e-3,
         speed_filter: float = 0.03,
         cut_direction: np.ndarray | None = None,
+        release_filter: float | None = None,
         servo_lag: ServoLag | None = None,
     ):
         n = int(robot_model.nq)
@@ -128,6 +134,15 @@ class DeflectionCompensator:
             raise ConfigError(f"need dt > 0 s and filter_time >= 0 s, got {dt!r}, {filter_time!r}")
         self.inv_k = 1.0 / k
         self.alpha = 1.0 if filter_time == 0.0 else dt / (filter_time + dt)
+        self.alpha_release: float | None = None
+        if release_filter is not None:
+            if not 0.0 <= release_filter <= filter_time:
+                raise ConfigError(
+                    f"release_filter {release_filter!r} s must be in [0, filter_time = "
+                    f"{filter_time!r} s]"
+                )
+            self.alpha_release = 1.0 if release_filter == 0.0 else dt / (release_filter + dt)
+        self._fast = np.zeros(3)
         self.damping2 = float(damping) ** 2
         if not max_deflection >= 0.0:
             raise ConfigError(f"max_deflection {max_deflection!r} m must be >= 0")
@@ -195,10 +210,11 @@ class DeflectionCompensator:
         max_compensation: float,
         filter_time: float = 0.0,
         servo_lag: ServoLag | None = None,
+        release_filter: float | None = None,
     ) -> DeflectionCompensator:
         """The compensator of a cut: its floor's normal, a straight cut's direction (none
         along a path), the tick [s], the commanded blade's limit below the floor [m]
-        (``max_compensation_mm``), the filter [s] and the joints' servo lag; what
+        (``max_compensation_mm``), the filters [s] and the joints' servo lag; what
         :meth:`usoctl.Cut.torque_compensation` and ``usoctl run --robot elastic
         --compensation torque`` build."""
         frame = plan.plan_frame
@@ -211,6 +227,7 @@ class DeflectionCompensator:
             floor_normal=frame[:3, 2],
             cut_direction=frame[:3, 0] if plan.path is None else None,
             servo_lag=servo_lag,
+            release_filter=release_filter,
         )
 
     def reset(self) -> None:
@@ -288,12 +305,19 @@ class DeflectionCompensator:
         self._shift_prev[:] = deflection  # what this command was computed with
         if self._ticks == 0:
             self._filtered[:] = deflection  # a run may start from a given shift
+            self._fast[:] = deflection
         self._ticks += 1
         filtered = self._filtered
         filtered += self.alpha * (raw - filtered)
         if not self.dynamic:
             self._offset += self.alpha * (self.unclamped - self._offset)
         deflection[:] = filtered
+        if self.alpha_release is not None and self.normal is not None:
+            fast = self._fast
+            fast += self.alpha_release * (raw - fast)
+            lower = float(fast @ self.normal) - float(filtered @ self.normal)
+            if lower < 0.0:
+                deflection += lower * self.normal
         if self.along is not None:
             deflection -= float(deflection @ self.along) * self.along
         if self.normal is not None:

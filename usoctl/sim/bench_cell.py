@@ -100,12 +100,14 @@ class CompensationSpec:
     compensator's joint stiffness (7,) [Nm/rad] (``[compensation] stiffness_nm_rad``, e.g.
     identified by ``usoctl identify``; ``None``: the nominal ``[joints]`` stiffness) and
     whether the compensating modes also shift the command by the servos' lag across the
-    motion (``servo_lag``, :class:`usoctl.estimation.servo_lag.ServoLag`)."""
+    motion (``servo_lag``, :class:`usoctl.estimation.servo_lag.ServoLag`); the torque mode's
+    faster low-pass of the normal component [s] (``release_ms``, ``None``: none)."""
 
     enabled: bool
     filter_time: float
     stiffness: np.ndarray | None = None
     servo_lag: bool = False
+    release_time: float | None = None
 
 
 @dataclass(frozen=True)
@@ -193,6 +195,7 @@ class BenchCell:
                 "filter_ms": m.filter_time * 1e3,
                 "max_compensation_mm": self.cell.guards.max_compensation * 1e3,
                 "servo_lag": m.servo_lag,
+                **({} if m.release_time is None else {"release_ms": m.release_time * 1e3}),
                 **({} if m.stiffness is None else {"stiffness_nm_rad": m.stiffness.tolist()}),
             },
         }
@@ -300,7 +303,14 @@ def load_bench_cell(path: str | Path) -> BenchCell:
             _positive_vector(m, "stiffness_nm_rad", 1e8) if m.has("stiffness_nm_rad") else None
         ),
         servo_lag=_bool(m, "servo_lag", False),
+        release_time=(
+            m.number("release_ms", ge=0.0, le=10000.0) * 1e-3 if m.has("release_ms") else None
+        ),
     )
+    if compensation.release_time is not None and compensation.release_time > (
+        compensation.filter_time
+    ):
+        raise m.error("release_ms", "must not exceed filter_ms (it is the faster low-pass)")
     if m.has("max_compensation_mm"):
         # This cell's own limit of the commanded blade below the floor (its compliance and
         # forces): replaces the base cell's [supervisor] max_compensation_mm.

@@ -83,7 +83,14 @@ def bench_compensator(
     if kind == "torque":
         filter_time = bench.compensation.filter_time
         return DeflectionCompensator.for_plan(
-            robot, plan, k, dt, limits.max_compensation, filter_time, servo_lag=lag
+            robot,
+            plan,
+            k,
+            dt,
+            limits.max_compensation,
+            filter_time,
+            servo_lag=lag,
+            release_filter=bench.compensation.release_time,
         )
     if kind == "tracker":
         tracker = Tracker(
