@@ -260,3 +260,40 @@ def test_a_force_drop_is_followed_fast_a_spike_slowly(setup):
     np.testing.assert_allclose(d_spike, d_spike_slow, rtol=1e-12)
     with pytest.raises(ConfigError, match="release_filter"):
         DeflectionCompensator(robot, bench.joints.stiffness, filter_time=0.02, release_filter=0.05)
+
+
+def test_with_a_servo_lag_term_a_retract_ramps_out_the_normal_part_only(setup):
+    """With the servo lag term installed (the joints still: no offset of its own) the retract
+    ramps out the shift's normal component and keeps its in-plane part."""
+    from usoctl.estimation.servo_lag import ServoLag
+
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    dt = 5e-3
+    comp = DeflectionCompensator(
+        robot,
+        bench.joints.stiffness,
+        dt=dt,
+        damping=0.0,
+        floor_normal=normal,
+        cut_direction=along,
+        speed_filter=0.0,
+        servo_lag=ServoLag(bench.servo.kp, bench.servo.zeta, dt),
+    )
+    driver = _Torques(-J.T @ np.array([3.0, 1.0, 2.0]))
+    full = comp.estimate(state, driver.external).copy()
+    full -= (full @ along) * along
+    deflection = np.zeros(3)
+    p0 = state.position.copy()
+    for k in range(1, 200):  # retracting at 5 mm/s (the joints still: no lag offset)
+        state.position[:] = p0 + normal * 5e-3 * dt * k
+        comp.update(state, state.q, driver, deflection)
+    assert comp.leave == 0.0
+    # What is left of the normal part is the lag term's answer to the ramp itself (the model
+    # sees the command's planned motion change with it): below 1e-8 m.
+    assert abs(deflection @ normal) < 1e-8
+    in_plane = full - (full @ normal) * normal
+    assert np.linalg.norm(in_plane) > 1e-6
+    np.testing.assert_allclose(deflection, in_plane, atol=1e-8)

@@ -107,7 +107,10 @@ class DeflectionCompensator:
             offset across the motion is added to the shift after the retract ramp (the lag
             grows in the retract, where the force's shift ramps out), along the cut too (the
             blade late at the line's end), and the sum is held to ``max_deflection`` (counted
-            as clamped).
+            as clamped). With it a retract ramps out only the shift's normal part (the command
+            moves across the line on purpose then; default bench cell, 3 mm/s: the true blade
+            at most 0.022 / 0.041 mm across the line at 4 / 8 mm, 0.033 / 0.058 mm with the
+            whole shift ramped out).
     """
 
     def __init__(
@@ -321,7 +324,11 @@ class DeflectionCompensator:
         if self.along is not None:
             deflection -= float(deflection @ self.along) * self.along
         if self.normal is not None:
-            deflection *= self._retract_ramp(state_cmd.position, deflection)
+            keep = self._retract_ramp(state_cmd.position, deflection)
+            if self.servo_lag is None:
+                deflection *= keep
+            else:  # the normal part only (see servo_lag)
+                deflection -= (1.0 - keep) * float(deflection @ self.normal) * self.normal
         if self.servo_lag is not None:
             deflection += self.servo_lag.update(state_cmd, self._shift_prev)
             norm = float(np.sqrt(deflection @ deflection))

@@ -83,7 +83,11 @@ the commanded blade shifted by it), shaped for what the arm can follow:
    retract), the shift ramps out at ``max_rate``: the force flips (it pulls the blade back),
    and a shift built for the cut moved the command sideways as it did, swinging the lightly
    damped arm out of the kerf (stress cell: the true blade 0.097 mm past the keep-out with it,
-   0.07 mm without compensation);
+   0.07 mm without compensation). With a servo lag term (``servo_lag``) only the normal part
+   ramps out: the command then moves across the line on purpose in the retract, and the
+   in-plane estimate is the pull of the flipped force across it (default bench cell, 3 mm/s:
+   the true blade at most 0.029 / 0.048 mm across the line at 4 / 8 mm, 0.033 / 0.058 mm with
+   the whole shift ramped out);
 4. without its component along the cut (``cut_direction``): the drag along the line does not
    move the kerf, and a command that leads the blade by it lets the blade spring past the
    line's end when the force goes;
@@ -246,8 +250,9 @@ class TrackedDeflection:
         servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
             offset across the motion is added to the shaped shift, along the cut too, before
             the limits (not ramped out in a retract, where it is largest; withdrawn with the
-            rest). Without its part along the cut the default cell's retract put the blade
-            9 um past the line's end (1.6 um past the kerf's start in the insertion with it).
+            rest); with it a retract ramps out only the shift's normal part. Without its part
+            along the cut the default cell's retract put the blade 9 um past the line's end
+            (1.6 um past the kerf's start in the insertion with it).
     """
 
     def __init__(
@@ -563,7 +568,10 @@ class TrackedDeflection:
             norm = float(np.sqrt(out @ out))
             step = spec.max_rate * self.dt / norm if norm > 0.0 else 1.0
             self._leave = max(0.0, self._leave - step) if leaving else min(1.0, self._leave + step)
-            out *= self._leave
+            if self.servo_lag is None:
+                out *= self._leave
+            else:  # the normal part only (the servo lag term, module docstring)
+                out -= (1.0 - self._leave) * float(out @ n) * n
         if self.along is not None:
             out -= float(out @ self.along) * self.along
         if self.servo_lag is not None:
