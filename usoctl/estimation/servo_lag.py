@@ -32,7 +32,13 @@ velocity less the part the shift's own change caused,
 
 (:math:`s` the shift each command was computed with, :math:`J_6^+` the damped pseudo-inverse of
 the tip's 6 x n Jacobian: the controller holds the blade's orientation while it moves the tip
-by the shift), low-passed over ``velocity_filter``.
+by the shift). That motion drives a model of each joint's servo (exact per tick), whose error
+replaces :math:`\mathrm{diag}(T)\,\dot q` above: the same once the motion is steady, and the
+lag's build-up and decay when the motion starts, turns or stops (default bench cell, tracker
+mode: the ramp formula put the true blade 0.049 mm across the line at the retract's start, the
+model 0.033 mm). The projection is along the modelled servos' tip velocity, which the error
+lies along when a motion stops (along the planned velocity, the decaying error of the 20 mm/s
+approach left the blade 0.028 mm outside the corridor where the fixtures arm: refused).
 """
 
 from __future__ import annotations
@@ -114,6 +120,7 @@ class ServoLag:
         self._q_prev = np.zeros(n)
         self._step = np.zeros(n)
         self._tmp = np.zeros(n)
+        self._term = np.zeros(n)
         self._v = np.zeros(3)
         #: The planned joint command the model follows (n,) [rad] (from 0 at the start).
         self.planned = np.zeros(n)
@@ -169,11 +176,12 @@ class ServoLag:
 
     def _servo_step(self) -> None:
         """One tick of the modelled servos toward :attr:`planned`."""
-        Ad, Bd, th, rate, tmp = self._Ad, self._Bd, self.theta, self.theta_rate, self._tmp
+        Ad, Bd, th, rate = self._Ad, self._Bd, self.theta, self.theta_rate
+        tmp, term = self._tmp, self._term
         np.multiply(Ad[2], th, out=tmp)  # theta' <- a21 theta + a22 theta' + b2 u
         th *= Ad[0]  # theta <- a11 theta + a12 theta' + b1 u
-        th += Ad[1] * rate
-        th += Bd[0] * self.planned
+        th += np.multiply(Ad[1], rate, out=term)
+        th += np.multiply(Bd[0], self.planned, out=term)
         rate *= Ad[3]
         rate += tmp
-        rate += Bd[1] * self.planned
+        rate += np.multiply(Bd[1], self.planned, out=term)
