@@ -68,6 +68,27 @@ def springs_deflection(
     return True
 
 
+def _unit_or_none(vector: np.ndarray | None, name: str) -> np.ndarray | None:
+    """A copy of ``vector`` checked to be a (3,) unit vector (``None`` stays ``None``)."""
+    if vector is None:
+        return None
+    v = np.asarray(vector, dtype=float)
+    if v.shape != (3,) or not abs(float(np.linalg.norm(v)) - 1.0) < 1e-6:
+        raise ConfigError(f"{name} must be a (3,) unit vector, got {v!r}")
+    return v.copy()
+
+
+def _release_gain(release_filter: float | None, filter_time: float, dt: float) -> float | None:
+    """The per-tick gain of the release low-pass (``None``: none), checked <= filter_time."""
+    if release_filter is None:
+        return None
+    if not 0.0 <= release_filter <= filter_time:
+        raise ConfigError(
+            f"release_filter {release_filter!r} s must be in [0, filter_time = {filter_time!r} s]"
+        )
+    return 1.0 if release_filter == 0.0 else dt / (release_filter + dt)
+
+
 class DeflectionCompensator:
     r"""Estimates the true-blade deflection from the external joint torques.
 
@@ -137,36 +158,21 @@ class DeflectionCompensator:
             raise ConfigError(f"need dt > 0 s and filter_time >= 0 s, got {dt!r}, {filter_time!r}")
         self.inv_k = 1.0 / k
         self.alpha = 1.0 if filter_time == 0.0 else dt / (filter_time + dt)
-        self.alpha_release: float | None = None
-        if release_filter is not None:
-            if not 0.0 <= release_filter <= filter_time:
-                raise ConfigError(
-                    f"release_filter {release_filter!r} s must be in [0, filter_time = "
-                    f"{filter_time!r} s]"
-                )
-            self.alpha_release = 1.0 if release_filter == 0.0 else dt / (release_filter + dt)
+        self.alpha_release = _release_gain(release_filter, filter_time, dt)
         self._fast = np.zeros(3)
         self.damping2 = float(damping) ** 2
         if not max_deflection >= 0.0:
             raise ConfigError(f"max_deflection {max_deflection!r} m must be >= 0")
         self.max_deflection = float(max_deflection)
-        self.normal: np.ndarray | None = None
-        if floor_normal is not None:
-            normal = np.asarray(floor_normal, dtype=float)
-            if normal.shape != (3,) or not abs(float(np.linalg.norm(normal)) - 1.0) < 1e-6:
-                raise ConfigError(f"floor_normal must be a (3,) unit vector, got {normal!r}")
-            if not (leave_speed > 0.0 and max_rate > 0.0 and speed_filter >= 0.0):
-                raise ConfigError(
-                    f"need leave_speed > 0, max_rate > 0 [m/s] and speed_filter >= 0 [s], got "
-                    f"{leave_speed!r}, {max_rate!r}, {speed_filter!r}"
-                )
-            self.normal = normal.copy()
-        self.along: np.ndarray | None = None
-        if cut_direction is not None:
-            along = np.asarray(cut_direction, dtype=float)
-            if along.shape != (3,) or not abs(float(np.linalg.norm(along)) - 1.0) < 1e-6:
-                raise ConfigError(f"cut_direction must be a (3,) unit vector, got {along!r}")
-            self.along = along.copy()
+        self.normal = _unit_or_none(floor_normal, "floor_normal")
+        if self.normal is not None and not (
+            leave_speed > 0.0 and max_rate > 0.0 and speed_filter >= 0.0
+        ):
+            raise ConfigError(
+                f"need leave_speed > 0, max_rate > 0 [m/s] and speed_filter >= 0 [s], got "
+                f"{leave_speed!r}, {max_rate!r}, {speed_filter!r}"
+            )
+        self.along = _unit_or_none(cut_direction, "cut_direction")
         self.leave_speed, self.max_rate = float(leave_speed), float(max_rate)
         self._beta = 1.0 if speed_filter == 0.0 else dt / (speed_filter + dt)
         self.dt = float(dt)
