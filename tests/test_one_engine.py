@@ -91,6 +91,7 @@ def elastic_cut(tmp_path: Path, compensation: str):
     """The bench's elastic arm: the command line's run and the same cut for an own loop."""
     from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
     from usoctl.sim.elastic_plant import ElasticPlant
+    from usoctl.testbed.elastic_robot import bench_servo_lag
 
     plan_file = tmp_path / "cut.toml"
     write_short_constraint_set(plan_file, 12.0, 4.0, cutting_mm_s=3.0, fast=False)
@@ -102,14 +103,21 @@ def elastic_cut(tmp_path: Path, compensation: str):
     assert tool is not None
     plant = ElasticPlant(bench, tool, plan.plan_frame, path=plan.path, seed=3)
     k = bench.compensation_stiffness
+    # The lab's servo lag term: its robot's servo gains (the bench cell's, as the command line).
+    lag = bench_servo_lag(bench, bench.fri.period)
     tracker = None
     if compensation == "torque":
-        compensator = cut.torque_compensation(k, filter_time=bench.compensation.filter_time)
+        compensator = cut.torque_compensation(
+            k,
+            filter_time=bench.compensation.filter_time,
+            servo_lag=lag,
+            release_filter=bench.compensation.release_time,
+        )
     else:
         # The lab's tracker, read by its own loop (the command line's: the same seed).
         model = Tracker(bench.tracker, bench.calibration, plan.entry, seed=3 + 1000)
         tracker = OnlineTracker(model, lambda: plant.t, plant.true_tip)
-        compensator = cut.tracked_deflection(None, k, tracker_noise=tracker.noise)
+        compensator = cut.tracked_deflection(None, k, tracker_noise=tracker.noise, servo_lag=lag)
     controller = cut.new_controller(realtime=False, compensator=compensator)
     return q_cli, summary, controller, plant, tracker
 
@@ -309,12 +317,15 @@ def test_within_the_corridor_no_breach_and_beyond_the_allowance_a_fault(cut: Cut
 
 
 @pytest.mark.slow
-def test_the_elastic_tracker_run_lists_its_breaches_and_exits_3(tmp_path: Path, capsys) -> None:
-    # usoctl run --robot elastic --compensation tracker on a short line: completed, with the
-    # true blade past the 0.05 mm corridor (the bench plant's own figures): not "completed".
+def test_the_elastic_run_without_compensation_lists_its_breaches_and_exits_3(
+    tmp_path: Path, capsys
+) -> None:
+    # usoctl run --robot elastic --compensation off on a short line: completed, with the true
+    # blade past the 0.05 mm corridor in the retract (the servos' lag, which only the
+    # compensating modes take out; the bench plant's own figures): not "completed".
     plan_file = tmp_path / "cut.toml"
     write_short_constraint_set(plan_file, 12.0, 4.0, cutting_mm_s=3.0, fast=False)
-    argv = ["run", str(plan_file), "--robot", "elastic", "--compensation", "tracker"]
+    argv = ["run", str(plan_file), "--robot", "elastic", "--compensation", "off"]
     code = main([*argv, "--log", str(tmp_path / "run")])
     table = capsys.readouterr().out
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
@@ -323,6 +334,20 @@ def test_the_elastic_tracker_run_lists_its_breaches_and_exits_3(tmp_path: Path, 
     true = [b for b in summary["tolerance_breaches"] if b["blade"] == "true"]
     assert true and true[0]["concern"] == "lateral" and true[0]["limit"] == pytest.approx(0.05)
     assert "completed OUT OF TOLERANCE" in table and "breach: lateral" in table
+
+
+@pytest.mark.slow
+def test_the_elastic_tracker_run_keeps_the_true_blade_in_the_corridor(tmp_path: Path) -> None:
+    # The same cut with the tracker in the loop (and the default cell's servo lag term): the
+    # true blade within the 0.05 mm corridor, no lateral breach of either blade.
+    plan_file = tmp_path / "cut.toml"
+    write_short_constraint_set(plan_file, 12.0, 4.0, cutting_mm_s=3.0, fast=False)
+    argv = ["run", str(plan_file), "--robot", "elastic", "--compensation", "tracker"]
+    main([*argv, "--log", str(tmp_path / "run"), "--quiet"])
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["completed"], summary["fault_message"]
+    assert summary["true_blade"]["max_lateral_mm"] <= 0.05
+    assert not [b for b in summary["tolerance_breaches"] if b["concern"] == "lateral"]
 
 
 def test_the_elastic_plant_is_warmed_before_the_first_command(tmp_path: Path) -> None:

@@ -27,6 +27,7 @@ from ..engine.step import Step
 from ..errors import ConfigError, PreflightRefused
 from ..estimation.compensation import DeflectionCompensator
 from ..estimation.deflection_monitor import DeflectionMonitor
+from ..estimation.servo_lag import ServoLag
 from ..estimation.tracker_fusion import FusionSpec, TrackedDeflection
 from ..model.cell import CellSpec, load_cell
 from ..model.kinematics import RobotModel
@@ -367,6 +368,7 @@ class Cut:
         stiffness: np.ndarray,
         spec: FusionSpec | None = None,
         tracker_noise: float = DEFAULT_TRACKER_NOISE,
+        servo_lag: ServoLag | None = None,
     ) -> TrackedDeflection:
         """The tracker in the loop for this cut (:mod:`usoctl.estimation.tracker_fusion`), for
         :meth:`run`'s or :meth:`new_controller`'s ``compensator``.
@@ -379,6 +381,8 @@ class Cut:
             spec: Filter settings (``None``: the defaults).
             tracker_noise: Per-axis noise of the measurements' samples, RMS [m] (without
                 ``tracker``).
+            servo_lag: The joints' servo lag term (:class:`~usoctl.estimation.servo_lag.ServoLag`
+                of your robot's servo gains; ``None``: none).
 
         The floor's normal, the cut's direction (a straight cut), the tick and the commanded
         blade's limit below the floor (``max_compensation_mm`` of the cell, or of
@@ -393,10 +397,15 @@ class Cut:
             self._tick_s,
             limits.max_compensation,
             spec,
+            servo_lag=servo_lag,
         )
 
     def torque_compensation(
-        self, stiffness: np.ndarray, filter_time: float = 0.0
+        self,
+        stiffness: np.ndarray,
+        filter_time: float = 0.0,
+        servo_lag: ServoLag | None = None,
+        release_filter: float | None = None,
     ) -> DeflectionCompensator:
         """The command shifted by the deflection the joint torques show
         (:mod:`usoctl.estimation.compensation`), for :meth:`run`'s or :meth:`new_controller`'s
@@ -406,10 +415,20 @@ class Cut:
         Args:
             stiffness: (n,) the joint stiffness [Nm/rad] (``usoctl identify`` measures it).
             filter_time: Low-pass of the estimate [s].
+            servo_lag: The joints' servo lag term (:class:`~usoctl.estimation.servo_lag.ServoLag`
+                of your robot's servo gains; ``None``: none).
+            release_filter: The normal component's faster low-pass [s] (``None``: none).
         """
         limits = self._limits or SupervisorLimits.from_cell(self._cell)
         return DeflectionCompensator.for_plan(
-            self._robot, self._plan, stiffness, self._tick_s, limits.max_compensation, filter_time
+            self._robot,
+            self._plan,
+            stiffness,
+            self._tick_s,
+            limits.max_compensation,
+            filter_time,
+            servo_lag=servo_lag,
+            release_filter=release_filter,
         )
 
     def deflection_monitor(

@@ -44,6 +44,14 @@ def elastic_plant(bench: BenchCell, setup: CutSetup, seed: int) -> ElasticPlant:
     return ElasticPlant(bench, setup.robot.tool, plan.plan_frame, path=plan.path, seed=seed)
 
 
+def bench_servo_lag(bench: BenchCell, dt: float, on: bool | None = None) -> ServoLag | None:
+    """The compensating modes' servo lag term of ``bench`` at the tick ``dt`` [s]: its
+    ``[servo]`` gains, when ``on`` (``None``: the cell's ``[compensation] servo_lag``)."""
+    if on is None:
+        on = bench.compensation.servo_lag
+    return ServoLag(bench.servo.kp, bench.servo.zeta, dt) if on else None
+
+
 def bench_compensator(
     kind: str,
     bench: BenchCell,
@@ -77,9 +85,7 @@ def bench_compensator(
     k = bench.compensation_stiffness if stiffness is None else stiffness
     if kind == "off":
         return DeflectionMonitor(robot, k, dt=dt)
-    if servo_lag is None:
-        servo_lag = bench.compensation.servo_lag
-    lag = ServoLag(bench.servo.kp, bench.servo.zeta, dt) if servo_lag else None
+    lag = bench_servo_lag(bench, dt, servo_lag)
     if kind == "torque":
         filter_time = bench.compensation.filter_time
         return DeflectionCompensator.for_plan(
