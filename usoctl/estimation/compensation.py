@@ -35,6 +35,7 @@ from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
+from .servo_lag import ServoLag
 
 
 def springs_deflection(
@@ -67,6 +68,27 @@ def springs_deflection(
     return True
 
 
+def _unit_or_none(vector: np.ndarray | None, name: str) -> np.ndarray | None:
+    """A copy of ``vector`` checked to be a (3,) unit vector (``None`` stays ``None``)."""
+    if vector is None:
+        return None
+    v = np.asarray(vector, dtype=float)
+    if v.shape != (3,) or not abs(float(np.linalg.norm(v)) - 1.0) < 1e-6:
+        raise ConfigError(f"{name} must be a (3,) unit vector, got {v!r}")
+    return v.copy()
+
+
+def _release_gain(release_filter: float | None, filter_time: float, dt: float) -> float | None:
+    """The per-tick gain of the release low-pass (``None``: none), checked <= filter_time."""
+    if release_filter is None:
+        return None
+    if not 0.0 <= release_filter <= filter_time:
+        raise ConfigError(
+            f"release_filter {release_filter!r} s must be in [0, filter_time = {filter_time!r} s]"
+        )
+    return 1.0 if release_filter == 0.0 else dt / (release_filter + dt)
+
+
 class DeflectionCompensator:
     r"""Estimates the true-blade deflection from the external joint torques.
 
@@ -97,6 +119,19 @@ class DeflectionCompensator:
         leave_speed: [m/s], see ``floor_normal``.
         max_rate: [m/s], see ``floor_normal``.
         speed_filter: [s], see ``floor_normal``.
+        release_filter: A faster low-pass [s] (at most ``filter_time``; ``None``: none, the
+            normal component as filtered). With it and ``floor_normal``, the shift's normal
+            component is the lower of the two filters' (the tracker filter's rule): a force
+            drop lets the blade sink at once, so the command rises at the fast pace, while a
+            spike pushes it down only at the slow one.
+        servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
+            offset across the motion is added to the shift after the retract ramp (the lag
+            grows in the retract, where the force's shift ramps out), along the cut too (the
+            blade late at the line's end), and the sum is held to ``max_deflection`` (counted
+            as clamped). With it a retract ramps out only the shift's normal part (the command
+            moves across the line on purpose then; default bench cell, 3 mm/s: the true blade
+            at most 0.022 / 0.041 mm across the line at 4 / 8 mm, 0.033 / 0.058 mm with the
+            whole shift ramped out).
     """
 
     def __init__(
@@ -112,6 +147,8 @@ class DeflectionCompensator:
         max_rate: float = 2e-3,
         speed_filter: float = 0.03,
         cut_direction: np.ndarray | None = None,
+        release_filter: float | None = None,
+        servo_lag: ServoLag | None = None,
     ):
         n = int(robot_model.nq)
         k = np.asarray(nominal_stiffness, dtype=float)
@@ -121,35 +158,34 @@ class DeflectionCompensator:
             raise ConfigError(f"need dt > 0 s and filter_time >= 0 s, got {dt!r}, {filter_time!r}")
         self.inv_k = 1.0 / k
         self.alpha = 1.0 if filter_time == 0.0 else dt / (filter_time + dt)
+        self.alpha_release = _release_gain(release_filter, filter_time, dt)
+        self._fast = np.zeros(3)
         self.damping2 = float(damping) ** 2
         if not max_deflection >= 0.0:
             raise ConfigError(f"max_deflection {max_deflection!r} m must be >= 0")
         self.max_deflection = float(max_deflection)
-        self.normal: np.ndarray | None = None
-        if floor_normal is not None:
-            normal = np.asarray(floor_normal, dtype=float)
-            if normal.shape != (3,) or not abs(float(np.linalg.norm(normal)) - 1.0) < 1e-6:
-                raise ConfigError(f"floor_normal must be a (3,) unit vector, got {normal!r}")
-            if not (leave_speed > 0.0 and max_rate > 0.0 and speed_filter >= 0.0):
-                raise ConfigError(
-                    f"need leave_speed > 0, max_rate > 0 [m/s] and speed_filter >= 0 [s], got "
-                    f"{leave_speed!r}, {max_rate!r}, {speed_filter!r}"
-                )
-            self.normal = normal.copy()
-        self.along: np.ndarray | None = None
-        if cut_direction is not None:
-            along = np.asarray(cut_direction, dtype=float)
-            if along.shape != (3,) or not abs(float(np.linalg.norm(along)) - 1.0) < 1e-6:
-                raise ConfigError(f"cut_direction must be a (3,) unit vector, got {along!r}")
-            self.along = along.copy()
+        self.normal = _unit_or_none(floor_normal, "floor_normal")
+        if self.normal is not None and not (
+            leave_speed > 0.0 and max_rate > 0.0 and speed_filter >= 0.0
+        ):
+            raise ConfigError(
+                f"need leave_speed > 0, max_rate > 0 [m/s] and speed_filter >= 0 [s], got "
+                f"{leave_speed!r}, {max_rate!r}, {speed_filter!r}"
+            )
+        self.along = _unit_or_none(cut_direction, "cut_direction")
         self.leave_speed, self.max_rate = float(leave_speed), float(max_rate)
         self._beta = 1.0 if speed_filter == 0.0 else dt / (speed_filter + dt)
         self.dt = float(dt)
+        if servo_lag is not None and servo_lag.lag.shape != (n,):
+            raise ConfigError(f"servo lag of {servo_lag.lag.size} joints for a {n}-joint arm")
+        #: The servo lag term of the shift (``None``: none).
+        self.servo_lag = servo_lag
         #: The shift's retract ramp: 1 in the bone, 0 once ramped out.
         self.leave = 1.0
         self._filtered = np.zeros(3)
         self._p_prev = np.zeros(3)
         self._step_cmd = np.zeros(3)
+        self._shift_prev = np.zeros(3)
         self._v_up = 0.0
         self._ticks = 0
         #: Ticks whose estimate was clamped to :attr:`max_deflection`.
@@ -182,11 +218,14 @@ class DeflectionCompensator:
         dt: float,
         max_compensation: float,
         filter_time: float = 0.0,
+        servo_lag: ServoLag | None = None,
+        release_filter: float | None = None,
     ) -> DeflectionCompensator:
         """The compensator of a cut: its floor's normal, a straight cut's direction (none
         along a path), the tick [s], the commanded blade's limit below the floor [m]
-        (``max_compensation_mm``) and the filter [s]; what :meth:`usoctl.Cut.torque_compensation`
-        and ``usoctl run --robot elastic --compensation torque`` build."""
+        (``max_compensation_mm``), the filters [s] and the joints' servo lag; what
+        :meth:`usoctl.Cut.torque_compensation` and ``usoctl run --robot elastic
+        --compensation torque`` build."""
         frame = plan.plan_frame
         return cls(
             robot_model,
@@ -196,10 +235,14 @@ class DeflectionCompensator:
             max_deflection=max_compensation,
             floor_normal=frame[:3, 2],
             cut_direction=frame[:3, 0] if plan.path is None else None,
+            servo_lag=servo_lag,
+            release_filter=release_filter,
         )
 
     def reset(self) -> None:
         """A new run: no estimate, no counts."""
+        if self.servo_lag is not None:
+            self.servo_lag.reset()
         self.force[:] = 0.0
         self.dq[:] = 0.0
         self.raw[:] = 0.0
@@ -268,18 +311,36 @@ class DeflectionCompensator:
             self.available = False
             return
         raw = self.estimate(state_cmd, self.tau)
+        self._shift_prev[:] = deflection  # what this command was computed with
         if self._ticks == 0:
             self._filtered[:] = deflection  # a run may start from a given shift
+            self._fast[:] = deflection
         self._ticks += 1
         filtered = self._filtered
         filtered += self.alpha * (raw - filtered)
         if not self.dynamic:
             self._offset += self.alpha * (self.unclamped - self._offset)
         deflection[:] = filtered
+        if self.alpha_release is not None and self.normal is not None:
+            fast = self._fast
+            fast += self.alpha_release * (raw - fast)
+            lower = float(fast @ self.normal) - float(filtered @ self.normal)
+            if lower < 0.0:
+                deflection += lower * self.normal
         if self.along is not None:
             deflection -= float(deflection @ self.along) * self.along
         if self.normal is not None:
-            deflection *= self._retract_ramp(state_cmd.position, deflection)
+            keep = self._retract_ramp(state_cmd.position, deflection)
+            if self.servo_lag is None:
+                deflection *= keep
+            else:  # the normal part only (see servo_lag)
+                deflection -= (1.0 - keep) * float(deflection @ self.normal) * self.normal
+        if self.servo_lag is not None:
+            deflection += self.servo_lag.update(state_cmd, self._shift_prev)
+            norm = float(np.sqrt(deflection @ deflection))
+            if norm > self.max_deflection:
+                deflection *= self.max_deflection / norm
+                self.clamped_ticks += 1
 
     def _retract_ramp(self, p_cmd: np.ndarray, shift: np.ndarray) -> float:
         """The factor (0 to 1) of the shift this tick: ramped out at ``max_rate`` while the

@@ -83,7 +83,11 @@ the commanded blade shifted by it), shaped for what the arm can follow:
    retract), the shift ramps out at ``max_rate``: the force flips (it pulls the blade back),
    and a shift built for the cut moved the command sideways as it did, swinging the lightly
    damped arm out of the kerf (stress cell: the true blade 0.097 mm past the keep-out with it,
-   0.07 mm without compensation);
+   0.07 mm without compensation). With a servo lag term (``servo_lag``) only the normal part
+   ramps out: the command then moves across the line on purpose in the retract, and the
+   in-plane estimate is the pull of the flipped force across it (default bench cell, 3 mm/s:
+   the true blade at most 0.029 / 0.048 mm across the line at 4 / 8 mm, 0.033 / 0.058 mm with
+   the whole shift ramped out);
 4. without its component along the cut (``cut_direction``): the drag along the line does not
    move the kerf, and a command that leads the blade by it lets the blade spring past the
    line's end when the force goes;
@@ -119,6 +123,7 @@ from ..model.kinematics import RobotModel
 from ..plan import Plan
 from ..safety.supervisor import Fault, FaultReport
 from .compensation import DeflectionCompensator, springs_deflection
+from .servo_lag import ServoLag
 
 #: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
 _NS = 7
@@ -242,6 +247,12 @@ class TrackedDeflection:
             component along it (``None``: all three). The drag along the line does not move
             the kerf; compensated, it makes the command lead the blade, which springs past the
             line's end when the force goes at the end of the cut.
+        servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
+            offset across the motion is added to the shaped shift, along the cut too, before
+            the limits (not ramped out in a retract, where it is largest; withdrawn with the
+            rest); with it a retract ramps out only the shift's normal part. Without its part
+            along the cut the default cell's retract put the blade 9 um past the line's end
+            (1.6 um past the kerf's start in the insertion with it).
     """
 
     def __init__(
@@ -255,8 +266,15 @@ class TrackedDeflection:
         max_compensation: float = GuardSpec.max_compensation,
         max_lateral: float = 1e-3,
         cut_direction: np.ndarray | None = None,
+        servo_lag: ServoLag | None = None,
     ):
         self.spec = spec = spec or FusionSpec()
+        if servo_lag is not None and servo_lag.lag.shape != (int(robot_model.nq),):
+            raise ConfigError(
+                f"servo lag of {servo_lag.lag.size} joints for a {robot_model.nq}-joint arm"
+            )
+        #: The servo lag term of the shift (``None``: none).
+        self.servo_lag = servo_lag
         self.torque = DeflectionCompensator(
             robot_model, nominal_stiffness, dt=dt, max_deflection=math.inf
         )
@@ -346,6 +364,7 @@ class TrackedDeflection:
         dt: float,
         max_compensation: float,
         spec: FusionSpec | None = None,
+        servo_lag: ServoLag | None = None,
     ) -> TrackedDeflection:
         """The tracker in the loop of a cut: its floor's normal, a straight cut's direction
         (none along a path), the tick [s] and the commanded blade's limit below the floor [m];
@@ -361,10 +380,13 @@ class TrackedDeflection:
             spec=spec,
             max_compensation=max_compensation,
             cut_direction=frame[:3, 0] if plan.path is None else None,
+            servo_lag=servo_lag,
         )
 
     def reset(self) -> None:
         """Back to the prior (a new run)."""
+        if self.servo_lag is not None:
+            self.servo_lag.reset()
         self.x[:] = 0.0
         self.P[:] = self._P0
         self._k = 0  # ticks seen
@@ -546,9 +568,14 @@ class TrackedDeflection:
             norm = float(np.sqrt(out @ out))
             step = spec.max_rate * self.dt / norm if norm > 0.0 else 1.0
             self._leave = max(0.0, self._leave - step) if leaving else min(1.0, self._leave + step)
-            out *= self._leave
+            if self.servo_lag is None:
+                out *= self._leave
+            else:  # the normal part only (the servo lag term, module docstring)
+                out -= (1.0 - self._leave) * float(out @ n) * n
         if self.along is not None:
             out -= float(out @ self.along) * self.along
+        if self.servo_lag is not None:
+            out += self._withdraw * self.servo_lag.update(state_cmd, deflection)
         self._limit(out)
         # Rate limit of a deeper command and of a sideways one: the arm cannot follow a force
         # spike, and a command that chases one moves the blade only after the spike ended. A
