@@ -6,13 +6,22 @@ Helpers that build scenes and short constraint sets are in ``tests/scenes.py``.
 
 from __future__ import annotations
 
+import os
+
 import pytest
+from hypothesis import settings
 
 from usoctl.model.cell import CellSpec, load_cell
 from usoctl.model.joint_limits import JointLimits
 from usoctl.model.kinematics import RobotModel
 from usoctl.plan import Plan, load_plan
 from usoctl.runtime.cut import joint_limits
+
+#: CI (``.ci/run``: ``HYPOTHESIS_PROFILE=ci``) runs the properties on fixed pseudo-random examples,
+#: so that a hand-in is judged by a run that repeats; a local run explores new examples each time
+#: (and a failing one found there becomes an ``@example``).
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
 @pytest.fixture(scope="session")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from path_scenes import path_plan_around_blade
 from scenes import plan_around_blade, random_configuration, random_target
@@ -94,6 +94,8 @@ def test_log_of_a_rotation_whose_trace_rounds_above_three_is_finite():
     far=st.booleans(),
     deflected=st.booleans(),
 )
+# An H entry of 2.6e-3 that the two ticks sum to within 1.1e-14 (round-off of entries ~1.6).
+@example(seed=10659284, armed=True, far=True, deflected=True)
 def test_compiled_step_equals_the_reference_on_random_states(
     robot, limits, default_plan, seed, armed, far, deflected
 ):
@@ -142,7 +144,9 @@ def compare_on_random_targets(robot, limits, plan, q, rng, armed, far, deflected
         for name in ("H", "c", "G", "h", "lb", "ub"):
             a, b = getattr(compiled.qp, name), getattr(reference.qp, name)
             m = compiled.qp.active_rows if name in ("G", "h") else len(a)
-            np.testing.assert_allclose(a[:m], b[:m], rtol=1e-13, atol=1e-14, err_msg=name)
+            # Round-off: 1e-13 of the largest entry (the products sum in another order).
+            scale = max(1.0, float(np.abs(b[:m]).max(initial=0.0)))
+            np.testing.assert_allclose(a[:m], b[:m], rtol=1e-13, atol=1e-13 * scale, err_msg=name)
         np.testing.assert_allclose(commands[0], commands[1], rtol=0, atol=EQUAL_RAD)
         tips = [robot.tip_pose(c)[:3, 3] for c in commands]
         np.testing.assert_allclose(tips[0], tips[1], rtol=0, atol=EQUAL_M)
