@@ -117,36 +117,36 @@ def _path_pose_kernel(
     functions are its definition, the tests hold the two to 1e-15)."""
     last = s_at.shape[0] - 1
     if s <= 0.0:
-        i, u, base = 0, s, 0  # beyond the start: straight on along the end tangent
+        i, u, inside = 0, s, False  # beyond the start: straight on along the end tangent
     elif s >= s_at[last]:
-        i, u, base = last, s - s_at[last], 0
+        i, u, inside = last, s - s_at[last], False
     else:
         i = min(np.searchsorted(s_at, s, side="right") - 1, last - 1)
-        u, base = (s - s_at[i]) / seg_len[i], 1
-    cx = np.empty(3)
-    tx = np.empty(3)
-    nx = np.empty(3)
+        u, inside = (s - s_at[i]) / seg_len[i], True
+    # The point, tangent and normal at s into out's columns 3, 0 and 2 (no scratch arrays).
     for k in range(3):
-        if base:
-            cx[k] = c[i, k] + u * dc[i, k]
-            tx[k] = t[i, k] + u * dt[i, k]
-            nx[k] = n[i, k] + u * dn[i, k]
+        if inside:
+            out[k, 3] = c[i, k] + u * dc[i, k]
+            out[k, 0] = t[i, k] + u * dt[i, k]
+            out[k, 2] = n[i, k] + u * dn[i, k]
         else:
-            cx[k] = c[i, k] + u * t[i, k]
-            tx[k] = t[i, k]
-            nx[k] = n[i, k]
-    norm_n = np.sqrt(nx[0] * nx[0] + nx[1] * nx[1] + nx[2] * nx[2])
-    z0, z1, z2 = -nx[0] / norm_n, -nx[1] / norm_n, -nx[2] / norm_n
-    along = tx[0] * z0 + tx[1] * z1 + tx[2] * z2
-    x0, x1, x2 = tx[0] - along * z0, tx[1] - along * z1, tx[2] - along * z2
+            out[k, 3] = c[i, k] + u * t[i, k]
+            out[k, 0] = t[i, k]
+            out[k, 2] = n[i, k]
+    n0, n1, n2 = out[0, 2], out[1, 2], out[2, 2]
+    t0, t1, t2 = out[0, 0], out[1, 0], out[2, 0]
+    for k in range(3):
+        out[k, 3] += offset * out[k, 2]
+    norm_n = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    z0, z1, z2 = -n0 / norm_n, -n1 / norm_n, -n2 / norm_n
+    along = t0 * z0 + t1 * z1 + t2 * z2
+    x0, x1, x2 = t0 - along * z0, t1 - along * z1, t2 - along * z2
     norm_x = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     sign = -1.0 if turned else 1.0
     x0, x1, x2 = sign * x0 / norm_x, sign * x1 / norm_x, sign * x2 / norm_x
     out[0, 0], out[1, 0], out[2, 0] = x0, x1, x2
     out[0, 1], out[1, 1], out[2, 1] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
     out[0, 2], out[1, 2], out[2, 2] = z0, z1, z2
-    for k in range(3):
-        out[k, 3] = cx[k] + offset * nx[k]
 
 
 @dataclass
