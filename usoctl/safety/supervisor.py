@@ -377,12 +377,11 @@ class Supervisor:
         for fixture in self.fixtures[:active]:
             margin = fixture.clearance_margin(state)
             if margin < 0.0 and isinstance(fixture, ObstacleClearance):
-                body, clearance = fixture.closest(state)
+                body, inside = fixture.intrusion(state)
                 return FaultReport(
                     Fault.FIXTURE_VIOLATION,
-                    f"at the start the {body} is {-clearance * 1e3:.4g} mm inside the "
-                    f"{fixture.safety_distance * 1e3:g} mm margin of obstacle "
-                    f"{fixture.obstacle_name!r}: move the robot clear of it or check the scene",
+                    f"at the start the {body} is {inside}: move the robot clear of it or check "
+                    "the scene",
                 )
             if margin < 0.0:
                 where = (
@@ -475,13 +474,8 @@ class Supervisor:
         i = lowest_below(minima, active, COMMAND_VIOLATION_TOLERANCE)
         if i != GUARD_OK and isinstance(self.fixtures[i], ObstacleClearance):
             fixture = self.fixtures[i]
-            body, clearance = fixture.closest(blade)
-            return FaultReport(
-                Fault.FIXTURE_VIOLATION,
-                f"the commanded {body} would be {-clearance * 1e3:.4g} mm inside the "
-                f"{fixture.safety_distance * 1e3:g} mm margin of obstacle "
-                f"{fixture.obstacle_name!r}",
-            )
+            body, inside = fixture.intrusion(blade)
+            return FaultReport(Fault.FIXTURE_VIOLATION, f"the commanded {body} would be {inside}")
         if i != GUARD_OK:
             past = violation_words(self.fixtures[i], -minima[i])
             return FaultReport(

@@ -153,3 +153,12 @@ class ObstacleClearance(Fixture):
         m = self.margins(state)
         b = int(np.argmin(m))
         return self.body_names[b], float(m[b])
+
+    def intrusion(self, state: BladeState) -> tuple[str, str]:
+        """The body nearest the obstacle and, in words, how far it is inside the margin
+        (``"1.37 mm inside the 5 mm margin of obstacle 'holder'"``), for a fault's message."""
+        body, clearance = self.closest(state)
+        return body, (
+            f"{-clearance * 1e3:.4g} mm inside the {self.safety_distance * 1e3:g} mm margin of "
+            f"obstacle {self.obstacle_name!r}"
+        )
