@@ -771,16 +771,23 @@ def _check_workspace(t: Table, key: str, points_m: np.ndarray) -> None:
         )
 
 
+def _mesh_beside(table: Table, base: Path) -> tuple[Path, np.ndarray, np.ndarray]:
+    """The table's ``mesh`` file (relative to the constraint set ``base``, or absolute) and
+    its vertices [m] and faces; a file that cannot be read is refused naming the key."""
+    name = table.string("mesh")
+    file = (base.parent / name) if not Path(name).is_absolute() else Path(name)
+    try:
+        vertices, faces = read_mesh(file)
+    except MeshFileError as e:
+        raise table.error("mesh", str(e)) from e
+    return file, vertices, faces
+
+
 def _read_obstacle_mesh(t: Table, file: Path) -> tuple[np.ndarray, np.ndarray]:
     """The obstacle's ``mesh`` file [m]: a closed (watertight) triangle surface."""
     import trimesh
 
-    name = t.string("mesh")
-    mesh_file = (file.parent / name) if not Path(name).is_absolute() else Path(name)
-    try:
-        vertices, faces = read_mesh(mesh_file)
-    except MeshFileError as e:
-        raise t.error("mesh", str(e)) from e
+    mesh_file, vertices, faces = _mesh_beside(t, file)
     if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
         raise t.error(
             "mesh",
@@ -855,12 +862,7 @@ def _read_height_map(table: Table, base: Path) -> HeightMapSurface:
 def _read_mesh(table: Table, base: Path, points_mm: np.ndarray) -> MeshSurface:
     """The ``mesh`` file (STL, OBJ or PLY, base frame [mm]) as a height-field surface; refused
     when none of the path's points (P, 3) [mm] lies over it (a mesh in m, or in a CT frame)."""
-    name = table.string("mesh")
-    file = (base.parent / name) if not Path(name).is_absolute() else Path(name)
-    try:
-        vertices, faces = read_mesh(file)
-    except MeshFileError as e:
-        raise table.error("mesh", str(e)) from e
+    file, vertices, faces = _mesh_beside(table, base)
     if np.abs(vertices).max() * MM_PER_M > WORKSPACE_MM:
         raise table.error(
             "mesh",
