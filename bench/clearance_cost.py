@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tick_latency import stats  # the same figures as the tick bench (bench/ on the path)
 
 from usoctl.control.virtual_fixtures import ObstacleClearance
 from usoctl.motion import Phase
@@ -100,16 +101,6 @@ class Runner:
         if record:
             self.times.append(t1 - t0)
             self.active += any(f.margins(self.state).min() < f.influence for f in self.clearances)
-
-
-def stats(ns: list[int]) -> dict[str, float]:
-    us = np.asarray(ns, dtype=float) * 1e-3
-    return {
-        "median_us": float(np.median(us)),
-        "p99_us": float(np.percentile(us, 99)),
-        "max_us": float(us.max()),
-        "ticks": int(us.size),
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
