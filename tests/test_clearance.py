@@ -625,3 +625,23 @@ def test_a_bone_margin_on_a_curved_path_is_refused(tmp_path):
     path.write_text(text + "\n[scene]\nbone_margin_mm = 5.0\n")
     with pytest.raises(ConfigError, match=r"scene\.bone_margin_mm.*straight \[line\] cut"):
         load_plan(path)
+
+
+def test_the_public_api_keeps_the_arm_clear_as_the_command_line_does():
+    # An embedding lab's cut (usoctl.Cut, its stepped controller) carries the plan's obstacles:
+    # the rehearsal refuses the holder naming it, and the first update of the controller is a
+    # refusal with nothing commanded; the cut beside the patient is accepted with its clearances.
+    from usoctl import Cut
+    from usoctl.engine.step import TickStatus
+    from usoctl.resources import constraints_dir
+
+    holder = Cut.from_plan(constraints_dir() / "approach_through_holder.toml", tick_s=4e-3)
+    report = holder.check()
+    assert not report["passed"] and "margin of obstacle 'holder'" in report["refusal"]
+    controller = holder.controller
+    step = controller.update(holder.home, 0.0)
+    assert step.status == TickStatus.REFUSED and "holder" in step.message
+    scene = Cut.from_plan(constraints_dir() / "sacral_transverse_scene.toml", tick_s=4e-3)
+    report = scene.check()
+    assert report["passed"], report["refusal"]
+    assert set(report["min_clearance"]) == {"bone", "table", "patient"}
