@@ -340,7 +340,7 @@ def test_the_supervisors_compiled_minima_equal_the_reference_set(
     # (CompiledMinima, its own tables; along a path too) when it can, the reference
     # FixtureSet otherwise.
     from usoctl.control.compiled import CompiledMinima, fixture_minima
-    from usoctl.control.virtual_fixtures import BoneKeepOut, FixtureSet, PathKeepOut
+    from usoctl.control.virtual_fixtures import BoneKeepOut, FixtureSet
 
     rng = np.random.default_rng(seed)
     q = random_configuration(robot, rng)
@@ -349,7 +349,7 @@ def test_the_supervisors_compiled_minima_equal_the_reference_set(
     fixtures = fixtures_for_plan(plan, robot.tool)
     compiled, reference = fixture_minima(fixtures, robot.nq), FixtureSet(fixtures, robot.nq)
     assert isinstance(compiled, CompiledMinima)
-    keep_out = next(f for f in fixtures if isinstance(f, (BoneKeepOut, PathKeepOut)))
+    keep_out = next(f for f in fixtures if isinstance(f, BoneKeepOut))
     keep_out.mode = mode
     for _ in range(10):
         state = robot.state(q + rng.normal(size=7) * 0.01)

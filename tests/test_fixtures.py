@@ -23,6 +23,7 @@ from usoctl.control.virtual_fixtures import (
     LineCorridor,
 )
 from usoctl.errors import ConfigError
+from usoctl.geometry import SurfacePath
 from usoctl.model.joint_limits import JointLimits
 from usoctl.runtime.cut import fixtures_for_plan
 
@@ -171,15 +172,15 @@ def test_lateral_target_stops_on_the_corridor(robot, limits, default_plan, seed,
 
 
 def test_constructor_errors_name_the_value():
-    frame = np.eye(4)
+    path = SurfacePath.straight(np.zeros(3), np.array([0.1, 0.0, 0.0]), np.array([0, 0, 1.0]))
     with pytest.raises(ConfigError, match=r"-0\.001"):
-        LineCorridor(frame, -0.001, np.zeros((2, 3)))
+        LineCorridor(path, -0.001, np.zeros((2, 3)))
     with pytest.raises(ConfigError, match=r"0\.0"):
-        DepthFloor(frame, 0.0, np.zeros((4, 3)))
+        DepthFloor(path, 0.0, np.zeros((4, 3)))
     with pytest.raises(ConfigError, match=r"0\.5"):
-        BladeOrientation(frame, 0.5)
+        BladeOrientation(path, 0.5)
     with pytest.raises(ConfigError, match="kerf"):
-        Kerf(frame, 0.1, -1.0, 0.0, np.zeros((8, 3)))
+        Kerf(path, -1.0, 0.0, np.zeros((8, 3)))
     with pytest.raises(ConfigError, match="no range"):
         JointLimits(np.zeros(7), np.ones(7), 0.6, np.ones(7))
 

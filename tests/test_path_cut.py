@@ -159,7 +159,7 @@ def test_a_short_curved_cut_on_the_curved_patch(tmp_path, robot):
     # The edge cut between the path's ends, never pressed on the kerf's end walls (the normals
     # fan out below the convex surface: the tip starts and ends farther in than half the edge).
     assert 0.0 < summary["kerf_start_mm"] and summary["kerf_end_mm"] < plan.length * 1e3
-    assert summary["min_fixture_margin"]["path_keep_out"] > 0.0
+    assert summary["min_fixture_margin"]["bone_keep_out"] > 0.0
     worst = check_against_path(plan, set_path, tmp_path / "run")
     assert worst["lateral"] <= plan.tolerances.lateral + CHECK_TOL, worst
     assert worst["below_floor"] <= CHECK_TOL, worst

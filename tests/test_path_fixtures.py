@@ -1,6 +1,7 @@
-"""Curved fixtures (tube, local floor, orientation, keep-out along a path): equal to the straight
-fixtures on a straight path, their gradients, and the hard guarantee at the next tick under
-random states near the boundary, checked with the full nonlinear kinematics."""
+"""The fixtures on a curved path (corridor, floor, orientation, keep-out): on a straight path
+given as stations their zero-curvature branch equals the line's, their gradients, and the hard
+guarantee at the next tick under random states near the boundary, checked with the full
+nonlinear kinematics."""
 
 from __future__ import annotations
 
@@ -14,13 +15,13 @@ from path_scenes import path_plan_around_blade
 from scenes import plan_around_blade, random_configuration, random_target
 
 from usoctl.control.controller import DiffIKController
-from usoctl.control.virtual_fixtures import LocalFloor, PathKeepOut, PathOrientation, PathTube
+from usoctl.control.virtual_fixtures import BladeOrientation, BoneKeepOut, DepthFloor, LineCorridor
 from usoctl.geometry import PlaneSurface, build_path
 from usoctl.runtime.cut import fixtures_for_plan
 
 DT = 1e-3
 FIXTURE_TOL = 1e-9
-PATH_TYPES = [PathTube, LocalFloor, PathOrientation, PathKeepOut]
+PATH_TYPES = [LineCorridor, DepthFloor, BladeOrientation, BoneKeepOut]
 PROPERTY = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -44,24 +45,22 @@ def controller(robot, limits, fixtures) -> DiffIKController:
     return ctrl
 
 
-def test_on_a_straight_path_the_curved_fixtures_are_the_straight_ones(robot, default_plan):
+def test_a_straight_path_given_as_stations_gives_the_rows_of_the_line(robot, default_plan):
+    # A plan whose [path] is a straight line (build_path on a plane, stations 0.25 mm apart)
+    # and the line itself (SurfacePath.straight): the same fixture classes, both on the
+    # zero-curvature branch, with the same rows, gradients and Taylor bound.
     for seed in range(6):
         rng = np.random.default_rng(seed)
         q = random_configuration(robot, rng)
         plan = plan_around_blade(default_plan, robot, q, rng)
-        straight, curved = (
-            fixtures_for_plan(plan, robot.tool),
-            fixtures_for_plan(straight_twin(plan), robot.tool),
-        )
-        assert [type(f).__name__ for f in curved] == [
-            "PathKeepOut",
-            "PathTube",
-            "LocalFloor",
-            "PathOrientation",
-        ]
+        twin = straight_twin(plan)
+        assert not twin.cut_path.curved and twin.cut_path.stations > 2
+        line, stations = fixtures_for_plan(plan, robot.tool), fixtures_for_plan(twin, robot.tool)
+        order = [BoneKeepOut, LineCorridor, DepthFloor, BladeOrientation]
+        assert [type(f) for f in stations] == [type(f) for f in line] == order
         for _ in range(5):
             state = robot.state(q + rng.normal(scale=0.002, size=robot.nq))
-            for a, b in zip(straight, curved, strict=True):
+            for a, b in zip(line, stations, strict=True):
                 a.prepare(state, state.pose())
                 b.prepare(state, state.pose())
                 ma, mb = np.empty(a.rows), np.empty(b.rows)
@@ -70,9 +69,8 @@ def test_on_a_straight_path_the_curved_fixtures_are_the_straight_ones(robot, def
                 b.evaluate(state, mb, gb)
                 np.testing.assert_allclose(mb, ma, atol=1e-15, err_msg=b.name)
                 np.testing.assert_allclose(gb, ga, atol=1e-13, err_msg=b.name)
-                assert b.second_derivative_bound(robot.reach) == a.second_derivative_bound(
-                    robot.reach
-                ) or (b.unit == "sin" and b.second_derivative_bound(robot.reach) == 1.0)
+                bound = b.second_derivative_bound(robot.reach)
+                assert bound == a.second_derivative_bound(robot.reach) < np.inf
 
 
 @pytest.mark.parametrize("kind", PATH_TYPES)
@@ -146,7 +144,7 @@ def test_all_curved_fixtures_together_hold_and_stay_feasible(robot, limits, defa
 @pytest.mark.slow  # 2000 controller steps with the nonlinear check
 def test_a_target_below_the_local_floor_stops_on_it_never_past(robot, limits, default_plan):
     _, q, plan, fixtures = curved_scene(robot, default_plan, 0)
-    floor = next(f for f in fixtures if isinstance(f, LocalFloor))
+    floor = next(f for f in fixtures if isinstance(f, DepthFloor))
     ctrl = controller(robot, limits, fixtures)
     state = robot.state(q)
     query = plan.path.locate(state.position[None])

@@ -13,7 +13,7 @@ from path_scenes import arc_points, path_table, write_path_set
 
 from usoctl.errors import ConfigError
 from usoctl.geometry import HeightMapSurface, PlaneSurface, build_path
-from usoctl.geometry.path import minimum_radius
+from usoctl.geometry.path import SurfacePath, minimum_radius
 from usoctl.plan import load_plan
 from usoctl.resources import default_constraint_set
 from usoctl.transforms import frame_from_line
@@ -117,6 +117,41 @@ def test_a_straight_path_is_the_line(tmp_path):
     np.testing.assert_allclose(straight.plan_frame, line.plan_frame, atol=1e-15)
     assert straight.length == pytest.approx(line.length, abs=1e-15)
     assert not straight.path.curved
+
+
+@pytest.mark.parametrize("given_as", ["line", "stations"])
+def test_the_plane_frame_of_a_straight_path_gives_its_query_coordinates(given_as):
+    # The fixtures' zero-curvature branch reads SurfacePath.plane_frame instead of the query:
+    # its affine coordinates a^T (p - o) and constant gradients (the frame's axes) must be the
+    # query's, on the line, beside it and beyond both ends; and a curved path has none.
+    rng = np.random.default_rng(7)
+    entry, end = np.array([0.55, -0.05, 0.15]), np.array([0.56, 0.048, 0.151])
+    normal = np.array([0.02, -0.01, 1.0])
+    line = SurfacePath.straight(entry, end, normal)
+    path = line
+    if given_as == "stations":
+        plane = PlaneSurface(entry, normal)
+        path = build_path(np.array([line.c[0], line.c[-1]]), plane)
+        assert path.stations > 2
+    frame = path.plane_frame
+    assert frame is not None and not path.curved
+    if given_as == "line":  # the plan's frame, bit for bit
+        np.testing.assert_array_equal(frame, frame_from_line(entry, end, normal))
+    points = path.c[0] + rng.uniform(-0.06, 0.16, size=(400, 1)) * frame[:3, 0]
+    points += rng.normal(scale=0.01, size=(400, 3))
+    query = path.locate(points)
+    affine = (points - frame[:3, 3]) @ frame[:3, :3]
+    np.testing.assert_allclose(affine, query.coords, rtol=0, atol=2e-16)
+    # (stations rounded off the line tilt the query's gradients by ~1e-13: lu^T dc != 0)
+    np.testing.assert_allclose(
+        query.grads, np.broadcast_to(frame[:3, :3].T, query.grads.shape), rtol=0, atol=1e-12
+    )
+    np.testing.assert_array_equal(query.tangent, np.broadcast_to(frame[:3, 0], (400, 3)))
+    np.testing.assert_array_equal(query.normal, np.broadcast_to(frame[:3, 2], (400, 3)))
+    assert not query.d_tangent.any() and not query.d_normal.any()
+    arc = arc_points(np.r_[550.0, 0, 150], np.r_[0, 1.0, 0], np.r_[1.0, 0, 0], 80.0, 60.0)
+    curved = build_path(np.asarray(arc) / 1e3, PlaneSurface(np.r_[0.55, 0, 0.15], np.r_[0, 0, 1.0]))
+    assert curved.curved and curved.plane_frame is None
 
 
 def _refusal(tmp_path, points_mm, **kw) -> str:

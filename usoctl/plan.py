@@ -33,7 +33,7 @@ from .model.collision import DEFAULT_APPROACH_SPEED, DEFAULT_INFLUENCE, SHAPES, 
 from .model.registration import load_registration
 from .model.tool import ToolSpec, load_tool
 from .resources import default_constraint_set
-from .transforms import frame_from_line, rot_rpy
+from .transforms import rot_rpy
 
 MM_PER_M = 1000.0
 """Millimetres per metre (files are in mm; divide to get metres)."""
@@ -173,17 +173,8 @@ class Plan:
     @property
     def plan_frame(self) -> np.ndarray:
         """(4, 4) plan frame in the base frame: origin entry, x along the line, z the normal
-        (of a path: its local frame at the entry)."""
-        if self.path is not None:
-            frame = np.eye(4)
-            frame[:3, 0], frame[:3, 1], frame[:3, 2] = (
-                self.path.t[0],
-                self.path.l[0],
-                self.path.n[0],
-            )
-            frame[:3, 3] = self.path.c[0]
-            return frame
-        return frame_from_line(self.entry, self.end, self.normal)
+        (of a path: its local frame at the entry; :attr:`SurfacePath.entry_frame`)."""
+        return self.cut_path.entry_frame
 
     @property
     def floor_depth(self) -> float:

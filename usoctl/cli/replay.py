@@ -46,6 +46,8 @@ from .video import add_video_arguments, check_video, write_video
 CLEARANCE_COLUMN = "margin_clearance_"
 #: The column of the depth floor's margin [m] (the commanded blade; NaN while unarmed).
 FLOOR_MARGIN_COLUMN = "margin_depth_floor"
+#: The floor's column in a curved cut's log written before the fixtures were one family.
+LEGACY_FLOOR_MARGIN_COLUMN = "margin_local_floor"
 #: The summary figures replay reports, in order.
 FIGURES = (
     "completed",
@@ -284,7 +286,7 @@ def summary_figures(run: RunFolder, metrics: dict[str, Any]) -> dict[str, Any]:
         out["duration_s"] = duration
         out["source"] = "summary.json"
         return out
-    floor = run.ticks.get(FLOOR_MARGIN_COLUMN)
+    floor = run.ticks.get(FLOOR_MARGIN_COLUMN, run.ticks.get(LEGACY_FLOOR_MARGIN_COLUMN))
     violation = None
     if floor is not None:
         armed = floor[np.isfinite(floor)]

@@ -43,9 +43,6 @@ from ..control.virtual_fixtures import (
     BoneKeepOut,
     DepthFloor,
     LineCorridor,
-    LocalFloor,
-    PathKeepOut,
-    PathTube,
 )
 from ..drivers.base import LinkStatus
 from ..errors import SolverError
@@ -385,12 +382,12 @@ def tolerance_breaches(supervisor: Supervisor, blade: str) -> list[dict]:
 
 
 def fixture_concern(fixture) -> str:
-    """What a fixture holds, in the plan's words: ``"lateral"`` (the corridor or tube),
+    """What a fixture holds, in the plan's words: ``"lateral"`` (the corridor),
     ``"depth"`` (the floor), ``"keep_out"`` (the bone outside the kerf), ``"orientation"``."""
-    if isinstance(fixture, (LineCorridor, PathTube)):
+    if isinstance(fixture, LineCorridor):
         return "lateral"
-    if isinstance(fixture, (DepthFloor, LocalFloor)):
+    if isinstance(fixture, DepthFloor):
         return "depth"
-    if isinstance(fixture, (BoneKeepOut, PathKeepOut)):
+    if isinstance(fixture, BoneKeepOut):
         return "keep_out"
     return "orientation" if fixture.unit == "sin" else fixture.name

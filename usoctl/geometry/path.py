@@ -118,12 +118,23 @@ class SurfacePath:
     Args:
         points: (N, 3) stations on the surface [m], N >= 2, consecutive ones distinct.
         normals: (N, 3) outward unit surface normals at them.
+        frame: For stations on a straight line on a plane, the line's frame to use as is (4, 4)
+            (:meth:`straight` passes the plan frame, so that the path's frame is the plan's
+            bit for bit); by default :func:`~usoctl.transforms.frame_from_line` of the first
+            and last station.
+
+    Attributes:
+        plane_frame: (4, 4) for a straight path on a plane, the frame whose coordinates *are*
+            the path coordinates (origin the first station, x the tangent, y the lateral, z
+            the normal: arc length = x, lateral = y, height = z, beyond the ends too);
+            ``None`` for a curved path. The fixtures' zero-curvature branch reads it: affine
+            coordinates, constant gradients, no closest-point query.
 
     Raises:
         PathGeometryError: fewer than two stations, or two consecutive ones equal.
     """
 
-    def __init__(self, points: np.ndarray, normals: np.ndarray):
+    def __init__(self, points: np.ndarray, normals: np.ndarray, frame: np.ndarray | None = None):
         c = np.array(points, dtype=float)
         n = _unit_rows(np.array(normals, dtype=float))
         if c.ndim != 2 or c.shape[1] != 3 or len(c) < 2 or n.shape != c.shape:
@@ -149,11 +160,15 @@ class SurfacePath:
         self.curved = bool(
             max(np.abs(np.diff(a, axis=0)).max() for a in (t, lat, n)) > STRAIGHT_TOLERANCE
         )
+        self.plane_frame: np.ndarray | None = None
         if not self.curved:
             # Straight on a plane: one frame, the straight line's (frame_from_line), exactly
             # (differences of rounded stations would turn it by ~1e-13).
-            frame = frame_from_line(c[0], c[-1], n[0])
-            t, lat, n = (np.tile(frame[:3, a], (len(c), 1)) for a in range(3))
+            if frame is None:
+                frame = frame_from_line(c[0], c[-1], n[0])
+            self.plane_frame = np.array(frame, dtype=float)
+            self.plane_frame[:3, 3] = c[0]
+            t, lat, n = (np.tile(self.plane_frame[:3, a], (len(c), 1)) for a in range(3))
         self.s = np.concatenate([[0.0], np.cumsum(seg_len)])
         self.c, self.t, self.n, self.l = c, t, n, lat
         self.dc = dc
@@ -197,12 +212,27 @@ class SurfacePath:
         d = np.asarray(end, float) - frame[:3, 3]
         length = float(d @ frame[:3, 0])
         stations = np.array([frame[:3, 3], frame[:3, 3] + length * frame[:3, 0]])
-        return cls(stations, np.array([frame[:3, 2], frame[:3, 2]]))
+        return cls(stations, np.array([frame[:3, 2], frame[:3, 2]]), frame=frame)
 
     @property
     def length(self) -> float:
         """Arc length of the path [m]."""
         return float(self.s[-1])
+
+    @property
+    def entry_frame(self) -> np.ndarray:
+        """(4, 4) the local frame at the path's start: origin the first station, x the tangent,
+        y the lateral, z the normal (of a straight path: :attr:`plane_frame`)."""
+        if self.plane_frame is not None:
+            return self.plane_frame.copy()
+        frame = np.eye(4)
+        frame[:3, 0], frame[:3, 1], frame[:3, 2], frame[:3, 3] = (
+            self.t[0],
+            self.l[0],
+            self.n[0],
+            self.c[0],
+        )
+        return frame
 
     # -- by arc length -----------------------------------------------------------------------
 

@@ -17,11 +17,7 @@ from ..control.virtual_fixtures import (
     DepthFloor,
     Fixture,
     LineCorridor,
-    LocalFloor,
     ObstacleClearance,
-    PathKeepOut,
-    PathOrientation,
-    PathTube,
 )
 from ..drivers.base import RobotDriver
 from ..drivers.generator import Generator, OutputGenerator, SimulatedGenerator
@@ -51,16 +47,16 @@ class CutSetup:
 
 
 def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
-    """The fixture set of a planned straight cut: keep-out, corridor, floor, orientation.
+    """The fixture set of a planned cut: keep-out, corridor, floor, orientation, on its path.
 
-    The bone keep-out (armed from the first tick) lets the blade into the bone only through
-    the kerf slot over the line; the slot holds the blade part that can be below the
-    clearance at the final floor, tilted by up to the orientation fixture's cone
-    (:meth:`ToolSpec.immersion_height`). The floor starts at the first pass's
+    A straight line and a curved path are the same four fixtures on :attr:`Plan.cut_path` (the
+    line as a path of zero curvature). The bone keep-out (armed from the first tick) lets the
+    blade into the bone only through the kerf slot along the path; the slot holds the blade
+    part that can be below the clearance at the final floor, tilted by up to the orientation
+    fixture's cone (:meth:`ToolSpec.immersion_height`). The floor starts at the first pass's
     (:func:`usoctl.safety.arming.FixtureSchedule` moves it pass by pass).
     """
-    frame = plan.plan_frame
-    tol = plan.tolerances
+    path, tol = plan.cut_path, plan.tolerances
     immersed = tool.immersion_height(plan.floor_depth, tol.surface_clearance, 2 * tol.orientation)
     if not immersed < tool.blade_length:
         raise ConfigError(
@@ -68,32 +64,8 @@ def fixtures_for_plan(plan: Plan, tool: ToolSpec) -> list[Fixture]:
             f"shorter than the blade, {tool.blade_length * 1e3:g} mm (tool {tool.name!r})"
         )
     slot = tool.blade_vertices(immersed)
-    if plan.path is not None:
-        return path_fixtures(plan, tool, slot)
     return [
         BoneKeepOut(
-            frame,
-            plan.length,
-            tol.lateral + tool.blade_thickness / 2,
-            tol.end_overrun,
-            tol.surface_clearance,
-            blade_vertices=tool.blade_vertices(),
-            slot_vertices=slot,
-            upper_vertices=np.vstack([slot[4:], tool.blade_vertices()[4:]]),
-        ),
-        LineCorridor(frame, tol.lateral, tool.edge_ends()),
-        DepthFloor(frame, float(plan.pass_floor_depths()[0]), tool.edge_corners()),
-        BladeOrientation(frame, tol.orientation),
-    ]
-
-
-def path_fixtures(plan: Plan, tool: ToolSpec, slot: np.ndarray) -> list[Fixture]:
-    """The fixture set of a curved cut along ``plan.path``: the same four fixtures, in the
-    path's local frame (:mod:`usoctl.control.virtual_fixtures.path_points`)."""
-    path, tol = plan.path, plan.tolerances
-    assert path is not None
-    return [
-        PathKeepOut(
             path,
             tol.lateral + tool.blade_thickness / 2,
             tol.end_overrun,
@@ -102,9 +74,9 @@ def path_fixtures(plan: Plan, tool: ToolSpec, slot: np.ndarray) -> list[Fixture]
             slot_vertices=slot,
             upper_vertices=np.vstack([slot[4:], tool.blade_vertices()[4:]]),
         ),
-        PathTube(path, tol.lateral, tool.edge_ends()),
-        LocalFloor(path, float(plan.pass_floor_depths()[0]), tool.edge_corners()),
-        PathOrientation(path, tol.orientation),
+        LineCorridor(path, tol.lateral, tool.edge_ends()),
+        DepthFloor(path, float(plan.pass_floor_depths()[0]), tool.edge_corners()),
+        BladeOrientation(path, tol.orientation),
     ]
 
 

@@ -13,7 +13,7 @@ when pass ``k`` starts to insert, with the blade above the surface.
 from __future__ import annotations
 
 from ..control.controller import DiffIKController
-from ..control.virtual_fixtures import DepthFloor, LocalFloor
+from ..control.virtual_fixtures import DepthFloor
 from ..model.blade import BladeState
 from ..motion import Phase
 from ..plan import Plan
@@ -35,9 +35,7 @@ class FixtureSchedule:
     def __init__(self, controller: DiffIKController, plan: Plan):
         self.controller = controller
         self.pass_floors = plan.pass_floor_depths()
-        self.floor = next(
-            (f for f in controller.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None
-        )
+        self.floor = next((f for f in controller.fixtures if isinstance(f, DepthFloor)), None)
         self._pass = -1
         controller.armed = False
         self._set_pass(0)

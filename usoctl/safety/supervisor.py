@@ -49,10 +49,7 @@ from ..control.virtual_fixtures import (
     DepthFloor,
     Fixture,
     LineCorridor,
-    LocalFloor,
     ObstacleClearance,
-    PathKeepOut,
-    PathTube,
 )
 from ..drivers.base import LinkStatus
 from ..drivers.fri.messages import Quality, SafetyState
@@ -278,12 +275,8 @@ class Supervisor:
         self.robot = robot
         self.joint_limits = joint_limits
         self.fixtures = list(fixtures)
-        self.floor = next(
-            (f for f in self.fixtures if isinstance(f, (DepthFloor, LocalFloor))), None
-        )
-        self.keep_out = next(
-            (f for f in self.fixtures if isinstance(f, (BoneKeepOut, PathKeepOut))), None
-        )
+        self.floor = next((f for f in self.fixtures if isinstance(f, DepthFloor)), None)
+        self.keep_out = next((f for f in self.fixtures if isinstance(f, BoneKeepOut)), None)
         self._keep_out_index = self.fixtures.index(self.keep_out) if self.keep_out else -1
         self._floor_index = self.fixtures.index(self.floor) if self.floor is not None else -1
         self.dt = float(dt)
@@ -336,7 +329,7 @@ class Supervisor:
         """The measured blade's allowed violation of ``fixture`` [m, or rad for orientation]."""
         if fixture.unit == "sin":
             return self.limits.measured_tilt
-        if isinstance(fixture, (LineCorridor, PathTube)):
+        if isinstance(fixture, LineCorridor):
             return self.limits.measured_corridor
         return self.limits.measured_fixture_violation
 
@@ -386,7 +379,7 @@ class Supervisor:
             if margin < 0.0:
                 where = (
                     " (below the plan's surface plane plus its clearance, outside the kerf)"
-                    if isinstance(fixture, (BoneKeepOut, PathKeepOut))
+                    if isinstance(fixture, BoneKeepOut)
                     else ""
                 )
                 return FaultReport(

@@ -206,7 +206,7 @@ def _execute(
 def _outcome_columns(cut: Cut, completed: bool, s: dict[str, Any]) -> dict[str, Any]:
     depth = cut.plan.target_depth * 1e3
     margins = s.get("min_fixture_margin") or {}
-    floor = [v for k, v in margins.items() if k in ("depth_floor", "local_floor")]
+    floor = [v for k, v in margins.items() if k == "depth_floor"]
     refused = s.get("fault") in ("plan_refused", "timing_preflight")
     row: dict[str, Any] = {
         "status": "completed" if completed else ("refused" if refused else "fault"),

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..analysis.metrics import CutMetrics, compute_path_metrics
-from ..control.virtual_fixtures import DepthFloor, LocalFloor
+from ..control.virtual_fixtures import DepthFloor
 from ..errors import ConfigError
 from ..estimation.compensation import DeflectionCompensator
 from ..estimation.deflection_monitor import DeflectionMonitor
@@ -126,7 +126,7 @@ def true_blade_metrics(setup: CutSetup, plant: ElasticPlant) -> CutMetrics:
 def below_floor(setup: CutSetup, plant: ElasticPlant) -> tuple[float, float]:
     """The deepest any blade corner went below the depth floor [m] over the run: of the
     commanded configurations, of the plant's true blade."""
-    floor = next(f for f in setup.controller.fixtures if isinstance(f, (DepthFloor, LocalFloor)))
+    floor = next(f for f in setup.controller.fixtures if isinstance(f, DepthFloor))
     robot, h = setup.robot, plant.history()
     st = robot.new_state()
     commanded = 0.0

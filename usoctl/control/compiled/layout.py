@@ -9,13 +9,12 @@ Every row of the controller (in its row order) is one entry of :attr:`KernelLayo
 - for the bone keep-out's rows also the *mode* they belong to (above / slot): the rows of the
   mode not chosen are inert, exactly as :class:`~..virtual_fixtures.BoneKeepOut` makes them.
 
-The fixtures along a path (:class:`~..virtual_fixtures.PathKeepOut`, ``PathTube``,
-``LocalFloor``, ``PathOrientation``: a line is a path too) have the same rows with the plan
-coordinates replaced by the path coordinates of each point (arc length, lateral offset, height
-above the local surface) and the orientation's plan axes by the tip's local frame: with
-``path=True`` (the controller's compiled tick) they are laid out like the planar ones, their
-coordinates and gradients coming each tick from the path's compiled query
-(:class:`~.tick.CompiledTick`). The obstacle clearance
+Every fixture is on the cut path (a line is a path, :mod:`..virtual_fixtures.points`). On a
+straight path the rows read the plane frame's coordinates (:attr:`KernelLayout.frame`), computed
+in the kernels; on a curved one (:attr:`KernelLayout.path`) the plan coordinates are replaced by
+the path coordinates of each point (arc length, lateral offset, height above the local surface)
+and the orientation's plan axes by the tip's local frame, the coordinates and gradients coming
+each tick from the path's compiled query (:class:`~.tick.CompiledTick`). The obstacle clearance
 (:class:`~..virtual_fixtures.ObstacleClearance`: coal distances, no kernel) has *external* rows:
 the caller fills them each tick (:attr:`KernelLayout.external`). A fixture this layout does not
 know makes
@@ -35,13 +34,10 @@ from ..virtual_fixtures import (
     BoneKeepOut,
     Fixture,
     ObstacleClearance,
-    PathKeepOut,
-    PathOrientation,
+    PointFixture,
 )
 from ..virtual_fixtures.base import LINEARISATION_ALLOWANCE
 from ..virtual_fixtures.keep_out import FEASIBLE_TOLERANCE, INERT_MARGIN
-from ..virtual_fixtures.path_points import PathPointFixture
-from ..virtual_fixtures.points import PointFixture
 from .kernels import (
     AXIS,
     DOT,
@@ -86,25 +82,22 @@ class KernelLayout:
         fixtures: The controller's fixtures, in its row order.
         posture: (n,) posture target [rad]. weights: (6,) task weights.
         lower, upper, v_max: (n,) joint limits with margin [rad], velocity limits [rad/s].
-        path: Whether fixtures along a path may be laid out (their coordinates then come from
-            the path's query each tick, :class:`~.tick.CompiledTick`).
 
     Raises:
-        KernelUnsupported: a fixture type the kernel does not know, point fixtures on more
-            than one plan frame or path, planar and path fixtures together, or more than one
-            keep-out.
+        KernelUnsupported: a fixture type the kernel does not know, blade fixtures on more
+            than one path, or more than one keep-out.
 
     Attributes:
         rows: (R, 5) int64 per row: kind, point index, plan axis, keep-out mode tag, dot index.
         sign, const: (R,) float per row (point and orientation rows alike).
         points: (K, 3) blade points of all point rows, in the tip frame [m].
-        frame: (4, 4) the plan frame of the point rows [m].
+        frame: (4, 4) the plane frame of a straight path [m] (the identity on a curved one:
+            every row reads the path's query).
         target_points: (V,) int64 indices in :attr:`points` of the keep-out's whole-blade
             vertices (its mode choice tests the target pose with them).
-        keep_out: The :class:`BoneKeepOut` (or :class:`PathKeepOut`) among the fixtures, or
-            ``None``.
-        path: The :class:`~usoctl.geometry.path.SurfacePath` of the fixtures along a path, or
-            ``None`` (planar fixtures).
+        keep_out: The :class:`BoneKeepOut` among the fixtures, or ``None``.
+        path: The curved :class:`~usoctl.geometry.path.SurfacePath` of the fixtures, or
+            ``None`` (a straight path: the kernels' affine coordinates).
     """
 
     def __init__(
@@ -115,41 +108,34 @@ class KernelLayout:
         lower: np.ndarray,
         upper: np.ndarray,
         v_max: np.ndarray,
-        path: bool = False,
     ):
         self.fixtures = list(fixtures)
         if not self.fixtures:
             raise KernelUnsupported("no fixtures (the reference tick runs a controller without)")
-        point_fixtures: list[PointFixture | PathPointFixture] = []
-        keep_outs = [f for f in self.fixtures if isinstance(f, (BoneKeepOut, PathKeepOut))]
+        point_fixtures: list[PointFixture] = []
+        keep_outs = [f for f in self.fixtures if isinstance(f, BoneKeepOut)]
         if len(keep_outs) > 1:
             raise KernelUnsupported("more than one bone keep-out")
         self.keep_out = keep_outs[0] if keep_outs else None
-        kinds = (PathKeepOut, PathPointFixture, PathOrientation)
         for f in self.fixtures:
-            if isinstance(f, kinds) and not path:
-                raise KernelUnsupported(f"fixture {f.name!r} ({type(f).__name__}) is not compiled")
-            if isinstance(f, (BoneKeepOut, PathKeepOut)):
+            if isinstance(f, BoneKeepOut):
                 point_fixtures += [f.above, f.kerf, f.upper]
-            elif isinstance(f, (PointFixture, PathPointFixture)):
+            elif isinstance(f, PointFixture):
                 point_fixtures.append(f)
-            elif isinstance(f, ObstacleClearance):
-                pass  # external rows, filled by the caller (kernels.EXTERNAL)
-            elif type(f) is not BladeOrientation and not isinstance(f, kinds):
+            elif not isinstance(f, (ObstacleClearance, BladeOrientation)):
+                # (the obstacle clearance has external rows, filled by the caller)
                 raise KernelUnsupported(f"fixture {f.name!r} ({type(f).__name__}) is not compiled")
-        on_path = [f for f in self.fixtures if isinstance(f, kinds)]
-        self.path = on_path[0].path if on_path else None
-        if on_path:
-            self._check_one_path(on_path)
-            frame = np.eye(4)  # unused: every row reads the path's query
-        else:
-            frame = self._one_plan_frame(point_fixtures)
+        cut_path = self._one_path()
+        self.path = cut_path if cut_path is not None and cut_path.curved else None
+        frame = np.eye(4)
+        if cut_path is not None and cut_path.plane_frame is not None:
+            frame = cut_path.plane_frame
         self.frame = frame.copy()
         self._point_fixtures = point_fixtures
         for f in point_fixtures:  # a parameter change (a pass floor) reaches these tables too
             if not hasattr(f, "_compiled_in"):
                 f._compiled_in = []
-            f._compiled_in.append(self)  # type: ignore[arg-type]  # both have refresh()
+            f._compiled_in.append(self)
         n_rows = sum(f.rows for f in self.fixtures)
         n_points = sum(len(f.points) for f in point_fixtures)
         n = len(posture)
@@ -180,30 +166,15 @@ class KernelLayout:
         #: target points.
         self.dims = np.array([n, n_rows, n_rows, n_points, n_target], dtype=np.int64)
 
-    def _check_one_path(self, on_path: Sequence[Fixture]) -> None:
-        """Every blade fixture on the same path, none planar."""
-        blade = [f for f in self.fixtures if not isinstance(f, ObstacleClearance)]
-        if len(on_path) != len(blade):
-            planar = next(f for f in blade if f not in on_path)
-            raise KernelUnsupported(f"fixture {planar.name!r} is planar beside path fixtures")
-        for f in on_path:
-            if getattr(f, "path", None) is not self.path:
-                raise KernelUnsupported(f"fixture {f.name!r} is on another path")
-
-    def _one_plan_frame(self, point_fixtures: list) -> np.ndarray:
-        """The plan frame all planar fixtures share (orientation fixtures included)."""
-        frame = np.asarray(point_fixtures[0].plan_frame if point_fixtures else np.eye(4), float)
-        if any(not np.array_equal(f.plan_frame, frame) for f in point_fixtures[1:]):
-            raise KernelUnsupported("point fixtures on more than one plan frame")
-        for f in self.fixtures:
-            if isinstance(f, BladeOrientation):
-                if not point_fixtures:
-                    frame = np.eye(4)
-                    frame[:3, 0], frame[:3, 2] = f.x, f.z
-                    frame[:3, 1] = np.cross(f.z, f.x)
-                if not (np.array_equal(f.x, frame[:3, 0]) and np.array_equal(f.z, frame[:3, 2])):
-                    raise KernelUnsupported("orientation fixture on another plan frame")
-        return frame
+    def _one_path(self):
+        """The path every blade fixture is on (``None`` without blade fixtures)."""
+        kinds = (BoneKeepOut, PointFixture, BladeOrientation)
+        blade = [f for f in self.fixtures if isinstance(f, kinds)]
+        paths = {id(f.path): f for f in blade}
+        if len(paths) > 1:
+            other = list(paths.values())[1]
+            raise KernelUnsupported(f"fixture {other.name!r} is on another path")
+        return blade[0].path if blade else None
 
     def refresh(self) -> None:
         """Re-read every row (after a fixture's parameter changed, e.g. a pass floor)."""
@@ -217,12 +188,12 @@ class KernelLayout:
             offset += len(f.points)
         r = 0
         for fixture in self.fixtures:
-            if isinstance(fixture, (BoneKeepOut, PathKeepOut)):
+            if isinstance(fixture, BoneKeepOut):
                 modes = (BoneKeepOut.ABOVE, BoneKeepOut.SLOT, BoneKeepOut.SLOT)
                 parts = zip((fixture.above, fixture.kerf, fixture.upper), modes, strict=True)
                 for part, mode in parts:
                     r = self._point_rows(part, r, mode)
-            elif isinstance(fixture, (PointFixture, PathPointFixture)):
+            elif isinstance(fixture, PointFixture):
                 r = self._point_rows(fixture, r, NO_MODE)
             elif isinstance(fixture, ObstacleClearance):
                 n = fixture.rows
@@ -231,8 +202,8 @@ class KernelLayout:
                 self.sign[r : r + n] = 0.0
                 self.const[r : r + n] = 0.0
                 r += n
-            else:  # BladeOrientation or PathOrientation (checked in __init__)
-                assert isinstance(fixture, (BladeOrientation, PathOrientation))
+            else:  # BladeOrientation (checked in __init__)
+                assert isinstance(fixture, BladeOrientation)
                 n = fixture.rows
                 self.rows[r : r + n, KIND] = ORIENTATION
                 self.rows[r : r + n, MODE] = NO_MODE
@@ -241,7 +212,7 @@ class KernelLayout:
                 self.const[r : r + n] = fixture.row_constants
                 r += n
 
-    def _point_rows(self, fixture: PointFixture | PathPointFixture, r: int, mode: int) -> int:
+    def _point_rows(self, fixture: PointFixture, r: int, mode: int) -> int:
         k, axis, sign, const = fixture.row_spec()
         n = len(k)
         self.rows[r : r + n, KIND] = POINT

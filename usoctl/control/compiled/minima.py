@@ -33,9 +33,7 @@ class CompiledMinima:
     def __init__(self, fixtures: Sequence[Fixture], nq: int):
         self.fixtures = list(fixtures)
         zeros = np.zeros(nq)
-        self.layout = KernelLayout(
-            self.fixtures, zeros, np.zeros(6), zeros, zeros, zeros, path=True
-        )
+        self.layout = KernelLayout(self.fixtures, zeros, np.zeros(6), zeros, zeros, zeros)
         self.paths = PathBuffer(self.layout)
         rows = self.layout.dims[kernels.D_ROWS]
         self.scratch = np.zeros(kernels.scratch_size(nq, rows, len(self.layout.points)))

@@ -15,12 +15,13 @@ into the QP before :func:`.kernels.build`, which leaves them (*external* rows); 
 each trial state go where :func:`.kernels.check_trial` reads them. Its Taylor bound is
 infinite, so every step of a controller with an obstacle takes the nonlinear check.
 
-**Fixtures along a path** (every fixture of a curved plan, :mod:`.layout`): before
+**Fixtures along a curved path** (:mod:`.layout`; a straight one is the plane frame's affine
+coordinates, computed in the kernels): before
 :func:`.kernels.build` (and before each nonlinear check) the blade points at the compensated
 state are located on the path by its compiled query
 (:meth:`~usoctl.geometry.path.SurfacePath.locate_into`, the tip as the last point) into the
 path buffer the kernels read, with the same numpy operations as the reference fixtures
-(:class:`~usoctl.control.virtual_fixtures.path_points.CompiledPathPoints`); the keep-out's
+(:class:`~usoctl.control.virtual_fixtures.points.CompiledPointFixtures`); the keep-out's
 mode choice gets the target's lowest vertex above the local surface from the keep-out's own
 query. A curved path's second derivatives are unbounded at its stations: every step gets the
 nonlinear check, as on the reference tick.
@@ -74,7 +75,6 @@ class CompiledTick:
             limits.lower,
             limits.upper,
             limits.v_max,
-            path=True,
         )
         self.rows = controller.rows
         row_tolerance = controller.backend.row_tolerance

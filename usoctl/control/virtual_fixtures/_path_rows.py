@@ -1,4 +1,5 @@
-"""The compiled rows of :class:`~.path_points.CompiledPathPoints` (numba, no allocation)."""
+"""The compiled rows of :class:`~.points.CompiledPointFixtures` on a curved path (numba, no
+allocation)."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from .points import CompiledPointFixtures, PointFixture
 class FixtureSet:
     """Fixtures whose rows are evaluated together, into rows ``offset ...`` of a larger array.
 
-    The point fixtures (corridor, floor, ...) are evaluated in a few vectorised operations
+    The point fixtures (corridor, floor, ...) on one path are evaluated together
     (:class:`CompiledPointFixtures`) and their rows scattered to their places; the others one
     by one.
 

@@ -1,22 +1,25 @@
-"""Depth floor: no point of the cutting edge goes deeper than the floor."""
+"""Depth floor: no point of the cutting edge goes deeper than the floor below the surface."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ...errors import ConfigError
-from .points import AXIS_Z, PointFixture
+from ...geometry.path import SurfacePath
+from .points import COORD_Z, PointFixture
 
 
 class DepthFloor(PointFixture):
     r"""Keeps the lowest points of the blade (the edge corners) above the depth floor.
 
-    With :math:`z` the outward surface normal, :math:`o` the line start on the surface and
-    :math:`D_f` the floor depth below the surface, for each corner :math:`c_k`:
+    :math:`z_k` is the height of corner :math:`c_k` above the local bone surface along its
+    normal at the corner's closest path point (:mod:`usoctl.geometry.path`; on a straight line
+    on a plane :math:`z^T (c_k - o)` with :math:`z` the outward normal and :math:`o` the line
+    start), :math:`D_f` the floor depth below the surface:
 
     .. math::
 
-        m_k = z^T (c_k - o) + D_f \ge 0, \qquad \nabla m_k = z^T J_{c_k}.
+        m_k = z_k + D_f \ge 0, \qquad \nabla m_k = \nabla_q z_k \ \text{(:mod:`.points`)}.
 
     Applying it to all four corners (not only the tip frame) means a tilted blade cannot dip
     one corner below the floor.
@@ -26,17 +29,17 @@ class DepthFloor(PointFixture):
     blade outside the fixture.
 
     Args:
-        plan_frame: (4, 4) plan frame in the base frame [m].
-        floor_depth: Depth of the floor below the surface [m], > 0.
+        path: The cut path (:attr:`usoctl.plan.Plan.cut_path`).
+        floor_depth: :math:`D_f` [m], > 0.
         corners: (k, 3) blade corners in the tip frame [m].
     """
 
     name = "depth_floor"
 
-    def __init__(self, plan_frame: np.ndarray, floor_depth: float, corners: np.ndarray):
+    def __init__(self, path: SurfacePath, floor_depth: float, corners: np.ndarray):
         if not floor_depth > 0.0:
             raise ConfigError(f"floor depth {floor_depth!r} m must be > 0")
-        self.plan_frame = np.array(plan_frame, dtype=float)
+        self.path = path
         self.floor_depth = float(floor_depth)
         self.points = np.asarray(corners, dtype=float)
         self.rows = len(self.points)
@@ -53,5 +56,4 @@ class DepthFloor(PointFixture):
 
     def row_spec(self):
         k = np.arange(len(self.points))
-        z = np.full(k.size, AXIS_Z)
-        return k, z, np.ones(k.size), np.full(k.size, self.floor_depth)
+        return k, np.full(k.size, COORD_Z), np.ones(k.size), np.full(k.size, self.floor_depth)
