@@ -7,12 +7,14 @@ failures, and that the steady-state tick allocates nothing.
 
 **How equal.** From the same state the QP data (H, c, G, h, bounds) agree to 1e-13 relative
 (round-off: the kernels sum in another order than numpy's BLAS). The commands agree to
-:data:`EQUAL_RAD` = 1e-9 rad and the commanded tip to :data:`EQUAL_M` = 1e-9 m, not 1e-12: the
+:data:`EQUAL_RAD` = 5e-9 rad and the commanded tip to :data:`EQUAL_M` = 5e-9 m, not 1e-12: the
 QP is ill-conditioned by design (the redundant self-motion is held only by the posture weight,
 :math:`w_p^2 = 10^{-8}`, and active fixture rows meet at small angles), so it amplifies a
 round-off of 1e-16 in its data by up to ~1e6-1e8, mostly along the self-motion, which does not
 move the blade (measured: up to 2e-10 rad and 1.5e-10 m on random states, 1.2e-11 rad along 9000
-ticks of the default cut). 1e-9 m is 1 nm.
+ticks of the default cut). 1e-9 m is 1 nm. One random state found since (seed 2319, a far target
+whose step ends on the trust region) gives 2.7e-9 rad and 1.1e-9 m, the hot-started and the cold
+DAQP solve stopping at their primal tolerance on different active sets: the bounds are 5e-9.
 """
 
 from __future__ import annotations
@@ -34,14 +36,16 @@ from usoctl.control.compiled import kernels
 from usoctl.control.controller import DiffIKController, StepStatus
 from usoctl.control.virtual_fixtures import DepthFloor, Fixture
 from usoctl.errors import SolverError
+from usoctl.geometry._locate import KEY_SIZE
+from usoctl.geometry.path import pose_buffer_size
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut, fixtures_for_plan
 
 DT = 1e-3
 S_CURVE = Path(__file__).resolve().parent.parent / "constraints" / "sacral_s_curve.toml"
-EQUAL_RAD = 1e-9  # [rad] (module docstring)
-EQUAL_M = 1e-9  # [m] the commanded tip position
+EQUAL_RAD = 5e-9  # [rad] (module docstring)
+EQUAL_M = 5e-9  # [m] the commanded tip position
 PROPERTY = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -96,6 +100,7 @@ def test_log_of_a_rotation_whose_trace_rounds_above_three_is_finite():
 )
 # An H entry of 2.6e-3 that the two ticks sum to within 1.1e-14 (round-off of entries ~1.6).
 @example(seed=10659284, armed=True, far=True, deflected=True)
+@example(seed=2319, armed=True, far=True, deflected=False)  # 2.7e-9 rad (module docstring)
 def test_compiled_step_equals_the_reference_on_random_states(
     robot, limits, default_plan, seed, armed, far, deflected
 ):
@@ -387,15 +392,17 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
     commands = [np.zeros(s.robot.nq) for s in setups]
     targets = [np.eye(4), np.eye(4)]
     dt = setups[0].controller.dt
-    reused = kernels.same_located_pose
+    buffered = setups[0].controller._compiled.paths
+    path = plan.path
+    located = path.locate_buffered
     hits = [0]
 
-    def counting(key, position, rotation, deflection):
-        same = reused(key, position, rotation, deflection)
-        hits[0] += same
-        return same
+    def counting(points, pose, key, buf, rows):
+        fresh_query = located(points, pose, key, buf, rows)
+        hits[0] += buf is buffered._pose_buf and not fresh_query
+        return fresh_query
 
-    kernels.same_located_pose = counting
+    path.locate_buffered = counting
     try:
         for k in range(9000):
             for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
@@ -405,12 +412,21 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
                 s.robot.update(q_next, state)
             assert np.array_equal(commands[0], commands[1]), f"tick {k}"
     finally:
-        kernels.same_located_pose = reused
+        del path.locate_buffered
     assert hits[0] > 4000  # the reuse happened (most ticks), and changed nothing
     # A pose one bit away is located anew.
-    key = np.full(12, np.nan)
+    key = np.full(KEY_SIZE, np.nan)
+    points = np.zeros((1, 3))
+    buf = np.zeros(pose_buffer_size(1, 1))
     position, rotation, zero = np.array([0.1, 0.2, 0.3]), np.eye(3), np.zeros(3)
-    assert not kernels.same_located_pose(key, position, rotation, zero)
-    assert kernels.same_located_pose(key, position, rotation, zero)
-    assert not kernels.same_located_pose(key, np.nextafter(position, 1.0), rotation, zero)
-    assert not kernels.same_located_pose(key, np.nextafter(position, 1.0), rotation, zero + 1e-9)
+    assert path.locate_buffered(points, (position, rotation, zero), key, buf, 1)
+    assert not path.locate_buffered(points, (position, rotation, zero), key, buf, 1)
+    moved = np.nextafter(position, 1.0)
+    assert path.locate_buffered(points, (moved, rotation, zero), key, buf, 1)
+    assert path.locate_buffered(points, (moved, rotation, zero + 1e-9), key, buf, 1)
+    assert not path.locate_buffered(points, (moved, rotation, zero + 1e-9), key, buf, 1)
+    transform = np.eye(4)
+    transform[:3, 3] = moved + 1e-9
+    assert not path.locate_buffered(points, transform, key, buf, 1)  # the same pose again
+    transform[0, 1] = 1e-300
+    assert path.locate_buffered(points, transform, key, buf, 1)

@@ -615,12 +615,10 @@ def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Segment | 
     Returns:
         The segment (``t0`` = 0), or ``None`` when the tip is already at or above that height.
     """
-    normal = plan.plan_frame[:3, 2]
-    height = float(np.dot(pose[:3, 3] - plan.entry, normal))
-    if plan.path is not None:  # along the local normal at the tip's closest path point
-        query = plan.path.locate(pose[:3, 3][None])
-        height = float(query.coords[0, 2])
-        normal = query.normal[0] / float(np.linalg.norm(query.normal[0]))
+    # Along the local normal at the tip's closest point on the cut path (a line's: its normal).
+    query = plan.cut_path.locate(pose[:3, 3][None])
+    height = float(query.coords[0, 2])
+    normal = query.normal[0] / float(np.linalg.norm(query.normal[0]))
     length = plan.approach_height - height
     if length <= 0.0:
         return None

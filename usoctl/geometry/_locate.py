@@ -172,3 +172,142 @@ def locate_pose_kernel(
     for j in range(k):
         lowest = min(lowest, coords[j, 2])
     return lowest
+
+
+# -- one compiled call per query (the control tick) -------------------------------------------
+#
+# A call from Python into numba costs ~0.2 us per array argument (their unboxing): the query
+# above takes 15 (19 with the pose), ~4 us before any work. The entries below take the path as
+# one packed table (:func:`pack_table`) and the query, the body's offsets and its points in the
+# world as views of one buffer (:func:`pose_buffer_size`), and remember the pose they located
+# at (a ``key``), so that a tick locates with one call of 7-9 arguments, and not at all for the
+# pose it located last.
+
+#: Floats per point of a query in a buffer: coordinates 3, gradients 9, tangent, normal, their
+#: changes and the foot's gradient 3 each.
+QUERY_FLOATS = 27
+#: Length of a pose key: the located position (3), the rotation row by row (9), the lowest
+#: height of the body's points at that pose (1).
+KEY_SIZE = 13
+
+
+def pack_table(c, s, seg_data, seg_len, frames, coarse_step: int) -> np.ndarray:
+    """The path's arrays in one float table: ``[N, coarse step, c, s, seg_data, seg_len,
+    frames]`` (:func:`table_views`)."""
+    n = len(c)
+    parts = [np.array([n, coarse_step], dtype=float), c, s, seg_data, seg_len, frames]
+    return np.ascontiguousarray(np.concatenate([np.ravel(p) for p in parts]))
+
+
+def pose_buffer_size(points: int, rows: int) -> int:
+    """Length of a pose buffer: the query of ``rows`` points, the offsets of the body's
+    ``points`` and the ``rows`` located points in the world."""
+    return QUERY_FLOATS * rows + 3 * points + 3 * rows
+
+
+@njit(cache=True)
+def table_views(table):  # pragma: no cover - compiled
+    """Views of a packed table: c, s, seg_data, seg_len, frames, coarse step."""
+    n, step = int(table[0]), int(table[1])
+    o = 2
+    c = table[o : o + 3 * n].reshape((n, 3))
+    o += 3 * n
+    s = table[o : o + n]
+    o += n
+    seg_data = table[o : o + 21 * (n - 1)].reshape((n - 1, 7, 3))
+    o += 21 * (n - 1)
+    seg_len = table[o : o + n - 1]
+    o += n - 1
+    frames = table[o : o + 9 * n].reshape((n, 3, 3))
+    return c, s, seg_data, seg_len, frames, step
+
+
+@njit(cache=True)
+def query_views(buf, rows):  # pragma: no cover - compiled
+    """The query of ``rows`` points at the start of a pose buffer: coords, grads, tangent,
+    normal, d_tangent, d_normal, du_dp (:class:`~.path.PathQuery`'s fields)."""
+    coords = buf[0 : 3 * rows].reshape((rows, 3))
+    grads = buf[3 * rows : 12 * rows].reshape((rows, 3, 3))
+    o = 12 * rows
+    tangent = buf[o : o + 3 * rows].reshape((rows, 3))
+    normal = buf[o + 3 * rows : o + 6 * rows].reshape((rows, 3))
+    d_tangent = buf[o + 6 * rows : o + 9 * rows].reshape((rows, 3))
+    d_normal = buf[o + 9 * rows : o + 12 * rows].reshape((rows, 3))
+    du_dp = buf[o + 12 * rows : o + 15 * rows].reshape((rows, 3))
+    return coords, grads, tangent, normal, d_tangent, d_normal, du_dp
+
+
+@njit(cache=True)
+def _locate_at_key(points, key, table, coarse, buf, rows):  # pragma: no cover - compiled
+    """The query of the body's points (and, past them, the pose's position) at the pose in
+    ``key``; the lowest height of the body's points into ``key[12]``."""
+    k = points.shape[0]
+    o = QUERY_FLOATS * rows
+    offsets = buf[o : o + 3 * k].reshape((k, 3))
+    world = buf[o + 3 * k : o + 3 * k + 3 * rows].reshape((rows, 3))
+    for j in range(k):
+        for i in range(3):
+            r0, r1, r2 = key[3 + 3 * i], key[4 + 3 * i], key[5 + 3 * i]
+            v = r0 * points[j, 0] + r1 * points[j, 1]
+            v += r2 * points[j, 2]
+            offsets[j, i] = v
+            world[j, i] = v + key[i]
+    for j in range(k, rows):
+        for i in range(3):
+            world[j, i] = key[i]
+    c, s, seg_data, seg_len, frames, step = table_views(table)
+    coords, grads, tangent, normal, d_tangent, d_normal, du_dp = query_views(buf, rows)
+    locate_kernel(
+        world, c, s, seg_data, seg_len, frames, coarse, step, coords, grads, tangent, normal,
+        d_tangent, d_normal, du_dp,
+    )  # fmt: skip
+    lowest = np.inf
+    for j in range(k):
+        lowest = min(lowest, coords[j, 2])
+    key[12] = lowest
+
+
+@njit(cache=True)
+def locate_pose_buffered(
+    points, position, rotation, deflection, key, table, coarse, buf, rows
+):  # pragma: no cover - compiled
+    """The query of a body's points (K, 3) at the pose ``position + deflection``,
+    ``rotation`` into the pose buffer ``buf`` (``rows`` >= K located points: past K the
+    position itself, e.g. the tip), unless ``key`` holds that pose bit for bit already (the
+    sum as ``np.add`` computes it). Returns whether it located (``key`` then holds the new
+    pose and the lowest height); a NaN key never matches."""
+    same = True
+    for i in range(3):
+        shifted = position[i] + deflection[i]
+        if key[i] != shifted:
+            same = False
+            key[i] = shifted
+    for i in range(3):
+        for j in range(3):
+            if key[3 + 3 * i + j] != rotation[i, j]:
+                same = False
+                key[3 + 3 * i + j] = rotation[i, j]
+    if same:
+        return False
+    _locate_at_key(points, key, table, coarse, buf, rows)
+    return True
+
+
+@njit(cache=True)
+def locate_transform_buffered(
+    points, transform, key, table, coarse, buf, rows
+):  # pragma: no cover - compiled
+    """:func:`locate_pose_buffered` at the pose of a (4, 4) transform, no deflection."""
+    same = True
+    for i in range(3):
+        if key[i] != transform[i, 3]:
+            same = False
+            key[i] = transform[i, 3]
+        for j in range(3):
+            if key[3 + 3 * i + j] != transform[i, j]:
+                same = False
+                key[3 + 3 * i + j] = transform[i, j]
+    if same:
+        return False
+    _locate_at_key(points, key, table, coarse, buf, rows)
+    return True

@@ -191,10 +191,14 @@ class SurfacePath:
         self._frames = np.stack([t, self.l, n], axis=1)
         # The compiled query (imported here: numba costs ~0.5 s to import, straight cuts
         # never need it).
-        from ._locate import locate_kernel, locate_pose_kernel
+        from . import _locate
 
-        self._kernel = locate_kernel
-        self._pose_kernel = locate_pose_kernel
+        self._kernel = _locate.locate_kernel
+        self._pose_kernel = _locate.locate_pose_kernel
+        self._buffered = _locate.locate_pose_buffered
+        self._buffered_transform = _locate.locate_transform_buffered
+        #: The stations, segments and frames packed in one array (one kernel argument).
+        self._table = _locate.pack_table(c, self.s, self._seg, seg_len, self._frames, COARSE)
 
     @classmethod
     def straight(cls, entry: np.ndarray, end: np.ndarray, normal: np.ndarray) -> SurfacePath:
@@ -343,6 +347,43 @@ class SurfacePath:
                 out.d_normal,
                 out.du_dp,
             )
+        )
+
+    def locate_buffered(
+        self,
+        points: np.ndarray,
+        pose: tuple[np.ndarray, np.ndarray, np.ndarray] | np.ndarray,
+        key: np.ndarray,
+        buf: np.ndarray,
+        rows: int,
+    ) -> bool:
+        """:meth:`locate_pose_into` in one compiled call of few arguments (the control tick),
+        skipped when ``key`` holds the pose already.
+
+        Args:
+            points: (K, 3) the body's points in its frame [m].
+            pose: ``(position, rotation, deflection)`` (the query at ``position +
+                deflection``), or a (4, 4) transform.
+            key: (:data:`~._locate.KEY_SIZE`,) the pose last located (NaN: none) and, at
+                index 12, the lowest height of the K points there [m]; updated.
+            buf: The pose buffer (:func:`pose_buffer_size` ``(K, rows)``): the query of the
+                ``rows`` located points (past K: the position), the offsets :math:`R p_k`, the
+                points in the world (:func:`pose_buffer_query` gives the query's views).
+            rows: Located points, >= K.
+
+        Returns:
+            Whether it located (False: ``key`` held the pose, bit for bit).
+        """
+        if isinstance(pose, tuple):
+            position, rotation, deflection = pose
+            return bool(
+                self._buffered(
+                    points, position, rotation, deflection, key, self._table, self._coarse,
+                    buf, rows,
+                )
+            )  # fmt: skip
+        return bool(
+            self._buffered_transform(points, pose, key, self._table, self._coarse, buf, rows)
         )
 
     def locate_reference(self, points: np.ndarray) -> PathQuery:
@@ -623,3 +664,23 @@ def polyline_length(points: np.ndarray | Sequence[Sequence[float]]) -> float:
     """Length of the polyline through ``points`` [same unit]."""
     p = np.asarray(points, dtype=float)
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def pose_buffer_size(points: int, rows: int) -> int:
+    """Length of a pose buffer of :meth:`SurfacePath.locate_buffered`."""
+    from ._locate import pose_buffer_size as size
+
+    return size(points, rows)
+
+
+def pose_buffer_query(buf: np.ndarray, points: int, rows: int) -> tuple[PathQuery, np.ndarray]:
+    """The query (``rows`` points) and the offsets (``points``, 3) in a pose buffer (views)."""
+    from ._locate import QUERY_FLOATS
+
+    views, o = [], 0
+    for shape in ((rows, 3), (rows, 3, 3), *[(rows, 3)] * 5):
+        size = int(np.prod(shape))
+        views.append(buf[o : o + size].reshape(shape))
+        o += size
+    assert o == QUERY_FLOATS * rows
+    return PathQuery(*views), buf[o : o + 3 * points].reshape((points, 3))

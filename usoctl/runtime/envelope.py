@@ -308,12 +308,14 @@ def _speed_hint(program: CutProgram) -> str:
     (:func:`usoctl.motion.path_rate_limits`), when the plan's is faster (``""`` otherwise): the
     speed the user fixed, and one the arm can follow."""
     plan = program.plan
-    if plan.path is None or not plan.path.curved:
+    if not plan.cut_path.curved:
         return ""
     sp = plan.speeds
     limits = (sp.cutting, sp.max_acceleration, sp.max_jerk)
     angular = (program.angular_speed, ANGULAR_ACCELERATION, ANGULAR_JERK)
-    speed, _, _ = path_rate_limits(plan.path, program.tip_start, program.tip_end, limits, angular)
+    speed, _, _ = path_rate_limits(
+        plan.cut_path, program.tip_start, program.tip_end, limits, angular
+    )
     if not speed < sp.cutting:
         return ""
     return (

@@ -339,9 +339,11 @@ def scratch_views(dims, scratch):
 
 
 def path_buffer_size(points: int) -> int:
-    """Length of the path buffer of ``points`` blade points (and the tip)."""
+    """Length of the path buffer of ``points`` blade points (and the tip): the pose buffer of
+    :meth:`~usoctl.geometry.path.SurfacePath.locate_buffered` (query, offsets, world points),
+    then the orientation frame."""
     kp = points + 1
-    return 3 * kp + 9 * kp + 5 * 3 * kp + 3 * points + 16
+    return 27 * kp + 3 * points + 3 * kp + 16
 
 
 @njit(cache=True)
@@ -349,8 +351,10 @@ def path_views(dims, pbuf):
     r"""Views of the path buffer (:class:`~.tick.CompiledTick` fills it with the path query of
     the blade points, the tip last): coordinates (K+1, 3), their gradients (K+1, 3, 3),
     tangent, normal, their changes over the foot's segment and the foot's gradient (K+1, 3)
-    each, the points' offsets :math:`R \ell_k` (K, 3) and the orientation frame (4, 4) (its
-    columns 0 and 2: the tip's tangent and normal)."""
+    each, the points' offsets :math:`R \ell_k` (K, 3) and, past the located points in the
+    world (K+1, 3), the orientation frame (4, 4) (its columns 0 and 2: the tip's tangent and
+    normal). The layout of the pose buffer is :func:`usoctl.geometry._locate.query_views`'s
+    (a test holds the two together)."""
     kp = dims[D_POINTS] + 1
     o = 0
     coords = pbuf[o : o + 3 * kp].reshape((kp, 3))
@@ -364,29 +368,9 @@ def path_views(dims, pbuf):
     du_dp = pbuf[o + 12 * kp : o + 15 * kp].reshape((kp, 3))
     o += 15 * kp
     offsets = pbuf[o : o + 3 * (kp - 1)].reshape((kp - 1, 3))
-    o += 3 * (kp - 1)
+    o += 3 * (kp - 1) + 3 * kp
     oframe = pbuf[o : o + 16].reshape((4, 4))
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
-
-
-@njit(cache=True)
-def same_located_pose(key, position, rotation, deflection):  # pragma: no cover - compiled
-    """Whether ``key`` (12,) holds exactly the pose the path buffer was last located at: the
-    position shifted by the deflection (as ``np.add`` computes it) and the rotation, bit for
-    bit. If not, ``key`` takes them and the caller locates anew (a NaN key never matches)."""
-    same = True
-    for i in range(3):
-        shifted = position[i] + deflection[i]
-        if key[i] != shifted:
-            same = False
-            key[i] = shifted
-    for i in range(3):
-        for j in range(3):
-            r = rotation[i, j]
-            if key[3 + 3 * i + j] != r:
-                same = False
-                key[3 + 3 * i + j] = r
-    return same
 
 
 @njit(cache=True, inline="always")

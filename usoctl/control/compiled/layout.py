@@ -71,6 +71,31 @@ class KernelUnsupported(ConfigError):
     """The compiled tick cannot represent these fixtures (the reference tick runs instead)."""
 
 
+def shared_points(fixtures: Sequence[PointFixture]) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """The distinct blade points of ``fixtures`` (U, 3) [m], in order of first use, and for
+    each fixture (by ``id``) the index of each of its points among them.
+
+    The fixtures share many points (the keep-out's upper vertices are slot and blade vertices,
+    the floor's corners and the corridor's edge ends are blade vertices: 14 distinct of 30 for
+    the shipped tool); each is located on a curved path once per query. Equal means equal to
+    the bit: a point's coordinates, margins and gradients are then the same numbers.
+    """
+    index: dict[bytes, int] = {}
+    distinct: list[np.ndarray] = []
+    of_fixture: dict[int, np.ndarray] = {}
+    for f in fixtures:
+        points = np.asarray(f.points, dtype=float)
+        ids = np.empty(len(points), dtype=np.int64)
+        for j, p in enumerate(points):
+            key = p.tobytes()
+            if key not in index:
+                index[key] = len(distinct)
+                distinct.append(p)
+            ids[j] = index[key]
+        of_fixture[id(f)] = ids
+    return of_fixture, np.array(distinct).reshape(-1, 3)
+
+
 class KernelLayout:
     """Tables of the controller's fixtures (and its posture, weights, limits) for the kernels.
 
@@ -137,7 +162,7 @@ class KernelLayout:
                 f._compiled_in = []
             f._compiled_in.append(self)
         n_rows = sum(f.rows for f in self.fixtures)
-        n_points = sum(len(f.points) for f in point_fixtures)
+        n_points = len(shared_points(point_fixtures)[1])
         n = len(posture)
         self.tf = np.zeros(n + 6 + 3 * n + 16 + 2 * n_rows + 3 * n_points)
         o = 0
@@ -153,8 +178,7 @@ class KernelLayout:
         self.target_points = self.ti[5 * n_rows :]
         self.refresh()
         if self.keep_out is not None:
-            offset = self._point_offset[id(self.keep_out.above)]
-            self.target_points[:] = offset + np.arange(n_target)
+            self.target_points[:] = self._point_index[id(self.keep_out.above)]
         #: The fixtures whose rows the caller fills (kernels.EXTERNAL) and their rows.
         starts = np.cumsum([0] + [f.rows for f in self.fixtures])
         self.external: list[tuple[ObstacleClearance, slice]] = [
@@ -178,14 +202,10 @@ class KernelLayout:
 
     def refresh(self) -> None:
         """Re-read every row (after a fixture's parameter changed, e.g. a pass floor)."""
-        self._point_offset: dict[int, int] = {}
-        offset = 0
-        for f in self._point_fixtures:
-            if offset + len(f.points) > len(self.points):
-                raise KernelUnsupported(f"fixture {f.name!r} changed its number of points")
-            self._point_offset[id(f)] = offset
-            self.points[offset : offset + len(f.points)] = f.points
-            offset += len(f.points)
+        self._point_index, points = shared_points(self._point_fixtures)
+        if len(points) != len(self.points):
+            raise KernelUnsupported("a fixture changed its blade points")
+        self.points[:] = points
         r = 0
         for fixture in self.fixtures:
             if isinstance(fixture, BoneKeepOut):
@@ -216,7 +236,7 @@ class KernelLayout:
         k, axis, sign, const = fixture.row_spec()
         n = len(k)
         self.rows[r : r + n, KIND] = POINT
-        self.rows[r : r + n, POINT_INDEX] = np.asarray(k) + self._point_offset[id(fixture)]
+        self.rows[r : r + n, POINT_INDEX] = self._point_index[id(fixture)][np.asarray(k)]
         self.rows[r : r + n, AXIS] = axis
         self.rows[r : r + n, MODE] = mode
         self.sign[r : r + n] = sign

@@ -35,7 +35,8 @@ import daqp
 import numpy as np
 
 from ...errors import SolverError
-from ...geometry.path import PathQuery
+from ...geometry._locate import KEY_SIZE
+from ...geometry.path import pose_buffer_size
 from ..backends.daqp_backend import DAQP_PRIMAL_TOL
 from ..virtual_fixtures.base import tightened
 from . import kernels
@@ -116,14 +117,13 @@ class CompiledTick:
         if self.path is not None and keep_out is not None:
             self._target_points = np.ascontiguousarray(keep_out.above.points)
             kt = len(self._target_points)
-            self._target_query = PathQuery(
-                np.zeros((kt, 3)), np.zeros((kt, 3, 3)), *[np.zeros((kt, 3)) for _ in range(5)]
-            )
-            self._target_offsets = np.zeros((kt, 3))
-            self._target_world = np.zeros((kt, 3))
-            # Contiguous copies of the target's position and rotation (no allocation per tick).
-            self._target_position = np.zeros(3)
-            self._target_rotation = np.zeros((3, 3))
+            self._target_rows = kt
+            self._target_buf = np.zeros(pose_buffer_size(kt, kt))
+            #: The target pose last located, and its lowest vertex height (NaN: none).
+            self._target_key = np.full(KEY_SIZE, np.nan)
+            # A contiguous float copy of the target (one compiled signature, whatever the
+            # caller's array).
+            self._target_pose = np.zeros((4, 4))
 
     def locate(self, position: np.ndarray, rotation: np.ndarray) -> None:
         """The path query of the blade at the compensated pose (:class:`PathBuffer`)."""
@@ -135,18 +135,12 @@ class CompiledTick:
         keep_out = self.layout.keep_out
         if self._target_points is None or self.path is None or keep_out is None:
             return
-        position, rotation = self._target_position, self._target_rotation
-        position[:] = target[:3, 3]
-        rotation[:] = target[:3, :3]
-        lowest = self.path.locate_pose_into(
-            self._target_points,
-            position,
-            rotation,
-            self._target_offsets,
-            self._target_world,
-            self._target_query,
+        pose = self._target_pose
+        pose[:] = target
+        self.path.locate_buffered(
+            self._target_points, pose, self._target_key, self._target_buf, self._target_rows
         )
-        self.scalars[S_TARGET_ABOVE] = lowest - keep_out.above.clearance
+        self.scalars[S_TARGET_ABOVE] = self._target_key[12] - keep_out.above.clearance
 
     @property
     def trust(self) -> float:
