@@ -11,8 +11,11 @@ import pytest
 from scenes import write_short_constraint_set
 
 from usoctl.cli import main
+from usoctl.motion import EDGE_INSET
 from usoctl.records.runlog import read_log
 from usoctl.resources import default_constraint_set
+
+KERF_SHORTFALL_MM = 2e3 * EDGE_INSET  # [mm] the kerf: the line less the planned inset at each end
 
 
 def run_json(capsys, *args: str) -> tuple[int, dict]:
@@ -50,8 +53,10 @@ def test_run_json_reports_the_cut(tmp_path, capsys):
     assert s["rmse_mm"] <= 1e-3
     assert abs(s["depth_mm"] - 1.0) <= 0.01
     # The tip travels the line less the edge's width; the edge cuts exactly the line.
-    assert abs(s["length_mm"] - (10.0 - 6.4)) <= 0.01
-    assert abs(s["kerf_length_mm"] - 10.0) <= 0.01 and s["kerf_start_mm"] >= -1e-6
+    assert abs(s["length_mm"] - (10.0 - 6.4 - KERF_SHORTFALL_MM)) <= 0.01
+    # The kerf is the line less the planned inset at each end (KERF_SHORTFALL_MM).
+    assert abs(s["kerf_length_mm"] - (10.0 - KERF_SHORTFALL_MM)) <= 0.01
+    assert s["kerf_start_mm"] >= -1e-6
     assert s["kerf_end_mm"] <= 10.0 + 1e-6 and abs(s["edge_max_depth_mm"] - 1.0) <= 0.01
     assert s["envelope"]["passed"] and s["envelope"]["holds"] == 0
     assert s["passes"] == 1

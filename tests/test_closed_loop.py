@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 
 from usoctl.drivers import KinematicPlant
-from usoctl.motion import Phase
+from usoctl.motion import EDGE_INSET, Phase
 from usoctl.plan import load_plan
 from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
+
+KERF_SHORTFALL_MM = 2e3 * EDGE_INSET  # [mm] the kerf: the line less the planned inset at each end
 
 #: The README's task (3 mm/s, 4 mm) runs by default; the other speeds and the two-pass 8 mm
 #: cut (up to a minute or two each on a slow machine) are in the slow set that CI runs too.
@@ -39,9 +41,9 @@ def test_paper_task_on_the_kinematic_plant(tmp_path, speed, depth):
     assert summary["max_lateral_mm"] <= 1e-3
     assert abs(summary["depth_mm"] - depth) <= 0.01
     assert abs(summary["max_depth_mm"] - depth) <= 0.01
-    # The tip travels the line less the edge's width, the edge cuts exactly the line.
-    assert abs(summary["length_mm"] - (100.0 - 6.4)) <= 0.01
-    assert abs(summary["kerf_length_mm"] - 100.0) <= 2.1e-3  # the line less 2 x EDGE_INSET
+    # The tip travels the line less the edge's width, the edge cuts the line (less the insets).
+    assert abs(summary["length_mm"] - (100.0 - 6.4 - KERF_SHORTFALL_MM)) <= 0.01
+    assert abs(summary["kerf_length_mm"] - (100.0 - KERF_SHORTFALL_MM)) <= 1e-4
     assert -1e-6 <= summary["kerf_start_mm"] and summary["kerf_end_mm"] <= 100.0 + 1e-6
 
     ticks = read_log(tmp_path / "run")

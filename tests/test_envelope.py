@@ -31,7 +31,7 @@ from usoctl.control.virtual_fixtures import BoneKeepOut, LineCorridor
 from usoctl.drivers import KinematicPlant
 from usoctl.engine.loop import ControlLoop
 from usoctl.errors import PreflightRefused
-from usoctl.motion import Phase
+from usoctl.motion import EDGE_INSET, Phase
 from usoctl.plan import load_plan
 from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import CutSetup, build_cut, fixtures_for_plan
@@ -39,6 +39,8 @@ from usoctl.runtime.envelope import envelope_preflight
 from usoctl.runtime.run import run_cut
 from usoctl.safety.arming import FixtureSchedule
 from usoctl.safety.supervisor import Fault, SupervisorLimits
+
+KERF_SHORTFALL_MM = 2e3 * EDGE_INSET  # [mm] the kerf: the line less the planned inset at each end
 
 #: Random plans per run of the closed-loop property (``USOCTL_ENVELOPE_EXAMPLES`` for more;
 #: the slow set runs :data:`SLOW_EXAMPLES` more).
@@ -322,7 +324,7 @@ def test_a_plan_refused_one_way_is_cut_with_the_blade_turned(tmp_path):
     assert summary["blade_turned"] and summary["envelope"]["blade_turned"]
     assert "turned 180 deg" in summary["envelope"]["note"]
     check_log_independently(plan, tmp_path / "log", 4e-3)
-    assert summary["kerf_length_mm"] == pytest.approx(12.0, abs=3e-3)
+    assert summary["kerf_length_mm"] == pytest.approx(12.0 - KERF_SHORTFALL_MM, abs=3e-3)
 
 
 def test_every_fixture_is_symmetric_under_the_blade_turn(robot, default_plan):

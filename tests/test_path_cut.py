@@ -17,13 +17,15 @@ from scipy.spatial import cKDTree
 from usoctl.analysis.metrics import compute_path_metrics
 from usoctl.drivers.kinematic import KinematicPlant
 from usoctl.model.kinematics import RobotModel
-from usoctl.motion import Phase
+from usoctl.motion import EDGE_INSET, Phase
 from usoctl.plan import load_plan
 from usoctl.records.run_folder import read_run_folder
 from usoctl.records.runlog import read_log
 from usoctl.runtime.cut import build_cut
 from usoctl.runtime.run import run_cut
 from usoctl.safety.arming import FixtureSchedule
+
+KERF_SHORTFALL_MM = 2e3 * EDGE_INSET  # [mm] the kerf: the line less the planned inset at each end
 
 CONSTRAINTS = Path(__file__).resolve().parents[1] / "constraints"
 S_CURVE = CONSTRAINTS / "sacral_s_curve.toml"
@@ -184,7 +186,9 @@ def test_the_s_curve_example_cuts_with_no_floor_violation(tmp_path, robot):
     assert summary["steps_held"] == 0
     assert summary["rmse_mm"] <= 1e-3
     assert abs(summary["depth_mm"] - 4.0) <= 0.01
-    assert summary["kerf_length_mm"] == pytest.approx(plan.length * 1e3, abs=0.01)
+    assert summary["kerf_length_mm"] == pytest.approx(
+        plan.length * 1e3 - KERF_SHORTFALL_MM, abs=0.01
+    )
     worst = check_against_path(plan, S_CURVE, tmp_path / "run")
     assert worst["lateral"] <= plan.tolerances.lateral + CHECK_TOL, worst
     assert worst["below_floor"] <= CHECK_TOL, worst

@@ -11,10 +11,13 @@ from slicer_scenes import known_transform, write_registration
 from test_slicer_plan import plan_from_ras_line_and_third_point
 
 from usoctl.cli import main
+from usoctl.motion import EDGE_INSET
 from usoctl.plan import load_plan
 from usoctl.records.runlog import read_log
 from usoctl.slicer.markups import read_markups_json
 from usoctl.slicer.registration import load_registration
+
+KERF_SHORTFALL_MM = 2e3 * EDGE_INSET  # [mm] the kerf: the line less the planned inset at each end
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +36,10 @@ def test_the_slicer_plan_cuts(short_run, capsys):
     tmp, _ = short_run
     s = json.loads((tmp / "log" / "summary.json").read_text())
     assert s["completed"] and s["floor_violation_mm"] == 0.0
-    assert abs(s["depth_mm"] - 1.0) <= 0.01 and abs(s["kerf_length_mm"] - 10.0) <= 0.01
+    assert (
+        abs(s["depth_mm"] - 1.0) <= 0.01
+        and abs(s["kerf_length_mm"] - (10.0 - KERF_SHORTFALL_MM)) <= 0.01
+    )
 
 
 def _read_obj(path):

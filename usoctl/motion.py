@@ -22,7 +22,7 @@ procedure's speed, acceleration and jerk limits:
 
 The tip cuts from half the edge's width after the line's start to half of it before its end
 (each :data:`EDGE_INSET` further in), so that the whole edge stays between the line's ends: the
-kerf in bone is the planned line.
+kerf in bone is the planned line less 10 um at each end.
 Passes = ceil(target / pass depth); the last one ends exactly at the target depth.
 """
 
@@ -47,8 +47,13 @@ SURFACE_CLEARANCE = 1e-3
 #: Margin of the approach's safe height over the blade's radius and the clearance [m].
 SAFE_HEIGHT_MARGIN = 1e-3
 #: The edge's planned ends stay this far inside the line's ends [m], so that the nominal cut
-#: never presses on the keep-out's end walls (the kerf is the line less twice this).
-EDGE_INSET = 1e-6
+#: never presses on the keep-out's end walls (the kerf is the line less twice this). It is the
+#: allowance of the blade's along-line deflection at the ends, which no compensation shifts
+#: (its shift is normal and lateral): on the elastic bench the estimated true blade's rear
+#: corner moved up to 2.7 um back along the line in the insertion (default cell, seeds 0-2,
+#: torque and tracker compensation; ``docs/concepts/true-blade.md``), 1 um left it 1.4-1.7 um
+#: in the bone outside the kerf; 10 um holds 3.7 times that, 0.02 mm of a 100 mm kerf.
+EDGE_INSET = 10e-6
 #: Rotation limits of the approach [rad/s^2], [rad/s^3].
 ANGULAR_ACCELERATION = 1.0
 ANGULAR_JERK = 10.0
