@@ -267,6 +267,15 @@ def _locate_at_key(points, key, table, coarse, buf, rows):  # pragma: no cover -
     key[12] = lowest
 
 
+@njit(cache=True, inline="always")
+def _kept(key, index, value):  # pragma: no cover - compiled
+    """Whether ``key[index]`` holds ``value`` already (bit for bit); if not it takes it."""
+    if key[index] == value:
+        return True
+    key[index] = value
+    return False
+
+
 @njit(cache=True)
 def locate_pose_buffered(
     points, position, rotation, deflection, key, table, coarse, buf, rows
@@ -278,15 +287,9 @@ def locate_pose_buffered(
     pose and the lowest height); a NaN key never matches."""
     same = True
     for i in range(3):
-        shifted = position[i] + deflection[i]
-        if key[i] != shifted:
-            same = False
-            key[i] = shifted
-    for i in range(3):
+        same &= _kept(key, i, position[i] + deflection[i])
         for j in range(3):
-            if key[3 + 3 * i + j] != rotation[i, j]:
-                same = False
-                key[3 + 3 * i + j] = rotation[i, j]
+            same &= _kept(key, 3 + 3 * i + j, rotation[i, j])
     if same:
         return False
     _locate_at_key(points, key, table, coarse, buf, rows)
@@ -300,13 +303,9 @@ def locate_transform_buffered(
     """:func:`locate_pose_buffered` at the pose of a (4, 4) transform, no deflection."""
     same = True
     for i in range(3):
-        if key[i] != transform[i, 3]:
-            same = False
-            key[i] = transform[i, 3]
+        same &= _kept(key, i, transform[i, 3])
         for j in range(3):
-            if key[3 + 3 * i + j] != transform[i, j]:
-                same = False
-                key[3 + 3 * i + j] = transform[i, j]
+            same &= _kept(key, 3 + 3 * i + j, transform[i, j])
     if same:
         return False
     _locate_at_key(points, key, table, coarse, buf, rows)
