@@ -23,6 +23,7 @@ on stderr naming the file or flag and the value.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from dataclasses import dataclass
@@ -66,10 +67,10 @@ class PlanMM:
     source: str
     path: SurfacePath | None = None
 
-    @property
+    @functools.cached_property
     def cut_path(self) -> SurfacePath:
         """The cut as a path: the curved one, or the line as a path of zero curvature (its
-        coordinates are the plan frame's), in metres."""
+        coordinates are the plan frame's), in metres; built once."""
         if self.path is not None:
             return self.path
         origin, x_axis = self.frame_mm[:3, 3] / 1e3, self.frame_mm[:3, 0]
