@@ -22,7 +22,13 @@ from usoctl.control.virtual_fixtures import ObstacleClearance
 from usoctl.drivers import KinematicPlant
 from usoctl.engine.loop import ControlLoop
 from usoctl.errors import ConfigError
-from usoctl.model.collision import CollisionScene, Obstacle, robot_bodies
+from usoctl.model.collision import (
+    WRIST_AND_TOOL,
+    CollisionScene,
+    Obstacle,
+    motion_reach,
+    robot_bodies,
+)
 from usoctl.model.kinematics import RobotModel
 from usoctl.plan import load_plan
 from usoctl.records.runlog import TickLogWriter, read_log, tick_columns
@@ -100,6 +106,9 @@ class IndependentDistance:
             tf = coal.Transform3s(np.column_stack([x, np.cross(z, x), z]), 0.5 * (a + e))
             capsule = coal.Capsule(b.radius, float(np.linalg.norm(e - a)))
             for k, (shape, placement) in enumerate(self.shapes):
+                if self.obstacles[k].bodies and b.name not in self.obstacles[k].bodies:
+                    out[k, i] = np.inf  # the obstacle does not apply to this body
+                    continue
                 result = coal.DistanceResult()
                 d = coal.distance(capsule, tf, shape, placement, coal.DistanceRequest(), result)
                 out[k, i] = d - self.obstacles[k].margin
@@ -370,6 +379,171 @@ def test_without_obstacles_the_cut_is_unchanged():
     assert math.isfinite(setup.controller.curvature_bound)
 
 
+def urdf_cylinders(urdf: Path) -> dict[str, tuple[np.ndarray, float, float]]:
+    """Each link's visual cylinder read from the URDF's XML: centre in the link frame [m],
+    radius, length (the links' visual origins carry no rotation: the axis is the link's z)."""
+    import xml.etree.ElementTree as ET
+
+    out = {}
+    for link in ET.parse(urdf).getroot().iter("link"):
+        visual = link.find("visual")
+        if visual is None:
+            continue
+        origin = visual.find("origin")
+        assert origin is None or origin.get("rpy") in (None, "0 0 0")
+        centre = np.array(
+            [float(v) for v in (origin.get("xyz") if origin is not None else "0 0 0").split()]
+        )
+        cylinder = visual.find("geometry/cylinder")
+        out[link.get("name")] = (
+            centre,
+            float(cylinder.get("radius")),
+            float(cylinder.get("length")),
+        )
+    return out
+
+
+def test_the_whole_arm_is_bodies_each_capsule_containing_its_link_cylinder():
+    """Links 1 to 7, the flange and the handpiece; each link's URDF cylinder (read from the
+    XML) lies in its capsule: the cylinder is the convex hull of its two edge circles and the
+    capsule is convex, so the circles' points (sampled) within the capsule prove it."""
+    robot = RobotModel.load()
+    bodies = robot_bodies(robot)
+    assert [b.name for b in bodies] == [f"link_{i}" for i in range(1, 8)] + ["flange", "handpiece"]
+    cylinders = urdf_cylinders(robot.urdf)
+    angle = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
+    for body in bodies[:7]:
+        centre, radius, length = cylinders[body.name]
+        circle = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), 0 * angle])
+        points = np.vstack([centre + circle + [0, 0, h * length] for h in (-0.5, 0.5)])
+        axis = body.b - body.a
+        t = np.clip((points - body.a) @ axis / (axis @ axis), 0.0, 1.0)
+        distance = np.linalg.norm(points - (body.a + t[:, None] * axis), axis=1)
+        assert distance.max() <= body.radius + 1e-12, body.name
+        assert distance.max() > body.radius - 1e-12  # the capsule is the cylinder's radius
+        assert body.joint == robot.model.frames[robot.model.getFrameId(body.name)].parentJoint
+
+
+def test_the_motion_bound_holds_for_every_point_of_every_body():
+    """The broad phase's bound: a point of a body moves by at most sum_j rho_bj |dq_j| between
+    any two configurations (points sampled on the capsules' end caps, independent kinematics)."""
+    robot = RobotModel.load()
+    bodies = robot_bodies(robot)
+    reach = motion_reach(robot, bodies)
+    model = pin.buildModelFromUrdf(robot.urdf)
+    data = model.createData()
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for _ in range(300):
+        q0 = rng.uniform(robot.q_lower, robot.q_upper)
+        q1 = q0 + rng.normal(0.0, rng.choice([0.01, 0.3]), 7)
+        pin.forwardKinematics(model, data, q0)
+        before = [data.oMi[b.joint].copy() for b in bodies]
+        pin.forwardKinematics(model, data, q1)
+        bound = reach @ np.abs(q1 - q0)
+        for i, b in enumerate(bodies):
+            cap = rng.normal(size=(20, 3))
+            cap *= b.radius / np.linalg.norm(cap, axis=1, keepdims=True)
+            local = np.vstack([b.a + cap[:10], b.b + cap[10:]])
+            moved = np.array([data.oMi[b.joint].act(x) - before[i].act(x) for x in local])
+            ratio = np.linalg.norm(moved, axis=1).max() / bound[i]
+            assert ratio <= 1.0 + 1e-12, (b.name, ratio)
+            worst = max(worst, ratio)
+    assert worst > 0.3  # the bound is not vacuous
+
+
+def test_the_broad_phase_gives_exact_distances_near_and_lower_bounds_far():
+    """Against every pair computed every time, along a random walk with jumps: every distance
+    is a lower bound, exact within the influence distance of the margin, each obstacle's least
+    exact; far pairs cost no coal call."""
+    robot = RobotModel.load()
+    pose = np.eye(4)
+    pose[:3, 3] = [0.8, 0.0, 0.1]
+    lamp = np.eye(4)
+    lamp[:3, 3] = [0.3, 0.3, 0.9]
+    mesh = trimesh.creation.box(extents=[0.1, 0.2, 0.1])
+    mesh.apply_translation([0.2, -0.5, 0.3])
+    obstacles = [
+        Obstacle("patient", "box", 0.01, pose=pose, size=np.array([0.5, 0.4, 0.28])),
+        Obstacle("table", "halfspace", 0.02, normal=np.array([0.0, 0.0, 1.0]), offset=-0.05),
+        Obstacle("lamp", "capsule", 0.005, pose=lamp, size=np.array([0.05, 0.3])),
+        Obstacle("cart", "mesh", 0.01, vertices=mesh.vertices, faces=mesh.faces),
+        Obstacle("bone", "halfspace", 0.005, normal=np.array([0.0, 0.0, 1.0]), offset=0.15,
+                 bodies=WRIST_AND_TOOL),
+    ]  # fmt: skip
+    influence = 0.05
+    exact = CollisionScene(robot, obstacles)
+    broad = CollisionScene(robot, obstacles, exact_within=influence)
+    rng = np.random.default_rng(2)
+    q = robot.cell.home.copy()
+    near_pairs = 0
+    for k in range(2000):
+        q = q + rng.normal(0.0, 0.003 if k % 100 else 0.2, 7)
+        truth = exact.update(q).copy()
+        bound = broad.update(q)
+        assert np.all(bound <= truth + 1e-12)
+        near = truth < exact.margins[:, None] + influence
+        np.testing.assert_array_equal(bound[near], truth[near])
+        np.testing.assert_array_equal(bound.min(axis=1), truth.min(axis=1))
+        assert np.all(bound[~near] > broad.margins[:, None].repeat(9, axis=1)[~near] + influence)
+        near_pairs += int(near.sum())
+    assert np.isinf(truth[4, :4]).all()  # the bone's plane is not the shoulder's
+    assert near_pairs > 1000  # the walk came near
+    assert exact.coal_pairs == 2000 * (len(obstacles) * 9 - 4)
+    assert broad.coal_pairs < exact.coal_pairs / 3, (broad.coal_pairs, exact.coal_pairs)
+
+
+def test_a_fixture_needs_distances_exact_over_its_influence_distance():
+    robot = RobotModel.load()
+    table = Obstacle("table", "halfspace", 0.02, normal=np.array([0.0, 0.0, 1.0]), offset=-0.05)
+    scene = CollisionScene(robot, [table], exact_within=0.03)
+    ObstacleClearance(scene, 0, influence=0.03, approach_speed=0.1, dt=1e-3)
+    with pytest.raises(ConfigError, match="exact within 30 mm of the margin, less than the"):
+        ObstacleClearance(scene, 0, influence=0.05, approach_speed=0.1, dt=1e-3)
+
+
+BASE_CART = """
+[[obstacle]]
+name = "cart"
+frame = "robot"
+margin_mm = 30.0
+box = { center_mm = [-150.0, 0.0, 60.0], size_mm = [100.0, 300.0, 120.0] }
+"""
+
+
+def test_an_obstacle_at_the_base_is_refused_once_before_motion(tmp_path):
+    """The base does not move: its URDF cylinder (radius 80 mm, up to 157.5 mm) is checked
+    once. A cart 20 mm from it within a 30 mm margin is refused before motion, naming the base,
+    the obstacle, the phase and the time; 40 mm away (the cart moved) passes; the table 50 mm
+    below the base within a 20 mm margin passes."""
+    report = envelope_preflight(build_cut(load_plan(plan_file(tmp_path, BASE_CART)), tick_s=4e-3))
+    assert not report["passed"]
+    refusal = report["refusal"]
+    assert refusal.startswith("the robot's base (base_link, fixed) is within obstacle 'cart': ")
+    assert "10 mm inside its 30 mm margin, before the approach (t = 0 s)" in refusal, refusal
+    assert refusal.endswith("[base_in_obstacle]")
+    farther = BASE_CART.replace("-150.0, 0.0", "-170.0, 0.0")
+    plan = load_plan(plan_file(tmp_path, farther + TABLE_AND_PATIENT, name="far.toml"))
+    setup = build_cut(plan, tick_s=4e-3)
+    scene = next(f for f in setup.controller.fixtures if isinstance(f, ObstacleClearance)).scene
+    assert scene.base_distance[0] == pytest.approx(0.04, abs=1e-9)  # cart: 170 - 50 - 80 mm
+    assert scene.base_distance[1] == pytest.approx(0.05, abs=1e-9)  # table: 50 mm below
+    assert scene.base_intrusion() is None
+    report = envelope_preflight(setup)
+    assert report["passed"], report["refusal"]
+
+
+def test_a_mesh_around_the_base_is_refused(tmp_path):
+    mesh = trimesh.creation.box(extents=[400.0, 400.0, 400.0])  # the base: up to 157.5 mm
+    mesh.export(tmp_path / "housing.stl")
+    scene = (
+        '\n[[obstacle]]\nname = "housing"\nframe = "robot"\nmargin_mm = 5.0\nmesh = "housing.stl"\n'
+    )
+    report = envelope_preflight(build_cut(load_plan(plan_file(tmp_path, scene)), tick_s=4e-3))
+    assert not report["passed"]
+    assert "is within obstacle 'housing': inside it (a closed mesh)" in report["refusal"]
+
+
 # -- closed loop: every tick clear, or refused before motion -----------------------------------
 
 
@@ -542,13 +716,17 @@ def test_the_live_status_line_carries_the_smallest_clearance():
     assert "clearance" not in plain.status(np.zeros(len(plain_columns)))
 
 
-@pytest.mark.parametrize("body", ["link_5", "link_6", "link_7", "flange", "handpiece"])
+@pytest.mark.parametrize(
+    "body", ["link_3", "link_4", "link_5", "link_6", "link_7", "flange", "handpiece"]
+)
 def test_an_obstacle_where_a_body_ends_its_approach_is_never_entered(tmp_path, body):
-    """A box placed beside where ``body`` ends the approach (2 mm into it, far from its start):
-    the direct motion would hit it. Run without the preflight, every logged tick keeps every
-    body outside the margin (independent distance), ``body`` came within the influence distance;
-    the preflight refuses the plan naming a body and the box, or passes it when the arm's
-    redundancy takes the body round the box (the logged run then completed)."""
+    """A box placed beside where ``body`` ends the approach (2 mm into it, far from its start;
+    beside the point of the body's axis, an end or the middle, that the approach moves most:
+    for link 3 and link 4, the elbow): the direct motion would hit it. Run without the
+    preflight, every logged tick keeps every body outside the margin (independent distance),
+    ``body`` came within the influence distance; the preflight refuses the plan naming a body,
+    the box, the phase and the time, or passes it when the arm's redundancy takes the body
+    round the box (the logged run then completed)."""
     path = tmp_path / "free.toml"
     write_short_constraint_set(path)
     free = build_cut(load_plan(path), tick_s=2e-3)
@@ -561,11 +739,15 @@ def test_an_obstacle_where_a_body_ends_its_approach_is_never_entered(tmp_path, b
     data = model.createData()
     spec = next(b for b in robot_bodies(free.robot) if b.name == body)
 
-    def middle(q):
+    def points(q):  # the axis's ends and middle, (3, 3) [m]
         pin.forwardKinematics(model, data, q)
-        return data.oMi[spec.joint].act(0.5 * (spec.a + spec.b))
+        return np.array(
+            [data.oMi[spec.joint].act(x) for x in (spec.a, 0.5 * (spec.a + spec.b), spec.b)]
+        )
 
-    start, stop = middle(commands[0]), middle(commands[end])
+    first, last = points(commands[0]), points(commands[end])
+    moved = int(np.argmax(np.linalg.norm((last - first)[:, :2], axis=1)))
+    start, stop = first[moved], last[moved]
     ahead = np.r_[(stop - start)[:2], 0.0]
     ahead /= np.linalg.norm(ahead)
     half, margin = 5.0, 3.0  # [mm]
@@ -580,7 +762,7 @@ def test_an_obstacle_where_a_body_ends_its_approach_is_never_entered(tmp_path, b
     setup = build_cut(plan, tick_s=2e-3)
     independent = IndependentDistance(setup.robot, plan.scene.obstacles)
     names = [b.name for b in independent.bodies]
-    assert independent.clearances(setup.cell.home).min() > 0.02  # clear at the start
+    assert independent.clearances(setup.cell.home).min() > 0.01  # clear at the start
     assert independent.clearances(commands[end])[0, names.index(body)] < 0.0  # hit at the end
     result, log = run_logged(setup, tmp_path / "log")
     q = np.column_stack([log[f"q_cmd_{i + 1}"] for i in range(7)])
@@ -590,8 +772,10 @@ def test_an_obstacle_where_a_body_ends_its_approach_is_never_entered(tmp_path, b
     report = envelope_preflight(build_cut(plan, tick_s=2e-3))
     if report["passed"]:  # the elbow went round: the cut avoids the box
         assert result.completed and report["min_clearance"]["box"]["mm"] >= 0.0
-    else:
-        assert "obstacle 'box'" in report["refusal"] and report["refusal"].split()[1] in names
+    else:  # the body, the obstacle, the phase and the time
+        refusal = report["refusal"]
+        assert "obstacle 'box'" in refusal and refusal.split()[1] in names, refusal
+        assert " s into the " in refusal and "(t = " in refusal, refusal
 
 
 def test_the_bone_surface_keeps_the_handpiece_above_it(tmp_path):

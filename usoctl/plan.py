@@ -29,7 +29,14 @@ from .geometry.path import (
     polyline_length,
 )
 from .geometry.surface import HeightMapSurface, PlaneSurface, Surface
-from .model.collision import DEFAULT_APPROACH_SPEED, DEFAULT_INFLUENCE, SHAPES, Obstacle, Scene
+from .model.collision import (
+    DEFAULT_APPROACH_SPEED,
+    DEFAULT_INFLUENCE,
+    SHAPES,
+    WRIST_AND_TOOL,
+    Obstacle,
+    Scene,
+)
 from .model.registration import load_registration
 from .model.tool import ToolSpec, load_tool
 from .resources import default_constraint_set
@@ -673,7 +680,12 @@ def read_scene(
         entry, normal = bone_plane
         obstacles.append(
             Obstacle(
-                "bone", "halfspace", bone_margin, normal=normal.copy(), offset=float(normal @ entry)
+                "bone",
+                "halfspace",
+                bone_margin,
+                normal=normal.copy(),
+                offset=float(normal @ entry),
+                bodies=WRIST_AND_TOOL,  # a local plane: not the shoulder's nor the base's
             )
         )
     for t in tables:

@@ -114,7 +114,7 @@ def clearance_fixtures(plan: Plan, robot: RobotModel, dt: float) -> list[Fixture
     scene = plan.scene
     if not scene.obstacles:
         return []
-    distances = CollisionScene(robot, scene.obstacles)
+    distances = CollisionScene(robot, scene.obstacles, exact_within=scene.influence)
     return [
         ObstacleClearance(distances, k, scene.influence, scene.approach_speed, dt)
         for k in range(len(scene.obstacles))

@@ -14,7 +14,8 @@ commanded, when any tick would
   or arm a fixture the blade is outside of.
 
 A line end farther from the robot's first joint than its kinematic chain is long is refused
-at once ("out of reach"), so is a start pose with a body inside a mesh obstacle.
+at once ("out of reach"), so is a start pose with a body inside a mesh obstacle, and so is an
+obstacle within its margin of the robot's base (which never moves: checked once, here).
 
 With obstacles (the plan's scene) the rehearsal also keeps, for each obstacle, the smallest
 clearance of the arm's bodies beyond its margin, which body and when
@@ -37,6 +38,7 @@ from ..drivers.kinematic import KinematicPlant
 from ..engine.loop import ControlLoop, RunResult
 from ..engine.step import Step
 from ..model.blade import BladeState
+from ..model.collision import BASE_LINK
 from ..motion import ANGULAR_ACCELERATION, ANGULAR_JERK, CutProgram, Phase, path_rate_limits
 from ..safety.supervisor import SupervisorLimits
 from .cut import CutSetup, build_cut
@@ -82,16 +84,32 @@ def _out_of_reach(setup: CutSetup) -> str:
 
 
 def _start_in_obstacle(setup: CutSetup) -> str:
-    """A body inside a mesh obstacle at the cell's home (its coal distance is to the surface,
-    so only this check sees it): the refusal, or ``""``."""
+    """The robot's fixed base within an obstacle's margin (checked once: it never moves), or a
+    body inside a mesh obstacle at the cell's home (its coal distance is to the surface, so
+    only this check sees it): the refusal, or ``""``."""
     for fixture in setup.controller.fixtures:
         if isinstance(fixture, ObstacleClearance):
-            inside = fixture.scene.inside_mesh(np.asarray(setup.cell.home, dtype=float))
+            scene = fixture.scene
+            base = scene.base_intrusion()
+            if base is not None:
+                k, clearance = base
+                margin = scene.margins[k] * 1e3
+                where = (
+                    "inside it (a closed mesh)"
+                    if clearance == -np.inf
+                    else f"{-clearance * 1e3:.4g} mm inside its {margin:g} mm margin"
+                )
+                return (
+                    f"the robot's base ({BASE_LINK}, fixed) is within obstacle "
+                    f"{scene.obstacle_names[k]!r}: {where}, before the approach (t = 0 s): move "
+                    "the obstacle or check the scene [base_in_obstacle]"
+                )
+            inside = scene.inside_mesh(np.asarray(setup.cell.home, dtype=float))
             if inside is not None:
                 k, b = inside
                 return (
-                    f"at the start the {fixture.scene.body_names[b]} is inside obstacle "
-                    f"{fixture.scene.obstacle_names[k]!r} (a closed mesh): move the robot clear "
+                    f"at the start the {scene.body_names[b]} is inside obstacle "
+                    f"{scene.obstacle_names[k]!r} (a closed mesh): move the robot clear "
                     "of it or check the scene [start_in_obstacle]"
                 )
             return ""

@@ -1,8 +1,9 @@
-r"""Obstacle clearance: the arm's wrist, the flange and the handpiece keep clear of an obstacle.
+r"""Obstacle clearance: the whole arm, the flange and the handpiece keep clear of an obstacle.
 
 One fixture per obstacle (the patient's body, the table, a declared box or mesh); one row per
-robot body (:mod:`usoctl.model.collision`: capsules of links 5 to 7, the flange and the
-handpiece). Its margins are the clearances beyond the obstacle's safety distance :math:`d_s`,
+robot body (:mod:`usoctl.model.collision`: capsules of links 1 to 7, the flange and the
+handpiece; the fixed base is checked once before motion, not here). Its margins are the
+clearances beyond the obstacle's safety distance :math:`d_s`,
 
 .. math:: m_b(q) = d_b(q) - d_s \ge 0,
 
@@ -33,6 +34,13 @@ an obstacle is checked nonlinearly, :math:`d_b(q + \Delta q) - d_s \ge -\delta_v
 (within the influence distance or not), and shortened or held otherwise; the supervisor checks
 the same margins before the command leaves.
 
+**Far pairs.** The source's broad phase (:mod:`usoctl.model.collision`) computes a body's
+distance exactly when it is within ``exact_within`` (at least the influence distance) of the
+margin, and otherwise gives a proven lower bound beyond it: such a row is inert (as it would be
+with the exact distance) and its margin, larger than the influence distance, is a true lower
+bound of the clearance at every state asked for, the trial states of the nonlinear check
+included. Each obstacle's least clearance is exact (the fixture's minimum, logged and reported).
+
 The fixture imports no kinematics library: the distances and their gradients come from a
 :class:`ClearanceSource` (the model's :class:`~usoctl.model.collision.CollisionScene`) given at
 construction, evaluated at the state's joints ``state.q``.
@@ -57,6 +65,10 @@ class ClearanceSource(Protocol):
     body_names: tuple[str, ...]
     obstacle_names: tuple[str, ...]
     margins: np.ndarray
+    #: [m] Beyond the margin, distances exact below this (lower bounds beyond it).
+    exact_within: float
+    #: (obstacles,) the least distance to each obstacle at the last ``update`` [m] (exact).
+    least: np.ndarray
 
     def update(self, q: np.ndarray) -> np.ndarray:
         """(obstacles, bodies) signed distances [m] at ``q`` [rad]."""
@@ -73,6 +85,10 @@ class ClearanceSource(Protocol):
         """A (mesh obstacle, body) pair with the body inside the closed mesh at ``q``."""
         ...
 
+    def base_intrusion(self) -> tuple[int, float] | None:
+        """The obstacle whose margin the fixed base is inside and its clearance [m]."""
+        ...
+
 
 class ObstacleClearance(Fixture):
     """Every robot body at least the obstacle's safety distance from it (module docstring).
@@ -85,8 +101,9 @@ class ObstacleClearance(Fixture):
         dt: The control tick :math:`\\Delta t` [s], > 0; :math:`\\rho` must be <= 1.
 
     Raises:
-        ConfigError: a non-positive value, or :math:`\\rho > 1` (the damper would allow a body
-            past the margin within one tick).
+        ConfigError: a non-positive value, :math:`\\rho > 1` (the damper would allow a body
+            past the margin within one tick), or a source exact over less than the influence
+            distance (a damper row would see a bound, not the distance).
     """
 
     unit = "m"
@@ -113,6 +130,12 @@ class ObstacleClearance(Fixture):
                 f"{dt * 1e3:g} ms tick passes the influence distance {influence * 1e3:g} mm in "
                 "less than one tick; allowed: approach_speed * tick <= influence"
             )
+        if scene.exact_within < influence:
+            raise ConfigError(
+                f"obstacle clearance: the distances are exact within {scene.exact_within * 1e3:g}"
+                f" mm of the margin, less than the influence distance {influence * 1e3:g} mm; "
+                "allowed: exact_within >= influence"
+            )
         self.scene = scene
         self.obstacle = int(obstacle)
         self.obstacle_name = scene.obstacle_names[self.obstacle]
@@ -121,6 +144,7 @@ class ObstacleClearance(Fixture):
         self.rows = len(scene.body_names)
         self.safety_distance = float(scene.margins[self.obstacle])
         self.influence = float(influence)
+        self._far = self.safety_distance + self.influence  # [m] d_i
         self.ratio = float(ratio)
         self._margins = np.zeros(self.rows)
         self._near = np.zeros(self.rows, dtype=bool)
@@ -138,11 +162,12 @@ class ObstacleClearance(Fixture):
     def evaluate(self, state: BladeState, margins: np.ndarray, gradient: np.ndarray) -> None:
         """Clearances and the damper rows' gradients :math:`\\nabla d_b / \\rho` (zero beyond
         the influence distance)."""
-        margins[:] = self.margins(state)
-        near = np.less(margins, self.influence, out=self._near)
-        if not near.any():  # every row inert
+        distances = self.scene.update(state.q)
+        np.subtract(distances[self.obstacle], self.safety_distance, out=margins)
+        if self.scene.least[self.obstacle] >= self._far:  # every row inert
             gradient[:] = 0.0
             return
+        near = np.less(margins, self.influence, out=self._near)
         self.scene.gradients(state.q, self.obstacle, gradient, near)
         # 1 / rho within the influence distance, 0 beyond (an inert row)
         np.multiply(near, 1.0 / self.ratio, out=self._row_scale)
