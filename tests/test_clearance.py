@@ -487,10 +487,15 @@ def test_the_broad_phase_gives_exact_distances_near_and_lower_bounds_far():
         np.testing.assert_array_equal(bound.min(axis=1), truth.min(axis=1))
         assert np.all(bound[~near] > broad.margins[:, None].repeat(9, axis=1)[~near] + influence)
         near_pairs += int(near.sum())
-    assert np.isinf(truth[4, :4]).all()  # the bone's plane is not the shoulder's
+    assert np.isinf(truth[4, :4]).all() and np.isinf(bound[4, :4]).all()  # not the shoulder's
     assert near_pairs > 1000  # the walk came near
     assert exact.coal_pairs == 2000 * (len(obstacles) * 9 - 4)
     assert broad.coal_pairs < exact.coal_pairs / 3, (broad.coal_pairs, exact.coal_pairs)
+    broken = q.copy()
+    broken[2] = np.nan  # no bound from a NaN joint: coal decides for the bodies it moves
+    np.testing.assert_array_equal(broad.update(broken)[:, 2:], exact.update(broken)[:, 2:])
+    assert np.all(broad.distance[:, :2] <= exact.distance[:, :2])  # links 1, 2: before A3
+    np.testing.assert_array_equal(broad.update(q).min(axis=1), exact.update(q).min(axis=1))
 
 
 def test_a_fixture_needs_distances_exact_over_its_influence_distance():

@@ -321,25 +321,33 @@ def motion_reach(robot: RobotModel, bodies: list[RobotBody]) -> np.ndarray:
 
 @njit(cache=True)
 def _bound_pairs(
-    q, anchor_q, anchor_d, reach, exact_below, lower, wanted, active, changes, computed
+    q, anchor_q, anchor_d, reach, exact_below, excluded, lower, wanted, active, changes, computed
 ):  # pragma: no cover
     """Lower bounds of every pair's distance at ``q`` into ``lower`` and the pairs to compute
     (``wanted``: bound within ``exact_below``, or the least bound of its obstacle); the pairs
     whose activation changes into ``changes`` (``active`` updated) and the wanted ones into
-    ``computed``: returns the two counts."""
+    ``computed``: returns the two counts. An ``excluded`` pair (its obstacle does not apply to
+    the body) is never computed: its bound is inf."""
     pairs, nv = anchor_q.shape
     bodies = reach.shape[0]
     for p in range(pairs):
+        if excluded[p]:
+            lower[p] = np.inf
+            wanted[p] = False
+            continue
         motion = 0.0
         b = p % bodies
         for j in range(nv):
-            motion += reach[b, j] * abs(q[j] - anchor_q[p, j])
+            if reach[b, j] > 0.0:
+                motion += reach[b, j] * abs(q[j] - anchor_q[p, j])
         lower[p] = anchor_d[p] - motion
+        if lower[p] != lower[p]:  # NaN joints: no bound, coal decides (as without the phase)
+            lower[p] = -np.inf
         wanted[p] = lower[p] <= exact_below[p]
     for k in range(pairs // bodies):
-        least = k * bodies
-        for p in range(k * bodies + 1, (k + 1) * bodies):
-            if lower[p] < lower[least]:
+        least = -1
+        for p in range(k * bodies, (k + 1) * bodies):
+            if not excluded[p] and (least < 0 or lower[p] < lower[least]):
                 least = p
         wanted[least] = True
     n_changes, n_computed = 0, 0
@@ -355,15 +363,17 @@ def _bound_pairs(
 
 
 @njit(cache=True)
-def _settle(q, distance, computed, bodies, anchor_q, anchor_d, least, out):  # pragma: no cover
+def _settle(
+    q, distance, computed, excluded, bodies, anchor_q, anchor_d, least, out
+):  # pragma: no cover
     """Per obstacle, its least distance into ``least``; the pairs of least distance not
     computed into ``out`` (the branch and bound's next pairs), their count returned; when none
     is left, the anchors of the computed pairs move to ``q``."""
     count = 0
     for k in range(distance.size // bodies):
-        best = k * bodies
-        for p in range(k * bodies + 1, (k + 1) * bodies):
-            if distance[p] < distance[best]:
+        best = -1
+        for p in range(k * bodies, (k + 1) * bodies):
+            if not excluded[p] and (best < 0 or distance[p] < distance[best]):
                 best = p
         least[k] = distance[best]
         if not computed[best]:
@@ -435,19 +445,18 @@ class CollisionScene:
                 )
         self.base_distance = self._base_distances(robot)
         # The broad phase (module docstring): per pair, obstacle-major, the anchor (joints and
-        # exact distance of its last coal call: -inf, never computed yet; +inf, a pair of an
-        # obstacle not applying to the body, never computed), the motion bound per joint, the
-        # threshold below which a pair is computed.
+        # exact distance of its last coal call; -inf: never computed yet), the motion bound per
+        # joint, the threshold below which a pair is computed, and the pairs of an obstacle not
+        # applying to the body (never computed, distance inf).
         pairs = no * nb
         self._anchor_q = np.zeros((pairs, robot.model.nv))
         self._anchor_d = np.full(pairs, -np.inf)
         self._reach = motion_reach(robot, self.bodies)
         self._exact_below = np.repeat(self.margins + self.exact_within, nb)
-        for k, obstacle in enumerate(self.obstacles):
-            for i, name in enumerate(self.body_names):
-                if not obstacle.applies_to(name):
-                    self._anchor_d[k * nb + i] = np.inf
-                    self._exact_below[k * nb + i] = -np.inf
+        self._excluded = np.array(
+            [not o.applies_to(name) for o in self.obstacles for name in self.body_names],
+            dtype=bool,
+        ).reshape(pairs)
         self._wanted = np.zeros(pairs, dtype=bool)
         self._active = np.ones(pairs, dtype=bool)  # Pinocchio's activeCollisionPairs
         self._changes = np.zeros(pairs, dtype=np.int64)
@@ -546,8 +555,8 @@ class CollisionScene:
             return self.distance
         flat, wanted, results, data = self._flat, self._wanted, self._results, self.geometry_data
         changes, computed = _bound_pairs(
-            q, self._anchor_q, self._anchor_d, self._reach, self._exact_below, flat, wanted,
-            self._active, self._changes, self._computed,
+            q, self._anchor_q, self._anchor_d, self._reach, self._exact_below, self._excluded,
+            flat, wanted, self._active, self._changes, self._computed,
         )  # fmt: skip
         for p in self._changes[:changes]:  # the pairs whose activation changes
             if wanted[p]:
@@ -559,19 +568,15 @@ class CollisionScene:
         for p in self._computed[:computed]:
             flat[p] = results[p].min_distance
         self.coal_pairs += computed
-        bodies, anchor_q, anchor_d, next_pairs = (
-            len(self.bodies),
-            self._anchor_q,
-            self._anchor_d,
-            self._next,
-        )
-        count = _settle(q, flat, wanted, bodies, anchor_q, anchor_d, self.least, next_pairs)
+        args = (wanted, self._excluded, len(self.bodies), self._anchor_q, self._anchor_d)
+        next_pairs = self._next
+        count = _settle(q, flat, *args, self.least, next_pairs)
         while count:  # an obstacle's least bound not computed: compute it (branch and bound)
             for p in next_pairs[:count]:
                 flat[p] = self._pin.computeDistance(self.geometry, data, int(p)).min_distance
                 wanted[p] = True
             self.coal_pairs += count
-            count = _settle(q, flat, wanted, bodies, anchor_q, anchor_d, self.least, next_pairs)
+            count = _settle(q, flat, *args, self.least, next_pairs)
         return self.distance
 
     def gradients(
