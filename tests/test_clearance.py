@@ -638,6 +638,26 @@ box = { center_mm = [587.0, 0.0, 300.0], size_mm = [10.0, 10.0, 10.0] }
     assert "margin of obstacle 'drape'" in report["refusal"]
 
 
+def test_a_box_at_the_elbow_is_refused_at_the_start_naming_the_link(tmp_path):
+    """A box 2 mm into the elbow's capsules at home (links 3 and 4 meet at A4, 60 mm radius):
+    refused before motion naming the link and the box; the report's smallest clearance is the
+    start's, with that link (not a pose nobody commanded)."""
+    robot = RobotModel.load()
+    elbow = robot.frame_pose(robot.cell.home, robot.model.getFrameId("A4"))[:3, 3] * 1e3
+    scene = (
+        '\n[[obstacle]]\nname = "lamp"\nframe = "robot"\nmargin_mm = 3.0\n'
+        f"box = {{ center_mm = [{elbow[0]:.3f}, {elbow[1] - 108.0:.3f}, {elbow[2]:.3f}], "
+        "size_mm = [100.0, 100.0, 100.0] }\n"
+    )
+    report = envelope_preflight(build_cut(load_plan(plan_file(tmp_path, scene)), tick_s=4e-3))
+    assert not report["passed"]
+    lowest = report["min_clearance"]["lamp"]
+    assert lowest["body"] in {"link_3", "link_4"} and lowest["t_s"] == 0.0
+    assert lowest["mm"] == pytest.approx(-5.0, abs=1e-6)  # 2 mm into the body, 3 mm margin
+    assert report["refusal"].startswith(f"at the start the {lowest['body']} is 5 mm inside the")
+    assert "margin of obstacle 'lamp'" in report["refusal"]
+
+
 def test_a_start_inside_a_mesh_obstacle_is_refused_before_motion(tmp_path):
     """A closed mesh around the whole wrist: its coal distance (to the surface) is positive,
     the containment check refuses."""

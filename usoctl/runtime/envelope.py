@@ -122,13 +122,15 @@ class ClearanceWatch:
     Args:
         fixtures: The rehearsal controller's fixtures (its :class:`ObstacleClearance` ones are
             watched).
-        nq: Number of joints.
+        start: (nq,) the joints at the start [rad]: the report's pose when no tick ran (a
+            program refused at its start).
     """
 
-    def __init__(self, fixtures: list, nq: int):
+    def __init__(self, fixtures: list, start: np.ndarray):
+        nq = len(start)
         self.watched = [(i, f) for i, f in enumerate(fixtures) if isinstance(f, ObstacleClearance)]
         self.lowest = np.full(len(self.watched), np.inf)
-        self.at = [(0.0, Phase.APPROACH, -1, np.zeros(nq)) for _ in self.watched]
+        self.at = [(0.0, Phase.APPROACH, -1, np.array(start, dtype=float)) for _ in self.watched]
         self.last: tuple[float, Phase, int, np.ndarray] | None = None
         self._last_q = np.zeros(nq)
 
@@ -223,7 +225,7 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
             log=None,
             limits=dataclasses.replace(base, joint_contact=JOINT_CONTACT),
         )
-        watch = ClearanceWatch(rehearsal.controller.fixtures, setup.robot.nq)
+        watch = ClearanceWatch(rehearsal.controller.fixtures, np.asarray(setup.cell.home))
         if watch.watched:
             loop.on_tick = watch
         result = loop.run(setup.cell.home)
