@@ -593,6 +593,33 @@ def test_the_reference_tick_keeps_the_same_clearance(tmp_path):
                                    atol=1e-9)  # fmt: skip
 
 
+def test_the_broad_phase_changes_no_command(tmp_path):
+    """The cut beside the patient and the table with the broad phase and with every pair
+    computed every tick: the same commands and the same logged clearances (each obstacle's
+    least is exact; a far pair's bound only enters an inert row), for a fraction of the coal
+    calls."""
+    plan = load_plan(plan_file(tmp_path, TABLE_AND_PATIENT))
+    broad = build_cut(plan, tick_s=2e-3)
+    exact = build_cut(plan, tick_s=2e-3)
+    every_pair = CollisionScene(exact.robot, plan.scene.obstacles)
+    for fixture in exact.controller.fixtures:
+        if isinstance(fixture, ObstacleClearance):
+            fixture.scene = every_pair
+    scene = next(f for f in broad.controller.fixtures if isinstance(f, ObstacleClearance)).scene
+    assert scene.exact_within == plan.scene.influence and every_pair.exact_within == math.inf
+    runs = [run_logged(setup, tmp_path / name) for setup, name in ((broad, "b"), (exact, "e"))]
+    assert all(result.completed for result, _ in runs)
+    logs = [log for _, log in runs]
+    assert len(logs[0]["t_s"]) == len(logs[1]["t_s"])
+    for column in [f"q_cmd_{i + 1}" for i in range(7)]:
+        np.testing.assert_allclose(logs[0][column], logs[1][column], atol=1e-12)
+    for name in ("table", "patient"):
+        np.testing.assert_allclose(
+            logs[0][f"margin_clearance_{name}"], logs[1][f"margin_clearance_{name}"], atol=1e-12
+        )
+    assert scene.coal_pairs < every_pair.coal_pairs / 4, (scene.coal_pairs, every_pair.coal_pairs)
+
+
 def test_a_cut_beside_the_patient_completes_clear_on_every_tick(tmp_path):
     """Table and patient within the influence distance during the cut: the run (preflight,
     loop, log, summary) completes; the rehearsal and the summary report each obstacle's
