@@ -36,8 +36,7 @@ from usoctl.control.compiled import kernels
 from usoctl.control.controller import DiffIKController, StepStatus
 from usoctl.control.virtual_fixtures import DepthFloor, Fixture
 from usoctl.errors import SolverError
-from usoctl.geometry._locate import KEY_SIZE
-from usoctl.geometry.path import pose_buffer_size
+from usoctl.geometry.path import new_pose_key, pose_buffer_size
 from usoctl.motion import Phase
 from usoctl.plan import load_plan
 from usoctl.runtime.cut import build_cut, fixtures_for_plan
@@ -415,7 +414,7 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
         del path.locate_buffered
     assert hits[0] > 4000  # the reuse happened (most ticks), and changed nothing
     # A pose one bit away is located anew.
-    key = np.full(KEY_SIZE, np.nan)
+    key = new_pose_key()
     points = np.zeros((1, 3))
     buf = np.zeros(pose_buffer_size(1, 1))
     position, rotation, zero = np.array([0.1, 0.2, 0.3]), np.eye(3), np.zeros(3)

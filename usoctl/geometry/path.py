@@ -364,7 +364,7 @@ class SurfacePath:
             points: (K, 3) the body's points in its frame [m].
             pose: ``(position, rotation, deflection)`` (the query at ``position +
                 deflection``), or a (4, 4) transform.
-            key: (:data:`~._locate.KEY_SIZE`,) the pose last located (NaN: none) and, at
+            key: (13,) the pose last located (NaN: none, :func:`new_pose_key`) and, at
                 index 12, the lowest height of the K points there [m]; updated.
             buf: The pose buffer (:func:`pose_buffer_size` ``(K, rows)``): the query of the
                 ``rows`` located points (past K: the position), the offsets :math:`R p_k`, the
@@ -664,6 +664,13 @@ def polyline_length(points: np.ndarray | Sequence[Sequence[float]]) -> float:
     """Length of the polyline through ``points`` [same unit]."""
     p = np.asarray(points, dtype=float)
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def new_pose_key() -> np.ndarray:
+    """A pose key for :meth:`SurfacePath.locate_buffered` that matches no pose (NaN)."""
+    from ._locate import KEY_SIZE
+
+    return np.full(KEY_SIZE, np.nan)
 
 
 def pose_buffer_size(points: int, rows: int) -> int:

@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...geometry._locate import KEY_SIZE
-from ...geometry.path import pose_buffer_query, pose_buffer_size
+from ...geometry.path import new_pose_key, pose_buffer_query, pose_buffer_size
 from . import kernels
 from .layout import KernelLayout
 
@@ -44,7 +43,7 @@ class PathBuffer:
         self.query, self._offsets = pose_buffer_query(self._pose_buf, k, self._rows)
         self._oframe = self.pbuf[size : size + 16].reshape((4, 4))
         #: The shifted position and rotation of the last query, the lowest height (NaN: none).
-        self._located = np.full(KEY_SIZE, np.nan)
+        self._located = new_pose_key()
 
     def locate(self, position: np.ndarray, rotation: np.ndarray, deflection: np.ndarray) -> None:
         """The query of the blade points and the tip (last) at the pose shifted by

@@ -35,8 +35,7 @@ import daqp
 import numpy as np
 
 from ...errors import SolverError
-from ...geometry._locate import KEY_SIZE
-from ...geometry.path import pose_buffer_size
+from ...geometry.path import new_pose_key, pose_buffer_size
 from ..backends.daqp_backend import DAQP_PRIMAL_TOL
 from ..virtual_fixtures.base import tightened
 from . import kernels
@@ -120,7 +119,7 @@ class CompiledTick:
             self._target_rows = kt
             self._target_buf = np.zeros(pose_buffer_size(kt, kt))
             #: The target pose last located, and its lowest vertex height (NaN: none).
-            self._target_key = np.full(KEY_SIZE, np.nan)
+            self._target_key = new_pose_key()
             # A contiguous float copy of the target (one compiled signature, whatever the
             # caller's array).
             self._target_pose = np.zeros((4, 4))
