@@ -38,8 +38,9 @@ COMMANDING_QUALITIES = ("GOOD", "EXCELLENT")
 class TickRehearsal:
     """The loop's control tick on a copy of the controller, for the timing preflight.
 
-    Shares the robot model, fixtures, limits and backend of ``setup`` (all stateless between
-    ticks) but has its own controller state, program and blade state, so that the real run
+    Shares the robot model, limits and backend of ``setup`` but builds its own fixtures (the
+    keep-out's mode, the floor's pass and the obstacle distances' broad phase are state of a
+    run) and has its own controller state, program and blade state, so that the real run
     starts from scratch.
 
     Args:
