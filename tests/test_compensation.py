@@ -297,3 +297,47 @@ def test_with_a_servo_lag_term_a_retract_ramps_out_the_normal_part_only(setup):
     in_plane = full - (full @ normal) * normal
     assert np.linalg.norm(in_plane) > 1e-6
     np.testing.assert_allclose(deflection, in_plane, atol=1e-8)
+
+
+def test_along_a_curved_path_the_shift_loses_its_part_along_the_local_tangent(setup):
+    """With a curved ``cut_path`` the directions follow the commanded tip: at each point of an
+    arc the shift has no component along the path's tangent at the tip's foot (the constant
+    entry direction would leave one), and the retract ramp measures the rise along the local
+    normal."""
+    from usoctl.geometry import PlaneSurface, build_path
+
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    centre, radius = state.position + np.array([0.0, -0.06, -0.01]), 0.06
+    angles = np.linspace(-0.6, 0.6, 25)
+    stations = centre + radius * np.column_stack([np.sin(angles), np.cos(angles), 0 * angles])
+    path = build_path(stations, PlaneSurface(centre, np.array([0.0, 0.0, 1.0])))
+    assert path.curved
+    entry = path.entry_frame
+    comp = DeflectionCompensator(
+        robot,
+        bench.joints.stiffness,
+        damping=0.0,
+        floor_normal=entry[:3, 2],
+        cut_direction=entry[:3, 0],
+        cut_path=path,
+    )
+    fixed = DeflectionCompensator(
+        robot, bench.joints.stiffness, damping=0.0, floor_normal=entry[:3, 2],
+        cut_direction=entry[:3, 0],
+    )  # fmt: skip
+    driver = _Torques(-J.T @ np.array([3.0, 1.0, 2.0]))
+    along_fixed = []
+    for s in np.linspace(0.0, path.length, 7):
+        point, tangent, _, _ = path.frame_at(s)
+        state.position[:] = point + np.array([0.0, 0.0, -0.002])  # 2 mm in the bone
+        deflection, other = np.zeros(3), np.zeros(3)
+        comp.update(state, state.q, driver, deflection)
+        fixed.update(state, state.q, driver, other)
+        unit = tangent / np.linalg.norm(tangent)
+        assert abs(float(deflection @ unit)) < 1e-12 * np.linalg.norm(deflection)
+        along_fixed.append(abs(float(other @ unit)))
+    assert max(along_fixed) > 1e-2 * np.linalg.norm(deflection)  # the entry's would not do
+    with pytest.raises(ConfigError, match="cut_path"):
+        DeflectionCompensator(robot, bench.joints.stiffness, cut_path=path)

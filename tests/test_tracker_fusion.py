@@ -556,3 +556,40 @@ def test_a_tip_calibration_error_turns_with_the_tool_and_is_not_taken_for_compli
     late, late_sigma = errors[-400:], sigmas[-400:]
     assert np.all(np.abs(late) <= 3 * late_sigma + 1e-7)
     assert fusion.accepted > 200 and fusion.rejected <= 3
+
+
+def test_along_a_curved_path_no_shift_along_the_local_tangent(cell):
+    """The same with a curved ``cut_path`` and the blade where the arc's tangent is not the
+    entry's: the shift loses its part along the tangent at the commanded tip's foot, which the
+    entry's direction would have left."""
+    from usoctl.geometry import PlaneSurface, build_path
+
+    bench, robot = cell
+    arm = SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 12)
+    tip = arm.state.position
+    # An arc whose tangent at the blade is 0.5 rad from its entry's.
+    centre, radius = tip + np.array([-0.06 * math.sin(0.5), -0.06 * math.cos(0.5), 0.002]), 0.06
+    angles = np.linspace(0.0, 0.9, 30)
+    stations = centre + radius * np.column_stack([np.sin(angles), np.cos(angles), 0 * angles])
+    path = build_path(stations, PlaneSurface(centre, np.array([0.0, 0.0, 1.0])))
+    entry = path.entry_frame
+    fused = []
+    for cut_path in (path, None):
+        fusion = TrackedDeflection(
+            robot,
+            bench.joints.stiffness,
+            SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 12),
+            floor_normal=entry[:3, 2],
+            dt=DT,
+            spec=FusionSpec(speed_scaling=False),
+            max_compensation=1e-3,
+            cut_direction=entry[:3, 0],
+            cut_path=cut_path,
+        )
+        arm = fusion.tracker
+        fused.append(_run(arm, fusion, APPROACH_S + 3.0)[2])
+    query = path.locate(tip[None])
+    local = query.tangent[0] / np.linalg.norm(query.tangent[0])
+    assert abs(float(local @ entry[:3, 0])) < math.cos(0.4)  # the tangents differ here
+    assert abs(float(fused[0] @ local)) < 1e-12
+    assert abs(float(fused[1] @ local)) > 10e-6  # the entry's direction leaves a part

@@ -31,10 +31,12 @@ import numpy as np
 
 from ..drivers.base import RobotDriver
 from ..errors import ConfigError
+from ..geometry.path import SurfacePath
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
+from .cut_frame import CutDirections
 from .servo_lag import ServoLag
 
 
@@ -124,6 +126,12 @@ class DeflectionCompensator:
             component is the lower of the two filters' (the tracker filter's rule): a force
             drop lets the blade sink at once, so the command rises at the fast pace, while a
             spike pushes it down only at the slow one.
+        cut_path: The cut path (``None``: the constant directions above). Along a curved one
+            ``floor_normal`` and ``cut_direction`` are the path's normal and tangent at the
+            foot of the commanded tip, every tick (:class:`~.cut_frame.CutDirections`; given,
+            they are the entry's): the shift loses its component along the path there too
+            (without: the S-curve's blade 0.057 mm past the path's end in the retract, torque
+            mode, default bench cell).
         servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
             offset across the motion is added to the shift after the retract ramp (the lag
             grows in the retract, where the force's shift ramps out), along the cut too (the
@@ -149,6 +157,7 @@ class DeflectionCompensator:
         cut_direction: np.ndarray | None = None,
         release_filter: float | None = None,
         servo_lag: ServoLag | None = None,
+        cut_path: SurfacePath | None = None,
     ):
         n = int(robot_model.nq)
         k = np.asarray(nominal_stiffness, dtype=float)
@@ -173,6 +182,9 @@ class DeflectionCompensator:
                 f"{leave_speed!r}, {max_rate!r}, {speed_filter!r}"
             )
         self.along = _unit_or_none(cut_direction, "cut_direction")
+        #: Along a curved path: the directions at the commanded tip, every tick (``None``:
+        #: the constant ``floor_normal`` and ``cut_direction``).
+        self._directions = self._path_directions(cut_path)
         self.leave_speed, self.max_rate = float(leave_speed), float(max_rate)
         self._beta = 1.0 if speed_filter == 0.0 else dt / (speed_filter + dt)
         self.dt = float(dt)
@@ -221,9 +233,10 @@ class DeflectionCompensator:
         servo_lag: ServoLag | None = None,
         release_filter: float | None = None,
     ) -> DeflectionCompensator:
-        """The compensator of a cut: its floor's normal, a straight cut's direction (none
-        along a path), the tick [s], the commanded blade's limit below the floor [m]
-        (``max_compensation_mm``), the filters [s] and the joints' servo lag; what
+        """The compensator of a cut: its floor's normal and its direction (along a curved path
+        the local ones at the commanded tip, every tick), the tick [s], the commanded blade's
+        limit below the floor [m] (``max_compensation_mm``), the filters [s] and the joints'
+        servo lag; what
         :meth:`usoctl.Cut.torque_compensation` and ``usoctl run --robot elastic
         --compensation torque`` build."""
         frame = plan.plan_frame
@@ -234,9 +247,10 @@ class DeflectionCompensator:
             filter_time=filter_time,
             max_deflection=max_compensation,
             floor_normal=frame[:3, 2],
-            cut_direction=frame[:3, 0] if plan.path is None else None,
+            cut_direction=frame[:3, 0],
             servo_lag=servo_lag,
             release_filter=release_filter,
+            cut_path=plan.cut_path,
         )
 
     def reset(self) -> None:
@@ -310,6 +324,8 @@ class DeflectionCompensator:
         if not driver.external_torque(self.tau):
             self.available = False
             return
+        if self._directions is not None:
+            self._follow_path(state_cmd.position)
         raw = self.estimate(state_cmd, self.tau)
         self._shift_prev[:] = deflection  # what this command was computed with
         if self._ticks == 0:
@@ -341,6 +357,21 @@ class DeflectionCompensator:
             if norm > self.max_deflection:
                 deflection *= self.max_deflection / norm
                 self.clamped_ticks += 1
+
+    def _path_directions(self, cut_path: SurfacePath | None) -> CutDirections | None:
+        if cut_path is None or not cut_path.curved:
+            return None
+        if self.normal is None or self.along is None:
+            raise ConfigError("a curved cut_path needs floor_normal and cut_direction")
+        return CutDirections(cut_path)
+
+    def _follow_path(self, p_cmd: np.ndarray) -> None:
+        """The normal and the direction along the cut at the commanded tip's foot (unit)."""
+        assert self._directions is not None and self.normal is not None
+        assert self.along is not None
+        tangent, normal = self._directions.at(p_cmd)
+        np.divide(normal, np.sqrt(normal @ normal), out=self.normal)
+        np.divide(tangent, np.sqrt(tangent @ tangent), out=self.along)
 
     def _retract_ramp(self, p_cmd: np.ndarray, shift: np.ndarray) -> float:
         """The factor (0 to 1) of the shift this tick: ramped out at ``max_rate`` while the

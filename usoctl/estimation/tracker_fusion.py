@@ -88,9 +88,9 @@ the commanded blade shifted by it), shaped for what the arm can follow:
    in-plane estimate is the pull of the flipped force across it (default bench cell, 3 mm/s:
    the true blade at most 0.029 / 0.048 mm across the line at 4 / 8 mm, 0.033 / 0.058 mm with
    the whole shift ramped out);
-4. without its component along the cut (``cut_direction``): the drag along the line does not
-   move the kerf, and a command that leads the blade by it lets the blade spring past the
-   line's end when the force goes;
+4. without its component along the cut (``cut_direction``; along a curved path the tangent at
+   the commanded tip's foot): the drag along the cut does not move the kerf, and a command that
+   leads the blade by it lets the blade spring past the cut's end when the force goes;
 5. its normal component at most the cell's maximum compensation (the commanded blade's own
    limit below the floor) and its in-plane part at most ``max_lateral`` (the ticks limited are
    counted);
@@ -117,12 +117,14 @@ import numpy as np
 from ..drivers.base import RobotDriver
 from ..drivers.tracker import TrackerSource
 from ..errors import ConfigError
+from ..geometry.path import SurfacePath
 from ..model.blade import BladeState
 from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
 from ..safety.supervisor import Fault, FaultReport
 from .compensation import DeflectionCompensator, springs_deflection
+from .cut_frame import CutDirections
 from .servo_lag import ServoLag
 
 #: Size of the filter's state: compliance errors (7), tracker offset (3), rotation (3).
@@ -243,10 +245,14 @@ class TrackedDeflection:
             limit below the floor, the cell's ``max_compensation_mm``).
         max_lateral: Largest in-plane component of the shift [m] (a bad reading cannot move
             the blade sideways by more).
-        cut_direction: (3,) the straight cut's direction (base frame): the shift has no
-            component along it (``None``: all three). The drag along the line does not move
+        cut_direction: (3,) the cut's direction (base frame): the shift has no component
+            along it (``None``: all three). The drag along the line does not move
             the kerf; compensated, it makes the command lead the blade, which springs past the
             line's end when the force goes at the end of the cut.
+        cut_path: The cut path (``None``: the constant directions above). Along a curved one
+            ``floor_normal`` and ``cut_direction`` are the path's normal and tangent at the
+            foot of the commanded tip, every tick (:class:`~.cut_frame.CutDirections`; given,
+            they are the entry's): the shift loses its component along the path there too.
         servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
             offset across the motion is added to the shaped shift, along the cut too, before
             the limits (not ramped out in a retract, where it is largest; withdrawn with the
@@ -267,6 +273,7 @@ class TrackedDeflection:
         max_lateral: float = 1e-3,
         cut_direction: np.ndarray | None = None,
         servo_lag: ServoLag | None = None,
+        cut_path: SurfacePath | None = None,
     ):
         self.spec = spec = spec or FusionSpec()
         if servo_lag is not None and servo_lag.lag.shape != (int(robot_model.nq),):
@@ -301,6 +308,12 @@ class TrackedDeflection:
                     f"got {cut_direction!r}"
                 )
             self.along = a / np.linalg.norm(a)
+        self._directions = None
+        if cut_path is not None and cut_path.curved:
+            if self.along is None:
+                raise ConfigError("a curved cut_path needs cut_direction")
+            self._directions = CutDirections(cut_path)
+            self._along_part = np.zeros(3)
         self.dt = float(dt)
         self.max_compensation = float(max_compensation)
         self.max_lateral = float(max_lateral)
@@ -366,9 +379,10 @@ class TrackedDeflection:
         spec: FusionSpec | None = None,
         servo_lag: ServoLag | None = None,
     ) -> TrackedDeflection:
-        """The tracker in the loop of a cut: its floor's normal, a straight cut's direction
-        (none along a path), the tick [s] and the commanded blade's limit below the floor [m];
-        what :meth:`usoctl.Cut.tracked_deflection` and ``usoctl run --robot elastic
+        """The tracker in the loop of a cut: its floor's normal and its direction (along a
+        curved path the local ones at the commanded tip, every tick), the tick [s] and the
+        commanded blade's limit below the floor [m]; what
+        :meth:`usoctl.Cut.tracked_deflection` and ``usoctl run --robot elastic
         --compensation tracker`` build."""
         frame = plan.plan_frame
         return cls(
@@ -379,8 +393,9 @@ class TrackedDeflection:
             dt=dt,
             spec=spec,
             max_compensation=max_compensation,
-            cut_direction=frame[:3, 0] if plan.path is None else None,
+            cut_direction=frame[:3, 0],
             servo_lag=servo_lag,
+            cut_path=plan.cut_path,
         )
 
     def reset(self) -> None:
@@ -503,6 +518,8 @@ class TrackedDeflection:
         else:
             self.available = False
             return
+        if self._directions is not None:
+            self._follow_path(state_cmd.position)
         np.multiply(J, torque.dq, out=self._A_raw)
         # Low-pass on the torque terms, the regressors and the output alike: the arm's springs
         # and servo do not follow force changes faster than this, and a regressor the tracked
@@ -675,6 +692,17 @@ class TrackedDeflection:
         self._v_meas += beta * (v_meas - self._v_meas)
         self.speed_scale = min(1.0, self._v_cmd / max(self._v_meas, self.spec.min_speed))
         return self.speed_scale
+
+    def _follow_path(self, p_cmd: np.ndarray) -> None:
+        """The normal and the direction along the cut (made normal to it) at the commanded
+        tip's foot on a curved path (unit)."""
+        assert self._directions is not None and self.along is not None
+        tangent, normal = self._directions.at(p_cmd)
+        np.divide(normal, np.sqrt(normal @ normal), out=self.normal)
+        part = self._along_part
+        np.multiply(self.normal, float(tangent @ self.normal), out=part)
+        np.subtract(tangent, part, out=part)
+        np.divide(part, np.sqrt(part @ part), out=self.along)
 
     def _check_staleness(self, t: float) -> None:
         quiet = t - self._t_accepted
