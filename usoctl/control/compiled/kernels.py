@@ -645,7 +645,8 @@ def finish(q, x, dims, qpbuf, scratch, last, q_next, s):
 
     Returns:
         :data:`PROVEN` (``q_next`` and ``last`` filled, trust adapted) or
-        :data:`NEEDS_CHECK` (``dq`` filled; the caller checks the nonlinear margins).
+        :data:`NEEDS_CHECK` (``dq`` filled, ``q_next`` the full step's trial command; the
+        caller checks the nonlinear margins).
     """
     n, m = q.size, dims[D_ACTIVE]
     _, _, lb, ub, G, _, margins, _, _ = qp_views(dims, qpbuf)
@@ -671,6 +672,8 @@ def finish(q, x, dims, qpbuf, scratch, last, q_next, s):
             last[r] = margins[r] - acc
         _adapt_trust(1.0, dq, s)
         return PROVEN
+    for i in range(n):  # the full step's trial command (trial_command with alpha = 1)
+        q_next[i] = q[i] + dq[i]
     return NEEDS_CHECK
 
 

@@ -222,8 +222,9 @@ class CompiledTick:
             return OK
         status, alpha = OK, 1.0
         trial = self.trial
-        for _ in range(MAX_HALVINGS):
-            kernels.trial_command(state.q, dims, scratch, alpha, q_next)
+        for halving in range(MAX_HALVINGS):
+            if halving:  # (finish filled the full step's)
+                kernels.trial_command(state.q, dims, scratch, alpha, q_next)
             c.robot.update_pose(q_next, trial)
             self.locate(trial.position, trial.rotation)
             if self.layout.external:
