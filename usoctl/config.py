@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError
+from .transforms import check_rigid
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -346,6 +347,49 @@ class Table:
                 )
         what = "table" if isinstance(value, dict) else f"key (value {shown(value)})"
         raise self.error(key, f"unknown {what}; allowed here: {sorted(self._used)}")
+
+
+def rigid_matrix(t: Table, key: str) -> np.ndarray:
+    """The rigid 4x4 pose at required ``key`` of ``t`` (translation [mm]), checked
+    (:func:`usoctl.transforms.check_rigid`); a calibration or a registration file's matrix.
+
+    Raises:
+        ConfigError: naming the file, the key and the value.
+    """
+    raw = t.value(key)
+    if (
+        not isinstance(raw, list)
+        or len(raw) != 4
+        or any(not isinstance(row, list) or len(row) != 4 for row in raw)
+        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for row in raw for v in row)
+    ):
+        raise t.error(key, f"expected a 4x4 list of numbers (mm), got {shown(raw)}")
+    try:
+        return check_rigid(raw, key)
+    except ValueError as e:
+        raise t.error(key, str(e)) from e
+
+
+def provenance(t: Table) -> tuple[dict[str, float], dict[str, str]]:
+    """The optional ``[.residuals]`` (name -> number >= 0) and ``[.inputs]`` (file name ->
+    ``"sha256:..."``) tables of a calibration or a registration file."""
+    residuals: dict[str, float] = {}
+    inputs: dict[str, str] = {}
+    if t.has("residuals"):
+        res = t.table("residuals")
+        for key in list(res.data):
+            residuals[key] = res.number(key, ge=0.0)
+        res.finish()
+    else:
+        t.allow("residuals")
+    if t.has("inputs"):
+        inp = t.table("inputs")
+        for key in list(inp.data):
+            inputs[key] = inp.string(key)
+        inp.finish()
+    else:
+        t.allow("inputs")
+    return residuals, inputs
 
 
 class _Required:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Table, load_toml, shown
+from ..config import Table, load_toml, provenance, rigid_matrix
 from ..errors import ConfigError
 
 # Shared with the image registration file (usoctl.model.registration).
@@ -73,18 +73,7 @@ def _matrix(t: Table, key: str, required: bool) -> np.ndarray | None:
             raise t.error(key, "missing required key (a 4x4 matrix, translation in mm)")
         t.allow(key)
         return None
-    raw = t.value(key)
-    if (
-        not isinstance(raw, list)
-        or len(raw) != 4
-        or any(not isinstance(row, list) or len(row) != 4 for row in raw)
-        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for row in raw for v in row)
-    ):
-        raise t.error(key, f"expected a 4x4 list of numbers (mm), got {shown(raw)}")
-    try:
-        return check_rigid(raw, key)
-    except ValueError as e:
-        raise t.error(key, str(e)) from e
+    return rigid_matrix(t, key)
 
 
 def load_cell_calibration(path: str | Path) -> CellCalibration:
@@ -110,22 +99,7 @@ def load_cell_calibration(path: str | Path) -> CellCalibration:
     tip = cal.vector("tip_in_marker_mm", 3) if cal.has("tip_in_marker_mm") else None
     if tip is None:
         cal.allow("tip_in_marker_mm")
-    residuals: dict[str, float] = {}
-    if cal.has("residuals"):
-        res = cal.table("residuals")
-        for key in list(res.data):
-            residuals[key] = res.number(key, ge=0.0)
-        res.finish()
-    else:
-        cal.allow("residuals")
-    inputs: dict[str, str] = {}
-    if cal.has("inputs"):
-        inp = cal.table("inputs")
-        for key in list(inp.data):
-            inputs[key] = inp.string(key)
-        inp.finish()
-    else:
-        cal.allow("inputs")
+    residuals, inputs = provenance(cal)
     cal.finish()
     root.finish()
     assert tracker_in_base is not None

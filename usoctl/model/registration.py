@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Table, load_toml, shown
-from ..transforms import check_rigid
+from ..config import Table, load_toml, provenance, rigid_matrix
 
 
 def apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -75,32 +74,8 @@ def load_registration(path: str | Path) -> ImageRegistration:
     created = reg.string("created") if reg.has("created") else None
     reg.allow("created")
     reg.string("image_coordinate_system", choices=("LPS",))
-    raw = reg.value("image_in_base")
-    if (
-        not isinstance(raw, list)
-        or len(raw) != 4
-        or any(not isinstance(row, list) or len(row) != 4 for row in raw)
-        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for row in raw for v in row)
-    ):
-        raise reg.error("image_in_base", f"expected a 4x4 list of numbers (mm), got {shown(raw)}")
-    try:
-        T = check_rigid(raw, "image_in_base")
-    except ValueError as e:
-        raise reg.error("image_in_base", str(e)) from e
-    residuals: dict[str, float] = {}
-    if reg.has("residuals"):
-        res = reg.table("residuals")
-        for key in list(res.data):
-            residuals[key] = res.number(key, ge=0.0)
-        res.finish()
-    reg.allow("residuals")
-    inputs: dict[str, str] = {}
-    if reg.has("inputs"):
-        inp = reg.table("inputs")
-        for key in list(inp.data):
-            inputs[key] = inp.string(key)
-        inp.finish()
-    reg.allow("inputs")
+    T = rigid_matrix(reg, "image_in_base")
+    residuals, inputs = provenance(reg)
     reg.finish()
     root.finish()
     return ImageRegistration(T, str(path), created, residuals, inputs)

@@ -19,14 +19,8 @@ leave-one-out error exceeds :data:`OUTLIER_FACTOR` times the median (and at leas
 pairs, or points (on either side) within :data:`MIN_SPREAD_MM` RMS of a straight line
 (the rotation about that line would be undetermined).
 
-The registration file (TOML, mm)::
-
-    [registration]
-    created = "2026-12-16T19:00:00Z"         # optional
-    image_in_base = [[...], ...]             # 4x4: p_base = image_in_base @ [p_lps, 1]
-    image_coordinate_system = "LPS"
-    [registration.residuals]                 # optional numbers (fre_rms_mm, ...)
-    [registration.inputs]                    # optional file name -> "sha256:..."
+The registration file (TOML, mm) is read by :func:`usoctl.model.registration.load_registration`
+(its format in that module's docstring).
 """
 
 from __future__ import annotations
