@@ -129,55 +129,10 @@ def locate_kernel(
             d_normal[k, b] = f[6, b]
 
 
-@njit(cache=True, fastmath=False)
-def locate_pose_kernel(
-    points: np.ndarray,
-    position: np.ndarray,
-    rotation: np.ndarray,
-    offsets: np.ndarray,
-    world: np.ndarray,
-    c: np.ndarray,
-    s: np.ndarray,
-    seg_data: np.ndarray,
-    seg_len: np.ndarray,
-    frames: np.ndarray,
-    coarse: np.ndarray,
-    coarse_step: int,
-    coords: np.ndarray,
-    grads: np.ndarray,
-    tangent: np.ndarray,
-    normal: np.ndarray,
-    d_tangent: np.ndarray,
-    d_normal: np.ndarray,
-    du_dp: np.ndarray,
-) -> float:  # pragma: no cover - compiled
-    """:func:`locate_kernel` of the points (K, 3) of a body at the pose ``position``,
-    ``rotation``: ``offsets`` = R p_k, ``world`` = position + offsets (its rows past K: the
-    position itself, e.g. the tip); returns the lowest height (coordinate z) of the K points."""
-    k = points.shape[0]
-    for j in range(k):
-        for i in range(3):
-            o = rotation[i, 0] * points[j, 0] + rotation[i, 1] * points[j, 1]
-            o += rotation[i, 2] * points[j, 2]
-            offsets[j, i] = o
-            world[j, i] = o + position[i]
-    for j in range(k, world.shape[0]):
-        for i in range(3):
-            world[j, i] = position[i]
-    locate_kernel(
-        world, c, s, seg_data, seg_len, frames, coarse, coarse_step, coords, grads, tangent,
-        normal, d_tangent, d_normal, du_dp,
-    )  # fmt: skip
-    lowest = np.inf
-    for j in range(k):
-        lowest = min(lowest, coords[j, 2])
-    return lowest
-
-
 # -- one compiled call per query (the control tick) -------------------------------------------
 #
-# A call from Python into numba costs ~0.2 us per array argument (their unboxing): the query
-# above takes 15 (19 with the pose), ~4 us before any work. The entries below take the path as
+# A call from Python into numba costs ~0.1-0.2 us per array argument (their unboxing): the
+# query above takes 15. The entries below take the path as
 # one packed table (:func:`pack_table`) and the query, the body's offsets and its points in the
 # world as views of one buffer (:func:`pose_buffer_size`), and remember the pose they located
 # at (a ``key``), so that a tick locates with one call of 7-9 arguments, and not at all for the

@@ -194,7 +194,6 @@ class SurfacePath:
         from . import _locate
 
         self._kernel = _locate.locate_kernel
-        self._pose_kernel = _locate.locate_pose_kernel
         self._buffered = _locate.locate_pose_buffered
         self._buffered_transform = _locate.locate_transform_buffered
         #: The stations, segments and frames packed in one array (one kernel argument).
@@ -309,46 +308,6 @@ class SurfacePath:
         )
         return out
 
-    def locate_pose_into(
-        self,
-        points: np.ndarray,
-        position: np.ndarray,
-        rotation: np.ndarray,
-        offsets: np.ndarray,
-        world: np.ndarray,
-        out: PathQuery,
-    ) -> float:
-        """:meth:`locate_into` of a body's points (K, 3) [m] at a pose, in one compiled call
-        (the control tick): ``offsets`` (K, 3) gets :math:`R p_k`, ``world`` (K + j, 3) the
-        points in the base frame (its last j rows the position itself), ``out`` their query.
-
-        Returns:
-            The lowest height above the local surface of the K points [m].
-        """
-        return float(
-            self._pose_kernel(
-                points,
-                position,
-                rotation,
-                offsets,
-                world,
-                self.c,
-                self.s,
-                self._seg,
-                self.seg_len,
-                self._frames,
-                self._coarse,
-                COARSE,
-                out.coords,
-                out.grads,
-                out.tangent,
-                out.normal,
-                out.d_tangent,
-                out.d_normal,
-                out.du_dp,
-            )
-        )
-
     def locate_buffered(
         self,
         points: np.ndarray,
@@ -357,8 +316,8 @@ class SurfacePath:
         buf: np.ndarray,
         rows: int,
     ) -> bool:
-        """:meth:`locate_pose_into` in one compiled call of few arguments (the control tick),
-        skipped when ``key`` holds the pose already.
+        """:meth:`locate_into` of a body's points at a pose, in one compiled call of few
+        arguments (the control tick), skipped when ``key`` holds the pose already.
 
         Args:
             points: (K, 3) the body's points in its frame [m].
