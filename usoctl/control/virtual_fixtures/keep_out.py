@@ -134,7 +134,6 @@ class BoneKeepOut(Fixture):
             CompiledPointFixtures([self.above]),
             CompiledPointFixtures([self.kerf, self.upper]),
         )
-        self._target_set = CompiledPointFixtures([self.above])
         self.clearance = float(clearance)
         self.mode = self.ABOVE
         self._all = np.empty(self.rows)
@@ -145,7 +144,9 @@ class BoneKeepOut(Fixture):
     def prepare(self, state: BladeState, target: np.ndarray) -> None:
         """Choose this tick's mode from the current state and the 4x4 target tip pose: the
         lowest whole-blade vertex of the target above the clearance (:meth:`choose_mode`)."""
-        coords = self._target_set.coordinates(target[:3, 3], target[:3, :3])
+        # The above mode's own set (every use of it locates anew, so the target's query in
+        # its buffers is never read as the state's).
+        coords = self._mode_sets[self.ABOVE].coordinates(target[:3, 3], target[:3, :3])
         self.choose_mode(state, float(coords[:, COORD_Z].min()) - self.clearance)
 
     def mode_margins(self, state: BladeState) -> tuple[float, float]:
