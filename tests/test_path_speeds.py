@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from path_scenes import path_table, write_path_set
+from path_scenes import dense_curve, path_table, write_path_set
 
 from usoctl import Cut
 from usoctl.geometry.path import minimum_radius
@@ -26,12 +26,18 @@ SHORT_CUT = Path(__file__).resolve().parent.parent / "examples" / "short_cut.tom
 LATERAL_MM = 1.0
 
 
-def sine_plan(tmp_path, radius_mm: float, passes: int, approach_mm_s: float, length_mm=38.0):
-    """A one-period sine path on a plane bending at ``radius_mm`` at its tightest."""
+def sine_points(radius_mm: float, length_mm: float = 38.0) -> np.ndarray:
+    """The given points [mm] of a one-period sine on the plane z = 150 mm bending at
+    ``radius_mm`` at its tightest."""
     amplitude = length_mm**2 / (4 * math.pi**2 * radius_mm)
     y = np.linspace(0.0, length_mm, 20)
     x = 550.0 + amplitude * np.sin(2 * math.pi * y / length_mm)
-    points = np.column_stack([x, -50.0 + y, np.full_like(y, 150.0)])
+    return np.column_stack([x, -50.0 + y, np.full_like(y, 150.0)])
+
+
+def sine_plan(tmp_path, radius_mm: float, passes: int, approach_mm_s: float, length_mm=38.0):
+    """A one-period sine path on a plane bending at ``radius_mm`` at its tightest."""
+    points = sine_points(radius_mm, length_mm)
     out = tmp_path / f"sine_{radius_mm:.1f}_{passes}_{approach_mm_s:.1f}.toml"
     write_path_set(out, SHORT_CUT, path_table(points), lateral_mm=LATERAL_MM)
     text = out.read_text().replace("target_mm = 1.0", f"target_mm = {float(passes)}")
@@ -103,3 +109,82 @@ def test_a_cut_too_fast_for_a_bend_is_refused_with_a_speed_that_follows(tmp_path
     plan.write_text(plan.read_text().replace("cutting_mm_s = 20.0", f"cutting_mm_s = {speed}"))
     report = Cut.from_plan(plan, tick_s=4e-3).check()
     assert report["passed"], report["refusal"]
+
+
+def check_every_tick_along_the_sine(cut, points_mm: np.ndarray, folder: Path) -> dict:
+    """Every logged tick (approach, insertion, cut, return, retract), from the commanded joints
+    with a robot model of its own, against a dense spline of the given points (scipy, not
+    usoctl.geometry): no blade point below the surface plane outside the kerf column (lateral
+    half-width, the path's ends); armed, the edge ends within the corridor and the edge corners
+    above the pass floor. Returns the worst figures [mm]."""
+    from scenes import blade_samples
+    from scipy.spatial import cKDTree
+
+    from usoctl.model.kinematics import RobotModel
+    from usoctl.records.runlog import read_log
+
+    plan = cut.plan
+    curve = dense_curve(points_mm, lambda x, y: np.full_like(x, 150.0))
+    tangent = np.gradient(curve, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1)[:, None]
+    lateral_axis = np.cross([0.0, 0.0, 1.0], tangent)
+    tree = cKDTree(curve)
+    robot = RobotModel.load(None, plan.tool)
+    ticks = read_log(folder)
+    q = np.column_stack([ticks[f"q_cmd_{i + 1}"] for i in range(robot.nq)])
+    armed = ticks["phase"] >= Phase.INSERT
+    half_width = (plan.tolerances.lateral + robot.tool.blade_thickness / 2) * 1e3
+    samples, ends, corners = blade_samples(robot), robot.tool.edge_ends(), robot.tool.edge_corners()
+    floor_mm = plan.floor_depth * 1e3
+    worst = {"outside_kerf": -np.inf, "lateral": 0.0, "below_floor": -np.inf, "ticks": len(q)}
+    last = len(curve) - 1
+    for qk, is_armed in zip(q, armed, strict=True):
+        pose = robot.tip_pose(qk)
+        p = (samples @ pose[:3, :3].T + pose[:3, 3]) * 1e3
+        below = p[p[:, 2] < 150.0]
+        if len(below):
+            _, j = tree.query(below)
+            rel = below - curve[j]
+            out_lateral = np.abs((rel * lateral_axis[j]).sum(axis=1)) - half_width
+            # Past an end: the foot is the end sample and the point lies beyond it.
+            past = np.where(j == 0, -(rel * tangent[0]).sum(axis=1), -np.inf)
+            past = np.maximum(past, np.where(j == last, (rel * tangent[last]).sum(axis=1), -np.inf))
+            worst["outside_kerf"] = max(worst["outside_kerf"], float(np.max([out_lateral, past])))
+        if not is_armed:
+            continue
+        e = (ends @ pose[:3, :3].T + pose[:3, 3]) * 1e3
+        _, j = tree.query(e)
+        lat = np.abs(((e - curve[j]) * lateral_axis[j]).sum(axis=1)).max()
+        worst["lateral"] = max(worst["lateral"], float(lat))
+        c = (corners @ pose[:3, :3].T + pose[:3, 3]) * 1e3
+        worst["below_floor"] = max(worst["below_floor"], float(150.0 - c[:, 2].min() - floor_mm))
+    return worst
+
+
+@pytest.mark.slow  # up to 4 curved cuts on the kinematic plant, every tick checked
+@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
+@given(
+    ratio=st.floats(1.5, 3.0),
+    passes=st.integers(1, 3),
+    approach=st.floats(5.0, 100.0),
+)
+def test_random_curved_plans_keep_every_tick_inside_the_fixtures(
+    tmp_path_factory, ratio: float, passes: int, approach: float
+) -> None:
+    # The random curved plans above, run (or refused before motion for a reason the rules
+    # name), every tick of every phase checked independently.
+    rule = minimum_radius(LATERAL_MM * 1e-3, 6.4e-3, 1e-3) * 1e3
+    tmp = tmp_path_factory.mktemp("sine")
+    cut = Cut.from_plan(sine_plan(tmp, ratio * rule, passes, round(approach, 1)), tick_s=4e-3)
+    outcome = cut.run(log=tmp / "log")
+    message = outcome.summary.get("fault_message") or ""
+    if outcome.summary.get("fault") == "plan_refused":  # before motion, not for its speed
+        assert outcome.summary["ticks"] == 0
+        assert not any(w in message for w in SPEED_WORDS), message
+        return
+    assert outcome.result.completed, message
+    worst = check_every_tick_along_the_sine(cut, sine_points(ratio * rule), tmp / "log")
+    tol = 1e-3  # [mm]: the spline's own sampling (0.2 um apart) and the path's stations
+    assert worst["outside_kerf"] <= tol, worst
+    assert worst["lateral"] <= LATERAL_MM + tol, worst
+    assert worst["below_floor"] <= tol, worst
