@@ -12,6 +12,12 @@ the run log writer) runs the same cut, and its reply latency is compared with th
 controller tick measured alone right before it. Prints median / p99 / max [us] and the ratios
 against the issue's targets; ``--save`` writes them as JSON.
 
+Tick by tick, each controller finds the caches as the others left them (mink's MuJoCo step
+evicts the compiled tick's: alone it is about half as long). ``--block N`` alternates every N
+ticks instead: each controller runs N ticks back to back, as it does in a control loop, and the
+rotation still shares the machine's drift slower than one round (``--block 500``: about 0.5 s);
+``--sequential`` runs each through the whole cut in turn (no drift shared).
+
 ``--peer DIR`` adds the default controller of another checkout (e.g. the last release:
 ``git worktree add /tmp/peer <commit>``), loaded in the same process under another package
 name and run in the same rotation, so that a change is timed against its base in one run.
@@ -32,6 +38,7 @@ from __future__ import annotations
 import argparse
 import gc
 import importlib
+import inspect
 import json
 import platform
 import re
@@ -97,17 +104,26 @@ class Runner:
         self.offset = 0
         self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
         self.state = self.robot.state(setup.cell.home)
+        self.state_next = self.robot.new_state()
         self.q_next = np.zeros(self.robot.nq)
         self.target = np.eye(4)
         self.times: list[int] = []
+        # As the engine does: the controller fills the next blade state (a peer checkout from
+        # before that argument: the kinematics after the step, as its engine did).
+        update = inspect.signature(self.ctrl.update).parameters
+        self.fills_next = "next_state" in update
 
     def tick(self, k: int, record: bool) -> None:
         t0 = time.perf_counter_ns()
         phase, _ = self.program.sample((k + self.offset + 1) * self.ctrl.dt, self.target)
         if phase >= self.phase_type.INSERT:
             self.ctrl.armed = True
-        self.ctrl.update(self.state, self.target, self.q_next)
-        self.robot.update(self.q_next, self.state)
+        if self.fills_next:
+            self.ctrl.update(self.state, self.target, self.q_next, self.state_next)
+        else:
+            self.ctrl.update(self.state, self.target, self.q_next)
+            self.robot.update(self.q_next, self.state_next)
+        self.state, self.state_next = self.state_next, self.state
         t1 = time.perf_counter_ns()
         if record:
             self.times.append(t1 - t0)
@@ -202,6 +218,15 @@ def main(argv: list[str] | None = None) -> int:
         "(no cache sharing between them; drift is not shared either)",
     )
     parser.add_argument(
+        "--block",
+        type=int,
+        default=1,
+        metavar="N",
+        help="alternate the backends every N ticks (default 1: tick by tick); each then runs "
+        "N ticks back to back, as in a control loop, with its own caches warm, and machine "
+        "drift slower than one rotation is still shared (--block 500: about 0.5 s a rotation)",
+    )
+    parser.add_argument(
         "--peer",
         type=Path,
         metavar="DIR",
@@ -223,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
         "(e.g. the S-curve), each from its own first insertion, in the same rotation",
     )
     args = parser.parse_args(argv)
+    if args.block < 1:
+        parser.error(f"--block {args.block}: a block is at least 1 tick")
     runners: dict = {"compiled": Runner("compiled"), "reference": Runner("daqp")}
     runners["mink"] = Runner("mink")
     floor = Floor(runners["compiled"])
@@ -247,18 +274,14 @@ def main(argv: list[str] | None = None) -> int:
     gc.collect()
     gc.disable()
     try:
-        if args.sequential:
-            for name in runners:
-                for k in range(start + args.warmup + n):
-                    runners[name].tick(k, k >= start + args.warmup)
-                    if name == "compiled":
-                        floor.tick(k, k >= start + args.warmup)
-        else:
-            names = list(runners)
-            for k in range(start + args.warmup + n):
-                record = k >= start + args.warmup
-                shift = k % len(names)  # rotate the order: each goes first as often
-                for name in names[shift:] + names[:shift]:
+        total = start + args.warmup + n
+        block = total if args.sequential else args.block
+        names = list(runners)
+        for b, first_tick in enumerate(range(0, total, block)):
+            shift = b % len(names)  # rotate the order: each goes first as often
+            for name in names[shift:] + names[:shift]:
+                for k in range(first_tick, min(first_tick + block, total)):
+                    record = k >= start + args.warmup
                     runners[name].tick(k, record)
                     if name == "compiled":
                         floor.tick(k, record)
@@ -353,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
             "python": platform.python_version(),
             "seconds": args.seconds,
             "mode": "sequential" if args.sequential else "alternated",
+            "block_ticks": None if args.sequential else args.block,
             "ticks": results,
             "ratios": ratios,
         }

@@ -429,3 +429,48 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
     assert not path.locate_buffered(points, transform, key, buf, 1)  # the same pose again
     transform[0, 1] = 1e-300
     assert path.locate_buffered(points, transform, key, buf, 1)
+
+
+@pytest.mark.parametrize("backend", ["compiled", "daqp"])
+@pytest.mark.parametrize("plan_path", [None, S_CURVE], ids=["line", "s_curve"])
+def test_the_next_state_the_controller_fills_is_the_kinematics_of_its_command(
+    backend, plan_path, monkeypatch
+):
+    # The engine asks the controller for the blade state at its command (the compiled tick
+    # takes it from the trial it accepted). Two controllers along the same cut, one filling the
+    # next state and one not: the same commands bit for bit, and the state filled equals the
+    # robot's own kinematics at the command, bit for bit, on checked and proven steps alike.
+    checks = []
+    check_trial = kernels.check_trial
+
+    def counted(*args):
+        checks.append(1)
+        return check_trial(*args)
+
+    monkeypatch.setattr(kernels, "check_trial", counted)
+    plan = load_plan(plan_path) if plan_path else load_plan()
+    setups = [build_cut(plan, backend=backend) for _ in range(2)]
+    robot = setups[0].robot
+    states = [s.robot.state(s.cell.home) for s in setups]
+    filled, expected = robot.new_state(), robot.new_state()
+    commands = [np.zeros(robot.nq), np.zeros(robot.nq)]
+    target = np.eye(4)
+    dt = setups[0].controller.dt
+    insertion = next(s for s in setups[0].program.segments if s.phase == Phase.INSERT)
+    statuses = set()
+    for k in range(int(np.ceil(insertion.t0 / dt)) + 600):
+        phase, _ = setups[0].program.sample((k + 1) * dt, target)
+        for s in setups:
+            s.controller.armed = phase >= Phase.INSERT
+        statuses.add(setups[0].controller.update(states[0], target, commands[0], filled))
+        setups[1].controller.update(states[1], target, commands[1])
+        assert np.array_equal(commands[0], commands[1]), f"tick {k}"
+        robot.update(commands[1], expected)
+        for name in ("q", "position", "rotation", "jacobian"):
+            assert np.array_equal(getattr(filled, name), getattr(expected, name)), (k, name)
+        states[0], filled = filled, states[0]
+        robot.update(commands[1], states[1])
+    if backend == "compiled":
+        assert setups[0].controller.tick_path == "compiled"
+        assert len(checks) > 100  # the nonlinear check ran (the approach's large steps)
+    assert StepStatus.OK in statuses

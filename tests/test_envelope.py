@@ -228,12 +228,14 @@ def test_a_command_past_a_fixture_is_never_sent(tmp_path):
     k = round(cut.t0 / ctrl.dt) + 10
     calls = [0]
 
-    def defective_update(state, target, q_next) -> StepStatus:
+    def defective_update(state, target, q_next, next_state=None) -> StepStatus:
         status = real_update(state, target, q_next)
         if calls[0] == k:  # move the tip 1 mm down along the normal
             jac = robot.state(q_next).jacobian[:3]
             q_next += np.linalg.pinv(jac) @ (-1e-3 * setup.plan.normal)
         calls[0] += 1
+        if next_state is not None:
+            robot.update(q_next, next_state)
         return status
 
     ctrl.update = defective_update  # type: ignore[method-assign]

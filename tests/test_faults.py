@@ -453,11 +453,13 @@ def test_joint_limit_last_check_before_the_command(tmp_path: Path):
     k = 60
     calls = [0]
 
-    def bad_update(state, target, q_next) -> StepStatus:
+    def bad_update(state, target, q_next, next_state=None) -> StepStatus:
         status = real_update(state, target, q_next)
         if calls[0] == k:
             q_next[0] = lower - 1e-6
         calls[0] += 1
+        if next_state is not None:
+            setup.robot.update(q_next, next_state)
         return status
 
     ctrl.update = bad_update
@@ -514,12 +516,14 @@ def forced_holds(setup: CutSetup, first: int, last: int | None):
     real_update = ctrl.update
     calls = [0]
 
-    def holding_update(state, target, q_next) -> StepStatus:
+    def holding_update(state, target, q_next, next_state=None) -> StepStatus:
         i = calls[0]
         calls[0] += 1
         if i < first or (last is not None and i > last):
-            return real_update(state, target, q_next)
+            return real_update(state, target, q_next, next_state)
         q_next[:] = state.q
+        if next_state is not None:
+            ctrl.robot.update(q_next, next_state)
         return StepStatus.HOLD
 
     ctrl.update = holding_update

@@ -151,13 +151,15 @@ def test_a_stall_retracts_out_of_the_kerf(tmp_path):
     stall_ticks = 20
     calls = [0]
 
-    def holding_update(state, target, q_next) -> StepStatus:
+    def holding_update(state, target, q_next, next_state=None) -> StepStatus:
         i = calls[0]
         calls[0] += 1
         if start <= i <= start + stall_ticks:
             q_next[:] = state.q
+            if next_state is not None:
+                setup.robot.update(q_next, next_state)
             return StepStatus.HOLD
-        return real_update(state, target, q_next)
+        return real_update(state, target, q_next, next_state)
 
     ctrl.update = holding_update  # type: ignore[method-assign]
     limits = SupervisorLimits(stall_ticks=stall_ticks)

@@ -331,13 +331,24 @@ class DiffIKController:
         else:
             self.trust = min(2.0 * self.trust, self.max_step)
 
-    def update(self, state: BladeState, target: np.ndarray, q_next: np.ndarray) -> StepStatus:
+    def update(
+        self,
+        state: BladeState,
+        target: np.ndarray,
+        q_next: np.ndarray,
+        next_state: BladeState | None = None,
+    ) -> StepStatus:
         """Compute the next joint command.
 
         Args:
             state: Blade state at the current command (Jacobian filled).
             target: (4, 4) tip pose target for the next tick [m].
             q_next: (n,) output: the verified next joint command [rad].
+            next_state: Optional output: the blade state at ``q_next`` (pose and Jacobian,
+                the numbers of ``robot.update(q_next, next_state)``, bit for bit). The
+                compiled tick fills it from the kinematics of the trial it accepted, so that a
+                step the nonlinear check verified costs one forward kinematics, not two. Not
+                ``state`` itself.
 
         Returns:
             :class:`StepStatus`.
@@ -349,9 +360,18 @@ class DiffIKController:
         if compiled is not None:
             self._activate()
             compiled.scalars[S_TRUST] = self.trust
-            code = compiled.update(state, target, q_next)
+            code = compiled.update(state, target, q_next, next_state)
             self.trust = float(compiled.scalars[S_TRUST])
             return _STATUSES[code]
+        status = self._reference_update(state, target, q_next)
+        if next_state is not None:
+            self.robot.update(q_next, next_state)
+        return status
+
+    def _reference_update(
+        self, state: BladeState, target: np.ndarray, q_next: np.ndarray
+    ) -> StepStatus:
+        """:meth:`update` on the reference tick (Python and numpy)."""
         dq = self._dq
         current = self._solve(state, target, dq)
         # The bounds are exact (linear in q); only clip the solver's own round-off.

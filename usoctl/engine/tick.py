@@ -216,11 +216,10 @@ class TickEngine:
             if fault is not None:
                 return fault
         try:
-            self.status = ctrl.update(self.state, self.target, self.q_next)
+            self.status = ctrl.update(self.state, self.target, self.q_next, self.state_next)
         except SolverError as e:
             return FaultReport(Fault.SOLVER_FAILURE, str(e))
         sup.count_step(self.status)
-        self.robot.update(self.q_next, self.state_next)
         self.active = ctrl.qp.active_fixtures
         return sup.check_command(self.q_next, self.state_next, self.active, ctrl.deflection)
 

@@ -35,8 +35,7 @@ def compile_kernels(ticks: int = 3000) -> float:
     for k in list(range(ticks // 2)) + list(range(insertion, insertion + ticks // 2)):
         phase, _ = program.sample((k + 1) * ctrl.dt, target)
         ctrl.armed = phase >= Phase.INSERT
-        ctrl.update(state, target, q_next)
-        robot.update(q_next, state_next)
+        ctrl.update(state, target, q_next, state_next)
         active = ctrl.qp.active_fixtures
         supervisor.check_command(q_next, state_next, active, ctrl.deflection)
         supervisor.check_target(q_next, state_next, target, active, state.q)

@@ -5,6 +5,8 @@ workspace set up once (:class:`daqp.Model`: ``update`` then ``solve``, hot-start
 previous working set), :func:`.kernels.finish` (clip, Taylor proof). Only a step too large for
 Taylor's bound (the fast approach, never the cut) takes the nonlinear check: Pinocchio's forward
 kinematics at the trial command and :func:`.kernels.check_trial`, halving as the reference does.
+A caller that wants the next blade state anyway (the engine does, every tick) passes it: the
+accepted trial's kinematics (with the Jacobian) are that state, not computed a second time.
 
 The QP has all the controller's rows on every tick; the rows of fixtures not armed get a zero
 row and an infinite bound, so that the workspace's size never changes.
@@ -212,20 +214,36 @@ class CompiledTick:
             )
         return x
 
-    def update(self, state: BladeState, target: np.ndarray, q_next: np.ndarray) -> int:
-        """One verified step into ``q_next``; returns OK / SHORTENED / HOLD (0 / 1 / 2)."""
+    def update(
+        self,
+        state: BladeState,
+        target: np.ndarray,
+        q_next: np.ndarray,
+        next_state: BladeState | None = None,
+    ) -> int:
+        """One verified step into ``q_next``; returns OK / SHORTENED / HOLD (0 / 1 / 2).
+
+        With ``next_state`` given, it is filled at ``q_next`` (pose and Jacobian): a checked
+        step's trials are evaluated in it with the full kinematics (the same pose, bit for bit,
+        as the pose-only kinematics), so that the accepted trial is the next state.
+        """
         c, lay, s, dims = self.controller, self.layout, self.scalars, self.dims
         mode = self.build(state, target)
         x = self.solve()
         buf, scratch, last = self._qp.buffer, self.scratch, c.last_margins
         if kernels.finish(state.q, x, dims, buf, scratch, last, q_next, s) == kernels.PROVEN:
+            if next_state is not None:
+                c.robot.update(q_next, next_state)
             return OK
         status, alpha = OK, 1.0
-        trial = self.trial
+        if next_state is None:
+            trial, kinematics = self.trial, c.robot.update_pose
+        else:
+            trial, kinematics = next_state, c.robot.update
         for halving in range(MAX_HALVINGS):
             if halving:  # (finish filled the full step's)
                 kernels.trial_command(state.q, dims, scratch, alpha, q_next)
-            c.robot.update_pose(q_next, trial)
+            kinematics(q_next, trial)
             self.locate(trial.position, trial.rotation)
             if self.layout.external:
                 self._external_trial(trial)
@@ -237,4 +255,6 @@ class CompiledTick:
             alpha *= 0.5
             status = SHORTENED
         kernels.hold(state.q, dims, buf, last, q_next, s)
+        if next_state is not None:
+            c.robot.update(q_next, next_state)
         return HOLD
