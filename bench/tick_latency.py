@@ -15,7 +15,8 @@ against the issue's targets; ``--save`` writes them as JSON.
 Tick by tick, each controller finds the caches as the others left them (mink's MuJoCo step
 evicts the compiled tick's: alone it is about half as long). ``--block N`` alternates every N
 ticks instead: each controller runs N ticks back to back, as it does in a control loop, and the
-rotation still shares the machine's drift slower than one round (``--block 500``: about 0.5 s);
+rotation still shares the machine's drift slower than one round (``--block 1000``: about 1 s;
+a block's first ticks, cache-cold after the others, are run but not timed);
 ``--sequential`` runs each through the whole cut in turn (no drift shared).
 
 ``--peer DIR`` adds the default controller of another checkout (e.g. the last release:
@@ -60,6 +61,8 @@ TARGET_OVER_FLOOR, TARGET_LOOP_OVER_TICK = 4.0, 1.5
 
 
 PEER_PACKAGE = "usoctl_peer"
+#: Ticks at the start of each block (``--block``) that are run but not timed.
+BLOCK_SETTLE = 50
 
 
 def load_peer(checkout: Path, into: Path):
@@ -223,8 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         default=1,
         metavar="N",
         help="alternate the backends every N ticks (default 1: tick by tick); each then runs "
-        "N ticks back to back, as in a control loop, with its own caches warm, and machine "
-        "drift slower than one rotation is still shared (--block 500: about 0.5 s a rotation)",
+        "N ticks back to back, as in a control loop, and machine drift slower than one "
+        "rotation is still shared (--block 1000: about 1 s a rotation); the first "
+        f"min({BLOCK_SETTLE}, N/10) ticks of a block, cache-cold after the others, are not timed",
     )
     parser.add_argument(
         "--peer",
@@ -276,12 +280,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         total = start + args.warmup + n
         block = total if args.sequential else args.block
+        # A block's first ticks find the caches as the other controllers left them: run, not
+        # timed (as the warm-up), so that a block times the controller warm.
+        settle = 0 if block in (1, total) else min(BLOCK_SETTLE, block // 10)
         names = list(runners)
         for b, first_tick in enumerate(range(0, total, block)):
             shift = b % len(names)  # rotate the order: each goes first as often
             for name in names[shift:] + names[:shift]:
                 for k in range(first_tick, min(first_tick + block, total)):
-                    record = k >= start + args.warmup
+                    record = k >= start + args.warmup and k >= first_tick + settle
                     runners[name].tick(k, record)
                     if name == "compiled":
                         floor.tick(k, record)
