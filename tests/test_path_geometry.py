@@ -249,3 +249,22 @@ def test_path_table_errors_name_the_key(tmp_path):
     )
     with pytest.raises(ConfigError, match=r"path\.height_map.*cannot read"):
         load_plan(missing)
+
+
+@pytest.mark.parametrize("station", [100, 150, 300])
+def test_the_coordinates_gradient_jumps_at_a_station_by_the_chord_angle(station):
+    # Why every curved step gets the nonlinear check (usoctl.control.virtual_fixtures.points):
+    # between stations the frame is interpolated linearly, so on either side of a station the
+    # lateral coordinate's gradient differs by about the angle between the two segments'
+    # chords, kappa_g * ds, while the coordinate itself is continuous. A first-order jump:
+    # no bound on second derivatives covers a step that crosses it.
+    path = load_plan(S_CURVE).path
+    kg, _, _ = path.curvatures()
+    c, t, n = path.c[station], path.t[station], path.n[station]
+    for height in (0.0, 5e-3, 15e-3):
+        eps = 1e-9
+        q = path.locate_reference(np.array([c + height * n - eps * t, c + height * n + eps * t]))
+        assert abs(q.coords[1, 1] - q.coords[0, 1]) < 1e-10  # continuous [m]
+        jump = float(np.linalg.norm(q.grads[1, 1] - q.grads[0, 1]))
+        expected = abs(kg[station]) * path.seg_len[station]
+        assert 0.5 * expected < jump < 2.0 * expected, (height, jump, expected)

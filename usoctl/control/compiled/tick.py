@@ -25,8 +25,9 @@ state are located on the path by its compiled query
 path buffer the kernels read, with the same numpy operations as the reference fixtures
 (:class:`~usoctl.control.virtual_fixtures.points.CompiledPointFixtures`); the keep-out's
 mode choice gets the target's lowest vertex above the local surface from the keep-out's own
-query. A curved path's second derivatives are unbounded at its stations: every step gets the
-nonlinear check, as on the reference tick.
+query. A curved path's coordinates have gradients that jump at its stations
+(:mod:`~usoctl.control.virtual_fixtures.points`): every step gets the nonlinear check, as on the
+reference tick.
 """
 
 from __future__ import annotations

@@ -36,8 +36,8 @@ class BladeOrientation(Fixture):
 
     :math:`\Delta u` the change of :math:`u` over the foot's segment. On a straight line
     :math:`\Delta u = 0` and the frame is constant (no query; the second derivatives are those
-    of a unit body axis, bounded by 1). On a curved path they are unbounded at the stations
-    (:mod:`.points`): every step is checked nonlinearly.
+    of a unit body axis, bounded by 1). On a curved path the frame's gradient jumps at the
+    stations (:mod:`.points`): every step is checked nonlinearly.
 
     Args:
         path: The cut path (:attr:`usoctl.plan.Plan.cut_path`).

@@ -31,9 +31,13 @@ the next state, by the nonlinear check (:meth:`DiffIKController.update`) unless 
 proves it. On a straight path the margin of a blade point is :math:`a^T p` with a fixed
 :math:`a`: its second derivatives are bounded by the point's distance to the joint axes, at
 most the robot's reach. The frame of a curved path is interpolated linearly between stations,
-so the margins' gradients are continuous but their second derivatives jump at the stations: no
-finite bound on them holds, and :meth:`PointFixture.second_derivative_bound` is ``inf`` on a
-curved path (every step gets the full nonlinear check, an extra forward kinematics per tick).
+so the path coordinates are continuous but their *gradients* jump at the stations, by about
+the angle between a segment's chord and the interpolated tangent at its ends,
+:math:`\kappa\,\Delta s` (0.4-5e-3 on the shipped S-curve, measured in
+``tests/test_path_geometry.py``): Taylor's expansion of a margin has a first-order error over a
+step that crosses a station, which no bound on second derivatives covers.
+:meth:`PointFixture.second_derivative_bound` is ``inf`` on a curved path: every step gets the
+full nonlinear check (the trial's forward kinematics are the next state's: no extra cost there).
 """
 
 from __future__ import annotations
