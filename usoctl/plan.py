@@ -511,21 +511,15 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
     name = procedure.string("name")
     procedure.finish()
 
-    has_line, has_path = root.has("line"), root.has("path")
-    if has_line and has_path:
+    has_path = root.has("path")
+    if root.has("line") and has_path:
         raise root.error("path", "give either a [line] or a [path] table, not both")
     path_table: Table | None = None
     surface: Surface | None = None
     if has_path:
         path_table = root.table("path")
         points_m, surface, interpolation = _read_path(path_table, Path(path))
-        entry, end = points_m[0], points_m[-1]
-        try:
-            normal = surface.normal(points_m[:1])[0]
-            entry = surface.project(points_m[:1])[0]
-            end = surface.project(points_m[-1:])[0]
-        except MeshGeometryError as e:  # a fold or bad triangle under an end of the path
-            raise path_table.error("mesh", f"path refused: {e.args[0]}") from e
+        entry, end, normal = _path_ends(path_table, points_m, surface)
     else:
         entry, end, normal = _read_line(root.table("line"))
 
@@ -535,37 +529,8 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
     approach_height_mm = depth.number("approach_height_mm", **APPROACH_HEIGHT_MM)
     depth.finish()
 
-    sp = root.table("speeds")
-    speeds = Speeds(
-        approach=sp.number("approach_mm_s", **APPROACH_MM_S) / MM_PER_M,
-        insertion=sp.number("insertion_mm_s", **INSERTION_MM_S) / MM_PER_M,
-        cutting=sp.number("cutting_mm_s", **CUTTING_MM_S) / MM_PER_M,
-        retraction=sp.number("retraction_mm_s", **RETRACTION_MM_S) / MM_PER_M,
-        max_acceleration=sp.number("max_acceleration_mm_s2", **ACCELERATION_MM_S2) / MM_PER_M,
-        max_jerk=sp.number("max_jerk_mm_s3", **JERK_MM_S3) / MM_PER_M,
-    )
-    sp.finish()
-
-    tol = root.table("tolerances")
-    tolerances = Tolerances(
-        lateral=tol.number("lateral_mm", **LATERAL_MM) / MM_PER_M,
-        floor_margin=tol.number("floor_margin_mm", **FLOOR_MARGIN_MM) / MM_PER_M,
-        orientation=math.radians(tol.number("orientation_deg", **ORIENTATION_DEG)),
-        surface_clearance=tol.number(
-            "surface_clearance_mm", DEFAULT_SURFACE_CLEARANCE_MM, **SURFACE_CLEARANCE_MM
-        )
-        / MM_PER_M,
-        end_overrun=tol.number("end_overrun_mm", DEFAULT_END_OVERRUN_MM, **END_OVERRUN_MM)
-        / MM_PER_M,
-    )
-    if not tolerances.surface_clearance < approach_height_mm / MM_PER_M:
-        raise tol.error(
-            "surface_clearance_mm",
-            f"value {tolerances.surface_clearance * MM_PER_M:g} mm must be < "
-            f"depth.approach_height_mm = {approach_height_mm:g} mm (the approach ends above "
-            "the clearance)",
-        )
-    tol.finish()
+    speeds = _read_speeds(root.table("speeds"))
+    tolerances = _read_tolerances(root.table("tolerances"), approach_height_mm)
     scene = read_scene(root, Path(path), None if has_path else (entry, normal))
     root.finish()
 
@@ -597,6 +562,57 @@ def load_plan(path: str | Path | None = None, tool: ToolSpec | None = None) -> P
         surface=surface if cut_path is not None else None,
         scene=scene,
     )
+
+
+def _path_ends(
+    path_table: Table, points_m: np.ndarray, surface: Surface
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A path's entry and end on the surface, and the surface normal at the entry [m]."""
+    try:
+        normal = surface.normal(points_m[:1])[0]
+        entry = surface.project(points_m[:1])[0]
+        end = surface.project(points_m[-1:])[0]
+    except MeshGeometryError as e:  # a fold or bad triangle under an end of the path
+        raise path_table.error("mesh", f"path refused: {e.args[0]}") from e
+    return entry, end, normal
+
+
+def _read_speeds(sp: Table) -> Speeds:
+    """``[speeds]`` in SI units."""
+    speeds = Speeds(
+        approach=sp.number("approach_mm_s", **APPROACH_MM_S) / MM_PER_M,
+        insertion=sp.number("insertion_mm_s", **INSERTION_MM_S) / MM_PER_M,
+        cutting=sp.number("cutting_mm_s", **CUTTING_MM_S) / MM_PER_M,
+        retraction=sp.number("retraction_mm_s", **RETRACTION_MM_S) / MM_PER_M,
+        max_acceleration=sp.number("max_acceleration_mm_s2", **ACCELERATION_MM_S2) / MM_PER_M,
+        max_jerk=sp.number("max_jerk_mm_s3", **JERK_MM_S3) / MM_PER_M,
+    )
+    sp.finish()
+    return speeds
+
+
+def _read_tolerances(tol: Table, approach_height_mm: float) -> Tolerances:
+    """``[tolerances]`` in SI units; the surface clearance must lie below the approach height."""
+    tolerances = Tolerances(
+        lateral=tol.number("lateral_mm", **LATERAL_MM) / MM_PER_M,
+        floor_margin=tol.number("floor_margin_mm", **FLOOR_MARGIN_MM) / MM_PER_M,
+        orientation=math.radians(tol.number("orientation_deg", **ORIENTATION_DEG)),
+        surface_clearance=tol.number(
+            "surface_clearance_mm", DEFAULT_SURFACE_CLEARANCE_MM, **SURFACE_CLEARANCE_MM
+        )
+        / MM_PER_M,
+        end_overrun=tol.number("end_overrun_mm", DEFAULT_END_OVERRUN_MM, **END_OVERRUN_MM)
+        / MM_PER_M,
+    )
+    if not tolerances.surface_clearance < approach_height_mm / MM_PER_M:
+        raise tol.error(
+            "surface_clearance_mm",
+            f"value {tolerances.surface_clearance * MM_PER_M:g} mm must be < "
+            f"depth.approach_height_mm = {approach_height_mm:g} mm (the approach ends above "
+            "the clearance)",
+        )
+    tol.finish()
+    return tolerances
 
 
 #: [mm] The scene's influence distance beyond an obstacle's margin, its damper's approach speed.

@@ -229,6 +229,28 @@ class FusionSpec:
             raise ConfigError(f"tracker fusion withdraw_rate = {self.withdraw_rate!r}: need > 0")
 
 
+def _checked_inputs(
+    floor_normal: np.ndarray, tracker: TrackerSource, max_compensation: float, max_lateral: float
+) -> np.ndarray:
+    """The floor normal as an array, after the checks of :class:`TrackedDeflection`'s inputs.
+
+    Raises:
+        ConfigError: a normal not a finite non-zero (3,) vector, a tracker noise not finite
+            and > 0, or a negative limit.
+    """
+    n = np.asarray(floor_normal, dtype=float)
+    if n.shape != (3,) or not np.isfinite(n).all() or not np.linalg.norm(n) > 0.0:
+        raise ConfigError(f"floor normal must be a finite non-zero (3,) vector, got {n!r}")
+    if not (math.isfinite(tracker.noise) and tracker.noise > 0.0):
+        raise ConfigError(f"tracker noise {tracker.noise!r} m: must be finite and > 0")
+    if not (max_compensation >= 0.0 and max_lateral >= 0.0):
+        raise ConfigError(
+            f"max_compensation {max_compensation!r} m and max_lateral {max_lateral!r} m "
+            "must be >= 0"
+        )
+    return n
+
+
 class TrackedDeflection:
     """Deflection estimate from the joint torques and the tracker (module docstring).
 
@@ -285,19 +307,34 @@ class TrackedDeflection:
         self.torque = DeflectionCompensator(
             robot_model, nominal_stiffness, dt=dt, max_deflection=math.inf
         )
-        n = np.asarray(floor_normal, dtype=float)
-        if n.shape != (3,) or not np.isfinite(n).all() or not np.linalg.norm(n) > 0.0:
-            raise ConfigError(f"floor normal must be a finite non-zero (3,) vector, got {n!r}")
-        if not (math.isfinite(tracker.noise) and tracker.noise > 0.0):
-            raise ConfigError(f"tracker noise {tracker.noise!r} m: must be finite and > 0")
-        if not (max_compensation >= 0.0 and max_lateral >= 0.0):
-            raise ConfigError(
-                f"max_compensation {max_compensation!r} m and max_lateral {max_lateral!r} m "
-                "must be >= 0"
-            )
+        n = _checked_inputs(floor_normal, tracker, max_compensation, max_lateral)
         self.robot = robot_model
         self.tracker = tracker
         self.normal = n / np.linalg.norm(n)
+        self._cut_directions(cut_direction, cut_path)
+        self.dt = float(dt)
+        self.max_compensation = float(max_compensation)
+        self.max_lateral = float(max_lateral)
+        ft = spec.torque_filter
+        self.alpha = 1.0 if ft == 0.0 else dt / (ft + dt)
+        rt = min(spec.release_filter, ft)
+        self.alpha_release = 1.0 if rt == 0.0 else dt / (rt + dt)
+        self._max_step = spec.max_rate * dt
+        self._beta = dt / (spec.speed_filter + dt)
+        self._p_cmd_prev = np.zeros(3)
+        self._p_meas_prev = np.zeros(3)
+        self.c0 = 1.0 / np.asarray(nominal_stiffness, dtype=float)
+        self._meas = robot_model.new_state()
+        self._filter_setup(spec, tracker.noise, dt)
+        self.x = np.zeros(_N)
+        self.P = self._P0.copy()
+        self.reset()
+
+    def _cut_directions(
+        self, cut_direction: np.ndarray | None, cut_path: SurfacePath | None
+    ) -> None:
+        """The unit direction along the cut (``None``: all three kept) and, on a curved path,
+        the path's directions at the commanded tip (:class:`~.cut_frame.CutDirections`)."""
         self.along = None
         if cut_direction is not None:
             a = np.asarray(cut_direction, dtype=float)
@@ -314,25 +351,16 @@ class TrackedDeflection:
                 raise ConfigError("a curved cut_path needs cut_direction")
             self._directions = CutDirections(cut_path)
             self._along_part = np.zeros(3)
-        self.dt = float(dt)
-        self.max_compensation = float(max_compensation)
-        self.max_lateral = float(max_lateral)
-        ft = spec.torque_filter
-        self.alpha = 1.0 if ft == 0.0 else dt / (ft + dt)
-        rt = min(spec.release_filter, ft)
-        self.alpha_release = 1.0 if rt == 0.0 else dt / (rt + dt)
-        self._max_step = spec.max_rate * dt
-        self._beta = dt / (spec.speed_filter + dt)
-        self._p_cmd_prev = np.zeros(3)
-        self._p_meas_prev = np.zeros(3)
-        self.c0 = 1.0 / np.asarray(nominal_stiffness, dtype=float)
-        self._meas = robot_model.new_state()
+
+    def _filter_setup(self, spec: FusionSpec, noise: float, dt: float) -> None:
+        """The Kalman filter's noise, drift and prior matrices, its latency ring buffers and
+        the per-tick buffers (nothing is allocated per tick)."""
         size = math.ceil(spec.max_age / dt) + 3
         self._ring_p = np.zeros((size, 3))
         self._ring_d0 = np.zeros((size, 3))
         self._ring_A = np.zeros((size, 3, _NS))
         self._ring_R = np.zeros((size, 3, 3))
-        self._R = tracker.noise**2 * np.eye(3)
+        self._R = noise**2 * np.eye(3)
         q = np.zeros(_N)
         q[:_NS] = spec.compliance_drift**2
         q[_OFF] = spec.offset_drift**2
@@ -361,9 +389,6 @@ class TrackedDeflection:
         self._z = np.zeros(3)
         self._H = np.zeros((3, _N))
         self._H[:, _OFF] = np.eye(3)  # the offset's block is constant
-        self.x = np.zeros(_N)
-        self.P = self._P0.copy()
-        self.reset()
 
     # -- state --------------------------------------------------------------------------------
 
@@ -502,25 +527,40 @@ class TrackedDeflection:
         self, state_cmd: BladeState, q_meas: np.ndarray, driver: RobotDriver, deflection
     ) -> None:
         """Loop hook (after every measurement): fill ``deflection`` (3,) [m] in place."""
-        spec = self.spec
-        torque = self.torque
         self._k += 1
         t = self._k * self.dt
-        J = state_cmd.jacobian[:3]
-        if springs_deflection(driver, J, torque.inv_k, torque.tau, torque.dq, torque.raw):
-            # The springs' own torque: the deflection they have now (inertia included).
-            self.dynamic = True
-            raw = torque.raw
-        elif driver.external_torque(torque.tau):
-            # The tip force through the rigid model: the static deflection it would cause.
-            self.dynamic = False
-            raw = torque.estimate(state_cmd, torque.tau)  # torque.dq = c0 * J^T f
-        else:
+        raw = self._torque_terms(state_cmd, driver)
+        if raw is None:
             self.available = False
             return
         if self._directions is not None:
             self._follow_path(state_cmd.position)
-        np.multiply(J, torque.dq, out=self._A_raw)
+        meas = self._record(state_cmd, q_meas, raw)
+        self._read_tracker(t)
+        out = self._estimate(raw)
+        self._check_staleness(t)
+        self._shape(out, state_cmd, meas, deflection)
+
+    def _torque_terms(self, state_cmd: BladeState, driver: RobotDriver) -> np.ndarray | None:
+        """The torque-only deflection (3,) [m] (``torque.dq`` its joint part), from the springs'
+        own torque when the driver reports it, else from the external torques; ``None``: no
+        torques this tick."""
+        torque = self.torque
+        J = state_cmd.jacobian[:3]
+        if springs_deflection(driver, J, torque.inv_k, torque.tau, torque.dq, torque.raw):
+            # The springs' own torque: the deflection they have now (inertia included).
+            self.dynamic = True
+            return torque.raw
+        if driver.external_torque(torque.tau):
+            # The tip force through the rigid model: the static deflection it would cause.
+            self.dynamic = False
+            return torque.estimate(state_cmd, torque.tau)  # torque.dq = c0 * J^T f
+        return None
+
+    def _record(self, state_cmd: BladeState, q_meas: np.ndarray, raw: np.ndarray) -> BladeState:
+        """The tick's regressors, low-passed, and the ring buffer the tracker's samples are
+        compared with; the covariance's drift. Returns the measured blade state."""
+        np.multiply(state_cmd.jacobian[:3], self.torque.dq, out=self._A_raw)
         # Low-pass on the torque terms, the regressors and the output alike: the arm's springs
         # and servo do not follow force changes faster than this, and a regressor the tracked
         # deflection cannot follow would bias the identified compliance (errors in variables).
@@ -548,11 +588,17 @@ class TrackedDeflection:
         beta = 1.0 if self._k == 1 else self.alpha_release
         d0_fast += beta * (raw - d0_fast)
         A_fast += beta * (self._A_raw - A_fast)
-        self._read_tracker(t)
-        # The estimate now, and its uncertainty along the floor normal.
+        return meas
+
+    def _estimate(self, raw: np.ndarray) -> np.ndarray:
+        r"""The estimate now (:attr:`_est`; the supervisor's :attr:`_est_now`), its uncertainty
+        along the floor normal (:attr:`sigma_normal`), and the shift before its shaping: the
+        estimate, its normal part lowered to the fast low-pass's where that is lower, less
+        ``margin_sigmas`` :math:`\sigma_n` (the :attr:`_out` buffer)."""
+        A = self._A
         est = self._est
         np.matmul(A, self.x[:_NS], out=est)
-        est += d0
+        est += self._d0
         now = self._est_now  # the supervisor's: unfiltered from the springs' torque
         if self.dynamic:
             np.matmul(self._A_raw, self.x[:_NS], out=now)
@@ -564,12 +610,21 @@ class TrackedDeflection:
         n = self.normal
         self.sigma_normal = math.sqrt(max(float(n @ self._cov @ n), 0.0))
         out = self._out
-        np.matmul(A_fast, self.x[:_NS], out=out)
-        out += d0_fast
+        np.matmul(self._A_fast, self.x[:_NS], out=out)
+        out += self._d0_fast
         fast_normal = float(out @ n)
         out[:] = est
-        out += (min(fast_normal - float(est @ n), 0.0) - spec.margin_sigmas * self.sigma_normal) * n
-        self._check_staleness(t)
+        margin = self.spec.margin_sigmas * self.sigma_normal
+        out += (min(fast_normal - float(est @ n), 0.0) - margin) * n
+        return out
+
+    def _shape(
+        self, out: np.ndarray, state_cmd: BladeState, meas: BladeState, deflection: np.ndarray
+    ) -> None:
+        """The shift from the estimate ``out`` (changed): withdrawn while the tracker is lost,
+        scaled by the speed, ramped out in a retract, without its part along the cut, the servo
+        lag added, limited; ``deflection`` moves toward it at the rate limit."""
+        spec, n = self.spec, self.normal
         if self.withdrawn:
             norm = float(np.sqrt(out @ out))
             if norm > 0.0:

@@ -220,7 +220,37 @@ def load_bench_cell(path: str | Path) -> BenchCell:
     """Read and validate a bench cell file."""
     path = Path(path)
     root = Table(load_toml(path), str(path))
+    name, cell = _read_base_cell(root, path)
+    fri = _read_fri(root)
+    s = root.table("servo")
+    servo = ServoSpec(_positive_vector(s, "kp", 1e6), s.number("zeta", gt=0.0, le=5.0))
+    s.finish()
+    joints = _read_joints(root)
+    tl = root.table("tool")
+    tool_mass = tl.number("mass_kg", gt=0.01, le=10.0)
+    tl.finish()
+    cutting = _read_cutting(root)
+    tracker = _read_tracker(root)
+    calibration = _read_calibration(root)
+    compensation, cell = _read_compensation(root, cell)
+    root.finish()
+    return BenchCell(
+        name=name,
+        cell=cell,
+        fri=fri,
+        servo=servo,
+        joints=joints,
+        tool_mass=tool_mass,
+        cutting=cutting,
+        tracker=tracker,
+        calibration=calibration,
+        compensation=compensation,
+        source=str(path),
+    )
 
+
+def _read_base_cell(root: Table, path: Path) -> tuple[str, CellSpec]:
+    """``[cell]``: the bench cell's name and the cell file it builds on (robot, tool, home)."""
     c = root.table("cell")
     name = c.string("name")
     base = c.string("base_cell", default="cell.toml")
@@ -230,8 +260,11 @@ def load_bench_cell(path: str | Path) -> BenchCell:
         base_path = path.parent / base_path
     if not base_path.is_file():
         raise root.error("cell.base_cell", f"file {str(base_path)!r} does not exist")
-    cell = load_cell(base_path)
+    return name, load_cell(base_path)
 
+
+def _read_fri(root: Table) -> FriSpec:
+    """``[fri]``: period [s], command delay [cycles] and its jitter [s]."""
     f = root.table("fri")
     period = f.number("period_ms", gt=0.0, le=100.0) * 1e-3
     delay = f.number("delay_cycles", ge=0.0, le=100.0)
@@ -241,23 +274,22 @@ def load_bench_cell(path: str | Path) -> BenchCell:
     f.finish()
     if jitter > period * max(int(delay), 1):
         raise root.error("fri.jitter_ms", f"jitter {jitter * 1e3:g} ms must not exceed the delay")
+    return FriSpec(period, int(delay), jitter)
 
-    s = root.table("servo")
-    kp = _positive_vector(s, "kp", 1e6)
-    zeta = s.number("zeta", gt=0.0, le=5.0)
-    s.finish()
 
+def _read_joints(root: Table) -> JointSpec:
+    """``[joints]``: nominal stiffness, its spread, spring damping, torque limits."""
     j = root.table("joints")
     stiffness = _positive_vector(j, "stiffness_nm_rad", 1e8)
     spread = j.number("stiffness_spread", ge=0.0, lt=1.0)
     damping = j.number("damping_ratio", ge=0.0, le=2.0)
     torque_limit = _positive_vector(j, "torque_limit_nm", 1e4)
     j.finish()
+    return JointSpec(stiffness, spread, damping, torque_limit)
 
-    tl = root.table("tool")
-    tool_mass = tl.number("mass_kg", gt=0.01, le=10.0)
-    tl.finish()
 
+def _read_cutting(root: Table) -> CuttingSpec:
+    """``[cutting]``: the cutting-force model's parameters (SI)."""
     k = root.table("cutting")
     cutting = CuttingSpec(
         gain=k.number("gain_n", ge=0.0, le=1000.0),
@@ -276,7 +308,11 @@ def load_bench_cell(path: str | Path) -> BenchCell:
     k.finish()
     if cutting.spike_rate > 0 and cutting.spike_duration * cutting.spike_rate > 1.0:
         raise root.error("cutting.spike_duration_ms", "spikes longer than their period")
+    return cutting
 
+
+def _read_tracker(root: Table) -> TrackerSpec:
+    """``[tracker]``: rate, latency, noise, bias, dropout (SI)."""
     t = root.table("tracker")
     tracker = TrackerSpec(
         rate=t.number("rate_hz", gt=0.0, le=10000.0),
@@ -286,7 +322,11 @@ def load_bench_cell(path: str | Path) -> BenchCell:
         dropout=t.number("dropout", ge=0.0, lt=1.0),
     )
     t.finish()
+    return tracker
 
+
+def _read_calibration(root: Table) -> CalibrationSpec:
+    """``[calibration]``: the calibration errors of the simulated cell (SI)."""
     b = root.table("calibration")
     calibration = CalibrationSpec(
         tip_offset=b.number("tip_offset_mm", ge=0.0, le=10.0) * 1e-3,
@@ -294,7 +334,12 @@ def load_bench_cell(path: str | Path) -> BenchCell:
         base_rotation=np.deg2rad(b.number("base_deg", ge=0.0, le=5.0)),
     )
     b.finish()
+    return calibration
 
+
+def _read_compensation(root: Table, cell: CellSpec) -> tuple[CompensationSpec, CellSpec]:
+    """``[compensation]``: the compensator's settings, and the cell with this bench cell's own
+    ``max_compensation_mm`` when it gives one."""
     m = root.table("compensation")
     compensation = CompensationSpec(
         enabled=_bool(m, "enabled", False),
@@ -320,20 +365,7 @@ def load_bench_cell(path: str | Path) -> BenchCell:
         )
     m.allow("stiffness_nm_rad")  # optional; known, so that a wrong unit is named as such
     m.finish()
-    root.finish()
-    return BenchCell(
-        name=name,
-        cell=cell,
-        fri=FriSpec(period, int(delay), jitter),
-        servo=ServoSpec(kp, zeta),
-        joints=JointSpec(stiffness, spread, damping, torque_limit),
-        tool_mass=tool_mass,
-        cutting=cutting,
-        tracker=tracker,
-        calibration=calibration,
-        compensation=compensation,
-        source=str(path),
-    )
+    return compensation, cell
 
 
 def resolve_bench_cell(name_or_path: str | Path) -> BenchCell:
