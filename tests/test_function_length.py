@@ -17,23 +17,7 @@ MAX_LINES = 80
 
 #: The functions still longer than MAX_LINES ("path inside usoctl/::qualified name"), each with
 #: why it is not split yet. Remove an entry when its function is split (the test says so).
-STILL_TOO_LONG: dict[str, str] = {
-    # The compiled tick's QP assembly (one numba kernel on the control tick's hot path); the
-    # compiled-tick work owns usoctl/control/compiled/ now and splits it with a latency bench.
-    "control/compiled/kernels.py::build": "compiled QP assembly, owned by the compiled tick",
-    # The tracker fusion's filter set-up and its per-sample update; usoctl/estimation/ is being
-    # reworked by its owner (issue 24, items 2 and 6).
-    "estimation/tracker_fusion.py::TrackedDeflection.__init__": "estimation/ owned elsewhere",
-    "estimation/tracker_fusion.py::TrackedDeflection.update": "estimation/ owned elsewhere",
-    # The closest-point query along a path (a numba kernel of the compiled tick); usoctl/
-    # geometry/ is owned by the straight-line-is-a-path work (issue 24, item 3).
-    "geometry/_locate.py::locate_kernel": "compiled path query, geometry/ owned elsewhere",
-    # Reading and validating a constraint set; usoctl/plan.py is owned by the path-speed work
-    # (issue 24, item 4).
-    "plan.py::load_plan": "plan.py owned elsewhere",
-    # Reading and validating a bench cell file; usoctl/sim/bench_cell.py is owned elsewhere.
-    "sim/bench_cell.py::load_bench_cell": "bench_cell.py owned elsewhere",
-}
+STILL_TOO_LONG: dict[str, str] = {}
 
 
 def function_lengths(root: Path = PACKAGE) -> dict[str, int]:

@@ -11,6 +11,68 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, fastmath=False, inline="always")
+def _nearest_station(px, py, pz, c, coarse, coarse_step):  # pragma: no cover - compiled
+    """The station nearest the point: the nearest coarse station, then the nearest station
+    within ``coarse_step`` of it."""
+    last = c.shape[0] - 1
+    best = np.inf
+    i0 = 0
+    for j in range(coarse.shape[0]):
+        ci = coarse[j]
+        dx, dy, dz = px - c[ci, 0], py - c[ci, 1], pz - c[ci, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < best:
+            best = d2
+            i0 = ci
+    lo = max(i0 - coarse_step, 0)
+    hi = min(i0 + coarse_step, last)
+    i = i0
+    for j in range(lo, hi + 1):
+        dx, dy, dz = px - c[j, 0], py - c[j, 1], pz - c[j, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < best:
+            best = d2
+            i = j
+    return i
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _segment_foot(f, d0, d1, d2_):  # pragma: no cover - compiled
+    """The foot's parameter u in a segment (rows of ``f``: t, dt, dc, ...) of the point at
+    ``(d0, d1, d2_)`` from the segment's start: the linear root of g(u) = 0, then two Newton
+    steps on the quadratic; and g'(u) there."""
+    a0 = f[0, 0] * d0 + f[0, 1] * d1 + f[0, 2] * d2_
+    t_dc = f[0, 0] * f[2, 0] + f[0, 1] * f[2, 1] + f[0, 2] * f[2, 2]
+    dt_dc = f[1, 0] * f[2, 0] + f[1, 1] * f[2, 1] + f[1, 2] * f[2, 2]
+    a1 = f[1, 0] * d0 + f[1, 1] * d1 + f[1, 2] * d2_ - t_dc
+    a2 = -dt_dc
+    u = -a0 / a1
+    for _ in range(2):
+        u -= (a0 + u * (a1 + a2 * u)) / (a1 + 2.0 * a2 * u)
+    return u, a1 + 2.0 * a2 * u
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _beyond_end(
+    k, end, px, py, pz, c, s, frames, coords, grads, tangent, normal, d_tangent, d_normal, du_dp
+):  # pragma: no cover - compiled
+    """Point ``k`` before the first or after the last station ``end``: the end's frame, the
+    path going on straight along its tangent."""
+    r0, r1, r2 = px - c[end, 0], py - c[end, 1], pz - c[end, 2]
+    for a in range(3):
+        coords[k, a] = frames[end, a, 0] * r0 + frames[end, a, 1] * r1 + (frames[end, a, 2] * r2)
+        for b in range(3):
+            grads[k, a, b] = frames[end, a, b]
+    coords[k, 0] += s[end]
+    for b in range(3):
+        tangent[k, b] = frames[end, 0, b]
+        normal[k, b] = frames[end, 2, b]
+        d_tangent[k, b] = 0.0
+        d_normal[k, b] = 0.0
+        du_dp[k, b] = 0.0
+
+
 @njit(cache=True, fastmath=False)
 def locate_kernel(
     p: np.ndarray,
@@ -29,28 +91,10 @@ def locate_kernel(
     d_normal: np.ndarray,
     du_dp: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
-    n_st = c.shape[0]
-    last = n_st - 1
+    last = c.shape[0] - 1
     for k in range(p.shape[0]):
         px, py, pz = p[k, 0], p[k, 1], p[k, 2]
-        best = np.inf
-        i0 = 0
-        for j in range(coarse.shape[0]):
-            ci = coarse[j]
-            dx, dy, dz = px - c[ci, 0], py - c[ci, 1], pz - c[ci, 2]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 < best:
-                best = d2
-                i0 = ci
-        lo = max(i0 - coarse_step, 0)
-        hi = min(i0 + coarse_step, last)
-        i = i0
-        for j in range(lo, hi + 1):
-            dx, dy, dz = px - c[j, 0], py - c[j, 1], pz - c[j, 2]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 < best:
-                best = d2
-                i = j
+        i = _nearest_station(px, py, pz, c, coarse, coarse_step)
         ahead = (
             frames[i, 0, 0] * (px - c[i, 0])
             + frames[i, 0, 1] * (py - c[i, 1])
@@ -62,38 +106,21 @@ def locate_kernel(
             end = 0
         elif sg > last - 1:
             end = last
+        u, dg, d0, d1, d2_ = 0.0, 1.0, 0.0, 0.0, 0.0
         if end < 0:
-            f = seg_data[sg]
             d0, d1, d2_ = px - c[sg, 0], py - c[sg, 1], pz - c[sg, 2]
-            a0 = f[0, 0] * d0 + f[0, 1] * d1 + f[0, 2] * d2_
-            t_dc = f[0, 0] * f[2, 0] + f[0, 1] * f[2, 1] + f[0, 2] * f[2, 2]
-            dt_dc = f[1, 0] * f[2, 0] + f[1, 1] * f[2, 1] + f[1, 2] * f[2, 2]
-            a1 = f[1, 0] * d0 + f[1, 1] * d1 + f[1, 2] * d2_ - t_dc
-            a2 = -dt_dc
-            u = -a0 / a1
-            for _ in range(2):
-                u -= (a0 + u * (a1 + a2 * u)) / (a1 + 2.0 * a2 * u)
-            dg = a1 + 2.0 * a2 * u
+            u, dg = _segment_foot(seg_data[sg], d0, d1, d2_)
             if sg == 0 and u < 0.0:
                 end = 0
             elif sg == last - 1 and u > 1.0:
                 end = last
         if end >= 0:
-            r0, r1, r2 = px - c[end, 0], py - c[end, 1], pz - c[end, 2]
-            for a in range(3):
-                coords[k, a] = (
-                    frames[end, a, 0] * r0 + frames[end, a, 1] * r1 + (frames[end, a, 2] * r2)
-                )
-                for b in range(3):
-                    grads[k, a, b] = frames[end, a, b]
-            coords[k, 0] += s[end]
-            for b in range(3):
-                tangent[k, b] = frames[end, 0, b]
-                normal[k, b] = frames[end, 2, b]
-                d_tangent[k, b] = 0.0
-                d_normal[k, b] = 0.0
-                du_dp[k, b] = 0.0
+            _beyond_end(
+                k, end, px, py, pz, c, s, frames, coords, grads, tangent, normal, d_tangent,
+                d_normal, du_dp,
+            )  # fmt: skip
             continue
+        f = seg_data[sg]
         clamped = u < 0.0 or u > 1.0
         if u < 0.0:
             u = 0.0

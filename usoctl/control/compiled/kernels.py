@@ -514,9 +514,28 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
     # -- fixture rows: G = -grad m, h = m - min(eps, max(m, 0)) ------------------------------
     _raw_margins(m, rows, sign, const, coords, rot, oframe, margins)
     mode = _choose_mode(m, rows, margins, frame, target, points, target_points, s)
-    inert = s[S_INERT]
-    allowance = s[S_ALLOWANCE]
-    _apply_inert(m, mode, rows, inert, margins)
+    _apply_inert(m, mode, rows, s[S_INERT], margins)
+    _fixture_rows(m, m_all, mode, rows, sign, margins, s[S_ALLOWANCE], rot, jac, oframe, frame,
+                  offsets, on_path, grads, d_tangent, d_normal, du_dp, tip, G, h)  # fmt: skip
+    _task(rot, pos, target, deflection, jac, weights, scratch3, task6, jl6, je)
+    _cost(q, posture, weights, task6, je, s, H, c)
+    crossed = _step_bounds(q, lim_lower, lim_upper, v_max, s, lb, ub, upper, lower)
+    for r in range(m_all):
+        upper[n + r] = h[r]
+        lower[n + r] = -INF
+    return BOUNDS_CROSSED if crossed else mode
+
+
+@njit(cache=True, inline="always")
+def _fixture_rows(
+    m, m_all, mode, rows, sign, margins, allowance, rot, jac, oframe, frame, offsets, on_path,
+    grads, d_tangent, d_normal, du_dp, tip, G, h,
+):  # fmt: skip
+    """The fixture rows: ``G = -grad m`` (point rows ``-s (a^T J_v + (r_k x a)^T J_w)``,
+    orientation rows ``-s (b x u)^T J_w``, on a path plus the frame's motion with the tip),
+    ``h = m - min(allowance, max(m, 0))``; the other mode's rows and the rows past ``m`` zero
+    with ``h = inf``; external rows left as the caller filled them."""
+    n = jac.shape[1]
     for r in range(m):
         tag = rows[r, MODE]
         if rows[r, KIND] == EXTERNAL:  # G, h and the margin filled by the caller
@@ -560,7 +579,13 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
         for j in range(n):
             G[r, j] = 0.0
         h[r] = INF
-    # -- task: e = log6(T_b^-1 T*), J_e = -Jlog6((T_b^-1 T*)^-1) [R^T J_v; R^T J_w] ------------
+
+
+@njit(cache=True, inline="always")
+def _task(rot, pos, target, deflection, jac, weights, scratch3, task6, jl6, je):
+    """The task error ``e = log6(T_b^-1 T*)`` into ``task6`` and its weighted Jacobian
+    ``W J_e = -W Jlog6((T_b^-1 T*)^-1) [R^T J_v; R^T J_w]`` into ``je``."""
+    n = jac.shape[1]
     # scratch3 rows: 0-2 R_rel, 3 p_rel, 4 w, 5 p_inv, 6-8 R_inv, 9-11 C
     rel = scratch3[0:3]
     prel = scratch3[3]
@@ -597,7 +622,13 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
             for i in range(3):
                 acc += jl6[row, i] * scratch3[0, i] + jl6[row, 3 + i] * scratch3[1, i]
             je[row, col] = -weights[row] * acc
-    # H = (W J_e)^T (W J_e) + (w_p^2 + lambda) I;  c = (W J_e)^T W e + w_p^2 g_p (q - q0)
+
+
+@njit(cache=True, inline="always")
+def _cost(q, posture, weights, task6, je, s, H, c):
+    """The cost: ``H = (W J_e)^T (W J_e) + (w_p^2 + lambda) I`` and
+    ``c = (W J_e)^T W e + w_p^2 g_p (q - q0)``."""
+    n = q.size
     wp2 = s[S_POSTURE_COST2]
     for i in range(n):
         for j in range(n):
@@ -610,7 +641,13 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
         for row in range(6):
             acc += weights[row] * task6[row] * je[row, i]
         c[i] = acc + wp2 * (s[S_POSTURE_GAIN] * (q[i] - posture[i]))
-    # -- bounds: joint limits and velocity, with the trust region --------------------------
+
+
+@njit(cache=True, inline="always")
+def _step_bounds(q, lim_lower, lim_upper, v_max, s, lb, ub, upper, lower):
+    """The joint step bounds (limits, velocity, the trust region) into ``lb``, ``ub`` and the
+    first n entries of DAQP's ``upper`` / ``lower``; whether a pair of bounds crosses."""
+    n = q.size
     dt, trust = s[S_DT], s[S_TRUST]
     crossed = False
     for i in range(n):
@@ -622,10 +659,7 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
         upper[i] = ub[i]
         lower[i] = lb[i]
         crossed = crossed or lb[i] > ub[i]
-    for r in range(m_all):
-        upper[n + r] = h[r]
-        lower[n + r] = -INF
-    return BOUNDS_CROSSED if crossed else mode
+    return crossed
 
 
 @njit(cache=True, inline="always")
