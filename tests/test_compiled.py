@@ -474,3 +474,40 @@ def test_the_next_state_the_controller_fills_is_the_kinematics_of_its_command(
         assert setups[0].controller.tick_path == "compiled"
         assert len(checks) > 100  # the nonlinear check ran (the approach's large steps)
     assert StepStatus.OK in statuses
+
+
+def test_on_a_path_the_target_is_located_only_when_both_keep_out_modes_hold(monkeypatch):
+    # The target's lowest vertex decides the keep-out's mode only when both modes hold at the
+    # current state: the compiled tick locates it only then (not in the slot), and its modes
+    # are the reference keep-out's (BoneKeepOut.prepare, which locates the target every time),
+    # tick by tick, from the approach into the cut.
+    from usoctl.control.compiled.tick import CompiledTick
+
+    calls = []
+    located = CompiledTick._target_above
+
+    def counted(self, target):
+        calls.append(1)
+        return located(self, target)
+
+    monkeypatch.setattr(CompiledTick, "_target_above", counted)
+    setup = build_cut(load_plan(S_CURVE))
+    ctrl, robot = setup.controller, setup.robot
+    assert ctrl.tick_path == "compiled"
+    keep_out = ctrl._compiled.layout.keep_out
+    state, q_next, target = robot.state(setup.cell.home), np.zeros(robot.nq), np.eye(4)
+    insertion = next(s for s in setup.program.segments if s.phase == Phase.INSERT)
+    ticks = int(np.ceil(insertion.t0 / ctrl.dt)) + 3000
+    modes = []
+    for k in range(ticks):
+        phase, _ = setup.program.sample((k + 1) * ctrl.dt, target)
+        ctrl.armed = phase >= Phase.INSERT
+        keep_out.prepare(state, target)  # the reference choice at this state and target
+        expected = keep_out.mode
+        ctrl.update(state, target, q_next)
+        if ctrl.armed:
+            assert keep_out.mode == expected, f"tick {k}"
+            modes.append(expected)
+        robot.update(q_next, state)
+    assert keep_out.SLOT in modes and keep_out.ABOVE in modes
+    assert 0 < len(calls) < ticks - 2000  # located above the path, not in the slot

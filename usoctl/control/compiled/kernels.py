@@ -243,6 +243,10 @@ PROVEN, NEEDS_CHECK = 0, 1
 #: workspace checks the bounds at setup only (``daqp.Model.update`` then ``solve`` reports a
 #: crossed bound as optimal, with a step outside it).
 BOUNDS_CROSSED = -2
+#: :func:`build` result on a path when both keep-out modes hold at the current state and the
+#: target's height is not given yet (``s[S_TARGET_ABOVE]`` NaN): only then does the target's
+#: lowest vertex decide the mode, so only then is the target located (and build called again).
+NEEDS_TARGET = -3
 ABOVE, SLOT = 0, 1
 
 
@@ -437,12 +441,14 @@ def _choose_mode(m, rows, raw, frame, target, points, target_points, s):
             above = min(above, raw[r])
         elif tag == SLOT:
             slot = min(slot, raw[r])
+    tol = s[S_FEASIBLE]
+    feasible_above, feasible_slot = above >= -tol, slot >= -tol
     if s[S_PATH] != 0.0:  # the target's lowest vertex above the local surface, given
+        if feasible_above and feasible_slot and math.isnan(s[S_TARGET_ABOVE]):
+            return NEEDS_TARGET  # the only case the preference decides
         preferred = ABOVE if s[S_TARGET_ABOVE] >= 0.0 else SLOT
     else:
         preferred = _preferred_on_plane(frame, target, points, target_points, s)
-    tol = s[S_FEASIBLE]
-    feasible_above, feasible_slot = above >= -tol, slot >= -tol
     if feasible_above if preferred == ABOVE else feasible_slot:
         return preferred
     other = SLOT if preferred == ABOVE else ABOVE
@@ -471,7 +477,9 @@ def _preferred_on_plane(frame, target, points, target_points, s):
 
 @njit(cache=True)
 def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch, pbuf):
-    """Fill this tick's QP; returns the keep-out's mode (-1: none) or :data:`BOUNDS_CROSSED`.
+    """Fill this tick's QP; returns the keep-out's mode (-1: none), :data:`BOUNDS_CROSSED` or
+    :data:`NEEDS_TARGET` (nothing filled but the raw margins: give the target's height and
+    call again).
 
     Args:
         q, pos, rot, jac: The blade state (n,), (3,), (3, 3), (6, n).
@@ -514,6 +522,8 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
     # -- fixture rows: G = -grad m, h = m - min(eps, max(m, 0)) ------------------------------
     _raw_margins(m, rows, sign, const, coords, rot, oframe, margins)
     mode = _choose_mode(m, rows, margins, frame, target, points, target_points, s)
+    if mode == NEEDS_TARGET:
+        return mode
     _apply_inert(m, mode, rows, s[S_INERT], margins)
     _fixture_rows(m, m_all, mode, rows, sign, margins, s[S_ALLOWANCE], rot, jac, oframe, frame,
                   offsets, on_path, grads, d_tangent, d_normal, du_dp, tip, G, h)  # fmt: skip

@@ -25,9 +25,10 @@ state are located on the path by its compiled query
 path buffer the kernels read, with the same numpy operations as the reference fixtures
 (:class:`~usoctl.control.virtual_fixtures.points.CompiledPointFixtures`); the keep-out's
 mode choice gets the target's lowest vertex above the local surface from the keep-out's own
-query. A curved path's coordinates have gradients that jump at its stations
-(:mod:`~usoctl.control.virtual_fixtures.points`): every step gets the nonlinear check, as on the
-reference tick.
+query, located only on a tick where both modes hold at the current state (the only case the
+target decides: in the slot the target is not located). A curved path's coordinates have
+gradients that jump at its stations (:mod:`~usoctl.control.virtual_fixtures.points`): every step
+gets the nonlinear check, as on the reference tick.
 """
 
 from __future__ import annotations
@@ -165,12 +166,11 @@ class CompiledTick:
             self._external_rows(state)
         if self.path is not None:
             self.locate(state.position, state.rotation)
+            self.scalars[S_TARGET_ABOVE] = np.nan  # located only if the mode needs it
+        mode = self._build_kernel(state, target)
+        if mode == kernels.NEEDS_TARGET:
             self._target_above(target)
-        mode = kernels.build(
-            state.q, state.position, state.rotation, state.jacobian, target,
-            self.controller.deflection, self.dims, lay.tf, lay.ti, self.scalars,
-            self._qp.buffer, self.scratch, self.pbuf,
-        )  # fmt: skip
+            mode = self._build_kernel(state, target)
         if mode == kernels.BOUNDS_CROSSED:
             qp = self._qp
             j = int(np.argmax(qp.lb - qp.ub))
@@ -184,6 +184,16 @@ class CompiledTick:
         if mode >= 0 and lay.keep_out is not None:
             lay.keep_out.mode = mode
         return mode
+
+    def _build_kernel(self, state: BladeState, target: np.ndarray) -> int:
+        lay = self.layout
+        return int(
+            kernels.build(
+                state.q, state.position, state.rotation, state.jacobian, target,
+                self.controller.deflection, self.dims, lay.tf, lay.ti, self.scalars,
+                self._qp.buffer, self.scratch, self.pbuf,
+            )
+        )  # fmt: skip
 
     def _external_rows(self, state: BladeState) -> None:
         """The rows the kernels do not compute (the obstacle clearance's, from coal): margins,
