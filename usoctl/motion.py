@@ -52,8 +52,12 @@ SAFE_HEIGHT_MARGIN = 1e-3
 #: (its shift is normal and lateral): on the elastic bench the estimated true blade's rear
 #: corner moved up to 2.7 um back along the line in the insertion (default cell, seeds 0-2,
 #: torque and tracker compensation; ``docs/concepts/true-blade.md``), 1 um left it 1.4-1.7 um
-#: in the bone outside the kerf; 10 um holds 3.7 times that, 0.02 mm of a 100 mm kerf.
-EDGE_INSET = 10e-6
+#: in the bone outside the kerf. At a curved path's end the arm rings when the drag lets go
+#: and the blade springs along the path: with 10 um the estimated true blade went 2.2-8.0 um
+#: past the kerf's end in 4 of 6 S-curve runs (default cell, seeds 0-2, torque and tracker),
+#: i.e. up to 18 um from the planned edge; 20 um kept all 12 runs of seeds 0-5 inside. The
+#: kerf is 0.04 mm shorter than the line.
+EDGE_INSET = 20e-6
 #: Rotation limits of the approach [rad/s^2], [rad/s^3].
 ANGULAR_ACCELERATION = 1.0
 ANGULAR_JERK = 10.0
