@@ -325,7 +325,8 @@ class DeflectionCompensator:
             self.available = False
             return
         if self._directions is not None:
-            self._follow_path(state_cmd.position)
+            assert self.normal is not None and self.along is not None
+            self._directions.unit_into(state_cmd.position, self.normal, self.along, False)
         raw = self.estimate(state_cmd, self.tau)
         self._shift_prev[:] = deflection  # what this command was computed with
         if self._ticks == 0:
@@ -364,14 +365,6 @@ class DeflectionCompensator:
         if self.normal is None or self.along is None:
             raise ConfigError("a curved cut_path needs floor_normal and cut_direction")
         return CutDirections(cut_path)
-
-    def _follow_path(self, p_cmd: np.ndarray) -> None:
-        """The normal and the direction along the cut at the commanded tip's foot (unit)."""
-        assert self._directions is not None and self.normal is not None
-        assert self.along is not None
-        tangent, normal = self._directions.at(p_cmd)
-        np.divide(normal, np.sqrt(normal @ normal), out=self.normal)
-        np.divide(tangent, np.sqrt(tangent @ tangent), out=self.along)
 
     def _retract_ramp(self, p_cmd: np.ndarray, shift: np.ndarray) -> float:
         """The factor (0 to 1) of the shift this tick: ramped out at ``max_rate`` while the

@@ -34,6 +34,7 @@ class CutDirections:
         self._point = np.zeros((1, 3))
         v = [np.zeros((1, 3)) for _ in range(6)]
         self._query = PathQuery(v[0], np.zeros((1, 3, 3)), v[1], v[2], v[3], v[4], v[5])
+        self._part = np.zeros(3)
 
     def at(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The interpolated tangent and normal (each (3,), not normalised: a path's frame is
@@ -42,3 +43,17 @@ class CutDirections:
         self._point[0] = position
         q = self.path.locate_into(self._point, self._query)
         return q.tangent[0], q.normal[0]
+
+    def unit_into(
+        self, position: np.ndarray, normal: np.ndarray, along: np.ndarray, orthogonal: bool
+    ) -> None:
+        """The unit normal and the unit direction along the cut at the foot of ``position``
+        (3,) [m] into ``normal`` and ``along`` (3,) each; with ``orthogonal``, the direction
+        along the cut less its part along the normal first (nothing allocated)."""
+        tangent, n = self.at(position)
+        np.divide(n, np.sqrt(n @ n), out=normal)
+        if orthogonal:
+            part = self._part
+            np.multiply(normal, float(tangent @ normal), out=part)
+            tangent = np.subtract(tangent, part, out=part)
+        np.divide(tangent, np.sqrt(tangent @ tangent), out=along)

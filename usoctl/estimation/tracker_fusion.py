@@ -350,7 +350,6 @@ class TrackedDeflection:
             if self.along is None:
                 raise ConfigError("a curved cut_path needs cut_direction")
             self._directions = CutDirections(cut_path)
-            self._along_part = np.zeros(3)
 
     def _filter_setup(self, spec: FusionSpec, noise: float, dt: float) -> None:
         """The Kalman filter's noise, drift and prior matrices, its latency ring buffers and
@@ -533,8 +532,9 @@ class TrackedDeflection:
         if raw is None:
             self.available = False
             return
-        if self._directions is not None:
-            self._follow_path(state_cmd.position)
+        if self._directions is not None:  # the local normal, and along the cut normal to it
+            assert self.along is not None
+            self._directions.unit_into(state_cmd.position, self.normal, self.along, True)
         meas = self._record(state_cmd, q_meas, raw)
         self._read_tracker(t)
         out = self._estimate(raw)
@@ -747,17 +747,6 @@ class TrackedDeflection:
         self._v_meas += beta * (v_meas - self._v_meas)
         self.speed_scale = min(1.0, self._v_cmd / max(self._v_meas, self.spec.min_speed))
         return self.speed_scale
-
-    def _follow_path(self, p_cmd: np.ndarray) -> None:
-        """The normal and the direction along the cut (made normal to it) at the commanded
-        tip's foot on a curved path (unit)."""
-        assert self._directions is not None and self.along is not None
-        tangent, normal = self._directions.at(p_cmd)
-        np.divide(normal, np.sqrt(normal @ normal), out=self.normal)
-        part = self._along_part
-        np.multiply(self.normal, float(tangent @ self.normal), out=part)
-        np.subtract(tangent, part, out=part)
-        np.divide(part, np.sqrt(part @ part), out=self.along)
 
     def _check_staleness(self, t: float) -> None:
         quiet = t - self._t_accepted
