@@ -258,6 +258,17 @@ def _kept(key, index, value):  # pragma: no cover - compiled
     return False
 
 
+@njit(cache=True, inline="always")
+def _pose_kept(key, x, y, z, rotation):  # pragma: no cover - compiled
+    """Whether ``key`` holds the pose (position ``x, y, z``, the rotation's upper-left 3x3)
+    already, bit for bit; every entry of ``key`` takes the pose's either way."""
+    same = _kept(key, 0, x) & _kept(key, 1, y) & _kept(key, 2, z)
+    for i in range(3):
+        for j in range(3):
+            same &= _kept(key, 3 + 3 * i + j, rotation[i, j])
+    return same
+
+
 @njit(cache=True)
 def locate_pose_buffered(
     points, position, rotation, deflection, key, table, coarse, buf, rows
@@ -267,12 +278,8 @@ def locate_pose_buffered(
     position itself, e.g. the tip), unless ``key`` holds that pose bit for bit already (the
     sum as ``np.add`` computes it). Returns whether it located (``key`` then holds the new
     pose and the lowest height); a NaN key never matches."""
-    same = True
-    for i in range(3):
-        same &= _kept(key, i, position[i] + deflection[i])
-        for j in range(3):
-            same &= _kept(key, 3 + 3 * i + j, rotation[i, j])
-    if same:
+    x, y, z = position[0] + deflection[0], position[1] + deflection[1], position[2] + deflection[2]
+    if _pose_kept(key, x, y, z, rotation):
         return False
     _locate_at_key(points, key, table, coarse, buf, rows)
     return True
@@ -283,12 +290,7 @@ def locate_transform_buffered(
     points, transform, key, table, coarse, buf, rows
 ):  # pragma: no cover - compiled
     """:func:`locate_pose_buffered` at the pose of a (4, 4) transform, no deflection."""
-    same = True
-    for i in range(3):
-        same &= _kept(key, i, transform[i, 3])
-        for j in range(3):
-            same &= _kept(key, 3 + 3 * i + j, transform[i, j])
-    if same:
+    if _pose_kept(key, transform[0, 3], transform[1, 3], transform[2, 3], transform):
         return False
     _locate_at_key(points, key, table, coarse, buf, rows)
     return True
