@@ -78,18 +78,32 @@ def test_the_sine_plan_that_was_refused_for_its_return_speed_is_accepted(tmp_pat
 SPEED_WORDS = ("too fast", "from its target")
 
 
+#: Random valid curved plans: bends 1.5-3x the rules' minimum radius, 1-3 passes, approach
+#: speed 5-100 mm/s (:func:`random_sine_plan`).
+RANDOM_SINE = {
+    "ratio": st.floats(1.5, 3.0),
+    "passes": st.integers(1, 3),
+    "approach": st.floats(5.0, 100.0),
+}
+
+
+def random_radius_mm(ratio: float) -> float:
+    """``ratio`` times the rules' minimum bend radius at the sine plans' corridor [mm]."""
+    return ratio * minimum_radius(LATERAL_MM * 1e-3, 6.4e-3, 1e-3) * 1e3
+
+
+def random_sine_plan(tmp: Path, ratio: float, passes: int, approach: float) -> Path:
+    """A sine plan bending at ``ratio`` times the rules' minimum radius."""
+    return sine_plan(tmp, random_radius_mm(ratio), passes, round(approach, 1))
+
+
 @pytest.mark.slow
 @settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
-@given(
-    ratio=st.floats(1.5, 3.0),
-    passes=st.integers(1, 3),
-    approach=st.floats(5.0, 100.0),
-)
+@given(**RANDOM_SINE)
 def test_random_curved_plans_are_never_refused_for_the_planners_speed(
     tmp_path_factory, ratio: float, passes: int, approach: float
 ) -> None:
-    rule = minimum_radius(LATERAL_MM * 1e-3, 6.4e-3, 1e-3) * 1e3
-    plan = sine_plan(tmp_path_factory.mktemp("sine"), ratio * rule, passes, round(approach, 1))
+    plan = random_sine_plan(tmp_path_factory.mktemp("sine"), ratio, passes, approach)
     report = Cut.from_plan(plan, tick_s=4e-3).check()
     refusal = report["refusal"] or ""
     assert report["passed"] or not any(w in refusal for w in SPEED_WORDS), refusal
@@ -163,19 +177,14 @@ def check_every_tick_along_the_sine(cut, points_mm: np.ndarray, folder: Path) ->
 
 @pytest.mark.slow  # up to 4 curved cuts on the kinematic plant, every tick checked
 @settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
-@given(
-    ratio=st.floats(1.5, 3.0),
-    passes=st.integers(1, 3),
-    approach=st.floats(5.0, 100.0),
-)
+@given(**RANDOM_SINE)
 def test_random_curved_plans_keep_every_tick_inside_the_fixtures(
     tmp_path_factory, ratio: float, passes: int, approach: float
 ) -> None:
     # The random curved plans above, run (or refused before motion for a reason the rules
     # name), every tick of every phase checked independently.
-    rule = minimum_radius(LATERAL_MM * 1e-3, 6.4e-3, 1e-3) * 1e3
     tmp = tmp_path_factory.mktemp("sine")
-    cut = Cut.from_plan(sine_plan(tmp, ratio * rule, passes, round(approach, 1)), tick_s=4e-3)
+    cut = Cut.from_plan(random_sine_plan(tmp, ratio, passes, approach), tick_s=4e-3)
     outcome = cut.run(log=tmp / "log")
     message = outcome.summary.get("fault_message") or ""
     if outcome.summary.get("fault") == "plan_refused":  # before motion, not for its speed
@@ -183,7 +192,7 @@ def test_random_curved_plans_keep_every_tick_inside_the_fixtures(
         assert not any(w in message for w in SPEED_WORDS), message
         return
     assert outcome.result.completed, message
-    worst = check_every_tick_along_the_sine(cut, sine_points(ratio * rule), tmp / "log")
+    worst = check_every_tick_along_the_sine(cut, sine_points(random_radius_mm(ratio)), tmp / "log")
     tol = 1e-3  # [mm]: the spline's own sampling (0.2 um apart) and the path's stations
     assert worst["outside_kerf"] <= tol, worst
     assert worst["lateral"] <= LATERAL_MM + tol, worst
