@@ -85,6 +85,7 @@ class Runner:
         self.ctrl, self.robot, self.program = setup.controller, setup.robot, setup.program
         self.supervisor = Supervisor(self.robot, self.ctrl.limits, self.ctrl.fixtures, self.ctrl.dt)
         self.state = self.robot.state(setup.cell.home)
+        self.state_next = self.robot.new_state()
         self.q_next = np.zeros(self.robot.nq)
         self.target = np.eye(4)
         self.times: list[int] = []
@@ -106,8 +107,9 @@ class Runner:
         phase, _ = self.program.sample((k + 1) * self.ctrl.dt, self.target)
         if phase >= Phase.INSERT:
             self.ctrl.armed = True
-        self.ctrl.update(self.state, self.target, self.q_next)
-        self.robot.update(self.q_next, self.state)
+        # As the engine does: the controller fills the next blade state.
+        self.ctrl.update(self.state, self.target, self.q_next, self.state_next)
+        self.state, self.state_next = self.state_next, self.state
         active = len(self.ctrl.fixtures) if self.ctrl.armed else self.ctrl.start_fixtures
         fault = self.supervisor.check_command(self.q_next, self.state, active)
         t1 = time.perf_counter_ns()

@@ -186,6 +186,7 @@ class CompiledTick:
         return mode
 
     def _build_kernel(self, state: BladeState, target: np.ndarray) -> int:
+        """One call of :func:`.kernels.build` on this tick's state and target."""
         lay = self.layout
         return int(
             kernels.build(
