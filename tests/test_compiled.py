@@ -32,8 +32,8 @@ from path_scenes import path_plan_around_blade
 from scenes import plan_around_blade, random_configuration, random_target
 
 from usoctl.control.backends import make_backend
-from usoctl.control.compiled import kernels
-from usoctl.control.controller import DiffIKController, StepStatus
+from usoctl.control.compiled import CompiledTick, kernels
+from usoctl.control.controller import MIN_TRUST, VERIFY_TOLERANCE, DiffIKController, StepStatus
 from usoctl.control.virtual_fixtures import DepthFloor, Fixture
 from usoctl.errors import SolverError
 from usoctl.geometry.path import new_pose_key, pose_buffer_size
@@ -373,37 +373,46 @@ def test_the_supervisor_checks_a_curved_plan_with_the_reference_set(robot, limit
     assert isinstance(supervisor._set, FixtureSet)
 
 
-def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
+@pytest.mark.parametrize("c_workspace", [True, False], ids=["daqp_c", "daqp_model"])
+def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit(c_workspace):
     # The accepted trial's query is reused by the next tick's build when (and only when) the
     # pose and the deflection are the same to the bit: a run reusing it commands exactly what
-    # a run locating anew every time commands, along the S-curve's approach, insertion and cut.
+    # a run locating anew every tick commands, along the S-curve's approach, insertion and cut.
+    # (With DAQP's C workspace the step kernel compares the pose key itself; with daqp.Model
+    # the tick's query call does.)
     plan = load_plan(S_CURVE)
     setups = [build_cut(plan, backend="compiled") for _ in range(2)]
-    fresh = setups[1].controller._compiled.paths
-    locate = fresh.locate
+    for s in setups:
+        ctrl = s.controller
+        ctrl._compiled = CompiledTick(ctrl, VERIFY_TOLERANCE, MIN_TRUST, c_workspace=c_workspace)
+        assert ctrl._compiled.solver == ("daqp-c" if c_workspace else "daqp.Model")
+    buffered, fresh = (s.controller._compiled.paths for s in setups)
+    fresh_tick = setups[1].controller._compiled
+    prepare = fresh_tick._prepare
 
-    def locate_anew(position, rotation, deflection):
-        fresh._located[:] = np.nan  # forget the last pose: every call locates
-        locate(position, rotation, deflection)
+    def forgetting(state, locate=True):
+        fresh.located[:] = np.nan  # forget the last pose: every tick locates anew
+        prepare(state, locate)
 
-    fresh.locate = locate_anew
+    fresh_tick._prepare = forgetting
     states = [s.robot.state(s.cell.home) for s in setups]
     commands = [np.zeros(s.robot.nq) for s in setups]
     targets = [np.eye(4), np.eye(4)]
     dt = setups[0].controller.dt
-    buffered = setups[0].controller._compiled.paths
     path = plan.path
     located = path.locate_buffered
-    hits = [0]
+    queries = {id(buffered.located): 0, id(fresh.located): 0}
 
     def counting(points, pose, key, buf, rows):
         fresh_query = located(points, pose, key, buf, rows)
-        hits[0] += buf is buffered._pose_buf and not fresh_query
+        if id(key) in queries:
+            queries[id(key)] += fresh_query
         return fresh_query
 
     path.locate_buffered = counting
+    ticks = 9000
     try:
-        for k in range(9000):
+        for k in range(ticks):
             for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
                 phase, _ = s.program.sample((k + 1) * dt, target)
                 s.controller.armed = s.controller.armed or phase >= Phase.INSERT
@@ -412,7 +421,9 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit():
             assert np.array_equal(commands[0], commands[1]), f"tick {k}"
     finally:
         del path.locate_buffered
-    assert hits[0] > 4000  # the reuse happened (most ticks), and changed nothing
+    # The fresh run locates twice a tick (the state and the trial), the reusing run once.
+    assert queries[id(fresh.located)] > 2 * ticks - 100
+    assert queries[id(buffered.located)] < ticks + 100
     # A pose one bit away is located anew.
     key = new_pose_key()
     points = np.zeros((1, 3))
@@ -511,3 +522,31 @@ def test_on_a_path_the_target_is_located_only_when_both_keep_out_modes_hold(monk
         robot.update(q_next, state)
     assert keep_out.SLOT in modes and keep_out.ABOVE in modes
     assert 0 < len(calls) < ticks - 2000  # located above the path, not in the slot
+
+
+@pytest.mark.parametrize("plan_file", [None, S_CURVE], ids=["line", "s_curve"])
+def test_the_c_workspace_tick_commands_what_the_daqp_model_tick_commands(plan_file):
+    # DAQP's C workspace, called from the one compiled step (kernels.step), and daqp.Model's
+    # workspace between the build and finish kernels: the same C calls on the same data, so
+    # the same commands bit for bit, from the approach through the insertion into the cut.
+    setups = [build_cut(load_plan(plan_file)) for _ in range(2)]
+    model = setups[1].controller
+    model._compiled = CompiledTick(model, VERIFY_TOLERANCE, MIN_TRUST, c_workspace=False)
+    assert setups[0].controller._compiled.solver == "daqp-c"
+    assert model._compiled.solver == "daqp.Model"
+    states = [s.robot.state(s.cell.home) for s in setups]
+    commands = [np.zeros(s.robot.nq) for s in setups]
+    targets = [np.eye(4), np.eye(4)]
+    insertion = next(seg for seg in setups[0].program.segments if seg.phase == Phase.INSERT)
+    dt = model.dt
+    ticks = int(np.ceil(insertion.t0 / dt)) + 4000
+    statuses = []
+    for k in range(ticks):
+        for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
+            phase, _ = s.program.sample((k + 1) * dt, target)
+            s.controller.armed = phase >= Phase.INSERT
+            statuses.append(s.controller.update(state, target, q_next))
+            s.robot.update(q_next, state)
+        assert np.array_equal(commands[0], commands[1]), f"tick {k}"
+        assert statuses[-1] == statuses[-2]
+    assert setups[0].controller.armed

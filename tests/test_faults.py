@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from usoctl.control.backends import DaqpBackend
+from usoctl.control.compiled import kernels
 from usoctl.control.controller import VERIFY_TOLERANCE, StepStatus
 from usoctl.control.qp import QPProblem
 from usoctl.control.virtual_fixtures import DepthFloor
@@ -249,17 +250,20 @@ def test_solver_failure_at_tick_k(tmp_path: Path, backend: str):
     live: list[int] = []
     compiled = setup.controller._compiled
     assert (compiled is not None) == (backend == "compiled")
-    if compiled is not None:  # the compiled tick solves in its own DAQP workspace
-        real_compiled_solve = compiled.solve
+    if compiled is not None:  # the compiled tick solves in DAQP's C workspace, in its step
+        assert compiled.workspace is not None
+        real_step = compiled._step_kernel
 
-        def failing_compiled_solve() -> np.ndarray:
+        def failing_step(state, target, q_next):
+            mode, status = real_step(state, target, q_next)
             if live:
                 calls[0] += 1
-                if calls[0] == k + 1:
-                    raise SolverError("injected DAQP failure", setup.controller.qp.as_dict())
-            return real_compiled_solve()
+                if calls[0] == k + 1:  # DAQP's report of an infeasible QP
+                    compiled.workspace.exitflag[0] = -1
+                    return mode, kernels.SOLVER_FAILED
+            return mode, status
 
-        compiled.solve = failing_compiled_solve
+        compiled._step_kernel = failing_step
     else:
         real_solve = setup.controller.backend.solve
 
@@ -274,7 +278,8 @@ def test_solver_failure_at_tick_k(tmp_path: Path, backend: str):
     plant = RecordingPlant()
     result, summary, ticks = run(setup, plant, tmp_path, loop_hook=live.append)
     assert_safe_stop(result, summary, ticks, plant, Fault.SOLVER_FAILURE, k, False, 1e-3)
-    assert "injected DAQP failure" in result.fault_message
+    injected = "DAQP failed with exit flag -1" if compiled else "injected DAQP failure"
+    assert injected in result.fault_message
     # The robot stays at the last verified command: measured = that command.
     np.testing.assert_array_equal(plant.q, plant.commands[-1])
     np.testing.assert_array_equal(q_meas(ticks)[-1], plant.commands[-1])

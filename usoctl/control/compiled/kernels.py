@@ -1,8 +1,10 @@
-r"""The compiled control step (numba): the reference tick's maths in three calls.
+r"""The compiled control step (numba): the reference tick's maths in one call.
 
-:func:`build` fills the whole QP of :class:`~usoctl.control.controller.DiffIKController` for
-one tick (the keep-out's mode choice, the fixture margins and rows, the task error and
-Jacobian, :math:`H`, :math:`c`, the step bounds with the trust region, DAQP's stacked bounds);
+:func:`step` builds, solves (DAQP's C functions, :mod:`.daqp_workspace`) and finishes a step;
+its parts: :func:`build` fills the whole QP of
+:class:`~usoctl.control.controller.DiffIKController` for one tick (the keep-out's mode choice,
+the fixture margins and rows, the task error and Jacobian, :math:`H`, :math:`c`, the step bounds
+with the trust region, DAQP's stacked bounds);
 :func:`finish` clips the solver's step to the bounds and proves it by Taylor's bound, or asks for
 the nonlinear check; :func:`check_trial` is that check at one shortened step. The maths is the
 reference path's, line by line (the docstrings of :mod:`usoctl.control.controller`,
@@ -50,9 +52,10 @@ functions it calls (and inlines), so a kernel split across modules could run sta
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 EPS = float(np.finfo(float).eps)
 #: Taylor thresholds of degree 2 and 3 (Pinocchio's ``TaylorSeriesExpansion::precision``).
@@ -357,8 +360,9 @@ def path_views(dims, pbuf):
     tangent, normal, their changes over the foot's segment and the foot's gradient (K+1, 3)
     each, the points' offsets :math:`R \ell_k` (K, 3) and, past the located points in the
     world (K+1, 3), the orientation frame (4, 4) (its columns 0 and 2: the tip's tangent and
-    normal). The layout of the pose buffer is :func:`usoctl.geometry._locate.query_views`'s
-    (a test holds the two together)."""
+    normal, filled by :func:`_path_frame` from the query where a kernel reads it). The layout
+    of the pose buffer is :func:`usoctl.geometry._locate.query_views`'s (a test holds the two
+    together)."""
     kp = dims[D_POINTS] + 1
     o = 0
     coords = pbuf[o : o + 3 * kp].reshape((kp, 3))
@@ -375,6 +379,18 @@ def path_views(dims, pbuf):
     o += 3 * (kp - 1) + 3 * kp
     oframe = pbuf[o : o + 16].reshape((4, 4))
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
+
+
+@njit(cache=True, inline="always")
+def _path_frame(dims, pbuf):
+    """The path query's coordinates and its orientation frame, filled from the tip's row
+    (columns 0 and 2: its tangent and normal; the rest stays zero)."""
+    coords, _, tangent, normal, _, _, _, _, oframe = path_views(dims, pbuf)
+    tip = dims[D_POINTS]
+    for i in range(3):
+        oframe[i, 0] = tangent[tip, i]
+        oframe[i, 2] = normal[tip, i]
+    return coords, oframe
 
 
 @njit(cache=True, inline="always")
@@ -516,6 +532,7 @@ def build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch,
     tip = dims[D_POINTS]  # the tip's row in the path query
     if on_path:
         coords, offsets = pcoords, poffsets
+        oframe = _path_frame(dims, pbuf)[1]
     else:
         _coordinates(pos, rot, deflection, points, frame, offsets, coords)
         oframe = frame
@@ -721,6 +738,85 @@ def finish(q, x, dims, qpbuf, scratch, last, q_next, s):
     return NEEDS_CHECK
 
 
+#: :func:`step` results past :data:`PROVEN` and :data:`NEEDS_CHECK`: DAQP failed (its exit flag
+#: in the result), no solve (the mode is :data:`NEEDS_TARGET` or :data:`BOUNDS_CROSSED`), or
+#: nothing done: the path query is not the one at the state.
+SOLVER_FAILED, NOT_SOLVED, NEEDS_LOCATE = 2, 3, 4
+#: Entries of the ``solver`` array of :func:`step` (:class:`~.daqp_workspace.DaqpWorkspace`):
+#: the addresses of DAQP's workspace, problem and result structs, the workspace's constraint
+#: states, and the entry of the problem's pointer to its constraint states.
+WORK, PROBLEM, RESULT, WORK_SENSE, SENSE_AT = range(5)
+#: ``DAQP_UPDATE_Rinv | _M | _v | _d | _sense`` (what ``daqp.Model.update(H, f, A, bupper,
+#: blower)`` updates).
+UPDATE_ALL = 1 | 2 | 4 | 8 | 16
+# DAQP's C functions by symbol name (resolved when the compiled code is linked; the library is
+# loaded by :mod:`.daqp_workspace`), pointers as 64-bit integers:
+# int daqp_update_ldp(const int mask, DAQPWorkspace* work, DAQPProblem* qp);
+_daqp_update_ldp: Any = types.ExternalFunction(
+    "daqp_update_ldp", types.int32(types.int32, types.uint64, types.uint64)
+)
+# void daqp_solve(DAQPResult* res, DAQPWorkspace* work);
+_daqp_solve: Any = types.ExternalFunction("daqp_solve", types.void(types.uint64, types.uint64))
+
+
+@njit(cache=True, inline="always")
+def _located_at(key, pos, rot, deflection):
+    """Whether the pose key (:meth:`~usoctl.geometry.path.SurfacePath.locate_buffered`: the
+    located position, the rotation row by row) holds the pose ``pos + deflection``, ``rot``
+    bit for bit (the sum as ``np.add`` computes it; a NaN key never does)."""
+    same = True
+    for i in range(3):
+        same &= key[i] == pos[i] + deflection[i]
+        for j in range(3):
+            same &= key[3 + 3 * i + j] == rot[i, j]
+    return same
+
+
+@njit(cache=True)
+def step(
+    q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch, pbuf, located, solver,
+    exitflag, x, last, q_next,
+):  # fmt: skip
+    """:func:`build`, DAQP's update and solve in its C workspace, :func:`finish`: one call.
+
+    The same C calls as ``daqp.Model.update(H, f, A, bupper, blower)`` and ``solve``
+    (:mod:`.daqp_workspace`): the update with :data:`UPDATE_ALL`, the solve hot-started from
+    the last working set, after which the problem's constraint states are the workspace's own.
+
+    On a path the query in ``pbuf`` must be the one at this state: ``located`` is its pose
+    key (:meth:`~usoctl.geometry.path.SurfacePath.locate_buffered`); at another pose nothing is
+    done (:data:`NEEDS_LOCATE`: locate, then call again). The accepted trial of the last step
+    is the next state, so the query of its check is this one's.
+
+    Args:
+        q ... pbuf: As :func:`build`; ``last``, ``q_next`` as :func:`finish`.
+        located: (13,) the pose key of the query in ``pbuf`` (on a path).
+        solver: (uint64) the workspace's entries :data:`WORK` ... :data:`SENSE_AT` and structs.
+        exitflag: (1,) int32: DAQP's exit flag (the update's when it failed).
+        x: (n,) where DAQP writes the solution.
+
+    Returns:
+        ``(mode, status)``: the keep-out mode as :func:`build` returns it, and
+        :data:`PROVEN` / :data:`NEEDS_CHECK` (as :func:`finish`), :data:`SOLVER_FAILED`,
+        :data:`NOT_SOLVED` (mode :data:`NEEDS_TARGET` or :data:`BOUNDS_CROSSED`) or
+        :data:`NEEDS_LOCATE` (mode :data:`NO_MODE`).
+    """
+    if s[S_PATH] != 0.0 and not _located_at(located, pos, rot, deflection):
+        return NO_MODE, NEEDS_LOCATE
+    mode = build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch, pbuf)
+    if mode == NEEDS_TARGET or mode == BOUNDS_CROSSED:
+        return mode, NOT_SOLVED
+    flag = _daqp_update_ldp(UPDATE_ALL, solver[WORK], solver[PROBLEM])
+    if flag < 0:
+        exitflag[0] = flag
+        return mode, SOLVER_FAILED
+    _daqp_solve(solver[RESULT], solver[WORK])
+    solver[solver[SENSE_AT]] = solver[WORK_SENSE]
+    if exitflag[0] < 1:
+        return mode, SOLVER_FAILED
+    return mode, finish(q, x, dims, qpbuf, scratch, last, q_next, s)
+
+
 @njit(cache=True)
 def trial_command(q, dims, scratch, alpha, q_next):
     """``q_next = q + alpha dq``."""
@@ -743,7 +839,7 @@ def check_trial(pos, rot, mode, deflection, dims, tf, ti, qpbuf, scratch, last, 
     _, offsets, coords, _, _, _, dq, trial = scratch_views(dims, scratch)
     oframe = frame
     if s[S_PATH] != 0.0:
-        coords, oframe = path_views(dims, pbuf)[0], path_views(dims, pbuf)[8]
+        coords, oframe = _path_frame(dims, pbuf)
     else:
         _coordinates(pos, rot, deflection, points, frame, offsets, coords)
     _margins(m, mode, rows, sign, const, coords, rot, oframe, s[S_INERT], trial)
@@ -786,7 +882,7 @@ def fixture_minima(
     _, offsets, coords, _, _, _, _, margins = scratch_views(dims, scratch)
     oframe = frame
     if on_path:
-        coords, oframe = path_views(dims, pbuf)[0], path_views(dims, pbuf)[8]
+        coords, oframe = _path_frame(dims, pbuf)
     else:
         _coordinates(pos, rot, deflection, points, frame, offsets, coords)
     _margins(m, mode, rows, sign, const, coords, rot, oframe, inert, margins)

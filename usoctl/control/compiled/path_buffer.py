@@ -41,21 +41,15 @@ class PathBuffer:
         size = pose_buffer_size(k, self._rows)
         self._pose_buf = self.pbuf[:size]
         self.query, self._offsets = pose_buffer_query(self._pose_buf, k, self._rows)
-        self._oframe = self.pbuf[size : size + 16].reshape((4, 4))
         #: The shifted position and rotation of the last query, the lowest height (NaN: none).
-        self._located = new_pose_key()
+        self.located = new_pose_key()
 
     def locate(self, position: np.ndarray, rotation: np.ndarray, deflection: np.ndarray) -> None:
         """The query of the blade points and the tip (last) at the pose shifted by
-        ``deflection`` (3,) [m], and the tip's local frame; nothing for a planar layout."""
-        if self.path is None or not self.path.locate_buffered(
-            self.layout.points,
-            (position, rotation, deflection),
-            self._located,
-            self._pose_buf,
-            self._rows,
-        ):
-            return
-        frame, q = self._oframe, self.query
-        frame[:3, 0] = q.tangent[-1]
-        frame[:3, 2] = q.normal[-1]
+        ``deflection`` (3,) [m] (the kernels fill the tip's local frame from it); nothing
+        for a planar layout."""
+        if self.path is not None:
+            self.path.locate_buffered(
+                self.layout.points, (position, rotation, deflection), self.located,
+                self._pose_buf, self._rows,
+            )  # fmt: skip

@@ -1,8 +1,11 @@
 """The compiled tick of :class:`~usoctl.control.controller.DiffIKController`.
 
-One tick is: :func:`.kernels.build` (one compiled call fills the whole QP), one DAQP solve in a
-workspace set up once (:class:`daqp.Model`: ``update`` then ``solve``, hot-started from the
-previous working set), :func:`.kernels.finish` (clip, Taylor proof). Only a step too large for
+One tick is one compiled call, :func:`.kernels.step`: it fills the whole QP (:func:`.kernels.
+build`), solves it in DAQP's C workspace set up once (:mod:`.daqp_workspace`: the C functions
+``daqp.Model``'s ``update`` and ``solve`` call, hot-started from the previous working set) and
+clips and proves the step (:func:`.kernels.finish`). With a DAQP whose struct layout is not
+known, the same three steps run as three calls with ``daqp.Model`` in between (the same
+commands, bit for bit; :attr:`CompiledTick.solver` says which). Only a step too large for
 Taylor's bound (the fast approach, never the cut) takes the nonlinear check: Pinocchio's forward
 kinematics at the trial command and :func:`.kernels.check_trial`, halving as the reference does.
 A caller that wants the next blade state anyway (the engine does, every tick) passes it: the
@@ -23,7 +26,9 @@ coordinates, computed in the kernels): before
 state are located on the path by its compiled query
 (:meth:`~usoctl.geometry.path.SurfacePath.locate_into`, the tip as the last point) into the
 path buffer the kernels read, with the same numpy operations as the reference fixtures
-(:class:`~usoctl.control.virtual_fixtures.points.CompiledPointFixtures`); the keep-out's
+(:class:`~usoctl.control.virtual_fixtures.points.CompiledPointFixtures`); the step kernel
+reuses the query of the last accepted trial when the state's pose is that trial's, bit for bit
+(it compares the query's pose key), and asks for a query otherwise; the keep-out's
 mode choice gets the target's lowest vertex above the local surface from the keep-out's own
 query, located only on a tick where both modes hold at the current state (the only case the
 target decides: in the slot the target is not located). A curved path's coordinates have
@@ -43,6 +48,7 @@ from ...geometry.path import new_pose_key, pose_buffer_size
 from ..backends.daqp_backend import DAQP_PRIMAL_TOL
 from ..virtual_fixtures.base import tightened
 from . import kernels
+from .daqp_workspace import workspace_for
 from .kernels import S_TARGET_ABOVE, S_TRUST
 from .layout import KernelLayout
 from .path_buffer import PathBuffer
@@ -64,12 +70,22 @@ class CompiledTick:
             reference tick writes). Not imported here: the controller imports this module.
         verify_tolerance: The controller's acceptance floor of a verified step [m or sin].
         min_trust: Smallest trust region [rad].
+        c_workspace: Solve in DAQP's C workspace, in the one compiled call that builds the QP
+            and finishes the step (:func:`.kernels.step`), when the installed DAQP has a known
+            layout (:func:`.daqp_workspace.workspace_for`); ``False``: in ``daqp.Model``
+            (three calls: build, solve, finish). The commands are the same bit for bit.
 
     Raises:
         KernelUnsupported: a fixture the kernel does not compile.
     """
 
-    def __init__(self, controller: Any, verify_tolerance: float, min_trust: float):
+    def __init__(
+        self,
+        controller: Any,
+        verify_tolerance: float,
+        min_trust: float,
+        c_workspace: bool = True,
+    ):
         self.controller = controller
         limits, n = controller.limits, controller.robot.nq
         self.layout = KernelLayout(
@@ -99,6 +115,16 @@ class CompiledTick:
         self.trial = controller.robot.new_state()
         self._qp = controller.qp
         self._path_setup()
+        self.workspace = None
+        if c_workspace:
+            self.workspace = workspace_for(self._qp, DAQP_PRIMAL_TOL)
+        #: Which DAQP workspace the tick solves in (:mod:`.daqp_workspace`).
+        self.solver = "daqp-c" if self.workspace is not None else "daqp.Model"
+        if self.workspace is None:
+            self._model_setup(n)
+
+    def _model_setup(self, n: int) -> None:
+        """``daqp.Model``'s workspace (the tick's solver when DAQP's C one is not used)."""
         self.model = daqp.Model()
         exitflag, _ = self.model.setup(
             np.eye(n), np.zeros(n), np.zeros((self.rows, n)), np.full(n + self.rows, 1.0),
@@ -160,17 +186,30 @@ class CompiledTick:
         Raises:
             SolverError: the joint step bounds cross (infeasible QP, as DAQP reports it).
         """
-        lay = self.layout
-        self.dims[1] = self._qp.active_rows
-        if self.layout.external:
-            self._external_rows(state)
-        if self.path is not None:
-            self.locate(state.position, state.rotation)
-            self.scalars[S_TARGET_ABOVE] = np.nan  # located only if the mode needs it
+        self._prepare(state)
         mode = self._build_kernel(state, target)
         if mode == kernels.NEEDS_TARGET:
             self._target_above(target)
             mode = self._build_kernel(state, target)
+        return self._checked(mode)
+
+    def _prepare(self, state: BladeState, locate: bool = True) -> None:
+        """What the kernels read besides the state: the active rows, the external rows and
+        (with ``locate``) the path query at the state; the target's height not located yet."""
+        self.dims[1] = self._qp.active_rows
+        if self.layout.external:
+            self._external_rows(state)
+        if self.path is not None:
+            if locate:
+                self.locate(state.position, state.rotation)
+            self.scalars[S_TARGET_ABOVE] = np.nan  # located only if the mode needs it
+
+    def _checked(self, mode: int) -> int:
+        """The built QP's mode, set on the keep-out; a crossed step bound raised.
+
+        Raises:
+            SolverError: the joint step bounds cross (infeasible QP, as DAQP reports it).
+        """
         if mode == kernels.BOUNDS_CROSSED:
             qp = self._qp
             j = int(np.argmax(qp.lb - qp.ub))
@@ -181,8 +220,8 @@ class CompiledTick:
                 f"of joint A{j + 1} cross (lower {qp.lb[j]:.6g} rad > upper {qp.ub[j]:.6g} rad)",
                 problem,
             )
-        if mode >= 0 and lay.keep_out is not None:
-            lay.keep_out.mode = mode
+        if mode >= 0 and self.layout.keep_out is not None:
+            self.layout.keep_out.mode = mode
         return mode
 
     def _build_kernel(self, state: BladeState, target: np.ndarray) -> int:
@@ -213,18 +252,68 @@ class CompiledTick:
 
     def solve(self) -> np.ndarray:
         """DAQP on the built QP (workspace reused, hot start); the raw step (n,) [rad]."""
-        qp = self._qp
-        self.model.update(H=qp.H, f=qp.c, A=qp.G, bupper=qp.upper, blower=qp.lower)
-        x, _, exitflag, _ = self.model.solve()
+        qp, workspace = self._qp, self.workspace
+        if workspace is not None:
+            exitflag = workspace.solve()
+            x = workspace.x.copy()
+        else:
+            flag = self.model.update(H=qp.H, f=qp.c, A=qp.G, bupper=qp.upper, blower=qp.lower)
+            x, _, exitflag, _ = self.model.solve()
+            exitflag = flag if flag < 0 else exitflag
         if exitflag < 1:
-            problem = qp.as_dict()
-            problem["exitflag"] = int(exitflag)
-            # A failed working set must not seed the next solve.
-            self.model.update(sense=np.zeros(qp.upper.size, dtype=np.int32))
-            raise SolverError(
-                f"DAQP failed with exit flag {exitflag} (1 = optimal; -1 = infeasible)", problem
-            )
+            self._failed(exitflag)
         return x
+
+    def _failed(self, exitflag: int) -> None:
+        """Raise DAQP's failure, its working set reset (it must not seed the next solve).
+
+        Raises:
+            SolverError: always, with the problem.
+        """
+        problem = self._qp.as_dict()
+        problem["exitflag"] = int(exitflag)
+        if self.workspace is not None:
+            self.workspace.reset_working_set()
+        else:
+            self.model.update(sense=np.zeros(self._qp.upper.size, dtype=np.int32))
+        raise SolverError(
+            f"DAQP failed with exit flag {exitflag} (1 = optimal; -1 = infeasible)", problem
+        )
+
+    def _step(self, state: BladeState, target: np.ndarray, q_next: np.ndarray) -> tuple[int, int]:
+        """Build, solve and finish in DAQP's C workspace (:func:`.kernels.step`): the mode and
+        :data:`.kernels.PROVEN` or :data:`.kernels.NEEDS_CHECK`.
+
+        Raises:
+            SolverError: crossed step bounds, or DAQP failed.
+        """
+        self._prepare(state, locate=False)  # (the kernel checks the query's pose)
+        mode, status = self._step_kernel(state, target, q_next)
+        if status == kernels.NEEDS_LOCATE:
+            self.locate(state.position, state.rotation)
+            mode, status = self._step_kernel(state, target, q_next)
+        if mode == kernels.NEEDS_TARGET:
+            self._target_above(target)
+            mode, status = self._step_kernel(state, target, q_next)
+        self._checked(mode)
+        if status == kernels.SOLVER_FAILED:
+            assert self.workspace is not None
+            self._failed(int(self.workspace.exitflag[0]))
+        return mode, status
+
+    def _step_kernel(
+        self, state: BladeState, target: np.ndarray, q_next: np.ndarray
+    ) -> tuple[int, int]:
+        """One call of :func:`.kernels.step` on this tick's state and target."""
+        lay, w = self.layout, self.workspace
+        assert w is not None
+        mode, status = kernels.step(
+            state.q, state.position, state.rotation, state.jacobian, target,
+            self.controller.deflection, self.dims, lay.tf, lay.ti, self.scalars,
+            self._qp.buffer, self.scratch, self.pbuf, self.paths.located, w.solver, w.exitflag,
+            w.x, self.controller.last_margins, q_next,
+        )  # fmt: skip
+        return int(mode), int(status)
 
     def update(
         self,
@@ -240,10 +329,14 @@ class CompiledTick:
         as the pose-only kinematics), so that the accepted trial is the next state.
         """
         c, lay, s, dims = self.controller, self.layout, self.scalars, self.dims
-        mode = self.build(state, target)
-        x = self.solve()
         buf, scratch, last = self._qp.buffer, self.scratch, c.last_margins
-        if kernels.finish(state.q, x, dims, buf, scratch, last, q_next, s) == kernels.PROVEN:
+        if self.workspace is not None:
+            mode, status = self._step(state, target, q_next)
+        else:
+            mode = self.build(state, target)
+            x = self.solve()
+            status = kernels.finish(state.q, x, dims, buf, scratch, last, q_next, s)
+        if status == kernels.PROVEN:
             if next_state is not None:
                 c.robot.update(q_next, next_state)
             return OK
