@@ -390,9 +390,9 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit(c_wor
     fresh_tick = setups[1].controller._compiled
     prepare = fresh_tick._prepare
 
-    def forgetting(state, locate=True):
+    def forgetting(state, target, locate=True):
         fresh.located[:] = np.nan  # forget the last pose: every tick locates anew
-        prepare(state, locate)
+        prepare(state, target, locate)
 
     fresh_tick._prepare = forgetting
     states = [s.robot.state(s.cell.home) for s in setups]
@@ -489,9 +489,9 @@ def test_the_next_state_the_controller_fills_is_the_kinematics_of_its_command(
 
 def test_on_a_path_the_target_is_located_only_when_both_keep_out_modes_hold(monkeypatch):
     # The target's lowest vertex decides the keep-out's mode only when both modes hold at the
-    # current state: the compiled tick locates it only then (not in the slot), and its modes
-    # are the reference keep-out's (BoneKeepOut.prepare, which locates the target every time),
-    # tick by tick, from the approach into the cut.
+    # current state: the compiled tick locates it only then, or where they held at the last
+    # tick (not in the slot), and its modes are the reference keep-out's (BoneKeepOut.prepare,
+    # which locates the target every time), tick by tick, from the approach into the cut.
     from usoctl.control.compiled.tick import CompiledTick
 
     calls = []

@@ -29,7 +29,8 @@ Passes = ceil(target / pass depth); the last one ends exactly at the target dept
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -105,16 +106,31 @@ def local_cutting_orientation(
     return np.column_stack([x, np.cross(zb, x), zb])
 
 
+#: Columns of a path's pose table (:func:`pose_table`): station c, tangent t, normal n, and
+#: over the segment from the station: dc, dt, dn, its length (the last row's zero).
+_C, _T, _N, _DC, _DT, _DN, _LEN = 0, 3, 6, 9, 12, 15, 18
+_POSE_TABLES: weakref.WeakKeyDictionary[SurfacePath, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def pose_table(path: SurfacePath) -> np.ndarray:
+    """The (N, 19) table :func:`_path_pose_kernel` reads (one array: one argument), made once
+    per path."""
+    table = _POSE_TABLES.get(path)
+    if table is None:
+        table = np.zeros((path.stations, 19))
+        for column, values in ((_C, path.c), (_T, path.t), (_N, path.n)):
+            table[:, column : column + 3] = values
+        for column, values in ((_DC, path.dc), (_DT, path.dt), (_DN, path.dn)):
+            table[:-1, column : column + 3] = values
+        table[:-1, _LEN] = path.seg_len
+        _POSE_TABLES[path] = table
+    return table
+
+
 @njit(cache=True)
 def _path_pose_kernel(
     s_at: np.ndarray,
-    c: np.ndarray,
-    t: np.ndarray,
-    n: np.ndarray,
-    dc: np.ndarray,
-    dt: np.ndarray,
-    dn: np.ndarray,
-    seg_len: np.ndarray,
+    table: np.ndarray,
     s: float,
     offset: float,
     turned: bool,
@@ -123,7 +139,8 @@ def _path_pose_kernel(
     """:meth:`~usoctl.geometry.path.SurfacePath.frame_at` and
     :func:`local_cutting_orientation` of a pose :math:`c(s) + h\\,n(s)` into ``out`` (4, 4), in
     one compiled call with no allocation (the target of every tick of a curved cut; the numpy
-    functions are its definition, the tests hold the two to 1e-15)."""
+    functions are its definition, the tests hold the two to 1e-15). ``s_at``: the stations'
+    arc lengths; ``table``: :func:`pose_table`."""
     last = s_at.shape[0] - 1
     if s <= 0.0:
         i, u, inside = 0, s, False  # beyond the start: straight on along the end tangent
@@ -131,17 +148,18 @@ def _path_pose_kernel(
         i, u, inside = last, s - s_at[last], False
     else:
         i = min(np.searchsorted(s_at, s, side="right") - 1, last - 1)
-        u, inside = (s - s_at[i]) / seg_len[i], True
+        u, inside = (s - s_at[i]) / table[i, _LEN], True
     # The point, tangent and normal at s into out's columns 3, 0 and 2 (no scratch arrays).
+    row = table[i]
     for k in range(3):
         if inside:
-            out[k, 3] = c[i, k] + u * dc[i, k]
-            out[k, 0] = t[i, k] + u * dt[i, k]
-            out[k, 2] = n[i, k] + u * dn[i, k]
+            out[k, 3] = row[_C + k] + u * row[_DC + k]
+            out[k, 0] = row[_T + k] + u * row[_DT + k]
+            out[k, 2] = row[_N + k] + u * row[_DN + k]
         else:
-            out[k, 3] = c[i, k] + u * t[i, k]
-            out[k, 0] = t[i, k]
-            out[k, 2] = n[i, k]
+            out[k, 3] = row[_C + k] + u * row[_T + k]
+            out[k, 0] = row[_T + k]
+            out[k, 2] = row[_N + k]
     n0, n1, n2 = out[0, 2], out[1, 2], out[2, 2]
     t0, t1, t2 = out[0, 0], out[1, 0], out[2, 0]
     for k in range(3):
@@ -228,15 +246,18 @@ class PathSegment(Segment):
     sign: float = 1.0
     offset: float = 0.0
     turned: bool = False
+    _table: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def pose_at(self, t: float, out: np.ndarray) -> None:
         pos, _, _ = self.trajectory.at_time(min(max(t, 0.0), self.duration))
         path = self.path
         assert path is not None
+        table = self._table
+        if table is None:
+            table = self._table = pose_table(path)
         _path_pose_kernel(
-            path.s, path.c, path.t, path.n, path.dc, path.dt, path.dn, path.seg_len,
-            self.s_start + self.sign * pos[0], self.offset, self.turned, out,
-        )  # fmt: skip
+            path.s, table, self.s_start + self.sign * pos[0], self.offset, self.turned, out
+        )
 
     def pose_reference(self, t: float, out: np.ndarray) -> None:
         """:meth:`pose_at` in numpy (:meth:`~usoctl.geometry.path.SurfacePath.frame_at` and

@@ -234,8 +234,9 @@ KIND, POINT_INDEX, AXIS, MODE, DOT = range(5)
     S_TRUST,
     S_PATH,
     S_TARGET_ABOVE,
-) = range(16)
-N_SCALARS = 16
+    S_BOTH_HELD,
+) = range(17)
+N_SCALARS = 17
 
 #: "No bound" of DAQP.
 INF = 1e30
@@ -249,6 +250,8 @@ BOUNDS_CROSSED = -2
 #: :func:`build` result on a path when both keep-out modes hold at the current state and the
 #: target's height is not given yet (``s[S_TARGET_ABOVE]`` NaN): only then does the target's
 #: lowest vertex decide the mode, so only then is the target located (and build called again).
+#: Whether both modes held is left in ``s[S_BOTH_HELD]`` (1 or 0) for the next tick: where they
+#: held, the tick locates the target before calling build (they still hold, mostly).
 NEEDS_TARGET = -3
 ABOVE, SLOT = 0, 1
 
@@ -460,6 +463,7 @@ def _choose_mode(m, rows, raw, frame, target, points, target_points, s):
     tol = s[S_FEASIBLE]
     feasible_above, feasible_slot = above >= -tol, slot >= -tol
     if s[S_PATH] != 0.0:  # the target's lowest vertex above the local surface, given
+        s[S_BOTH_HELD] = 1.0 if feasible_above and feasible_slot else 0.0
         if feasible_above and feasible_slot and math.isnan(s[S_TARGET_ABOVE]):
             return NEEDS_TARGET  # the only case the preference decides
         preferred = ABOVE if s[S_TARGET_ABOVE] >= 0.0 else SLOT

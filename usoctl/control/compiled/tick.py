@@ -31,9 +31,11 @@ reuses the query of the last accepted trial when the state's pose is that trial'
 (it compares the query's pose key), and asks for a query otherwise; the keep-out's
 mode choice gets the target's lowest vertex above the local surface from the keep-out's own
 query, located only on a tick where both modes hold at the current state (the only case the
-target decides: in the slot the target is not located). A curved path's coordinates have
-gradients that jump at its stations (:mod:`~usoctl.control.virtual_fixtures.points`): every step
-gets the nonlinear check, as on the reference tick.
+target decides: in the slot the target is not located), or held at the last tick (then it is
+located before the build, which would otherwise stop to ask for it). A curved path's
+coordinates have gradients that jump at its stations
+(:mod:`~usoctl.control.virtual_fixtures.points`): every step gets the nonlinear check, as on
+the reference tick.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from ..backends.daqp_backend import DAQP_PRIMAL_TOL
 from ..virtual_fixtures.base import tightened
 from . import kernels
 from .daqp_workspace import workspace_for
-from .kernels import S_TARGET_ABOVE, S_TRUST
+from .kernels import S_BOTH_HELD, S_TARGET_ABOVE, S_TRUST
 from .layout import KernelLayout
 from .path_buffer import PathBuffer
 
@@ -186,23 +188,26 @@ class CompiledTick:
         Raises:
             SolverError: the joint step bounds cross (infeasible QP, as DAQP reports it).
         """
-        self._prepare(state)
+        self._prepare(state, target)
         mode = self._build_kernel(state, target)
         if mode == kernels.NEEDS_TARGET:
             self._target_above(target)
             mode = self._build_kernel(state, target)
         return self._checked(mode)
 
-    def _prepare(self, state: BladeState, locate: bool = True) -> None:
-        """What the kernels read besides the state: the active rows, the external rows and
-        (with ``locate``) the path query at the state; the target's height not located yet."""
+    def _prepare(self, state: BladeState, target: np.ndarray, locate: bool = True) -> None:
+        """What the kernels read besides the state: the active rows, the external rows,
+        (with ``locate``) the path query at the state, and the target's height where both
+        keep-out modes held at the last tick (else it is located only if the mode needs it)."""
         self.dims[1] = self._qp.active_rows
         if self.layout.external:
             self._external_rows(state)
         if self.path is not None:
             if locate:
                 self.locate(state.position, state.rotation)
-            self.scalars[S_TARGET_ABOVE] = np.nan  # located only if the mode needs it
+            self.scalars[S_TARGET_ABOVE] = np.nan
+            if self.scalars[S_BOTH_HELD] == 1.0:
+                self._target_above(target)
 
     def _checked(self, mode: int) -> int:
         """The built QP's mode, set on the keep-out; a crossed step bound raised.
@@ -287,7 +292,7 @@ class CompiledTick:
         Raises:
             SolverError: crossed step bounds, or DAQP failed.
         """
-        self._prepare(state, locate=False)  # (the kernel checks the query's pose)
+        self._prepare(state, target, locate=False)  # (the kernel checks the query's pose)
         mode, status = self._step_kernel(state, target, q_next)
         if status == kernels.NEEDS_LOCATE:
             self.locate(state.position, state.rotation)
