@@ -109,19 +109,20 @@ class RobotModel:
     def update_pose(self, q: np.ndarray, state: BladeState) -> BladeState:
         """Fill ``state.q``, ``position`` and ``rotation`` (no Jacobian): one FK."""
         pin.forwardKinematics(self.model, self.data, q)
-        placement = pin.updateFramePlacement(self.model, self.data, self.tip_id)
+        # (One conversion of the placement to numpy, not one per part.)
+        pose = pin.updateFramePlacement(self.model, self.data, self.tip_id).homogeneous
         state.q[:] = q
-        state.position[:] = placement.translation
-        state.rotation[:] = placement.rotation
+        state.position[:] = pose[:3, 3]
+        state.rotation[:] = pose[:3, :3]
         return state
 
     def update(self, q: np.ndarray, state: BladeState) -> BladeState:
         """Fill a blade state at ``q``: tip pose and world-aligned tip Jacobian."""
         pin.computeJointJacobians(self.model, self.data, q)
-        placement = pin.updateFramePlacement(self.model, self.data, self.tip_id)
+        pose = pin.updateFramePlacement(self.model, self.data, self.tip_id).homogeneous
         state.q[:] = q
-        state.position[:] = placement.translation
-        state.rotation[:] = placement.rotation
+        state.position[:] = pose[:3, 3]
+        state.rotation[:] = pose[:3, :3]
         state.jacobian[:] = pin.getFrameJacobian(
             self.model, self.data, self.tip_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
