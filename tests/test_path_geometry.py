@@ -268,3 +268,37 @@ def test_the_coordinates_gradient_jumps_at_a_station_by_the_chord_angle(station)
         jump = float(np.linalg.norm(q.grads[1, 1] - q.grads[0, 1]))
         expected = abs(kg[station]) * path.seg_len[station]
         assert 0.5 * expected < jump < 2.0 * expected, (height, jump, expected)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_warm_started_buffered_query_equals_the_full_search_bit_for_bit(seed):
+    # A body's points walk along and across the S-path by random steps (sub-nanometre to
+    # millimetres, the sizes of a tick's step up to a jump), mostly along the path so that they
+    # cross the middles between coarse stations: the buffered query, whose coarse search starts
+    # warm from its last scan, gives every number of the query the full search gives.
+    from usoctl.geometry._locate import WARM_FLOATS
+    from usoctl.geometry.path import new_pose_key, pose_buffer_query, pose_buffer_size
+
+    path, _ = _s_path()
+    rng = np.random.default_rng(seed)
+    points = rng.normal(scale=0.01, size=(6, 3)) + np.array([0.0, 0.0, 0.015])  # to ~2 cm above
+    rows = len(points) + 1
+    buf, key = np.zeros(pose_buffer_size(len(points), rows)), new_pose_key()
+    query, _ = pose_buffer_query(buf, len(points), rows)
+    warm = buf[-WARM_FLOATS * rows :].reshape(rows, WARM_FLOATS)
+    position, rotation, zero = path.c[3].copy(), np.eye(3), np.zeros(3)
+    kept = scanned = 0
+    for _ in range(3000):
+        scale = 10.0 ** rng.uniform(-10, -2.5)
+        position += scale * (rng.normal(size=3) * [0.3, 1.0, 0.3])
+        position[1] = np.clip(position[1], -0.06, 0.06)  # along the path, a bit past its ends
+        anchors = warm[:, :3].copy()
+        assert path.locate_buffered(points, (position, rotation, zero), key, buf, rows)
+        moved = (warm[:, :3] != anchors).any(axis=1)
+        scanned += int(moved.sum())
+        kept += int((~moved).sum())
+        world = np.vstack([points @ rotation.T + position, position])
+        full = path.locate(world)
+        for name, a, b in zip(query._fields, query, full, strict=True):
+            assert np.array_equal(a, b), name
+    assert kept > scanned > 0  # both branches ran, the warm one more often

@@ -1,8 +1,17 @@
-"""The compiled closest-point query of :class:`~.path.SurfacePath` (numba, no allocation).
+r"""The compiled closest-point query of :class:`~.path.SurfacePath` (numba, no allocation).
 
 The same math as :meth:`~.path.SurfacePath.locate_reference` (the numpy definition; the tests
 hold the two to 1e-12), point by point: nearest coarse station, nearest station around it, the
 foot in the segment ahead of it (two Newton steps on the quadratic), coordinates and gradients.
+
+**Warm start of the coarse search** (the buffered queries of the tick, :func:`_nearest_coarse`):
+a point that moved by :math:`\delta` since the last scan of all coarse stations is nearer to
+every station by at most :math:`\delta`, so the nearest coarse station of that scan is still the
+strictly nearest while its distance stays below the second nearest's of that scan less
+:math:`\delta` (less a margin 1e8 times the rounding). Then the scan's answer is known without
+it: the same station, the same squared distance, the same query bit for bit. A tick moves the
+blade by micrometres, the coarse stations are 2 mm apart: the scan runs only where a point
+crosses the middle between two of them.
 """
 
 from __future__ import annotations
@@ -12,19 +21,48 @@ from numba import njit
 
 
 @njit(cache=True, fastmath=False, inline="always")
-def _nearest_station(px, py, pz, c, coarse, coarse_step):  # pragma: no cover - compiled
-    """The station nearest the point: the nearest coarse station, then the nearest station
-    within ``coarse_step`` of it."""
-    last = c.shape[0] - 1
-    best = np.inf
-    i0 = 0
+def _nearest_coarse(px, py, pz, c, coarse, warm, k):  # pragma: no cover - compiled
+    r"""The nearest coarse station (first of equals) and its squared distance, by the scan of
+    them all, or, when ``warm`` (rows, :data:`WARM_FLOATS`) holds row ``k``, by the bound of the
+    last scan (module docstring): the anchor point a of that scan, its nearest coarse station
+    j* and the distance g of the second nearest. With :math:`\delta = |p - a|`, every other
+    coarse station is at least :math:`g - \delta` from p (triangle inequality), so if
+    :math:`|p - c_{j^*}| <` that less :data:`WARM_MARGIN`, j* is the scan's answer (strictly
+    nearest, far beyond the rounding of the squared distances); else the scan runs and the row
+    takes p as its anchor."""
+    if k < warm.shape[0]:
+        w = warm[k]
+        ci = coarse[int(w[3])]
+        dx, dy, dz = px - c[ci, 0], py - c[ci, 1], pz - c[ci, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        ax, ay, az = px - w[0], py - w[1], pz - w[2]
+        delta = np.sqrt(ax * ax + ay * ay + az * az)
+        if np.sqrt(d2) + WARM_MARGIN < w[4] - delta:
+            return ci, d2
+    best, second = np.inf, np.inf
+    i0, j0 = 0, 0
     for j in range(coarse.shape[0]):
         ci = coarse[j]
         dx, dy, dz = px - c[ci, 0], py - c[ci, 1], pz - c[ci, 2]
         d2 = dx * dx + dy * dy + dz * dz
         if d2 < best:
+            second = best
             best = d2
-            i0 = ci
+            i0, j0 = ci, j
+        elif d2 < second:
+            second = d2
+    if k < warm.shape[0]:
+        warm[k, 0], warm[k, 1], warm[k, 2] = px, py, pz
+        warm[k, 3], warm[k, 4] = j0, np.sqrt(second)
+    return i0, best
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _nearest_station(px, py, pz, c, coarse, coarse_step, warm, k):  # pragma: no cover - compiled
+    """The station nearest the point: the nearest coarse station (:func:`_nearest_coarse`),
+    then the nearest station within ``coarse_step`` of it."""
+    last = c.shape[0] - 1
+    i0, best = _nearest_coarse(px, py, pz, c, coarse, warm, k)
     lo = max(i0 - coarse_step, 0)
     hi = min(i0 + coarse_step, last)
     i = i0
@@ -75,26 +113,15 @@ def _beyond_end(
 
 @njit(cache=True, fastmath=False)
 def locate_kernel(
-    p: np.ndarray,
-    c: np.ndarray,
-    s: np.ndarray,
-    seg_data: np.ndarray,
-    seg_len: np.ndarray,
-    frames: np.ndarray,
-    coarse: np.ndarray,
-    coarse_step: int,
-    coords: np.ndarray,
-    grads: np.ndarray,
-    tangent: np.ndarray,
-    normal: np.ndarray,
-    d_tangent: np.ndarray,
-    d_normal: np.ndarray,
-    du_dp: np.ndarray,
-) -> None:  # pragma: no cover - compiled
+    p, c, s, seg_data, seg_len, frames, coarse, coarse_step, coords, grads, tangent, normal,
+    d_tangent, d_normal, du_dp, warm,
+):  # fmt: skip  # pragma: no cover - compiled
+    """The query of the points ``p`` (K, 3) into the arrays of a :class:`~.path.PathQuery`,
+    the coarse search of row k warm from ``warm[k]`` where ``warm`` has that row."""
     last = c.shape[0] - 1
     for k in range(p.shape[0]):
         px, py, pz = p[k, 0], p[k, 1], p[k, 2]
-        i = _nearest_station(px, py, pz, c, coarse, coarse_step)
+        i = _nearest_station(px, py, pz, c, coarse, coarse_step, warm, k)
         ahead = (
             frames[i, 0, 0] * (px - c[i, 0])
             + frames[i, 0, 1] * (py - c[i, 1])
@@ -171,6 +198,13 @@ QUERY_FLOATS = 27
 #: Length of a pose key: the located position (3), the rotation row by row (9), the lowest
 #: height of the body's points at that pose (1).
 KEY_SIZE = 13
+#: Floats per located point of a pose buffer's warm start of the coarse search
+#: (:func:`_nearest_coarse`): the anchor point (3), its nearest coarse station, the distance of
+#: the second nearest [m]. Zeros (a new buffer) start no search warm.
+WARM_FLOATS = 5
+#: [m] How much nearer than every other the anchor's nearest coarse station must be for the
+#: search to skip its scan: 1 nm, some 1e8 times the rounding of the distances.
+WARM_MARGIN = 1e-9
 
 
 def pack_table(c, s, seg_data, seg_len, frames, coarse_step: int) -> np.ndarray:
@@ -183,8 +217,9 @@ def pack_table(c, s, seg_data, seg_len, frames, coarse_step: int) -> np.ndarray:
 
 def pose_buffer_size(points: int, rows: int) -> int:
     """Length of a pose buffer: the query of ``rows`` points, the offsets of the body's
-    ``points`` and the ``rows`` located points in the world."""
-    return QUERY_FLOATS * rows + 3 * points + 3 * rows
+    ``points``, the ``rows`` located points in the world and their warm starts of the coarse
+    search (:data:`WARM_FLOATS` each)."""
+    return QUERY_FLOATS * rows + 3 * points + 3 * rows + WARM_FLOATS * rows
 
 
 @njit(cache=True)
@@ -227,6 +262,8 @@ def _locate_at_key(points, key, table, coarse, buf, rows):  # pragma: no cover -
     o = QUERY_FLOATS * rows
     offsets = buf[o : o + 3 * k].reshape((k, 3))
     world = buf[o + 3 * k : o + 3 * k + 3 * rows].reshape((rows, 3))
+    o += 3 * k + 3 * rows
+    warm = buf[o : o + WARM_FLOATS * rows].reshape((rows, WARM_FLOATS))
     for j in range(k):
         for i in range(3):
             r0, r1, r2 = key[3 + 3 * i], key[4 + 3 * i], key[5 + 3 * i]
@@ -241,7 +278,7 @@ def _locate_at_key(points, key, table, coarse, buf, rows):  # pragma: no cover -
     coords, grads, tangent, normal, d_tangent, d_normal, du_dp = query_views(buf, rows)
     locate_kernel(
         world, c, s, seg_data, seg_len, frames, coarse, step, coords, grads, tangent, normal,
-        d_tangent, d_normal, du_dp,
+        d_tangent, d_normal, du_dp, warm,
     )  # fmt: skip
     lowest = np.inf
     for j in range(k):

@@ -194,6 +194,8 @@ class SurfacePath:
         from . import _locate
 
         self._kernel = _locate.locate_kernel
+        #: (A query into a caller's arrays has no warm start of its coarse search.)
+        self._no_warm_start = np.zeros((0, _locate.WARM_FLOATS))
         self._buffered = _locate.locate_pose_buffered
         self._buffered_transform = _locate.locate_transform_buffered
         #: The stations, segments and frames packed in one array (one kernel argument).
@@ -305,6 +307,7 @@ class SurfacePath:
             out.d_tangent,
             out.d_normal,
             out.du_dp,
+            self._no_warm_start,
         )
         return out
 

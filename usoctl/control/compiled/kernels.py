@@ -348,12 +348,18 @@ def scratch_views(dims, scratch):
     return small, offsets, coords, task6, jl6, je, dq, trial
 
 
+#: Floats per located point of the pose buffer's warm start of the path query (the layout of
+#: :func:`usoctl.geometry._locate.pose_buffer_size`, here for the compiled cache's sake;
+#: :class:`~.path_buffer.PathBuffer` checks the two agree).
+WARM_FLOATS = 5
+
+
 def path_buffer_size(points: int) -> int:
     """Length of the path buffer of ``points`` blade points (and the tip): the pose buffer of
-    :meth:`~usoctl.geometry.path.SurfacePath.locate_buffered` (query, offsets, world points),
-    then the orientation frame."""
+    :meth:`~usoctl.geometry.path.SurfacePath.locate_buffered` (query, offsets, world points,
+    warm starts), then the orientation frame."""
     kp = points + 1
-    return 27 * kp + 3 * points + 3 * kp + 16
+    return 27 * kp + 3 * points + 3 * kp + WARM_FLOATS * kp + 16
 
 
 @njit(cache=True)
@@ -379,7 +385,7 @@ def path_views(dims, pbuf):
     du_dp = pbuf[o + 12 * kp : o + 15 * kp].reshape((kp, 3))
     o += 15 * kp
     offsets = pbuf[o : o + 3 * (kp - 1)].reshape((kp - 1, 3))
-    o += 3 * (kp - 1) + 3 * kp
+    o += 3 * (kp - 1) + 3 * kp + WARM_FLOATS * kp
     oframe = pbuf[o : o + 16].reshape((4, 4))
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
 

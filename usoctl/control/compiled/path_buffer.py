@@ -39,6 +39,8 @@ class PathBuffer:
         #: The pose buffer of the query (:meth:`SurfacePath.locate_buffered`), then the frame.
         self._rows = k + 1
         size = pose_buffer_size(k, self._rows)
+        if size + 16 != self.pbuf.size:  # the kernels' views of the buffer, and the query's
+            raise AssertionError(f"path buffer {self.pbuf.size} != pose buffer {size} + frame")
         self._pose_buf = self.pbuf[:size]
         self.query, self._offsets = pose_buffer_query(self._pose_buf, k, self._rows)
         #: The shifted position and rotation of the last query, the lowest height (NaN: none).
