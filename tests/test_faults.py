@@ -250,8 +250,19 @@ def test_solver_failure_at_tick_k(tmp_path: Path, backend: str):
     live: list[int] = []
     compiled = setup.controller._compiled
     assert (compiled is not None) == (backend == "compiled")
-    if compiled is not None:  # the compiled tick solves in DAQP's C workspace, in its step
-        assert compiled.workspace is not None
+    if compiled is not None and compiled.workspace is None:  # (daqp.Model: a DAQP version
+        real_compiled_solve = compiled.solve  # without a known struct layout)
+
+        def failing_compiled_solve() -> np.ndarray:
+            if live:
+                calls[0] += 1
+                if calls[0] == k + 1:
+                    problem = setup.controller.qp.as_dict()
+                    raise SolverError("DAQP failed with exit flag -1", problem)
+            return real_compiled_solve()
+
+        compiled.solve = failing_compiled_solve
+    elif compiled is not None:  # the compiled tick solves in DAQP's C workspace, in its step
         real_step = compiled._step_kernel
 
         def failing_step(state, target, q_next):
