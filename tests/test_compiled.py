@@ -551,3 +551,20 @@ def test_the_c_workspace_tick_commands_what_the_daqp_model_tick_commands(plan_fi
         assert np.array_equal(commands[0], commands[1]), f"tick {k}"
         assert statuses[-1] == statuses[-2]
     assert setups[0].controller.armed
+
+
+def test_a_compiled_step_that_ends_without_a_step_commands_nothing(monkeypatch):
+    # The step kernel asks for a path query at most once a tick; should it end without a step
+    # all the same (a status the tick does not know), the tick raises and leaves the command.
+    setup = build_cut(load_plan(S_CURVE))
+    tick = setup.controller._compiled
+    if tick.workspace is None:
+        pytest.skip("no struct layout for this DAQP version: the tick runs daqp.Model only")
+    monkeypatch.setattr(
+        tick, "_step_kernel", lambda state, target, q_next: (-1, kernels.NEEDS_LOCATE)
+    )
+    state = setup.robot.state(setup.cell.home)
+    q_next = np.full(setup.robot.nq, 7.0)
+    with pytest.raises(SolverError, match="without a step"):
+        setup.controller.update(state, state.pose(), q_next)
+    assert np.all(q_next == 7.0)

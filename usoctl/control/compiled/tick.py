@@ -290,7 +290,7 @@ class CompiledTick:
         :data:`.kernels.PROVEN` or :data:`.kernels.NEEDS_CHECK`.
 
         Raises:
-            SolverError: crossed step bounds, or DAQP failed.
+            SolverError: crossed step bounds, DAQP failed, or the step ended without a step.
         """
         self._prepare(state, target, locate=False)  # (the kernel checks the query's pose)
         mode, status = self._step_kernel(state, target, q_next)
@@ -304,6 +304,11 @@ class CompiledTick:
         if status == kernels.SOLVER_FAILED:
             assert self.workspace is not None
             self._failed(int(self.workspace.exitflag[0]))
+        if status != kernels.PROVEN and status != kernels.NEEDS_CHECK:  # (no such path known)
+            raise SolverError(
+                f"the compiled step ended without a step (status {status}, mode {mode}): "
+                f"nothing is commanded", self._qp.as_dict()
+            )  # fmt: skip
         return mode, status
 
     def _step_kernel(
