@@ -18,6 +18,28 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numpy.lib.stride_tricks import as_strided
+
+
+@njit(cache=True, inline="always")
+def _matrix(flat, rows, cols):  # pragma: no cover - compiled
+    """``flat.reshape((rows, cols))`` of a contiguous slice, as a view that costs nothing
+    (numba's ``reshape`` takes 25-40 ns a call, some 60 of them a curved tick). The same
+    helper is in :mod:`usoctl.control.compiled.kernels`: numba's cache of a function follows its
+    own file only, so the compiled modules do not share compiled helpers."""
+    if flat.size != rows * cols:
+        raise ValueError("a view of the wrong size")
+    step = flat.itemsize
+    return as_strided(flat, shape=(rows, cols), strides=(cols * step, step))
+
+
+@njit(cache=True, inline="always")
+def _blocks(flat, rows, a, b):  # pragma: no cover - compiled
+    """``flat.reshape((rows, a, b))`` of a contiguous slice (as :func:`_matrix`)."""
+    if flat.size != rows * a * b:
+        raise ValueError("a view of the wrong size")
+    step = flat.itemsize
+    return as_strided(flat, shape=(rows, a, b), strides=(a * b * step, b * step, step))
 
 
 @njit(cache=True, fastmath=False, inline="always")
@@ -227,15 +249,15 @@ def table_views(table):  # pragma: no cover - compiled
     """Views of a packed table: c, s, seg_data, seg_len, frames, coarse step."""
     n, step = int(table[0]), int(table[1])
     o = 2
-    c = table[o : o + 3 * n].reshape((n, 3))
+    c = _matrix(table[o : o + 3 * n], n, 3)
     o += 3 * n
     s = table[o : o + n]
     o += n
-    seg_data = table[o : o + 21 * (n - 1)].reshape((n - 1, 7, 3))
+    seg_data = _blocks(table[o : o + 21 * (n - 1)], n - 1, 7, 3)
     o += 21 * (n - 1)
     seg_len = table[o : o + n - 1]
     o += n - 1
-    frames = table[o : o + 9 * n].reshape((n, 3, 3))
+    frames = _blocks(table[o : o + 9 * n], n, 3, 3)
     return c, s, seg_data, seg_len, frames, step
 
 
@@ -243,14 +265,14 @@ def table_views(table):  # pragma: no cover - compiled
 def query_views(buf, rows):  # pragma: no cover - compiled
     """The query of ``rows`` points at the start of a pose buffer: coords, grads, tangent,
     normal, d_tangent, d_normal, du_dp (:class:`~.path.PathQuery`'s fields)."""
-    coords = buf[0 : 3 * rows].reshape((rows, 3))
-    grads = buf[3 * rows : 12 * rows].reshape((rows, 3, 3))
+    coords = _matrix(buf[0 : 3 * rows], rows, 3)
+    grads = _blocks(buf[3 * rows : 12 * rows], rows, 3, 3)
     o = 12 * rows
-    tangent = buf[o : o + 3 * rows].reshape((rows, 3))
-    normal = buf[o + 3 * rows : o + 6 * rows].reshape((rows, 3))
-    d_tangent = buf[o + 6 * rows : o + 9 * rows].reshape((rows, 3))
-    d_normal = buf[o + 9 * rows : o + 12 * rows].reshape((rows, 3))
-    du_dp = buf[o + 12 * rows : o + 15 * rows].reshape((rows, 3))
+    tangent = _matrix(buf[o : o + 3 * rows], rows, 3)
+    normal = _matrix(buf[o + 3 * rows : o + 6 * rows], rows, 3)
+    d_tangent = _matrix(buf[o + 6 * rows : o + 9 * rows], rows, 3)
+    d_normal = _matrix(buf[o + 9 * rows : o + 12 * rows], rows, 3)
+    du_dp = _matrix(buf[o + 12 * rows : o + 15 * rows], rows, 3)
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp
 
 
@@ -260,10 +282,10 @@ def _locate_at_key(points, key, table, coarse, buf, rows):  # pragma: no cover -
     ``key``; the lowest height of the body's points into ``key[12]``."""
     k = points.shape[0]
     o = QUERY_FLOATS * rows
-    offsets = buf[o : o + 3 * k].reshape((k, 3))
-    world = buf[o + 3 * k : o + 3 * k + 3 * rows].reshape((rows, 3))
+    offsets = _matrix(buf[o : o + 3 * k], k, 3)
+    world = _matrix(buf[o + 3 * k : o + 3 * k + 3 * rows], rows, 3)
     o += 3 * k + 3 * rows
-    warm = buf[o : o + WARM_FLOATS * rows].reshape((rows, WARM_FLOATS))
+    warm = _matrix(buf[o : o + WARM_FLOATS * rows], rows, WARM_FLOATS)
     for j in range(k):
         for i in range(3):
             r0, r1, r2 = key[3 + 3 * i], key[4 + 3 * i], key[5 + 3 * i]

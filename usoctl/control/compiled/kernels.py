@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 from numba import njit, types
+from numpy.lib.stride_tricks import as_strided
 
 EPS = float(np.finfo(float).eps)
 #: Taylor thresholds of degree 2 and 3 (Pinocchio's ``TaylorSeriesExpansion::precision``).
@@ -205,6 +206,27 @@ def jlog6(R: np.ndarray, p: np.ndarray, out: np.ndarray, w: np.ndarray, C: np.nd
             out[i, 3 + j] = s
 
 
+@njit(cache=True, inline="always")
+def _matrix(flat, rows, cols):  # pragma: no cover - compiled
+    """``flat.reshape((rows, cols))`` of a contiguous slice, as a view that costs nothing
+    (numba's ``reshape`` takes 25-40 ns a call, some 60 of them a curved tick). The same
+    helper is in :mod:`usoctl.geometry._locate`: numba's cache of a function follows its
+    own file only, so the compiled modules do not share compiled helpers."""
+    if flat.size != rows * cols:
+        raise ValueError("a view of the wrong size")
+    step = flat.itemsize
+    return as_strided(flat, shape=(rows, cols), strides=(cols * step, step))
+
+
+@njit(cache=True, inline="always")
+def _blocks(flat, rows, a, b):  # pragma: no cover - compiled
+    """``flat.reshape((rows, a, b))`` of a contiguous slice (as :func:`_matrix`)."""
+    if flat.size != rows * a * b:
+        raise ValueError("a view of the wrong size")
+    step = flat.itemsize
+    return as_strided(flat, shape=(rows, a, b), strides=(a * b * step, b * step, step))
+
+
 #: Row kinds. An *external* row is filled by the caller, not here: its margin, G row and h
 #: before :func:`build`, its trial margin (in the scratch's trial margins,
 #: :func:`trial_offset`) before :func:`check_trial` and :func:`fixture_minima` (the obstacle
@@ -273,13 +295,13 @@ def tables(dims, tf, ti):
     lim_upper = tf[o + n : o + 2 * n]
     v_max = tf[o + 2 * n : o + 3 * n]
     o += 3 * n
-    frame = tf[o : o + 16].reshape((4, 4))
+    frame = _matrix(tf[o : o + 16], 4, 4)
     o += 16
     sign = tf[o : o + R]
     const = tf[o + R : o + 2 * R]
     o += 2 * R
-    points = tf[o : o + 3 * K].reshape((K, 3))
-    rows = ti[0 : 5 * R].reshape((R, 5))
+    points = _matrix(tf[o : o + 3 * K], K, 3)
+    rows = _matrix(ti[0 : 5 * R], R, 5)
     target_points = ti[5 * R : 5 * R + V]
     return (
         posture,
@@ -302,13 +324,13 @@ def qp_views(dims, qpbuf):
     :func:`~usoctl.control.qp.buffer_layout`): H, c, lb, ub, G, h, margins, upper, lower."""
     n, m = dims[D_N], dims[D_ROWS]
     o = 0
-    H = qpbuf[o : o + n * n].reshape((n, n))
+    H = _matrix(qpbuf[o : o + n * n], n, n)
     o += n * n
     c = qpbuf[o : o + n]
     lb = qpbuf[o + n : o + 2 * n]
     ub = qpbuf[o + 2 * n : o + 3 * n]
     o += 3 * n
-    G = qpbuf[o : o + m * n].reshape((m, n))
+    G = _matrix(qpbuf[o : o + m * n], m, n)
     o += m * n
     h = qpbuf[o : o + m]
     margins = qpbuf[o + m : o + 2 * m]
@@ -333,15 +355,15 @@ def scratch_views(dims, scratch):
     """Views of the scratch buffer: (12, 3) small matrices, offsets and coordinates (K, 3),
     task error (6,), Jlog6 (6, 6), task Jacobian (6, n), step (n,), trial margins (R,)."""
     n, R, K = dims[D_N], dims[D_ROWS], dims[D_POINTS]
-    small = scratch[0:36].reshape((12, 3))
+    small = _matrix(scratch[0:36], 12, 3)
     o = 36
-    offsets = scratch[o : o + 3 * K].reshape((K, 3))
-    coords = scratch[o + 3 * K : o + 6 * K].reshape((K, 3))
+    offsets = _matrix(scratch[o : o + 3 * K], K, 3)
+    coords = _matrix(scratch[o + 3 * K : o + 6 * K], K, 3)
     o += 6 * K
     task6 = scratch[o : o + 6]
-    jl6 = scratch[o + 6 : o + 42].reshape((6, 6))
+    jl6 = _matrix(scratch[o + 6 : o + 42], 6, 6)
     o += 42
-    je = scratch[o : o + 6 * n].reshape((6, n))
+    je = _matrix(scratch[o : o + 6 * n], 6, n)
     o += 6 * n
     dq = scratch[o : o + n]
     trial = scratch[o + n : o + n + R]
@@ -374,19 +396,19 @@ def path_views(dims, pbuf):
     together)."""
     kp = dims[D_POINTS] + 1
     o = 0
-    coords = pbuf[o : o + 3 * kp].reshape((kp, 3))
+    coords = _matrix(pbuf[o : o + 3 * kp], kp, 3)
     o += 3 * kp
-    grads = pbuf[o : o + 9 * kp].reshape((kp, 3, 3))
+    grads = _blocks(pbuf[o : o + 9 * kp], kp, 3, 3)
     o += 9 * kp
-    tangent = pbuf[o : o + 3 * kp].reshape((kp, 3))
-    normal = pbuf[o + 3 * kp : o + 6 * kp].reshape((kp, 3))
-    d_tangent = pbuf[o + 6 * kp : o + 9 * kp].reshape((kp, 3))
-    d_normal = pbuf[o + 9 * kp : o + 12 * kp].reshape((kp, 3))
-    du_dp = pbuf[o + 12 * kp : o + 15 * kp].reshape((kp, 3))
+    tangent = _matrix(pbuf[o : o + 3 * kp], kp, 3)
+    normal = _matrix(pbuf[o + 3 * kp : o + 6 * kp], kp, 3)
+    d_tangent = _matrix(pbuf[o + 6 * kp : o + 9 * kp], kp, 3)
+    d_normal = _matrix(pbuf[o + 9 * kp : o + 12 * kp], kp, 3)
+    du_dp = _matrix(pbuf[o + 12 * kp : o + 15 * kp], kp, 3)
     o += 15 * kp
-    offsets = pbuf[o : o + 3 * (kp - 1)].reshape((kp - 1, 3))
+    offsets = _matrix(pbuf[o : o + 3 * (kp - 1)], kp - 1, 3)
     o += 3 * (kp - 1) + 3 * kp + WARM_FLOATS * kp
-    oframe = pbuf[o : o + 16].reshape((4, 4))
+    oframe = _matrix(pbuf[o : o + 16], 4, 4)
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
 
 
