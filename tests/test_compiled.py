@@ -399,32 +399,33 @@ def test_the_path_buffer_reuses_a_query_only_for_the_same_pose_bit_for_bit(c_wor
     commands = [np.zeros(s.robot.nq) for s in setups]
     targets = [np.eye(4), np.eye(4)]
     dt = setups[0].controller.dt
-    path = plan.path
-    located = path.locate_buffered
-    queries = {id(buffered.located): 0, id(fresh.located): 0}
+    queries = {id(buffered): 0, id(fresh): 0}
 
-    def counting(points, pose, key, buf, rows):
-        fresh_query = located(points, pose, key, buf, rows)
-        if id(key) in queries:
-            queries[id(key)] += fresh_query
-        return fresh_query
+    def counting(paths):
+        locate = paths.locate
 
-    path.locate_buffered = counting
+        def counted(position, rotation, deflection):
+            fresh_query = locate(position, rotation, deflection)
+            queries[id(paths)] += fresh_query
+            return fresh_query
+
+        paths.locate = counted
+
+    counting(buffered)
+    counting(fresh)
     ticks = 9000
-    try:
-        for k in range(ticks):
-            for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
-                phase, _ = s.program.sample((k + 1) * dt, target)
-                s.controller.armed = s.controller.armed or phase >= Phase.INSERT
-                s.controller.update(state, target, q_next)
-                s.robot.update(q_next, state)
-            assert np.array_equal(commands[0], commands[1]), f"tick {k}"
-    finally:
-        del path.locate_buffered
+    for k in range(ticks):
+        for s, state, q_next, target in zip(setups, states, commands, targets, strict=True):
+            phase, _ = s.program.sample((k + 1) * dt, target)
+            s.controller.armed = s.controller.armed or phase >= Phase.INSERT
+            s.controller.update(state, target, q_next)
+            s.robot.update(q_next, state)
+        assert np.array_equal(commands[0], commands[1]), f"tick {k}"
     # The fresh run locates twice a tick (the state and the trial), the reusing run once.
-    assert queries[id(fresh.located)] > 2 * ticks - 100
-    assert queries[id(buffered.located)] < ticks + 100
+    assert queries[id(fresh)] > 2 * ticks - 100
+    assert queries[id(buffered)] < ticks + 100
     # A pose one bit away is located anew.
+    path = plan.path
     key = new_pose_key()
     points = np.zeros((1, 3))
     buf = np.zeros(pose_buffer_size(1, 1))

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -347,6 +347,13 @@ class SurfacePath:
         return bool(
             self._buffered_transform(points, pose, key, self._table, self._coarse, buf, rows)
         )
+
+    def buffered_pose_query(self) -> tuple[Any, np.ndarray, np.ndarray]:
+        """The compiled entry :meth:`locate_buffered` calls for a ``(position, rotation,
+        deflection)`` pose, and this path's arguments to it: ``kernel(points, position,
+        rotation, deflection, key, table, coarse, buf, rows)`` returns whether it located
+        (for a caller that queries every tick: one Python call fewer)."""
+        return self._buffered, self._table, self._coarse
 
     def locate_reference(self, points: np.ndarray) -> PathQuery:
         """:meth:`locate` in numpy (the definition the kernel is tested against)."""

@@ -45,13 +45,19 @@ class PathBuffer:
         self.query, self._offsets = pose_buffer_query(self._pose_buf, k, self._rows)
         #: The shifted position and rotation of the last query, the lowest height (NaN: none).
         self.located = new_pose_key()
-
-    def locate(self, position: np.ndarray, rotation: np.ndarray, deflection: np.ndarray) -> None:
-        """The query of the blade points and the tip (last) at the pose shifted by
-        ``deflection`` (3,) [m] (the kernels fill the tip's local frame from it); nothing
-        for a planar layout."""
+        self._points = layout.points
         if self.path is not None:
-            self.path.locate_buffered(
-                self.layout.points, (position, rotation, deflection), self.located,
-                self._pose_buf, self._rows,
-            )  # fmt: skip
+            self._query, self._table, self._coarse = self.path.buffered_pose_query()
+
+    def locate(self, position: np.ndarray, rotation: np.ndarray, deflection: np.ndarray) -> bool:
+        """The query of the blade points and the tip (last) at the pose shifted by
+        ``deflection`` (3,) [m] (the kernels fill the tip's local frame from it), unless the
+        buffer holds that pose's already; whether it located (never, for a planar layout)."""
+        if self.path is None:
+            return False
+        return bool(
+            self._query(
+                self._points, position, rotation, deflection, self.located, self._table,
+                self._coarse, self._pose_buf, self._rows,
+            )
+        )  # fmt: skip

@@ -359,7 +359,7 @@ class CompiledTick:
             if halving:  # (finish filled the full step's)
                 kernels.trial_command(state.q, dims, scratch, alpha, q_next)
             kinematics(q_next, trial)
-            self.locate(trial.position, trial.rotation)
+            self.paths.locate(trial.position, trial.rotation, c.deflection)
             if self.layout.external:
                 self._external_trial(trial)
             if kernels.check_trial(
