@@ -124,6 +124,13 @@ class CompiledTick:
         self.solver = "daqp-c" if self.workspace is not None else "daqp.Model"
         if self.workspace is None:
             self._model_setup(n)
+        else:  # the arguments of kernels.step past the state and target (arrays updated in
+            w, lay = self.workspace, self.layout  # place, never replaced), in one tuple
+            self._step_args = (
+                controller.deflection, self.dims, lay.tf, lay.ti, self.scalars, self._qp.buffer,
+                self.scratch, self.pbuf, self.paths.located, w.solver, w.exitflag, w.x,
+                controller.last_margins,
+            )  # fmt: skip
 
     def _model_setup(self, n: int) -> None:
         """``daqp.Model``'s workspace (the tick's solver when DAQP's C one is not used)."""
@@ -315,13 +322,9 @@ class CompiledTick:
         self, state: BladeState, target: np.ndarray, q_next: np.ndarray
     ) -> tuple[int, int]:
         """One call of :func:`.kernels.step` on this tick's state and target."""
-        lay, w = self.layout, self.workspace
-        assert w is not None
         mode, status = kernels.step(
-            state.q, state.position, state.rotation, state.jacobian, target,
-            self.controller.deflection, self.dims, lay.tf, lay.ti, self.scalars,
-            self._qp.buffer, self.scratch, self.pbuf, self.paths.located, w.solver, w.exitflag,
-            w.x, self.controller.last_margins, q_next,
+            state.q, state.position, state.rotation, state.jacobian, target, *self._step_args,
+            q_next,
         )  # fmt: skip
         return int(mode), int(status)
 
