@@ -44,7 +44,9 @@ def test_run_json_reports_the_cut(tmp_path, capsys):
         assert key in s, key
     assert set(s["tick_us"]) == {"median", "p99", "max"}
     # The default controller tick is the compiled one, and the summary says so.
-    assert s["controller"] == {
+    # (the QP in DAQP's C workspace, or in daqp.Model with a DAQP of no known struct layout)
+    assert s["controller"]["solver"] in {"daqp-c", "daqp.Model"}
+    assert {k: v for k, v in s["controller"].items() if k != "solver"} == {
         "backend": "compiled",
         "tick": "compiled",
         "note": "all fixtures compiled",

@@ -114,7 +114,7 @@ def test_a_daqp_without_a_known_layout_keeps_daqp_model(monkeypatch):
     assert workspace_for(QPProblem(N, ROWS), DAQP_PRIMAL_TOL) is None
     setup = build_cut(load_plan())
     ctrl, robot = setup.controller, setup.robot
-    assert ctrl.tick_path == "compiled" and ctrl._compiled.solver == "daqp.Model"
+    assert ctrl.tick_path == "compiled" and ctrl.qp_solver == "daqp.Model"  # (in the summary)
     state, q_next, target = robot.state(setup.cell.home), np.zeros(robot.nq), np.eye(4)
     insertion = next(s for s in setup.program.segments if s.phase == Phase.INSERT)
     for k in range(int(np.ceil(insertion.t0 / ctrl.dt)) + 200):  # into the insertion

@@ -259,6 +259,13 @@ class DiffIKController:
             out[self.start_rows :] = np.nan
         return out
 
+    @property
+    def qp_solver(self) -> str:
+        """Where the tick's QP is solved: ``"daqp-c"`` (DAQP's C workspace, inside the compiled
+        step), ``"daqp.Model"`` (the compiled tick with DAQP's Python workspace: an installed
+        DAQP whose struct layout is not known), or the backend's name (the reference tick)."""
+        return self._compiled.solver if self._compiled is not None else self.backend.name
+
     def fixture_margins(self, out: np.ndarray) -> np.ndarray:
         """Smallest margin of each fixture after the last accepted step [m or sin].
 

@@ -250,7 +250,8 @@ def envelope_preflight(setup: CutSetup, limits: SupervisorLimits | None = None) 
         report["shortened"] = result.shortened
         report["ticks"] = result.ticks
         report["controller_tick"] = (
-            f"{rehearsal.controller.tick_path} ({rehearsal.controller.tick_note})"
+            f"{rehearsal.controller.tick_path} ({rehearsal.controller.tick_note}), QP solved "
+            f"in {rehearsal.controller.qp_solver}"
         )
     report["program_duration_s"] = program.duration
     elapsed = time.perf_counter() - t0

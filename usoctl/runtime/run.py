@@ -189,6 +189,7 @@ def _summary(
         "backend": ctrl.backend.name,
         "tick": ctrl.tick_path,
         "note": ctrl.tick_note,
+        "solver": ctrl.qp_solver,
     }
     summary["compensation"] = compensator.report() if compensator is not None else None
     timing_figures = driver.timing()
