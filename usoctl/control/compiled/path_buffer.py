@@ -3,12 +3,16 @@
 :func:`.kernels.build`, :func:`.kernels.check_trial` and :func:`.kernels.fixture_minima` read
 the rows of fixtures along a path from the path coordinates of the layout's blade points and
 of the tip (:func:`.kernels.path_views`). :class:`PathBuffer` fills that buffer with one
-compiled call (:meth:`~usoctl.geometry.path.SurfacePath.locate_buffered`) before each of them.
+call of the path's compiled query (the kernel of
+:meth:`~usoctl.geometry.path.SurfacePath.locate_buffered`, called directly:
+:meth:`~usoctl.geometry.path.SurfacePath.buffered_pose_query`) before each of them.
 
 The buffer remembers the pose it was located at (the call's key): the pose
 the nonlinear check accepted is the next tick's commanded pose, bit for bit, so the next
-:func:`.kernels.build` reads the same query without locating again. Only an identical pose
-(position, deflection and rotation, every bit) reuses it; the query is a pure function of them.
+:func:`.kernels.step` reads the same query without locating again (it compares the key itself).
+Only an identical pose (position, deflection and rotation, every bit) reuses it; the query is a
+pure function of them. The buffer also holds each point's warm start of the coarse station
+search (:mod:`usoctl.geometry._locate`), which changes how fast a query is found, never what.
 """
 
 from __future__ import annotations
