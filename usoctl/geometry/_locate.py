@@ -244,7 +244,7 @@ def pose_buffer_size(points: int, rows: int) -> int:
     return QUERY_FLOATS * rows + 3 * points + 3 * rows + WARM_FLOATS * rows
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def table_views(table):  # pragma: no cover - compiled
     """Views of a packed table: c, s, seg_data, seg_len, frames, coarse step."""
     n, step = int(table[0]), int(table[1])
@@ -261,7 +261,7 @@ def table_views(table):  # pragma: no cover - compiled
     return c, s, seg_data, seg_len, frames, step
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def query_views(buf, rows):  # pragma: no cover - compiled
     """The query of ``rows`` points at the start of a pose buffer: coords, grads, tangent,
     normal, d_tangent, d_normal, du_dp (:class:`~.path.PathQuery`'s fields)."""

@@ -282,7 +282,7 @@ ABOVE, SLOT = 0, 1
 D_N, D_ACTIVE, D_ROWS, D_POINTS, D_TARGET_POINTS = range(5)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def tables(dims, tf, ti):
     """Views of the packed tables (:class:`~.layout.KernelLayout`): posture, weights, joint
     lower/upper limits, velocity limits, plan frame (4, 4), row signs, row constants, blade
@@ -318,7 +318,7 @@ def tables(dims, tf, ti):
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def qp_views(dims, qpbuf):
     """Views of :attr:`~usoctl.control.qp.QPProblem.buffer` (in the order of
     :func:`~usoctl.control.qp.buffer_layout`): H, c, lb, ub, G, h, margins, upper, lower."""
@@ -350,7 +350,7 @@ def trial_offset(n: int, points: int) -> int:
     return 36 + 6 * points + 6 + 36 + 6 * n + n
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def scratch_views(dims, scratch):
     """Views of the scratch buffer: (12, 3) small matrices, offsets and coordinates (K, 3),
     task error (6,), Jlog6 (6, 6), task Jacobian (6, n), step (n,), trial margins (R,)."""
@@ -384,7 +384,7 @@ def path_buffer_size(points: int) -> int:
     return 27 * kp + 3 * points + 3 * kp + WARM_FLOATS * kp + 16
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def path_views(dims, pbuf):
     r"""Views of the path buffer (:class:`~.tick.CompiledTick` fills it with the path query of
     the blade points, the tip last): coordinates (K+1, 3), their gradients (K+1, 3, 3),
@@ -415,12 +415,16 @@ def path_views(dims, pbuf):
 @njit(cache=True, inline="always")
 def _path_frame(dims, pbuf):
     """The path query's coordinates and its orientation frame, filled from the tip's row
-    (columns 0 and 2: its tangent and normal; the rest stays zero)."""
-    coords, _, tangent, normal, _, _, _, _, oframe = path_views(dims, pbuf)
-    tip = dims[D_POINTS]
+    (columns 0 and 2: its tangent and normal; the rest stays zero): the two views of
+    :func:`path_views` a check reads, and no other."""
+    kp = dims[D_POINTS] + 1
+    coords = _matrix(pbuf[0 : 3 * kp], kp, 3)
+    tangent, normal = 12 * kp + 3 * (kp - 1), 15 * kp + 3 * (kp - 1)  # the tip's rows
+    o = 27 * kp + 3 * (kp - 1) + 3 * kp + WARM_FLOATS * kp
+    oframe = _matrix(pbuf[o : o + 16], 4, 4)
     for i in range(3):
-        oframe[i, 0] = tangent[tip, i]
-        oframe[i, 2] = normal[tip, i]
+        oframe[i, 0] = pbuf[tangent + i]
+        oframe[i, 2] = pbuf[normal + i]
     return coords, oframe
 
 
