@@ -38,7 +38,8 @@ import daqp
 import numpy as np
 
 from ..qp import QPProblem
-from .kernels import PROBLEM, RESULT, SENSE_AT, UPDATE_ALL, WORK, WORK_SENSE
+from . import kernels
+from .kernels import PROBLEM, SENSE_AT, WORK, WORK_SENSE
 
 #: ``DAQP_UPDATE_sense``: the constraint states alone (the reset after a failed solve).
 UPDATE_SENSE = 16
@@ -113,9 +114,6 @@ def _load() -> ctypes.CDLL:
         update = _library.daqp_update_ldp
         update.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
         update.restype = ctypes.c_int
-        solve = _library.daqp_solve
-        solve.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-        solve.restype = None
     return _library
 
 
@@ -235,16 +233,9 @@ class DaqpWorkspace:
         return self.valid and all(expected.get(k) == v for k, v in self.settings().items())
 
     def solve(self) -> int:
-        """:func:`.kernels.step`'s solve from Python: ``daqp_update_ldp`` then ``daqp_solve``;
-        the exit flag (that of the update when it failed)."""
-        work, problem = int(self.solver[WORK]), int(self.solver[PROBLEM])
-        flag = self._library.daqp_update_ldp(UPDATE_ALL, work, problem)
-        if flag < 0:
-            self.exitflag[0] = flag
-            return flag
-        self._library.daqp_solve(int(self.solver[RESULT]), work)
-        self.solver[self._sense_at] = self.solver[WORK_SENSE]
-        return int(self.exitflag[0])
+        """:func:`.kernels.step`'s solve (:func:`.kernels.solve_in`) on its own: the exit
+        flag (that of the update when it failed)."""
+        return int(kernels.solve_in(self.solver, self.exitflag))
 
     def reset_working_set(self) -> None:
         """All constraints inactive again (``Model.update(sense=zeros)``): a failed working

@@ -407,9 +407,16 @@ def path_views(dims, pbuf):
     du_dp = _matrix(pbuf[o + 12 * kp : o + 15 * kp], kp, 3)
     o += 15 * kp
     offsets = _matrix(pbuf[o : o + 3 * (kp - 1)], kp - 1, 3)
-    o += 3 * (kp - 1) + 3 * kp + WARM_FLOATS * kp
+    o = _frame_offset(kp)
     oframe = _matrix(pbuf[o : o + 16], 4, 4)
     return coords, grads, tangent, normal, d_tangent, d_normal, du_dp, offsets, oframe
+
+
+@njit(cache=True, inline="always")
+def _frame_offset(kp):
+    """Where the orientation frame starts in the path buffer of ``kp`` located points: past
+    the query (27 floats a point), the offsets, the points in the world and the warm starts."""
+    return 27 * kp + 3 * (kp - 1) + 3 * kp + WARM_FLOATS * kp
 
 
 @njit(cache=True, inline="always")
@@ -420,7 +427,7 @@ def _path_frame(dims, pbuf):
     kp = dims[D_POINTS] + 1
     coords = _matrix(pbuf[0 : 3 * kp], kp, 3)
     tangent, normal = 12 * kp + 3 * (kp - 1), 15 * kp + 3 * (kp - 1)  # the tip's rows
-    o = 27 * kp + 3 * (kp - 1) + 3 * kp + WARM_FLOATS * kp
+    o = _frame_offset(kp)
     oframe = _matrix(pbuf[o : o + 16], 4, 4)
     for i in range(3):
         oframe[i, 0] = pbuf[tangent + i]
@@ -795,6 +802,22 @@ _daqp_update_ldp: Any = types.ExternalFunction(
 _daqp_solve: Any = types.ExternalFunction("daqp_solve", types.void(types.uint64, types.uint64))
 
 
+@njit(cache=True)
+def solve_in(solver, exitflag):
+    """DAQP on the QP its C workspace points at: ``daqp_update_ldp`` with :data:`UPDATE_ALL`,
+    then ``daqp_solve`` (the calls of ``daqp.Model.update(H, f, A, bupper, blower)`` and
+    ``solve``), after which the problem's constraint states are the workspace's own (the
+    next solve's hot start). Returns DAQP's exit flag, the update's when it failed (no solve
+    then); it is also in ``exitflag`` (1,)."""
+    flag = _daqp_update_ldp(UPDATE_ALL, solver[WORK], solver[PROBLEM])
+    if flag < 0:
+        exitflag[0] = flag
+        return flag
+    _daqp_solve(solver[RESULT], solver[WORK])
+    solver[solver[SENSE_AT]] = solver[WORK_SENSE]
+    return exitflag[0]
+
+
 @njit(cache=True, inline="always")
 def _located_at(key, pos, rot, deflection):
     """Whether the pose key (:meth:`~usoctl.geometry.path.SurfacePath.locate_buffered`: the
@@ -815,9 +838,8 @@ def step(
 ):  # fmt: skip
     """:func:`build`, DAQP's update and solve in its C workspace, :func:`finish`: one call.
 
-    The same C calls as ``daqp.Model.update(H, f, A, bupper, blower)`` and ``solve``
-    (:mod:`.daqp_workspace`): the update with :data:`UPDATE_ALL`, the solve hot-started from
-    the last working set, after which the problem's constraint states are the workspace's own.
+    The solve is :func:`solve_in` (the C calls of ``daqp.Model.update`` and ``solve``,
+    hot-started from the last working set).
 
     On a path the query in ``pbuf`` must be the one at this state: ``located`` is its pose
     key (:meth:`~usoctl.geometry.path.SurfacePath.locate_buffered`); at another pose nothing is
@@ -842,13 +864,7 @@ def step(
     mode = build(q, pos, rot, jac, target, deflection, dims, tf, ti, s, qpbuf, scratch, pbuf)
     if mode == NEEDS_TARGET or mode == BOUNDS_CROSSED:
         return mode, NOT_SOLVED
-    flag = _daqp_update_ldp(UPDATE_ALL, solver[WORK], solver[PROBLEM])
-    if flag < 0:
-        exitflag[0] = flag
-        return mode, SOLVER_FAILED
-    _daqp_solve(solver[RESULT], solver[WORK])
-    solver[solver[SENSE_AT]] = solver[WORK_SENSE]
-    if exitflag[0] < 1:
+    if solve_in(solver, exitflag) < 1:
         return mode, SOLVER_FAILED
     return mode, finish(q, x, dims, qpbuf, scratch, last, q_next, s)
 

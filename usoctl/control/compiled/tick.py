@@ -163,10 +163,6 @@ class CompiledTick:
             # caller's array).
             self._target_pose = np.zeros((4, 4))
 
-    def locate(self, position: np.ndarray, rotation: np.ndarray) -> None:
-        """The path query of the blade at the compensated pose (:class:`PathBuffer`)."""
-        self.paths.locate(position, rotation, self.controller.deflection)
-
     def _target_above(self, target: np.ndarray) -> None:
         """The lowest blade vertex of the target pose above the local surface, less the
         clearance [m], for the keep-out's mode choice (the keep-out's rows at the target)."""
@@ -211,7 +207,7 @@ class CompiledTick:
             self._external_rows(state)
         if self.path is not None:
             if locate:
-                self.locate(state.position, state.rotation)
+                self.paths.locate(state.position, state.rotation, self.controller.deflection)
             self.scalars[S_TARGET_ABOVE] = np.nan
             if self.scalars[S_BOTH_HELD] == 1.0:
                 self._target_above(target)
@@ -302,7 +298,7 @@ class CompiledTick:
         self._prepare(state, target, locate=False)  # (the kernel checks the query's pose)
         mode, status = self._step_kernel(state, target, q_next)
         if status == kernels.NEEDS_LOCATE:
-            self.locate(state.position, state.rotation)
+            self.paths.locate(state.position, state.rotation, self.controller.deflection)
             mode, status = self._step_kernel(state, target, q_next)
         if mode == kernels.NEEDS_TARGET:
             self._target_above(target)
