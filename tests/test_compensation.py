@@ -158,9 +158,10 @@ def test_with_the_springs_torque_the_supervisor_gets_the_deflection_as_it_is(set
 
 
 def test_no_shift_along_the_cut_and_a_retract_ramps_the_shift_out(setup):
-    """With the cut's direction and the floor's normal: the shift has no component along the
-    cut; while the commanded tip rises faster than ``leave_speed`` the shift ramps out at
-    ``max_rate`` per tick, and back in once the command goes down again."""
+    """With the cut's direction and the floor's normal: the shift is that of the force less its
+    part across the kerf, with no component along the cut; while the guarded blade (the
+    commanded tip shifted by its shift: the planned motion) rises faster than ``leave_speed``
+    the shift ramps out at ``max_rate`` per tick, and back in once it goes down again."""
     bench, robot = setup
     state = robot.state(bench.cell.home)
     J = state.jacobian[:3]
@@ -178,26 +179,63 @@ def test_no_shift_along_the_cut_and_a_retract_ramps_the_shift_out(setup):
     )
     driver = _Torques(-J.T @ np.array([3.0, 1.0, 2.0]))  # drag, sideways, push-out
     deflection = np.zeros(3)
-    full = comp.estimate(state, driver.external).copy()
+    # The force without its sideways (across the kerf: normal x along = y) part.
+    full = comp.estimate(state, -J.T @ np.array([3.0, 0.0, 2.0])).copy()
     full -= (full @ along) * along
+    with_across = comp.estimate(state, driver.external)
+    assert np.linalg.norm(with_across - (with_across @ along) * along - full) > 1e-5
     p0 = state.position.copy()
     for _ in range(5):  # cutting: the command at the same height
         comp.update(state, state.q, driver, deflection)
     assert abs(deflection @ along) < 1e-15
-    np.testing.assert_allclose(deflection, full, rtol=1e-12)
+    np.testing.assert_allclose(deflection, full, rtol=1e-12, atol=1e-15)
     norms = []
-    for k in range(1, 200):  # retracting at 5 mm/s
-        state.position[:] = p0 + normal * 5e-3 * dt * k
+    for k in range(1, 200):  # retracting at 5 mm/s: the commanded tip is the target less the shift
+        state.position[:] = p0 + normal * 5e-3 * dt * k - deflection
         comp.update(state, state.q, driver, deflection)
         norms.append(float(np.linalg.norm(deflection)))
     steps = -np.diff([np.linalg.norm(full), *norms])
     assert norms[-1] == 0.0 and comp.leave == 0.0
     assert steps.max() <= max_rate * dt * 1.0001  # ramped, never a jump
-    top = state.position.copy()
+    top = p0 + normal * 5e-3 * dt * 199
     for k in range(1, 400):  # down again: back in
-        state.position[:] = top - normal * 1e-3 * dt * k
+        state.position[:] = top - normal * 1e-3 * dt * k - deflection
         comp.update(state, state.q, driver, deflection)
-    np.testing.assert_allclose(deflection, full, rtol=1e-12)
+    np.testing.assert_allclose(deflection, full, rtol=1e-12, atol=1e-15)
+
+
+def test_a_shift_that_shrinks_mid_cut_is_not_a_retract(setup):
+    """A force drop mid-cut shrinks the shift's push-out at once and raises the commanded tip
+    (faster than ``leave_speed``), while the guarded blade stays at the planned depth: the
+    shift follows the force and is not ramped out. (Taken for a retract, the ramp raised the
+    command further and the stress bench cell's shift collapsed mid-cut.)"""
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    dt = 5e-3
+    comp = DeflectionCompensator(
+        robot,
+        bench.joints.stiffness,
+        dt=dt,
+        damping=0.0,
+        floor_normal=normal,
+        cut_direction=along,
+        speed_filter=0.0,
+    )
+    strong = _Torques(-J.T @ np.array([-30.0, 0.0, 30.0]))
+    weak = _Torques(-J.T @ np.array([-3.0, 0.0, 3.0]))
+    deflection = np.zeros(3)
+    p0 = state.position.copy()
+    for k in range(40):  # the force drops at tick 20; the command is the target less its shift
+        state.position[:] = p0 - deflection
+        comp.update(state, state.q, strong if k < 20 else weak, deflection)
+    rise = 0.9 * float(comp.estimate(state, strong.external) @ normal)
+    assert rise / dt > 10 * comp.leave_speed  # the commanded tip rose that fast
+    assert comp.leave == 1.0
+    expected = comp.estimate(state, weak.external).copy()
+    expected -= (expected @ along) * along
+    np.testing.assert_allclose(deflection, expected, rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize(
@@ -268,7 +306,9 @@ def test_with_a_servo_lag_term_a_retract_ramps_out_the_normal_part_only(setup):
     from usoctl.estimation.servo_lag import ServoLag
 
     bench, robot = setup
-    state = robot.state(bench.cell.home)
+    # Away from home, where the forces along the cut and the normal deflect the blade across
+    # the kerf too (at home they do not): that part is the in-plane shift kept.
+    state = robot.state(bench.cell.home + np.array([0.3, 0.2, -0.3, 0.2, 0.4, -0.3, 0.5]))
     J = state.jacobian[:3]
     along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
     dt = 5e-3
@@ -282,13 +322,13 @@ def test_with_a_servo_lag_term_a_retract_ramps_out_the_normal_part_only(setup):
         speed_filter=0.0,
         servo_lag=ServoLag(bench.servo.kp, bench.servo.zeta, dt),
     )
-    driver = _Torques(-J.T @ np.array([3.0, 1.0, 2.0]))
+    driver = _Torques(-J.T @ np.array([3.0, 0.0, 2.0]))
     full = comp.estimate(state, driver.external).copy()
     full -= (full @ along) * along
     deflection = np.zeros(3)
     p0 = state.position.copy()
     for k in range(1, 200):  # retracting at 5 mm/s (the joints still: no lag offset)
-        state.position[:] = p0 + normal * 5e-3 * dt * k
+        state.position[:] = p0 + normal * 5e-3 * dt * k - deflection
         comp.update(state, state.q, driver, deflection)
     assert comp.leave == 0.0
     # What is left of the normal part is the lag term's answer to the ramp itself (the model

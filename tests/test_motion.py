@@ -23,6 +23,7 @@ from usoctl.motion import (
     ANGULAR_ACCELERATION,
     ANGULAR_JERK,
     EDGE_INSET,
+    SURFACE_CLEARANCE,
     CutProgram,
     PathSegment,
     Phase,
@@ -227,7 +228,13 @@ def check_program(
         while i + n_insert < len(segs) and segs[i + n_insert].phase == Phase.INSERT:
             n_insert += 1
         assert n_insert >= 1, f"pass {k}: no insertion"
-        expected += [(Phase.INSERT, k)] * n_insert + [(Phase.CUT, k), (Phase.RETRACT, k)]
+        expected += [(Phase.INSERT, k)] * n_insert + [(Phase.CUT, k)]
+        n_retract = 0
+        start = len(expected)
+        while start + n_retract < len(segs) and segs[start + n_retract].phase == Phase.RETRACT:
+            n_retract += 1
+        assert n_retract >= 1, f"pass {k}: no retract"
+        expected += [(Phase.RETRACT, k)] * n_retract
         if k + 1 < n_expected:
             expected.append((Phase.RETURN, k))
         i = len(expected)
@@ -353,9 +360,20 @@ def check_program(
             assert np.abs(along).max() <= EXACT
             assert np.abs(lateral).max() <= EXACT
             assert np.all(np.diff(up) >= -EXACT), "retraction moved inward"
-            np.testing.assert_allclose(
-                end[:3, 3], cut_end + plan.approach_height * normal, rtol=0, atol=EXACT
-            )
+            # Out of the bone no faster than the insertion (the servos' lag across the line).
+            in_bone = height[1:] <= 0.0
+            if in_bone.any():
+                out_of_bone = min(sp.insertion, sp.retraction)
+                assert speed[in_bone].max() <= out_of_bone + SPEED_TOL, speed[in_bone].max()
+            if i + 1 == len(segs) or segs[i + 1].phase != Phase.RETRACT:
+                np.testing.assert_allclose(
+                    end[:3, 3], cut_end + plan.approach_height * normal, rtol=0, atol=EXACT
+                )
+            else:  # the slow stage ends just above the surface
+                clearance_height = min(SURFACE_CLEARANCE, plan.approach_height)
+                np.testing.assert_allclose(
+                    end[:3, 3], cut_end + clearance_height * normal, rtol=0, atol=EXACT
+                )
         elif seg.phase == Phase.RETURN:
             assert np.abs(lateral).max() <= EXACT
             assert np.abs(up).max() <= EXACT

@@ -109,9 +109,11 @@ def test_refuses_what_it_cannot_model():
 
 
 def _retract_run(servo_lag: bool, kind: str = "torque"):
-    """The default bench cell on a 15 mm line at 3 mm/s, seed 0 (the 5 mm/s retract)."""
+    """The default bench cell on a 15 mm line at 3 mm/s, seed 0, the blade out of the bone at
+    5 mm/s (the retract leaves the bone no faster than the insertion: this plan's is 5 mm/s)."""
     bench = resolve_bench_cell("default")
     plan = short_default_plan(0.015, target_depth_mm=4.0, cutting_speed_mm_s=3.0)
+    plan = dataclasses.replace(plan, speeds=dataclasses.replace(plan.speeds, insertion=5e-3))
     setup = build_cut(plan, bench.cell, tick_s=bench.fri.period)
     plant = elastic_plant(bench, setup, 0)
     limits = SupervisorLimits.from_cell(bench.cell)

@@ -329,7 +329,10 @@ def test_no_shift_along_the_cut(cell):
     _, _, deflection = _run(arm, fusion, APPROACH_S + 3.0)
     assert abs(fusion.estimate[0]) > 50e-6  # the drag deflects the blade along the cut
     assert abs(deflection @ along) < 1e-12
-    assert np.linalg.norm(deflection) > 50e-6
+    assert np.linalg.norm(deflection) > 20e-6
+    # The sideways 0.5 N is across the kerf (normal x along = y): left out of the shift; at
+    # home the drag and the push-out deflect the blade in the x-z plane only.
+    assert abs(fusion.estimate[1]) > 1e-6 and abs(deflection[1]) < 1e-12
 
 
 @pytest.mark.parametrize(
@@ -382,10 +385,34 @@ def test_the_shift_follows_the_commanded_over_the_measured_speed(cell):
         v_cmd = 1e-3 if k < 100 else 0.5e-3  # [m/s]: the command halves its speed
         cmd.position[0] += v_cmd * DT
         meas.position[0] += 1e-3 * DT  # the blade has not slowed yet
-        fusion._speed_scale(cmd.position, meas.position)
+        fusion._speed_scale(cmd.position, meas.position, np.zeros(3))
         scales.append(fusion.speed_scale)
     assert scales[50] == pytest.approx(1.0)
     assert scales[150] == pytest.approx(0.5)
+
+
+def test_a_command_raised_by_its_own_shift_is_not_a_retract(cell):
+    """The retract test reads the guarded blade (the commanded tip shifted by the shift it was
+    commanded with), not the commanded tip: a shift whose push-out shrinks raises the command
+    at 20 mm/s while the guarded blade stays put (no retract), and a guarded blade rising at
+    5 mm/s is one."""
+    bench, robot = cell
+    arm = SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 13)
+    fusion = _fusion(robot, bench, arm, speed_scaling=True, speed_filter=0.0)
+    n = np.array([0.0, 0.0, 1.0])
+    cmd, meas = robot.state(arm.q), robot.state(arm.q)
+    p0 = cmd.position.copy()
+    for k in range(40):  # the shift's normal part shrinks by 0.1 mm per tick
+        shift = (0.5e-3 - 0.1e-3 * DT / 5e-3 * k) * n
+        cmd.position[:] = p0 - shift
+        fusion._k += 1  # what update() counts
+        fusion._speed_scale(cmd.position, meas.position, shift)
+        assert fusion._v_up == pytest.approx(0.0, abs=1e-12)
+    for _ in range(40):  # the planned motion rises at 5 mm/s
+        cmd.position += 5e-3 * DT * n
+        fusion._k += 1
+        fusion._speed_scale(cmd.position, meas.position, shift)
+    assert fusion._v_up == pytest.approx(5e-3)
 
 
 @settings(
@@ -565,7 +592,9 @@ def test_along_a_curved_path_no_shift_along_the_local_tangent(cell):
     from usoctl.geometry import PlaneSurface, build_path
 
     bench, robot = cell
-    arm = SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 12)
+    # Away from home, where the drag and the push-out deflect the blade across the kerf too.
+    q = bench.cell.home + np.array([0.3, 0.2, -0.3, 0.2, 0.4, -0.3, 0.5])
+    arm = SyntheticArm(robot, q, bench.joints.stiffness, 12)
     tip = arm.state.position
     # An arc whose tangent at the blade is 0.5 rad from its entry's.
     centre, radius = tip + np.array([-0.06 * math.sin(0.5), -0.06 * math.cos(0.5), 0.002]), 0.06
@@ -578,7 +607,7 @@ def test_along_a_curved_path_no_shift_along_the_local_tangent(cell):
         fusion = TrackedDeflection(
             robot,
             bench.joints.stiffness,
-            SyntheticArm(robot, bench.cell.home, bench.joints.stiffness, 12),
+            SyntheticArm(robot, q, bench.joints.stiffness, 12),
             floor_normal=entry[:3, 2],
             dt=DT,
             spec=FusionSpec(speed_scaling=False),

@@ -14,11 +14,12 @@ procedure's speed, acceleration and jerk limits:
 - per pass: ``insert`` along the inward normal (at the approach speed down to
   :data:`SURFACE_CLEARANCE` above the surface, then at the insertion speed to the pass depth),
   ``cut`` along the line at the cutting speed, ``retract`` along the normal back to the
-  approach height at the retraction speed, and (between passes) ``return`` above the surface
-  to the entry at the approach speed; along a curved path the return is slowed where its bends
-  need it (:func:`path_rate_limits`: the blade's orientation, the path's local frame, turns no
-  faster than the approach's rotation limits), so that a plan valid by the rules is not
-  refused for a speed the planner chose.
+  approach height (out of the bone no faster than the insertion, to :data:`SURFACE_CLEARANCE`
+  above the surface, then at the retraction speed), and (between passes) ``return`` above the
+  surface to the entry at the approach speed; along a curved path the return is slowed where
+  its bends need it (:func:`path_rate_limits`: the blade's orientation, the path's local frame,
+  turns no faster than the approach's rotation limits), so that a plan valid by the rules is
+  not refused for a speed the planner chose.
 
 The tip cuts from half the edge's width after the line's start to half of it before its end
 (each :data:`EDGE_INSET` further in), so that the whole edge stays between the line's ends: the
@@ -381,6 +382,8 @@ class _CutEnds:
         above_entry: (3,) the approach height above ``cut_start`` [m].
         above_surface: (3,) :data:`SURFACE_CLEARANCE` (at most the approach height) above
             ``cut_start`` [m], where the insertion speed takes over.
+        above_surface_end: (3,) the same above ``cut_end`` [m], where the retraction speed
+            takes over.
     """
 
     entry: np.ndarray
@@ -394,6 +397,7 @@ class _CutEnds:
     tip_end: float
     above_entry: np.ndarray
     above_surface: np.ndarray
+    above_surface_end: np.ndarray
 
 
 def _cut_ends(plan: Plan, tool: ToolSpec, turned: bool) -> _CutEnds:
@@ -422,10 +426,12 @@ def _cut_ends(plan: Plan, tool: ToolSpec, turned: bool) -> _CutEnds:
         normal = normal / float(np.linalg.norm(normal))
         normal_end = normal_end / float(np.linalg.norm(normal_end))
     above_entry = cut_start + plan.approach_height * normal
-    above_surface = cut_start + min(SURFACE_CLEARANCE, plan.approach_height) * normal
+    clearance = min(SURFACE_CLEARANCE, plan.approach_height)
+    above_surface = cut_start + clearance * normal
+    above_surface_end = cut_end + clearance * normal_end
     return _CutEnds(
         entry, cut_start, cut_end, normal, normal_end, rot_cut, rot_end,
-        tip_start, tip_end, above_entry, above_surface,
+        tip_start, tip_end, above_entry, above_surface, above_surface_end,
     )  # fmt: skip
 
 
@@ -575,13 +581,13 @@ class CutProgram:
             above_end = ends.cut_end + plan.approach_height * ends.normal_end
             if path is None:
                 straight(Phase.CUT, k, bottom_start, bottom_end, sp.cutting, rot_cut)
-                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction, rot_cut)
+                self._add_retract(k, bottom_end, ends.above_surface_end, above_end, rot_cut)
             else:
                 along(
                     Phase.CUT, k, self.tip_start, self.tip_end, -depth, sp.cutting, ends,
                     angular_speed,
                 )  # fmt: skip
-                straight(Phase.RETRACT, k, bottom_end, above_end, sp.retraction, ends.rot_end)
+                self._add_retract(k, bottom_end, ends.above_surface_end, above_end, ends.rot_end)
             if k + 1 < len(depths):
                 if path is None:
                     straight(Phase.RETURN, k, above_end, above_entry, sp.approach, rot_cut)
@@ -590,6 +596,24 @@ class CutProgram:
                         Phase.RETURN, k, self.tip_end, self.tip_start, plan.approach_height,
                         sp.approach, ends, angular_speed,
                     )  # fmt: skip
+
+    def _add_retract(
+        self,
+        k: int,
+        bottom: np.ndarray,
+        above_surface: np.ndarray,
+        above: np.ndarray,
+        rotation: np.ndarray,
+    ) -> None:
+        """Append pass ``k``'s retract: out of the bone no faster than the insertion (to
+        :data:`SURFACE_CLEARANCE` above the surface), then at the retraction speed to the
+        approach height. The joints' servos lag a ramp by different times, so a fast
+        withdrawal puts the blade across the line while it is still in the kerf (stress bench
+        cell, 5 mm/s: the true blade 0.12 mm across it at 0.7 mm depth)."""
+        sp = self.plan.speeds
+        out_of_bone = min(sp.insertion, sp.retraction)
+        self._add_straight(Phase.RETRACT, k, bottom, above_surface, out_of_bone, rotation)
+        self._add_straight(Phase.RETRACT, k, above_surface, above, sp.retraction, rotation)
 
     @property
     def passes(self) -> int:

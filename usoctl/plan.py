@@ -88,7 +88,8 @@ class Speeds:
         approach: Free-space approach to the point above the entry [m/s].
         insertion: Plunge along the normal down to the pass depth [m/s].
         cutting: Feed along the line at depth [m/s].
-        retraction: Withdrawal along the normal [m/s].
+        retraction: Withdrawal along the normal [m/s], from ``SURFACE_CLEARANCE`` above the
+            surface (out of the bone at most ``insertion``: :mod:`usoctl.motion`).
         max_acceleration: Cartesian acceleration limit of the tip [m/s^2].
         max_jerk: Cartesian jerk limit of the tip [m/s^3].
     """

@@ -70,6 +70,15 @@ def springs_deflection(
     return True
 
 
+def across_kerf(normal: np.ndarray, along: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """The unit direction across the kerf, ``normal`` x ``along`` normalised, into ``out``."""
+    out[0] = normal[1] * along[2] - normal[2] * along[1]
+    out[1] = normal[2] * along[0] - normal[0] * along[2]
+    out[2] = normal[0] * along[1] - normal[1] * along[0]
+    out /= float(np.sqrt(out @ out))
+    return out
+
+
 def _unit_or_none(vector: np.ndarray | None, name: str) -> np.ndarray | None:
     """A copy of ``vector`` checked to be a (3,) unit vector (``None`` stays ``None``)."""
     if vector is None:
@@ -192,10 +201,15 @@ class DeflectionCompensator:
             raise ConfigError(f"servo lag of {servo_lag.lag.size} joints for a {n}-joint arm")
         #: The servo lag term of the shift (``None``: none).
         self.servo_lag = servo_lag
+        self._allocate(n)
+
+    def _allocate(self, n: int) -> None:
+        """The per-run state and the per-tick buffers (no allocation in the tick)."""
         #: The shift's retract ramp: 1 in the bone, 0 once ramped out.
         self.leave = 1.0
         self._filtered = np.zeros(3)
         self._p_prev = np.zeros(3)
+        self._guarded = np.zeros(3)
         self._step_cmd = np.zeros(3)
         self._shift_prev = np.zeros(3)
         self._v_up = 0.0
@@ -212,6 +226,8 @@ class DeflectionCompensator:
         #: The same before the clamp (3,) [m].
         self.unclamped = np.zeros(3)
         self._A = np.zeros((3, 3))
+        self._across = np.zeros(3)
+        self._dq_across = np.zeros(n)
         self.available = True
         # The supervisor's estimate: the springs' own torque when the driver reports it, else
         # the external-torque estimate filtered as the command's, never clamped.
@@ -270,16 +286,54 @@ class DeflectionCompensator:
         self.clamped_ticks = 0
         self.available = True
 
-    def estimate(self, state: BladeState, tau_ext: np.ndarray) -> np.ndarray:
-        """Unfiltered tip deflection (3,) [m] for external torques ``tau_ext`` at ``state``."""
+    def tip_force(self, state: BladeState, tau: np.ndarray) -> np.ndarray:
+        r"""The blade force (3,) [N] the joint torques ``tau`` show at ``state`` (the damped
+        least squares :math:`\hat f = -(J J^T + \lambda^2 I)^{-1} J \tau`), into
+        :attr:`force`."""
         J = state.jacobian[:3]
         A = self._A
         np.matmul(J, J.T, out=A)
         A.flat[::4] += self.damping2
-        np.negative(np.linalg.solve(A, J @ tau_ext), out=self.force)
+        np.negative(np.linalg.solve(A, J @ tau), out=self.force)
+        return self.force
+
+    def across_deflection(
+        self, state: BladeState, force: np.ndarray, across: np.ndarray, dq: np.ndarray
+    ) -> np.ndarray:
+        r"""The joint deflection (n,) [rad] the part of ``force`` [N] across the kerf causes,
+        :math:`\Delta q_a = K^{-1} J^T a\,(a^T f)` for the unit ``across`` :math:`a`, into
+        ``dq``.
+
+        The command leaves this part out (:attr:`across`). In the kerf a force across it is
+        the walls' reaction or, in the bench's force law (a drag against the blade's
+        velocity), the drag of the blade's own sideways motion: a damper. Compensated, the
+        command moves with that motion, i.e. cancels the damping: stress bench cell, 8 mm at
+        1 mm/s, tracker mode, the sideways force swung +-10 to 50 N with the arm's ringing
+        and the command with it, and the true blade left the kerf (0.14 mm across the line).
+        The deflection across the kerf that the forces *along* the cut and the floor normal
+        cause through the arm's compliance stays compensated.
+        """
+        J = state.jacobian[:3]
+        np.matmul(across, J, out=dq)
+        dq *= self.inv_k
+        dq *= float(force @ across)
+        return dq
+
+    def estimate(
+        self, state: BladeState, tau_ext: np.ndarray, across: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Unfiltered tip deflection (3,) [m] for external torques ``tau_ext`` at ``state``,
+        clamped to :attr:`max_deflection`; with ``across`` (a unit vector), that of the force
+        less its part along it (the command's, :meth:`across_deflection`). :attr:`dq` and
+        :attr:`unclamped` are the whole force's."""
+        J = state.jacobian[:3]
+        self.tip_force(state, tau_ext)
         np.multiply(self.inv_k, self.force @ J, out=self.dq)
         np.matmul(J, self.dq, out=self.unclamped)
         self.raw[:] = self.unclamped
+        if across is not None:
+            self.across_deflection(state, self.force, across, self._dq_across)
+            self.raw -= J @ self._dq_across
         norm = float(np.sqrt(self.raw @ self.raw))
         if norm > self.max_deflection:
             self.raw *= self.max_deflection / norm if norm > 0.0 else 0.0
@@ -327,7 +381,10 @@ class DeflectionCompensator:
         if self._directions is not None:
             assert self.normal is not None and self.along is not None
             self._directions.unit_into(state_cmd.position, self.normal, self.along, False)
-        raw = self.estimate(state_cmd, self.tau)
+        across = None
+        if self.normal is not None and self.along is not None:
+            across = across_kerf(self.normal, self.along, self._across)
+        raw = self.estimate(state_cmd, self.tau, across)
         self._shift_prev[:] = deflection  # what this command was computed with
         if self._ticks == 0:
             self._filtered[:] = deflection  # a run may start from a given shift
@@ -368,13 +425,22 @@ class DeflectionCompensator:
 
     def _retract_ramp(self, p_cmd: np.ndarray, shift: np.ndarray) -> float:
         """The factor (0 to 1) of the shift this tick: ramped out at ``max_rate`` while the
-        commanded tip leaves the bone along the floor normal faster than ``leave_speed``."""
+        guarded blade (the commanded tip shifted by the shift it was commanded with: the
+        planned motion) leaves the bone along the floor normal faster than ``leave_speed``.
+
+        Not the commanded tip alone: that rises too when the shift's normal part shrinks (a
+        force drop, followed at the release filter's pace), and taking that for a retract
+        ramped the shift out mid-cut, which raised the command further (stress bench cell,
+        8 mm at 3 mm/s, torque mode: the shift collapsed from 0.15 mm to 0 four times in one
+        pass, and the arm swung the true blade out of the kerf in the next insertion).
+        """
         assert self.normal is not None
+        guarded = np.add(p_cmd, self._shift_prev, out=self._guarded)
         if self._ticks > 1:
-            step_cmd = np.subtract(p_cmd, self._p_prev, out=self._step_cmd)
+            step_cmd = np.subtract(guarded, self._p_prev, out=self._step_cmd)
             v_up = float(step_cmd @ self.normal) / self.dt
             self._v_up += self._beta * (v_up - self._v_up)
-        self._p_prev[:] = p_cmd
+        self._p_prev[:] = guarded
         norm = float(np.sqrt(shift @ shift))
         step = self.max_rate * self.dt / norm if norm > 0.0 else 1.0
         if self._v_up > self.leave_speed:

@@ -123,7 +123,7 @@ from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
 from ..safety.supervisor import Fault, FaultReport
-from .compensation import DeflectionCompensator, springs_deflection
+from .compensation import DeflectionCompensator, across_kerf, springs_deflection
 from .cut_frame import CutDirections
 from .servo_lag import ServoLag
 
@@ -323,6 +323,11 @@ class TrackedDeflection:
         self._beta = dt / (spec.speed_filter + dt)
         self._p_cmd_prev = np.zeros(3)
         self._p_meas_prev = np.zeros(3)
+        self._p_guarded_prev = np.zeros(3)
+        self._across = np.zeros(3)
+        self._dq_across = np.zeros(_NS)
+        self._dq_across_raw = np.zeros(_NS)
+        self._guarded = np.zeros(3)
         self.c0 = 1.0 / np.asarray(nominal_stiffness, dtype=float)
         self._meas = robot_model.new_state()
         self._filter_setup(spec, tracker.noise, dt)
@@ -538,8 +543,29 @@ class TrackedDeflection:
         meas = self._record(state_cmd, q_meas, raw)
         self._read_tracker(t)
         out = self._estimate(raw)
+        if self.along is not None:
+            self._leave_out_across(state_cmd, out)
         self._check_staleness(t)
         self._shape(out, state_cmd, meas, deflection)
+
+    def _leave_out_across(self, state_cmd: BladeState, out: np.ndarray) -> None:
+        """Take from the shift ``out`` the deflection of the force across the kerf (why:
+        :meth:`~.compensation.DeflectionCompensator.across_deflection`), low-passed as the
+        torque terms are and scaled by the identified compliance: the shift keeps the
+        deflection the forces along the cut and the floor normal cause, across the kerf too."""
+        torque, across = self.torque, self._across
+        assert self.along is not None
+        across_kerf(self.normal, self.along, across)
+        force = torque.tip_force(state_cmd, torque.tau) if self.dynamic else torque.force
+        dq = torque.across_deflection(state_cmd, force, across, self._dq_across_raw)
+        filtered = self._dq_across
+        if self._k == 1:
+            filtered[:] = dq
+        else:
+            filtered += self.alpha * (dq - filtered)
+        scaled = np.add(self.x[:_NS], 1.0, out=self._dq_across_raw)
+        scaled *= filtered
+        out -= state_cmd.jacobian[:3] @ scaled
 
     def _torque_terms(self, state_cmd: BladeState, driver: RobotDriver) -> np.ndarray | None:
         """The torque-only deflection (3,) [m] (``torque.dq`` its joint part), from the springs'
@@ -631,7 +657,7 @@ class TrackedDeflection:
                 self._withdraw = max(0.0, self._withdraw - spec.withdraw_rate * self.dt / norm)
             out *= self._withdraw
         if spec.speed_scaling:
-            out *= self._speed_scale(state_cmd.position, meas.position)
+            out *= self._speed_scale(state_cmd.position, meas.position, deflection)
         if spec.leave_speed > 0.0:
             # Leaving the bone along the normal: the force flips (it now pulls the blade back)
             # and a shift built for the cut would move the command sideways as it does; the
@@ -723,26 +749,38 @@ class TrackedDeflection:
             self._rejected_run = 0
             self._t_accepted = t
 
-    def _speed_scale(self, p_cmd: np.ndarray, p_meas: np.ndarray) -> float:
-        r"""Commanded over measured tip speed, at most 1 (low-passed, ``speed_filter``).
+    def _speed_scale(self, p_cmd: np.ndarray, p_meas: np.ndarray, shift: np.ndarray) -> float:
+        r"""Commanded over measured tip speed, at most 1 (low-passed, ``speed_filter``); and
+        the guarded blade's speed out of the bone (the retract's test, ``leave_speed``).
 
         A cutting force grows with the blade's speed and vanishes when it stops; the command
         slows down (at the end of a cut, of an insertion) a servo lag before the blade does,
         so the deflection it compensates is scaled down as the command slows, and the blade is
         not left below its target when the force goes. The linear ratio is an upper bound of
         the force's own decrease for any force law :math:`F \propto v^e`, :math:`e \le 1`.
+
+        The retract is told from the guarded blade, the commanded tip shifted by the ``shift``
+        it was commanded with (the planned motion), not from the commanded tip: that rises too
+        when the shift's normal part shrinks (a force drop, followed at the release filter's
+        pace), and taking that for a retract ramped the shift out mid-cut, which raised the
+        command further (stress bench cell, 8 mm at 1 mm/s: the shift fell from 0.4 mm to
+        0.03 mm and back within a second, twice in the second pass, and the arm swung the
+        true blade out of the kerf).
         """
+        guarded = np.add(p_cmd, shift, out=self._guarded)
         if self._k == 1:
             self._p_cmd_prev[:] = p_cmd
             self._p_meas_prev[:] = p_meas
+            self._p_guarded_prev[:] = guarded
             return 1.0
         beta = self._beta
         v_cmd = float(np.linalg.norm(p_cmd - self._p_cmd_prev)) / self.dt
         v_meas = float(np.linalg.norm(p_meas - self._p_meas_prev)) / self.dt
-        v_up = float((p_cmd - self._p_cmd_prev) @ self.normal) / self.dt
+        v_up = float((guarded - self._p_guarded_prev) @ self.normal) / self.dt
         self._v_up += beta * (v_up - self._v_up)
         self._p_cmd_prev[:] = p_cmd
         self._p_meas_prev[:] = p_meas
+        self._p_guarded_prev[:] = guarded
         self._v_cmd += beta * (v_cmd - self._v_cmd)
         self._v_meas += beta * (v_meas - self._v_meas)
         self.speed_scale = min(1.0, self._v_cmd / max(self._v_meas, self.spec.min_speed))
