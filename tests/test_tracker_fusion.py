@@ -622,3 +622,37 @@ def test_along_a_curved_path_no_shift_along_the_local_tangent(cell):
     assert abs(float(local @ entry[:3, 0])) < math.cos(0.4)  # the tangents differ here
     assert abs(float(fused[0] @ local)) < 1e-12
     assert abs(float(fused[1] @ local)) > 10e-6  # the entry's direction leaves a part
+
+
+class _RingingArm(SyntheticArm):
+    """A SyntheticArm whose springs' torque is not the tip force's: the link still moving (a
+    ringing arm, a blade that has not caught up with a force change)."""
+
+    def __init__(self, *args, lag=0.5, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lag = lag  # the springs carry this fraction of the force's torque
+
+    def deflecting_torque(self, out):
+        out[:] = -self.lag * (self.J.T @ self.force)
+        return True
+
+
+@pytest.mark.parametrize("from_force", [True, False])
+def test_the_command_follows_the_force_and_the_supervisor_the_springs(cell, from_force):
+    """With both torques reported the shift is built from the tip force (the deflection it
+    will cause), the supervisor's estimate and the tracker's regressors from the springs'
+    torque (the deflection the joints have now); ``command_from_force=False``: both from the
+    springs'."""
+    bench, robot = cell
+    arm = _RingingArm(robot, bench.cell.home, bench.joints.stiffness, 3, lag=0.5)
+    fusion = _fusion(robot, bench, arm, command_from_force=from_force)
+    force = np.array([-4.0, 0.0, 3.0])
+    deflection = np.zeros(3)
+    for _ in range(3):
+        arm.step(force)
+        fusion.update(arm.state, arm.q, arm, deflection)
+    static = arm.J @ ((arm.J.T @ force) / bench.joints.stiffness)  # nominal = the arm's here
+    assert fusion.dynamic
+    np.testing.assert_allclose(fusion.blade_offset, 0.5 * static, rtol=1e-9, atol=1e-12)
+    expected = static if from_force else 0.5 * static
+    np.testing.assert_allclose(fusion.estimate, expected, rtol=1e-6, atol=1e-12)

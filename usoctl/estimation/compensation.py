@@ -70,6 +70,11 @@ def springs_deflection(
     return True
 
 
+def ramp(value: float, down: bool, step: float) -> float:
+    """``value`` one ``step`` toward 0 when ``down``, else toward 1 (clipped to [0, 1])."""
+    return max(0.0, value - step) if down else min(1.0, value + step)
+
+
 def across_kerf(normal: np.ndarray, along: np.ndarray, out: np.ndarray) -> np.ndarray:
     """The unit direction across the kerf, ``normal`` x ``along`` normalised, into ``out``."""
     out[0] = normal[1] * along[2] - normal[2] * along[1]
@@ -443,8 +448,5 @@ class DeflectionCompensator:
         self._p_prev[:] = guarded
         norm = float(np.sqrt(shift @ shift))
         step = self.max_rate * self.dt / norm if norm > 0.0 else 1.0
-        if self._v_up > self.leave_speed:
-            self.leave = max(0.0, self.leave - step)
-        else:
-            self.leave = min(1.0, self.leave + step)
+        self.leave = ramp(self.leave, self._v_up > self.leave_speed, step)
         return self.leave

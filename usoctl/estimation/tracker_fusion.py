@@ -123,7 +123,12 @@ from ..model.cell import GuardSpec
 from ..model.kinematics import RobotModel
 from ..plan import Plan
 from ..safety.supervisor import Fault, FaultReport
-from .compensation import DeflectionCompensator, across_kerf, springs_deflection
+from .compensation import (
+    DeflectionCompensator,
+    across_kerf,
+    ramp,
+    springs_deflection,
+)
 from .cut_frame import CutDirections
 from .servo_lag import ServoLag
 
@@ -169,6 +174,13 @@ class FusionSpec:
         max_rate: Fastest change of the controller's shift [m/s] (the servo's reach: a
             force spike is not chased); a shallower command is not limited.
         speed_scaling: Scale the shift by the commanded over the measured tip speed.
+        command_from_force: When the driver reports the springs' torque and the external
+            torques, build the command's shift from the external ones (the tip force: the
+            deflection it will cause), the regressors the tracker is matched with and the
+            supervisor's estimate from the springs' (the deflection as it is). The springs'
+            deflection lags the force by the arm's own response: at the end of an insertion
+            the force vanishes with the blade's speed and the blade sinks before they show
+            it (stress bench cell, 8 mm at 3 mm/s: the true blade 0.083 mm below the floor).
         speed_filter: Low-pass of the commanded and measured tip speeds [s].
         leave_speed: Commanded tip speed out of the bone along the normal above which the
             shift ramps out [m/s] (a retract; 0: never). Needs ``speed_scaling``.
@@ -193,6 +205,7 @@ class FusionSpec:
     withdraw_rate: float = 1e-3
     max_rate: float = 2e-3
     speed_scaling: bool = True
+    command_from_force: bool = True
     speed_filter: float = 0.03
     leave_speed: float = 0.5e-3
     min_speed: float = 1e-4
@@ -307,6 +320,10 @@ class TrackedDeflection:
         self.torque = DeflectionCompensator(
             robot_model, nominal_stiffness, dt=dt, max_deflection=math.inf
         )
+        #: The command's terms from the external torques (``FusionSpec.command_from_force``).
+        self._force = DeflectionCompensator(
+            robot_model, nominal_stiffness, dt=dt, max_deflection=math.inf
+        )
         n = _checked_inputs(floor_normal, tracker, max_compensation, max_lateral)
         self.robot = robot_model
         self.tracker = tracker
@@ -382,6 +399,7 @@ class TrackedDeflection:
         # Per-tick buffers.
         self._A = np.zeros((3, _NS))
         self._A_raw = np.zeros((3, _NS))
+        self._A_force = np.zeros((3, _NS))
         self._d0 = np.zeros(3)
         self._A_fast = np.zeros((3, _NS))
         self._d0_fast = np.zeros(3)
@@ -459,6 +477,7 @@ class TrackedDeflection:
         #: The torques this tick were the springs' own (``deflecting_torque``), not the
         #: external ones.
         self.dynamic = False
+        self._force_used = False
         self._v_cmd = self._v_meas = self._v_up = 0.0
         self._leave = 1.0
         #: Commanded over measured tip speed (at most 1) scaling the shift this tick.
@@ -540,7 +559,9 @@ class TrackedDeflection:
         if self._directions is not None:  # the local normal, and along the cut normal to it
             assert self.along is not None
             self._directions.unit_into(state_cmd.position, self.normal, self.along, True)
-        meas = self._record(state_cmd, q_meas, raw)
+        static = self._force_terms(state_cmd, driver) if self.dynamic else None
+        self._force_used = static is not None
+        meas = self._record(state_cmd, q_meas, raw, static)
         self._read_tracker(t)
         out = self._estimate(raw)
         if self.along is not None:
@@ -556,7 +577,12 @@ class TrackedDeflection:
         torque, across = self.torque, self._across
         assert self.along is not None
         across_kerf(self.normal, self.along, across)
-        force = torque.tip_force(state_cmd, torque.tau) if self.dynamic else torque.force
+        if not self.dynamic:
+            force = torque.force
+        elif self._force_used:
+            force = self._force.force
+        else:
+            force = torque.tip_force(state_cmd, torque.tau)
         dq = torque.across_deflection(state_cmd, force, across, self._dq_across_raw)
         filtered = self._dq_across
         if self._k == 1:
@@ -583,20 +609,40 @@ class TrackedDeflection:
             return torque.estimate(state_cmd, torque.tau)  # torque.dq = c0 * J^T f
         return None
 
-    def _record(self, state_cmd: BladeState, q_meas: np.ndarray, raw: np.ndarray) -> BladeState:
+    def _force_terms(self, state_cmd: BladeState, driver: RobotDriver) -> np.ndarray | None:
+        """The command's torque terms from the tip force (``FusionSpec.command_from_force``):
+        the static deflection (3,) [m] the external torques show (``_force.dq`` its joint
+        part), its regressor into ``_A_force``; ``None``: not asked for, or not reported."""
+        force = self._force
+        if not self.spec.command_from_force or not driver.external_torque(force.tau):
+            return None
+        raw = force.estimate(state_cmd, force.tau)
+        np.multiply(state_cmd.jacobian[:3], force.dq, out=self._A_force)
+        return raw
+
+    def _record(
+        self,
+        state_cmd: BladeState,
+        q_meas: np.ndarray,
+        raw: np.ndarray,
+        static: np.ndarray | None = None,
+    ) -> BladeState:
         """The tick's regressors, low-passed, and the ring buffer the tracker's samples are
-        compared with; the covariance's drift. Returns the measured blade state."""
+        compared with; the covariance's drift. The low-passed terms (the command's) come from
+        ``static`` (:meth:`_force_terms`) when given, else from ``raw``. Returns the measured
+        blade state."""
         np.multiply(state_cmd.jacobian[:3], self.torque.dq, out=self._A_raw)
+        cmd_raw, A_cmd = (raw, self._A_raw) if static is None else (static, self._A_force)
         # Low-pass on the torque terms, the regressors and the output alike: the arm's springs
         # and servo do not follow force changes faster than this, and a regressor the tracked
         # deflection cannot follow would bias the identified compliance (errors in variables).
         d0, A, alpha = self._d0, self._A, self.alpha
         if self._k == 1:
-            d0[:] = raw
-            A[:] = self._A_raw
+            d0[:] = cmd_raw
+            A[:] = A_cmd
         else:
-            d0 += alpha * (raw - d0)
-            A += alpha * (self._A_raw - A)
+            d0 += alpha * (cmd_raw - d0)
+            A += alpha * (A_cmd - A)
         meas = self.robot.update_pose(q_meas, self._meas)
         if self._p0 is None:
             self._p0 = meas.position.copy()
@@ -612,8 +658,8 @@ class TrackedDeflection:
         # normal component follows it (a force drop: the command rises before the blade sinks).
         d0_fast, A_fast = self._d0_fast, self._A_fast
         beta = 1.0 if self._k == 1 else self.alpha_release
-        d0_fast += beta * (raw - d0_fast)
-        A_fast += beta * (self._A_raw - A_fast)
+        d0_fast += beta * (cmd_raw - d0_fast)
+        A_fast += beta * (A_cmd - A_fast)
         return meas
 
     def _estimate(self, raw: np.ndarray) -> np.ndarray:
@@ -665,7 +711,7 @@ class TrackedDeflection:
             leaving = self._v_up > spec.leave_speed
             norm = float(np.sqrt(out @ out))
             step = spec.max_rate * self.dt / norm if norm > 0.0 else 1.0
-            self._leave = max(0.0, self._leave - step) if leaving else min(1.0, self._leave + step)
+            self._leave = ramp(self._leave, leaving, step)
             if self.servo_lag is None:
                 out *= self._leave
             else:  # the normal part only (the servo lag term, module docstring)
