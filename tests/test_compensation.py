@@ -381,3 +381,41 @@ def test_along_a_curved_path_the_shift_loses_its_part_along_the_local_tangent(se
     assert max(along_fixed) > 1e-2 * np.linalg.norm(deflection)  # the entry's would not do
     with pytest.raises(ConfigError, match="cut_path"):
         DeflectionCompensator(robot, bench.joints.stiffness, cut_path=path)
+
+
+def test_a_planned_slowdown_scales_the_shift_down_and_a_stop_brings_it_back(setup):
+    """With ``command_lag``: at a constant planned speed the shift is the force's; while the
+    planned motion (the guarded blade) decelerates to a stop the shift drops with the planned
+    over the lagged planned speed (never above the force's); once at rest it returns (a static
+    force stays compensated)."""
+    from usoctl.estimation.compensation import SLOWDOWN_MIN_SPEED, slowdown_scale
+
+    assert slowdown_scale(1e-3, 1e-3) == 1.0 and slowdown_scale(2e-3, 1e-3) == 1.0
+    assert slowdown_scale(0.0, 1e-3) == pytest.approx(SLOWDOWN_MIN_SPEED / (1e-3 + 1e-4))
+    bench, robot = setup
+    state = robot.state(bench.cell.home)
+    J = state.jacobian[:3]
+    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    dt, lag = 5e-3, 0.1
+    comp = DeflectionCompensator(
+        robot, bench.joints.stiffness, dt=dt, damping=0.0, floor_normal=normal,
+        cut_direction=along, speed_filter=0.0, command_lag=lag,
+    )  # fmt: skip
+    driver = _Torques(-J.T @ np.array([-3.0, 0.0, 2.0]))
+    full = comp.estimate(state, driver.external).copy()
+    full -= (full @ along) * along
+    deflection = np.zeros(3)
+    p0, x = state.position.copy(), 0.0
+    speeds = [3e-3] * 200 + list(np.linspace(3e-3, 0.0, 20)) + [0.0] * 400
+    norms = []
+    for v in speeds:  # the guarded blade moves along the cut at v
+        x += v * dt
+        state.position[:] = p0 + x * along - deflection
+        comp.update(state, state.q, driver, deflection)
+        assert comp.slowdown <= 1.0
+        norms.append(float(np.linalg.norm(deflection)))
+    np.testing.assert_allclose(norms[199], np.linalg.norm(full), rtol=1e-9)
+    assert min(norms[200:230]) < 0.2 * np.linalg.norm(full)  # dropped while slowing
+    np.testing.assert_allclose(norms[-1], np.linalg.norm(full), rtol=1e-6)  # back at rest
+    with pytest.raises(ConfigError, match="command_lag"):
+        DeflectionCompensator(robot, bench.joints.stiffness, command_lag=-1.0)

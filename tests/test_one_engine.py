@@ -91,7 +91,7 @@ def elastic_cut(tmp_path: Path, compensation: str):
     """The bench's elastic arm: the command line's run and the same cut for an own loop."""
     from usoctl.sim import OnlineTracker, Tracker, resolve_bench_cell
     from usoctl.sim.elastic_plant import ElasticPlant
-    from usoctl.testbed.elastic_robot import bench_servo_lag
+    from usoctl.testbed.elastic_robot import bench_command_lag, bench_servo_lag
 
     plan_file = tmp_path / "cut.toml"
     write_short_constraint_set(plan_file, 12.0, 4.0, cutting_mm_s=3.0, fast=False)
@@ -112,6 +112,7 @@ def elastic_cut(tmp_path: Path, compensation: str):
             filter_time=bench.compensation.filter_time,
             servo_lag=lag,
             release_filter=bench.compensation.release_time,
+            command_lag=bench_command_lag(bench),
         )
     else:
         # The lab's tracker, read by its own loop (the command line's: the same seed).
@@ -322,9 +323,14 @@ def test_the_elastic_run_without_compensation_lists_its_breaches_and_exits_3(
 ) -> None:
     # usoctl run --robot elastic --compensation off on a short line: completed, with the true
     # blade past the 0.05 mm corridor in the retract (the servos' lag, which only the
-    # compensating modes take out; the bench plant's own figures): not "completed".
+    # compensating modes take out; the bench plant's own figures): not "completed". The plan
+    # inserts at 5 mm/s, so its blade leaves the bone at 5 mm/s too (at the default 1 mm/s the
+    # lag stays inside the corridor: 0.024 mm).
     plan_file = tmp_path / "cut.toml"
     write_short_constraint_set(plan_file, 12.0, 4.0, cutting_mm_s=3.0, fast=False)
+    text = plan_file.read_text()
+    assert "insertion_mm_s = 1.0" in text
+    plan_file.write_text(text.replace("insertion_mm_s = 1.0", "insertion_mm_s = 5.0"))
     argv = ["run", str(plan_file), "--robot", "elastic", "--compensation", "off"]
     code = main([*argv, "--log", str(tmp_path / "run")])
     table = capsys.readouterr().out

@@ -27,6 +27,8 @@ switches it in the bench).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..drivers.base import RobotDriver
@@ -73,6 +75,29 @@ def springs_deflection(
 def ramp(value: float, down: bool, step: float) -> float:
     """``value`` one ``step`` toward 0 when ``down``, else toward 1 (clipped to [0, 1])."""
     return max(0.0, value - step) if down else min(1.0, value + step)
+
+
+#: Planned speed added to both sides of :func:`slowdown_scale`'s ratio [m/s]: at rest the
+#: scale returns to 1 (a static force stays compensated).
+SLOWDOWN_MIN_SPEED = 1e-4
+
+
+def slowdown_scale(v_plan: float, v_lagged: float) -> float:
+    r"""The factor (at most 1) of the shift while the planned motion slows down:
+    :math:`s = \min(1, (v + v_0) / (\bar v + v_0))`, :math:`v` the planned (guarded blade's)
+    speed, :math:`\bar v` its first-order low-pass over the command's lag,
+    :math:`v_0` = :data:`SLOWDOWN_MIN_SPEED`.
+
+    The cutting force goes with the blade's speed, and the blade follows the plan a command
+    lag late: when the plan slows (the end of an insertion, of a cut), the force the shift was
+    built for has dropped by the time the command reaches the blade, which springs past its
+    target unless the shift drops in time. The linear ratio is an upper bound of the force's
+    own decrease for any force law :math:`F \propto v^e`, :math:`e \le 1`; it never
+    deepens the command (:math:`s \le 1`). Stress bench cell, torque mode, 4 mm at 1 mm/s,
+    seed 1: the true blade 0.063 mm below the floor at the first insertion's end without it,
+    0.021 mm with it.
+    """
+    return min(1.0, (v_plan + SLOWDOWN_MIN_SPEED) / (v_lagged + SLOWDOWN_MIN_SPEED))
 
 
 def across_kerf(normal: np.ndarray, along: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -146,6 +171,9 @@ class DeflectionCompensator:
             they are the entry's): the shift loses its component along the path there too
             (without: the S-curve's blade 0.057 mm past the path's end in the retract, torque
             mode, default bench cell).
+        command_lag: How long a command takes to move the blade [s] (the joints' servo lag
+            plus the command delay; 0: no slowdown scale): while the planned motion slows, the
+            shift is scaled by :func:`slowdown_scale` (needs ``floor_normal``).
         servo_lag: The joints' servo lag (:class:`~.servo_lag.ServoLag`; ``None``: none): its
             offset across the motion is added to the shift after the retract ramp (the lag
             grows in the retract, where the force's shift ramps out), along the cut too (the
@@ -172,6 +200,7 @@ class DeflectionCompensator:
         release_filter: float | None = None,
         servo_lag: ServoLag | None = None,
         cut_path: SurfacePath | None = None,
+        command_lag: float = 0.0,
     ):
         n = int(robot_model.nq)
         k = np.asarray(nominal_stiffness, dtype=float)
@@ -202,6 +231,9 @@ class DeflectionCompensator:
         self.leave_speed, self.max_rate = float(leave_speed), float(max_rate)
         self._beta = 1.0 if speed_filter == 0.0 else dt / (speed_filter + dt)
         self.dt = float(dt)
+        if not (math.isfinite(command_lag) and command_lag >= 0.0):
+            raise ConfigError(f"command_lag {command_lag!r} s must be finite and >= 0")
+        self._gamma = 0.0 if command_lag == 0.0 else dt / (command_lag + dt)
         if servo_lag is not None and servo_lag.lag.shape != (n,):
             raise ConfigError(f"servo lag of {servo_lag.lag.size} joints for a {n}-joint arm")
         #: The servo lag term of the shift (``None``: none).
@@ -212,6 +244,10 @@ class DeflectionCompensator:
         """The per-run state and the per-tick buffers (no allocation in the tick)."""
         #: The shift's retract ramp: 1 in the bone, 0 once ramped out.
         self.leave = 1.0
+        #: The slowdown scale of the shift this tick (:func:`slowdown_scale`).
+        self.slowdown = 1.0
+        self._v_plan = 0.0
+        self._v_lagged = 0.0
         self._filtered = np.zeros(3)
         self._p_prev = np.zeros(3)
         self._guarded = np.zeros(3)
@@ -253,11 +289,12 @@ class DeflectionCompensator:
         filter_time: float = 0.0,
         servo_lag: ServoLag | None = None,
         release_filter: float | None = None,
+        command_lag: float = 0.0,
     ) -> DeflectionCompensator:
         """The compensator of a cut: its floor's normal and its direction (along a curved path
         the local ones at the commanded tip, every tick), the tick [s], the commanded blade's
-        limit below the floor [m] (``max_compensation_mm``), the filters [s] and the joints'
-        servo lag; what
+        limit below the floor [m] (``max_compensation_mm``), the filters [s], the joints'
+        servo lag and the command's lag [s] (``command_lag``); what
         :meth:`usoctl.Cut.torque_compensation` and ``usoctl run --robot elastic
         --compensation torque`` build."""
         frame = plan.plan_frame
@@ -272,6 +309,7 @@ class DeflectionCompensator:
             servo_lag=servo_lag,
             release_filter=release_filter,
             cut_path=plan.cut_path,
+            command_lag=command_lag,
         )
 
     def reset(self) -> None:
@@ -285,6 +323,8 @@ class DeflectionCompensator:
         self._offset[:] = 0.0
         self.dynamic = False
         self.leave = 1.0
+        self.slowdown = 1.0
+        self._v_plan = self._v_lagged = 0.0
         self._filtered[:] = 0.0
         self._v_up = 0.0
         self._ticks = 0
@@ -410,6 +450,10 @@ class DeflectionCompensator:
             deflection -= float(deflection @ self.along) * self.along
         if self.normal is not None:
             keep = self._retract_ramp(state_cmd.position, deflection)
+            if self._gamma > 0.0:
+                self._v_lagged += self._gamma * (self._v_plan - self._v_lagged)
+                self.slowdown = slowdown_scale(self._v_plan, self._v_lagged)
+                deflection *= self.slowdown
             if self.servo_lag is None:
                 deflection *= keep
             else:  # the normal part only (see servo_lag)
@@ -445,6 +489,7 @@ class DeflectionCompensator:
             step_cmd = np.subtract(guarded, self._p_prev, out=self._step_cmd)
             v_up = float(step_cmd @ self.normal) / self.dt
             self._v_up += self._beta * (v_up - self._v_up)
+            self._v_plan = float(np.sqrt(step_cmd @ step_cmd)) / self.dt
         self._p_prev[:] = guarded
         norm = float(np.sqrt(shift @ shift))
         step = self.max_rate * self.dt / norm if norm > 0.0 else 1.0

@@ -406,6 +406,7 @@ class Cut:
         filter_time: float = 0.0,
         servo_lag: ServoLag | None = None,
         release_filter: float | None = None,
+        command_lag: float = 0.0,
     ) -> DeflectionCompensator:
         """The command shifted by the deflection the joint torques show
         (:mod:`usoctl.estimation.compensation`), for :meth:`run`'s or :meth:`new_controller`'s
@@ -418,6 +419,9 @@ class Cut:
             servo_lag: The joints' servo lag term (:class:`~usoctl.estimation.servo_lag.ServoLag`
                 of your robot's servo gains; ``None``: none).
             release_filter: The normal component's faster low-pass [s] (``None``: none).
+            command_lag: How long your robot takes to move the blade after a command [s] (its
+                servo's lag plus the command delay): the shift drops while the planned motion
+                slows (:func:`~usoctl.estimation.compensation.slowdown_scale`; 0: not).
         """
         limits = self._limits or SupervisorLimits.from_cell(self._cell)
         return DeflectionCompensator.for_plan(
@@ -429,6 +433,7 @@ class Cut:
             filter_time,
             servo_lag=servo_lag,
             release_filter=release_filter,
+            command_lag=command_lag,
         )
 
     def deflection_monitor(

@@ -52,6 +52,14 @@ def bench_servo_lag(bench: BenchCell, dt: float, on: bool | None = None) -> Serv
     return ServoLag(bench.servo.kp, bench.servo.zeta, dt) if on else None
 
 
+def bench_command_lag(bench: BenchCell) -> float:
+    """How long a command takes to move the bench cell's blade [s]: its slowest joint servo's
+    ramp lag (``2 zeta / sqrt(kp)``) plus the FRI command delay."""
+    servo = bench.servo
+    ramp_lag = float(np.max(2.0 * servo.zeta / np.sqrt(servo.kp)))
+    return ramp_lag + bench.fri.delay_cycles * bench.fri.period
+
+
 def bench_compensator(
     kind: str,
     bench: BenchCell,
@@ -97,6 +105,7 @@ def bench_compensator(
             filter_time,
             servo_lag=lag,
             release_filter=bench.compensation.release_time,
+            command_lag=bench_command_lag(bench),
         )
     if kind == "tracker":
         tracker = Tracker(
