@@ -14,6 +14,13 @@ force :math:`f` on the blade). From them, every tick:
 3. tip deflection :math:`\Delta x = J \Delta q` (true tip minus commanded tip, base frame),
    optionally low-pass filtered (first order, time constant ``filter_time``).
 
+The command's shift is that of the force less its part across the kerf, :math:`a = n \times t`
+for the floor normal :math:`n` and the cut's direction :math:`t`
+(:meth:`DeflectionCompensator.across_deflection`: in the kerf that part is the walls' reaction
+or the drag of the blade's own sideways motion, a damper the shift would cancel), without its
+component along the cut, ramped out in a retract and scaled down while the planned motion slows
+(:func:`slowdown_scale`); the supervisor's estimate is the whole force's.
+
 :class:`DeflectionCompensator` writes :math:`\Delta x` into the controller's
 :attr:`~usoctl.control.controller.DiffIKController.deflection`, so the task and the fixtures
 act on the commanded blade shifted by it: the controller moves the command so that the

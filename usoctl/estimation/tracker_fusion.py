@@ -67,7 +67,9 @@ torque, up to 0.18 mm off with the external one during a stick-slip burst.
 (:attr:`TrackedDeflection.blade_offset`).
 
 **What the controller gets** (written into its ``deflection``: the task and the fixtures act on
-the commanded blade shifted by it), shaped for what the arm can follow:
+the commanded blade shifted by it), built from the tip force when the driver reports both
+torques (``FusionSpec.command_from_force``: the springs' deflection lags the force), shaped for
+what the arm can follow:
 
 1. the estimate, shifted :math:`k\sigma_n` along the floor's normal :math:`n` toward the bone
    (:math:`\sigma_n^2 = n^T \Sigma n`, ``margin_sigmas`` = k): the fixtures guard the estimated
@@ -90,7 +92,10 @@ the commanded blade shifted by it), shaped for what the arm can follow:
    the whole shift ramped out);
 4. without its component along the cut (``cut_direction``; along a curved path the tangent at
    the commanded tip's foot): the drag along the cut does not move the kerf, and a command that
-   leads the blade by it lets the blade spring past the cut's end when the force goes;
+   leads the blade by it lets the blade spring past the cut's end when the force goes; and
+   without the deflection of the force across the kerf
+   (:meth:`~.compensation.DeflectionCompensator.across_deflection`: a damper of the blade's
+   sideways motion, which the shift would cancel), the compliance scaled as identified;
 5. its normal component at most the cell's maximum compensation (the commanded blade's own
    limit below the floor) and its in-plane part at most ``max_lateral`` (the ticks limited are
    counted);
