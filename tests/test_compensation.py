@@ -157,6 +157,24 @@ def test_with_the_springs_torque_the_supervisor_gets_the_deflection_as_it_is(set
     assert not comp.blade_offset.any() and not comp.dynamic
 
 
+ALONG, NORMAL = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+
+
+def _line_compensator(bench, robot, dt: float = 5e-3, **kwargs) -> DeflectionCompensator:
+    """A compensator for a straight cut along x with the floor normal z (no damping of the
+    pseudo-inverse, no speed filter), ``kwargs`` added."""
+    return DeflectionCompensator(
+        robot,
+        bench.joints.stiffness,
+        dt=dt,
+        damping=0.0,
+        floor_normal=NORMAL,
+        cut_direction=ALONG,
+        speed_filter=0.0,
+        **kwargs,
+    )
+
+
 def test_no_shift_along_the_cut_and_a_retract_ramps_the_shift_out(setup):
     """With the cut's direction and the floor's normal: the shift is that of the force less its
     part across the kerf, with no component along the cut; while the guarded blade (the
@@ -165,18 +183,9 @@ def test_no_shift_along_the_cut_and_a_retract_ramps_the_shift_out(setup):
     bench, robot = setup
     state = robot.state(bench.cell.home)
     J = state.jacobian[:3]
-    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    along, normal = ALONG, NORMAL
     dt, max_rate = 5e-3, 2e-3
-    comp = DeflectionCompensator(
-        robot,
-        bench.joints.stiffness,
-        dt=dt,
-        damping=0.0,
-        floor_normal=normal,
-        cut_direction=along,
-        max_rate=max_rate,
-        speed_filter=0.0,
-    )
+    comp = _line_compensator(bench, robot, dt, max_rate=max_rate)
     driver = _Torques(-J.T @ np.array([3.0, 1.0, 2.0]))  # drag, sideways, push-out
     deflection = np.zeros(3)
     # The force without its sideways (across the kerf: normal x along = y) part.
@@ -212,17 +221,8 @@ def test_a_shift_that_shrinks_mid_cut_is_not_a_retract(setup):
     bench, robot = setup
     state = robot.state(bench.cell.home)
     J = state.jacobian[:3]
-    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    dt = 5e-3
-    comp = DeflectionCompensator(
-        robot,
-        bench.joints.stiffness,
-        dt=dt,
-        damping=0.0,
-        floor_normal=normal,
-        cut_direction=along,
-        speed_filter=0.0,
-    )
+    along, normal, dt = ALONG, NORMAL, 5e-3
+    comp = _line_compensator(bench, robot, dt)
     strong = _Torques(-J.T @ np.array([-30.0, 0.0, 30.0]))
     weak = _Torques(-J.T @ np.array([-3.0, 0.0, 3.0]))
     deflection = np.zeros(3)
@@ -310,17 +310,9 @@ def test_with_a_servo_lag_term_a_retract_ramps_out_the_normal_part_only(setup):
     # the kerf too (at home they do not): that part is the in-plane shift kept.
     state = robot.state(bench.cell.home + np.array([0.3, 0.2, -0.3, 0.2, 0.4, -0.3, 0.5]))
     J = state.jacobian[:3]
-    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    dt = 5e-3
-    comp = DeflectionCompensator(
-        robot,
-        bench.joints.stiffness,
-        dt=dt,
-        damping=0.0,
-        floor_normal=normal,
-        cut_direction=along,
-        speed_filter=0.0,
-        servo_lag=ServoLag(bench.servo.kp, bench.servo.zeta, dt),
+    along, normal, dt = ALONG, NORMAL, 5e-3
+    comp = _line_compensator(
+        bench, robot, dt, servo_lag=ServoLag(bench.servo.kp, bench.servo.zeta, dt)
     )
     driver = _Torques(-J.T @ np.array([3.0, 0.0, 2.0]))
     full = comp.estimate(state, driver.external).copy()
@@ -395,12 +387,8 @@ def test_a_planned_slowdown_scales_the_shift_down_and_a_stop_brings_it_back(setu
     bench, robot = setup
     state = robot.state(bench.cell.home)
     J = state.jacobian[:3]
-    along, normal = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    dt, lag = 5e-3, 0.1
-    comp = DeflectionCompensator(
-        robot, bench.joints.stiffness, dt=dt, damping=0.0, floor_normal=normal,
-        cut_direction=along, speed_filter=0.0, command_lag=lag,
-    )  # fmt: skip
+    along, dt = ALONG, 5e-3
+    comp = _line_compensator(bench, robot, dt, command_lag=0.1)
     driver = _Torques(-J.T @ np.array([-3.0, 0.0, 2.0]))
     full = comp.estimate(state, driver.external).copy()
     full -= (full @ along) * along
