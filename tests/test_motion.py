@@ -571,3 +571,41 @@ def test_a_path_segments_compiled_pose_is_its_numpy_definition(turned: bool):
         moved.pose_at(-1.0, compiled)  # t clipped to 0: the pose at s_beyond
         moved.pose_reference(-1.0, numpy_pose)
         assert np.abs(compiled - numpy_pose).max() <= 1e-15
+
+
+def test_a_fault_retract_leaves_the_bone_no_faster_than_the_insertion():
+    """The abort's retract (a fault's, the operator's) from 3 mm deep: along the normal, out of
+    the bone at most at the insertion speed, to SURFACE_CLEARANCE above the surface, then at the
+    retraction speed to the approach height; from above that height, one stage."""
+    from usoctl.motion import retract_segment
+
+    plan = short_plan()
+    frame = plan.plan_frame
+    entry, normal = frame[:3, 3], frame[:3, 2]
+    sp = plan.speeds
+    assert sp.insertion < sp.retraction
+    pose = np.eye(4)
+    pose[:3, :3] = cutting_orientation(frame)
+    pose[:3, 3] = entry + 0.005 * frame[:3, 0] - 0.003 * normal
+    retract = retract_segment(plan, pose, 0)
+    assert retract is not None and len(retract.stages) == 2
+    dt = 1e-3
+    out = np.eye(4)
+    heights = []
+    for t in np.arange(0.0, retract.duration + dt, dt):
+        retract.pose_at(float(t), out)
+        np.testing.assert_array_equal(out[:3, :3], pose[:3, :3])
+        heights.append(float((out[:3, 3] - entry) @ normal))
+    heights = np.array(heights)
+    speed = np.diff(heights) / dt
+    assert np.all(speed >= -EXACT)
+    in_bone = heights[1:] <= 0.0
+    assert in_bone.sum() > 100
+    assert speed[in_bone].max() <= sp.insertion + SPEED_TOL
+    assert speed.max() > sp.insertion * 2  # the retraction speed above the surface
+    retract.stages[0].pose_at(retract.stages[0].duration, out)
+    assert float((out[:3, 3] - entry) @ normal) == pytest.approx(SURFACE_CLEARANCE, abs=EXACT)
+    assert heights[-1] == pytest.approx(plan.approach_height, abs=EXACT)
+    pose[:3, 3] = entry + 0.005 * frame[:3, 0] + 0.002 * normal  # above the surface
+    above = retract_segment(plan, pose, 0)
+    assert above is not None and len(above.stages) == 1

@@ -659,15 +659,63 @@ class CutProgram:
         ]
 
 
-def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Segment | None:
-    """A straight rest-to-rest retract along the outward normal from ``pose`` (4, 4) to the
-    approach height, keeping the orientation (the operator's abort, a fault's retract).
+class Retract:
+    """A fault's or the operator's retract: its straight stages, one after the other (each rest
+    to rest), sampled as one segment (``pose_at``, ``duration``, ``pass_index``).
+
+    Args:
+        stages: The stages, in order (at least one).
+    """
+
+    def __init__(self, stages: list[Segment]):
+        if not stages:
+            raise PlanningError("a retract needs at least one stage")
+        self.stages = stages
+        self.pass_index = stages[0].pass_index
+        self.ends = np.cumsum([stage.duration for stage in stages])
+
+    @property
+    def duration(self) -> float:
+        return float(self.ends[-1])
+
+    def pose_at(self, t: float, out: np.ndarray) -> None:
+        """Fill the 4x4 ``out`` with the target pose at retract time ``t`` [s]."""
+        k = min(int(np.searchsorted(self.ends, t)), len(self.stages) - 1)
+        start = 0.0 if k == 0 else float(self.ends[k - 1])
+        self.stages[k].pose_at(t - start, out)
+
+
+def _retract_stage(
+    pass_index: int,
+    start: np.ndarray,
+    normal: np.ndarray,
+    rotation: np.ndarray,
+    length: float,
+    speed: float,
+    plan: Plan,
+) -> Segment:
+    """One straight rest-to-rest stage along ``normal`` (orientation kept)."""
+    sp = plan.speeds
+    traj = _profile([length], [speed], sp.max_acceleration, sp.max_jerk)
+    return Segment(
+        Phase.RETRACT, pass_index, start.copy(), normal.copy(), length, rotation.copy(),
+        np.zeros(3), traj,
+    )  # fmt: skip
+
+
+def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Retract | None:
+    """A straight retract along the outward normal from ``pose`` (4, 4) to the approach
+    height, keeping the orientation (the operator's abort, a fault's retract): out of the
+    bone no faster than the insertion (to :data:`SURFACE_CLEARANCE` above the surface), then
+    at the retraction speed, as a pass's retract (the servos' lag puts a faster blade across
+    the line while it is still in the kerf).
 
     Along the normal the blade leaves the kerf the way it came in: never sideways through
     bone, inside every fixture that holds at ``pose``.
 
     Returns:
-        The segment (``t0`` = 0), or ``None`` when the tip is already at or above that height.
+        The retract (time 0 at ``pose``), or ``None`` when the tip is already at or above
+        that height.
     """
     # Along the local normal at the tip's closest point on the cut path (a line's: its normal).
     query = plan.cut_path.locate(pose[:3, 3][None])
@@ -677,14 +725,15 @@ def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Segment | 
     if length <= 0.0:
         return None
     sp = plan.speeds
-    traj = _profile([length], [sp.retraction], sp.max_acceleration, sp.max_jerk)
-    return Segment(
-        Phase.RETRACT,
-        pass_index,
-        pose[:3, 3].copy(),
-        normal.copy(),
-        length,
-        pose[:3, :3].copy(),
-        np.zeros(3),
-        traj,
+    position, rotation = pose[:3, 3], pose[:3, :3]
+    slow = min(SURFACE_CLEARANCE, plan.approach_height) - height
+    if slow <= 0.0 or sp.insertion >= sp.retraction:
+        speed = min(sp.insertion, sp.retraction) if slow > 0.0 else sp.retraction
+        return Retract(
+            [_retract_stage(pass_index, position, normal, rotation, length, speed, plan)]
+        )
+    out_of_bone = _retract_stage(pass_index, position, normal, rotation, slow, sp.insertion, plan)
+    rest = _retract_stage(
+        pass_index, position + slow * normal, normal, rotation, length - slow, sp.retraction, plan
     )
+    return Retract([out_of_bone, rest] if length > slow else [out_of_bone])

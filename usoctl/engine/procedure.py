@@ -30,7 +30,7 @@ import enum
 
 import numpy as np
 
-from ..motion import CutProgram, Phase, Segment, retract_segment
+from ..motion import CutProgram, Phase, Retract, retract_segment
 
 #: [s] Shortest slow-down or speed-up of a pause, resume or abort.
 MIN_RAMP_S = 0.2
@@ -78,7 +78,7 @@ class Procedure:
         self.transitions: list[tuple[float, str, str]] = []
         self.abort_reason = ""
         self._ramp: tuple[float, float, float, float] | None = None  # from, to, t0, T
-        self._retract: Segment | None = None
+        self._retract: Retract | None = None
         self._retract_t = 0.0
         self._t = 0.0
         self._pause = False
