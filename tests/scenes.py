@@ -345,3 +345,18 @@ def random_plan(base: Plan, rng: np.random.Generator) -> Plan:
         speeds=speeds,
         tolerances=tolerances,
     )
+
+
+def load_speed_sweep():
+    """``bench/speed_sweep.py`` as a module (registered in ``sys.modules``: its dataclasses need
+    it)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "bench" / "speed_sweep.py"
+    spec = importlib.util.spec_from_file_location("speed_sweep", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["speed_sweep"] = module
+    spec.loader.exec_module(module)
+    return module

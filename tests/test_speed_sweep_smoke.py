@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from scenes import load_speed_sweep
 
-BENCH = Path(__file__).resolve().parent.parent / "bench" / "speed_sweep.py"
 KEYS = {
     "speed_mm_s",
     "target_depth_mm",
@@ -30,10 +27,7 @@ KEYS = {
 
 @pytest.mark.slow  # a minute of elastic-plant simulation on a slow machine
 def test_smoke_writes_json(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("speed_sweep", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["speed_sweep"] = module  # dataclasses need the module registered
-    spec.loader.exec_module(module)
+    module = load_speed_sweep()
     out, md = tmp_path / "sweep.json", tmp_path / "sweep.md"
     assert module.main(["--smoke", "--jobs", "1", "--save", str(out), "--markdown", str(md)]) == 0
     doc = json.loads(out.read_text())
