@@ -356,6 +356,7 @@ def load_speed_sweep():
 
     path = Path(__file__).resolve().parent.parent / "bench" / "speed_sweep.py"
     spec = importlib.util.spec_from_file_location("speed_sweep", path)
+    assert spec is not None and spec.loader is not None, path
     module = importlib.util.module_from_spec(spec)
     sys.modules["speed_sweep"] = module
     spec.loader.exec_module(module)
