@@ -41,7 +41,7 @@ from ruckig import InputParameter, Result, Ruckig, Trajectory
 from .errors import PlanningError
 from .geometry.path import SurfacePath
 from .model.tool import ToolSpec
-from .plan import Plan
+from .plan import Plan, Speeds
 from .transforms import rotation_exp, rotation_log
 
 #: Height above the surface where the insertion speed takes over [m].
@@ -364,6 +364,31 @@ def _profile(
     return trajectory
 
 
+def _straight_segment(
+    phase: Phase,
+    pass_index: int,
+    start: np.ndarray,
+    direction: np.ndarray,
+    length: float,
+    speed: float,
+    rotation: np.ndarray,
+    speeds: Speeds,
+) -> Segment:
+    """A straight rest-to-rest segment of ``length`` [m] from ``start`` along the unit
+    ``direction`` at ``speed`` [m/s] (the plan's acceleration and jerk), in the fixed
+    orientation ``rotation``."""
+    traj = _profile([length], [speed], speeds.max_acceleration, speeds.max_jerk)
+    return Segment(phase, pass_index, start, direction, length, rotation, np.zeros(3), traj)
+
+
+def out_of_bone_speed(speeds: Speeds) -> float:
+    """The speed [m/s] a retract leaves the bone at: no faster than the insertion (the
+    joints' servos lag a ramp by different times, so a fast withdrawal puts the blade across
+    the line while it is still in the kerf: stress bench cell, 5 mm/s, the true blade 0.12 mm
+    across it at 0.7 mm depth)."""
+    return min(speeds.insertion, speeds.retraction)
+
+
 @dataclass(frozen=True)
 class _CutEnds:
     """Where every pass of a cut goes into and out of the bone (base frame).
@@ -492,13 +517,13 @@ class CutProgram:
     ) -> None:
         """Append a straight rest-to-rest segment from ``p0`` to ``p1`` [m] at ``speed``
         [m/s] (the plan's acceleration and jerk), in the fixed orientation ``rotation``."""
-        sp = self.plan.speeds
         delta = p1 - p0
         length = float(np.linalg.norm(delta))
         direction = delta / length if length > 0 else np.zeros(3)
-        traj = _profile([length], [speed], sp.max_acceleration, sp.max_jerk)
         self.segments.append(
-            Segment(phase, pass_index, p0, direction, length, rotation, np.zeros(3), traj)
+            _straight_segment(
+                phase, pass_index, p0, direction, length, speed, rotation, self.plan.speeds
+            )
         )
 
     def _add_along_path(
@@ -605,14 +630,11 @@ class CutProgram:
         above: np.ndarray,
         rotation: np.ndarray,
     ) -> None:
-        """Append pass ``k``'s retract: out of the bone no faster than the insertion (to
+        """Append pass ``k``'s retract: out of the bone at :func:`out_of_bone_speed` (to
         :data:`SURFACE_CLEARANCE` above the surface), then at the retraction speed to the
-        approach height. The joints' servos lag a ramp by different times, so a fast
-        withdrawal puts the blade across the line while it is still in the kerf (stress bench
-        cell, 5 mm/s: the true blade 0.12 mm across it at 0.7 mm depth)."""
+        approach height."""
         sp = self.plan.speeds
-        out_of_bone = min(sp.insertion, sp.retraction)
-        self._add_straight(Phase.RETRACT, k, bottom, above_surface, out_of_bone, rotation)
+        self._add_straight(Phase.RETRACT, k, bottom, above_surface, out_of_bone_speed(sp), rotation)
         self._add_straight(Phase.RETRACT, k, above_surface, above, sp.retraction, rotation)
 
     @property
@@ -689,18 +711,15 @@ def _retract_stage(
     pass_index: int,
     start: np.ndarray,
     normal: np.ndarray,
-    rotation: np.ndarray,
     length: float,
     speed: float,
-    plan: Plan,
+    rotation: np.ndarray,
+    speeds: Speeds,
 ) -> Segment:
-    """One straight rest-to-rest stage along ``normal`` (orientation kept)."""
-    sp = plan.speeds
-    traj = _profile([length], [speed], sp.max_acceleration, sp.max_jerk)
-    return Segment(
-        Phase.RETRACT, pass_index, start.copy(), normal.copy(), length, rotation.copy(),
-        np.zeros(3), traj,
-    )  # fmt: skip
+    """A retract stage: :func:`_straight_segment` along ``normal`` (copied) from ``start``."""
+    return _straight_segment(
+        Phase.RETRACT, pass_index, start, normal.copy(), length, speed, rotation, speeds
+    )
 
 
 def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Retract | None:
@@ -725,15 +744,16 @@ def retract_segment(plan: Plan, pose: np.ndarray, pass_index: int) -> Retract | 
     if length <= 0.0:
         return None
     sp = plan.speeds
-    position, rotation = pose[:3, 3], pose[:3, :3]
-    slow = min(SURFACE_CLEARANCE, plan.approach_height) - height
-    if slow <= 0.0 or sp.insertion >= sp.retraction:
-        speed = min(sp.insertion, sp.retraction) if slow > 0.0 else sp.retraction
-        return Retract(
-            [_retract_stage(pass_index, position, normal, rotation, length, speed, plan)]
-        )
-    out_of_bone = _retract_stage(pass_index, position, normal, rotation, slow, sp.insertion, plan)
-    rest = _retract_stage(
-        pass_index, position + slow * normal, normal, rotation, length - slow, sp.retraction, plan
-    )
-    return Retract([out_of_bone, rest] if length > slow else [out_of_bone])
+    position, rotation = pose[:3, 3].copy(), pose[:3, :3].copy()
+    slow_speed = out_of_bone_speed(sp)
+    slow = 0.0  # the stage out of the bone, up to SURFACE_CLEARANCE above the surface
+    if slow_speed < sp.retraction:
+        slow = max(min(SURFACE_CLEARANCE, plan.approach_height) - height, 0.0)
+    stages = []
+    if slow > 0.0:
+        stages.append(_retract_stage(pass_index, position, normal, slow, slow_speed, rotation, sp))
+    if length > slow:
+        above = position + slow * normal
+        rest = length - slow
+        stages.append(_retract_stage(pass_index, above, normal, rest, sp.retraction, rotation, sp))
+    return Retract(stages)

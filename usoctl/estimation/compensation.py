@@ -79,8 +79,11 @@ def springs_deflection(
     return True
 
 
-def ramp(value: float, down: bool, step: float) -> float:
-    """``value`` one ``step`` toward 0 when ``down``, else toward 1 (clipped to [0, 1])."""
+def ramp(value: float, down: bool, max_step: float, size: float) -> float:
+    """A factor ``value`` of a shift of norm ``size`` [m], one tick toward 0 when ``down``,
+    else toward 1 (clipped to [0, 1]), so that the shift changes by at most ``max_step`` [m]
+    (at once when ``size`` is 0)."""
+    step = max_step / size if size > 0.0 else 1.0
     return max(0.0, value - step) if down else min(1.0, value + step)
 
 
@@ -356,8 +359,8 @@ class DeflectionCompensator:
         :math:`\Delta q_a = K^{-1} J^T a\,(a^T f)` for the unit ``across`` :math:`a`, into
         ``dq``.
 
-        The command leaves this part out (:attr:`across`). In the kerf a force across it is
-        the walls' reaction or, in the bench's force law (a drag against the blade's
+        The command leaves this part out (:meth:`estimate`'s ``across``). In the kerf a force
+        across it is the walls' reaction or, in the bench's force law (a drag against the blade's
         velocity), the drag of the blade's own sideways motion: a damper. Compensated, the
         command moves with that motion, i.e. cancels the damping: stress bench cell, 8 mm at
         1 mm/s, tracker mode, the sideways force swung +-10 to 50 N with the arm's ringing
@@ -498,7 +501,6 @@ class DeflectionCompensator:
             self._v_up += self._beta * (v_up - self._v_up)
             self._v_plan = float(np.sqrt(step_cmd @ step_cmd)) / self.dt
         self._p_prev[:] = guarded
-        norm = float(np.sqrt(shift @ shift))
-        step = self.max_rate * self.dt / norm if norm > 0.0 else 1.0
-        self.leave = ramp(self.leave, self._v_up > self.leave_speed, step)
+        size = float(np.sqrt(shift @ shift))
+        self.leave = ramp(self.leave, self._v_up > self.leave_speed, self.max_rate * self.dt, size)
         return self.leave

@@ -714,9 +714,7 @@ class TrackedDeflection:
             # and a shift built for the cut would move the command sideways as it does; the
             # shift ramps out at max_rate (and back in when the blade goes down again).
             leaving = self._v_up > spec.leave_speed
-            norm = float(np.sqrt(out @ out))
-            step = spec.max_rate * self.dt / norm if norm > 0.0 else 1.0
-            self._leave = ramp(self._leave, leaving, step)
+            self._leave = ramp(self._leave, leaving, self._max_step, float(np.sqrt(out @ out)))
             if self.servo_lag is None:
                 out *= self._leave
             else:  # the normal part only (the servo lag term, module docstring)
